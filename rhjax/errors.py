@@ -1,0 +1,93 @@
+"""Error types and the input checks that raise them before any JAX tracing."""
+
+from __future__ import annotations
+
+import math
+from numbers import Real
+
+
+class RhjaxError(Exception):
+    """Base class of every error rhjax raises on purpose."""
+
+
+class ParameterError(RhjaxError, ValueError):
+    """A parameter is missing, non-finite, of the wrong type or outside its allowed range."""
+
+
+class MeshError(RhjaxError, ValueError):
+    """A mesh is empty, degenerate, inverted or otherwise unusable."""
+
+
+class ConvergenceError(RhjaxError, RuntimeError):
+    """A solver stopped without meeting its tolerance.
+
+    Carries `iterations` and `residual` so callers (scans, optimisers) can log the failure.
+    """
+
+    def __init__(self, message: str, *, iterations: int | None = None, residual: float | None = None):
+        super().__init__(message)
+        self.iterations = iterations
+        self.residual = residual
+
+
+class StabilityError(RhjaxError, ValueError):
+    """An explicit time step lies beyond the stability limit of the scheme."""
+
+
+def _fmt_interval(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
+    left = "(" if lo_open or lo is None else "["
+    right = ")" if hi_open or hi is None else "]"
+    lo_s = "-inf" if lo is None else f"{lo:g}"
+    hi_s = "inf" if hi is None else f"{hi:g}"
+    return f"{left}{lo_s}, {hi_s}{right}"
+
+
+def check_real(
+    name: str,
+    value,
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+) -> float:
+    """Return `value` as a float after checking it is a finite real in the given interval.
+
+    Raises `ParameterError` naming the parameter and the allowed range.
+    """
+    interval = _fmt_interval(lo, hi, lo_open, hi_open)
+    if isinstance(value, bool) or not isinstance(value, (Real,)) and not _is_scalar_array(value):
+        raise ParameterError(f"parameter '{name}' = {value!r}: must be a real number in {interval}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ParameterError(f"parameter '{name}' = {v}: must be finite, in {interval}")
+    if lo is not None and (v < lo or (lo_open and v == lo)):
+        raise ParameterError(f"parameter '{name}' = {v:g}: must be in {interval}")
+    if hi is not None and (v > hi or (hi_open and v == hi)):
+        raise ParameterError(f"parameter '{name}' = {v:g}: must be in {interval}")
+    return v
+
+
+def check_int(name: str, value, lo: int | None = None, hi: int | None = None) -> int:
+    """Return `value` as an int after checking it is an integer in [lo, hi]."""
+    interval = _fmt_interval(lo, hi, False, False)
+    if isinstance(value, bool) or not isinstance(value, int) and not (
+        _is_scalar_array(value) and float(value) == int(value)
+    ):
+        raise ParameterError(f"parameter '{name}' = {value!r}: must be an integer in {interval}")
+    v = int(value)
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise ParameterError(f"parameter '{name}' = {v}: must be an integer in {interval}")
+    return v
+
+
+def check_choice(name: str, value, choices) -> str:
+    """Check that `value` is one of `choices`."""
+    if value not in choices:
+        raise ParameterError(f"parameter '{name}' = {value!r}: must be one of {sorted(choices)}")
+    return value
+
+
+def _is_scalar_array(value) -> bool:
+    shape = getattr(value, "shape", None)
+    return shape == () and hasattr(value, "dtype")
