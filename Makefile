@@ -1,0 +1,24 @@
+# Two set-up commands (see README): `make demo` and `make test`. Both build .venv on first use.
+PYTHON ?= python3
+VENV ?= .venv
+BIN := $(VENV)/bin
+export OPENBLAS_NUM_THREADS ?= 1
+
+$(BIN)/rhjax: pyproject.toml
+	$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "rhjax needs Python >= 3.11"'
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[test,bench,export]'
+	touch $@
+
+.PHONY: install demo test test-slow
+install: $(BIN)/rhjax
+
+demo: install        ## regenerate the paper's results into out/ (figures, HDF5, report.md)
+	$(BIN)/rhjax reproduce --out out
+
+test: install        ## the default test tier (what CI runs)
+	$(BIN)/python -m pytest -q
+
+test-slow: install   ## long verification and hard-case checks
+	$(BIN)/python -m pytest -q -m slow

@@ -1,0 +1,116 @@
+"""The `rhjax` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+DESCRIPTION = """\
+rhjax: differentiable simulator of root-hair initiation (after Krupinski et al. 2016,
+Front. Plant Sci. 7:1560). Two models: auxin-driven ROP patterning on the outer membrane of a
+root epidermal cell, and the outer cell wall as a St Venant-Kirchhoff shell under turgor.
+
+examples:
+  rhjax scenes                         list the scenes (one per paper panel, and more)
+  rhjax run fig2a                      run a scene, write fig2a.h5 and fig2a.png
+  rhjax run fig2d --set t=0.14 --json  override a parameter, print metrics as JSON
+"""
+
+
+def _cmd_scenes(args) -> int:
+    from .scenes import SCENES
+
+    width = max(len(n) for n in SCENES)
+    for name, scene in SCENES.items():
+        print(f"{name:<{width}}  [{scene.kind}]  {scene.summary}")
+    return 0
+
+
+def _cmd_run(args) -> int:
+    from .scenes import get_scene
+    from .simulate import run_scene
+
+    scene = get_scene(args.scene)
+    overrides = scene.parse_overrides(args.set or [])
+    out = Path(args.out or f"{scene.name}.h5")
+    if not args.json:
+        print(f"running {scene.name}: {scene.summary}", file=sys.stderr)
+    result = run_scene(scene.name, overrides, quick=args.quick)
+    result.save(out, figure=not args.no_figure)
+    if args.json:
+        print(json.dumps(result.metrics))
+    else:
+        print(f"{scene.name}  ({scene.kind}{', quick' if args.quick else ''})")
+        for k, v in result.metrics.items():
+            unit = result.units.get(k, "")
+            print(f"  {k:<28} {v:.6g} {unit}")
+        print(f"wrote {out}" + ("" if args.no_figure else f" and {out.with_suffix('.png')}"))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rhjax", description=DESCRIPTION,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    from . import __version__
+    parser.add_argument("--version", action="version", version=f"rhjax {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("scenes", help="list the available scenes, one line each",
+                       description="List every scene with its model kind and a one-line summary.")
+    p.set_defaults(func=_cmd_scenes)
+
+    p = sub.add_parser("run", help="run one scene, write HDF5 + PNG, print its metrics",
+                       description="Run a scene and write its results as a self-describing HDF5 file "
+                                   "(groups params, metrics, mesh and one per model) and a PNG figure next to it.",
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       epilog="example: rhjax run fig2a --set k2=0.02 --out runs/fig2a_k2.h5")
+    p.add_argument("scene", help="scene name (see `rhjax scenes`)")
+    p.add_argument("--out", metavar="FILE.h5", help="output file (default: SCENE.h5 in the current folder)")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="override a scene parameter (repeatable); unknown names list the valid ones")
+    p.add_argument("--quick", action="store_true", help="smaller mesh / looser tolerances for a fast look")
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON object on stdout")
+    p.add_argument("--no-figure", action="store_true", help="skip the PNG figure")
+    p.set_defaults(func=_cmd_run)
+    _register_extra_commands(sub)
+    return parser
+
+
+def _register_extra_commands(sub) -> None:
+    """Subcommands that live next to the features they drive (threshold, scan, reproduce, export)."""
+    import importlib
+
+    for module in ("rhjax.commands",):
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise
+            continue
+        mod.register(sub)
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    from .errors import RhjaxError
+
+    try:
+        return args.func(args)
+    except RhjaxError as exc:
+        print(f"rhjax: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("rhjax: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,50 @@
+"""Figures a biologist can put on a slide: fields on the cell mesh, stress line fields, curves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.collections import PolyCollection  # noqa: E402
+
+
+def _polygons(mesh):
+    return [mesh.vertices[mesh.poly_vertices[a:b]] for a, b in zip(mesh.poly_offsets[:-1], mesh.poly_offsets[1:])]
+
+
+def field_on_cells(ax, mesh, values, *, cmap="viridis", label="", vmin=None, vmax=None):
+    """Colour each compartment polygon by `values`; returns the collection (for a colour bar)."""
+    coll = PolyCollection(_polygons(mesh), array=np.asarray(values), cmap=cmap, edgecolors="0.4", linewidths=0.2)
+    coll.set_clim(vmin, vmax)
+    ax.add_collection(coll)
+    ax.set_xlim(0, mesh.length)
+    ax.set_ylim(0, mesh.width)
+    ax.set_aspect("equal")
+    cb = ax.figure.colorbar(coll, ax=ax, shrink=0.8, pad=0.02)
+    cb.set_label(label)
+    return coll
+
+
+def plot_rop(mesh, auxin, Ra, path, *, title="", peaks_metric=None):
+    """Two stacked panels as the paper's Fig 2: auxin and active ROP on the compartments."""
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5.2), constrained_layout=True)
+    field_on_cells(axes[0], mesh, auxin, cmap="Greens", label="auxin A (conc)")
+    axes[0].set_title("auxin")
+    field_on_cells(axes[1], mesh, Ra, cmap="inferno", label="active ROP Ra (conc)")
+    axes[1].set_title("active ROP")
+    if peaks_metric is not None and peaks_metric.get("rop_peaks", 0) > 0:
+        axes[1].plot(peaks_metric["rop_peak_axial"] * mesh.length, peaks_metric["rop_peak_lateral"] * mesh.width,
+                     marker="+", color="cyan", ms=12, mew=2, label="highest peak")
+        axes[1].legend(loc="upper right", fontsize=8)
+    for ax in axes:
+        ax.set_xlabel("basal  \u2190  position along the cell (length units)  \u2192  apical")
+        ax.set_ylabel("across (length)")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)

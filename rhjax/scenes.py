@@ -1,0 +1,203 @@
+"""Scenes are data: a name, a model kind, the effects that are switched on and parameter values.
+
+`rhjax.simulate.run_scene` reads a scene and builds only what its effects call for: a scene
+without `auxin_transport` solves no auxin equation (auxin is the constant t/q), a ROP scene builds
+no wall mesh, a shell scene without `patch_material` or `patch_pressure` builds no patch fields.
+
+Every parameter has a spec (default, unit, allowed range) so that `--set NAME=VALUE` overrides are
+checked, with a message naming the parameter and its range, before anything is traced.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+
+from .errors import ParameterError, check_choice, check_int, check_real
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamSpec:
+    """Default, unit, allowed range and meaning of one scene parameter."""
+
+    default: object
+    unit: str
+    description: str
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    choices: tuple[str, ...] | None = None
+
+    def check(self, name: str, value):
+        if self.choices is not None:
+            return check_choice(name, value, self.choices)
+        if isinstance(self.default, bool):
+            if not isinstance(value, bool):
+                raise ParameterError(f"parameter '{name}' = {value!r}: must be true or false")
+            return value
+        if isinstance(self.default, int):
+            return check_int(name, value, self.lo, self.hi)
+        return check_real(name, value, self.lo, self.hi, lo_open=self.lo_open, hi_open=self.hi_open)
+
+    def parse(self, name: str, text: str):
+        """Parse a command-line value (as typed after `--set NAME=`) into the spec's type."""
+        text = text.strip()
+        try:
+            if self.choices is not None:
+                value = text
+            elif isinstance(self.default, bool):
+                low = text.lower()
+                if low not in ("true", "false", "1", "0", "yes", "no"):
+                    raise ValueError
+                value = low in ("true", "1", "yes")
+            elif isinstance(self.default, int):
+                value = int(text)
+            else:
+                value = float(text)
+        except ValueError:
+            kind = "one of " + ", ".join(self.choices) if self.choices else type(self.default).__name__
+            raise ParameterError(f"parameter '{name}': cannot read {text!r} as {kind}") from None
+        return self.check(name, value)
+
+
+_POS = dict(lo=0.0, lo_open=True)
+_NONNEG = dict(lo=0.0)
+
+#: Parameters of the molecular model (paper Table 1; "length" and "conc" are the paper's units).
+ROP_PARAMS: dict[str, ParamSpec] = {
+    "n_compartments": ParamSpec(286, "1", "number of polygonal compartments on the outer membrane", lo=20, hi=20000),
+    "aspect": ParamSpec(4.0, "1", "cell length / width", lo=1.0, hi=20.0),
+    "mesh_seed": ParamSpec(0, "1", "seed of the centroidal Voronoi mesh", lo=0, hi=2**31 - 1),
+    "D_a": ParamSpec(5.0, "length^2/s", "auxin diffusion rate", **_NONNEG),
+    "t": ParamSpec(0.0, "conc/s", "auxin production throughout the cell", **_NONNEG),
+    "s_in": ParamSpec(0.25, "conc/s", "auxin production at the basal source", **_NONNEG),
+    "s_out": ParamSpec(0.31, "1/s", "auxin degradation at the apical sink", **_NONNEG),
+    "q": ParamSpec(2.0e-5, "1/s", "auxin degradation rate", **_POS),
+    "D1": ParamSpec(0.01, "length^2/s", "active ROP diffusion rate", **_NONNEG),
+    "a": ParamSpec(0.0, "conc/s", "active ROP production", **_NONNEG),
+    "r": ParamSpec(0.01, "1/s", "active ROP degradation", **_NONNEG),
+    "p": ParamSpec(0.01, "1/s", "extra active ROP loss in boundary compartments", **_NONNEG),
+    "k1": ParamSpec(0.01, "1/s", "constant ROP activation", **_NONNEG),
+    "k2": ParamSpec(0.015, "1/(conc^3 s)", "auxin-dependent ROP auto-activation", **_NONNEG),
+    "c": ParamSpec(0.1, "1/s", "constant ROP inactivation", **_NONNEG),
+    "D2": ParamSpec(1.0, "length^2/s", "inactive ROP diffusion rate", **_NONNEG),
+    "b": ParamSpec(0.01, "conc/s", "inactive ROP production", **_NONNEG),
+    "e": ParamSpec(0.0, "1/s", "inactive ROP degradation", **_NONNEG),
+    "auxin_method": ParamSpec("direct", "", "auxin equilibrium by one linear solve or by time stepping",
+                              choices=("direct", "time")),
+    "solver": ParamSpec("rk4", "", "ROP integrator", choices=("rk4", "tsit5", "dopri5", "kvaerno5")),
+    "dt": ParamSpec(0.0, "s", "RK4 step (0 = automatic, a safe fraction of the stability limit)", **_NONNEG),
+    "rtol": ParamSpec(1e-6, "1", "relative tolerance of adaptive solvers", lo=1e-14, hi=1e-1),
+    "steady_tol": ParamSpec(1e-8, "conc/s", "steady state when max |dy/dt| falls below this", lo=1e-14, hi=1e-2),
+    "t_max": ParamSpec(2.0e5, "s", "give up (and say so) if no steady state by this time", **_POS),
+    "init_seed": ParamSpec(0, "1", "seed of the small random perturbation of the initial state", lo=0, hi=2**31 - 1),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """A named simulation: model kind, switched-on effects and parameter values.
+
+    **Main arguments:**
+
+    - `name`: the scene's name on the command line.
+    - `kind`: `"rop"`, `"shell"` or `"coupled"`.
+    - `summary`: one line for `rhjax scenes`.
+    - `effects`: the effects this scene simulates (e.g. `{"auxin_transport", "rop"}`).
+    - `values`: parameter values that differ from the kind's defaults.
+
+    **Other arguments:**
+
+    - `quick`: values used instead with `--quick` (smaller meshes, looser tolerances).
+    - `paper`: the paper's statement this scene reproduces (for the report).
+    """
+
+    name: str
+    kind: str
+    summary: str
+    effects: frozenset[str]
+    values: Mapping[str, object] = dataclasses.field(default_factory=dict)
+    quick: Mapping[str, object] = dataclasses.field(default_factory=dict)
+    paper: str = ""
+
+    def specs(self) -> dict[str, ParamSpec]:
+        return PARAM_SPECS[self.kind]
+
+    def resolve(self, overrides: Mapping[str, object] | None = None, *, quick: bool = False) -> dict:
+        """All parameters of this scene: defaults, then scene values, quick values, overrides.
+
+        Unknown names raise `ParameterError` listing the valid ones; values are range-checked.
+        """
+        specs = self.specs()
+        params = {k: s.default for k, s in specs.items()}
+        layers = [self.values] + ([self.quick] if quick else []) + [overrides or {}]
+        for layer in layers:
+            for k, v in layer.items():
+                if k not in specs:
+                    raise ParameterError(
+                        f"unknown parameter '{k}' for scene '{self.name}'; valid names: {', '.join(sorted(specs))}"
+                    )
+                params[k] = v
+        return {k: specs[k].check(k, v) for k, v in params.items()}
+
+    def parse_overrides(self, assignments: list[str]) -> dict:
+        """Parse `NAME=VALUE` strings (from `--set`) into typed, range-checked overrides."""
+        specs = self.specs()
+        out = {}
+        for item in assignments:
+            if "=" not in item:
+                raise ParameterError(f"--set expects NAME=VALUE, got {item!r}")
+            name, text = item.split("=", 1)
+            name = name.strip()
+            if name not in specs:
+                raise ParameterError(
+                    f"unknown parameter '{name}' for scene '{self.name}'; valid names: {', '.join(sorted(specs))}"
+                )
+            out[name] = specs[name].parse(name, text)
+        return out
+
+
+PARAM_SPECS: dict[str, dict[str, ParamSpec]] = {"rop": ROP_PARAMS}
+
+_CONSTANT_AUXIN = dict(D_a=0.0, s_in=0.0, s_out=0.0, q=0.1)
+
+SCENES: dict[str, Scene] = {}
+
+
+def register(scene: Scene) -> Scene:
+    """Add a scene to the registry (names must be unique)."""
+    if scene.name in SCENES:
+        raise ValueError(f"scene {scene.name!r} registered twice")
+    SCENES[scene.name] = scene
+    return scene
+
+
+def get_scene(name: str) -> Scene:
+    """Look up a scene by name; unknown names raise `ParameterError` listing the known ones."""
+    try:
+        return SCENES[name]
+    except KeyError:
+        raise ParameterError(f"unknown scene '{name}'; known scenes: {', '.join(SCENES)}") from None
+
+
+register(Scene(
+    "fig2a", "rop", "auxin gradient (basal source, apical sink) -> one basal, central ROP patch",
+    frozenset({"auxin_transport", "rop"}),
+    paper="Fig 2A: with a ~20% auxin gradient, active ROP forms one patch, central and near the basal end.",
+))
+register(Scene(
+    "fig2b", "rop", "constant auxin 1.1 -> low ROP activation, no clear peak (paper)",
+    frozenset({"rop"}), dict(_CONSTANT_AUXIN, t=0.11),
+    paper="Fig 2B: constant auxin 1.1 gives low ROP activation with no clear peaks.",
+))
+register(Scene(
+    "fig2c", "rop", "constant auxin 1.2 -> one peak near the middle of the cell axis",
+    frozenset({"rop"}), dict(_CONSTANT_AUXIN, t=0.12),
+    paper="Fig 2C: constant auxin 1.2 gives one peak, closer to the middle of the apical-basal axis.",
+))
+register(Scene(
+    "fig2d", "rop", "constant auxin 1.3 -> several ROP peaks throughout the cell",
+    frozenset({"rop"}), dict(_CONSTANT_AUXIN, t=0.13),
+    paper="Fig 2D: constant auxin 1.3 gives several peaks throughout the cell.",
+))
