@@ -115,7 +115,20 @@ def _lloyd(points, length, width, iterations):
     n = points.shape[0]
     for _ in range(iterations):
         vor = _voronoi(points, length, width)
-        points = np.array([_polygon_area_centroid(vor.vertices[p])[1] for p in _cells(vor, n)])
+        # scipy lists each region's corners cyclically (either orientation); the centroid formula
+        # below is orientation-independent, so no sorting is needed inside the loop.
+        regions = [vor.regions[r] for r in vor.point_region[:n]]
+        idx = np.concatenate(regions)
+        starts = np.concatenate([[0], np.cumsum([len(r) for r in regions])[:-1]])
+        nxt = np.arange(idx.size) + 1
+        ends = np.concatenate([starts[1:], [idx.size]])
+        nxt[ends - 1] = starts
+        p, q = vor.vertices[idx], vor.vertices[idx[nxt]]
+        cross = p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]
+        a = np.add.reduceat(cross, starts)
+        cx = np.add.reduceat((p[:, 0] + q[:, 0]) * cross, starts) / (3.0 * a)
+        cy = np.add.reduceat((p[:, 1] + q[:, 1]) * cross, starts) / (3.0 * a)
+        points = np.column_stack([cx, cy])
     return points
 
 

@@ -1,0 +1,168 @@
+"""Parameter scans: a grid of points evaluated in batches by one compiled function, streamed to HDF5.
+
+The batch function is `jax.jit(jax.vmap(point_fn))`, optionally with its batch axis sharded over
+every available device (`jax.sharding.NamedSharding` on a 1-D mesh), so the same code uses several
+CPU devices, GPUs or hosts (after `jax.distributed.initialize`). Batches are padded to one fixed
+size, so the function compiles once whatever the grid.
+
+Results go to an HDF5 file after every batch (atomically: a kill leaves the last complete batch
+on disk). Re-running the same scan on the same file resumes: finished points are read back, not
+recomputed. A file written by another rhjax version, another scan name or another grid is refused.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from collections.abc import Callable, Mapping
+from pathlib import Path
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import __version__
+from .errors import ParameterError
+from .io import atomic_h5
+
+
+def batched(point_fn: Callable, *, shard: bool = True) -> Callable:
+    """Compile `point_fn` (dict of scalars -> dict of scalars) into a batch function.
+
+    With `shard` and more than one device the batch axis is split over all devices; the batch
+    size must then be a multiple of `jax.device_count()` (`run_scan` pads to ensure it).
+    """
+    fn = jax.vmap(point_fn)
+    devices = jax.devices()
+    if not shard or len(devices) == 1:
+        return jax.jit(fn)
+    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    return jax.jit(fn, in_shardings=sharding, out_shardings=sharding)
+
+
+def grid_points(axes: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The Cartesian product of `axes` as flat arrays (row-major: the last axis varies fastest)."""
+    names = list(axes)
+    pts = np.array(list(itertools.product(*(np.asarray(axes[n], float) for n in names))), float)
+    return {n: pts[:, i] for i, n in enumerate(names)}
+
+
+def _signature(name: str, axes: Mapping[str, np.ndarray]) -> str:
+    return json.dumps({"name": name, "axes": {k: np.asarray(v, float).round(14).tolist() for k, v in axes.items()}})
+
+
+def run_scan(
+    name: str,
+    point_fn: Callable,
+    axes: Mapping[str, np.ndarray],
+    out: str | os.PathLike,
+    *,
+    batch_size: int = 16,
+    shard: bool = True,
+    progress: bool = True,
+    batch_fn: Callable | None = None,
+    attrs: Mapping[str, object] | None = None,
+) -> dict[str, np.ndarray]:
+    """Evaluate `point_fn` on the grid `axes`, resumably, and return every output on the grid.
+
+    **Main arguments:**
+
+    - `name`: what is scanned (stored; a file of another name is refused on resume).
+    - `point_fn`: pure JAX function of a dict of scalar parameters returning a dict of scalars.
+    - `axes`: `{parameter: 1-D values}`; the scan covers their Cartesian product.
+    - `out`: HDF5 file; written after every batch, resumed if it exists.
+
+    **Other arguments:**
+
+    - `batch_size`: points per compiled call (rounded up to a multiple of the device count).
+    - `shard`: split each batch over all devices.
+    - `progress`: show a progress bar (tqdm) on stderr.
+    - `batch_fn`: an already compiled batch function (reuse one across scans to avoid recompiling).
+    - `attrs`: extra root attributes (e.g. fixed parameters and their units).
+
+    Returns `{output: array of shape [len(a) for a in axes.values()]}`, plus the `done` mask.
+    """
+    if not axes:
+        raise ParameterError("parameter 'axes': a scan needs at least one axis")
+    for k, v in axes.items():
+        v = np.asarray(v, float)
+        if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)):
+            raise ParameterError(f"scan axis '{k}': must be a non-empty 1-D array of finite values")
+    n_dev = jax.device_count() if shard else 1
+    batch_size = max(1, -(-int(batch_size) // n_dev) * n_dev)
+    shape = tuple(len(v) for v in axes.values())
+    points = grid_points(axes)
+    n = len(next(iter(points.values())))
+    signature = _signature(name, axes)
+    out = Path(out)
+
+    done = np.zeros(n, bool)
+    results: dict[str, np.ndarray] = {}
+    if out.exists():
+        done, results = _load_for_resume(out, signature)
+
+    fn = batch_fn or batched(point_fn, shard=shard)
+    todo = np.flatnonzero(~done)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=n, initial=n - len(todo), desc=name, unit="pt")
+    for start in range(0, len(todo), batch_size):
+        idx = todo[start:start + batch_size]
+        pad = np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])])
+        batch = {k: jnp.asarray(v[pad]) for k, v in points.items()}
+        outputs = jax.device_get(fn(batch))
+        for k, v in outputs.items():
+            v = np.asarray(v)[: len(idx)]
+            if k not in results:
+                results[k] = np.full(n, np.nan, dtype=np.result_type(v.dtype, np.float64))
+            results[k][idx] = v
+        done[idx] = True
+        _save(out, signature, name, axes, points, done, results, attrs)
+        if bar is not None:
+            bar.update(len(idx))
+    if bar is not None:
+        bar.close()
+    if not out.exists():  # an already complete grid of zero pending points still gets its file
+        _save(out, signature, name, axes, points, done, results, attrs)
+    grid = {k: v.reshape(shape) for k, v in results.items()}
+    grid["done"] = done.reshape(shape)
+    return grid
+
+
+def _load_for_resume(path: Path, signature: str):
+    with h5py.File(path, "r") as f:
+        version = f.attrs.get("rhjax_version")
+        if version != __version__:
+            raise ParameterError(
+                f"scan file {path} was written by rhjax {version}, this is {__version__}: "
+                "refusing to resume (use another --out or delete the file)")
+        if f.attrs.get("signature") != signature:
+            raise ParameterError(
+                f"scan file {path} holds a different scan (name or grid differs): refusing to resume")
+        done = f["done"][()].reshape(-1).astype(bool)
+        results = {k: f["results"][k][()].reshape(-1) for k in f["results"]}
+    return done, results
+
+
+def _save(path, signature, name, axes, points, done, results, attrs):
+    with atomic_h5(path) as f:
+        f.attrs["rhjax_version"] = __version__
+        f.attrs["scan"] = name
+        f.attrs["signature"] = signature
+        f.attrs["kind"] = "scan"
+        for k, v in (attrs or {}).items():
+            f.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v, default=str)
+        shape = tuple(len(v) for v in axes.values())
+        g = f.create_group("axes")
+        for k, v in axes.items():
+            g[k] = np.asarray(v, float)
+        g.attrs["order"] = json.dumps(list(axes))
+        f["done"] = done.reshape(shape)
+        f["done"].attrs["description"] = "True where the point has been computed"
+        g = f.create_group("results")
+        for k, v in results.items():
+            g[k] = v.reshape(shape)

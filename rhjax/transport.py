@@ -1,0 +1,79 @@
+"""Finite-volume diffusion operator on a compartment mesh (design.md §1).
+
+`(ΔC)_i = (1/a_i) Σ_j (ℓ_ij/d_ij)(C_j − C_i)`: a_i the compartment area, ℓ_ij the shared wall
+length, d_ij the centroid distance. Walls on the cell outline carry no flux (no-flux / Neumann
+boundary). The operator is `-M⁻¹K` with `M = diag(a)` and `K` the weighted graph Laplacian, so it
+annihilates constants, is symmetric in the area-weighted inner product `⟨u, v⟩ = Σ a_i u_i v_i` and
+negative semi-definite.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse
+import scipy.sparse.linalg
+
+from .cellmesh import CellMesh
+
+
+class Laplacian(eqx.Module):
+    """Static finite-volume Laplacian of a `CellMesh` as an edge list.
+
+    Build with `laplacian(mesh)`. Connectivity is fixed at construction; `apply` is a pure
+    function of the field, so it can be jitted, vmapped and differentiated.
+    """
+
+    i: jax.Array
+    j: jax.Array
+    weight: jax.Array  # ℓ_ij / d_ij per edge
+    area: jax.Array
+    n: int = eqx.field(static=True)
+
+    def apply(self, u: jax.Array) -> jax.Array:
+        """`(ΔC)` for a field `u` of shape `(N,)`."""
+        flux = self.weight * (u[self.j] - u[self.i])  # flux from j into i across each wall
+        net = jax.ops.segment_sum(flux, self.i, self.n) - jax.ops.segment_sum(flux, self.j, self.n)
+        return net / self.area
+
+    def __call__(self, u: jax.Array) -> jax.Array:
+        return self.apply(u)
+
+    def stiffness_scipy(self) -> scipy.sparse.csr_matrix:
+        """The symmetric positive semi-definite graph Laplacian `K` (so `Δ = -diag(a)⁻¹ K`)."""
+        i, j, w = (np.asarray(x) for x in (self.i, self.j, self.weight))
+        off = scipy.sparse.coo_matrix((np.concatenate([-w, -w]), (np.concatenate([i, j]), np.concatenate([j, i]))),
+                                      shape=(self.n, self.n)).tocsr()
+        return (off - scipy.sparse.diags(np.asarray(off.sum(axis=1)).ravel())).tocsr()
+
+    def to_scipy(self) -> scipy.sparse.csr_matrix:
+        """The operator as a scipy CSR matrix `L` with `L @ u == apply(u)`."""
+        return scipy.sparse.diags(1.0 / np.asarray(self.area)) @ (-self.stiffness_scipy())
+
+    def to_dense(self) -> jax.Array:
+        """The operator as a dense `(N, N)` array (for small meshes and direct solves)."""
+        return jnp.asarray(self.to_scipy().toarray())
+
+    def lambda_max(self) -> float:
+        """Largest eigenvalue magnitude of `-Δ` (real, since `Δ` is similar to a symmetric matrix).
+
+        Used for the explicit stability limit: RK4 on `du/dt = D Δu` needs `dt·D·λ_max ≲ 2.785`.
+        """
+        s = np.sqrt(1.0 / np.asarray(self.area))
+        sym = scipy.sparse.diags(s) @ self.stiffness_scipy() @ scipy.sparse.diags(s)
+        if self.n <= 2000:
+            return float(np.linalg.eigvalsh(sym.toarray())[-1])
+        return float(scipy.sparse.linalg.eigsh(sym, k=1, which="LA", return_eigenvectors=False)[0])
+
+
+def laplacian(mesh: CellMesh) -> Laplacian:
+    """Build the finite-volume Laplacian of `mesh` (see the module docstring)."""
+    return Laplacian(
+        i=jnp.asarray(mesh.edges[:, 0]),
+        j=jnp.asarray(mesh.edges[:, 1]),
+        weight=jnp.asarray(mesh.edge_length / mesh.edge_distance),
+        area=jnp.asarray(mesh.area),
+        n=mesh.n,
+    )

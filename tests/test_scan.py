@@ -1,0 +1,124 @@
+"""Scans compile once, shard without changing results, and resume after a SIGKILL."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rhjax.errors import ParameterError
+from rhjax.scan import batched, run_scan
+
+
+def _toy(p):
+    x, y = p["x"], p["y"]
+    return {"f": jnp.sin(x) * y ** 2, "g": x + y}
+
+
+def test_scan_matches_pointwise_and_compiles_once(tmp_path):
+    axes = {"x": np.linspace(0, 1, 5), "y": np.linspace(1, 2, 7)}
+    traces = []
+
+    def counted(p):
+        traces.append(1)
+        return _toy(p)
+
+    fn = batched(counted, shard=False)
+    out = run_scan("toy", counted, axes, tmp_path / "s.h5", batch_size=4, progress=False, batch_fn=fn)
+    X, Y = np.meshgrid(axes["x"], axes["y"], indexing="ij")
+    np.testing.assert_allclose(out["f"], np.sin(X) * Y ** 2, rtol=1e-14)
+    assert out["done"].all()
+    assert len(traces) == 1, "the batch function was retraced across batches"
+    # A second grid of another size reuses the same compiled batch function.
+    run_scan("toy2", counted, {"x": np.linspace(0, 1, 3), "y": [1.0]}, tmp_path / "t.h5",
+             batch_size=4, progress=False, batch_fn=fn)
+    assert len(traces) == 1
+
+
+def test_resume_refuses_another_grid(tmp_path):
+    run_scan("toy", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
+    with pytest.raises(ParameterError, match="different scan"):
+        run_scan("toy", _toy, {"x": [0.0, 2.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
+
+
+def test_resume_refuses_another_version(tmp_path):
+    run_scan("toy", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
+    with h5py.File(tmp_path / "s.h5", "a") as f:
+        f.attrs["rhjax_version"] = "0.0.0-other"
+    with pytest.raises(ParameterError, match="written by rhjax 0.0.0-other"):
+        run_scan("toy", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
+
+
+_KILLABLE = textwrap.dedent("""
+    import os, signal, sys, json
+    import numpy as np, jax, jax.numpy as jnp
+    import rhjax
+    from rhjax.scan import run_scan
+    log, out, kill_after = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    calls = []
+    def logged(p):
+        # Record every computed point on the host; die after `kill_after` batches.
+        def record(x, y):
+            with open(log, "a") as fh:
+                fh.write(json.dumps([float(x), float(y)]) + "\\n")
+            calls.append(1)
+            if kill_after and len(calls) >= kill_after * 3:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return np.float64(0)
+        z = jax.pure_callback(record, jax.ShapeDtypeStruct((), jnp.float64), p["x"], p["y"],
+                              vmap_method="sequential")
+        return {"f": p["x"] * 10 + p["y"] + z}
+    run_scan("killable", logged, {"x": np.arange(4.0), "y": np.arange(3.0)}, out,
+             batch_size=3, shard=False, progress=False)
+""")
+
+
+def test_sigkill_mid_scan_then_resume_loses_and_repeats_nothing(tmp_path):
+    log, out = tmp_path / "log.jsonl", tmp_path / "scan.h5"
+    script = tmp_path / "killable.py"
+    script.write_text(_KILLABLE)
+    env = dict(os.environ, JAX_ENABLE_X64="1")
+    first = subprocess.run([sys.executable, str(script), str(log), str(out), "3"], env=env, capture_output=True)
+    assert first.returncode == -9, first.stderr.decode()[-2000:]
+    with h5py.File(out) as f:
+        done_before = f["done"][()].sum()
+    assert done_before == 6  # two full batches landed; the third died mid-way
+    second = subprocess.run([sys.executable, str(script), str(log), str(out), "0"], env=env, capture_output=True)
+    assert second.returncode == 0, second.stderr.decode()[-2000:]
+    computed = [tuple(json.loads(line)) for line in log.read_text().splitlines()]
+    with h5py.File(out) as f:
+        assert f["done"][()].all()
+        np.testing.assert_array_equal(f["results/f"][()], np.arange(4.0)[:, None] * 10 + np.arange(3.0))
+    finished_first = computed[:6]
+    recomputed = [pt for pt in computed[9:] if pt in finished_first]
+    assert not recomputed, f"finished points were recomputed: {recomputed}"
+    assert len(set(computed)) == 12
+
+
+_SHARDED = textwrap.dedent("""
+    import os
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    import numpy as np, jax, jax.numpy as jnp
+    import rhjax
+    from rhjax.scan import run_scan
+    assert jax.device_count() == 4
+    f = lambda p: {"f": jnp.sin(p["x"]) * jnp.exp(-p["y"])}
+    axes = {"x": np.linspace(0, 3, 9), "y": np.linspace(0, 1, 5)}
+    a = run_scan("s", f, axes, os.path.join(os.environ["OUTDIR"], "a.h5"), batch_size=8, shard=True, progress=False)
+    b = run_scan("s", f, axes, os.path.join(os.environ["OUTDIR"], "b.h5"), batch_size=8, shard=False, progress=False)
+    np.testing.assert_array_equal(a["f"], b["f"])
+    print("OK", a["f"].shape)
+""")
+
+
+def test_sharded_scan_equals_unsharded_on_four_cpu_devices(tmp_path):
+    env = dict(os.environ, OUTDIR=str(tmp_path))
+    proc = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "OK (9, 5)" in proc.stdout
