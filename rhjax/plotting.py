@@ -48,3 +48,39 @@ def plot_rop(mesh, auxin, Ra, path, *, title="", peaks_metric=None):
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return Path(path)
+
+
+def stress_lines(ax, centers, directions, magnitude, *, length=None, cmap="plasma", label="", clim=None):
+    """Principal-stress line field: a short segment along `directions` at each point, coloured by
+    `magnitude` (as the paper's Figs 3-4). `centers` (K,2), `directions` (K,2) unit vectors."""
+    from matplotlib.collections import LineCollection
+
+    centers = np.asarray(centers)
+    d = np.asarray(directions)
+    if length is None:
+        span = np.ptp(centers, axis=0).max()
+        length = 0.8 * span / np.sqrt(len(centers))
+    seg = np.stack([centers - 0.5 * length * d, centers + 0.5 * length * d], axis=1)
+    lc = LineCollection(seg, array=np.asarray(magnitude), cmap=cmap, linewidths=1.3)
+    if clim is not None:
+        lc.set_clim(*clim)
+    ax.add_collection(lc)
+    ax.set_aspect("equal")
+    ax.autoscale_view()
+    cb = ax.figure.colorbar(lc, ax=ax, shrink=0.8, pad=0.02)
+    cb.set_label(label)
+    return lc
+
+
+def resample_grid(centers, values, *, n=21, extent=None):
+    """Pick, for each point of an n×n grid over `extent` (xmin, xmax, ymin, ymax), the nearest of
+    `centers`: thins dense element fields to a legible line field. Returns (indices, grid points)."""
+    from scipy.spatial import cKDTree
+
+    centers = np.asarray(centers)
+    if extent is None:
+        extent = (centers[:, 0].min(), centers[:, 0].max(), centers[:, 1].min(), centers[:, 1].max())
+    gx, gy = np.meshgrid(np.linspace(extent[0], extent[1], n), np.linspace(extent[2], extent[3], n))
+    pts = np.column_stack([gx.ravel(), gy.ravel()])
+    _, idx = cKDTree(centers).query(pts)
+    return idx, pts

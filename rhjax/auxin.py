@@ -1,0 +1,143 @@
+"""Auxin on the outer membrane (paper Eq 1).
+
+`dA/dt = D_a ΔA + t + s_in·[i ∈ source] − s_out·A·[i ∈ sink] − q·A`
+
+The source term `s_in` acts only on the basal source compartments and the sink `−s_out·A` only on
+the apical sink compartments (`CellMesh.source` / `.sink`). The equation is linear, so its
+equilibrium is one linear solve.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .cellmesh import CellMesh
+from .errors import ConvergenceError, ParameterError, check_real
+from .transport import laplacian
+
+
+class AuxinParams(eqx.Module):
+    """Parameters of Eq 1 (Table 1; defaults = Fig 2A, the gradient case).
+
+    - `D_a`: auxin diffusion rate (length²/s), 5.0.
+    - `t`: production everywhere (conc/s), 0.
+    - `s_in`: production in the source compartments (conc/s), 0.25.
+    - `s_out`: degradation rate in the sink compartments (1/s), 0.31.
+    - `q`: degradation rate everywhere (1/s), 2e-5.
+
+    Figs 2B–D use `D_a = s_in = s_out = 0`, `q = 0.1` and `t = 0.11, 0.12, 0.13` (A = t/q).
+    """
+
+    D_a: float | jax.Array = 5.0
+    t: float | jax.Array = 0.0
+    s_in: float | jax.Array = 0.25
+    s_out: float | jax.Array = 0.31
+    q: float | jax.Array = 2.0e-5
+
+    @classmethod
+    def constant(cls, level: float, q: float = 0.1) -> "AuxinParams":
+        """Constant auxin `A = level` everywhere (Figs 2B–D: t = level·q, no transport)."""
+        level = check_real("level", level, 0.0)
+        q = check_real("q", q, 0.0, lo_open=True)
+        return cls(D_a=0.0, t=level * q, s_in=0.0, s_out=0.0, q=q)
+
+
+def _concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _validate(params: AuxinParams) -> None:
+    for name in ("D_a", "t", "s_in", "s_out", "q"):
+        v = getattr(params, name)
+        if _concrete(v):
+            check_real(name, v, 0.0)
+    if all(_concrete(getattr(params, k)) for k in ("q", "s_out")) and float(params.q) == 0 and float(params.s_out) == 0:
+        raise ParameterError("auxin has no equilibrium: q = 0 and s_out = 0 leave no degradation")
+
+
+def is_constant(params: AuxinParams) -> bool:
+    """True when auxin is spatially constant by construction: `D_a = s_in = s_out = 0`, so `A = t/q`.
+
+    Decided from concrete values only (a traced parameter could be anything, so it is never constant).
+    """
+    vals = (params.D_a, params.s_in, params.s_out)
+    return all(_concrete(v) and float(v) == 0.0 for v in vals)
+
+
+def auxin_operator(mesh: CellMesh, params: AuxinParams):
+    """`(J, f)` with `dA/dt = J A + f`: `J` dense `(N, N)` (jax array), `f` `(N,)`."""
+    lap = laplacian(mesh).to_dense()
+    src = jnp.asarray(mesh.source, dtype=float)
+    snk = jnp.asarray(mesh.sink, dtype=float)
+    J = params.D_a * lap - jnp.diag(params.s_out * snk + params.q)
+    f = params.t + params.s_in * src
+    return J, f
+
+
+def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> jax.Array:
+    """Equilibrium auxin `A (N,)` of Eq 1 by one direct linear solve.
+
+    Constant-auxin parameters (`is_constant`) return `t/q` without building or solving anything.
+    Otherwise this solves `(D_a Δ − diag(s_out·sink + q)) A = −(t + s_in·source)` densely with
+    `jnp.linalg.solve`: at N ≈ 300 a dense LU costs about a millisecond, and it is jittable,
+    differentiable w.r.t. `params` (plain autodiff through the solve) and vmappable, which no
+    sparse option available here offers all at once (design.md §6). Above a few thousand
+    compartments swap in a sparse solve.
+
+    **Main arguments:**
+
+    - `mesh`: the `CellMesh`.
+    - `params`: `AuxinParams` (may be traced under `jit`/`grad`/`vmap`).
+
+    **Returns:** `A`, shape `(N,)`.
+    """
+    _validate(params)
+    if is_constant(params):
+        return jnp.full((mesh.n,), params.t / params.q)
+    J, f = auxin_operator(mesh, params)
+    return jnp.linalg.solve(J, -f)
+
+
+def auxin_time_stepped(
+    mesh: CellMesh,
+    params: AuxinParams = AuxinParams(),
+    *,
+    dt: float | None = None,
+    steady_tol: float = 1e-10,
+    t_max: float = 1e6,
+    check_every: int = 100,
+    throw: bool = True,
+):
+    """Equilibrium auxin by integrating Eq 1 from `A = 0` with classical RK4 until steady.
+
+    Slower than `auxin_equilibrium` (which it exists to cross-check); it stops once
+    `max_i |dA_i/dt| ≤ steady_tol · max(1, max_i |A_i|)`, tested every `check_every` steps.
+
+    **Main arguments:**
+
+    - `mesh`, `params`: as `auxin_equilibrium`.
+
+    **Other arguments:**
+
+    - `dt`: RK4 step; default 0.9× the stability limit `2.785 / λ_max(J)`. Larger raises
+      `StabilityError`.
+    - `steady_tol`, `t_max`, `check_every`: steady-state criterion and time limit.
+    - `throw`: raise `ConvergenceError` if not steady by `t_max` (else return what was reached).
+
+    **Returns:** `(A, t_equilibrium, residual)`.
+    """
+    from .rop import _rk4_steady, _check_dt
+
+    _validate(params)
+    J, f = auxin_operator(mesh, params)
+    lam = float(np.abs(np.linalg.eigvals(np.asarray(J))).max())
+    dt = _check_dt(dt, lam, "auxin (D_a Δ − s_out·sink − q)")
+    A, t, res, steps = _rk4_steady(lambda y: J @ y + f, jnp.zeros(mesh.n), dt, steady_tol, t_max, check_every)
+    res = float(res)
+    if throw and not res <= steady_tol:
+        raise ConvergenceError(f"auxin not steady by t_max={t_max:g}: residual {res:.3g}", iterations=int(steps),
+                               residual=res)
+    return A, float(t), res
