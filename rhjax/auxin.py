@@ -135,7 +135,13 @@ def auxin_time_stepped(
     J, f = auxin_operator(mesh, params)
     lam = float(np.abs(np.linalg.eigvals(np.asarray(J))).max())
     dt = _check_dt(dt, lam, "auxin (D_a Δ − s_out·sink − q)")
-    A, t, res, steps = _rk4_steady(lambda y: J @ y + f, jnp.zeros(mesh.n), dt, steady_tol, t_max, check_every)
+    lap = laplacian(mesh)
+    decay = params.s_out * jnp.asarray(mesh.sink, dtype=float) + params.q
+
+    def rhs(y):  # sparse edge-list apply: cheaper per step than the dense J
+        return params.D_a * lap.apply(y) + f - decay * y
+
+    A, t, res, steps = _rk4_steady(rhs, jnp.zeros(mesh.n), dt, steady_tol, t_max, check_every)
     res = float(res)
     if throw and not res <= steady_tol:
         raise ConvergenceError(f"auxin not steady by t_max={t_max:g}: residual {res:.3g}", iterations=int(steps),

@@ -1,0 +1,115 @@
+"""Pattern read-outs on a compartment mesh: ROP peaks and the scene metrics."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .cellmesh import CellMesh
+from .errors import ParameterError, check_real
+
+
+def peak_prominences(mesh: CellMesh, field) -> tuple[np.ndarray, np.ndarray]:
+    """Local maxima of `field` over the compartment graph and their topographic prominences.
+
+    A compartment is a local maximum when it exceeds all its neighbours. Its prominence is its
+    height above the highest "saddle" through which it connects to a higher maximum (for the global
+    maximum: above the field minimum), computed by a union–find sweep from the top down (0-dim
+    persistence). **Returns:** `(indices, prominences)`, highest maximum first.
+    """
+    u = np.asarray(field, dtype=float)
+    if u.shape != (mesh.n,):
+        raise ParameterError(f"field must have shape ({mesh.n},), got {u.shape}")
+    adj = [[] for _ in range(mesh.n)]
+    for i, j in mesh.edges:
+        adj[i].append(j)
+        adj[j].append(i)
+    parent = np.full(mesh.n, -1)
+    peak_of = {}  # root -> index of the highest compartment of that component
+    prom = {}
+
+    def find(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i in np.argsort(-u, kind="stable"):
+        parent[i] = i
+        peak_of[i] = i
+        for j in adj[i]:
+            if parent[j] < 0:
+                continue
+            ri, rj = find(i), find(j)
+            if ri == rj:
+                continue
+            # Merging at height u[i]: the lower of the two peaks dies here.
+            lo, hi = sorted((ri, rj), key=lambda r: u[peak_of[r]])
+            if peak_of[lo] != i:
+                prom[peak_of[lo]] = u[peak_of[lo]] - u[i]
+            parent[lo] = hi
+    top = peak_of[find(int(np.argmax(u)))]
+    prom[top] = u[top] - u.min()
+    idx = np.array(sorted(prom, key=lambda k: -u[k]), dtype=np.int64)
+    return idx, np.array([prom[k] for k in idx])
+
+
+def find_peaks(mesh: CellMesh, Ra, prominence: float = 0.1, flat_tol: float = 1e-3) -> np.ndarray:
+    """Indices of distinct peaks of `Ra`, highest first.
+
+    A peak is a local maximum over the compartment graph whose topographic prominence
+    (`peak_prominences`) is at least `prominence × (max Ra − min Ra)`. A field whose range is below
+    `flat_tol × max|Ra|` has no peaks ("low activation throughout", paper Fig 2B).
+    """
+    prominence = check_real("prominence", prominence, 0.0, 1.0, lo_open=True)
+    flat_tol = check_real("flat_tol", flat_tol, 0.0)
+    u = np.asarray(Ra, dtype=float)
+    span = u.max() - u.min()
+    if span <= flat_tol * np.abs(u).max():
+        return np.zeros(0, dtype=np.int64)
+    idx, prom = peak_prominences(mesh, u)
+    return idx[prom >= prominence * span]
+
+
+def rop_balance_error(mesh: CellMesh, Ra, params) -> float:
+    """Relative error of the total-ROP balance `b Σ a_i = Σ (r + p·boundary_i) Ra_i a_i`.
+
+    Summing Eqs 2–3 with area weights cancels diffusion and activation, so at equilibrium the
+    inactive production balances active degradation (valid when `a = e = 0`).
+    """
+    a = mesh.area
+    prod = float(params.b) * a.sum()
+    loss = float(np.sum((float(params.r) + float(params.p) * mesh.boundary) * np.asarray(Ra) * a))
+    return float(abs(prod - loss) / abs(prod))
+
+
+def rop_metrics(mesh: CellMesh, Ra, Ri, auxin, sol=None, params=None, *, prominence: float = 0.1) -> dict:
+    """Scene metrics of an active-ROP pattern.
+
+    - `rop_peaks`: number of peaks (`find_peaks` with `prominence`);
+    - `rop_peak_axial`: x/length of the highest peak (0 basal, 1 apical), NaN without peaks;
+    - `rop_peak_lateral`: y/width of the highest peak (0.5 = centre line), NaN without peaks;
+    - `auxin_gradient`: `(max A − min A)/max A`;
+    - `t_equilibrium`, `residual`: from `sol` (a `RopSolution`), NaN if not given;
+    - `rop_balance_error`: `rop_balance_error` with `params` (default: Table 1 `RopParams()`).
+    """
+    if params is None:
+        from .rop import RopParams
+
+        params = RopParams()
+    del Ri  # part of the contract for future metrics; the current ones read Ra only
+    peaks = find_peaks(mesh, Ra, prominence)
+    A = np.broadcast_to(np.asarray(auxin, dtype=float), (mesh.n,))
+    if peaks.size:
+        x, y = mesh.centroids[peaks[0]]
+        axial, lateral = x / mesh.length, y / mesh.width
+    else:
+        axial = lateral = float("nan")
+    return {
+        "rop_peaks": int(peaks.size),
+        "rop_peak_axial": float(axial),
+        "rop_peak_lateral": float(lateral),
+        "auxin_gradient": float((A.max() - A.min()) / A.max()) if A.max() > 0 else 0.0,
+        "t_equilibrium": float(sol.t_equilibrium) if sol is not None else float("nan"),
+        "residual": float(sol.residual) if sol is not None else float("nan"),
+        "rop_balance_error": rop_balance_error(mesh, Ra, params),
+    }

@@ -1,0 +1,129 @@
+"""Pressure loads on the wall: follower (per-element field) and conservative (uniform, −p·V).
+
+Pressure acts on the deformed surface along its normal (paper §2.3: "under pressure load perpendicular
+to its surface at all times"). On triangle f with deformed area vector `a_f = ½ (q1−q0)×(q2−q0)` the
+follower force on each of its vertices is `p_f a_f / 3`.
+
+For a *uniform* p this load is conservative: it is the gradient of `p·V` with `V = Σ_f q0·(q1×q2)/6` the
+volume between the surface and the (fixed) base plane z = 0 through the clamped outline. The two agree
+exactly at every free node (the one-ring cross terms cancel), which a test checks. The solver then
+minimises `U − p·V` and its tangent is a symmetric energy Hessian (no load-stiffness Jacobian is traced).
+
+**Atmospheric offset and pressure ratios.** The paper (§2.3) applies a load of turgor minus 1 atm
+(0.101325 MPa). `pressure_load` takes *turgor* values and, by default, subtracts 1 atm. A patch pressure
+given as a ratio is ambiguous; `ratio_of` says which is meant:
+
+- `"turgor"` (default): patch turgor = ratio × turgor, then both are offset (paper: "0.2 MPa turgor, 0.4 MPa
+  in the central region" = ratio 2 of turgor; load ratio (0.4−0.101)/(0.2−0.101) ≈ 3.03);
+- `"load"`: patch load = ratio × background load.
+
+The choice and the resulting loads are recorded in `PressureLoad.info` and can be printed.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import ParameterError, check_choice, check_real
+from .energy import _cross, _dot
+
+__all__ = ["ATM", "PressureLoad", "follower_forces", "pressure_load", "volume_energy"]
+
+#: One standard atmosphere, MPa.
+ATM = 0.101325
+
+
+class PressureLoad(eqx.Module):
+    """Pressure load: `p` scalar (uniform, conservative path) or `(T,)` (per element, follower path).
+
+    **Fields:** `p` load pressure (MPa, already offset), `follower` (static: True → residual path with an
+    unsymmetric load-stiffness Jacobian), `info` (static description: turgor, offset, ratio semantics).
+    """
+
+    p: jnp.ndarray
+    follower: bool = eqx.field(static=True)
+    info: tuple = eqx.field(static=True)
+
+    def describe(self) -> str:
+        return ", ".join(f"{k}={v}" for k, v in self.info)
+
+
+def pressure_load(
+    mesh,
+    turgor: float = 0.2,
+    *,
+    patch_ratio: float | None = None,
+    patch_turgor: float | None = None,
+    ratio_of: str = "turgor",
+    atmospheric_offset: bool = True,
+    force_follower: bool = False,
+    verbose: bool = False,
+) -> PressureLoad:
+    """Build the load of a scene from turgor values (MPa).
+
+    **Main arguments:**
+
+    - `turgor`: background turgor (paper: 0.2 MPa).
+    - `patch_ratio` or `patch_turgor`: raised pressure inside the patch (`mesh.region == 1`). Give at most
+      one; neither (or a ratio of 1) gives a uniform load: a scalar p on the conservative path.
+    - `ratio_of`: `"turgor"` (default, the paper's 0.2 → 0.4 MPa is ratio 2) or `"load"`.
+
+    **Other arguments:**
+
+    - `atmospheric_offset`: subtract 1 atm from every turgor (paper §2.3; default True).
+    - `force_follower`: use the follower residual path even for a uniform load (for tests).
+    - `verbose`: print the resolved loads.
+    """
+    turgor = check_real("turgor", turgor)
+    check_choice("ratio_of", ratio_of, {"turgor", "load"})
+    if patch_ratio is not None and patch_turgor is not None:
+        raise ParameterError("give at most one of 'patch_ratio' and 'patch_turgor'")
+    off = ATM if atmospheric_offset else 0.0
+    p0 = turgor - off
+    if p0 <= 0:
+        raise ParameterError(f"parameter 'turgor' = {turgor:g}: the load turgor − offset ({p0:g} MPa) must be > 0")
+    p1 = None
+    if patch_turgor is not None:
+        p1 = check_real("patch_turgor", patch_turgor) - off
+    elif patch_ratio is not None:
+        r = check_real("patch_ratio", patch_ratio, 0.0, lo_open=True)
+        p1 = r * turgor - off if ratio_of == "turgor" else r * p0
+    if p1 is not None and mesh.patch_radius is None:
+        raise ParameterError("a patch pressure needs a mesh with a patch (mesh.patch_radius is None)")
+    if p1 is not None and p1 <= 0:
+        raise ParameterError(f"patch load {p1:g} MPa must be > 0")
+    info = [
+        ("turgor_MPa", turgor),
+        ("atmospheric_offset_MPa", off),
+        ("load_MPa", p0),
+        ("ratio_of", ratio_of),
+    ]
+    if p1 is None or p1 == p0:
+        p = jnp.asarray(p0, dtype=float)
+        if force_follower:
+            p = jnp.full((mesh.n_triangles,), p0)
+        follower = bool(force_follower)
+    else:
+        p = jnp.asarray(np.where(mesh.region == 1, p1, p0))
+        follower = True
+        info += [("patch_turgor_MPa", p1 + off), ("patch_load_MPa", p1), ("load_ratio", p1 / p0),
+                 ("turgor_ratio", (p1 + off) / turgor)]
+    info.append(("path", "follower" if follower else "conservative"))
+    load = PressureLoad(p=p, follower=follower, info=tuple(info))
+    if verbose:
+        print(f"[rhjax.shell] pressure: {load.describe()}")
+    return load
+
+
+def follower_forces(q0, q1, q2, p):
+    """Follower nodal force `(3, T)` (same on the 3 vertices) of a pressure `p` on each deformed triangle."""
+    a = 0.5 * _cross(q1 - q0, q2 - q0)
+    p = jnp.asarray(p)
+    return a * (p / 3.0 if p.ndim == 0 else (p / 3.0)[None])
+
+
+def volume_energy(q0, q1, q2, p):
+    """Potential of a uniform pressure per element, `−p · q0·(q1×q2)/6` `(T,)`."""
+    return -p * _dot(q0, _cross(q1, q2)) / 6.0

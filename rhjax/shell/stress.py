@@ -1,0 +1,102 @@
+"""Membrane stresses per element: 2nd Piola-Kirchhoff and Cauchy, principal values and directions.
+
+All stresses are *membrane* stresses (the mid-surface, constant per triangle), in MPa:
+
+- `S`: 2nd Piola-Kirchhoff, `S = λ' tr(E_m) I + 2μ E_m`, components in the reference (x, y) frame;
+- `sigma`: Cauchy, `σ = F S Fᵀ / J` with F the 3×2 surface deformation gradient and J the surface
+  area ratio (the thickness change of the plane-stress shell is not tracked: σ is force per deformed
+  mid-surface length divided by the reference thickness). It is a 3×3 tensor lying in the deformed
+  tangent plane; `sigma_t` gives its 2×2 components in the orthonormal tangent basis `tangent (T, 2, 3)`
+  (t1 along r_,x, t2 = n × t1).
+
+Principal values are sorted descending (`[:, 0]` is the first / maximal principal stress); the
+directions are 3D unit vectors (for S in the reference plane, z = 0; for σ in the deformed tangent plane).
+Eigenvectors are ill-defined at isotropic points; use `rhjax.alignment` for smooth, differentiable metrics.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+
+from .energy import ShellMaterial, _cross, _dot, deformation_gradient, lame_plane_stress, membrane_strain
+
+__all__ = ["MembraneStress", "membrane_stresses", "principal_2x2"]
+
+
+class MembraneStress(eqx.Module):
+    """Per-element membrane stresses (see module docstring); arrays have the element axis first."""
+
+    S: jnp.ndarray  # (T, 2, 2)
+    sigma: jnp.ndarray  # (T, 3, 3)
+    sigma_t: jnp.ndarray  # (T, 2, 2)
+    tangent: jnp.ndarray  # (T, 2, 3)
+    normal: jnp.ndarray  # (T, 3)
+    S_principal: jnp.ndarray  # (T, 2)
+    S_directions: jnp.ndarray  # (T, 2, 3)
+    sigma_principal: jnp.ndarray  # (T, 2)
+    sigma_directions: jnp.ndarray  # (T, 2, 3)
+
+
+def principal_2x2(a11, a12, a22):
+    """Eigenvalues (descending) and the angle φ of the first eigenvector of symmetric 2×2 matrices."""
+    m = 0.5 * (a11 + a22)
+    d = jnp.sqrt((0.5 * (a11 - a22)) ** 2 + a12 * a12)
+    phi = 0.5 * jnp.arctan2(2.0 * a12, a11 - a22)
+    return m + d, m - d, phi
+
+
+def _components(x, tri, geom_dm_inv, material: ShellMaterial):
+    q0, q1, q2 = (x[tri[:, k]].T for k in range(3))  # (3, T)
+
+    class _G:  # minimal duck-typed geometry for deformation_gradient / membrane_strain
+        dm_inv = geom_dm_inv
+
+    fx, fy = deformation_gradient(q0, q1, q2, _G)
+    e11, e12, e22 = membrane_strain(q0, q1, q2, _G)
+    lam, mu = lame_plane_stress(material.E, material.nu)
+    tr = e11 + e22
+    s11, s12, s22 = lam * tr + 2 * mu * e11, 2 * mu * e12, lam * tr + 2 * mu * e22
+    n = _cross(q1 - q0, q2 - q0)
+    n = n / jnp.sqrt(_dot(n, n))[None]
+    t1 = fx / jnp.sqrt(_dot(fx, fx))[None]
+    t2 = _cross(n, t1)
+    # F in the tangent basis: [[t1·fx, t1·fy], [0, t2·fy]] (t2·fx = 0 by construction).
+    f11, f12, f22 = _dot(t1, fx), _dot(t1, fy), _dot(t2, fy)
+    J = f11 * f22
+    # σ_t = F2 S F2ᵀ / J
+    g11 = f11 * s11 + f12 * s12
+    g12 = f11 * s12 + f12 * s22
+    g21 = f22 * s12
+    g22 = f22 * s22
+    c11 = (g11 * f11 + g12 * f12) / J
+    c12 = (g12 * f22) / J
+    c22 = (g22 * f22) / J
+    del g21
+    return (s11, s12, s22), (c11, c12, c22), t1, t2, n
+
+
+def membrane_stresses(mesh, x, material: ShellMaterial) -> MembraneStress:
+    """Membrane stresses of every triangle of `mesh` at deformed positions `x (N, 3)` (jittable in x)."""
+    from .energy import build_geometry  # noqa: PLC0415  (host-side, cached by caller if needed)
+
+    geom = build_geometry(mesh)
+    x = jnp.asarray(x)
+    (s11, s12, s22), (c11, c12, c22), t1, t2, n = _components(x, jnp.asarray(mesh.triangles), geom.dm_inv, material)
+    T = s11.shape[0]
+    S = jnp.stack([jnp.stack([s11, s12], -1), jnp.stack([s12, s22], -1)], -2)
+    st = jnp.stack([jnp.stack([c11, c12], -1), jnp.stack([c12, c22], -1)], -2)
+    tb = jnp.stack([t1.T, t2.T], axis=1)  # (T, 2, 3)
+    sigma = jnp.einsum("tai,tab,tbj->tij", tb, st, tb)
+    sp1, sp2, sphi = principal_2x2(s11, s12, s22)
+    cp1, cp2, cphi = principal_2x2(c11, c12, c22)
+    z = jnp.zeros(T)
+    d1 = jnp.stack([jnp.cos(sphi), jnp.sin(sphi), z], -1)
+    d2 = jnp.stack([-jnp.sin(sphi), jnp.cos(sphi), z], -1)
+    e1 = jnp.cos(cphi)[:, None] * t1.T + jnp.sin(cphi)[:, None] * t2.T
+    e2 = -jnp.sin(cphi)[:, None] * t1.T + jnp.cos(cphi)[:, None] * t2.T
+    return MembraneStress(
+        S=S, sigma=sigma, sigma_t=st, tangent=tb, normal=n.T,
+        S_principal=jnp.stack([sp1, sp2], -1), S_directions=jnp.stack([d1, d2], 1),
+        sigma_principal=jnp.stack([cp1, cp2], -1), sigma_directions=jnp.stack([e1, e2], 1),
+    )

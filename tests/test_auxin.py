@@ -1,0 +1,85 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rhjax.auxin import AuxinParams, auxin_equilibrium, auxin_time_stepped, is_constant
+from rhjax.cellmesh import cell_mesh
+from rhjax.errors import ParameterError, StabilityError
+from rhjax.transport import laplacian
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    return cell_mesh()
+
+
+def test_fig2a_gradient_about_20_percent(mesh):
+    A = np.asarray(auxin_equilibrium(mesh, AuxinParams()))
+    grad = (A.max() - A.min()) / A.max()
+    print(f"auxin {A.min():.4f}..{A.max():.4f}, gradient {grad:.4f}")
+    assert 0.15 < grad < 0.25
+    assert np.argmax(A) in np.flatnonzero(mesh.source) and np.argmin(A) in np.flatnonzero(mesh.sink)
+    # monotone on average along the axis: basal half richer than apical half
+    x = mesh.centroids[:, 0] / mesh.length
+    assert A[x < 0.5].mean() > A[x > 0.5].mean()
+
+
+def test_equilibrium_residual_and_mass_balance(mesh):
+    p = AuxinParams()
+    A = auxin_equilibrium(mesh, p)
+    lap = laplacian(mesh)
+    src, snk = (jnp.asarray(s, dtype=float) for s in (mesh.source, mesh.sink))
+    dA = p.D_a * lap.apply(A) + p.t + p.s_in * src - p.s_out * snk * A - p.q * A
+    assert float(jnp.max(jnp.abs(dA))) < 1e-12
+    a = mesh.area
+    influx = p.s_in * a[mesh.source].sum()
+    outflux = p.s_out * np.sum(a * mesh.sink * A) + p.q * np.sum(a * A)
+    assert outflux == pytest.approx(influx, rel=1e-10)
+
+
+def test_direct_and_time_stepped_agree(mesh):
+    A = auxin_equilibrium(mesh)
+    A_ts, t_eq, res = auxin_time_stepped(mesh, steady_tol=1e-10)
+    print(f"time-stepped equilibrium at t={t_eq:.1f}, residual {res:.2e}")
+    assert res <= 1e-10
+    np.testing.assert_allclose(A_ts, A, rtol=1e-6)
+
+
+def test_time_step_beyond_limit_raises(mesh):
+    with pytest.raises(StabilityError, match="stability limit"):
+        auxin_time_stepped(mesh, dt=1.0)
+
+
+def test_constant_auxin_solves_nothing(mesh, monkeypatch):
+    p = AuxinParams.constant(1.2)
+    assert is_constant(p) and not is_constant(AuxinParams())
+    assert (p.t, p.q) == pytest.approx((0.12, 0.1))
+
+    def boom(*a, **k):
+        raise AssertionError("a constant-auxin scene must not solve")
+
+    monkeypatch.setattr(jnp.linalg, "solve", boom)
+    np.testing.assert_allclose(auxin_equilibrium(mesh, p), 1.2, rtol=1e-14)
+    jaxpr = jax.make_jaxpr(lambda: auxin_equilibrium(mesh, p))()
+    assert not any("lu" in e.primitive.name or "solve" in e.primitive.name for e in jaxpr.jaxpr.eqns)
+
+
+def test_differentiable_wrt_params(mesh):
+    def mean_grad(s_in, D_a):
+        A = auxin_equilibrium(mesh, AuxinParams(s_in=s_in, D_a=D_a))
+        return (jnp.max(A) - jnp.min(A)) / jnp.max(A) + jnp.mean(A)
+
+    g = jax.grad(mean_grad, argnums=(0, 1))(0.25, 5.0)
+    h = 1e-6
+    fd = ((mean_grad(0.25 + h, 5.0) - mean_grad(0.25 - h, 5.0)) / (2 * h),
+          (mean_grad(0.25, 5.0 + h) - mean_grad(0.25, 5.0 - h)) / (2 * h))
+    np.testing.assert_allclose(g, fd, rtol=1e-6)
+    batch = jax.vmap(lambda s: auxin_equilibrium(mesh, AuxinParams(s_in=s)))(jnp.array([0.2, 0.25]))
+    np.testing.assert_allclose(batch[1], auxin_equilibrium(mesh), rtol=1e-12)
+
+
+@pytest.mark.parametrize("kw", [dict(D_a=-1.0), dict(q=float("inf")), dict(q=0.0, s_out=0.0)])
+def test_bad_params(mesh, kw):
+    with pytest.raises(ParameterError):
+        auxin_equilibrium(mesh, AuxinParams(**kw))

@@ -1,0 +1,129 @@
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rhjax.auxin import AuxinParams, auxin_equilibrium
+from rhjax.cellmesh import cell_mesh
+from rhjax.errors import ConvergenceError, ParameterError, StabilityError
+from rhjax.patterns import rop_balance_error
+from rhjax.rop import (
+    RK4, RK4_STABILITY, RopParams, initial_state, rk4_step, rop_lambda_max, rop_steady_state_newton, rop_system,
+    rop_vector_field, solve_rop, uniform_fixed_point,
+)
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    return cell_mesh()
+
+
+@pytest.fixture(scope="module")
+def fig2a(mesh):
+    A = auxin_equilibrium(mesh, AuxinParams())
+    return A, solve_rop(mesh, A)
+
+
+def test_uniform_fixed_point_zeroes_reactions(mesh):
+    for P in (RopParams(p=0.0), RopParams(p=0.0, e=0.003, a=0.002)):
+        for A in (1.1, 1.2, 1.3):
+            ra, ri = uniform_fixed_point(P, A)
+            sys_ = rop_system(mesh, A, P)
+            dRa, dRi = rop_vector_field(0.0, (jnp.full(mesh.n, ra), jnp.full(mesh.n, ri)), sys_)
+            assert float(jnp.max(jnp.abs(dRa))) < 1e-14 and float(jnp.max(jnp.abs(dRi))) < 1e-14
+    ra, ri = uniform_fixed_point(RopParams(), 1.2)
+    assert float(ra) == pytest.approx(1.0) and float(ri) == pytest.approx(0.11 / (0.01 + 0.015 * 1.2))
+
+
+def _rk4_error(mesh, n_steps_list, T=10.0):
+    P = RopParams(D2=0.1)  # softer diffusion so that every step below sits in the asymptotic regime
+    A = auxin_equilibrium(mesh)
+    sys_ = rop_system(mesh, A, P)
+    y0 = initial_state(mesh, A, P, noise=0.3)
+    f = lambda y: rop_vector_field(0.0, y, sys_)  # noqa: E731
+    run = jax.jit(lambda n, y: jax.lax.fori_loop(0, n, lambda _, u: rk4_step(f, u, T / n), y), static_argnums=0)
+    ref = run(4096, y0)
+    return [float(jnp.max(jnp.abs(run(n, y0)[0] - ref[0]))) for n in n_steps_list], ref, (sys_, y0, T)
+
+
+def test_rk4_order_four(mesh):
+    ns = [32, 64, 128, 256]
+    err, ref, (sys_, y0, T) = _rk4_error(mesh, ns)
+    order = -np.polyfit(np.log(ns), np.log(err), 1)[0]
+    print(f"RK4 errors {err}, fitted order {order:.3f}")
+    assert 3.7 < order < 4.3
+    # the diffrax RK4 tableau is the same scheme
+    sol = diffrax.diffeqsolve(diffrax.ODETerm(rop_vector_field), RK4(), 0.0, T, T / 64, y0, args=sys_,
+                              stepsize_controller=diffrax.ConstantStepSize(), saveat=diffrax.SaveAt(t1=True))
+    e64 = float(jnp.max(jnp.abs(sol.ys[0][-1] - ref[0])))
+    assert e64 == pytest.approx(err[1], rel=1e-3)
+
+
+def test_rk4_beyond_stability_limit_raises(mesh):
+    A = auxin_equilibrium(mesh)
+    sys_ = rop_system(mesh, A, RopParams())
+    lam = rop_lambda_max(sys_, initial_state(mesh, A, RopParams()))
+    limit = RK4_STABILITY / lam
+    print(f"lambda_max {lam:.4f}, dt limit {limit:.5f}")
+    for solver in ("rk4", "rk4-diffrax"):
+        with pytest.raises(StabilityError, match="stability limit"):
+            solve_rop(mesh, A, solver=solver, dt=1.05 * limit, t_max=10.0)
+    # just under the limit runs (briefly) without exploding
+    sol = solve_rop(mesh, A, dt=0.99 * limit, t_max=50.0)
+    assert np.all(np.isfinite(sol.Ra))
+
+
+def test_fig2a_equilibrium_and_balance(mesh, fig2a):
+    A, sol = fig2a
+    print(f"fig2a: t_eq {sol.t_equilibrium:.0f}, steps {sol.n_steps}, residual {sol.residual:.2e}, "
+          f"wall {sol.wall_time:.1f}s")
+    assert sol.converged and sol.residual <= 1e-8 and sol.solver == "rk4"
+    assert rop_balance_error(mesh, sol.Ra, RopParams()) < 1e-5
+    Ra, Ri = rop_steady_state_newton(mesh, A, RopParams(), (sol.Ra, sol.Ri))
+    err = rop_balance_error(mesh, Ra, RopParams())
+    print(f"balance error after RK4 {rop_balance_error(mesh, sol.Ra, RopParams()):.2e}, after Newton {err:.2e}")
+    assert err <= 1e-8
+    # Newton polishes, it does not jump to another pattern
+    assert float(jnp.max(jnp.abs(Ra - sol.Ra))) < 1e-4 * float(jnp.max(sol.Ra))
+
+
+def test_newton_implicit_gradient(mesh, fig2a):
+    A, sol = fig2a
+    y0 = (sol.Ra, sol.Ri)
+
+    def peak(k2):
+        Ra, _ = rop_steady_state_newton(mesh, A, RopParams(k2=k2), y0)
+        return jnp.sum(Ra * jnp.asarray(mesh.area))
+
+    g = jax.grad(peak)(0.015)
+    h = 1e-7
+    fd = (peak(0.015 + h) - peak(0.015 - h)) / (2 * h)
+    assert float(g) == pytest.approx(float(fd), rel=1e-5)
+
+
+def test_nonconvergence_reported_or_raised(mesh):
+    sol = solve_rop(mesh, 1.2, t_max=20.0)
+    assert not sol.converged and sol.residual > 1e-8
+    with pytest.raises(ConvergenceError, match="residual"):
+        solve_rop(mesh, 1.2, t_max=20.0, throw=True)
+
+
+def test_bad_inputs(mesh):
+    with pytest.raises(ParameterError, match="solver"):
+        solve_rop(mesh, 1.2, solver="euler")
+    with pytest.raises(ParameterError, match="D1"):
+        solve_rop(mesh, 1.2, RopParams(D1=-1.0))
+    with pytest.raises(ParameterError, match="y0"):
+        solve_rop(mesh, 1.2, y0=(jnp.ones(3), jnp.ones(3)))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("solver", ["rk4-diffrax", "tsit5", "kvaerno5"])
+def test_other_solvers_reach_same_equilibrium(mesh, fig2a, solver):
+    A, ref = fig2a
+    sol = solve_rop(mesh, A, solver=solver, steady_tol=1e-8, t_max=1e5)
+    print(f"{solver}: converged {sol.converged}, t_eq {sol.t_equilibrium:.0f}, steps {sol.n_steps}, "
+          f"residual {sol.residual:.2e}, wall {sol.wall_time:.1f}s")
+    if sol.converged:
+        assert int(jnp.argmax(sol.Ra)) == int(jnp.argmax(ref.Ra))

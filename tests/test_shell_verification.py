@@ -1,0 +1,182 @@
+"""Verification of the shell against classical solutions (each source cited in its test)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
+
+from rhjax.alignment import radial_alignment
+from rhjax.shell import NewtonOptions, ShellMaterial, pressure_load, solve_shell
+from rhjax.wallmesh import disc_mesh, patch_mesh
+
+
+def _radial_profile(mesh, sol):
+    x = np.asarray(sol.x)
+    return np.hypot(*mesh.nodes.T), x[:, 2]
+
+
+def _center_w(mesh, sol):
+    r, w = _radial_profile(mesh, sol)
+    return float(w[np.argmin(r)])
+
+
+def _plate_case(h, grading):
+    """Small-deflection clamped circular plate: w0 = q a⁴/(64 D) (Timoshenko & Woinowsky-Krieger,
+    Theory of Plates and Shells, 2nd ed. 1959, §15 eq. (62)). w0/t = 1e-3, so membrane action is negligible."""
+    a, t, E, nu = 10.0, 0.5, 100.0, 0.3
+    D = E * t**3 / (12 * (1 - nu**2))
+    q = 1e-3 * t * 64 * D / a**4
+    mesh = disc_mesh(a, h, grading=grading)
+    sol = solve_shell(mesh, ShellMaterial(E, nu, t), pressure_load(mesh, q, atmospheric_offset=False),
+                      options=NewtonOptions(initial_guess="flat"))
+    return _center_w(mesh, sol), q * a**4 / (64 * D)
+
+
+def test_clamped_plate_small_deflection_coarse():
+    w, ref = _plate_case(1.0, 2.0)
+    # Coarse default-tier mesh (h = a/10 inside, a/20 at the rim): measured error 0.6 %.
+    assert abs(w / ref - 1) < 0.02
+
+
+@pytest.mark.slow
+def test_clamped_plate_small_deflection_fine():
+    w, ref = _plate_case(0.4, 2.0)
+    assert abs(w / ref - 1) < 0.01
+
+
+def hencky_coefficient(nu):
+    """Föppl-Hencky membrane (clamped disc, uniform q): w0 = C(ν) a (q a/(E t))^{1/3}.
+
+    Hencky (1915, Z. Math. Phys. 63:311) solved it by power series; his constants contained an arithmetic
+    error corrected later (Chien 1948; Fichter 1997, NASA TP-3658; Sun et al./Alekseev, Mathematics 8(4):631,
+    2020): C(0.3) = 0.6534, σ_r(0)/(E q²a²/t²)^{1/3} = 0.4310. Here solved independently by shooting on the
+    centre stress N0 (units E t = q = a = 1): from the centre, N_r = N_t = N0 and u = (1-ν) N0 ρ; u(1) = 0.
+    """
+
+    def rhs(rho, y):
+        u, nr, w = y
+        wp = -rho / (2 * nr)
+        et = u / rho
+        er = (1 - nu * nu) * nr - nu * et
+        nt = (et + nu * er) / (1 - nu * nu)
+        return [er - 0.5 * wp * wp, (nt - nr) / rho, wp]
+
+    def shoot(n0, full=False):
+        r0 = 1e-8
+        s = solve_ivp(rhs, (r0, 1.0), [(1 - nu) * n0 * r0, n0, 0.0], rtol=1e-12, atol=1e-14, method="DOP853")
+        return s if full else s.y[0, -1]
+
+    n0 = brentq(shoot, 0.2, 1.0, xtol=1e-14)
+    return -float(shoot(n0, True).y[2, -1]), n0
+
+
+def test_hencky_constant_matches_literature():
+    c, n0 = hencky_coefficient(0.3)
+    assert c == pytest.approx(0.6534, abs=2e-4) and n0 == pytest.approx(0.4310, abs=2e-4)
+
+
+def test_hencky_membrane_large_deflection():
+    """Thin (t/a = 1e-3) clamped disc, w0/a ≈ 0.05: membrane dominated, moderate rotations; within 2 %."""
+    a, t, E, nu = 10.0, 0.01, 100.0, 0.3
+    c, _ = hencky_coefficient(nu)
+    q = (0.05 / c) ** 3 * E * t / a
+    mesh = disc_mesh(a, 1.0, grading=2.0)
+    sol = solve_shell(mesh, ShellMaterial(E, nu, t), pressure_load(mesh, q, atmospheric_offset=False))
+    ref = c * a * (q * a / (E * t)) ** (1 / 3)
+    assert abs(_center_w(mesh, sol) / ref - 1) < 0.02
+
+
+def axisymmetric_svk(a, t, E, nu, p, n=200):
+    """Independent reference: the same SVK shell energy (membrane GL strains, Koiter bending of the change of
+    second fundamental form, −pV), restricted to surfaces of revolution and discretised by 1-D central
+    differences on n intervals (O(ΔR²)), minimised by dense Newton. Clamp: mirror ghost (z' = 0) at R = a."""
+    lam, mu = E * nu / (1 - nu * nu), E / (2 * (1 + nu))
+    R = np.linspace(0, a, n + 1)
+    dR = a / n
+    Rm = 0.5 * (R[1:] + R[:-1])
+    wts = 2 * np.pi * R * dR
+    wts[-1] *= 0.5
+
+    def unpack(v):
+        return (jnp.concatenate([jnp.zeros(1), v[: n - 1], jnp.array([a])]), jnp.concatenate([v[n - 1 :], jnp.zeros(1)]))
+
+    def W(m1, m2):
+        return 0.5 * lam * (m1 + m2) ** 2 + mu * (m1 * m1 + m2 * m2)
+
+    def energy(v):
+        r, z = unpack(v)
+        dr, dz = jnp.diff(r) / dR, jnp.diff(z) / dR
+        rm = 0.5 * (r[1:] + r[:-1])
+        um = jnp.sum(2 * np.pi * Rm * dR * t * W(0.5 * (dr * dr + dz * dz - 1), 0.5 * ((rm / Rm) ** 2 - 1)))
+        rg = jnp.concatenate([-r[1:2], r, 2 * a - r[-2:-1]])
+        zg = jnp.concatenate([z[1:2], z, z[-2:-1]])
+        r1, z1 = (rg[2:] - rg[:-2]) / (2 * dR), (zg[2:] - zg[:-2]) / (2 * dR)
+        r2 = (rg[2:] - 2 * rg[1:-1] + rg[:-2]) / dR**2
+        z2 = (zg[2:] - 2 * zg[1:-1] + zg[:-2]) / dR**2
+        s = jnp.sqrt(r1 * r1 + z1 * z1)
+        brr = (-r2 * z1 + z2 * r1) / s
+        mtt = jnp.where(R > 0, r * z1 / (s * jnp.asarray(np.where(R > 0, R, 1.0)) ** 2), 0.0)
+        ub = jnp.sum(wts * (t**3 / 12) * W(brr, mtt))
+        return um + ub + p * jnp.sum(np.pi * rm * rm * jnp.diff(z))
+
+    g, H = jax.jit(jax.grad(energy)), jax.jit(jax.hessian(energy))
+    v = np.concatenate([R[1:-1], 0.65 * a * np.cbrt(p * a / (E * t)) * (1 - (R[:-1] / a) ** 2)])
+    for _ in range(50):
+        gr = np.asarray(g(v))
+        if np.linalg.norm(gr) < 1e-10:
+            break
+        dv = -np.linalg.solve(np.asarray(H(v)), gr)
+        st, e0 = 1.0, float(energy(v))
+        while float(energy(v + st * dv)) > e0 + 1e-4 * st * gr @ dv and st > 1e-3:
+            st *= 0.5
+        v = v + st * dv
+    assert np.linalg.norm(gr) < 1e-7
+    r, z = unpack(v)
+    return R, np.asarray(r), np.asarray(z)
+
+
+@pytest.fixture(scope="module")
+def paper_disc():
+    """Paper's regime (E = 100 MPa, ν = 0.2, t = 0.5 µm, load 0.2 − 0.101325 MPa) on a clamped disc a = 10."""
+    mesh = disc_mesh(10.0, 1.0, grading=4.0)
+    sol = solve_shell(mesh, ShellMaterial(100.0, 0.2, 0.5), pressure_load(mesh, 0.2))
+    R, r, z = axisymmetric_svk(10.0, 0.5, 100.0, 0.2, 0.2 - 0.101325)
+    return mesh, sol, (R, z)
+
+
+def test_paper_regime_against_axisymmetric_svk(paper_disc):
+    mesh, sol, (R, z) = paper_disc
+    rr, w = _radial_profile(mesh, sol)
+    assert abs(_center_w(mesh, sol) / z[0] - 1) < 0.01
+    # whole profile (reference positions; in-plane displacement is small) within 1.5 % of w0
+    assert np.max(np.abs(w - np.interp(rr, R, z))) < 0.015 * z[0]
+
+
+def test_clamp_gives_zero_slope(paper_disc):
+    """At a clamp w ≈ c d² near the edge (d = a − r); a hinge would give w ≈ s d with s ≈ max slope."""
+    mesh, sol, (R, z) = paper_disc
+    rr, w = _radial_profile(mesh, sol)
+    d = 10.0 - rr
+    sel = (d > 1e-6) & (d < 0.6)
+    A = np.stack([d[sel], d[sel] ** 2], 1)
+    slope, _ = np.linalg.lstsq(A, w[sel], rcond=None)[0]
+    max_slope = np.max(np.abs(np.diff(z) / np.diff(R)))
+    assert abs(slope) < 0.05 * max_slope
+
+
+@pytest.mark.slow
+def test_mesh_convergence_patch():
+    """Centre deflection and radial alignment (stiff patch) on successively refined patch meshes."""
+    rows = []
+    for h in (1.4, 1.0, 0.7, 0.5):
+        mesh = patch_mesh(h=h)
+        mat = ShellMaterial.with_patch(mesh, 100.0, 130.0, 0.2, 0.5)
+        sol = solve_shell(mesh, mat, pressure_load(mesh, 0.2))
+        rows.append((h, _center_w(mesh, sol), radial_alignment(mesh, sol, mat)))
+    w = np.array([r[1] for r in rows])
+    a = np.array([r[2] for r in rows])
+    assert abs(w[-2] / w[-1] - 1) < 2e-3
+    assert abs(a[1] / a[-1] - 1) < 0.01  # the default h = 1 is within 1 % of h = 0.5
+    assert np.all(np.abs(np.diff(a))[1:] <= np.abs(np.diff(a))[:-1] + 1e-4)
