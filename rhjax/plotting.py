@@ -40,8 +40,8 @@ def plot_rop(mesh, auxin, Ra, path, *, title="", peaks_metric=None):
         axes[1].plot(peaks_metric["rop_peak_axial"] * mesh.length, peaks_metric["rop_peak_lateral"] * mesh.width,
                      marker="+", color="cyan", ms=12, mew=2, label="highest peak")
         axes[1].legend(loc="upper right", fontsize=8)
+    axes[1].set_xlabel("basal  \u2190  position along the cell (length units)  \u2192  apical")
     for ax in axes:
-        ax.set_xlabel("basal  \u2190  position along the cell (length units)  \u2192  apical")
         ax.set_ylabel("across (length)")
     if title:
         fig.suptitle(title, fontsize=10)

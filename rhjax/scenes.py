@@ -86,7 +86,7 @@ ROP_PARAMS: dict[str, ParamSpec] = {
     "e": ParamSpec(0.0, "1/s", "inactive ROP degradation", **_NONNEG),
     "auxin_method": ParamSpec("direct", "", "auxin equilibrium by one linear solve or by time stepping",
                               choices=("direct", "time")),
-    "solver": ParamSpec("rk4", "", "ROP integrator", choices=("rk4", "tsit5", "dopri5", "kvaerno5")),
+    "solver": ParamSpec("rk4", "", "ROP integrator", choices=("rk4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno5")),
     "dt": ParamSpec(0.0, "s", "RK4 step (0 = automatic, a safe fraction of the stability limit)", **_NONNEG),
     "rtol": ParamSpec(1e-6, "1", "relative tolerance of adaptive solvers", lo=1e-14, hi=1e-1),
     "steady_tol": ParamSpec(1e-8, "conc/s", "steady state when max |dy/dt| falls below this", lo=1e-14, hi=1e-2),

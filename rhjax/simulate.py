@@ -74,7 +74,7 @@ def _rop_fields(scene, p):
 
     from .auxin import AuxinParams, auxin_equilibrium, auxin_time_stepped
     from .cellmesh import cell_mesh
-    from .rop import RopParams, solve_rop
+    from .rop import solve_rop
 
     mesh = cell_mesh(n_compartments=p["n_compartments"], aspect=p["aspect"], seed=p["mesh_seed"])
     aux = AuxinParams(D_a=p["D_a"], t=p["t"], s_in=p["s_in"], s_out=p["s_out"], q=p["q"])
@@ -83,10 +83,15 @@ def _rop_fields(scene, p):
         auxin = solve(mesh, aux)
     else:
         auxin = jnp.full((mesh.n,), p["t"] / p["q"])
-    rop = RopParams(**{k: p[k] for k in ("D1", "a", "r", "p", "k1", "k2", "c", "D2", "b", "e")})
-    sol = solve_rop(mesh, auxin, rop, solver=p["solver"], dt=p["dt"] or None, rtol=p["rtol"],
+    sol = solve_rop(mesh, auxin, _rop_params(p), solver=p["solver"], dt=p["dt"] or None, rtol=p["rtol"],
                     steady_tol=p["steady_tol"], t_max=p["t_max"], seed=p["init_seed"])
     return mesh, auxin, sol
+
+
+def _rop_params(p):
+    from .rop import RopParams
+
+    return RopParams(**{k: p[k] for k in ("D1", "a", "r", "p", "k1", "k2", "c", "D2", "b", "e")})
 
 
 def _run_rop(scene, p) -> SceneResult:
@@ -94,7 +99,8 @@ def _run_rop(scene, p) -> SceneResult:
 
     t0 = time.perf_counter()
     mesh, auxin, sol = _rop_fields(scene, p)
-    metrics = {k: float(v) for k, v in rop_metrics(mesh, sol.Ra, sol.Ri, auxin, sol).items()}
+    rop = _rop_params(p)
+    metrics = {k: float(v) for k, v in rop_metrics(mesh, sol.Ra, sol.Ri, auxin, sol, rop).items()}
     metrics["wall_time"] = time.perf_counter() - t0
     specs = scene.specs()
     units = {k: s.unit for k, s in specs.items()}

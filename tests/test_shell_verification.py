@@ -148,10 +148,10 @@ def paper_disc():
 
 def test_paper_regime_against_axisymmetric_svk(paper_disc):
     mesh, sol, (R, z) = paper_disc
-    rr, w = _radial_profile(mesh, sol)
     assert abs(_center_w(mesh, sol) / z[0] - 1) < 0.01
-    # whole profile (reference positions; in-plane displacement is small) within 1.5 % of w0
-    assert np.max(np.abs(w - np.interp(rr, R, z))) < 0.015 * z[0]
+    # whole profile, compared at the deformed radius, within 1 % of w0
+    x = np.asarray(sol.x)
+    assert np.max(np.abs(x[:, 2] - np.interp(np.hypot(x[:, 0], x[:, 1]), r, z))) < 0.01 * z[0]
 
 
 def test_clamp_gives_zero_slope(paper_disc):

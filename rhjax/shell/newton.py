@@ -45,6 +45,8 @@ class NewtonOptions:
     """Options of `solve_shell`.
 
     - `rtol`, `atol`: residual tolerance ‖r‖ ≤ rtol‖f_ext‖ + atol (µN).
+    - `xtol`: also converged when a full Newton step changes u by ≤ xtol·‖u‖∞ (the round-off floor of
+      the residual can sit above rtol‖f_ext‖ for tiny loads).
     - `max_iterations`: Newton steps per load level.
     - `min_step`: smallest line-search step before a level is declared failed.
     - `continuation_start`: first load level of the fallback continuation (fraction of the load).
@@ -55,6 +57,7 @@ class NewtonOptions:
 
     rtol: float = 1e-9
     atol: float = 1e-12
+    xtol: float = 1e-11
     max_iterations: int = 40
     min_step: float = 1.0 / 64
     continuation_start: float = 0.05
@@ -65,6 +68,7 @@ class NewtonOptions:
     def __post_init__(self):
         check_real("rtol", self.rtol, 0.0, 1.0)
         check_real("atol", self.atol, 0.0)
+        check_real("xtol", self.xtol, 0.0, 1.0)
         check_int("max_iterations", self.max_iterations, 1)
         check_real("min_step", self.min_step, 0.0, 1.0, lo_open=True)
         check_real("continuation_start", self.continuation_start, 0.0, 1.0, lo_open=True)
@@ -184,12 +188,15 @@ def _newton_level(fns, system, u, params, opts, ftol, stats):
         if not accepted:
             return u, rn, False
         u = un
+        small_step = step == 1.0 and np.max(np.abs(du)) <= opts.xtol * max(np.max(np.abs(u)), 1e-300)
         t0 = time.perf_counter()
         r, data = fns.residual_and_tangent(jnp.asarray(u), params)
         r = np.asarray(r)
         data = np.asarray(data)
         stats["assembly"] += time.perf_counter() - t0
         rn = float(np.linalg.norm(r))
+        if small_step and np.isfinite(rn):
+            return u, rn, True
     return u, rn, bool(rn <= ftol)
 
 
