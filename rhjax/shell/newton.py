@@ -186,7 +186,9 @@ def _newton_level(fns, system, u, params, opts, ftol, stats):
         if opts.verbose:
             print(f"  newton {stats['iterations']:3d}  |r| {rn:.3e} -> {rtn:.3e}  step {step:.3g}")
         if not accepted:
-            return u, rn, False
+            # At the round-off floor the residual cannot decrease; a negligible step means converged.
+            tiny = np.max(np.abs(du)) <= opts.xtol * max(np.max(np.abs(u)), 1e-300)
+            return u, rn, bool(tiny)
         u = un
         small_step = step == 1.0 and np.max(np.abs(du)) <= opts.xtol * max(np.max(np.abs(u)), 1e-300)
         t0 = time.perf_counter()

@@ -1,0 +1,63 @@
+"""The command line: scenes listing, run contract (HDF5 + PNG + JSON), clean errors."""
+
+import json
+import subprocess
+import sys
+
+import h5py
+import pytest
+
+RHJAX = [sys.executable, "-m", "rhjax.cli"]
+
+
+def _run(*args, cwd=None):
+    return subprocess.run([*RHJAX, *args], capture_output=True, text=True, cwd=cwd)
+
+
+def test_help_lists_commands():
+    proc = _run("--help")
+    assert proc.returncode == 0
+    for word in ("scenes", "run", "examples"):
+        assert word in proc.stdout
+
+
+def test_scenes_one_line_each():
+    proc = _run("scenes")
+    lines = proc.stdout.strip().splitlines()
+    assert proc.returncode == 0
+    assert any(line.startswith("fig2a ") for line in lines)
+    assert all(len(line.split()) > 2 for line in lines)
+
+
+def test_run_writes_self_describing_h5_png_and_json(tmp_path):
+    out = tmp_path / "sub" / "b.h5"
+    proc = _run("run", "fig2b", "--set", "t_max=5", "--set", "k2=0.02", "--json", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    metrics = json.loads(proc.stdout)
+    for key in ("rop_peaks", "rop_peak_axial", "rop_peak_lateral", "auxin_gradient", "t_equilibrium", "residual"):
+        assert key in metrics
+    assert out.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with h5py.File(out) as f:
+        assert f.attrs["scene"] == "fig2b" and "rhjax_version" in f.attrs and "created" in f.attrs
+        assert f["params"].attrs["k2"] == 0.02
+        assert "k2" in json.loads(f["params"].attrs["_units"])
+        for path in ("mesh/centroids", "mesh/area", "mesh/boundary", "mesh/poly_offsets", "rop/Ra", "rop/Ri",
+                     "rop/auxin", "metrics/rop_peaks"):
+            assert path in f, path
+        assert f["mesh/centroids"].shape == (286, 2)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (("run", "fig9"), "unknown scene 'fig9'"),
+        (("run", "fig2a", "--set", "k9=1"), "unknown parameter 'k9'"),
+        (("run", "fig2a", "--set", "k2=-3"), "parameter 'k2' = -3: must be in [0, inf)"),
+        (("run", "fig2a", "--set", "k2"), "--set expects NAME=VALUE"),
+    ],
+)
+def test_bad_input_exits_nonzero_without_traceback(args, message):
+    proc = _run(*args)
+    assert proc.returncode == 2
+    assert message in proc.stderr
+    assert "Traceback" not in proc.stderr

@@ -1,0 +1,51 @@
+"""A scene simulates only what it calls for (checked by counting calls and imports, not flags)."""
+
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+import rhjax.auxin
+from rhjax.simulate import run_scene
+
+
+def _forbid(*_, **__):
+    raise AssertionError("a constant-auxin scene called an auxin solver")
+
+
+def test_constant_auxin_scene_solves_no_auxin(monkeypatch):
+    monkeypatch.setattr(rhjax.auxin, "auxin_equilibrium", _forbid)
+    monkeypatch.setattr(rhjax.auxin, "auxin_time_stepped", _forbid)
+    res = run_scene("fig2c", {"t_max": 20.0})
+    np.testing.assert_allclose(res.groups["rop"]["auxin"], 1.2)
+    assert res.metrics["auxin_gradient"] == 0.0
+
+
+def test_gradient_scene_does_solve_auxin(monkeypatch):
+    calls = []
+    real = rhjax.auxin.auxin_equilibrium
+
+    def counting(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(rhjax.auxin, "auxin_equilibrium", counting)
+    res = run_scene("fig2a", {"t_max": 20.0})
+    assert calls == [1]
+    assert res.metrics["auxin_gradient"] == pytest.approx(0.2, abs=0.05)
+
+
+def test_rop_scene_imports_no_mechanics():
+    script = textwrap.dedent("""
+        import sys
+        from rhjax.simulate import run_scene
+        run_scene("fig2b", {"t_max": 5.0})
+        loaded = [m for m in sys.modules if m.startswith(("rhjax.wallmesh", "rhjax.shell", "rhjax.sparse"))]
+        assert not loaded, loaded
+        print("clean")
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "clean" in proc.stdout
