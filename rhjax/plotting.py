@@ -84,3 +84,85 @@ def resample_grid(centers, values, *, n=21, extent=None):
     pts = np.column_stack([gx.ravel(), gy.ravel()])
     _, idx = cKDTree(centers).query(pts)
     return idx, pts
+
+
+def _line_field_panel(ax, mesh, shell, extent, n, title):
+    centers = mesh.centroids
+    inside = ((centers[:, 0] >= extent[0]) & (centers[:, 0] <= extent[1])
+              & (centers[:, 1] >= extent[2]) & (centers[:, 1] <= extent[3]))
+    sub = np.flatnonzero(inside)
+    idx, pts = resample_grid(centers[sub], None, n=n, extent=extent)
+    ids = sub[idx]
+    d = shell["sigma_directions"][ids, 0, :2]
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    s1 = shell["sigma_principal"][ids, 0]
+    span = max(extent[1] - extent[0], extent[3] - extent[2])
+    stress_lines(ax, pts, d, s1, length=0.8 * span / n, label="first principal stress σ1 (MPa)")
+    if mesh.patch_radius is not None:
+        t = np.linspace(0, 2 * np.pi, 200)
+        c = np.asarray(mesh.patch_center)
+        ax.plot(c[0] + mesh.patch_radius * np.cos(t), c[1] + mesh.patch_radius * np.sin(t), "k--", lw=1)
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
+    ax.set_xlabel("x (µm)")
+    ax.set_ylabel("y (µm)")
+    ax.set_title(title, fontsize=9)
+
+
+def plot_wall(mesh, shell, path, *, scene, metrics, groups):
+    """Principal-stress line fields (whole wall and close-up, as the paper's Figs 3-4), plus the
+    deflection profiles (Fig 3D) or the alignment-vs-pressure curve (Fig 4D) when the scene has them."""
+    lo, hi = mesh.nodes.min(0), mesh.nodes.max(0)
+    extra = "profiles" in groups or "sweep" in groups
+    ncols = 1 + (mesh.patch_radius is not None) + extra
+    fig, axes = plt.subplots(1, ncols, figsize=(5.2 * ncols, 4.6), constrained_layout=True, squeeze=False)
+    axes = axes[0]
+    full = (lo[0], hi[0], lo[1], hi[1])
+    n_full = 25 if mesh.patch_radius is not None else 40
+    _line_field_panel(axes[0], mesh, shell, full, n_full, "maximal principal stress directions")
+    if mesh.patch_radius is not None:
+        R = mesh.patch_radius
+        c = np.asarray(mesh.patch_center)
+        zoom = (c[0] - 3 * R, c[0] + 3 * R, c[1] - 3 * R, c[1] + 3 * R)
+        al, au = metrics.get("radial_alignment"), metrics.get("radial_alignment_uniform")
+        _line_field_panel(axes[1], mesh, shell, zoom, 19,
+                          f"close-up; radial alignment {al:+.3f} (uniform wall {au:+.3f})")
+    if "profiles" in groups:
+        ax = axes[-1]
+        pr = groups["profiles"]
+        for key, style, label in (("w_uniform", "k-", "uniform"), ("w_soft", "C0-", "soft patch"),
+                                  ("w_stiff", "C3-", "stiff patch")):
+            ax.plot(pr["x"], pr[key], style, label=label)
+        if mesh.patch_radius is not None:
+            ax.axvspan(-mesh.patch_radius, mesh.patch_radius, color="0.9", zorder=0, label="patch")
+        ax.set_xlabel("x across the patch, y = 0 (µm)")
+        ax.set_ylabel("out-of-plane deflection w (µm)")
+        ax.legend(fontsize=8)
+        inset = ax.inset_axes([0.33, 0.08, 0.34, 0.3])
+        inset.plot(pr["x"], pr["w_soft"] - pr["w_uniform"], "C0-")
+        inset.plot(pr["x"], pr["w_stiff"] - pr["w_uniform"], "C3-")
+        inset.axhline(0, color="k", lw=0.5)
+        inset.set_xlim(-3 * mesh.patch_radius, 3 * mesh.patch_radius)
+        inset.set_title("w − w_uniform (µm)", fontsize=7)
+        inset.tick_params(labelsize=6)
+        ax.set_title("deflection profiles (Fig 3D)", fontsize=9)
+    if "sweep" in groups:
+        ax = axes[-1]
+        sw = groups["sweep"]
+        ax.plot(sw["P_ratio"], sw["alignment_uniform_material"], "ko-", label="uniform material")
+        ax.plot(sw["P_ratio"], sw["alignment_patch_material"], "C0s-",
+                label=f"patch E ratio {scene_param(scene, 'E_ratio'):g}")
+        ax.axhline(0, color="0.5", lw=0.8, ls="--")
+        ax.set_xlabel("patch / wall pressure ratio")
+        ax.set_ylabel("radial alignment (+1 radial, −1 circumferential)")
+        ax.legend(fontsize=8)
+        ax.set_title("alignment vs pressure ratio (Fig 4D)", fontsize=9)
+    fig.suptitle(f"{scene.name}: {scene.summary}", fontsize=10)
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+    return Path(path)
+
+
+def scene_param(scene, name):
+    """A scene's value of `name` (its own, else the kind's default)."""
+    return scene.values.get(name, scene.specs()[name].default)

@@ -158,7 +158,32 @@ class Scene:
         return out
 
 
-PARAM_SPECS: dict[str, dict[str, ParamSpec]] = {"rop": ROP_PARAMS}
+#: Parameters of the wall mechanics (paper §2.3; µm, MPa).
+SHELL_PARAMS: dict[str, ParamSpec] = {
+    "geometry": ParamSpec("patch", "", "square 20x20 µm wall with a central patch, or the elongated cell wall",
+                          choices=("patch", "rect")),
+    "size": ParamSpec(20.0, "µm", "side of the square wall", lo=1.0, hi=1000.0),
+    "length": ParamSpec(80.0, "µm", "length of the rectangular wall (geometry=rect)", lo=1.0, hi=1000.0),
+    "width": ParamSpec(20.0, "µm", "width of the rectangular wall (geometry=rect)", lo=1.0, hi=1000.0),
+    "radius": ParamSpec(2.5, "µm", "patch radius R (not given in the paper)", lo=0.05, hi=500.0),
+    "h": ParamSpec(1.0, "µm", "far-field mesh edge length (edges near the patch and clamp are h/grading)",
+                   lo=0.05, hi=10.0),
+    "grading": ParamSpec(4.0, "1", "far-field / near-feature edge length ratio", lo=1.0, hi=50.0),
+    "E": ParamSpec(100.0, "MPa", "Young's modulus of the wall", **_POS),
+    "E_ratio": ParamSpec(1.0, "1", "patch / wall Young's modulus (0.7 soft, 1.3 stiff in the paper)", lo=1e-3, hi=1e3),
+    "nu": ParamSpec(0.2, "1", "Poisson ratio", lo=-1.0, hi=0.5, lo_open=True, hi_open=True),
+    "thickness": ParamSpec(0.5, "µm", "wall thickness", lo=1e-3, hi=100.0),
+    "turgor": ParamSpec(0.2, "MPa", "turgor pressure", **_POS),
+    "P_ratio": ParamSpec(1.0, "1", "patch / wall pressure ratio (2 = the paper's 0.4 vs 0.2 MPa)", lo=1e-3, hi=1e3),
+    "ratio_of": ParamSpec("turgor", "", "P_ratio multiplies the turgor (paper) or the applied load",
+                          choices=("turgor", "load")),
+    "atm_offset": ParamSpec(True, "", "applied load = turgor - 1 atm (paper §2.3)"),
+    "newton_rtol": ParamSpec(1e-9, "1", "Newton tolerance on the residual relative to the load", lo=1e-14, hi=1e-2),
+    "sweep_points": ParamSpec(6, "1", "pressure ratios in the fig4d sweep", lo=2, hi=200),
+    "sweep_max": ParamSpec(2.0, "1", "largest pressure ratio of the fig4d sweep", lo=1.0, hi=20.0),
+}
+
+PARAM_SPECS: dict[str, dict[str, ParamSpec]] = {"rop": ROP_PARAMS, "shell": SHELL_PARAMS}
 
 _CONSTANT_AUXIN = dict(D_a=0.0, s_in=0.0, s_out=0.0, q=0.1)
 
@@ -200,4 +225,59 @@ register(Scene(
     "fig2d", "rop", "constant auxin 1.3 -> several ROP peaks throughout the cell",
     frozenset({"rop"}), dict(_CONSTANT_AUXIN, t=0.13),
     paper="Fig 2D: constant auxin 1.3 gives several peaks throughout the cell.",
+))
+
+_SHELL_QUICK = dict(h=2.0, grading=4.0)
+_SOFT, _STIFF, _PRESS = dict(E_ratio=0.7), dict(E_ratio=1.3), dict(P_ratio=2.0)
+_MAT, _PRS = frozenset({"shell", "patch_material"}), frozenset({"shell", "patch_pressure"})
+
+register(Scene(
+    "uniform", "shell", "uniform 20x20x0.5 µm wall under turgor: the reference stress pattern",
+    frozenset({"shell"}), quick=_SHELL_QUICK,
+    paper="A clamped square under uniform turgor: the reference for every patch scene.",
+))
+register(Scene(
+    "fig3a", "shell", "elongated rectangular cell wall: first principal stress across the long axis",
+    frozenset({"shell"}), dict(geometry="rect"), quick=dict(h=4.0, grading=2.0),
+    paper="Fig 3A: the first principal stress is mostly perpendicular to the long axis of the cell.",
+))
+register(Scene(
+    "fig3b", "shell", "softened patch (70 MPa): circumferential stress around it",
+    _MAT, _SOFT, quick=_SHELL_QUICK,
+    paper="Fig 3B: local loosening gives circumferential maximal principal stress around the patch.",
+))
+register(Scene(
+    "fig3c", "shell", "stiffened patch (130 MPa): radial stress around it",
+    _MAT, _STIFF, quick=_SHELL_QUICK,
+    paper="Fig 3C: local stiffening gives a radial pattern of maximal stress around the patch.",
+))
+register(Scene(
+    "fig3d", "shell", "deflection profiles across the patch: soft bulges, stiff flattens",
+    _MAT | {"deflection_profiles"}, quick=_SHELL_QUICK,
+    paper="Fig 3D: a softened patch bulges out, a stiffened patch flattens, relative to the uniform wall.",
+))
+register(Scene(
+    "fig3e", "shell", "stiffened patch, close-up: stress magnitude and directions near the patch",
+    _MAT | {"close_up"}, _STIFF, quick=_SHELL_QUICK,
+    paper="Fig 3E: close to a stiffened patch the maximal stress is radial.",
+))
+register(Scene(
+    "fig4a", "shell", "extra pressure in the patch (0.4 vs 0.2 MPa): radial stress",
+    _PRS, _PRESS, quick=_SHELL_QUICK,
+    paper="Fig 4A: increased outward force in the patch gives radial stress around it.",
+))
+register(Scene(
+    "fig4b", "shell", "softened patch with extra pressure: radial above a threshold",
+    _MAT | _PRS, dict(_SOFT, **_PRESS), quick=_SHELL_QUICK,
+    paper="Fig 4B: increased pressure can give a radial pattern even with a softened patch (above a threshold).",
+))
+register(Scene(
+    "fig4c", "shell", "stiffened patch with extra pressure: more strongly radial",
+    _MAT | _PRS, dict(_STIFF, **_PRESS), quick=_SHELL_QUICK,
+    paper="Fig 4C: stiffening plus increased pressure gives a slightly stronger radial pattern.",
+))
+register(Scene(
+    "fig4d", "shell", "alignment vs patch pressure ratio 1..2, uniform and softened patch",
+    _MAT | _PRS | {"pressure_sweep"}, _SOFT, quick=dict(_SHELL_QUICK, sweep_points=3),
+    paper="Fig 4D: a large pressure difference is needed to turn the pattern radial.",
 ))

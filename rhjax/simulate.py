@@ -126,4 +126,10 @@ def _run_rop(scene, p) -> SceneResult:
     return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot)
 
 
-RUNNERS: dict[str, Callable[[_scenes.Scene, dict], SceneResult]] = {"rop": _run_rop}
+def _run_shell(scene, p) -> SceneResult:
+    from .simulate_wall import run_wall_scene
+
+    return run_wall_scene(scene, p)
+
+
+RUNNERS: dict[str, Callable[[_scenes.Scene, dict], SceneResult]] = {"rop": _run_rop, "shell": _run_shell}

@@ -1,0 +1,205 @@
+"""Wall-mechanics scenes (paper Figs 3-4): mesh, material and load from scene data, then solve.
+
+Only the effects a scene names are built: without `patch_material` the wall keeps scalar moduli
+(no per-element fields), without `patch_pressure` the load is a scalar on the conservative path.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from .errors import ParameterError
+from .simulate import SceneResult
+
+SHELL_METRIC_DOC = {
+    "radial_alignment": "area-weighted mean of (s_rr - s_tt)/(s_rr + s_tt) of the Cauchy membrane stress over the "
+                        "annulus R <= r <= 1.5R (+1 radial, -1 circumferential, 0 isotropic; rhjax.alignment)",
+    "radial_alignment_uniform": "the same metric for the uniform wall (background E and pressure everywhere)",
+    "w_max": "largest out-of-plane displacement",
+    "w_center": "out-of-plane displacement at the patch centre (wall centre)",
+    "newton_iterations": "Newton steps over all load levels",
+    "residual": "final equilibrium residual norm",
+    "load_steps": "load levels used (1 = no continuation needed)",
+    "transverse_fraction": "area fraction of the wall whose first principal stress is closer to the short "
+                           "(transverse) axis than to the long axis",
+    "transverse_order": "area-weighted mean of cos 2(angle between first principal stress and the transverse axis)",
+}
+
+UNITS = {"w_max": "µm", "w_center": "µm", "residual": "µN", "energy": "µN·µm", "wall_time": "s",
+         "shell/nodes": "µm", "shell/nodes_deformed": "µm", "shell/displacement": "µm",
+         "shell/sigma_principal": "MPa", "shell/sigma": "MPa", "shell/S_principal": "MPa",
+         "shell/E": "MPa", "shell/p": "MPa", "profiles/x": "µm", "profiles/w_uniform": "µm",
+         "profiles/w_soft": "µm", "profiles/w_stiff": "µm"}
+
+
+def wall_mesh(p):
+    """The wall mesh a scene asks for (square patch wall or elongated cell wall)."""
+    from .wallmesh import patch_mesh, rect_wall_mesh
+
+    if p["geometry"] == "rect":
+        return rect_wall_mesh(p["length"], p["width"], p["h"], p["grading"])
+    return patch_mesh(p["size"], p["radius"], p["h"], p["grading"])
+
+
+def wall_material(mesh, p, effects, E_ratio=None):
+    from .shell import ShellMaterial
+
+    if "patch_material" not in effects:
+        return ShellMaterial(p["E"], p["nu"], p["thickness"])
+    ratio = p["E_ratio"] if E_ratio is None else E_ratio
+    return ShellMaterial.with_patch(mesh, p["E"], p["E"] * ratio, p["nu"], p["thickness"])
+
+
+def wall_load(mesh, p, effects, P_ratio=None):
+    from .shell import pressure_load
+
+    ratio = (p["P_ratio"] if P_ratio is None else P_ratio) if "patch_pressure" in effects else None
+    return pressure_load(mesh, p["turgor"], patch_ratio=ratio, ratio_of=p["ratio_of"],
+                         atmospheric_offset=p["atm_offset"])
+
+
+def _check_effects(scene, p):
+    for name, effect in (("E_ratio", "patch_material"), ("P_ratio", "patch_pressure")):
+        if p[name] != 1.0 and effect not in scene.effects:
+            with_effect = [n for n, s in _scenes().items() if s.kind == "shell" and effect in s.effects]
+            raise ParameterError(
+                f"parameter '{name}' = {p[name]:g}: scene '{scene.name}' has no {effect} effect, so it must be 1; "
+                f"scenes with it: {', '.join(with_effect)}")
+    if p["geometry"] == "rect" and scene.effects & {"patch_material", "patch_pressure"}:
+        raise ParameterError("parameter 'geometry' = 'rect': patch effects need geometry 'patch'")
+
+
+def _scenes():
+    from .scenes import SCENES
+
+    return SCENES
+
+
+def _solve(mesh, material, load, p, x0=None):
+    from .shell import NewtonOptions, solve_shell
+
+    return solve_shell(mesh, material, load, options=NewtonOptions(rtol=p["newton_rtol"]), x0=x0)
+
+
+def _deflection(mesh, sol):
+    w = np.asarray(sol.x)[:, 2]
+    centre = np.zeros(2) if mesh.patch_center is None else np.asarray(mesh.patch_center)
+    i0 = int(np.argmin(np.hypot(*(mesh.nodes - centre).T)))
+    return float(w.max()), float(w[i0])
+
+
+def _profile(mesh, sol, xs):
+    import matplotlib.tri as mtri
+
+    w = np.asarray(sol.x)[:, 2]
+    interp = mtri.LinearTriInterpolator(mtri.Triangulation(*mesh.nodes.T, mesh.triangles), w)
+    return np.asarray(interp(xs, np.zeros_like(xs)).filled(np.nan))
+
+
+def _stress_groups(mesh, sol, material, load):
+    from .shell.stress import membrane_stresses
+
+    st = membrane_stresses(mesh, sol.x, material)
+    T = mesh.n_triangles
+    return st, {
+        "nodes": mesh.nodes, "nodes_deformed": np.asarray(sol.x), "triangles": mesh.triangles,
+        "region": mesh.region, "displacement": np.asarray(sol.x) - np.column_stack([mesh.nodes, np.zeros(len(mesh.nodes))]),
+        "sigma": np.asarray(st.sigma), "sigma_principal": np.asarray(st.sigma_principal),
+        "sigma_directions": np.asarray(st.sigma_directions), "S_principal": np.asarray(st.S_principal),
+        "E": np.broadcast_to(np.asarray(material.E), (T,)).copy(),
+        "p": np.broadcast_to(np.asarray(load.p), (T,)).copy(),
+    }
+
+
+def _transverse(mesh, st):
+    d = np.asarray(st.sigma_directions)[:, 0, :2]
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    a = mesh.areas
+    cos2 = d[:, 1] ** 2 - d[:, 0] ** 2  # long axis is x
+    return float(np.sum(a * (np.abs(d[:, 1]) > np.abs(d[:, 0]))) / a.sum()), float(np.sum(a * cos2) / a.sum())
+
+
+def run_wall_scene(scene, p) -> SceneResult:
+    """Run a `shell` scene (see `rhjax.scenes`): returns metrics, fields and a figure."""
+    from .alignment import radial_alignment, radial_alignment_uniform
+
+    _check_effects(scene, p)
+    tic = time.perf_counter()
+    effects = scene.effects
+    mesh = wall_mesh(p)
+    material = wall_material(mesh, p, effects)
+    load = wall_load(mesh, p, effects)
+    sol = _solve(mesh, material, load, p)
+    st, shell_group = _stress_groups(mesh, sol, material, load)
+    w_max, w_center = _deflection(mesh, sol)
+    metrics = {"w_max": w_max, "w_center": w_center, "newton_iterations": sol.iterations,
+               "residual": sol.residual_norm, "load_steps": sol.load_steps, "energy": sol.energy}
+    metrics.update({k: v for k, v in load.info if isinstance(v, float) and k.endswith("ratio")})
+    groups = {"shell": shell_group}
+    extra = {}
+    if p["geometry"] == "rect":
+        metrics["transverse_fraction"], metrics["transverse_order"] = _transverse(mesh, st)
+    else:
+        metrics["radial_alignment"] = radial_alignment(mesh, sol, material)
+        if effects & {"patch_material", "patch_pressure"}:
+            metrics["radial_alignment_uniform"], uniform_sol = radial_alignment_uniform(mesh, material, load)
+        else:
+            metrics["radial_alignment_uniform"], uniform_sol = metrics["radial_alignment"], sol
+        extra["uniform"] = uniform_sol
+    if "deflection_profiles" in effects:
+        xs = np.linspace(-p["size"] / 2, p["size"] / 2, 201)
+        soft = _solve(mesh, wall_material(mesh, p, effects, p["E_ratio"]), load, p)
+        stiff = _solve(mesh, wall_material(mesh, p, effects, 2.0 - p["E_ratio"]), load, p)
+        groups["profiles"] = {"x": xs, "w_uniform": _profile(mesh, extra["uniform"], xs),
+                              "w_soft": _profile(mesh, soft, xs), "w_stiff": _profile(mesh, stiff, xs)}
+        metrics["w_center_soft"] = _deflection(mesh, soft)[1]
+        metrics["w_center_stiff"] = _deflection(mesh, stiff)[1]
+        metrics["w_center_uniform"] = _deflection(mesh, extra["uniform"])[1]
+    if "pressure_sweep" in effects:
+        groups["sweep"], sweep_metrics = _pressure_sweep(mesh, p, effects)
+        metrics.update(sweep_metrics)
+    metrics["wall_time"] = time.perf_counter() - tic
+    metrics = {k: float(v) for k, v in metrics.items()}
+    units = {k: s.unit for k, s in scene.specs().items()} | UNITS
+    descriptions = {k: s.description for k, s in scene.specs().items()} | SHELL_METRIC_DOC | {
+        "shell/sigma_principal": "Cauchy membrane principal stresses (descending) per triangle",
+        "shell/sigma_directions": "unit principal directions (3D, deformed tangent plane) per triangle",
+        "shell/triangles": "node indices per triangle (CCW in the reference plane)",
+        "shell/region": "1 inside the patch, 0 outside",
+        "load": load.describe()}
+
+    def plot(path):
+        from .plotting import plot_wall
+        plot_wall(mesh, shell_group, path, scene=scene, metrics=metrics, groups=groups)
+
+    return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot)
+
+
+def _pressure_sweep(mesh, p, effects):
+    from .alignment import radial_alignment
+
+    ratios = np.linspace(1.0, p["sweep_max"], p["sweep_points"])
+    curves = {"uniform_material": [], "patch_material": []}
+    for key, e_ratio in (("uniform_material", 1.0), ("patch_material", p["E_ratio"])):
+        x0 = None
+        for r in ratios:
+            mat = wall_material(mesh, p, effects, e_ratio)
+            sol = _solve(mesh, mat, wall_load(mesh, p, effects, r), p, x0=x0)
+            x0 = sol.x
+            curves[key].append(radial_alignment(mesh, sol, mat))
+    a_u, a_p = (np.array(curves[k]) for k in ("uniform_material", "patch_material"))
+    metrics = {"alignment_at_max_ratio_uniform": a_u[-1], "alignment_at_max_ratio_patch": a_p[-1],
+               "P_ratio_crossing_patch": _crossing(ratios, a_p, 0.0)}
+    return {"P_ratio": ratios, "alignment_uniform_material": a_u, "alignment_patch_material": a_p}, metrics
+
+
+def _crossing(x, y, level):
+    """First x where the piecewise-linear y(x) crosses `level` (NaN if it does not in range)."""
+    s = np.sign(y - level)
+    k = np.flatnonzero(s[:-1] * s[1:] <= 0)
+    if not k.size:
+        return float("nan")
+    i = k[0]
+    return float(x[i] + (level - y[i]) * (x[i + 1] - x[i]) / (y[i + 1] - y[i])) if y[i + 1] != y[i] else float(x[i])
