@@ -51,6 +51,23 @@ def _cmd_run(args) -> int:
     return 0
 
 
+def _cmd_reproduce(args) -> int:
+    from .reproduce import reproduce
+
+    report = reproduce(args.out, quick=args.quick, progress=not args.no_progress)
+    print(report.read_text())
+    print(f"wrote {report} and the figures next to it")
+    return 0
+
+
+def _cmd_export(args) -> int:
+    from .export import export_paraview
+
+    for path in export_paraview(args.file, args.out):
+        print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="rhjax", description=DESCRIPTION,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -75,6 +92,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object on stdout")
     p.add_argument("--no-figure", action="store_true", help="skip the PNG figure")
     p.set_defaults(func=_cmd_run)
+    p = sub.add_parser("reproduce", help="regenerate every result of the paper: HDF5, figures, report.md",
+                       description="Run every paper scene (Figs 2A-D, 3A-E, 4A-D), write one HDF5 file and PNG per "
+                                   "scene under OUT/scenes/, one figure per paper figure (OUT/fig2.png ...) and "
+                                   "OUT/report.md comparing each paper statement with the measured metric.")
+    p.add_argument("--out", default="out", metavar="DIR", help="output folder (default: out)")
+    p.add_argument("--quick", action="store_true", help="coarse wall meshes: the whole run in about a minute")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_reproduce)
+
+    p = sub.add_parser("export", help="export a result file's meshes and fields for ParaView (.vtu/.xdmf)",
+                       description="Write the cell-membrane polygons (with ROP/auxin cell data) and/or the deformed "
+                                   "wall (with stresses) of an rhjax HDF5 result as VTU (or XDMF) via meshio.")
+    p.add_argument("file", help="an rhjax result .h5")
+    p.add_argument("--out", metavar="FILE.vtu", help="output file (default: next to the input, .vtu)")
+    p.set_defaults(func=_cmd_export)
     _register_extra_commands(sub)
     return parser
 

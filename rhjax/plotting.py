@@ -109,6 +109,45 @@ def _line_field_panel(ax, mesh, shell, extent, n, title):
     ax.set_title(title, fontsize=9)
 
 
+def _profile_panel(ax, mesh, pr):
+    for key, style, label in (("w_uniform", "k-", "uniform"), ("w_soft", "C0-", "soft patch"),
+                              ("w_stiff", "C3-", "stiff patch")):
+        ax.plot(pr["x"], pr[key], style, label=label)
+    if mesh.patch_radius is not None:
+        ax.axvspan(-mesh.patch_radius, mesh.patch_radius, color="0.9", zorder=0, label="patch")
+    ax.set_xlabel("x across the patch, y = 0 (µm)")
+    ax.set_ylabel("out-of-plane deflection w (µm)")
+    ax.legend(fontsize=8, loc="upper right")
+    inset = ax.inset_axes([0.33, 0.08, 0.34, 0.3])
+    inset.plot(pr["x"], pr["w_soft"] - pr["w_uniform"], "C0-")
+    inset.plot(pr["x"], pr["w_stiff"] - pr["w_uniform"], "C3-")
+    inset.axhline(0, color="k", lw=0.5)
+    if mesh.patch_radius is not None:
+        inset.set_xlim(-3 * mesh.patch_radius, 3 * mesh.patch_radius)
+    inset.set_title("w − w_uniform (µm)", fontsize=7)
+    inset.tick_params(labelsize=6)
+    ax.set_title("deflection profiles", fontsize=9)
+
+
+def _sweep_panel(ax, sw, e_ratio):
+    ax.plot(sw["P_ratio"], sw["alignment_uniform_material"], "ko-", label="uniform material")
+    ax.plot(sw["P_ratio"], sw["alignment_patch_material"], "C0s-", label=f"patch E ratio {e_ratio:g}")
+    ax.axhline(0, color="0.5", lw=0.8, ls="--")
+    ax.set_xlabel("patch / wall pressure ratio")
+    ax.set_ylabel("radial alignment (+1 radial, −1 circumferential)")
+    ax.legend(fontsize=8)
+    ax.set_title("alignment vs pressure ratio", fontsize=9)
+
+
+def _close_up(ax, mesh, shell, metrics, n=19, title=None):
+    R = mesh.patch_radius
+    c = np.asarray(mesh.patch_center)
+    zoom = (c[0] - 3 * R, c[0] + 3 * R, c[1] - 3 * R, c[1] + 3 * R)
+    al, au = metrics.get("radial_alignment"), metrics.get("radial_alignment_uniform")
+    _line_field_panel(ax, mesh, shell, zoom, n,
+                      title or f"close-up; radial alignment {al:+.3f} (uniform wall {au:+.3f})")
+
+
 def plot_wall(mesh, shell, path, *, scene, metrics, groups):
     """Principal-stress line fields (whole wall and close-up, as the paper's Figs 3-4), plus the
     deflection profiles (Fig 3D) or the alignment-vs-pressure curve (Fig 4D) when the scene has them."""
@@ -117,46 +156,14 @@ def plot_wall(mesh, shell, path, *, scene, metrics, groups):
     ncols = 1 + (mesh.patch_radius is not None) + extra
     fig, axes = plt.subplots(1, ncols, figsize=(5.2 * ncols, 4.6), constrained_layout=True, squeeze=False)
     axes = axes[0]
-    full = (lo[0], hi[0], lo[1], hi[1])
     n_full = 25 if mesh.patch_radius is not None else 40
-    _line_field_panel(axes[0], mesh, shell, full, n_full, "maximal principal stress directions")
+    _line_field_panel(axes[0], mesh, shell, (lo[0], hi[0], lo[1], hi[1]), n_full, "maximal principal stress directions")
     if mesh.patch_radius is not None:
-        R = mesh.patch_radius
-        c = np.asarray(mesh.patch_center)
-        zoom = (c[0] - 3 * R, c[0] + 3 * R, c[1] - 3 * R, c[1] + 3 * R)
-        al, au = metrics.get("radial_alignment"), metrics.get("radial_alignment_uniform")
-        _line_field_panel(axes[1], mesh, shell, zoom, 19,
-                          f"close-up; radial alignment {al:+.3f} (uniform wall {au:+.3f})")
+        _close_up(axes[1], mesh, shell, metrics)
     if "profiles" in groups:
-        ax = axes[-1]
-        pr = groups["profiles"]
-        for key, style, label in (("w_uniform", "k-", "uniform"), ("w_soft", "C0-", "soft patch"),
-                                  ("w_stiff", "C3-", "stiff patch")):
-            ax.plot(pr["x"], pr[key], style, label=label)
-        if mesh.patch_radius is not None:
-            ax.axvspan(-mesh.patch_radius, mesh.patch_radius, color="0.9", zorder=0, label="patch")
-        ax.set_xlabel("x across the patch, y = 0 (µm)")
-        ax.set_ylabel("out-of-plane deflection w (µm)")
-        ax.legend(fontsize=8)
-        inset = ax.inset_axes([0.33, 0.08, 0.34, 0.3])
-        inset.plot(pr["x"], pr["w_soft"] - pr["w_uniform"], "C0-")
-        inset.plot(pr["x"], pr["w_stiff"] - pr["w_uniform"], "C3-")
-        inset.axhline(0, color="k", lw=0.5)
-        inset.set_xlim(-3 * mesh.patch_radius, 3 * mesh.patch_radius)
-        inset.set_title("w − w_uniform (µm)", fontsize=7)
-        inset.tick_params(labelsize=6)
-        ax.set_title("deflection profiles (Fig 3D)", fontsize=9)
+        _profile_panel(axes[-1], mesh, groups["profiles"])
     if "sweep" in groups:
-        ax = axes[-1]
-        sw = groups["sweep"]
-        ax.plot(sw["P_ratio"], sw["alignment_uniform_material"], "ko-", label="uniform material")
-        ax.plot(sw["P_ratio"], sw["alignment_patch_material"], "C0s-",
-                label=f"patch E ratio {scene_param(scene, 'E_ratio'):g}")
-        ax.axhline(0, color="0.5", lw=0.8, ls="--")
-        ax.set_xlabel("patch / wall pressure ratio")
-        ax.set_ylabel("radial alignment (+1 radial, −1 circumferential)")
-        ax.legend(fontsize=8)
-        ax.set_title("alignment vs pressure ratio (Fig 4D)", fontsize=9)
+        _sweep_panel(axes[-1], groups["sweep"], scene_param(scene, "E_ratio"))
     fig.suptitle(f"{scene.name}: {scene.summary}", fontsize=10)
     fig.savefig(path, dpi=130)
     plt.close(fig)
@@ -166,3 +173,41 @@ def plot_wall(mesh, shell, path, *, scene, metrics, groups):
 def scene_param(scene, name):
     """A scene's value of `name` (its own, else the kind's default)."""
     return scene.values.get(name, scene.specs()[name].default)
+
+
+def paper_figure(fig: str, results, path):
+    """One figure per paper figure (`fig2`, `fig3`, `fig4`), panels in the paper's order."""
+    letters = "ABCDE"
+    if fig == "fig2":
+        f, axes = plt.subplots(len(results) + 1, 1, figsize=(8, 2.3 * (len(results) + 1)), constrained_layout=True)
+        a = results[0]
+        field_on_cells(axes[0], a.mesh, a.groups["rop"]["auxin"], cmap="Greens", label="auxin (conc)")
+        axes[0].set_title("A  auxin gradient", loc="left", fontsize=9)
+        for ax, res, letter in zip(axes[1:], results, letters):
+            field_on_cells(ax, res.mesh, res.groups["rop"]["Ra"], cmap="inferno", label="active ROP (conc)")
+            m = res.metrics
+            ax.set_title(f"{letter}  {res.scene}: {m['rop_peaks']:.0f} peak(s)"
+                         + (f", highest at {m['rop_peak_axial']:.2f} along" if m["rop_peaks"] else ""),
+                         loc="left", fontsize=9)
+        axes[-1].set_xlabel("basal  \u2190  position along the cell (length units)  \u2192  apical")
+    else:
+        n = len(results)
+        f, axes = plt.subplots(1, n, figsize=(4.6 * n, 4.4), constrained_layout=True)
+        for ax, res, letter in zip(axes, results, letters):
+            mesh, shell, m = res.mesh, res.groups["shell"], res.metrics
+            if "profiles" in res.groups:
+                _profile_panel(ax, mesh, res.groups["profiles"])
+            elif "sweep" in res.groups:
+                _sweep_panel(ax, res.groups["sweep"], res.params["E_ratio"])
+            elif mesh.patch_radius is None:
+                lo, hi = mesh.nodes.min(0), mesh.nodes.max(0)
+                _line_field_panel(ax, mesh, shell, (lo[0], hi[0], lo[1], hi[1]), 40, "")
+            else:
+                _close_up(ax, mesh, shell, m, n=27 if "close_up" in res.groups or res.scene == "fig3e" else 19,
+                          title=f"alignment {m['radial_alignment']:+.3f} (uniform {m['radial_alignment_uniform']:+.3f})")
+            title = ax.get_title()
+            ax.set_title("")
+            ax.set_title(f"{letter}  {res.scene}: {title}", loc="left", fontsize=9)
+    f.savefig(path, dpi=120)
+    plt.close(f)
+    return Path(path)

@@ -30,6 +30,7 @@ class SceneResult:
     units: dict[str, str]
     descriptions: dict[str, str]
     plot: Callable[[Path], None] | None = None
+    mesh: object = None
 
     def save(self, path: str | Path, *, figure: bool = True) -> Path:
         """Write the HDF5 file (atomically) and, with `figure`, a PNG next to it."""
@@ -123,7 +124,7 @@ def _run_rop(scene, p) -> SceneResult:
         plot_rop(mesh, np.asarray(auxin), np.asarray(sol.Ra), path, title=f"{scene.name}: {scene.summary}",
                  peaks_metric=metrics)
 
-    return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot)
+    return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot, mesh)
 
 
 def _run_shell(scene, p) -> SceneResult:

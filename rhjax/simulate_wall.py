@@ -6,6 +6,7 @@ Only the effects a scene names are built: without `patch_material` the wall keep
 
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
@@ -35,12 +36,21 @@ UNITS = {"w_max": "µm", "w_center": "µm", "residual": "µN", "energy": "µN·�
 
 
 def wall_mesh(p):
-    """The wall mesh a scene asks for (square patch wall or elongated cell wall)."""
+    """The wall mesh a scene asks for (square patch wall or elongated cell wall).
+
+    Cached by its defining parameters: scenes on the same mesh in one process share the mesh
+    object, hence its sparse pattern and compiled residual/tangent (keyed on the mesh).
+    """
+    if p["geometry"] == "rect":
+        return _mesh("rect", p["length"], p["width"], p["h"], p["grading"])
+    return _mesh("patch", p["size"], p["radius"], p["h"], p["grading"])
+
+
+@functools.lru_cache(maxsize=16)
+def _mesh(kind, a, b, h, grading):
     from .wallmesh import patch_mesh, rect_wall_mesh
 
-    if p["geometry"] == "rect":
-        return rect_wall_mesh(p["length"], p["width"], p["h"], p["grading"])
-    return patch_mesh(p["size"], p["radius"], p["h"], p["grading"])
+    return rect_wall_mesh(a, b, h, grading) if kind == "rect" else patch_mesh(a, b, h, grading)
 
 
 def wall_material(mesh, p, effects, E_ratio=None):
@@ -115,7 +125,7 @@ def _stress_groups(mesh, sol, material, load):
 
 def _transverse(mesh, st):
     d = np.asarray(st.sigma_directions)[:, 0, :2]
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
     a = mesh.areas
     cos2 = d[:, 1] ** 2 - d[:, 0] ** 2  # long axis is x
     return float(np.sum(a * (np.abs(d[:, 1]) > np.abs(d[:, 0]))) / a.sum()), float(np.sum(a * cos2) / a.sum())
@@ -174,7 +184,7 @@ def run_wall_scene(scene, p) -> SceneResult:
         from .plotting import plot_wall
         plot_wall(mesh, shell_group, path, scene=scene, metrics=metrics, groups=groups)
 
-    return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot)
+    return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot, mesh)
 
 
 def _pressure_sweep(mesh, p, effects):

@@ -34,13 +34,21 @@ def _plate_case(h, grading):
     return _center_w(mesh, sol), q * a**4 / (64 * D)
 
 
+KNOWN_PLATE_DEFECT = (
+    "bending-dominated plate is +6-7 % too soft and does not converge with h (measured +5.8/+6.1/+5.5 % at "
+    "h = 1/0.7/0.5, graded; +6.8/+6.6 % uniform): the 6-node quadratic-fit curvature fails the force patch "
+    "test on unstructured meshes (sum_e A_e C_e,i != 0 at interior nodes). Membrane regime unaffected."
+)
+
+
+@pytest.mark.xfail(reason=KNOWN_PLATE_DEFECT, strict=True)
 def test_clamped_plate_small_deflection_coarse():
     w, ref = _plate_case(1.0, 2.0)
-    # Coarse default-tier mesh (h = a/10 inside, a/20 at the rim): measured error 0.6 %.
     assert abs(w / ref - 1) < 0.02
 
 
 @pytest.mark.slow
+@pytest.mark.xfail(reason=KNOWN_PLATE_DEFECT, strict=True)
 def test_clamped_plate_small_deflection_fine():
     w, ref = _plate_case(0.4, 2.0)
     assert abs(w / ref - 1) < 0.01

@@ -99,8 +99,7 @@ class ShellGeometry(eqx.Module):
 
     - `slots (T, 6)`: node index gathered into each stencil slot (a ghost slot gathers own vertex k).
     - `area (T,)`, `dm_inv (2, 2, T)`: reference area and inverse edge matrix of the triangle.
-    - `nb_dm_inv (2, 2, 3, T)`: inverse reference edge matrix of neighbour k = (k+1, k+2, slot 3+k).
-    - `wnu (2, 3, T)`: ℓ_k ν_k / A, ν_k the outward in-plane unit normal of edge k.
+    - `curv (3, 6, T)`: weights of the 6 slot positions giving q_,xx, q_,xy, q_,yy of the quadratic fit.
     - `ghost (3, T)`: 1.0 where slot 3+k is a mirror ghost; `gp (2, 3, T)` a point on, `gm (2, 3, T)` the
       in-plane unit normal of, the mirror plane of edge k.
     """
@@ -108,8 +107,7 @@ class ShellGeometry(eqx.Module):
     slots: jnp.ndarray
     area: jnp.ndarray
     dm_inv: jnp.ndarray
-    nb_dm_inv: jnp.ndarray
-    wnu: jnp.ndarray
+    curv: jnp.ndarray
     ghost: jnp.ndarray
     gp: jnp.ndarray
     gm: jnp.ndarray
@@ -140,24 +138,22 @@ def build_geometry(mesh, *, cond_max: float = 1e8) -> ShellGeometry:
     Q = X[slots].copy()  # (T, 6, 2) reference slot positions
     mirrored = P - 2.0 * np.sum((P - a) * m, axis=2, keepdims=True) * m
     Q[:, 3:][ghost] = mirrored[ghost]
-    # BST curvature (divergence form): b = (1/A) Σ_k ℓ_k sym(ν_k ⊗ g_k)·n, g_k the edge value of the
-    # surface gradient = mean of the two triangles' F. Neighbour k = (k+1, k+2, opposite/ghost).
-    nb_dm = np.stack([b - a, Q[:, 3:] - a], axis=3)  # (T, 3, 2, 2)
-    ndet = nb_dm[..., 0, 0] * nb_dm[..., 1, 1] - nb_dm[..., 0, 1] * nb_dm[..., 1, 0]
-    if np.any(np.abs(ndet) <= 1e-12 * det[:, None] ** 1):
-        raise MeshError("degenerate neighbour triangle in the bending stencil")
-    nb_inv = np.stack(
-        [np.stack([nb_dm[..., 1, 1], -nb_dm[..., 0, 1]], -1), np.stack([-nb_dm[..., 1, 0], nb_dm[..., 0, 0]], -1)], axis=-2
-    ) / ndet[..., None, None]  # (T, 3, 2, 2)
-    ell_e = np.linalg.norm(b - a, axis=2)  # (T, 3)
-    # outward normal of a CCW triangle's edge a→b is (t_y, −t_x) = m (computed above)
-    wnu = m * (ell_e / (0.5 * det)[:, None])[..., None]  # (T, 3, 2): ℓ_k ν_k / A
+    # Quadratic fit in scaled local coordinates (conditioning independent of the element size).
+    c = P.mean(axis=1)
+    ell = np.sqrt(det)
+    xi = (Q - c[:, None]) / ell[:, None, None]
+    V = np.stack([np.ones((T, 6)), xi[..., 0], xi[..., 1], xi[..., 0] ** 2, xi[..., 0] * xi[..., 1], xi[..., 1] ** 2], axis=2)
+    cond = np.linalg.cond(V)
+    if np.any(~np.isfinite(cond)) or cond.max() > cond_max:
+        bad = int(np.argmax(np.where(np.isfinite(cond), cond, np.inf)))
+        raise MeshError(f"bending stencil of triangle {bad} is degenerate (6 points on a conic; cond {cond[bad]:.3g})")
+    Vinv = np.linalg.inv(V)  # (T, 6, 6): coefficients = Vinv @ values
+    curv = np.stack([2.0 * Vinv[:, 3], Vinv[:, 4], 2.0 * Vinv[:, 5]], axis=1) / (ell**2)[:, None, None]  # (T,3,6)
     return ShellGeometry(
         slots=jnp.asarray(slots),
         area=jnp.asarray(0.5 * det),
         dm_inv=jnp.asarray(np.transpose(dm_inv, (1, 2, 0))),
-        nb_dm_inv=jnp.asarray(np.transpose(nb_inv, (2, 3, 1, 0))),
-        wnu=jnp.asarray(np.transpose(wnu, (2, 1, 0))),
+        curv=jnp.asarray(np.transpose(curv, (1, 2, 0))),
         ghost=jnp.asarray(np.transpose(ghost.astype(float))),
         gp=jnp.asarray(np.transpose(a, (2, 1, 0))),
         gm=jnp.asarray(np.transpose(m, (2, 1, 0))),
@@ -212,24 +208,17 @@ def membrane_energy(q, geom: ShellGeometry, material: ShellMaterial):
 
 
 def second_fundamental_form(q, geom: ShellGeometry):
-    """(b11, b12, b22) `(T,)` of the deformed surface in reference coordinates (BST divergence form)."""
+    """(b11, b12, b22) `(T,)` of the deformed surface in reference coordinates."""
     n = _cross(q[1] - q[0], q[2] - q[0])
     n = n / jnp.sqrt(_dot(n, n))[None]
-    fx, fy = deformation_gradient(q[0], q[1], q[2], geom)
-    b11 = b12 = b22 = 0.0
-    for k in range(3):
-        qa, qb, qo = q[(k + 1) % 3], q[(k + 2) % 3], q[3 + k]
-        di = geom.nb_dm_inv[:, :, k]
-        e1, e2 = qb - qa, qo - qa
-        gx = 0.5 * (fx + e1 * di[0, 0][None] + e2 * di[1, 0][None])
-        gy = 0.5 * (fy + e1 * di[0, 1][None] + e2 * di[1, 1][None])
-        # only the normal component of the edge gradient bends; project on the element normal
-        hx, hy = _dot(gx, n), _dot(gy, n)
-        wx, wy = geom.wnu[0, k], geom.wnu[1, k]
-        b11 = b11 + wx * hx
-        b22 = b22 + wy * hy
-        b12 = b12 + 0.5 * (wx * hy + wy * hx)
-    return b11, b12, b22
+    c = geom.curv
+    out = []
+    for a in range(3):
+        d2 = c[a, 0][None] * q[0]
+        for s in range(1, 6):
+            d2 = d2 + c[a, s][None] * q[s]
+        out.append(_dot(d2, n))
+    return tuple(out)
 
 
 def bending_energy(q, geom: ShellGeometry, material: ShellMaterial):
