@@ -101,6 +101,49 @@ def timeit(fn, *, repeats: int = 5, warmup: int = 1) -> dict:
             "value": out}
 
 
+class CompileTimer:
+    """Context manager summing JAX's own compile-event durations (trace, lowering, backend compile).
+
+    `with CompileTimer() as ct: ...` then `ct.compile_s`. Lets a run that compiles inside (e.g.
+    `solve_rop`, which jits per call) be split into compile and run time without a second call.
+    """
+
+    _active: list = []
+    _registered = False
+
+    def __enter__(self):
+        from jax import monitoring
+
+        if not CompileTimer._registered:
+            monitoring.register_event_duration_secs_listener(CompileTimer._listen)
+            CompileTimer._registered = True
+        self.compile_s = 0.0
+        self.events: dict[str, float] = {}
+        CompileTimer._active.append(self)
+        return self
+
+    def __exit__(self, *exc):
+        CompileTimer._active.remove(self)
+        return False
+
+    @staticmethod
+    def _listen(name, duration, **kw):
+        if name.startswith("/jax/core/compile/") or name.startswith("/jax/compilation_cache/"):
+            for ct in CompileTimer._active:
+                ct.events[name] = ct.events.get(name, 0.0) + duration
+                if name.startswith("/jax/core/compile/"):
+                    ct.compile_s += duration
+
+
+def timed(fn):
+    """Run `fn()` once (blocking on its jax outputs): `(value, wall_s, compile_s, run_s)`."""
+    with CompileTimer() as ct:
+        tic = time.perf_counter()
+        out = block(fn())
+        wall = time.perf_counter() - tic
+    return out, wall, ct.compile_s, max(wall - ct.compile_s, 0.0)
+
+
 def _clean(x):
     """JSON-safe copy: numpy scalars/arrays to Python, non-finite floats to None."""
     if isinstance(x, dict):

@@ -80,7 +80,8 @@ def resample_grid(centers, values, *, n=21, extent=None):
     centers = np.asarray(centers)
     if extent is None:
         extent = (centers[:, 0].min(), centers[:, 0].max(), centers[:, 1].min(), centers[:, 1].max())
-    gx, gy = np.meshgrid(np.linspace(extent[0], extent[1], n), np.linspace(extent[2], extent[3], n))
+    nx, ny = (n, n) if np.isscalar(n) else n
+    gx, gy = np.meshgrid(np.linspace(extent[0], extent[1], nx), np.linspace(extent[2], extent[3], ny))
     pts = np.column_stack([gx.ravel(), gy.ravel()])
     _, idx = cKDTree(centers).query(pts)
     return idx, pts
@@ -91,13 +92,15 @@ def _line_field_panel(ax, mesh, shell, extent, n, title):
     inside = ((centers[:, 0] >= extent[0]) & (centers[:, 0] <= extent[1])
               & (centers[:, 1] >= extent[2]) & (centers[:, 1] <= extent[3]))
     sub = np.flatnonzero(inside)
-    idx, pts = resample_grid(centers[sub], None, n=n, extent=extent)
+    span = max(extent[1] - extent[0], extent[3] - extent[2])
+    spacing = span / n
+    grid = (max(2, round((extent[1] - extent[0]) / spacing)), max(2, round((extent[3] - extent[2]) / spacing)))
+    idx, pts = resample_grid(centers[sub], None, n=grid, extent=extent)
     ids = sub[idx]
     d = shell["sigma_directions"][ids, 0, :2]
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
     s1 = shell["sigma_principal"][ids, 0]
-    span = max(extent[1] - extent[0], extent[3] - extent[2])
-    stress_lines(ax, pts, d, s1, length=0.8 * span / n, label="first principal stress σ1 (MPa)")
+    stress_lines(ax, pts, d, s1, length=0.8 * spacing, label="first principal stress σ1 (MPa)")
     if mesh.patch_radius is not None:
         t = np.linspace(0, 2 * np.pi, 200)
         c = np.asarray(mesh.patch_center)
@@ -154,9 +157,11 @@ def plot_wall(mesh, shell, path, *, scene, metrics, groups):
     lo, hi = mesh.nodes.min(0), mesh.nodes.max(0)
     extra = "profiles" in groups or "sweep" in groups
     ncols = 1 + (mesh.patch_radius is not None) + extra
-    fig, axes = plt.subplots(1, ncols, figsize=(5.2 * ncols, 4.6), constrained_layout=True, squeeze=False)
+    aspect = (hi[0] - lo[0]) / (hi[1] - lo[1])
+    size = (5.2 * ncols, 4.6) if aspect < 1.5 else (2.6 * aspect + 1.5, 3.4)
+    fig, axes = plt.subplots(1, ncols, figsize=size, constrained_layout=True, squeeze=False)
     axes = axes[0]
-    n_full = 25 if mesh.patch_radius is not None else 40
+    n_full = 25 if mesh.patch_radius is not None else 48
     _line_field_panel(axes[0], mesh, shell, (lo[0], hi[0], lo[1], hi[1]), n_full, "maximal principal stress directions")
     if mesh.patch_radius is not None:
         _close_up(axes[1], mesh, shell, metrics)
@@ -192,7 +197,13 @@ def paper_figure(fig: str, results, path):
         axes[-1].set_xlabel("basal  \u2190  position along the cell (length units)  \u2192  apical")
     else:
         n = len(results)
-        f, axes = plt.subplots(1, n, figsize=(4.6 * n, 4.4), constrained_layout=True)
+        rect_first = results[0].mesh.patch_radius is None
+        if rect_first:  # Fig 3: the elongated wall across the top, the patch panels below
+            f = plt.figure(figsize=(4.6 * (n - 1), 8.4), constrained_layout=True)
+            gs = f.add_gridspec(2, n - 1, height_ratios=[0.8, 1])
+            axes = [f.add_subplot(gs[0, :])] + [f.add_subplot(gs[1, k]) for k in range(n - 1)]
+        else:
+            f, axes = plt.subplots(1, n, figsize=(4.6 * n, 4.4), constrained_layout=True)
         for ax, res, letter in zip(axes, results, letters):
             mesh, shell, m = res.mesh, res.groups["shell"], res.metrics
             if "profiles" in res.groups:
@@ -201,7 +212,8 @@ def paper_figure(fig: str, results, path):
                 _sweep_panel(ax, res.groups["sweep"], res.params["E_ratio"])
             elif mesh.patch_radius is None:
                 lo, hi = mesh.nodes.min(0), mesh.nodes.max(0)
-                _line_field_panel(ax, mesh, shell, (lo[0], hi[0], lo[1], hi[1]), 40, "")
+                _line_field_panel(ax, mesh, shell, (lo[0], hi[0], lo[1], hi[1]), 48,
+                                  f"{m['transverse_fraction']:.0%} of the wall: σ1 across the long axis")
             else:
                 _close_up(ax, mesh, shell, m, n=27 if "close_up" in res.groups or res.scene == "fig3e" else 19,
                           title=f"alignment {m['radial_alignment']:+.3f} (uniform {m['radial_alignment_uniform']:+.3f})")

@@ -179,8 +179,9 @@ SHELL_PARAMS: dict[str, ParamSpec] = {
                           choices=("turgor", "load")),
     "atm_offset": ParamSpec(True, "", "applied load = turgor - 1 atm (paper §2.3)"),
     "newton_rtol": ParamSpec(1e-9, "1", "Newton tolerance on the residual relative to the load", lo=1e-14, hi=1e-2),
-    "sweep_points": ParamSpec(6, "1", "pressure ratios in the fig4d sweep", lo=2, hi=200),
-    "sweep_max": ParamSpec(2.0, "1", "largest pressure ratio of the fig4d sweep", lo=1.0, hi=20.0),
+    "sweep_points": ParamSpec(7, "1", "pressure ratios in the fig4d sweep", lo=2, hi=200),
+    "sweep_max": ParamSpec(2.5, "1", "largest pressure ratio of the fig4d sweep (past the paper's 2, to show "
+                                     "where a softened patch turns radial)", lo=1.0, hi=20.0),
 }
 
 PARAM_SPECS: dict[str, dict[str, ParamSpec]] = {"rop": ROP_PARAMS, "shell": SHELL_PARAMS}
@@ -252,8 +253,8 @@ register(Scene(
     paper="Fig 3C: local stiffening gives a radial pattern of maximal stress around the patch.",
 ))
 register(Scene(
-    "fig3d", "shell", "deflection profiles across the patch: soft bulges, stiff flattens",
-    _MAT | {"deflection_profiles"}, quick=_SHELL_QUICK,
+    "fig3d", "shell", "deflection profiles across the patch: soft (E_ratio) bulges, stiff (2 - E_ratio) flattens",
+    _MAT | {"deflection_profiles"}, _SOFT, quick=_SHELL_QUICK,
     paper="Fig 3D: a softened patch bulges out, a stiffened patch flattens, relative to the uniform wall.",
 ))
 register(Scene(
@@ -278,6 +279,6 @@ register(Scene(
 ))
 register(Scene(
     "fig4d", "shell", "alignment vs patch pressure ratio 1..2, uniform and softened patch",
-    _MAT | _PRS | {"pressure_sweep"}, _SOFT, quick=dict(_SHELL_QUICK, sweep_points=3),
+    _MAT | _PRS | {"pressure_sweep"}, _SOFT, quick=dict(_SHELL_QUICK, sweep_points=4),
     paper="Fig 4D: a large pressure difference is needed to turn the pattern radial.",
 ))

@@ -151,11 +151,11 @@ def paper_disc():
     mesh = disc_mesh(10.0, 1.0, grading=4.0)
     sol = solve_shell(mesh, ShellMaterial(100.0, 0.2, 0.5), pressure_load(mesh, 0.2))
     R, r, z = axisymmetric_svk(10.0, 0.5, 100.0, 0.2, 0.2 - 0.101325)
-    return mesh, sol, (R, z)
+    return mesh, sol, (R, r, z)
 
 
 def test_paper_regime_against_axisymmetric_svk(paper_disc):
-    mesh, sol, (R, z) = paper_disc
+    mesh, sol, (R, r, z) = paper_disc
     assert abs(_center_w(mesh, sol) / z[0] - 1) < 0.01
     # whole profile, compared at the deformed radius, within 1 % of w0
     x = np.asarray(sol.x)
@@ -164,7 +164,7 @@ def test_paper_regime_against_axisymmetric_svk(paper_disc):
 
 def test_clamp_gives_zero_slope(paper_disc):
     """At a clamp w ≈ c d² near the edge (d = a − r); a hinge would give w ≈ s d with s ≈ max slope."""
-    mesh, sol, (R, z) = paper_disc
+    mesh, sol, (R, r, z) = paper_disc
     rr, w = _radial_profile(mesh, sol)
     d = 10.0 - rr
     sel = (d > 1e-6) & (d < 0.6)
