@@ -57,13 +57,13 @@ def config(quick: bool) -> dict:
                     rk45=[(1e-6, 1e-6)], scipy_budget=5.0, step_n=2_000, batch=64, batch_steps=200,
                     repeats=3, hybrid_tol=1e-4)
     return dict(n=286, dt_default_frac=None, dt_fracs=[0.5, 0.8, 0.95, 1.05], steady_default=1e-8,
-                steady_tols=[1e-6, 1e-7, 1e-9, 1e-10], steady_ref=1e-10, t_max=2e5,
-                adaptive_rtols=[1e-4, 1e-6, 1e-8], adaptive_solvers=["tsit5", "dopri5"], kv_rtols=[1e-6], adaptive_max_steps=400_000,
-                kv_max_steps=2_000,
+                steady_tols=[1e-6, 1e-7, 1e-10], steady_ref=1e-10, t_max=2e5,
+                adaptive_rtols=[1e-4, 1e-8], adaptive_solvers=["tsit5", "dopri5"], kv_rtols=[1e-6],
+                adaptive_max_steps=150_000, kv_max_steps=1_000,
                 scipy_grid=[("LSODA", 1e-4, 1e-8), ("LSODA", 1e-6, 1e-8), ("LSODA", 1e-8, 1e-8),
                             ("LSODA", 1e-6, 1e-6), ("LSODA", 1e-8, 1e-10), ("BDF", 1e-4, 1e-8),
                             ("BDF", 1e-6, 1e-8), ("BDF", 1e-8, 1e-8), ("BDF", 1e-8, 1e-10)],
-                rk45=[(1e-6, 1e-8)], scipy_budget=90.0, step_n=20_000, batch=64, batch_steps=2_000,
+                rk45=[(1e-6, 1e-8)], scipy_budget=60.0, step_n=20_000, batch=64, batch_steps=2_000,
                 repeats=5, hybrid_tol=1e-5)
 
 

@@ -91,3 +91,55 @@ def check_choice(name: str, value, choices) -> str:
 def _is_scalar_array(value) -> bool:
     shape = getattr(value, "shape", None)
     return shape == () and hasattr(value, "dtype")
+
+
+def check_array(
+    name: str,
+    value,
+    shape: tuple[int | None, ...] | None = None,
+    lo: float | None = None,
+    hi: float | None = None,
+    *,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    allow_scalar: bool = False,
+):
+    """Return `value` as a float64 numpy array after checking type, shape, finiteness and range.
+
+    Host-side (call it before tracing; traced values cannot be checked). `shape` entries of `None`
+    match any length; with `allow_scalar` a 0-d value is accepted as well. Raises `ParameterError`
+    naming the parameter, the expected shape and the allowed range (and the first offending entry).
+    """
+    import numpy as np
+
+    interval = _fmt_interval(lo, hi, lo_open, hi_open)
+    want = "" if shape is None else "(" + ", ".join("N" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+    try:
+        arr = np.asarray(value)
+    except Exception:  # noqa: BLE001 - ragged sequences and other oddities
+        raise ParameterError(f"parameter '{name}': cannot read {type(value).__name__} as an array of reals") from None
+    if arr.dtype == bool or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+        raise ParameterError(
+            f"parameter '{name}' has dtype {arr.dtype}: must be real numbers in {interval}"
+            + (f" with shape {want}" if want else "")
+        )
+    if shape is not None and not (allow_scalar and arr.ndim == 0):
+        ok = arr.ndim == len(shape) and all(s is None or s == n for s, n in zip(shape, arr.shape))
+        if not ok:
+            scal = " or a scalar" if allow_scalar else ""
+            raise ParameterError(f"parameter '{name}' has shape {arr.shape}: must have shape {want}{scal}")
+    arr = arr.astype(np.float64)
+    bad = ~np.isfinite(arr)
+    if lo is not None:
+        bad |= (arr < lo) | ((arr == lo) if lo_open else False)
+    if hi is not None:
+        bad |= (arr > hi) | ((arr == hi) if hi_open else False)
+    if np.any(bad):
+        idx = np.unravel_index(int(np.argmax(bad)), arr.shape) if arr.ndim else ()
+        v = float(arr[idx])
+        where = f"[{', '.join(map(str, idx))}]" if arr.ndim else ""
+        n_bad = int(np.count_nonzero(bad))
+        more = f" ({n_bad} entries out of range)" if n_bad > 1 else ""
+        what = "must be finite, in" if not np.isfinite(v) else "must be in"
+        raise ParameterError(f"parameter '{name}{where}' = {v:g}: {what} {interval}{more}")
+    return arr

@@ -74,6 +74,7 @@ __all__ = [
     "alignment",
     "batched_sparse_solve",
     "shell_equilibrium",
+    "shell_point_fn",
     "wall_model",
 ]
 
@@ -651,3 +652,22 @@ def alignment(E_ratio=1.0, P_ratio=1.0, *, model: WallModel | None = None, u0=No
     fixed.setdefault("radius", model.R0)
     theta = WallParams(E_ratio=E_ratio, P_ratio=P_ratio, **fixed)
     return model.alignment(theta, u0)[0]
+
+
+def shell_point_fn(model: WallModel, theta: WallParams | None = None):
+    """A `rhjax.scan.run_scan` point function: `{"E_ratio", "P_ratio"} -> alignment and solver status`.
+
+    Pure and vmappable (the Newton is a `while_loop`, the solves a batched callback); start is the membrane
+    guess, so every grid point is independent. Outputs: `alignment`, `converged` (1.0/0.0), `iterations`,
+    `residual_norm`, `max_deflection` (µm). Cost per batch: see the module docstring (callbacks are serial).
+    """
+    theta = theta or model.params()
+
+    def point(p):
+        th = theta.replace(E_ratio=p["E_ratio"], P_ratio=p["P_ratio"])
+        a, (u, info) = model.alignment(th)
+        w = jnp.max(model.positions(u, th)[:, 2])
+        return {"alignment": a, "converged": info.converged.astype(float), "iterations": info.iterations,
+                "residual_norm": info.residual_norm, "max_deflection": w}
+
+    return point

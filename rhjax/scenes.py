@@ -76,7 +76,8 @@ ROP_PARAMS: dict[str, ParamSpec] = {
     "q": ParamSpec(2.0e-5, "1/s", "auxin degradation rate", **_POS),
     "D1": ParamSpec(0.01, "length^2/s", "active ROP diffusion rate", **_NONNEG),
     "a": ParamSpec(0.0, "conc/s", "active ROP production", **_NONNEG),
-    "r": ParamSpec(0.01, "1/s", "active ROP degradation", **_NONNEG),
+    # r > 0: the uniform fixed point of the initial state is Ra* = (a + b)/r (rhjax.rop.uniform_fixed_point).
+    "r": ParamSpec(0.01, "1/s", "active ROP degradation", **_POS),
     "p": ParamSpec(0.01, "1/s", "extra active ROP loss in boundary compartments", **_NONNEG),
     "k1": ParamSpec(0.01, "1/s", "constant ROP activation", **_NONNEG),
     "k2": ParamSpec(0.015, "1/(conc^3 s)", "auxin-dependent ROP auto-activation", **_NONNEG),

@@ -141,20 +141,40 @@ def _opposite(triangles: np.ndarray) -> np.ndarray:
 
 def check_mesh(mesh: TriMesh, *, min_angle_bound: float = MIN_ANGLE_BOUND) -> TriMesh:
     """Validate shapes, orientation and quality; return the mesh or raise `MeshError`."""
-    n, t = mesh.nodes.shape[0], mesh.triangles.shape[0]
+    nodes, triangles = np.asarray(mesh.nodes), np.asarray(mesh.triangles)
+    if nodes.ndim != 2 or triangles.ndim != 2 or nodes.shape[1] != 2 or triangles.shape[1] != 3:
+        raise MeshError(f"mesh '{mesh.name}': nodes must be (N, 2) and triangles (T, 3), "
+                        f"got {nodes.shape} and {triangles.shape}")
+    n, t = nodes.shape[0], triangles.shape[0]
     if n < 3 or t < 1:
-        raise MeshError(f"mesh '{mesh.name}' is empty ({n} nodes, {t} triangles)")
-    if mesh.nodes.shape != (n, 2) or mesh.triangles.shape != (t, 3):
-        raise MeshError("nodes must be (N, 2) and triangles (T, 3)")
-    if not np.all(np.isfinite(mesh.nodes)):
-        raise MeshError("mesh nodes must be finite")
-    if mesh.triangles.min() < 0 or mesh.triangles.max() >= n:
-        raise MeshError("triangle indices out of range")
+        raise MeshError(f"mesh '{mesh.name}' is empty ({n} nodes, {t} triangles): need at least 3 nodes and 1 triangle")
+    if not np.issubdtype(nodes.dtype, np.floating) and not np.issubdtype(nodes.dtype, np.integer):
+        raise MeshError(f"mesh '{mesh.name}': nodes must be real coordinates, got dtype {nodes.dtype}")
+    if not np.issubdtype(triangles.dtype, np.integer):
+        raise MeshError(f"mesh '{mesh.name}': triangles must be integer node indices, got dtype {triangles.dtype}")
+    if not np.all(np.isfinite(nodes)):
+        raise MeshError(f"mesh '{mesh.name}': {int(np.sum(~np.isfinite(nodes).all(axis=1)))} nodes are not finite")
+    if triangles.min() < 0 or triangles.max() >= n:
+        raise MeshError(f"mesh '{mesh.name}': triangle node indices must be in [0, {n - 1}], "
+                        f"got [{int(triangles.min())}, {int(triangles.max())}]")
     if mesh.fixed.shape != (n,) or mesh.region.shape != (t,) or mesh.opposite.shape != (t, 3):
-        raise MeshError("fixed must be (N,), region (T,), opposite (T, 3)")
+        raise MeshError(f"mesh '{mesh.name}': fixed must be ({n},), region ({t},), opposite ({t}, 3), got "
+                        f"{mesh.fixed.shape}, {mesh.region.shape}, {mesh.opposite.shape}")
     area = mesh.areas
-    if np.any(area <= 0):
-        raise MeshError(f"{int(np.sum(area <= 0))} triangles are inverted or degenerate (need CCW)")
+    # Degenerate: area ≤ 1e-12 × (longest edge)² (collinear corners, up to round-off); inverted: clockwise.
+    p = nodes[triangles]
+    edge2 = np.max([np.sum((p[:, (k + 1) % 3] - p[:, k]) ** 2, axis=1) for k in range(3)], axis=0)
+    degenerate = np.abs(area) <= 1e-12 * edge2
+    inverted = (area < 0) & ~degenerate
+    if np.any(inverted) or np.any(degenerate):
+        parts = []
+        if np.any(inverted):
+            parts.append(f"{int(inverted.sum())} inverted (clockwise, negative area; first: triangle "
+                         f"{int(np.argmax(inverted))})")
+        if np.any(degenerate):
+            parts.append(f"{int(degenerate.sum())} degenerate (zero area; first: triangle {int(np.argmax(degenerate))})")
+        raise MeshError(f"mesh '{mesh.name}': {' and '.join(parts)} triangles; every triangle must be "
+                        "counter-clockwise with positive area")
     ang = min_angle(mesh)
     if ang < min_angle_bound:
         raise MeshError(f"mesh '{mesh.name}' min angle {ang:.1f}° is below the bound {min_angle_bound}°")
@@ -289,8 +309,10 @@ def patch_mesh(
     h = check_real("h", h, 0.0, size / 4, lo_open=True)
     grading = check_real("grading", grading, 1.0, 50.0)
     half = size / 2
-    if radius >= half - h / grading:
-        raise ParameterError(f"parameter 'radius' = {radius:g}: the patch must lie inside the wall (< {half:g})")
+    r_max = half - h / grading  # keep one near-feature edge between the patch circle and the clamp
+    if radius >= r_max:
+        raise ParameterError(f"parameter 'radius' = {radius:g}: the patch must lie inside the wall, "
+                             f"radius in (0, {r_max:g}) (half the size {half:g} minus one edge h/grading)")
     h_min = h / grading
     outline = _rect_outline(-half, half, -half, half, h_min)
     circ = _circle((0.0, 0.0), radius, h_min)
@@ -300,8 +322,10 @@ def patch_mesh(
     if annulus_ratio is not None:
         annulus_ratio = check_real("annulus_ratio", annulus_ratio, 1.0, lo_open=True)
         r_out = annulus_ratio * radius
-        if r_out >= half - h / grading:
-            raise ParameterError("the annulus circle annulus_ratio·R must lie inside the wall")
+        if r_out >= r_max:
+            raise ParameterError(
+                f"parameter 'radius' = {radius:g}: the alignment annulus circle {annulus_ratio:g}·R = {r_out:g} "
+                f"must lie inside the wall (< {r_max:g}), so radius must be in (0, {r_max / annulus_ratio:g})")
         # Same point count as the inner circle keeps the annulus triangles well shaped.
         circ2 = _circle((0.0, 0.0), r_out, h_min * annulus_ratio ** 0.5)
         segs.append(_polyline_segments(len(outline) + len(circ), len(circ2)))

@@ -1,8 +1,15 @@
-"""Strict harness: float64 and no silent rank promotion (as diffrax's test suite)."""
+"""Strict harness: float64 and no silent rank promotion (as diffrax's test suite).
+
+JAX's persistent compilation cache is shared by this process and the subprocesses the tests start
+(command line, reproduce, fits), so each distinct program compiles once per test run.
+"""
 
 import os
+import tempfile
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "rhjax-test-jax-cache"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 
 import jax  # noqa: E402
 

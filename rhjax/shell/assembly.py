@@ -69,8 +69,8 @@ class ShellSystem:
     follower: bool
     x_ref: np.ndarray  # (N, 3)
     free: np.ndarray  # (n_free,) flat indices into the (3N,) position vector
-    slot_dofs: np.ndarray  # (T, 18) free-dof index of each stencil entry, -1 if clamped
-    res_map: np.ndarray  # (18*T,) free dof of each element residual entry (SoA order), n_free if clamped
+    slot_dofs: np.ndarray  # (T, 3S) free-dof index of each stencil entry, -1 if clamped
+    res_map: np.ndarray  # (3S*T,) free dof of each element residual entry (SoA order), n_free if clamped
     pattern: CSRPattern
 
     @property
@@ -88,14 +88,15 @@ def build_system(mesh, *, follower: bool) -> ShellSystem:
     dof[freen] = np.arange(3 * int(freen.sum())).reshape(-1, 3)
     free = np.flatnonzero(np.repeat(freen, 3))
     slots = np.asarray(geom.slots)
-    slot_dofs = dof[slots].reshape(slots.shape[0], 18)  # (T, 18)
+    nd = 3 * slots.shape[1]
+    slot_dofs = dof[slots].reshape(slots.shape[0], nd)  # (T, 3·S)
     nf = free.shape[0]
-    # SoA residual (18, T) → free dofs.
+    # SoA residual (3S, T) → free dofs.
     rd = slot_dofs.T
     res_map = np.where(rd >= 0, rd, nf).ravel()
     # Tangent entries come out as K[k, i, e] = ∂r_i/∂X_k (k = tangent direction): row i, col k.
-    rows = np.broadcast_to(rd[None, :, :], (18, 18, rd.shape[1]))
-    cols = np.broadcast_to(rd[:, None, :], (18, 18, rd.shape[1]))
+    rows = np.broadcast_to(rd[None, :, :], (nd, nd, rd.shape[1]))
+    cols = np.broadcast_to(rd[:, None, :], (nd, nd, rd.shape[1]))
     pattern = build_pattern(rows, cols, nf)
     return ShellSystem(mesh, geom, bool(follower), x_ref, free, slot_dofs, res_map, pattern)
 
@@ -108,8 +109,8 @@ def positions(system: ShellSystem, u) -> jnp.ndarray:
 
 def _stencil(system: ShellSystem, u):
     x = positions(system, u)
-    Xe = x[system.geom.slots]  # (T, 6, 3)
-    return Xe.reshape(Xe.shape[0], 18).T  # (18, T)
+    Xe = x[system.geom.slots]  # (T, S, 3)
+    return Xe.reshape(Xe.shape[0], -1).T  # (3·S, T)
 
 
 def _element_residual_fn(system: ShellSystem, params: ShellParams):
@@ -122,7 +123,7 @@ def _element_residual_fn(system: ShellSystem, params: ShellParams):
             g = jax.grad(lambda Y: jnp.sum(element_energy(Y, geom, mat)))(X)
             q = slot_positions(X, geom)
             f = follower_forces(q[0], q[1], q[2], params.p)
-            return g - jnp.concatenate([f, f, f, jnp.zeros((9, f.shape[1]), f.dtype)])
+            return g - jnp.concatenate([f, f, f, jnp.zeros((X.shape[0] - 9, f.shape[1]), f.dtype)])
 
     else:
 
@@ -145,10 +146,11 @@ def residual(system: ShellSystem, u, params: ShellParams) -> jnp.ndarray:
 
 
 def element_tangents(system: ShellSystem, u, params: ShellParams):
-    """Element residuals `(18, T)` and tangents `K[k, i, e] = ∂r_i/∂X_k` `(18, 18, T)` (SoA jvps)."""
+    """Element residuals `(3S, T)` and tangents `K[k, i, e] = ∂r_i/∂X_k` `(3S, 3S, T)` (SoA jvps; S slots)."""
     X = _stencil(system, u)
     re, lin = jax.linearize(_element_residual_fn(system, params), X)
-    basis = jnp.broadcast_to(jnp.eye(18, dtype=X.dtype)[:, :, None], (18, 18, X.shape[1]))
+    nd = X.shape[0]
+    basis = jnp.broadcast_to(jnp.eye(nd, dtype=X.dtype)[:, :, None], (nd, nd, X.shape[1]))
     return re, jax.vmap(lin)(basis)
 
 

@@ -33,7 +33,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import MeshError, ParameterError
+from ..errors import MeshError, check_array
 
 __all__ = [
     "ShellGeometry",
@@ -79,14 +79,14 @@ class ShellMaterial(eqx.Module):
 
 
 def validate_material(E, nu, thickness) -> None:
-    """Host-side checks (before tracing): E > 0, -1 < ν < 0.5, t > 0, all finite."""
-    E, nu, t = (np.asarray(v, float) for v in (E, nu, thickness))
-    if not (np.all(np.isfinite(E)) and np.all(E > 0)):
-        raise ParameterError("parameter 'E' must be finite and > 0 (MPa)")
-    if not (np.all(np.isfinite(nu)) and np.all(nu > -1) and np.all(nu < 0.5)):
-        raise ParameterError("parameter 'nu' must lie in (-1, 0.5)")
-    if not (np.all(np.isfinite(t)) and np.all(t > 0)):
-        raise ParameterError("parameter 'thickness' must be finite and > 0 (µm)")
+    """Host-side checks (before tracing): E > 0 (MPa), -1 < ν < 0.5, t > 0 (µm), all finite reals.
+
+    Each field is a scalar or a per-triangle `(T,)` array; the message names the parameter, the first
+    offending value and the allowed range (`ParameterError`).
+    """
+    check_array("E", E, (None,), 0.0, lo_open=True, allow_scalar=True)
+    check_array("nu", nu, (None,), -1.0, 0.5, lo_open=True, hi_open=True, allow_scalar=True)
+    check_array("thickness", thickness, (None,), 0.0, lo_open=True, allow_scalar=True)
 
 
 def lame_plane_stress(E, nu):
@@ -97,23 +97,49 @@ def lame_plane_stress(E, nu):
 class ShellGeometry(eqx.Module):
     """Static per-element reference data (SoA, element axis last); built once by `build_geometry`.
 
-    - `slots (T, 6)`: node index gathered into each stencil slot (a ghost slot gathers own vertex k).
+    - `slots (T, 12)`: node index gathered into each stencil slot (module docstring; an absent slot
+      gathers the element's vertex 0 with zero weight).
     - `area (T,)`, `dm_inv (2, 2, T)`: reference area and inverse edge matrix of the triangle.
-    - `curv (3, 6, T)`: weights of the 6 slot positions giving q_,xx, q_,xy, q_,yy of the quadratic fit.
-    - `ghost (3, T)`: 1.0 where slot 3+k is a mirror ghost; `gp (2, 3, T)` a point on, `gm (2, 3, T)` the
-      in-plane unit normal of, the mirror plane of edge k.
+    - `curv (2, 2, 12, T)`: `curv[α, β, s]` weight of slot position s in `B_αβ = (Σ_s curv[α,β,s] q_s)·n`,
+      the divergence-form integral `(1/A) Σ_k ℓ_k ν_kβ r_,α(m_k)` over the interior edges k.
+    - `clamp (2, T)`: `(1/A) Σ_k ℓ_k ν_kβ` over the element's clamped (outline) edges, where the edge
+      gradient is the reference frame: they add `clamp[β] n_α` to `B_αβ`.
     """
 
     slots: jnp.ndarray
     area: jnp.ndarray
     dm_inv: jnp.ndarray
     curv: jnp.ndarray
-    ghost: jnp.ndarray
-    gp: jnp.ndarray
-    gm: jnp.ndarray
+    clamp: jnp.ndarray
 
 
-def build_geometry(mesh, *, cond_max: float = 1e8) -> ShellGeometry:
+#: Number of stencil slots of a bending element: own 3 vertices, 3 apexes across its edges, and the 2
+#: further apexes of each neighbour.
+N_SLOTS = 12
+
+
+def _edge_gradient_weights(X, pts, valid, mid, ell, ridge):
+    """Least-squares quadratic fit through the points `pts (E, P)` (mask `valid`) of every edge patch:
+    weights `(E, 2, P)` giving the fitted gradient (∂/∂x, ∂/∂y) at the edge midpoint `mid (E, 2)`.
+
+    Coordinates are scaled by the edge length; a tiny ridge `ridge` on the three quadratic coefficients
+    keeps the fit defined where a patch does not determine a quadratic (fewer than 6 points, or points on
+    a conic: corners and criss-cross grids); it never affects linear fields, so the gradient stays exact
+    for linear and (up to O(ridge)) for quadratic surfaces wherever the patch determines them.
+    """
+    xi = (X[np.maximum(pts, 0)] - mid[:, None]) / ell[:, None, None]
+    one = np.ones(pts.shape)
+    V = np.stack([one, xi[..., 0], xi[..., 1], xi[..., 0] ** 2, xi[..., 0] * xi[..., 1], xi[..., 1] ** 2], axis=2)
+    V = V * valid[..., None]
+    N = np.einsum("epa,epb->eab", V, V) + ridge * np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
+    lin = N[:, :3, :3]
+    if np.any(np.linalg.cond(lin) > 1e8):
+        raise MeshError("a bending edge patch is degenerate (its points are collinear)")
+    sol = np.linalg.solve(N, np.transpose(V, (0, 2, 1)))  # (E, 6, P)
+    return sol[:, 1:3, :] / ell[:, None, None]
+
+
+def build_geometry(mesh, *, ridge: float = 1e-9) -> ShellGeometry:
     """Reference data of every element of `mesh` (numpy, host side)."""
     X = mesh.nodes
     tri = mesh.triangles
@@ -127,36 +153,62 @@ def build_geometry(mesh, *, cond_max: float = 1e8) -> ShellGeometry:
     dm_inv = np.stack(
         [np.stack([dm[:, 1, 1], -dm[:, 0, 1]], -1), np.stack([-dm[:, 1, 0], dm[:, 0, 0]], -1)], axis=1
     ) / det[:, None, None]
-    ghost = opp < 0
-    slots = np.concatenate([tri, np.where(ghost, tri, opp)], axis=1)
-    # Mirror planes: through vertex k+1, normal to edge k (in plane).
-    a = P[:, [1, 2, 0]]
-    b = P[:, [2, 0, 1]]
+    area = 0.5 * det
+    # Edges: edge k of triangle e joins vertices k+1, k+2; find the neighbour f and its local edge j.
+    ea, eb = tri[:, [1, 2, 0]], tri[:, [2, 0, 1]]
+    key = np.minimum(ea, eb) * (X.shape[0] + 1) + np.maximum(ea, eb)  # (T, 3)
+    flat = key.ravel()
+    order = np.argsort(flat, kind="stable")
+    nb = -np.ones(3 * T, np.int64)  # flat (e, k) index of the same edge in the neighbour
+    same = flat[order[1:]] == flat[order[:-1]]
+    i0, i1 = order[:-1][same], order[1:][same]
+    nb[i0], nb[i1] = i1, i0
+    nb = nb.reshape(T, 3)
+    interior = nb >= 0
+    if not np.array_equal(interior, opp >= 0):
+        raise MeshError("mesh adjacency (opposite) is inconsistent with its triangles")
+    f, j = np.where(interior, nb // 3, 0), np.where(interior, nb % 3, 0)
+    # Stencil slots: own vertices, apexes across the edges, the neighbour's two other apexes per edge.
+    own = np.broadcast_to(tri[:, :1], (T, 3))
+    apex = np.where(interior, opp, -1)
+    second = np.stack([opp[f, (j + 1) % 3], opp[f, (j + 2) % 3]], axis=2)  # (T, 3, 2)
+    second = np.where(interior[..., None], second, -1).reshape(T, 6)
+    raw = np.concatenate([tri, apex, second], axis=1)  # (T, 12), -1 = absent
+    # A node may appear in two slots (small or irregular meshes): only its first slot carries weight.
+    first = raw >= 0
+    for s in range(1, N_SLOTS):
+        first[:, s] &= ~np.any(raw[:, :s] == raw[:, s : s + 1], axis=1)
+    slots = np.where(raw >= 0, raw, np.concatenate([tri, own, np.repeat(own, 2, axis=1)], axis=1))
+    # Edge patches (the same point set seen from either side): both triangles and all their apexes.
+    a, b = P[:, [1, 2, 0]], P[:, [2, 0, 1]]  # (T, 3, 2) edge end points
     t_edge = b - a
-    t_edge /= np.linalg.norm(t_edge, axis=2, keepdims=True)
-    m = np.stack([t_edge[..., 1], -t_edge[..., 0]], axis=2)  # (T, 3, 2)
-    Q = X[slots].copy()  # (T, 6, 2) reference slot positions
-    mirrored = P - 2.0 * np.sum((P - a) * m, axis=2, keepdims=True) * m
-    Q[:, 3:][ghost] = mirrored[ghost]
-    # Quadratic fit in scaled local coordinates (conditioning independent of the element size).
-    c = P.mean(axis=1)
-    ell = np.sqrt(det)
-    xi = (Q - c[:, None]) / ell[:, None, None]
-    V = np.stack([np.ones((T, 6)), xi[..., 0], xi[..., 1], xi[..., 0] ** 2, xi[..., 0] * xi[..., 1], xi[..., 1] ** 2], axis=2)
-    cond = np.linalg.cond(V)
-    if np.any(~np.isfinite(cond)) or cond.max() > cond_max:
-        bad = int(np.argmax(np.where(np.isfinite(cond), cond, np.inf)))
-        raise MeshError(f"bending stencil of triangle {bad} is degenerate (6 points on a conic; cond {cond[bad]:.3g})")
-    Vinv = np.linalg.inv(V)  # (T, 6, 6): coefficients = Vinv @ values
-    curv = np.stack([2.0 * Vinv[:, 3], Vinv[:, 4], 2.0 * Vinv[:, 5]], axis=1) / (ell**2)[:, None, None]  # (T,3,6)
+    ell_k = np.linalg.norm(t_edge, axis=2)  # (T, 3)
+    t_edge = t_edge / ell_k[..., None]
+    nu_k = np.stack([t_edge[..., 1], -t_edge[..., 0]], axis=2)  # outward unit normal (CCW triangles)
+    ee, kk = np.nonzero(interior)
+    # patch points of edge (e, k): e's 3 vertices, e's apexes, f's apexes (includes e's vertex k) -> 9 with one repeat
+    pe = np.concatenate([tri[ee], apex[ee], np.where(True, opp[f[ee, kk]], -1)], axis=1)  # (Ei, 9)
+    valid = pe >= 0
+    for s in range(1, pe.shape[1]):
+        valid[:, s] &= ~np.any(pe[:, :s] == pe[:, s : s + 1], axis=1)
+    mid = 0.5 * (a[ee, kk] + b[ee, kk])
+    gw = _edge_gradient_weights(X, pe, valid, mid, ell_k[ee, kk], ridge)  # (Ei, 2, 9)
+    # Map the patch weights onto the element's slots.
+    match = (pe[:, :, None] == raw[ee][:, None, :]) & first[ee][:, None, :] & valid[:, :, None]  # (Ei, 9, 12)
+    if not np.all(match.sum(axis=2) == valid):
+        raise MeshError("internal error: an edge-patch node is missing from its element stencil")
+    w_slot = np.einsum("eap,eps->eas", gw, match.astype(float))  # (Ei, 2, 12)
+    fac = (ell_k[ee, kk] / area[ee])[:, None] * nu_k[ee, kk]  # (Ei, 2) = ℓ ν_β / A
+    curv = np.zeros((T, 2, 2, N_SLOTS))
+    np.add.at(curv, ee, w_slot[:, :, None, :] * fac[:, None, :, None])
+    bnd = ~interior
+    clamp = np.sum(np.where(bnd[..., None], (ell_k / area[:, None])[..., None] * nu_k, 0.0), axis=1)  # (T, 2)
     return ShellGeometry(
         slots=jnp.asarray(slots),
-        area=jnp.asarray(0.5 * det),
+        area=jnp.asarray(area),
         dm_inv=jnp.asarray(np.transpose(dm_inv, (1, 2, 0))),
-        curv=jnp.asarray(np.transpose(curv, (1, 2, 0))),
-        ghost=jnp.asarray(np.transpose(ghost.astype(float))),
-        gp=jnp.asarray(np.transpose(a, (2, 1, 0))),
-        gm=jnp.asarray(np.transpose(m, (2, 1, 0))),
+        curv=jnp.asarray(np.transpose(curv, (1, 2, 3, 0))),
+        clamp=jnp.asarray(clamp.T),
     )
 
 
@@ -177,15 +229,8 @@ def _W(m11, m12, m22, lam, mu):
 
 
 def slot_positions(X, geom: ShellGeometry):
-    """Split `X (18, T)` into 6 slot positions `(3, T)`, with the mirror ghosts applied."""
-    q = [X[3 * s : 3 * s + 3] for s in range(6)]
-    for k in range(3):
-        g = geom.ghost[k]
-        mx, my = geom.gm[0, k], geom.gm[1, k]
-        d = (q[3 + k][0] - geom.gp[0, k]) * mx + (q[3 + k][1] - geom.gp[1, k]) * my
-        # Reflection through a vertical plane: in-plane normal component flips, z is kept.
-        q[3 + k] = jnp.stack([q[3 + k][0] - 2.0 * g * d * mx, q[3 + k][1] - 2.0 * g * d * my, q[3 + k][2]])
-    return q
+    """Split the stencil positions `X (3·S, T)` into S slot positions `(3, T)`."""
+    return [X[3 * s : 3 * s + 3] for s in range(X.shape[0] // 3)]
 
 
 def deformation_gradient(q0, q1, q2, geom: ShellGeometry):
@@ -208,17 +253,18 @@ def membrane_energy(q, geom: ShellGeometry, material: ShellMaterial):
 
 
 def second_fundamental_form(q, geom: ShellGeometry):
-    """(b11, b12, b22) `(T,)` of the deformed surface in reference coordinates."""
+    """(b11, b12, b22) `(T,)` of the deformed surface in reference coordinates (divergence form)."""
     n = _cross(q[1] - q[0], q[2] - q[0])
     n = n / jnp.sqrt(_dot(n, n))[None]
     c = geom.curv
-    out = []
-    for a in range(3):
-        d2 = c[a, 0][None] * q[0]
-        for s in range(1, 6):
-            d2 = d2 + c[a, s][None] * q[s]
-        out.append(_dot(d2, n))
-    return tuple(out)
+    B = [[None, None], [None, None]]
+    for al in range(2):
+        for be in range(2):
+            g = c[al, be, 0][None] * q[0]
+            for s in range(1, len(q)):
+                g = g + c[al, be, s][None] * q[s]
+            B[al][be] = _dot(g, n) + geom.clamp[be] * n[al]
+    return B[0][0], 0.5 * (B[0][1] + B[1][0]), B[1][1]
 
 
 def bending_energy(q, geom: ShellGeometry, material: ShellMaterial):
@@ -229,6 +275,6 @@ def bending_energy(q, geom: ShellGeometry, material: ShellMaterial):
 
 
 def element_energy(X, geom: ShellGeometry, material: ShellMaterial):
-    """Strain energy `(T,)` of every element from its stencil positions `X (18, T)`."""
+    """Strain energy `(T,)` of every element from its stencil positions `X (3·N_SLOTS, T)`."""
     q = slot_positions(X, geom)
     return membrane_energy(q, geom, material) + bending_energy(q, geom, material)

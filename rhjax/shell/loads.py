@@ -76,24 +76,22 @@ def pressure_load(
     - `force_follower`: use the follower residual path even for a uniform load (for tests).
     - `verbose`: print the resolved loads.
     """
-    turgor = check_real("turgor", turgor)
     check_choice("ratio_of", ratio_of, {"turgor", "load"})
+    off = ATM if atmospheric_offset else 0.0
+    turgor = check_real("turgor", turgor, off, lo_open=True)
     if patch_ratio is not None and patch_turgor is not None:
         raise ParameterError("give at most one of 'patch_ratio' and 'patch_turgor'")
-    off = ATM if atmospheric_offset else 0.0
     p0 = turgor - off
-    if p0 <= 0:
-        raise ParameterError(f"parameter 'turgor' = {turgor:g}: the load turgor − offset ({p0:g} MPa) must be > 0")
     p1 = None
     if patch_turgor is not None:
-        p1 = check_real("patch_turgor", patch_turgor) - off
+        p1 = check_real("patch_turgor", patch_turgor, off, lo_open=True) - off
     elif patch_ratio is not None:
-        r = check_real("patch_ratio", patch_ratio, 0.0, lo_open=True)
+        # The patch load must be > 0: ratio·turgor > offset ("turgor") or ratio > 0 ("load").
+        r_min = off / turgor if ratio_of == "turgor" else 0.0
+        r = check_real("patch_ratio", patch_ratio, r_min, lo_open=True)
         p1 = r * turgor - off if ratio_of == "turgor" else r * p0
     if p1 is not None and mesh.patch_radius is None:
         raise ParameterError("a patch pressure needs a mesh with a patch (mesh.patch_radius is None)")
-    if p1 is not None and p1 <= 0:
-        raise ParameterError(f"patch load {p1:g} MPa must be > 0")
     info = [
         ("turgor_MPa", turgor),
         ("atmospheric_offset_MPa", off),

@@ -1,0 +1,165 @@
+import nbformat as nbf, sys
+
+def nb(cells):
+    n = nbf.v4.new_notebook()
+    n.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    n.cells = [nbf.v4.new_markdown_cell(c[3:]) if c.startswith("md:") else nbf.v4.new_code_cell(c) for c in cells]
+    return n
+
+SETUP = '''import os
+import numpy as np
+import matplotlib.pyplot as plt
+import jax, jax.numpy as jnp
+import rhjax
+# The test suite sets RHJAX_QUICK=1 to run every notebook top to bottom in well under a minute.
+QUICK = os.environ.get("RHJAX_QUICK") == "1"
+def result(name, value):
+    """Print a named number; the test suite reads these lines back and checks them."""
+    print(f"RESULT {name} = {float(value):.10g}")'''
+
+rop = nb([
+"md:# The auxin–ROP model (paper §2.2, Fig 2)\n\nAuxin diffuses on the outer membrane of a root epidermal cell from a basal source to an apical sink (Eq 1); it drives ROP activation with self-feedback (Eqs 2–3). This notebook builds the cell, solves the auxin gradient, watches the active-ROP patch form, compares constant-auxin regimes and sweeps a parameter.",
+SETUP,
+"md:## The cell: 286 polygonal compartments (centroidal Voronoi)",
+'''from rhjax.cellmesh import cell_mesh
+from rhjax.plotting import field_on_cells
+mesh = cell_mesh()
+print(f"{mesh.n} compartments on a {mesh.length:g} x {mesh.width:g} cell; area sum {mesh.area.sum():.6g}")
+result("n_compartments", mesh.n)
+result("area_error", abs(mesh.area.sum() - mesh.length * mesh.width))''',
+"md:## Auxin equilibrium: one linear solve",
+'''from rhjax.auxin import AuxinParams, auxin_equilibrium
+A = auxin_equilibrium(mesh, AuxinParams())
+gradient = (A.max() - A.min()) / A.max()
+fig, ax = plt.subplots(figsize=(8, 2.4))
+field_on_cells(ax, mesh, A, cmap="Greens", label="auxin (conc)")
+ax.set_title(f"auxin, gradient {gradient:.1%}")
+result("auxin_gradient", gradient)''',
+"md:## Patch formation over time\n\nRK4 with a constant step (the paper's method) from the uniform state plus 1 % noise; snapshots every few thousand seconds.",
+'''from rhjax.rop import RopParams, solve_rop, initial_state
+from rhjax.patterns import rop_metrics
+params = RopParams()
+y = initial_state(mesh, A, params)
+times = [300, 1000] if QUICK else [500, 2000, 5000, 20000]
+fig, axes = plt.subplots(len(times), 1, figsize=(8, 2.2 * len(times)), constrained_layout=True)
+t_prev = 0.0
+for ax, t in zip(axes, times):
+    sol = solve_rop(mesh, A, params, y0=y, t_max=t - t_prev, steady_tol=1e-12)
+    y, t_prev = (sol.Ra, sol.Ri), t
+    field_on_cells(ax, mesh, sol.Ra, cmap="inferno", label="active ROP")
+    ax.set_title(f"t = {t} s")
+m = rop_metrics(mesh, sol.Ra, sol.Ri, A, sol, params)
+print(m)
+result("rop_peak_axial_snapshot", m["rop_peak_axial"])''',
+"md:## Constant auxin: the basal bias is lost\n\nWith D_a = s_in = s_out = 0, A = t/q everywhere and nothing is solved for auxin.",
+'''levels = [1.3] if QUICK else [1.1, 1.2, 1.3]
+fig, axes = plt.subplots(len(levels), 1, figsize=(8, 2.2 * len(levels)), constrained_layout=True, squeeze=False)
+for ax, level in zip(axes[:, 0], levels):
+    sol = solve_rop(mesh, level, params, t_max=1000.0 if QUICK else 2e5)
+    m = rop_metrics(mesh, sol.Ra, sol.Ri, level, sol, params)
+    field_on_cells(ax, mesh, sol.Ra, cmap="inferno", label="active ROP")
+    ax.set_title(f"A = {level}: {m['rop_peaks']} peak(s), converged={sol.converged}")
+    result(f"peaks_A{level}", m["rop_peaks"])''',
+"md:## A vmapped parameter sweep: auxin diffusion vs auxin gradient\n\n`auxin_equilibrium` is a pure JAX function, so a sweep is one `jax.vmap`, and its derivative one `jax.grad`.",
+'''def gradient_of(D_a):
+    A = auxin_equilibrium(mesh, AuxinParams(D_a=D_a))
+    return (A.max() - A.min()) / A.max()
+D_values = jnp.linspace(1.0, 10.0, 4 if QUICK else 12)
+g = jax.vmap(gradient_of)(D_values)
+dg = jax.grad(gradient_of)(5.0)
+plt.figure(figsize=(4, 3)); plt.plot(D_values, g, "o-"); plt.xlabel("D_a (length²/s)"); plt.ylabel("auxin gradient")
+result("gradient_at_D1_over_D10", float(g[0] / g[-1]))
+result("dgradient_dD_a", dg)''',
+])
+
+wall = nb([
+"md:# The cell-wall mechanics (paper §2.3, Figs 3–4)\n\nThe outer wall as a St Venant–Kirchhoff shell, 20 × 20 × 0.5 µm, clamped, under turgor (0.2 MPa minus 1 atm). A circular patch (R = 2.5 µm) can be softer, stiffer or carry extra pressure. The radial-alignment metric is +1 when the maximal principal stress around the patch is radial, −1 when circumferential.",
+SETUP,
+'''from rhjax.simulate import run_scene
+overrides = {"h": 2.0} if QUICK else {}
+runs = {name: run_scene(name, overrides) for name in ["uniform", "fig3b", "fig3c", "fig4a"]}
+for name, r in runs.items():
+    print(f"{name:8s} alignment {r.metrics['radial_alignment']:+.4f}  (uniform {r.metrics['radial_alignment_uniform']:+.4f})  "
+          f"w_max {r.metrics['w_max']:.3f} µm, {r.metrics['newton_iterations']:.0f} Newton steps")
+result("alignment_uniform", runs["uniform"].metrics["radial_alignment"])
+result("alignment_soft", runs["fig3b"].metrics["radial_alignment"])
+result("alignment_stiff", runs["fig3c"].metrics["radial_alignment"])
+result("alignment_pressure", runs["fig4a"].metrics["radial_alignment"])''',
+"md:## Principal-stress line fields around the patch",
+'''from rhjax.plotting import _close_up
+fig, axes = plt.subplots(1, 3, figsize=(15, 4.4), constrained_layout=True)
+for ax, name in zip(axes, ["fig3b", "fig3c", "fig4a"]):
+    r = runs[name]
+    _close_up(ax, r.mesh, r.groups["shell"], r.metrics)
+    ax.set_title(name + ": " + ax.get_title(), fontsize=9)''',
+"md:## Deflection profiles: soft bulges, stiff flattens (Fig 3D)",
+'''d = run_scene("fig3d", overrides)
+pr = d.groups["profiles"]
+plt.figure(figsize=(5, 3.5))
+for key in ("w_uniform", "w_soft", "w_stiff"):
+    plt.plot(pr["x"], pr[key], label=key[2:])
+plt.xlabel("x (µm)"); plt.ylabel("w (µm)"); plt.legend()
+result("bulge_soft_minus_uniform", d.metrics["w_center_soft"] - d.metrics["w_center_uniform"])
+result("flatten_uniform_minus_stiff", d.metrics["w_center_uniform"] - d.metrics["w_center_stiff"])''',
+"md:## The alignment metric by hand\n\nThe metric needs no eigenvectors: σ_rr − σ_θθ = (σ1 − σ2) cos 2(θ1 − θ_r). Check it against the principal stresses and directions of the stiff patch.",
+'''r = runs["fig3c"]
+mesh, shell = r.mesh, r.groups["shell"]
+c = mesh.centroids - mesh.patch_center
+rr = np.hypot(*c.T) / mesh.patch_radius
+ring = (rr >= 1) & (rr <= 1.5)
+d1 = shell["sigma_directions"][ring, 0, :2]; d1 /= np.linalg.norm(d1, axis=1, keepdims=True)
+er = c[ring] / np.linalg.norm(c[ring], axis=1, keepdims=True)
+s1, s2 = shell["sigma_principal"][ring].T
+cos2 = 2 * np.sum(d1 * er, axis=1) ** 2 - 1
+w = mesh.areas[ring]
+by_eigen = np.sum(w * (s1 - s2) / (s1 + s2) * cos2) / w.sum()
+print(f"eigenvector form {by_eigen:+.4f} vs metric {r.metrics['radial_alignment']:+.4f}")
+result("eigen_vs_metric_gap", abs(by_eigen - r.metrics["radial_alignment"]))''',
+])
+
+acc = nb([
+"md:# Accuracy versus cost\n\nWhat each digit costs: the RK4 step for the ROP model and the mesh size for the wall. (The full benchmarks, with peers, are in `benchmarks/`.)",
+SETUP,
+"md:## RK4 step: error against a fine-step reference on a short horizon",
+'''import time
+from rhjax.cellmesh import cell_mesh
+from rhjax.auxin import AuxinParams, auxin_equilibrium
+from rhjax.rop import RopParams, rop_system, rop_vector_field, rk4_step, initial_state, rop_lambda_max, RK4_STABILITY
+mesh = cell_mesh(); A = auxin_equilibrium(mesh, AuxinParams()); params = RopParams()
+system = rop_system(mesh, A, params); y0 = initial_state(mesh, A, params)
+dt_max = RK4_STABILITY / rop_lambda_max(system, y0)
+T = 20.0
+f = lambda y: rop_vector_field(0.0, y, system)
+def integrate(n):
+    step = jax.jit(lambda y: jax.lax.fori_loop(0, n, lambda i, y: rk4_step(f, y, T / n), y))
+    step(y0)[0].block_until_ready()
+    t0 = time.perf_counter(); y = step(y0); y[0].block_until_ready()
+    return y, time.perf_counter() - t0
+ref, _ = integrate(8192)
+n0 = int(np.ceil(T / dt_max))  # the stability limit; the asymptotic order shows from dt_max/2 down
+ns = [2 * n0, 4 * n0, 8 * n0]
+rows = []
+for n in ns:
+    y, wall = integrate(n)
+    rows.append((T / n, float(jnp.max(jnp.abs(y[0] - ref[0]))), wall))
+    print(f"dt = {T/n:.4f} s   error {rows[-1][1]:.2e}   {wall*1e3:.1f} ms")
+order = np.polyfit(np.log([r[0] for r in rows]), np.log([r[1] for r in rows]), 1)[0]
+result("rk4_observed_order", order)
+result("rk4_dt_limit", dt_max)''',
+"md:## Wall mesh: alignment and deflection against a finer mesh",
+'''from rhjax.simulate import run_scene
+hs = [4.0, 2.0] if QUICK else [2.0, 1.0, 0.7]
+out = []
+for h in hs:
+    t0 = time.perf_counter()
+    r = run_scene("fig3c", {"h": h})
+    out.append((h, r.metrics["radial_alignment"], r.metrics["w_center"], time.perf_counter() - t0))
+    print(f"h = {h}: alignment {out[-1][1]:+.5f}, w_center {out[-1][2]:.5f} µm, {out[-1][3]:.1f} s")
+plt.figure(figsize=(4, 3)); plt.plot([o[3] for o in out], [o[1] for o in out], "o-")
+plt.xlabel("wall time (s)"); plt.ylabel("radial alignment")
+result("alignment_change_last_refinement", abs(out[-1][1] - out[-2][1]))''',
+])
+
+for name, n in [("01_rop_model", rop), ("02_wall_mechanics", wall), ("04_accuracy_vs_cost", acc)]:
+    nbf.write(n, f"/work/main/notebooks/{name}.ipynb")
+print("ok")

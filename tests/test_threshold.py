@@ -1,0 +1,58 @@
+"""Threshold search: the gradient (safeguarded Newton) root agrees with bisection with fewer solves; scans."""
+
+import jax
+import numpy as np
+import pytest
+
+from rhjax.implicit import shell_point_fn, wall_model
+from rhjax.scan import batched, run_scan
+from rhjax.threshold import bisection, threshold_curve, threshold_pressure, threshold_stiffness
+
+
+@pytest.fixture(scope="module")
+def model():
+    m = wall_model(h=4.0)
+    m.share_compiled = True
+    return m
+
+
+def test_newton_agrees_with_bisection_in_fewer_solves(model):
+    r = threshold_pressure(0.7, model=model, P0=1.5)
+    b = bisection(0.7, model=model, bracket=(1.0, 4.0), xtol=1e-9)
+    print(f"P* newton {r.value:.12f} ({r.forward_solves} solves)  bisection {b.value:.12f} ({b.forward_solves} solves)")
+    assert r.converged and b.converged
+    assert abs(r.value - b.value) <= 2e-9
+    assert abs(r.residual) <= 1e-11
+    assert r.forward_solves <= 8 < b.forward_solves
+    # the level "uniform" is the uniform wall's alignment, one extra solve
+    ru = threshold_pressure(0.7, model=model, level="uniform", P0=r.value)
+    assert ru.level_solves == 1 and ru.value > r.value
+
+
+def test_curve_continuation_and_stiff_patch(model):
+    c = threshold_curve([0.6, 0.7, 0.8], model=model, P0=2.0)
+    print("curve", c["P_star"], c["forward_solves"])
+    assert c["converged"].all()
+    assert np.all(np.diff(c["P_star"]) < 0)  # softer patch needs more pressure
+    assert c["forward_solves"][1:].max() <= 4  # the tangent predictor lands close
+    s = threshold_stiffness(model=model, E0=1.5, bounds=(0.5, 20.0))
+    print(f"stiff patch alone: alignment = 0 at E_ratio {s.value:.8f} ({s.forward_solves} solves)")
+    assert s.converged and 0.5 < s.value < 1.5
+
+
+def test_scan_compiles_once_and_matches_pointwise(model, tmp_path):
+    traces = []
+    point = shell_point_fn(model)
+
+    def counted(p):
+        traces.append(1)
+        return point(p)
+
+    fn = batched(counted, shard=False)
+    axes = {"E_ratio": np.array([0.7, 1.0]), "P_ratio": np.array([1.5, 2.5])}
+    out = run_scan("shell", counted, axes, tmp_path / "s.h5", batch_size=3, progress=False, batch_fn=fn)
+    assert len(traces) == 1 and out["done"].all() and (out["converged"] == 1).all()
+    for i, e in enumerate(axes["E_ratio"]):
+        for j, p in enumerate(axes["P_ratio"]):
+            a, _, _ = model.alignment_value(model.params(E_ratio=e, P_ratio=p))
+            assert out["alignment"][i, j] == pytest.approx(a, abs=1e-10)

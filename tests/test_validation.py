@@ -1,0 +1,388 @@
+"""Bad input gets one clear error naming the parameter and the allowed range, before any tracing.
+
+One test (or one parametrised test) per class of bad input of issue 6; every test asserts the
+message, not only the exception type. The command-line classes also run `python -m rhjax.cli` and
+check exit status 2, the message and the absence of a Python traceback.
+
+Tests marked `xfail(strict=True)` document checks that belong in `rhjax/rop.py` (owned elsewhere):
+they fail today (bad input reaches JAX or the time stepper) and will XPASS, i.e. fail loudly here,
+once `solve_rop` validates its arguments, so the marker is then removed.
+"""
+
+import dataclasses
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rhjax.errors import MeshError, ParameterError, StabilityError, check_array
+from rhjax.scenes import get_scene
+from rhjax.shell import ShellMaterial, pressure_load, solve_shell
+from rhjax.shell.energy import validate_material
+from rhjax.simulate import run_scene
+from rhjax.wallmesh import check_mesh, patch_mesh
+
+NAN, INF = float("nan"), float("inf")
+
+
+@pytest.fixture(scope="module")
+def wall():
+    return patch_mesh(20.0, 2.5, h=4.0)
+
+
+@pytest.fixture(scope="module")
+def cell():
+    from rhjax.cellmesh import cell_mesh
+
+    return cell_mesh(n_compartments=40, aspect=2.0)
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "rhjax.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+def _assert_cli_error(proc, pattern):
+    import re
+
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert re.search(pattern, proc.stderr), proc.stderr[-2000:]
+    assert proc.stderr.startswith("rhjax: error: ") or "\nrhjax: error: " in proc.stderr
+
+
+# ------------------------------------------------------------------ moduli: negative or zero E, E_ratio
+
+
+@pytest.mark.parametrize(
+    "E, message",
+    [
+        (0.0, r"parameter 'E' = 0: must be in \(0, inf\)"),
+        (-5.0, r"parameter 'E' = -5: must be in \(0, inf\)"),
+        (np.array([100.0, 100.0, -1.0]), r"parameter 'E\[2\]' = -1: must be in \(0, inf\)"),
+    ],
+)
+def test_nonpositive_modulus_names_parameter_and_range(E, message):
+    with pytest.raises(ParameterError, match=message):
+        validate_material(E, 0.2, 0.5)
+
+
+def test_nonpositive_patch_modulus_and_thickness(wall):
+    with pytest.raises(ParameterError, match=r"parameter 'E' = -5: must be in \(0, inf\)"):
+        ShellMaterial.with_patch(wall, 100.0, -5.0, 0.2, 0.5)
+    with pytest.raises(ParameterError, match=r"parameter 'thickness' = 0: must be in \(0, inf\)"):
+        validate_material(100.0, 0.2, 0.0)
+
+
+@pytest.mark.parametrize(
+    "scene, item, message",
+    [
+        ("uniform", "E=0", r"parameter 'E' = 0: must be in \(0, inf\)"),
+        ("fig3b", "E_ratio=0", r"parameter 'E_ratio' = 0: must be in \[0.001, 1000\]"),
+        ("fig3b", "E_ratio=-0.7", r"parameter 'E_ratio' = -0.7: must be in \[0.001, 1000\]"),
+        ("uniform", "thickness=0", r"parameter 'thickness' = 0: must be in \[0.001, 100\]"),
+        ("fig2b", "r=0", r"parameter 'r' = 0: must be in \(0, inf\)"),
+    ],
+)
+def test_scene_moduli_ranges(scene, item, message):
+    with pytest.raises(ParameterError, match=message):
+        get_scene(scene).parse_overrides([item])
+
+
+def test_cli_zero_modulus_exits_2_without_traceback():
+    _assert_cli_error(_cli("run", "fig3b", "--set", "E_ratio=0"), r"parameter 'E_ratio' = 0: must be in \[0.001, 1000\]")
+
+
+# ------------------------------------------------------------------------------ Poisson ratio in (-1, 0.5)
+
+
+@pytest.mark.parametrize("nu", [0.5, -1.0, 0.7, -3.0])
+def test_poisson_ratio_outside_open_interval(nu):
+    with pytest.raises(ParameterError, match=rf"parameter 'nu' = {nu:g}: must be in \(-1, 0.5\)"):
+        validate_material(100.0, nu, 0.5)
+    with pytest.raises(ParameterError, match=rf"parameter 'nu' = {nu:g}: must be in \(-1, 0.5\)"):
+        get_scene("uniform").resolve({"nu": nu})
+
+
+def test_cli_poisson_ratio_exits_2_without_traceback():
+    _assert_cli_error(_cli("run", "uniform", "--set", "nu=0.5"), r"parameter 'nu' = 0.5: must be in \(-1, 0.5\)")
+
+
+# ------------------------------------------------------------------------------------ non-finite values
+
+
+@pytest.mark.parametrize(
+    "call, message",
+    [
+        (lambda m: validate_material(NAN, 0.2, 0.5), r"parameter 'E' = nan: must be finite, in \(0, inf\)"),
+        (lambda m: validate_material(100.0, 0.2, INF), r"parameter 'thickness' = inf: must be finite, in \(0, inf\)"),
+        (lambda m: pressure_load(m, INF), r"parameter 'turgor' = inf: must be finite, in \(0.101325, inf\)"),
+        (lambda m: pressure_load(m, 0.2, patch_ratio=NAN), r"parameter 'patch_ratio' = nan: must be finite"),
+        (lambda m: patch_mesh(20.0, NAN, h=4.0), r"parameter 'radius' = nan: must be finite, in \(0, inf\)"),
+        (lambda m: patch_mesh(20.0, 2.5, h=INF), r"parameter 'h' = inf: must be finite, in \(0, 5\]"),
+    ],
+)
+def test_nonfinite_floats_in_shell_api(wall, call, message):
+    with pytest.raises(ParameterError, match=message):
+        call(wall)
+
+
+def test_nonfinite_floats_in_rop_api(cell):
+    from rhjax.auxin import AuxinParams, auxin_equilibrium
+    from rhjax.cellmesh import cell_mesh
+    from rhjax.rop import RopParams, solve_rop
+
+    with pytest.raises(ParameterError, match=r"parameter 'k2' = nan: must be finite, in \[0, inf\)"):
+        solve_rop(cell, 1.2, RopParams(k2=NAN), t_max=1.0)
+    with pytest.raises(ParameterError, match=r"parameter 'dt' = nan: must be finite, in \(0, inf\)"):
+        solve_rop(cell, 1.2, RopParams(), dt=NAN, t_max=1.0)
+    with pytest.raises(ParameterError, match=r"parameter 't_max' = inf: must be finite, in \(0, inf\)"):
+        solve_rop(cell, 1.2, RopParams(), t_max=INF)
+    with pytest.raises(ParameterError, match=r"parameter 'D_a' = inf: must be finite, in \[0, inf\)"):
+        auxin_equilibrium(cell, AuxinParams(D_a=INF))
+    with pytest.raises(ParameterError, match=r"parameter 'aspect' = nan: must be finite, in \(0, 1000\]"):
+        cell_mesh(40, NAN)
+
+
+@pytest.mark.parametrize("item, name", [("k2=nan", "k2"), ("D2=inf", "D2"), ("t_max=-inf", "t_max"), ("k1=1e999", "k1")])
+def test_nonfinite_set_values_rop(item, name):
+    with pytest.raises(ParameterError, match=rf"parameter '{name}' = -?(nan|inf): must be finite, in"):
+        get_scene("fig2a").parse_overrides([item])
+
+
+@pytest.mark.parametrize("item, name", [("E=inf", "E"), ("nu=nan", "nu"), ("turgor=nan", "turgor")])
+def test_nonfinite_set_values_shell(item, name):
+    with pytest.raises(ParameterError, match=rf"parameter '{name}' = (nan|inf): must be finite, in"):
+        get_scene("fig4b").parse_overrides([item])
+
+
+def test_cli_nonfinite_exits_2_without_traceback():
+    _assert_cli_error(_cli("run", "fig2b", "--set", "k2=inf"), r"parameter 'k2' = inf: must be finite, in \[0, inf\)")
+
+
+# ------------------------------------------------------------------------------ patch outside the domain
+
+
+@pytest.mark.parametrize(
+    "radius, annulus, message",
+    [
+        (10.0, None, r"parameter 'radius' = 10: the patch must lie inside the wall, radius in \(0, 9\)"),
+        (9.5, None, r"parameter 'radius' = 9.5: the patch must lie inside the wall, radius in \(0, 9\)"),
+        (7.0, 1.5, r"parameter 'radius' = 7: the alignment annulus circle 1.5·R = 10.5 must lie inside the wall "
+                   r"\(< 9\), so radius must be in \(0, 6\)"),
+        (-1.0, 1.5, r"parameter 'radius' = -1: must be in \(0, inf\)"),
+    ],
+)
+def test_patch_outside_domain(radius, annulus, message):
+    with pytest.raises(ParameterError, match=message):
+        patch_mesh(20.0, radius, h=4.0, grading=4.0, annulus_ratio=annulus)
+
+
+def test_scene_patch_outside_domain_before_meshing():
+    with pytest.raises(ParameterError, match=r"parameter 'radius' = 12: the patch must lie inside the wall"):
+        run_scene("fig3b", {"radius": 12.0}, quick=True)
+
+
+def test_cli_patch_outside_domain_exits_2_without_traceback():
+    _assert_cli_error(_cli("run", "fig3b", "--quick", "--set", "radius=9.8"),
+                      r"parameter 'radius' = 9.8: the patch must lie inside the wall, radius in \(0, 9.5\)")
+
+
+# ------------------------------------------------------------- degenerate / inverted triangles, empty meshes
+
+
+def test_inverted_triangle(wall):
+    tri = wall.triangles.copy()
+    tri[3] = tri[3][[0, 2, 1]]
+    bad = dataclasses.replace(wall, triangles=tri)
+    with pytest.raises(MeshError, match=r"1 inverted \(clockwise, negative area; first: triangle 3\) triangles; "
+                                        r"every triangle must be counter-clockwise with positive area"):
+        check_mesh(bad)
+    # The solver refuses it as well, before anything is traced.
+    with pytest.raises(MeshError, match=r"inverted or degenerate triangle"):
+        solve_shell(bad, ShellMaterial(), pressure_load(wall, 0.2))
+
+
+def test_degenerate_triangle(wall):
+    nodes = wall.nodes.copy()
+    a, b, c = wall.triangles[5]
+    nodes[c] = 0.5 * (nodes[a] + nodes[b])  # collinear corners: zero area
+    with pytest.raises(MeshError, match=r"degenerate \(zero area; first: triangle 5\)"):
+        check_mesh(dataclasses.replace(wall, nodes=nodes))
+
+
+def test_empty_mesh(wall):
+    empty = dataclasses.replace(wall, nodes=np.zeros((0, 2)), triangles=np.zeros((0, 3), np.int64),
+                                fixed=np.zeros(0, bool), opposite=np.zeros((0, 3), np.int64), region=np.zeros(0, np.int64))
+    with pytest.raises(MeshError, match=r"is empty \(0 nodes, 0 triangles\): need at least 3 nodes and 1 triangle"):
+        check_mesh(empty)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda m: dict(nodes=np.zeros((m.n_nodes, 3))), r"nodes must be \(N, 2\) and triangles \(T, 3\), got"),
+        (lambda m: dict(triangles=m.triangles.astype(float)), r"triangles must be integer node indices, got dtype float64"),
+        (lambda m: dict(triangles=np.where(m.triangles == 0, m.n_nodes + 4, m.triangles)),
+         r"triangle node indices must be in \[0, \d+\], got \[\d+, \d+\]"),
+        (lambda m: dict(nodes=np.where(np.arange(m.n_nodes)[:, None] == 3, np.nan, m.nodes)), r"1 nodes are not finite"),
+        (lambda m: dict(fixed=m.fixed[:-1]), r"fixed must be \(\d+,\), region \(\d+,\), opposite"),
+    ],
+)
+def test_malformed_mesh_arrays(wall, change, message):
+    with pytest.raises(MeshError, match=message):
+        check_mesh(dataclasses.replace(wall, **change(wall)))
+
+
+# ----------------------------------------------------------------------- unknown scene names or parameters
+
+
+def test_unknown_scene_and_parameter_in_api():
+    with pytest.raises(ParameterError, match=r"unknown scene 'fig9'; known scenes: fig2a, "):
+        run_scene("fig9")
+    with pytest.raises(ParameterError, match=r"unknown parameter 'E' for scene 'fig2a'; valid names: .*k2"):
+        run_scene("fig2a", {"E": 1.0})
+    with pytest.raises(ParameterError, match=r"unknown parameter 'k2' for scene 'fig3b'; valid names: .*E_ratio"):
+        get_scene("fig3b").resolve({"k2": 0.1})
+
+
+def test_cli_unknown_scene_and_parameter_exit_2_without_traceback():
+    # (`tests/test_cli.py` runs the ROP scene; this is the shell side.)
+    _assert_cli_error(_cli("run", "fig3b", "--set", "k2=0.1"), r"unknown parameter 'k2' for scene 'fig3b'")
+
+
+# --------------------------------------------------------------------------------- malformed --set values
+
+
+@pytest.mark.parametrize(
+    "scene, item, message",
+    [
+        ("fig2a", "k2=", r"parameter 'k2': cannot read '' as float"),
+        ("fig2a", "=3", r"unknown parameter '' for scene 'fig2a'"),
+        ("fig2a", "k2=1,5", r"parameter 'k2': cannot read '1,5' as float"),
+        ("fig2a", "mesh_seed=1e3", r"parameter 'mesh_seed': cannot read '1e3' as int"),
+        ("fig3b", "atm_offset=maybe", r"parameter 'atm_offset': cannot read 'maybe' as bool"),
+        ("fig3b", "geometry=disc", r"parameter 'geometry' = 'disc': must be one of \['patch', 'rect'\]"),
+        ("fig3b", "sweep_points=1", r"parameter 'sweep_points' = 1: must be an integer in \[2, 200\]"),
+    ],
+)
+def test_malformed_set_values(scene, item, message):
+    with pytest.raises(ParameterError, match=message):
+        get_scene(scene).parse_overrides([item])
+
+
+def test_cli_malformed_set_exits_2_without_traceback():
+    _assert_cli_error(_cli("run", "fig3b", "--set", "E_ratio=soft"), r"parameter 'E_ratio': cannot read 'soft' as float")
+
+
+# ---------------------------------------------------------------------- wrong shapes or dtypes in the API
+
+
+def test_solve_shell_material_of_wrong_shape(wall):
+    load = pressure_load(wall, 0.2)
+    T = wall.n_triangles
+    with pytest.raises(ParameterError, match=rf"parameter 'E' must be a scalar or have shape \({T},\), got \(7,\)"):
+        solve_shell(wall, ShellMaterial(np.full(7, 100.0), 0.2, 0.5), load)
+    with pytest.raises(ParameterError, match=rf"parameter 'E' has shape \({T}, 2\): must have shape \(N,\) or a scalar"):
+        solve_shell(wall, ShellMaterial(np.full((T, 2), 100.0), 0.2, 0.5), load)
+    with pytest.raises(ParameterError, match=r"x0 must be a finite \(\d+, 3\) array"):
+        solve_shell(wall, ShellMaterial(), load, x0=np.zeros((3, 3)))
+
+
+def test_string_where_float_expected(wall, cell):
+    from rhjax.rop import RopParams, solve_rop
+
+    with pytest.raises(ParameterError, match=r"parameter 'E' has dtype <U3: must be real numbers in \(0, inf\)"):
+        validate_material("abc", 0.2, 0.5)
+    with pytest.raises(ParameterError, match=r"parameter 'turgor' = 'x': must be a real number in \(0.101325, inf\)"):
+        pressure_load(wall, "x")
+    with pytest.raises(ParameterError, match=r"parameter 'k2' = 'a': must be a real number in \[0, inf\)"):
+        solve_rop(cell, 1.2, RopParams(k2="a"), t_max=1.0)
+    with pytest.raises(ParameterError, match=r"parameter 'dt' = 'x': must be a real number in \(0, inf\)"):
+        solve_rop(cell, 1.2, RopParams(), dt="x", t_max=1.0)
+    with pytest.raises(ParameterError, match=r"parameter 'E_ratio' = '0.7': must be a real number in \[0.001, 1000\]"):
+        run_scene("fig3b", {"E_ratio": "0.7"})
+    with pytest.raises(ParameterError, match=r"parameter 'n_compartments' = 2.5: must be an integer in \[20, 20000\]"):
+        run_scene("fig2b", {"n_compartments": 2.5})
+
+
+def test_rop_initial_state_of_wrong_shape(cell):
+    from rhjax.rop import RopParams, solve_rop
+
+    n = cell.n
+    with pytest.raises(ParameterError, match=rf"y0 must be a pair of \({n},\) arrays"):
+        solve_rop(cell, 1.2, RopParams(), y0=(jnp.ones(3), jnp.ones(3)), t_max=1.0)
+    with pytest.raises(ParameterError, match=rf"y0 must be a pair of \({n},\) arrays"):
+        solve_rop(cell, 1.2, RopParams(), y0=(jnp.ones(n),) * 3, t_max=1.0)
+
+
+def test_check_array_helper_names_shape_dtype_and_range():
+    """The helper `solve_rop` (and any entry point) can use for array arguments."""
+    with pytest.raises(ParameterError, match=r"parameter 'auxin' has shape \(43,\): must have shape \(40,\) or a scalar"):
+        check_array("auxin", np.ones(43), (40,), 0.0, allow_scalar=True)
+    with pytest.raises(ParameterError, match=r"parameter 'auxin\[2\]' = nan: must be finite, in \[0, inf\)"):
+        check_array("auxin", [1.0, 1.0, NAN], (3,), 0.0)
+    with pytest.raises(ParameterError, match=r"parameter 'auxin\[0\]' = -1: must be in \[0, inf\) \(3 entries"):
+        check_array("auxin", -np.ones(3), (3,), 0.0)
+    with pytest.raises(ParameterError, match=r"parameter 'auxin' has dtype bool: must be real numbers"):
+        check_array("auxin", np.ones(3, bool), (3,))
+    with pytest.raises(ParameterError, match=r"cannot read list as an array of reals"):
+        check_array("auxin", [[1.0], [1.0, 2.0]])
+    np.testing.assert_array_equal(check_array("auxin", 2, (40,), 0.0, allow_scalar=True), 2.0)
+
+
+_ROP_TODO = ("needs validation in rhjax/rop.py solve_rop (owned by the ROP engineer): "
+             "check_array('auxin', auxin, (mesh.n,), 0.0, allow_scalar=True) and "
+             "check_array('y0[k]', ...) before rop_system / initial_state")
+
+
+@pytest.mark.xfail(strict=True, raises=(AssertionError, Exception), reason=_ROP_TODO)
+@pytest.mark.parametrize(
+    "auxin, message",
+    [
+        (np.ones(43), r"parameter 'auxin' has shape \(43,\): must have shape \(40,\)"),
+        (np.full(40, NAN), r"parameter 'auxin\[0\]' = nan: must be finite"),
+        (np.full(40, -1.0), r"parameter 'auxin\[0\]' = -1: must be in \[0, inf\)"),
+        ("one", r"parameter 'auxin' has dtype <U3"),
+    ],
+)
+def test_solve_rop_auxin_of_wrong_shape_or_value(cell, auxin, message):
+    from rhjax.rop import RopParams, solve_rop
+
+    with pytest.raises(ParameterError, match=message):
+        solve_rop(cell, auxin, RopParams(), t_max=1.0)
+
+
+@pytest.mark.xfail(strict=True, raises=(AssertionError, Exception), reason=_ROP_TODO + "; RopParams.validate: r > 0")
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(y0=(np.full(40, NAN), np.ones(40))), r"parameter 'y0\[0\]\[0\]' = nan: must be finite"),
+        (dict(params_r=0.0), r"parameter 'r' = 0: must be in \(0, inf\)"),
+        (dict(seed=-1), r"parameter 'seed' = -1: must be an integer in \[0, inf\)"),
+        (dict(noise=NAN), r"parameter 'noise' = nan: must be finite"),
+    ],
+)
+def test_solve_rop_initial_state_values(cell, kwargs, message):
+    from rhjax.rop import RopParams, solve_rop
+
+    params = RopParams(r=kwargs.pop("params_r")) if "params_r" in kwargs else RopParams()
+    with pytest.raises(ParameterError, match=message):
+        solve_rop(cell, 1.2, params, t_max=1.0, **kwargs)
+
+
+# ---------------------------------------------------------- a time step beyond the RK4 limit (CLI-reachable)
+
+
+def test_cli_dt_beyond_rk4_limit_exits_2_without_traceback():
+    _assert_cli_error(_cli("run", "fig2b", "--no-figure", "--set", "dt=100", "--set", "n_compartments=40",
+                           "--set", "aspect=2", "--out", "/dev/null/x.h5"),
+                      r"RK4 step dt=100 is beyond the stability limit .* so dt must be ≤ [0-9.]+")
+
+
+def test_dt_beyond_rk4_limit_in_api(cell):
+    from rhjax.rop import RopParams, solve_rop
+
+    with pytest.raises(StabilityError, match=r"RK4 step dt=1000 is beyond the stability limit dt·λ_max ≤ 2.785"):
+        solve_rop(cell, 1.2, RopParams(), dt=1000.0, t_max=1.0)
