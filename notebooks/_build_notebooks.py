@@ -1,4 +1,9 @@
-import nbformat as nbf, sys
+"""Builds the notebooks in this folder (edit here, then run: python notebooks/_build_notebooks.py)."""
+from pathlib import Path
+
+import nbformat as nbf
+
+HERE = Path(__file__).resolve().parent
 
 def nb(cells):
     n = nbf.v4.new_notebook()
@@ -161,5 +166,4 @@ result("alignment_change_last_refinement", abs(out[-1][1] - out[-2][1]))''',
 ])
 
 for name, n in [("01_rop_model", rop), ("02_wall_mechanics", wall), ("04_accuracy_vs_cost", acc)]:
-    nbf.write(n, f"/work/main/notebooks/{name}.ipynb")
-print("ok")
+    nbf.write(n, HERE / f"{name}.ipynb")
