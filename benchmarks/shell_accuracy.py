@@ -15,7 +15,8 @@ Case: `patch_mesh(size=20, radius=2.5, h, grading=4)`, E = 100 MPa, soft patch E
 - **float32**: the shell has no dtype option (float64 throughout, host sparse factorisation in
   float64); recorded as unsupported.
 
-Quick mode (< 60 s): h ∈ {4, 2.83, 2}, the tolerance sweep on h = 2. Writes
+Quick mode: one mesh, h = 4 (errors are then 0 by construction; each new mesh costs a jit compile of
+~30–45 s on a loaded 2-core machine, so quick mode cannot hold several and stay near 60 s). Writes
 `results/shell_accuracy[_quick].json` and `.png`.
 """
 
@@ -40,8 +41,8 @@ E, E_RATIO, NU, THICK, TURGOR = 100.0, 0.7, 0.2, 0.5, 0.2
 
 def config(quick):
     if quick:
-        return dict(hs=[4.0, 2.83, 2.0], h_tol=2.0, rtols=[1e-3, 1e-6, 1e-9], rtol_ref=1e-12, repeats=3)
-    return dict(hs=[4.0, 2.83, 2.0, 1.41, 1.0, 0.71, 0.5], h_tol=1.0, rtols=[1e-3, 1e-5, 1e-7, 1e-9, 1e-11],
+        return dict(hs=[4.0], h_tol=4.0, rtols=[1e-3, 1e-9], rtol_ref=1e-12, repeats=3)
+    return dict(hs=[4.0, 2.0, 1.41, 1.0, 0.71, 0.5], h_tol=1.0, rtols=[1e-3, 1e-5, 1e-7, 1e-9, 1e-11],
                 rtol_ref=1e-12, repeats=5)
 
 
@@ -177,7 +178,7 @@ def plot(R):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = R["mesh_sweep"][:-1]
+    rows = R["mesh_sweep"][:-1] or R["mesh_sweep"]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     t = [r["total_s"] for r in rows]
     ax[0].loglog(t, [max(r["err_w"], 1e-16) for r in rows], "o-", label="centre deflection")

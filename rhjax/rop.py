@@ -9,6 +9,17 @@ D2) the substrate it depletes. The state is the tuple `(Ra, Ri)` of `(N,)` array
 **Steady-state criterion** (all solvers): the residual is `max_i |dy_i/dt| / max_i |y_i|`
 (units 1/s, over both species), and a run has reached equilibrium when it is `≤ steady_tol`.
 
+**Newton polish** (default for `solver="rk4"`, `polish=True`): RK4 runs only until the residual is
+`≤ polish_tol` (default 1e-5, i.e. the pattern has formed and only drifts slowly), then Newton's
+method (`rop_steady_state_newton`'s iteration) solves for the equilibrium of that basin. The result
+is accepted only if (i) Newton reaches `residual ≤ steady_tol`, (ii) the Jacobian there has no
+eigenvalue with positive real part (`max_growth < 0`: a linearly stable equilibrium, not a saddle
+that the transient was passing), and (iii) Newton moved `Ra` by at most `polish_max_change` (relative
+to `max Ra`). Otherwise RK4 simply continues to `steady_tol` from where it stopped (the unpolished
+behaviour). The slow final drift of the patch (Fig 2A: t ≈ 1.7e3 → 8.1e3 for residual 1e-5 → 1e-8,
+slowest decay rate ≈ 2e-3/s) is what Newton skips; the equilibrium is the same one (to ~1e-6
+relative, see tests/test_rop.py).
+
 **Initial condition** (`y0=None`): the interior uniform fixed point for the local auxin level
 (`uniform_fixed_point(params, A)`, elementwise) multiplied by `1 + noise·ξ`, ξ standard normal
 from `numpy.random.default_rng(seed)`, independently per compartment and species (noise = 1 %).
@@ -75,6 +86,10 @@ def rop_system(mesh: CellMesh, auxin, params: RopParams) -> RopSystem:
     """Bundle `mesh`, an auxin field `(N,)` (or a scalar) and `params` into the ODE's `args`."""
     A = jnp.broadcast_to(jnp.asarray(auxin, dtype=float), (mesh.n,))
     return RopSystem(laplacian(mesh), A, jnp.asarray(mesh.boundary, dtype=float), params)
+
+
+def _field_of_state(system, y):
+    return rop_vector_field(0.0, y, system)
 
 
 def rop_vector_field(t, y, args: RopSystem):
@@ -191,9 +206,14 @@ class RK4(diffrax.AbstractERK):
 class RopSolution(eqx.Module):
     """Result of `solve_rop`.
 
-    `Ra`, `Ri`: final fields `(N,)`; `t_equilibrium`: time reached; `residual`: the relative
-    residual of the module docstring at that time; `n_steps`: accepted steps (RK4: steps taken);
-    `solver`: its name; `converged`: `residual ≤ steady_tol`; `wall_time`: seconds (with compile).
+    `Ra`, `Ri`: final fields `(N,)`; `t_equilibrium`: simulated time integrated (with the Newton
+    polish: the time at which RK4's residual fell below `polish_tol` and Newton took over);
+    `residual`: the relative residual of the module docstring of the returned state (after the
+    polish, if any); `n_steps`: accepted steps (RK4: steps taken); `solver`: its name;
+    `converged`: `residual ≤ steady_tol`; `wall_time`: seconds (with compile); `polished`: the
+    returned state is the Newton-polished one; `max_growth`: largest real part of the Jacobian's
+    eigenvalues at the returned state (1/s; < 0 = linearly stable), computed only when a polish
+    was attempted, else NaN.
     """
 
     Ra: jax.Array
@@ -204,6 +224,8 @@ class RopSolution(eqx.Module):
     solver: str = eqx.field(static=True)
     converged: bool
     wall_time: float = 0.0
+    polished: bool = False
+    max_growth: float = float("nan")
 
 
 SOLVERS = ("rk4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno5")
@@ -252,6 +274,9 @@ def solve_rop(
     check_every: int = 200,
     max_steps: int = 2_000_000,
     throw: bool = False,
+    polish: bool = True,
+    polish_tol: float = 1e-5,
+    polish_max_change: float = 0.05,
 ) -> RopSolution:
     """Integrate Eqs 2–3 from `y0` until steady state.
 
@@ -274,6 +299,9 @@ def solve_rop(
     - `t_max`: give up at this time; `max_steps`: step cap for diffrax solvers.
     - `y0`: initial `(Ra, Ri)`; default `initial_state(mesh, auxin, params, seed=seed, noise=noise)`.
     - `throw`: raise `ConvergenceError` instead of returning `converged=False`.
+    - `polish`, `polish_tol`, `polish_max_change`: the Newton polish of the module docstring (only
+      for `solver="rk4"`; `polish=False` is plain RK4 to `steady_tol`). No effect when
+      `polish_tol ≤ steady_tol`.
 
     **Returns:** a `RopSolution`. A state that turned non-finite raises `StabilityError`.
     """
@@ -289,12 +317,30 @@ def solve_rop(
     if len(y0) != 2 or any(u.shape != (mesh.n,) for u in y0):
         raise ParameterError(f"y0 must be a pair of ({mesh.n},) arrays")
     lam = rop_lambda_max(system, y0)
-    f = lambda y: rop_vector_field(0.0, y, system)  # noqa: E731
+    # a Partial (a pytree: static function, traced `system`) so that the jitted loops are compiled
+    # once per mesh size, not once per call as a fresh closure would be
+    f = jax.tree_util.Partial(_field_of_state, system)
 
     tic = time.perf_counter()
+    polished, growth = False, float("nan")
     if solver == "rk4":
         dt = _check_dt(dt, lam, "the ROP system (D2·λ_max(−Δ) + reaction)")
-        y, t, res, n = _rk4_steady(f, y0, dt, steady_tol, t_max, check_every)
+        polish_tol = check_real("polish_tol", polish_tol, 0.0, lo_open=True)
+        polish_max_change = check_real("polish_max_change", polish_max_change, 0.0, lo_open=True)
+        first_tol = max(polish_tol, steady_tol) if polish else steady_tol
+        y, t, res, n = _rk4_steady(f, y0, dt, jnp.asarray(first_tol), jnp.asarray(t_max), check_every)
+        if first_tol > steady_tol and float(res) <= first_tol:
+            y_new, res_new = _polish(system, y, steady_tol)
+            change = float(jnp.max(jnp.abs(y_new[0] - y[0])) / jnp.max(jnp.abs(y[0])))
+            if float(res_new) <= steady_tol and change <= polish_max_change:
+                growth = _max_growth(system, y_new)
+                polished = growth < 0
+            if polished:
+                y, res = y_new, res_new
+            else:  # a saddle, a far jump or no convergence: keep stepping, as without the polish
+                y, t2, res, n2 = _rk4_steady(f, y, dt, jnp.asarray(steady_tol),
+                                             jnp.asarray(t_max - float(t)), check_every)
+                t, n = t + t2, n + n2
     else:
         y, t, res, n = _solve_diffrax(system, y0, solver, dt, lam, rtol, atol, steady_tol, t_max, max_steps)
     y = tuple(jax.block_until_ready(u) for u in y)
@@ -311,7 +357,35 @@ def solve_rop(
             f"ROP not at steady state by t={float(t):g} (solver {solver}): residual {res:.3g} > {steady_tol:g}",
             iterations=int(n), residual=res,
         )
-    return RopSolution(y[0], y[1], float(t), res, int(n), solver, bool(converged), wall)
+    return RopSolution(y[0], y[1], float(t), res, int(n), solver, bool(converged), wall, polished, growth)
+
+
+def _polish(system: RopSystem, y, steady_tol: float):
+    """Newton from `y` to `residual ≤ min(1e-13, steady_tol/100)`; returns `((Ra, Ri), residual)`.
+
+    At most 25 iterations: from `polish_tol = 1e-5` it takes a handful (quadratic convergence), and a
+    start outside the basin should fall back to RK4 quickly rather than grind through step halvings.
+    """
+    n = system.auxin.shape[0]
+    z, res = _newton(system, jnp.concatenate([y[0], y[1]]), min(1e-13, steady_tol / 100), 25)
+    return (z[:n], z[n:]), res
+
+
+def _max_growth(system: RopSystem, y) -> float:
+    """Largest real part of the eigenvalues of the Jacobian of Eqs 2–3 at `y`.
+
+    The 2N × 2N Jacobian is assembled analytically in numpy (no tracing or compilation) and its
+    spectrum computed densely (`numpy.linalg.eigvals`; ≈ 0.2 s at N = 286).
+    """
+    P = system.params
+    Ra, Ri = (np.asarray(u, dtype=float) for u in y)
+    A, bnd = np.asarray(system.auxin), np.asarray(system.boundary)
+    L = system.lap.to_scipy().toarray()
+    g = float(P.k1) + float(P.k2) * Ra**2 * A
+    d = 2 * float(P.k2) * Ra * A * Ri
+    J = np.block([[float(P.D1) * L + np.diag(d - float(P.c) - float(P.r) - float(P.p) * bnd), np.diag(g)],
+                  [np.diag(float(P.c) - d), float(P.D2) * L - np.diag(g + float(P.e))]])
+    return float(np.linalg.eigvals(J).real.max())
 
 
 def _solve_diffrax(system, y0, solver, dt, lam, rtol, atol, steady_tol, t_max, max_steps):

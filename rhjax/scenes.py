@@ -90,8 +90,11 @@ ROP_PARAMS: dict[str, ParamSpec] = {
     "solver": ParamSpec("rk4", "", "ROP integrator", choices=("rk4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno5")),
     "dt": ParamSpec(0.0, "s", "RK4 step (0 = automatic, a safe fraction of the stability limit)", **_NONNEG),
     "rtol": ParamSpec(1e-6, "1", "relative tolerance of adaptive solvers", lo=1e-14, hi=1e-1),
-    "steady_tol": ParamSpec(1e-8, "conc/s", "steady state when max |dy/dt| falls below this", lo=1e-14, hi=1e-2),
+    "steady_tol": ParamSpec(1e-8, "1/s", "steady state when max|dy/dt| / max|y| falls below this", lo=1e-14, hi=1e-2),
     "t_max": ParamSpec(2.0e5, "s", "give up (and say so) if no steady state by this time", **_POS),
+    "polish_tol": ParamSpec(1e-5, "1/s", "RK4 hands over to a Newton polish once the relative residual is below this "
+                            "(accepted only if Newton converges to a linearly stable state nearby; 0 = off: plain RK4 "
+                            "to steady_tol; rk4 solver only)", lo=0.0, hi=1e-2),
     "init_seed": ParamSpec(0, "1", "seed of the small random perturbation of the initial state", lo=0, hi=2**31 - 1),
 }
 

@@ -85,7 +85,8 @@ def _rop_fields(scene, p):
     else:
         auxin = jnp.full((mesh.n,), p["t"] / p["q"])
     sol = solve_rop(mesh, auxin, _rop_params(p), solver=p["solver"], dt=p["dt"] or None, rtol=p["rtol"],
-                    steady_tol=p["steady_tol"], t_max=p["t_max"], seed=p["init_seed"])
+                    steady_tol=p["steady_tol"], t_max=p["t_max"], seed=p["init_seed"],
+                    polish=p["polish_tol"] > 0, polish_tol=p["polish_tol"] or 1e-5)
     return mesh, auxin, sol
 
 

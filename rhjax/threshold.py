@@ -256,10 +256,10 @@ def threshold_curve(E_ratios, *, model, level=0.0, P0: float = 2.0, theta=None, 
             if throw:
                 raise
             continue
-        out["P_star"][i], out["residual"][i], out["slope"][i], out["dP_dE"][i] = (
-            r.value, r.residual, r.slope, r.dvalue_dfixed)
         solves[i], conv[i] = r.forward_solves, r.converged
-        if r.converged:
+        if r.converged:  # unconverged points (no root in the bounds) stay NaN
+            out["P_star"][i], out["residual"][i], out["slope"][i], out["dP_dE"][i] = (
+                r.value, r.residual, r.slope, r.dvalue_dfixed)
             prev, u = r, r.u
         if progress:
             print(f"  E_ratio {e:.4g}: P* = {r.value:.8g}  ({r.forward_solves} solves, |res| {abs(r.residual):.1e})")

@@ -5,7 +5,6 @@ here every case runs once in the quick configuration and its outcome is asserted
 `pytest -m slow tests/test_hard_cases.py` (a few minutes on 2 cores, mostly JIT compiles per mesh).
 """
 
-import importlib.util
 import math
 import sys
 from pathlib import Path
@@ -14,11 +13,8 @@ import pytest
 
 from rhjax.errors import ConvergenceError, RhjaxError
 
-_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "hard_cases.py"
-sys.path.insert(0, str(_PATH.parent))
-_spec = importlib.util.spec_from_file_location("hard_cases", _PATH)
-hard_cases = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(hard_cases)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import hard_cases  # noqa: E402  (benchmarks/hard_cases.py: the table of cases)
 
 pytestmark = pytest.mark.slow
 

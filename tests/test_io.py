@@ -58,3 +58,16 @@ def test_sigkill_mid_write_leaves_a_readable_file(tmp_path):
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True)
     assert proc.returncode == -signal.SIGKILL
     assert read_result(path)["metrics"]["rop_peaks"] == 7.0
+
+
+def test_scene_result_save_is_atomic(tmp_path):
+    """`rhjax run` writes through `SceneResult.save`: a write that fails half-way keeps the previous file."""
+    from rhjax.simulate import SceneResult
+
+    path = _write(tmp_path / "run.h5", 3.0)
+    bad = SceneResult("demo", "rop", {"k2": 0.015}, {"rop_peaks": 9.0},
+                      {"rop": {"Ra": np.arange(3.0), "broken": np.array([object()], dtype=object)}}, {}, {})
+    with pytest.raises(TypeError):
+        bad.save(path, figure=False)
+    assert read_result(path)["metrics"]["rop_peaks"] == 3.0
+    assert os.listdir(tmp_path) == ["run.h5"]

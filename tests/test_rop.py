@@ -7,7 +7,7 @@ import pytest
 from rhjax.auxin import AuxinParams, auxin_equilibrium
 from rhjax.cellmesh import cell_mesh
 from rhjax.errors import ConvergenceError, ParameterError, StabilityError
-from rhjax.patterns import rop_balance_error
+from rhjax.patterns import find_peaks, rop_balance_error
 from rhjax.rop import (
     RK4, RK4_STABILITY, RopParams, initial_state, rk4_step, rop_lambda_max, rop_steady_state_newton, rop_system,
     rop_vector_field, solve_rop, uniform_fixed_point,
@@ -79,6 +79,8 @@ def test_fig2a_equilibrium_and_balance(mesh, fig2a):
     print(f"fig2a: t_eq {sol.t_equilibrium:.0f}, steps {sol.n_steps}, residual {sol.residual:.2e}, "
           f"wall {sol.wall_time:.1f}s")
     assert sol.converged and sol.residual <= 1e-8 and sol.solver == "rk4"
+    # default: RK4 to residual 1e-5 (t ≈ 1.7e3), then the Newton polish; a stable equilibrium
+    assert sol.polished and sol.max_growth < 0 and sol.t_equilibrium < 3000
     assert rop_balance_error(mesh, sol.Ra, RopParams()) < 1e-5
     Ra, Ri = rop_steady_state_newton(mesh, A, RopParams(), (sol.Ra, sol.Ri))
     err = rop_balance_error(mesh, Ra, RopParams())
@@ -116,6 +118,33 @@ def test_bad_inputs(mesh):
         solve_rop(mesh, 1.2, RopParams(D1=-1.0))
     with pytest.raises(ParameterError, match="y0"):
         solve_rop(mesh, 1.2, y0=(jnp.ones(3), jnp.ones(3)))
+
+
+@pytest.mark.slow
+def test_polish_reaches_the_plain_rk4_equilibrium(mesh, fig2a):
+    A, pol = fig2a
+    plain = solve_rop(mesh, A, polish=False)  # RK4 all the way to residual 1e-8 (t ≈ 8.1e3)
+    print(f"plain RK4: t_eq {plain.t_equilibrium:.0f}, steps {plain.n_steps}, wall {plain.wall_time:.1f}s; "
+          f"polished: t_eq {pol.t_equilibrium:.0f}, steps {pol.n_steps}, wall {pol.wall_time:.1f}s")
+    assert plain.converged and not plain.polished and plain.t_equilibrium > 2 * pol.t_equilibrium
+    # same equilibrium, to the accuracy of the plain run (residual 1e-8 / slowest decay rate ~1e-3)
+    assert float(jnp.max(jnp.abs(plain.Ra - pol.Ra))) < 1e-4 * float(jnp.max(pol.Ra))
+
+
+@pytest.mark.slow
+def test_polish_refuses_a_saddle():
+    # a two-spike state on a 12.8 × 3.2 cell is an unstable equilibrium at A = 1.3 (max Re λ ≈ +0.02):
+    # Newton from near it converges, and the stability check is what must reject it
+    from rhjax.rop import _max_growth, _polish
+    mesh = cell_mesh(seed=2)
+    c = mesh.centroids
+    Ra = 0.3 + sum(6 * np.exp(-((c[:, 0] - x * mesh.length) ** 2 + (c[:, 1] - 0.5 * mesh.width) ** 2) / 0.245)
+                   for x in (0.25, 0.75))
+    ri = 0.7 * float(uniform_fixed_point(RopParams(), 1.3)[1])
+    sys_ = rop_system(mesh, 1.3, RopParams())
+    y, res = _polish(sys_, (jnp.asarray(Ra), jnp.full(mesh.n, ri)), 1e-8)
+    assert float(res) <= 1e-8 and find_peaks(mesh, y[0]).size == 2
+    assert _max_growth(sys_, y) > 1e-3
 
 
 @pytest.mark.slow

@@ -47,6 +47,12 @@ def test_resume_refuses_another_grid(tmp_path):
         run_scan("toy", _toy, {"x": [0.0, 2.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
 
 
+def test_resume_refuses_another_scene_on_the_same_grid(tmp_path):
+    run_scan("toy", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
+    with pytest.raises(ParameterError, match="holds a different scan"):
+        run_scan("other", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
+
+
 def test_resume_refuses_another_version(tmp_path):
     run_scan("toy", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
     with h5py.File(tmp_path / "s.h5", "a") as f:

@@ -21,7 +21,7 @@ def small():
 
 
 def _stencil(mesh, geom, x):
-    return jnp.asarray(x[np.asarray(geom.slots)].reshape(-1, 18).T)
+    return jnp.asarray(x[np.asarray(geom.slots)].reshape(geom.slots.shape[0], -1).T)
 
 
 def test_energy_zero_at_reference(small):
@@ -33,7 +33,7 @@ def test_energy_zero_at_reference(small):
 
 def test_rigid_motion_invariance(small):
     mesh, geom = small
-    # Interior elements only: a mirror ghost reflects through a fixed plane, so it is not rigid-invariant.
+    # Interior elements only: a clamped edge prescribes the reference frame, so it is not rigid-invariant.
     interior = np.all(mesh.opposite >= 0, axis=1)
     rng = np.random.default_rng(1)
     x = np.concatenate([mesh.nodes, 0.3 * rng.standard_normal((mesh.n_nodes, 1))], 1)
@@ -47,12 +47,12 @@ def test_rigid_motion_invariance(small):
 
 
 def test_quadratic_patch_test(small):
-    """b = ∇²w exactly for a small quadratic w on every element, ghosts included (Phaal & Calladine 1992)."""
+    """b = ∇²w exactly for a small quadratic w on every element without a clamped edge: the edge gradients
+    come from least-squares quadratic fits, and the divergence form integrates a linear gradient exactly."""
     mesh, geom = small
     B = np.array([[0.3, -0.1], [-0.1, 0.2]]) * 1e-4
     X = mesh.nodes
-    # Interior elements: any quadratic; clamped (ghost) elements need an even w across the edge, so a
-    # rotationally symmetric one about the disc centre is checked there only approximately.
+    # Interior elements: any quadratic (an element with a clamped edge sees the prescribed zero slope there).
     w = 0.5 * np.einsum("ni,ij,nj->n", X, B, X)
     x = np.concatenate([X, w[:, None]], 1)
     b11, b12, b22 = second_fundamental_form(slot_positions(_stencil(mesh, geom, x), geom), geom)
@@ -60,6 +60,24 @@ def test_quadratic_patch_test(small):
     np.testing.assert_allclose(np.asarray(b11)[interior], B[0, 0], rtol=1e-6)
     np.testing.assert_allclose(np.asarray(b12)[interior], B[0, 1], rtol=1e-6, atol=1e-12)
     np.testing.assert_allclose(np.asarray(b22)[interior], B[1, 1], rtol=1e-6)
+
+
+def test_force_patch_test(small):
+    """Σ_e A_e ∂b_e/∂w_i = 0 at every free node: a constant moment field is in equilibrium (the condition
+    the former 6-point quadratic-fit curvature failed on unstructured meshes: sum 2.96 vs a term 0.39).
+    It holds because b is a divergence-form edge sum with one gradient per edge."""
+    mesh, geom = small
+    x = np.concatenate([mesh.nodes, np.zeros((mesh.n_nodes, 1))], 1)
+    X = _stencil(mesh, geom, x)
+    slots = np.asarray(geom.slots)
+    for comp in range(3):
+        g = jax.grad(lambda Y: jnp.sum(geom.area * second_fundamental_form(slot_positions(Y, geom), geom)[comp]))(X)
+        gz = np.asarray(g)[2::3].T  # (T, S): d/dz of each slot
+        tot = np.zeros(mesh.n_nodes)
+        np.add.at(tot, slots.ravel(), gz.ravel())
+        typical = np.abs(gz).max()
+        assert typical > 0.1
+        assert np.abs(tot[~mesh.fixed]).max() < 1e-10 * typical
 
 
 @pytest.mark.parametrize("follower", [False, True])

@@ -56,3 +56,18 @@ def test_scan_compiles_once_and_matches_pointwise(model, tmp_path):
         for j, p in enumerate(axes["P_ratio"]):
             a, _, _ = model.alignment_value(model.params(E_ratio=e, P_ratio=p))
             assert out["alignment"][i, j] == pytest.approx(a, abs=1e-10)
+
+
+def test_cli_ranges_and_help():
+    from rhjax.cli import build_parser, main
+    from rhjax.commands import parse_range
+    from rhjax.errors import ParameterError
+
+    assert parse_range("0.5:1:3", "e-ratio").tolist() == [0.5, 0.75, 1.0]
+    assert parse_range("0.7", "e-ratio").tolist() == [0.7]
+    for bad in ("1:2", "a:b:3", "1:2:0", "-1:1:3"):
+        with pytest.raises(ParameterError, match="e-ratio"):
+            parse_range(bad, "e-ratio")
+    assert main(["scan", "--e-ratio", "1:2", "--p-ratio", "1:2:2", "--out", "/tmp/never.h5"]) == 2
+    text = build_parser()._subparsers._group_actions[0].choices["threshold"].format_help()
+    assert "--level" in text and "uniform" in text

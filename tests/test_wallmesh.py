@@ -8,7 +8,7 @@ from rhjax.wallmesh import DEFAULT_PATCH_RADIUS, MIN_ANGLE_BOUND, check_mesh, di
 
 
 def test_patch_mesh_quality_and_determinism():
-    m1, m2 = patch_mesh(h=1.5), patch_mesh(h=1.5)
+    m1, m2 = patch_mesh.__wrapped__(h=1.5), patch_mesh.__wrapped__(h=1.5)
     assert np.array_equal(m1.nodes, m2.nodes) and np.array_equal(m1.triangles, m2.triangles)
     assert min_angle(m1) >= MIN_ANGLE_BOUND
     assert np.all(m1.areas > 0)  # CCW

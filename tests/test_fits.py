@@ -1,0 +1,43 @@
+"""The fit scripts run in quick mode and print sensible numbers (subprocess; slow: each compiles its own)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(name, tmp_path, *extra):
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, str(ROOT / "fits" / f"{name}.py"), "--quick", "--out", str(tmp_path), *extra],
+                       capture_output=True, text=True, env=env, timeout=1200)
+    assert p.returncode == 0, p.stderr[-3000:]
+    line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    assert (tmp_path / f"{name}.h5").exists() and (tmp_path / f"{name}.png").exists()
+    return json.loads(line[len("RESULT "):])
+
+
+@pytest.mark.slow
+def test_threshold_curve_quick(tmp_path):
+    r = _run("threshold_curve", tmp_path)
+    assert r["P_star_uniform"][-1] == pytest.approx(1.0, abs=1e-9)  # E ratio 1 needs no extra pressure
+    assert r["P_star_uniform"][0] > r["P_star_uniform"][1] > 1.0
+    assert r["P_star_uniform"][1] == pytest.approx(r["bisection_P_star_0.8"], abs=1e-8)
+    assert max(r["solves_uniform"]) < r["bisection_solves"]
+
+
+@pytest.mark.slow
+def test_rop_patch_position_quick(tmp_path):
+    r = _run("rop_patch_position", tmp_path)
+    assert abs(r["error"]) < 0.1 and r["s_in"] < 0.25
+
+
+@pytest.mark.slow
+def test_inverse_stress_quick(tmp_path):
+    r = _run("inverse_stress", tmp_path)
+    assert max(r["rel_error"]) < 0.05
+    assert r["loss"] < 1.1 * r["noise_floor"]
