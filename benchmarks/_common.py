@@ -102,7 +102,9 @@ def timeit(fn, *, repeats: int = 5, warmup: int = 1) -> dict:
 
 
 class CompileTimer:
-    """Context manager summing JAX's own compile-event durations (trace, lowering, backend compile).
+    """Context manager timing JAX's own compile events (trace, lowering, backend compile).
+
+    `compile_s` is the length of the union of the event intervals (nested jits overlap).
 
     `with CompileTimer() as ct: ...` then `ct.compile_s`. Lets a run that compiles inside (e.g.
     `solve_rop`, which jits per call) be split into compile and run time without a second call.
@@ -119,20 +121,33 @@ class CompileTimer:
             CompileTimer._registered = True
         self.compile_s = 0.0
         self.events: dict[str, float] = {}
+        self._intervals: list[tuple[float, float]] = []
         CompileTimer._active.append(self)
         return self
 
     def __exit__(self, *exc):
         CompileTimer._active.remove(self)
+        # nested jits report nested (overlapping) trace intervals: count the union of the intervals
+        total, cur_lo, cur_hi = 0.0, None, None
+        for lo, hi in sorted(self._intervals):
+            if cur_hi is None or lo > cur_hi:
+                if cur_hi is not None:
+                    total += cur_hi - cur_lo
+                cur_lo, cur_hi = lo, hi
+            else:
+                cur_hi = max(cur_hi, hi)
+        if cur_hi is not None:
+            total += cur_hi - cur_lo
+        self.compile_s = total
         return False
 
     @staticmethod
     def _listen(name, duration, **kw):
-        if name.startswith("/jax/core/compile/") or name.startswith("/jax/compilation_cache/"):
+        if name.startswith("/jax/core/compile/"):
+            end = time.perf_counter()
             for ct in CompileTimer._active:
                 ct.events[name] = ct.events.get(name, 0.0) + duration
-                if name.startswith("/jax/core/compile/"):
-                    ct.compile_s += duration
+                ct._intervals.append((end - duration, end))
 
 
 def timed(fn):

@@ -220,9 +220,13 @@ CASES: list[Case] = [
          _first(lambda q: _rop(dt_factor=1.01)), expect=StabilityError, match=r"RK4 step dt=.* is beyond the stability limit"),
     Case("rop/D2=0.01", "rop", "slow inactive ROP (D2 = D1): no Turing instability", _first(lambda q: _rop(D2=0.01))),
     Case("rop/D2=100", "rop", "fast inactive ROP (stiff: kvaerno5)", _first(lambda q: _rop(D2=100.0, solver="kvaerno5"))),
-    Case("rop/many peaks", "rop", "constant auxin 1.3 on an aspect-8 cell",
+    Case("rop/many peaks (rk4)", "rop", "constant auxin 1.3 on an aspect-8 cell, default RK4 step 0.8× the limit at y0",
          _first(lambda q: _rop(n=160 if q else 286, aspect=8.0))),
-    Case("rop/long horizon", "rop", "t_max = 1e9 (stops at the steady state)", _first(lambda q: _rop(t_max=1e9))),
+    Case("rop/many peaks (kvaerno5)", "rop", "the same with the stiff adaptive solver",
+         _first(lambda q: _rop(n=160 if q else 286, aspect=8.0, solver="kvaerno5"))),
+    # Adaptive: a fixed-step run that oscillates instead of settling would step all the way to t_max.
+    Case("rop/long horizon", "rop", "t_max = 1e9 (kvaerno5; must stop at the steady state)",
+         _first(lambda q: _rop(t_max=1e9, solver="kvaerno5"))),
     Case("rop/float32", "rop", "single precision", _rop_float32, expect=Unsupported),
     Case("rop/grad k2", "rop", "implicit equilibrium gradient d(∫Ra)/dk2", _rop_grad, gradient=True),
 ]
@@ -274,25 +278,32 @@ def markdown(rows, quick, machine) -> str:
 def main(argv=None):
     import json
 
-    from _common import machine, parse_args
+    import argparse
 
-    args = parse_args(__doc__)
+    from _common import machine
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="drop the fine mesh, smaller many-peaks cell")
+    ap.add_argument("--out", default=None, help=f"results folder (default {_common.RESULTS_DIR})")
+    ap.add_argument("--only", default="", help="run only the cases whose name starts with this")
+    args = ap.parse_args(argv)
     quick = bool(args.quick)
     out_dir = Path(args.out) if args.out else _common.RESULTS_DIR
-    cases = [c for c in CASES if c.quick or not quick]
+    cases = [c for c in CASES if (c.quick or not quick) and c.name.startswith(args.only)]
+    stem = "hard_cases_quick" if quick else "hard_cases"
+    out_dir.mkdir(parents=True, exist_ok=True)
     rows = []
     for c in cases:
         row = run_case(c, quick)
         print(f"{row['case']:<28} {row['outcome'][:90]:<90} {row['time_s']:7.1f} s", flush=True)
         rows.append(row)
-    mach = machine()
-    stem = "hard_cases_quick" if quick else "hard_cases"
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for suffix, text in ((".json", json.dumps({"quick": quick, "machine": mach, "cases": rows}, indent=1, default=str)),
-                         (".md", markdown(rows, quick, mach))):
-        tmp = out_dir / (stem + suffix + ".tmp")
-        tmp.write_text(text)
-        tmp.replace(out_dir / (stem + suffix))
+        mach = machine()  # written after every case: an interrupted run keeps its finished rows
+        for suffix, text in ((".json", json.dumps({"quick": quick, "complete": len(rows) == len(cases),
+                                                    "machine": mach, "cases": rows}, indent=1, default=str)),
+                             (".md", markdown(rows, quick, mach))):
+            tmp = out_dir / (stem + suffix + ".tmp")
+            tmp.write_text(text)
+            tmp.replace(out_dir / (stem + suffix))
     print(f"wrote {out_dir / (stem + '.json')} and .md")
 
 

@@ -45,6 +45,11 @@ from rhjax.cellmesh import cell_mesh  # noqa: E402
 from rhjax.rop import (RK4_STABILITY, RopParams, initial_state, rk4_step, rop_lambda_max,  # noqa: E402
                        rop_steady_state_newton, rop_system, rop_vector_field, solve_rop)
 
+import inspect  # noqa: E402
+
+HAS_POLISH = "polish" in inspect.signature(solve_rop).parameters
+PLAIN = {"polish": False} if HAS_POLISH else {}  # plain RK4 to steady_tol (sweeps)
+
 PNAMES = ("D1", "a", "r", "p", "k1", "k2", "c", "D2", "b", "e")
 
 
@@ -56,9 +61,9 @@ def config(quick: bool) -> dict:
                     scipy_grid=[("LSODA", 1e-6, 1e-6), ("BDF", 1e-6, 1e-6)],
                     rk45=[(1e-6, 1e-6)], scipy_budget=5.0, step_n=2_000, batch=64, batch_steps=200,
                     repeats=3, hybrid_tol=1e-4)
-    return dict(n=286, dt_default_frac=None, dt_fracs=[0.5, 0.8, 0.95, 1.05], steady_default=1e-8,
-                steady_tols=[1e-6, 1e-7, 1e-10], steady_ref=1e-10, t_max=2e5,
-                adaptive_rtols=[1e-4, 1e-8], adaptive_solvers=["tsit5", "dopri5"], kv_rtols=[1e-6],
+    return dict(n=286, dt_default_frac=None, dt_fracs=[0.5, 0.8, 1.05], steady_default=1e-8,
+                steady_tols=[1e-6, 1e-10], steady_ref=1e-10, t_max=2e5,
+                adaptive_rtols=[1e-6], adaptive_solvers=["tsit5", "dopri5"], kv_rtols=[1e-6],
                 adaptive_max_steps=150_000, kv_max_steps=1_000,
                 scipy_grid=[("LSODA", 1e-4, 1e-8), ("LSODA", 1e-6, 1e-8), ("LSODA", 1e-8, 1e-8),
                             ("LSODA", 1e-6, 1e-6), ("LSODA", 1e-8, 1e-10), ("BDF", 1e-4, 1e-8),
@@ -299,24 +304,25 @@ def main():
         return record(dict(family="rhjax " + solver, label=label, solver=solver, status="ok",
                            wall_s=wall, run_s=max(wall - ct.compile_s, 1e-6), compile_s=ct.compile_s,
                            solve_rop_wall_time=s.wall_time, n_steps=s.n_steps, t_equilibrium=s.t_equilibrium,
-                           residual=s.residual, converged=s.converged, **kw), (s.Ra, s.Ri))
+                           residual=s.residual, converged=s.converged, polished=bool(getattr(s, "polished", False)),
+                           **kw), (s.Ra, s.Ri))
 
     log("rhjax RK4: dt sweep")
     for fr in C["dt_fracs"]:
         dt = fr * dt_lim
-        rhjax_run(f"dt={fr:g}·limit", "rk4", dt=dt, steady_tol=C["steady_default"])
+        rhjax_run(f"dt={fr:g}·limit", "rk4", dt=dt, steady_tol=C["steady_default"], **PLAIN)
     default_id = None
     for r in runs:
         if r["solver"] == "rk4" and abs(r["dt"] / dt_def_val - 1) < 1e-9:
             default_id = r["id"]
     if default_id is None:
-        default_id = rhjax_run("default", "rk4", dt=dt_def, steady_tol=C["steady_default"])["id"]
+        default_id = rhjax_run("default", "rk4", dt=dt_def, steady_tol=C["steady_default"], **PLAIN)["id"]
     runs[default_id]["label"] += " (default)"
     log("rhjax RK4: steady_tol sweep")
     for tol in C["steady_tols"]:
-        rhjax_run(f"steady_tol={tol:g}", "rk4", dt=dt_def, steady_tol=tol)
+        rhjax_run(f"steady_tol={tol:g}", "rk4", dt=dt_def, steady_tol=tol, **PLAIN)
     if C["steady_ref"] not in C["steady_tols"] and C["steady_ref"] != C["steady_default"]:
-        rhjax_run(f"steady_tol={C['steady_ref']:g}", "rk4", dt=dt_def, steady_tol=C["steady_ref"])
+        rhjax_run(f"steady_tol={C['steady_ref']:g}", "rk4", dt=dt_def, steady_tol=C["steady_ref"], **PLAIN)
     log("rhjax rk4-diffrax")
     rhjax_run("rk4-diffrax default", "rk4-diffrax", dt=dt_def, steady_tol=C["steady_default"])
     log("rhjax adaptive")
@@ -357,8 +363,17 @@ def main():
 
     # --- hybrid: RK4 to a loose tolerance, then Newton
     log("hybrid RK4 + Newton")
+    scene_id = default_id
+    if HAS_POLISH:  # solve_rop's own default: RK4 to polish_tol, then Newton (the scenes' setting)
+        for tol in sorted({C["steady_default"], 1e-10}, reverse=True):
+            r = rhjax_run(f"rk4 + Newton polish, steady_tol={tol:g}" + (" (default)" if tol == C["steady_default"]
+                                                                         else ""), "rk4", dt=dt_def, steady_tol=tol)
+            r["family"] = "rhjax rk4+polish (solve_rop)"
+            if tol == C["steady_default"]:
+                scene_id = r["id"]
+        runs[default_id]["label"] = runs[default_id]["label"].replace(" (default)", " (default dt, no polish)")
     h = rhjax_run(f"rk4 steady_tol={C['hybrid_tol']:g} + Newton 1e-12", "rk4", dt=dt_def,
-                  steady_tol=C["hybrid_tol"])
+                  steady_tol=C["hybrid_tol"], **PLAIN)
     if h["status"] == "ok":
         for k in range(2):  # first call compiles for this input; the second is the run cost
             tic = time.perf_counter()
@@ -369,7 +384,7 @@ def main():
             except Exception:  # noqa: BLE001
                 yh, ok = states[h["id"]], False
             tn = time.perf_counter() - tic
-        h.update(family="rhjax rk4+newton", newton_s=tn, run_s=h["run_s"] + tn, wall_s=h["wall_s"] + tn,
+        h.update(family="rhjax rk4+newton (manual)", newton_s=tn, run_s=h["run_s"] + tn, wall_s=h["wall_s"] + tn,
                  converged=ok, residual=1e-12 if ok else h["residual"])
         states[h["id"]] = (np.asarray(yh[0]), np.asarray(yh[1]))
 
@@ -493,15 +508,22 @@ def main():
         return [r for r in runs if r["family"].startswith(prefix) and r.get("converged") and "error" in r]
 
     scipy_rows, rhjax_rows, numba_rows = ok_rows("scipy"), ok_rows("rhjax"), ok_rows("numba")
-    e0 = runs[default_id].get("error")
-    matched = dict(default_label=runs[default_id]["label"], default_error=e0,
-                   default_run_s=runs[default_id].get("run_s"), default_wall_s=runs[default_id].get("wall_s"))
+    e0 = runs[scene_id].get("error")
+    matched = dict(default_label=runs[scene_id]["label"], default_error=e0,
+                   default_run_s=runs[scene_id].get("run_s"), default_wall_s=runs[scene_id].get("wall_s"),
+                   plain_rk4_label=runs[default_id]["label"], plain_rk4_error=runs[default_id].get("error"),
+                   plain_rk4_run_s=runs[default_id].get("run_s"))
     if e0 is not None:
         sc = [r for r in scipy_rows if r["error"] <= 2 * e0]
         if sc:
             best = min(sc, key=lambda r: r["run_s"])
             matched.update(scipy_best_label=best["label"], scipy_best_s=best["run_s"], scipy_best_error=best["error"],
-                           speedup_default_vs_scipy=best["run_s"] / runs[default_id]["run_s"])
+                           speedup_default_vs_scipy=best["run_s"] / runs[scene_id]["run_s"])
+        sc = [r for r in scipy_rows if r["error"] <= 2 * (runs[default_id].get("error") or 0)]
+        if sc:
+            best = min(sc, key=lambda r: r["run_s"])
+            matched.update(plain_rk4_scipy_best_label=best["label"], plain_rk4_scipy_best_s=best["run_s"],
+                           speedup_plain_rk4_vs_scipy=best["run_s"] / runs[default_id]["run_s"])
     levels = []
     for lev in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8):
         row = dict(error_at_most=lev)

@@ -125,8 +125,20 @@ def _register_extra_commands(sub) -> None:
         mod.register(sub)
 
 
+def _enable_compile_cache() -> None:
+    """Keep compiled programs between runs (~/.cache/rhjax/jax; RHJAX_NO_CACHE=1 turns it off):
+    the second `rhjax run` of a scene skips most of its compile time."""
+    if os.environ.get("RHJAX_NO_CACHE") == "1" or "JAX_COMPILATION_CACHE_DIR" in os.environ:
+        return
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "rhjax" / "jax"
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(cache)
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+
 def main(argv: list[str] | None = None) -> int:
+    # Single-threaded BLAS: OpenBLAS threads fight over small matrices on few cores (benchmarks/README.md).
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    _enable_compile_cache()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -375,7 +375,8 @@ def _max_growth(system: RopSystem, y) -> float:
     """Largest real part of the eigenvalues of the Jacobian of Eqs 2–3 at `y`.
 
     The 2N × 2N Jacobian is assembled analytically in numpy (no tracing or compilation) and its
-    spectrum computed densely (`numpy.linalg.eigvals`; ≈ 0.2 s at N = 286).
+    spectrum computed densely (`numpy.linalg.eigvals`; ≈ 0.4 s at N = 286 with one OpenBLAS thread,
+    several seconds when OpenBLAS threads oversubscribe a loaded 2-core machine).
     """
     P = system.params
     Ra, Ri = (np.asarray(u, dtype=float) for u in y)

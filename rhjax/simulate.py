@@ -64,8 +64,9 @@ ROP_METRIC_DOC = {
     "rop_peak_axial": "position of the highest Ra peak along the cell, 0 = basal end, 1 = apical end",
     "rop_peak_lateral": "position of the highest Ra peak across the cell, 0..1, 0.5 = centre",
     "auxin_gradient": "(max A - min A) / max A",
-    "t_equilibrium": "simulated time at which the steady-state criterion was met",
-    "residual": "max |dy/dt| at the returned state",
+    "t_equilibrium": "simulated RK4 time reached: where the Newton polish took over (default), or where the "
+                     "steady-state criterion was met without it",
+    "residual": "max|dy/dt| / max|y| at the returned state (1/s)",
 }
 
 

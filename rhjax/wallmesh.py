@@ -14,9 +14,7 @@ towards the clamped outline. Triangle is deterministic for a given input, so the
 always give the same mesh.
 
 **Clamping.** Every node on the outer outline is *clamped*: its position is fixed, and the bending
-stencil of a triangle with an edge on the outline uses a *mirror ghost* instead of the missing
-neighbour: the ghost is the reflection of the triangle's own opposite vertex through the vertical
-plane containing that edge. This makes the fitted surface even across the edge, i.e. the slope
+element prescribes the surface gradient on an outline edge as the reference frame, i.e. the slope
 normal to the edge is zero (a clamp, not a hinge); see `rhjax.shell.energy`.
 """
 
@@ -59,9 +57,9 @@ class TriMesh:
 
     - `nodes`: `(N, 2)` reference coordinates.
     - `triangles`: `(T, 3)` node indices, counter-clockwise.
-    - `fixed`: `(N,)` bool, clamped nodes (position and, through mirror ghosts, slope).
+    - `fixed`: `(N,)` bool, clamped nodes (position and, on outline edges, slope).
     - `opposite`: `(T, 3)` the vertex across edge k (edge k joins vertices k+1 and k+2, i.e. it is
-      opposite vertex k) in the neighbouring triangle, or -1 on the outline (a mirror ghost is used).
+      opposite vertex k) in the neighbouring triangle, or -1 on the outline (a clamped edge).
     - `region`: `(T,)` int, 1 inside the patch circle, 0 outside.
     - `patch_center`: `(2,)` centre of the patch (the origin for the patch/disc meshes).
     - `patch_radius`: radius of the patch circle, or `None` when the mesh has no patch.
@@ -190,7 +188,7 @@ def check_mesh(mesh: TriMesh, *, min_angle_bound: float = MIN_ANGLE_BOUND) -> Tr
         )
     )
     if not np.all(mesh.fixed[boundary_nodes]):
-        raise MeshError("every outline node must be clamped (free edges are not supported by the mirror ghosts)")
+        raise MeshError("every outline node must be clamped (free edges are not supported: outline edges are clamped)")
     return mesh
 
 

@@ -77,8 +77,15 @@ def test_fig2c_one_peak_further_apical(mesh, fig2a):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="model disagreement: on the default 12.8×3.2 cell (set by the 20 % "
-                   "gradient) A = 1.3 gives ONE central peak (axial 0.530); several peaks need a cell ≥ ~24 long")
+@pytest.mark.xfail(strict=True, reason=(
+    "model disagreement, no principled geometry/IC fixes it (Table 1 rates kept). On the default 12.8×3.2 cell "
+    "(fixed by the ~20 % gradient: g ≈ (L/D_a)/(L/D_a + 1/(s_out·h_sink)), h_sink = one compartment row) A = 1.3 "
+    "gives ONE peak on mesh seeds 0,1,2, and so do A = 1.4–2.0 (seed 0), zero-ROP start, 10 %/30 % noise, and "
+    "RK4 started from 2- or 3-spike states (all coarsen to one); the 2-spike equilibrium Newton finds is a saddle "
+    "(max Re λ ≈ +0.018/s, 3 spikes +0.11/s). Several peaks need cell area ≳ 65 (e.g. 15.4×4.4, 14.1×4.7), where "
+    "the one-row sink gives a 27–32 % gradient, the Fig 2A patch sits at 0.30–0.43 of the length, and whether "
+    "A = 1.2 gives 1 or 2 peaks and A = 1.3 1 or 2 changes with the mesh seed (the 1→2 transition in A is "
+    "narrower than the seed-to-seed spread). Table in the molecular-model report."))
 def test_fig2d_several_peaks(mesh):
     met = _constant(mesh, 1.3)
     print("A=1.3:", met)

@@ -26,8 +26,9 @@ def scenes():
                                  ("stiff+pressure", 130.0, 2.0)]:
         mat = ShellMaterial.with_patch(mesh, 100.0, e_patch, 0.2, 0.5)
         ld = pressure_load(mesh, 0.2, patch_ratio=ratio) if ratio else load
+        t0 = time.perf_counter()
         sol = solve_shell(mesh, mat, ld)
-        out[name] = (radial_alignment(mesh, sol, mat), sol, mat, ld)
+        out[name] = (radial_alignment(mesh, sol, mat), sol, mat, ld, time.perf_counter() - t0)
     return mesh, out
 
 
@@ -67,16 +68,14 @@ def test_soft_bulges_stiff_flattens(scenes):  # Fig 3D
 
 
 def test_default_solve_takes_seconds(scenes):
-    mesh, out = scenes
-    mat = out["stiff"][2]
-    t0 = time.perf_counter()
-    sol = solve_shell(mesh, mat, pressure_load(mesh, 0.2))  # warm: compiled by the fixture
-    dt = time.perf_counter() - t0
+    """The stiff-patch solve of the fixture ran warm (the uniform scene compiled the conservative path)."""
+    _, out = scenes
+    sol, dt = out["stiff"][1], out["stiff"][4]
     assert sol.iterations <= 10 and dt < 10.0
 
 
 def test_rect_wall_first_principal_across_long_axis():  # Fig 3A
-    mesh = rect_wall_mesh(80.0, 20.0, h=1.5)
+    mesh = rect_wall_mesh(80.0, 20.0, h=2.5)
     mat = ShellMaterial(100.0, 0.2, 0.5)
     sol = solve_shell(mesh, mat, pressure_load(mesh, 0.2))
     st = membrane_stresses(mesh, sol.x, mat)

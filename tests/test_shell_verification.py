@@ -7,9 +7,12 @@ import pytest
 from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
+import scipy.sparse.linalg as spla
+
 from rhjax.alignment import radial_alignment
-from rhjax.shell import NewtonOptions, ShellMaterial, pressure_load, solve_shell
-from rhjax.wallmesh import disc_mesh, patch_mesh
+from rhjax.shell import ShellMaterial, get_system, pressure_load, shell_params, solve_shell
+from rhjax.sparse import to_scipy
+from rhjax.wallmesh import disc_mesh, patch_mesh, square_plate_mesh
 
 
 def _radial_profile(mesh, sol):
@@ -22,36 +25,71 @@ def _center_w(mesh, sol):
     return float(w[np.argmin(r)])
 
 
-def _plate_case(h, grading):
-    """Small-deflection clamped circular plate: w0 = q a⁴/(64 D) (Timoshenko & Woinowsky-Krieger,
-    Theory of Plates and Shells, 2nd ed. 1959, §15 eq. (62)). w0/t = 1e-3, so membrane action is negligible."""
-    a, t, E, nu = 10.0, 0.5, 100.0, 0.3
+def _linear_plate(mesh, E=100.0, nu=0.3, t=0.5, q=1e-4):
+    """Small-deflection (linear) plate: one solve K u = f with the shell tangent at the flat reference, where
+    it is exactly the discrete Kirchhoff plate (bending) plus the in-plane membrane block. Returns the
+    centre deflection divided by q a⁴/D, a = the disc radius / the square's side (10 µm here)."""
+    system, fns = get_system(mesh, False)
+    params = shell_params(ShellMaterial(E, nu, t), pressure_load(mesh, q, atmospheric_offset=False))
+    r, data = fns.residual_and_tangent(jnp.zeros(system.n_free), params)
+    du = spla.spsolve(to_scipy(data, system.pattern).tocsc(), -np.asarray(r))
+    w = np.zeros(mesh.n_nodes)
+    w[~mesh.fixed] = du[2::3]
     D = E * t**3 / (12 * (1 - nu**2))
-    q = 1e-3 * t * 64 * D / a**4
-    mesh = disc_mesh(a, h, grading=grading)
-    sol = solve_shell(mesh, ShellMaterial(E, nu, t), pressure_load(mesh, q, atmospheric_offset=False),
-                      options=NewtonOptions(initial_guess="flat"))
-    return _center_w(mesh, sol), q * a**4 / (64 * D)
+    return float(w[np.argmin(np.hypot(*mesh.nodes.T))]) / (q * 10.0**4 / D)
 
 
-KNOWN_PLATE_DEFECT = (
-    "bending-dominated plate is +6-7 % too soft and does not converge with h (measured +5.8/+6.1/+5.5 % at "
-    "h = 1/0.7/0.5, graded; +6.8/+6.6 % uniform): the 6-node quadratic-fit curvature fails the force patch "
-    "test on unstructured meshes (sum_e A_e C_e,i != 0 at interior nodes). Membrane regime unaffected."
-)
+#: Clamped circular plate, uniform q: w0 = q a⁴/(64 D) (Timoshenko & Woinowsky-Krieger, Theory of Plates and
+#: Shells, 2nd ed. 1959, §15 eq. (62)).
+CIRCLE = 1 / 64
+#: Clamped square plate, side a, ν = 0.3: w_c = 0.00126 q a⁴/D (Timoshenko & Woinowsky-Krieger, Table 35);
+#: 0.00126532 to six digits (Taylor & Govindjee 2004, Commun. Numer. Meth. Engng 20:757).
+SQUARE = 0.00126532
+
+# Bending element history (rhjax.shell.energy). The former 6-point quadratic-fit curvature (Phaal & Calladine)
+# failed the force patch test and did not converge: disc +5.8/+6.1/+5.5 % (graded h = 1/0.7/0.5), +6.8/+6.6 %
+# uniform; square plate +15.2/+8.6 % (unstructured h = 1/0.5), +95/+79 % criss-cross n = 8/16, +68 % union jack
+# n = 16; only the translation-invariant right-triangle grid converged (+17.2/+4.4/+1.1 %, n = 8/16/32), which
+# showed the mirror-ghost clamp itself was right. The divergence-form element converges as h² on every mesh
+# (numbers in the tests below).
 
 
-@pytest.mark.xfail(reason=KNOWN_PLATE_DEFECT, strict=True)
-def test_clamped_plate_small_deflection_coarse():
-    w, ref = _plate_case(1.0, 2.0)
-    assert abs(w / ref - 1) < 0.02
+def test_clamped_circular_plate_small_deflection():
+    """Graded unstructured disc, h = 0.7 (1417 nodes): measured +1.53 % (h = 1: +2.98 %, h = 0.5: +0.80 %)."""
+    c = _linear_plate(disc_mesh(10.0, 0.7, grading=2.0))
+    assert abs(c / CIRCLE - 1) < 0.02
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason=KNOWN_PLATE_DEFECT, strict=True)
-def test_clamped_plate_small_deflection_fine():
-    w, ref = _plate_case(0.4, 2.0)
-    assert abs(w / ref - 1) < 0.01
+def test_clamped_circular_plate_converges():
+    """Graded disc h = 1/0.7/0.5: measured +2.98/+1.53/+0.80 % (order ≈ 1.9); uniform h = 0.5: +0.71 %."""
+    err = np.array([_linear_plate(disc_mesh(10.0, h, grading=2.0)) / CIRCLE - 1 for h in (1.0, 0.7, 0.5)])
+    assert np.all(np.abs(err[1:]) < np.abs(err[:-1]))
+    assert abs(err[-1]) < 0.01
+    order = np.log(err[0] / err[-1]) / np.log(2.0)
+    assert order > 1.5
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "pattern, ns, bound",
+    [
+        # measured +40.8/+10.4/+2.73 % (n = 8/16/32; order 2)
+        ("right", (8, 16, 32), 0.03),
+        # measured +16.9/+4.23 % (n = 8/16)
+        ("crisscross", (8, 16), 0.05),
+        # measured +8.61/+2.20 % (n = 16/32)
+        ("unionjack", (16, 32), 0.025),
+        # Triangle, uniform h = 1/0.5/0.345: measured +13.3/+3.47/+1.83 %
+        ("unstructured", (10, 20, 29), 0.02),
+    ],
+)
+def test_clamped_square_plate_table35(pattern, ns, bound):
+    """Structured and unstructured meshes of the clamped square all converge (h², from the soft side)."""
+    err = np.array([_linear_plate(square_plate_mesh(n, 10.0, pattern)) / SQUARE - 1 for n in ns])
+    assert np.all(err > 0) and np.all(np.diff(err) < 0)
+    assert err[-1] < bound
+    assert err[-2] / err[-1] > 0.7 * (ns[-1] / ns[-2]) ** 2
 
 
 def hencky_coefficient(nu):
@@ -90,7 +128,7 @@ def test_hencky_membrane_large_deflection():
     a, t, E, nu = 10.0, 0.01, 100.0, 0.3
     c, _ = hencky_coefficient(nu)
     q = (0.05 / c) ** 3 * E * t / a
-    mesh = disc_mesh(a, 1.0, grading=2.0)
+    mesh = disc_mesh(10.0, 0.7, grading=2.0)  # the plate test's mesh: its compiled system is reused
     sol = solve_shell(mesh, ShellMaterial(E, nu, t), pressure_load(mesh, q, atmospheric_offset=False))
     ref = c * a * (q * a / (E * t)) ** (1 / 3)
     assert abs(_center_w(mesh, sol) / ref - 1) < 0.02
@@ -157,8 +195,7 @@ def paper_disc():
 def test_paper_regime_against_axisymmetric_svk(paper_disc):
     mesh, sol, (R, r, z) = paper_disc
     assert abs(_center_w(mesh, sol) / z[0] - 1) < 0.01
-    # whole profile, compared at the deformed radius: measured max 1.6 % of w0, in the clamp boundary layer
-    # (where the bending defect of KNOWN_PLATE_DEFECT shows); bound 2 %.
+    # whole profile, compared at the deformed radius (max deviation in the clamp boundary layer); bound 2 %.
     x = np.asarray(sol.x)
     assert np.max(np.abs(x[:, 2] - np.interp(np.hypot(x[:, 0], x[:, 1]), r, z))) < 0.02 * z[0]
 

@@ -1,30 +1,38 @@
-"""Total-Lagrangian St Venant-Kirchhoff thin-shell energy, written once at element level.
+"""Total-Lagrangian St Venant-Kirchhoff thin shell energy, written once at element level.
 
-**Discretisation.** One element per triangle, with an 18-dof stencil: the triangle's own vertices
-(slots 0-2) and the three vertices across its edges (slot 3+k is across edge k, the edge opposite
-vertex k). Positions only: no rotations, no edge directors.
+**Discretisation.** One element per triangle, with a 12-node (36-dof) stencil: the triangle's own
+vertices (slots 0-2), the three apexes across its edges (slot 3+k is across edge k, the edge opposite
+vertex k) and, for each edge k, the two further apexes of that neighbour (slots 6+2k, 7+2k).
+Positions only: no rotations, no edge directors.
 
 - *Membrane* (slots 0-2): constant-strain triangle. With `F = [q1-q0, q2-q0] Dm⁻¹` (3×2, reference
   coordinates x, y of the flat wall), the Green-Lagrange strain of the mid-surface is
   `E_m = ½(FᵀF − I)` and the energy is `A · t · W(E_m)`.
-- *Bending* (all 6 slots): the deformed mid-surface is fitted by the unique quadratic through the 6
-  stencil points, in the reference coordinates (Phaal & Calladine 1992, IJNME 35:955, "a simple class
-  of finite elements for plate and shell problems"; cf. the BPT/EBST rotation-free triangles of
-  Oñate & Zárate 2000, IJNME 47:557). Its second derivatives `q_,αβ` are constant on the element and
-  the second fundamental form is `b_αβ = q_,αβ · n`, n the unit normal of the deformed triangle. The
-  reference is flat, so the change of second fundamental form is `ΔII = b` and the energy is
-  `A · (t³/12) · W(b)`. The fit is exact for quadratic surfaces, so the element passes the
-  constant-curvature patch test on any mesh (the hinge and mid-edge-average operators do not).
+- *Bending*: constant curvature per triangle in *divergence form* (the BST idea of Oñate & Zárate 2000,
+  IJNME 47:557, with a better edge gradient): by the divergence theorem in reference coordinates,
+  `∫_A r_,αβ dA = ∮ r_,α ν_β ds`, so `B_αβ = (1/A) Σ_k ℓ_k ν_kβ r_,α(m_k) · n`, with ℓ_k, ν_k the
+  reference length and outward normal of edge k, m_k its midpoint and n the unit normal of the deformed
+  triangle; `b = sym(B)` is the second fundamental form (= ΔII, the reference being flat) and the
+  energy is `A · (t³/12) · W(b)`. The edge gradient `r_,α(m_k)` is the gradient at the midpoint of the
+  least-squares quadratic through the edge's patch (both triangles and all their apexes, ≤ 8 nodes), one
+  value per edge shared by both triangles. Hence
+  * *consistency*: b is exact for quadratic surfaces (the fit is, and the midpoint rule integrates the
+    linear gradient exactly along straight edges) on any mesh;
+  * *force patch test*: `Σ_e A_e ∂b_e/∂q_i = 0` at every free node (interior edges cancel in pairs),
+    so a constant moment field is in equilibrium.
+  The former 6-point quadratic fit per triangle (Phaal & Calladine 1992) had the first property but not
+  the second: it converged to a ~6 % too soft plate on unstructured meshes (and +80-95 % on criss-cross
+  grids). This element converges as h² on all of them (tests/test_shell_verification.py).
 - `W(M) = λ'/2 (tr M)² + μ M:M` with the plane-stress Lamé constants λ' = Eν/(1−ν²), μ = E/(2(1+ν)),
   so the bending part is exactly Kirchhoff's `D/2 [(tr κ)² − 2(1−ν) det κ]`, D = Et³/(12(1−ν²)).
 
-**Clamp.** On the outline the missing neighbour is a *mirror ghost*: slot 3+k gathers the element's
-own vertex k and reflects it through the vertical plane of edge k. The quadratic is then even across
-the edge: zero normal slope (a clamp), and the mirror is linear, so autodiff differentiates through it.
+**Clamp.** On an outline edge the edge gradient is prescribed as the reference frame, `r_,α = e_α`
+(the edge nodes are fixed and the slope normal to the edge is zero): a clamp, not a hinge. Its term
+`(ℓ_k ν_kβ / A) n_α` has no dof dependence (`ShellGeometry.clamp`).
 
-**Layout.** Structure-of-arrays, element axis last (jax-notes §2): the stencil positions are `X (18, T)`
+**Layout.** Structure-of-arrays, element axis last (jax-notes §2): the stencil positions are `X (36, T)`
 (row = 3·slot + component). Everything below is elementwise over T, so the per-element gradient is the
-gradient of the *sum* and the 18 Hessian columns are 18 `jvp`s of it.
+gradient of the *sum* and the 36 Hessian columns are 36 `jvp`s of it.
 """
 
 from __future__ import annotations

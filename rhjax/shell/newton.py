@@ -1,6 +1,6 @@
 """Newton solver for the shell equilibrium: `solve_shell`, the one entry point.
 
-Each Newton step runs one jitted call (element residuals + 18 SoA jvps + `segment_sum` into the fixed
+Each Newton step runs one jitted call (element residuals + 36 SoA jvps + `segment_sum` into the fixed
 CSR pattern) and one host SuperLU factorisation. The loop itself is Python (host factorisation).
 
 **The flat start.** A flat membrane has only bending (D-level) out-of-plane stiffness, so a plain Newton
