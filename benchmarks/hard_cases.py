@@ -168,7 +168,7 @@ def _rop_grad(quick):
     """Implicit ROP equilibrium (custom_root): d(total active ROP)/d k2, must be finite."""
     from rhjax.rop import RopParams, rop_steady_state_newton
 
-    out, (mesh, params, sol) = _rop()
+    out, (mesh, params, sol) = _rop(solver="kvaerno5")  # the default RK4 step oscillates on this cell
     area = jnp.asarray(mesh.area)
 
     def total(k2):

@@ -165,5 +165,46 @@ plt.xlabel("wall time (s)"); plt.ylabel("radial alignment")
 result("alignment_change_last_refinement", abs(out[-1][1] - out[-2][1]))''',
 ])
 
-for name, n in [("01_rop_model", rop), ("02_wall_mechanics", wall), ("04_accuracy_vs_cost", acc)]:
+trade = nb([
+"md:# The softening / pressure trade-off (paper Fig 4B/4D)\n\nHow much extra pressure does a softened patch need before the stress around it turns radial? rhjax answers with implicit gradients through the shell equilibrium: one forward Newton solve plus one adjoint solve per gradient, then a safeguarded Newton search on the scalar alignment.",
+SETUP,
+"md:## Gradients of the alignment through the equilibrium\n\nThe implicit gradient is checked against a central finite difference.",
+'''from rhjax.implicit import wall_model
+from rhjax.threshold import threshold_pressure, threshold_curve, bisection
+model = wall_model(h=4.0 if QUICK else 1.5)
+theta = model.params(E_ratio=0.7, P_ratio=2.0)
+a, g, u, info = model.alignment_and_grad(theta)
+eps = 1e-5
+fd = (model.alignment_value(theta.replace(P_ratio=2.0 + eps))[0] - model.alignment_value(theta.replace(P_ratio=2.0 - eps))[0]) / (2 * eps)
+print(f"alignment {a:+.5f}; d/dP_ratio implicit {float(g.P_ratio):.6e}, finite difference {fd:.6e}; d/dE_ratio {float(g.E_ratio):.4e}")
+result("dalign_dP_rel_error", abs(float(g.P_ratio) - fd) / abs(fd))''',
+"md:## The threshold pressure for a softened patch: gradient search vs bisection",
+'''r = threshold_pressure(0.7, model=model)
+print(r)
+result("P_star_E0.7", r.P_star)''',
+"md:## The whole curve P*(E ratio), continued from point to point",
+'''E_ratios = np.array([0.7, 0.8]) if QUICK else np.linspace(0.5, 1.0, 6)[:-1]
+curve = threshold_curve(E_ratios, model=model)
+plt.figure(figsize=(4.5, 3.4))
+plt.plot(curve["E_ratio"], curve["P_star"], "o-")
+plt.xlabel("patch / wall Young's modulus"); plt.ylabel("threshold pressure ratio P*")
+plt.title("radial above the curve")
+print({k: np.round(v, 4) for k, v in curve.items() if isinstance(v, np.ndarray)})
+result("threshold_points", int(np.sum(curve["converged"])))
+result("P_star_decreases_with_E", float(np.all(np.diff(curve["P_star"]) < 0)))''',
+"md:## A vmap scan heat map of the alignment",
+'''from rhjax.implicit import shell_point_fn
+from rhjax.scan import run_scan
+import tempfile
+axes_ = {"E_ratio": np.linspace(0.6, 1.3, 3 if QUICK else 8), "P_ratio": np.linspace(1.0, 3.0, 3 if QUICK else 9)}
+grid = run_scan("alignment", shell_point_fn(model), axes_, os.path.join(tempfile.mkdtemp(), "scan.h5"),
+                batch_size=9, shard=False, progress=False)
+key = "alignment"
+plt.figure(figsize=(4.8, 3.6))
+plt.pcolormesh(axes_["P_ratio"], axes_["E_ratio"], grid[key], cmap="coolwarm", vmin=-0.2, vmax=0.2, shading="nearest")
+plt.colorbar(label="radial alignment"); plt.xlabel("pressure ratio"); plt.ylabel("E ratio")
+result("scan_points_done", grid["done"].sum())''',
+])
+
+for name, n in [("01_rop_model", rop), ("02_wall_mechanics", wall), ("03_tradeoff", trade), ("04_accuracy_vs_cost", acc)]:
     nbf.write(n, HERE / f"{name}.ipynb")

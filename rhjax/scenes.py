@@ -286,3 +286,43 @@ register(Scene(
     _MAT | _PRS | {"pressure_sweep"}, _SOFT, quick=dict(_SHELL_QUICK, sweep_points=4),
     paper="Fig 4D: a large pressure difference is needed to turn the pattern radial.",
 ))
+
+#: Parameters of the coupled auxin → ROP → wall chain (rhjax.coupled): cell 12.8 × 3.2 length units ↦ wall
+#: 80 × 20 µm (1 length unit = 6.25 µm); the fixed auxin/ROP parameters are those of fig2a.
+COUPLED_PARAMS: dict[str, ParamSpec] = {
+    "n_compartments": ParamSpec(286, "1", "compartments of the cell mesh (ROP model)", lo=20, hi=20000),
+    "mesh_seed": ParamSpec(0, "1", "seed of the cell mesh", lo=0, hi=2**31 - 1),
+    "h": ParamSpec(3.0, "µm", "far-field edge length of the 80 x 20 µm wall mesh", lo=0.2, hi=5.0),
+    "grading": ParamSpec(1.5, "1", "far-field / outline edge length ratio", lo=1.0, hi=50.0),
+    "s_in": ParamSpec(0.25, "conc/s", "auxin production at the basal source", **_NONNEG),
+    "k2": ParamSpec(0.015, "1/(conc^3 s)", "auxin-dependent ROP auto-activation", **_NONNEG),
+    "Ra_half": ParamSpec(5.0, "conc", "coupling law: active ROP at which the switch s is 1/2", **_POS),
+    "Ra_width": ParamSpec(0.5, "conc", "coupling law: width of the sigmoid switch s", **_POS),
+    "E_ratio": ParamSpec(1.0, "1", "Young's modulus where s = 1 / background (E = E0 (1 + (E_ratio - 1) s))",
+                         lo=1e-3, hi=1e3),
+    "P_ratio": ParamSpec(1.0, "1", "turgor where s = 1 / background turgor", lo=1e-3, hi=1e3),
+    "E": ParamSpec(100.0, "MPa", "background Young's modulus", **_POS),
+    "turgor": ParamSpec(0.2, "MPa", "background turgor (load = turgor - 1 atm)", **_POS),
+    "nu": ParamSpec(0.2, "1", "Poisson ratio", lo=-1.0, hi=0.5, lo_open=True, hi_open=True),
+    "thickness": ParamSpec(0.5, "µm", "wall thickness", lo=1e-3, hi=100.0),
+}
+PARAM_SPECS["coupled"] = COUPLED_PARAMS
+
+_COUPLED = frozenset({"auxin_transport", "rop", "shell", "coupling"})
+_COUPLED_QUICK = dict(h=4.0, grading=2.0)
+
+register(Scene(
+    "coupled-soft", "coupled", "auxin -> ROP patch -> softened wall where ROP is active: circumferential stress",
+    _COUPLED, dict(E_ratio=0.7), quick=_COUPLED_QUICK,
+    paper="Beyond the paper (its 'main challenge'): ROP-driven loosening gives the fig3b pattern at the ROP patch.",
+))
+register(Scene(
+    "coupled-stiff", "coupled", "auxin -> ROP patch -> stiffened wall where ROP is active: radial stress",
+    _COUPLED, dict(E_ratio=1.3), quick=_COUPLED_QUICK,
+    paper="Beyond the paper: ROP-driven stiffening gives the fig3c pattern at the ROP patch.",
+))
+register(Scene(
+    "coupled-pressure", "coupled", "auxin -> ROP patch -> extra outward force where ROP is active: radial stress",
+    _COUPLED, dict(P_ratio=2.0), quick=_COUPLED_QUICK,
+    paper="Beyond the paper: ROP-driven extra pressure gives the fig4a pattern at the ROP patch.",
+))

@@ -135,4 +135,11 @@ def _run_shell(scene, p) -> SceneResult:
     return run_wall_scene(scene, p)
 
 
-RUNNERS: dict[str, Callable[[_scenes.Scene, dict], SceneResult]] = {"rop": _run_rop, "shell": _run_shell}
+def _run_coupled(scene, p) -> SceneResult:
+    from .simulate_coupled import run_coupled_scene
+
+    return run_coupled_scene(scene, p)
+
+
+RUNNERS: dict[str, Callable[[_scenes.Scene, dict], SceneResult]] = {"rop": _run_rop, "shell": _run_shell,
+                                                                     "coupled": _run_coupled}

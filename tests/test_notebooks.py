@@ -5,7 +5,6 @@ import re
 from pathlib import Path
 
 import nbformat
-import pytest
 from nbclient import NotebookClient
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
@@ -51,7 +50,9 @@ def test_accuracy_notebook(tmp_path):
     assert r["alignment_change_last_refinement"] < 0.02
 
 
-@pytest.mark.skipif(not (NOTEBOOKS / "03_tradeoff.ipynb").exists(), reason="trade-off notebook not built yet")
 def test_tradeoff_notebook(tmp_path):
     r = _execute("03_tradeoff.ipynb", tmp_path)
-    assert r["threshold_points"] >= 2
+    assert r["dalign_dP_rel_error"] < 1e-5
+    assert 1.2 < r["P_star_E0.7"] < 4.0
+    assert r["threshold_points"] == 2 and r["P_star_decreases_with_E"] == 1.0
+    assert r["scan_points_done"] == 9

@@ -67,11 +67,12 @@ def test_soft_bulges_stiff_flattens(scenes):  # Fig 3D
     assert wc["stiff"] < wc["uniform"]
 
 
-def test_default_solve_takes_seconds(scenes):
-    """The stiff-patch solve of the fixture ran warm (the uniform scene compiled the conservative path)."""
+def test_default_solve_converges_in_few_newton_steps(scenes):
+    """The default patch converges from the membrane guess without load continuation. Its wall time is
+    measured in benchmarks/shell_accuracy.py, not asserted here (shared machines are noisy)."""
     _, out = scenes
-    sol, dt = out["stiff"][1], out["stiff"][4]
-    assert sol.iterations <= 10 and dt < 10.0
+    sol = out["stiff"][1]
+    assert sol.iterations <= 10 and sol.load_steps == 1
 
 
 def test_rect_wall_first_principal_across_long_axis():  # Fig 3A

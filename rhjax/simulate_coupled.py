@@ -1,0 +1,137 @@
+"""Coupled scenes (kind "coupled"): auxin → ROP patch → wall fields → stress pattern (rhjax.coupled).
+
+Metrics: where the mechanics sees the patch (`patch_axial`, `patch_lateral`, `patch_radius`) against
+where the ROP model puts it (`rop_peak_axial`, `rop_peak_lateral`), the alignment around it and its
+uniform-wall reference, solver status, and the cost of the chain relative to its two parts.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import numpy as np
+
+from .simulate import SceneResult
+
+COUPLED_METRIC_DOC = {
+    "patch_axial": "centre of the patch the mechanics sees (s-weighted centroid of the wall), 0 = basal, 1 = apical",
+    "patch_lateral": "the same across the cell, 0..1, 0.5 = centre",
+    "patch_radius": "equivalent-circle radius sqrt(sum A s / pi) of the ROP-switched wall area",
+    "rop_peak_axial": "position of the highest Ra peak along the cell (ROP model, rhjax.patterns), 0 = basal",
+    "rop_peak_lateral": "position of the highest Ra peak across the cell (ROP model)",
+    "radial_alignment": "area-weighted (smooth annulus R..1.5R about the found patch) mean of "
+                        "(s_rr - s_tt)/(s_rr + s_tt): +1 radial, -1 circumferential (rhjax.coupled)",
+    "radial_alignment_uniform": "the same metric and annulus for the uniform wall (E_ratio = P_ratio = 1)",
+    "radial_alignment_sharp": "the rhjax.alignment metric with the hard annulus about the found patch",
+    "newton_iterations": "shell Newton steps (coupled wall)",
+    "rop_residual": "relative ROP residual max|dy/dt| / max|y| after the Newton",
+    "t_rop": "time of the ROP part: auxin + ROP Newton + interpolation + coupling law (compiled, s)",
+    "t_wall": "time of the wall part: shell Newton + alignment given the fields (compiled, s)",
+    "t_total": "time of the whole chain (compiled, s)",
+    "cost_ratio": "t_total / (t_rop + t_wall)",
+    "t_rop_reference": "one-off RK4 (+ polish) ROP solve that seeds the Newton basin, with compile (s)",
+}
+
+
+def _theta(p):
+    from .coupled import CoupledParams
+
+    return CoupledParams(**{k: p[k] for k in ("s_in", "k2", "E_ratio", "P_ratio", "Ra_half", "Ra_width", "E",
+                                               "turgor", "nu", "thickness")})
+
+
+def run_coupled_scene(scene, p) -> SceneResult:
+    from .coupled import coupled_model
+    from .patterns import rop_metrics
+    from .rop import RopParams
+    from .shell.energy import ShellMaterial
+    from .shell.stress import membrane_stresses
+
+    tic = time.perf_counter()
+    model = coupled_model(p["h"], p["grading"], p["n_compartments"], p["mesh_seed"])
+    theta = _theta(p)
+    out, uni = model.run(theta)
+    rm = rop_metrics(model.cell, out.Ra, out.Ri, out.auxin, None, RopParams(k2=float(theta.k2)))
+    ax, lat = model.axial_lateral(out.center)
+    timing = model.timed_parts(theta)
+    metrics = {"patch_axial": ax, "patch_lateral": lat, "patch_radius": float(out.radius),
+               "rop_peak_axial": float(rm["rop_peak_axial"]), "rop_peak_lateral": float(rm["rop_peak_lateral"]),
+               "rop_peaks": float(rm["rop_peaks"]),
+               "radial_alignment": float(out.alignment), "radial_alignment_uniform": float(uni.alignment),
+               "radial_alignment_sharp": model.sharp_alignment(out, theta),
+               "newton_iterations": float(out.info.iterations), "residual": float(out.info.residual_norm),
+               "rop_residual": float(out.rop_residual), **timing,
+               "cost_ratio": timing["t_total"] / (timing["t_rop"] + timing["t_wall"]),
+               "t_rop_reference": model.t_rop_reference, "scale_um_per_length": model.scale}
+    mesh = model.wall
+    mat = ShellMaterial(np.asarray(out.E), float(theta.nu), float(theta.thickness))
+    x = np.asarray(model.positions(out.u))
+    st = membrane_stresses(mesh, x, mat)
+    cell = model.cell
+    groups = {
+        "rop": {"Ra": np.asarray(out.Ra), "Ri": np.asarray(out.Ri), "auxin": np.asarray(out.auxin)},
+        "mesh": {"vertices": cell.vertices, "poly_vertices": cell.poly_vertices, "poly_offsets": cell.poly_offsets,
+                 "centroids": cell.centroids, "area": cell.area},
+        "shell": {"nodes": mesh.nodes, "nodes_deformed": x, "triangles": mesh.triangles,
+                  "sigma_principal": np.asarray(st.sigma_principal),
+                  "sigma_directions": np.asarray(st.sigma_directions),
+                  "E": np.asarray(out.E), "p": np.asarray(out.p)},
+        "coupling": {"Ra_tri": np.asarray(out.Ra_tri), "s": np.asarray(out.s), "center": np.asarray(out.center),
+                     "radius": np.asarray(out.radius), "kernel_length": np.asarray(model.kernel_length)},
+    }
+    metrics["wall_time"] = time.perf_counter() - tic
+    metrics = {k: float(v) for k, v in metrics.items()}
+    units = {k: s.unit for k, s in scene.specs().items()} | {
+        "patch_radius": "µm", "t_rop": "s", "t_wall": "s", "t_total": "s", "wall_time": "s", "t_rop_reference": "s",
+        "residual": "µN", "rop/Ra": "conc", "rop/Ri": "conc", "rop/auxin": "conc", "mesh/centroids": "length",
+        "shell/nodes": "µm", "shell/nodes_deformed": "µm", "shell/sigma_principal": "MPa", "shell/E": "MPa",
+        "shell/p": "MPa", "coupling/Ra_tri": "conc", "coupling/center": "µm", "coupling/radius": "µm",
+        "coupling/kernel_length": "length", "scale_um_per_length": "µm/length"}
+    descriptions = {k: s.description for k, s in scene.specs().items()} | COUPLED_METRIC_DOC | {
+        "coupling/Ra_tri": "active ROP interpolated to wall triangle centroids (normalised Gaussian kernel)",
+        "coupling/s": "coupling switch sigmoid((Ra_tri - Ra_half)/Ra_width)",
+        "shell/p": "applied load per triangle (turgor field - 1 atm)"}
+
+    def plot(path):
+        plot_coupled(model, groups, metrics, path, title=f"{scene.name}: {scene.summary}")
+
+    return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot, mesh)
+
+
+def plot_coupled(model, groups, metrics, path, *, title=""):
+    """ROP map on the cell, wall E field, and the first-principal-stress line field around the found patch."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .plotting import _line_field_panel, field_on_cells
+
+    cpl, sh = groups["coupling"], groups["shell"]
+    c, R = np.asarray(cpl["center"]), float(cpl["radius"])
+    fig, axes = plt.subplots(3, 1, figsize=(9, 10), constrained_layout=True)
+    field_on_cells(axes[0], model.cell, groups["rop"]["Ra"], cmap="inferno", label="active ROP Ra (conc)")
+    axes[0].plot(metrics["rop_peak_axial"] * model.cell.length, metrics["rop_peak_lateral"] * model.cell.width,
+                 "c+", ms=12, mew=2, label="ROP peak")
+    cc = model.to_cell(c[None, :])[0]
+    axes[0].plot(cc[0], cc[1], "wx", ms=10, mew=2, label="patch seen by the wall")
+    axes[0].legend(loc="upper right", fontsize=8)
+    axes[0].set_title("ROP equilibrium (cell, length units; basal left)")
+    mesh = model.wall
+    tp = axes[1].tripcolor(mesh.nodes[:, 0], mesh.nodes[:, 1], mesh.triangles, facecolors=sh["E"], cmap="coolwarm")
+    fig.colorbar(tp, ax=axes[1], shrink=0.8, pad=0.02).set_label("E (MPa)")
+    t = np.linspace(0, 2 * np.pi, 200)
+    for k in (1.0, 1.5):
+        axes[1].plot(c[0] + k * R * np.cos(t), c[1] + k * R * np.sin(t), "k--", lw=0.8)
+    axes[1].set_aspect("equal")
+    axes[1].set_title(f"wall E field (µm); found patch R = {R:.2f} µm, annulus R..1.5R", fontsize=9)
+    m2 = dataclasses.replace(mesh, patch_center=c, patch_radius=R)
+    ext = (c[0] - 3 * R, c[0] + 3 * R, max(-model.W / 2, c[1] - 3 * R), min(model.W / 2, c[1] + 3 * R))
+    _line_field_panel(axes[2], m2, sh, ext, 15,
+                      f"σ1 lines around the found patch: alignment {metrics['radial_alignment']:+.3f} "
+                      f"(uniform {metrics['radial_alignment_uniform']:+.3f})")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -1,0 +1,82 @@
+"""The coupled chain auxin → ROP → wall (rhjax.coupled): patch location, stress rules, end-to-end gradients.
+
+Fast tier: one coarse model (h = 4 µm wall, ~540 triangles) and one compiled value-and-gradient program
+(`share_compiled`): every value below, the FD values included, comes from it.
+"""
+
+import numpy as np
+import pytest
+
+from rhjax.coupled import CoupledParams, coupled_model
+
+H, GRADING = 4.0, 2.0
+FD_STEPS = {"s_in": 1e-5, "k2": 1e-6, "E_ratio": 1e-4, "P_ratio": 1e-4, "Ra_half": 1e-4}
+
+
+@pytest.fixture(scope="module")
+def model():
+    m = coupled_model(H, GRADING)
+    m.share_compiled = True
+    return m
+
+
+@pytest.fixture(scope="module")
+def rop_peak(model):
+    from rhjax.patterns import rop_metrics
+
+    Ra, Ri = (np.asarray(v) for v in model.y0)
+    return rop_metrics(model.cell, Ra, Ri, np.asarray(model.auxin_of(model.base)))
+
+
+def test_patch_is_where_rop_puts_it(model, rop_peak):
+    out, _ = model.run(CoupledParams(E_ratio=0.7))
+    ax, lat = model.axial_lateral(out.center)
+    assert rop_peak["rop_peaks"] >= 1
+    assert abs(ax - rop_peak["rop_peak_axial"]) < 0.05, (ax, rop_peak["rop_peak_axial"])
+    assert ax < 0.4  # basal
+    assert abs(lat - 0.5) < 0.05  # central
+    assert 1.0 < float(out.radius) < 6.0  # annulus R..1.5R stays inside the 20 µm wide wall
+
+
+@pytest.mark.parametrize("kw, sign", [(dict(E_ratio=0.7), -1), (dict(E_ratio=1.3), +1), (dict(P_ratio=2.0), +1)],
+                         ids=["soft", "stiff", "pressure"])
+def test_stress_rules_as_hand_placed_patch(model, kw, sign):
+    out, uni = model.run(CoupledParams(**kw))
+    d = float(out.alignment) - float(uni.alignment)
+    assert sign * d > 0.005, (kw, float(out.alignment), float(uni.alignment))
+
+
+def test_gradients_match_central_differences(model):
+    theta = CoupledParams(E_ratio=1.3, P_ratio=1.5)
+    a, g, _ = model.value_and_grad(theta)
+    for name, h in FD_STEPS.items():
+        x = float(getattr(theta, name))
+        ap = model.value_and_grad(theta.replace(**{name: x + h}))[0]
+        am = model.value_and_grad(theta.replace(**{name: x - h}))[0]
+        fd = (ap - am) / (2 * h)
+        ga = float(getattr(g, name))
+        assert abs(ga - fd) <= 1e-5 * abs(fd) + 1e-9, (name, ga, fd, abs(ga - fd) / abs(fd))
+
+
+def test_auxin_path_matches_auxin_equilibrium(model):
+    from rhjax.auxin import AuxinParams, auxin_equilibrium
+
+    A = auxin_equilibrium(model.cell, AuxinParams(s_in=0.3))
+    np.testing.assert_allclose(np.asarray(model.auxin_of(CoupledParams(s_in=0.3))), np.asarray(A), rtol=1e-12)
+
+
+@pytest.mark.slow
+def test_scenes_run_and_save(tmp_path):
+    from rhjax.simulate import run_scene
+
+    res = {}
+    for name in ("coupled-soft", "coupled-stiff", "coupled-pressure"):
+        r = run_scene(name, quick=True)
+        r.save(tmp_path / f"{name}.h5")
+        assert (tmp_path / f"{name}.png").exists()
+        res[name] = r.metrics
+    assert res["coupled-soft"]["radial_alignment"] < res["coupled-soft"]["radial_alignment_uniform"]
+    assert res["coupled-stiff"]["radial_alignment"] > res["coupled-stiff"]["radial_alignment_uniform"]
+    assert res["coupled-pressure"]["radial_alignment"] > res["coupled-pressure"]["radial_alignment_uniform"]
+    for m in res.values():
+        assert abs(m["patch_axial"] - m["rop_peak_axial"]) < 0.05
