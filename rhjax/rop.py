@@ -37,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .cellmesh import CellMesh
-from .errors import ConvergenceError, ParameterError, StabilityError, check_choice, check_int, check_real
+from .errors import ConvergenceError, ParameterError, StabilityError, check_array, check_choice, check_int, check_real
 from .transport import Laplacian, laplacian
 
 RK4_STABILITY = 2.785  # real-axis stability limit of classical RK4: |1 + z + z²/2 + z³/6 + z⁴/24| ≤ 1
@@ -69,7 +69,8 @@ class RopParams(eqx.Module):
         for name in ("D1", "a", "r", "p", "k1", "k2", "c", "D2", "b", "e"):
             v = getattr(self, name)
             if not isinstance(v, jax.core.Tracer):
-                check_real(name, v, 0.0)
+                # r > 0: the uniform state Ra* = (a + b)/r and the total ROP balance need a sink.
+                check_real(name, v, 0.0, lo_open=(name == "r"))
         return self
 
 
@@ -310,6 +311,15 @@ def solve_rop(
     steady_tol = check_real("steady_tol", steady_tol, 0.0, lo_open=True)
     t_max = check_real("t_max", t_max, 0.0, lo_open=True)
     check_every = check_int("check_every", check_every, 1)
+    if not isinstance(mesh, CellMesh):
+        raise ParameterError(f"parameter 'mesh': must be a rhjax.cellmesh.CellMesh, got {type(mesh).__name__}")
+    auxin = check_array("auxin", auxin, (mesh.n,), 0.0, allow_scalar=True)
+    check_int("seed", seed, 0)
+    check_real("noise", noise, 0.0)
+    if y0 is not None:
+        if not isinstance(y0, (tuple, list)) or len(y0) != 2:
+            raise ParameterError(f"parameter 'y0': must be a pair (Ra, Ri) of ({mesh.n},) arrays")
+        y0 = tuple(check_array(f"y0[{k}]", v, (mesh.n,), 0.0) for k, v in enumerate(y0))
     system = rop_system(mesh, auxin, params)
     if y0 is None:
         y0 = initial_state(mesh, system.auxin, params, seed=seed, noise=noise)

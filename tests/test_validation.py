@@ -4,9 +4,6 @@ One test (or one parametrised test) per class of bad input of issue 6; every tes
 message, not only the exception type. The command-line classes also run `python -m rhjax.cli` and
 check exit status 2, the message and the absence of a Python traceback.
 
-Tests marked `xfail(strict=True)` document checks that belong in `rhjax/rop.py` (owned elsewhere):
-they fail today (bad input reaches JAX or the time stepper) and will XPASS, i.e. fail loudly here,
-once `solve_rop` validates its arguments, so the marker is then removed.
 """
 
 import dataclasses
@@ -332,12 +329,6 @@ def test_check_array_helper_names_shape_dtype_and_range():
     np.testing.assert_array_equal(check_array("auxin", 2, (40,), 0.0, allow_scalar=True), 2.0)
 
 
-_ROP_TODO = ("needs validation in rhjax/rop.py solve_rop (owned by the ROP engineer): "
-             "check_array('auxin', auxin, (mesh.n,), 0.0, allow_scalar=True) and "
-             "check_array('y0[k]', ...) before rop_system / initial_state")
-
-
-@pytest.mark.xfail(strict=True, raises=(AssertionError, Exception), reason=_ROP_TODO)
 @pytest.mark.parametrize(
     "auxin, message",
     [
@@ -354,7 +345,6 @@ def test_solve_rop_auxin_of_wrong_shape_or_value(cell, auxin, message):
         solve_rop(cell, auxin, RopParams(), t_max=1.0)
 
 
-@pytest.mark.xfail(strict=True, raises=(AssertionError, Exception), reason=_ROP_TODO + "; RopParams.validate: r > 0")
 @pytest.mark.parametrize(
     "kwargs, message",
     [
