@@ -214,6 +214,8 @@ class CoupledModel:
         self.dm_inv = self.system.geom.dm_inv
         # local mesh size at each triangle (for the annulus softness)
         self.delta = annulus_softness * jnp.sqrt(4.0 / np.sqrt(3.0) * self.areas)
+        #: triangles with at least one free node (a fully clamped corner triangle carries no stress)
+        self.stressed = jnp.asarray(~np.all(self.wall.fixed[self.wall.triangles], axis=1))
         self._jit: dict = {}
         #: host `run` reuses the compiled value-and-gradient program (saves a compile, ~50 s; costs adjoints).
         self.share_compiled = False
@@ -298,7 +300,11 @@ class CoupledModel:
         c, s = a1 / nr, a2 / nr
         srr = c * c * c11 + 2 * c * s * c12 + s * s * c22
         stt = s * s * c11 - 2 * c * s * c12 + c * c * c22
-        return jnp.sum(self.window(center, radius) * (srr - stt) / (srr + stt))
+        den = srr + stt  # exactly 0 on a triangle with three clamped nodes (unstressed): excluded below
+        ok = self.stressed & (den != 0)
+        a = jnp.where(ok, (srr - stt) / jnp.where(ok, den, 1.0), 0.0)
+        w = jnp.where(self.stressed, self.window(center, radius), 0.0)
+        return jnp.sum(w * a) / jnp.sum(w)
 
     def evaluate(self, theta: CoupledParams, *, uniform: bool = True) -> CoupledOutput:
         """The whole chain (pure, jittable, differentiable in `theta`); `uniform` also solves the wall with
