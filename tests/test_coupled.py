@@ -47,13 +47,13 @@ def test_stress_rules_as_hand_placed_patch(model, kw, sign):
 
 
 def test_gradients_match_central_differences(model):
+    """End-to-end gradient through auxin, the ROP custom_root and the shell custom_vjp (rel err <= 1e-5)."""
     theta = CoupledParams(E_ratio=1.3, P_ratio=1.5)
     a, g, _ = model.value_and_grad(theta)
     for name, h in FD_STEPS.items():
         x = float(getattr(theta, name))
-        ap = model.value_and_grad(theta.replace(**{name: x + h}))[0]
-        am = model.value_and_grad(theta.replace(**{name: x - h}))[0]
-        fd = (ap - am) / (2 * h)
+        f = lambda d: model.value_and_grad(theta.replace(**{name: x + d}))[0]  # noqa: B023, E731
+        fd = (8 * (f(h) - f(-h)) - (f(2 * h) - f(-2 * h))) / (12 * h)  # 4-point central difference, O(h^4)
         ga = float(getattr(g, name))
         assert abs(ga - fd) <= 1e-5 * abs(fd) + 1e-9, (name, ga, fd, abs(ga - fd) / abs(fd))
 
