@@ -205,7 +205,7 @@ class _GeometryOfScale:
     def host(self, s):
         m = self.model
         nodes = _morph_nodes(np, m.mesh.nodes, m.center, m._rnode, m.r_a, m.r_b, float(s))
-        g = self._build(dataclasses.replace(m.mesh, nodes=nodes))
+        g = self._build(dataclasses.replace(m.mesh, nodes=nodes), host=True)
         leaves = jax.tree_util.tree_leaves(g)
         return [np.asarray(v, np.float64) for v, f in zip(leaves, self.is_float) if f]
 

@@ -147,7 +147,7 @@ def _edge_gradient_weights(X, pts, valid, mid, ell, ridge):
     return sol[:, 1:3, :] / ell[:, None, None]
 
 
-def build_geometry(mesh, *, ridge: float = 1e-9) -> ShellGeometry:
+def build_geometry(mesh, *, ridge: float = 1e-9, host: bool = False) -> ShellGeometry:
     """Reference data of every element of `mesh` (numpy, host side)."""
     X = mesh.nodes
     tri = mesh.triangles
@@ -211,12 +211,15 @@ def build_geometry(mesh, *, ridge: float = 1e-9) -> ShellGeometry:
     np.add.at(curv, ee, w_slot[:, :, None, :] * fac[:, None, :, None])
     bnd = ~interior
     clamp = np.sum(np.where(bnd[..., None], (ell_k / area[:, None])[..., None] * nu_k, 0.0), axis=1)  # (T, 2)
+    # `host=True` keeps numpy arrays: callers inside a `pure_callback` must not dispatch to JAX
+    # (a JAX call from a host callback deadlocks the CPU runtime).
+    asarray = np.asarray if host else jnp.asarray
     return ShellGeometry(
-        slots=jnp.asarray(slots),
-        area=jnp.asarray(area),
-        dm_inv=jnp.asarray(np.transpose(dm_inv, (1, 2, 0))),
-        curv=jnp.asarray(np.transpose(curv, (1, 2, 3, 0))),
-        clamp=jnp.asarray(clamp.T),
+        slots=asarray(slots),
+        area=asarray(area),
+        dm_inv=asarray(np.transpose(dm_inv, (1, 2, 0))),
+        curv=asarray(np.transpose(curv, (1, 2, 3, 0))),
+        clamp=asarray(clamp.T),
     )
 
 
