@@ -181,7 +181,8 @@ result("dalign_dP_rel_error", abs(float(g.P_ratio) - fd) / abs(fd))''',
 "md:## The threshold pressure for a softened patch: gradient search vs bisection",
 '''r = threshold_pressure(0.7, model=model)
 print(r)
-result("P_star_E0.7", r.P_star)''',
+result("P_star_E0.7", r.value)
+result("newton_solves", r.forward_solves)''',
 "md:## The whole curve P*(E ratio), continued from point to point",
 '''E_ratios = np.array([0.7, 0.8]) if QUICK else np.linspace(0.5, 1.0, 6)[:-1]
 curve = threshold_curve(E_ratios, model=model)
@@ -189,7 +190,7 @@ plt.figure(figsize=(4.5, 3.4))
 plt.plot(curve["E_ratio"], curve["P_star"], "o-")
 plt.xlabel("patch / wall Young's modulus"); plt.ylabel("threshold pressure ratio P*")
 plt.title("radial above the curve")
-print({k: np.round(v, 4) for k, v in curve.items() if isinstance(v, np.ndarray)})
+print({k: (v if v.dtype == bool else np.round(v, 4)) for k, v in curve.items() if isinstance(v, np.ndarray)})
 result("threshold_points", int(np.sum(curve["converged"])))
 result("P_star_decreases_with_E", float(np.all(np.diff(curve["P_star"]) < 0)))''',
 "md:## A vmap scan heat map of the alignment",

@@ -308,9 +308,9 @@ def test_rop_initial_state_of_wrong_shape(cell):
     from rhjax.rop import RopParams, solve_rop
 
     n = cell.n
-    with pytest.raises(ParameterError, match=rf"y0 must be a pair of \({n},\) arrays"):
+    with pytest.raises(ParameterError, match=rf"parameter 'y0\[0\]' has shape \(3,\): must have shape \({n},\)"):
         solve_rop(cell, 1.2, RopParams(), y0=(jnp.ones(3), jnp.ones(3)), t_max=1.0)
-    with pytest.raises(ParameterError, match=rf"y0 must be a pair of \({n},\) arrays"):
+    with pytest.raises(ParameterError, match=rf"parameter 'y0': must be a pair \(Ra, Ri\) of \({n},\) arrays"):
         solve_rop(cell, 1.2, RopParams(), y0=(jnp.ones(n),) * 3, t_max=1.0)
 
 
