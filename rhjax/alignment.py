@@ -46,6 +46,19 @@ def annulus_mask(mesh, annulus=DEFAULT_ANNULUS) -> np.ndarray:
     return mask
 
 
+def radial_hoop(c11, c12, c22, t1, t2, rad):
+    """σ_rr and σ_θθ of tangent-plane stresses `(c11, c12, c22)` in the basis `(t1, t2)` (3, T), for the
+    radial direction `rad` (3, T) projected on that plane (element axis last)."""
+    a1 = jnp.sum(rad * t1, axis=0)
+    a2 = jnp.sum(rad * t2, axis=0)
+    r2 = a1 * a1 + a2 * a2
+    nr = jnp.sqrt(jnp.where(r2 > 0, r2, 1.0))  # a point at the centre has no radial direction: keep it finite
+    c, s = a1 / nr, a2 / nr
+    srr = c * c * c11 + 2 * c * s * c12 + s * s * c22
+    stt = s * s * c11 - 2 * c * s * c12 + c * c * c22
+    return srr, stt
+
+
 def alignment_function(mesh, annulus=DEFAULT_ANNULUS):
     """Pure jittable `f(x (N, 3), material) -> scalar` computing `radial_alignment` (for gradients)."""
     mask = annulus_mask(mesh, annulus)
@@ -60,13 +73,7 @@ def alignment_function(mesh, annulus=DEFAULT_ANNULUS):
     def f(x, material: ShellMaterial):
         mat = ShellMaterial(*(jnp.asarray(v)[idx] if jnp.ndim(v) == 1 else v for v in (material.E, material.nu, material.thickness)))
         _, (c11, c12, c22), t1, t2, n = _components(jnp.asarray(x), tri, dm_inv, mat)
-        # e_r in the tangent basis (t1, t2): projection of the reference radial direction.
-        a1 = jnp.sum(rad * t1, axis=0)
-        a2 = jnp.sum(rad * t2, axis=0)
-        nr = jnp.sqrt(a1 * a1 + a2 * a2)
-        c, s = a1 / nr, a2 / nr
-        srr = c * c * c11 + 2 * c * s * c12 + s * s * c22
-        stt = s * s * c11 - 2 * c * s * c12 + c * c * c22
+        srr, stt = radial_hoop(c11, c12, c22, t1, t2, rad)
         return jnp.sum(w * (srr - stt) / (srr + stt))
 
     return f

@@ -44,9 +44,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
+from .alignment import radial_hoop
 from .errors import ConvergenceError, ParameterError
 from .implicit import EquilibriumInfo, ImplicitOptions, _equilibrium
 from .shell.assembly import ShellParams, residual, residual_and_tangent
@@ -130,22 +129,11 @@ class _FieldShell:
 
 
 def _poisson_shape(mesh, system):
-    X, tri = mesh.nodes, mesh.triangles
-    p = X[tri]
-    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-    area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    g = np.stack([p[:, 2] - p[:, 1], p[:, 0] - p[:, 2], p[:, 1] - p[:, 0]], axis=1)
-    ke = np.einsum("tid,tjd->tij", g, g) / (4 * area)[:, None, None]
-    n = mesh.n_nodes
-    L = sp.csr_matrix((ke.ravel(), (np.repeat(tri, 3, axis=1).ravel(), np.tile(tri, (1, 3)).ravel())), shape=(n, n))
-    m = np.zeros(n)
-    np.add.at(m, tri.ravel(), np.repeat(area / 3, 3))
-    fr = ~mesh.fixed
-    phi = np.zeros(n)
-    phi[fr] = spla.spsolve(L[fr][:, fr].tocsc(), m[fr])
-    a_eq = 2.0 * np.sqrt(max(phi.max(), 1e-30))
-    d = np.zeros((n, 3))
-    d[:, 2] = phi / phi.max()
+    from .shell.newton import membrane_bump  # noqa: PLC0415
+
+    shape, a_eq = membrane_bump(mesh)
+    d = np.zeros((mesh.n_nodes, 3))
+    d[:, 2] = shape
     return jnp.asarray(d.ravel()[system.free]), a_eq
 
 
@@ -166,7 +154,6 @@ class CoupledModel:
     def __init__(self, *, h=4.0, grading=2.0, wall_length=80.0, wall_width=20.0, n_compartments=286, mesh_seed=0,
                  auxin=None, rop=None, base=None, kernel_width=1.0, annulus_softness=0.25,
                  options: ImplicitOptions = ImplicitOptions(), init_seed=0):
-        from .auxin import AuxinParams  # noqa: PLC0415
         from .cellmesh import cell_mesh  # noqa: PLC0415
         from .rop import RopParams, solve_rop  # noqa: PLC0415
         from .transport import laplacian  # noqa: PLC0415
@@ -294,12 +281,7 @@ class CoupledModel:
         _, (c11, c12, c22), t1, t2, _n = _components(x, self.tri, self.dm_inv, _M)
         rel = self.cent - center[None, :]
         rad = jnp.concatenate([rel, jnp.zeros((rel.shape[0], 1))], axis=1).T
-        a1, a2 = jnp.sum(rad * t1, axis=0), jnp.sum(rad * t2, axis=0)
-        r2 = a1 * a1 + a2 * a2
-        nr = jnp.sqrt(jnp.where(r2 > 0, r2, 1.0))  # a triangle at the centre has weight ~0: keep it finite
-        c, s = a1 / nr, a2 / nr
-        srr = c * c * c11 + 2 * c * s * c12 + s * s * c22
-        stt = s * s * c11 - 2 * c * s * c12 + c * c * c22
+        srr, stt = radial_hoop(c11, c12, c22, t1, t2, rad)
         den = srr + stt  # exactly 0 on a triangle with three clamped nodes (unstressed): excluded below
         ok = self.stressed & (den != 0)
         a = jnp.where(ok, (srr - stt) / jnp.where(ok, den, 1.0), 0.0)

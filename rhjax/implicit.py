@@ -54,10 +54,8 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
-from .alignment import DEFAULT_ANNULUS, annulus_mask
+from .alignment import DEFAULT_ANNULUS, annulus_mask, radial_hoop
 from .errors import ConvergenceError, ParameterError, check_choice, check_real
 from .shell.assembly import ShellParams, residual, residual_and_tangent
 from .shell.energy import validate_material
@@ -303,23 +301,11 @@ class WallModel:
 
     # -- static pieces
     def _poisson_shape(self):
-        mesh = self.mesh
-        X, tri = mesh.nodes, mesh.triangles
-        p = X[tri]
-        e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-        area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-        g = np.stack([p[:, 2] - p[:, 1], p[:, 0] - p[:, 2], p[:, 1] - p[:, 0]], axis=1)
-        ke = np.einsum("tid,tjd->tij", g, g) / (4 * area)[:, None, None]
-        n = mesh.n_nodes
-        L = sp.csr_matrix((ke.ravel(), (np.repeat(tri, 3, axis=1).ravel(), np.tile(tri, (1, 3)).ravel())), shape=(n, n))
-        mvec = np.zeros(n)
-        np.add.at(mvec, tri.ravel(), np.repeat(area / 3, 3))
-        fr = ~mesh.fixed
-        phi = np.zeros(n)
-        phi[fr] = spla.spsolve(L[fr][:, fr].tocsc(), mvec[fr])
-        self._a_eq = 2.0 * np.sqrt(max(phi.max(), 1e-30))
-        d = np.zeros((n, 3))
-        d[:, 2] = phi / phi.max()
+        from .shell.newton import membrane_bump  # noqa: PLC0415
+
+        shape, self._a_eq = membrane_bump(self.mesh)
+        d = np.zeros((self.mesh.n_nodes, 3))
+        d[:, 2] = shape
         return jnp.asarray(d.ravel()[self.system.free])
 
     # -- parameters
@@ -423,12 +409,7 @@ class WallModel:
             thickness = theta.thickness
 
         _, (c11, c12, c22), t1, t2, _n = _components(x, jnp.asarray(tri), dm_inv, _M)
-        a1 = jnp.sum(rad * t1, axis=0)
-        a2 = jnp.sum(rad * t2, axis=0)
-        nr = jnp.sqrt(a1 * a1 + a2 * a2)
-        c, s = a1 / nr, a2 / nr
-        srr = c * c * c11 + 2 * c * s * c12 + s * s * c22
-        stt = s * s * c11 - 2 * c * s * c12 + c * c * c22
+        srr, stt = radial_hoop(c11, c12, c22, t1, t2, rad)
         return jnp.sum(w * (srr - stt) / (srr + stt))
 
     def alignment(self, theta: WallParams, u0=None):

@@ -7,7 +7,7 @@ import sys
 import textwrap
 
 import h5py
-import jax
+
 import jax.numpy as jnp
 import numpy as np
 import pytest

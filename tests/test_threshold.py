@@ -1,6 +1,5 @@
 """Threshold search: the gradient (safeguarded Newton) root agrees with bisection with fewer solves; scans."""
 
-import jax
 import numpy as np
 import pytest
 

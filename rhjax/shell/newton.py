@@ -117,8 +117,12 @@ def get_system(mesh, follower: bool):
     return hit
 
 
-def _membrane_guess(system, params: ShellParams) -> np.ndarray:
-    mesh = system.mesh
+def membrane_bump(mesh) -> tuple[np.ndarray, float]:
+    """Shape of a clamped membrane bulge: the P1 Poisson solution −Δφ = 1, φ = 0 on the clamp.
+
+    Returns `(phi / max phi (N,), a_eq)` with `a_eq = 2 sqrt(max φ)` the radius of the disc of equal
+    peak (for a disc of radius a, max φ = a²/4). Used to start Newton near the pressurised membrane.
+    """
     X, tri = mesh.nodes, mesh.triangles
     p = X[tri]
     e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
@@ -127,21 +131,23 @@ def _membrane_guess(system, params: ShellParams) -> np.ndarray:
     g = np.stack([p[:, 2] - p[:, 1], p[:, 0] - p[:, 2], p[:, 1] - p[:, 0]], axis=1)  # edge opposite each vertex
     ke = np.einsum("tid,tjd->tij", g, g) / (4 * area)[:, None, None]
     n = mesh.n_nodes
-    I = np.repeat(tri, 3, axis=1).ravel()
-    J = np.tile(tri, (1, 3)).ravel()
-    L = sp.csr_matrix((ke.ravel(), (I, J)), shape=(n, n))
+    L = sp.csr_matrix((ke.ravel(), (np.repeat(tri, 3, axis=1).ravel(), np.tile(tri, (1, 3)).ravel())), shape=(n, n))
     m = np.zeros(n)
     np.add.at(m, tri.ravel(), np.repeat(area / 3, 3))
     fr = ~mesh.fixed
     phi = np.zeros(n)
     phi[fr] = spla.spsolve(L[fr][:, fr].tocsc(), m[fr])
-    a = 2.0 * np.sqrt(max(phi.max(), 1e-30))
+    return phi / phi.max(), 2.0 * np.sqrt(max(phi.max(), 1e-30))
+
+
+def _membrane_guess(system, params: ShellParams) -> np.ndarray:
+    shape, a = membrane_bump(system.mesh)
     pbar = float(np.mean(np.asarray(params.p)))
     Ebar = float(np.mean(np.asarray(params.E)))
     tbar = float(np.mean(np.asarray(params.thickness)))
     w0 = 0.65 * a * np.cbrt(abs(pbar) * a / (Ebar * tbar)) * np.sign(pbar)
     d = np.zeros_like(system.x_ref)
-    d[:, 2] = w0 * phi / phi.max()
+    d[:, 2] = w0 * shape
     return d.ravel()[system.free]
 
 
