@@ -207,5 +207,21 @@ plt.colorbar(label="radial alignment"); plt.xlabel("pressure ratio"); plt.ylabel
 result("scan_points_done", grid["done"].sum())''',
 ])
 
-for name, n in [("01_rop_model", rop), ("02_wall_mechanics", wall), ("03_tradeoff", trade), ("04_accuracy_vs_cost", acc)]:
+coupled = nb([
+"md:# One differentiable chain: auxin → ROP patch → wall properties → stress\n\nThe paper's 'main challenge': the ROP equilibrium on the cell membrane sets, through a sigmoid of active ROP, the Young's modulus (or the pressure) of the wall of the same cell; the alignment is measured around the patch the ROP model found, and its gradient flows back to the auxin source and the ROP rates through both equilibria.",
+SETUP,
+'''from rhjax.coupled import coupled_model, CoupledParams
+model = coupled_model(h=4.0)   # coarse wall mesh (the scenes use the same)
+theta = CoupledParams(E_ratio=0.7)
+a, g, out = model.value_and_grad(theta)
+print(f"alignment around the found patch {a:+.4f}; d/ds_in {float(g.s_in):+.4f}, d/dk2 {float(g.k2):+.4f}, d/dE_ratio {float(g.E_ratio):+.4f}")
+c = np.asarray(out.center)
+print("patch centre on the wall (µm):", c, "radius", float(out.radius))
+result("coupled_alignment_soft", a)
+result("coupled_patch_x_um", c[0])
+result("dalign_dE_ratio", float(g.E_ratio))''',
+"md:Softer where ROP is active gives circumferential stress (negative alignment), as for the hand-placed patch; a stiffening coupling (E_ratio > 1) gives the opposite sign of the gradient.",
+])
+
+for name, n in [("01_rop_model", rop), ("02_wall_mechanics", wall), ("03_tradeoff", trade), ("04_accuracy_vs_cost", acc), ("05_coupled", coupled)]:
     nbf.write(n, HERE / f"{name}.ipynb")

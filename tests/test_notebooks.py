@@ -56,3 +56,10 @@ def test_tradeoff_notebook(tmp_path):
     assert 1.2 < r["P_star_E0.7"] < 4.0
     assert r["threshold_points"] == 2 and r["P_star_decreases_with_E"] == 1.0
     assert r["scan_points_done"] == 9
+
+
+def test_coupled_notebook(tmp_path):
+    r = _execute("05_coupled.ipynb", tmp_path)
+    assert r["coupled_alignment_soft"] < 0
+    assert -40 < r["coupled_patch_x_um"] < -10  # basal half of the 80 µm wall (x = -40 is basal)
+    assert r["dalign_dE_ratio"] > 0  # stiffening the coupled patch makes it more radial
