@@ -143,49 +143,39 @@ def threshold_pressure(E_ratio, *, model, level=0.0, P0: float = 2.0, theta=None
     - `xtol`, `ftol`: stop on a step/bracket ≤ xtol or |a − level| ≤ ftol; `max_solves`: budget.
     - `bounds`: search interval of the pressure ratio; `throw`: raise `ConvergenceError` if not found.
     """
-    t0 = time.perf_counter()
     E_ratio = check_real("E_ratio", E_ratio, 0.0, lo_open=True)
-    theta = theta or model.params()
-    lev, nlev = alignment_level(model, level, theta)
-    state = {"u": u0}
-
-    def fg(P):
-        th = theta.replace(E_ratio=E_ratio, P_ratio=P)
-        a, g, u, _ = model.alignment_and_grad(th, state["u"])
-        state["u"] = u
-        return a - lev, float(g.P_ratio), (float(g.E_ratio), u)
-
-    x, f, df, aux, n, ok, hist = _safeguarded_newton(fg, P0, bounds[0], bounds[1], xtol=xtol, ftol=ftol,
-                                                     max_solves=max_solves)
-    if throw and not ok:
-        raise ConvergenceError(f"no threshold pressure ratio found for E_ratio={E_ratio:g} in {bounds} "
-                               f"after {n} solves (best |a − level| = {abs(f):.3g})", iterations=n, residual=abs(f))
-    return ThresholdResult(value=x, variable="P_ratio", fixed=E_ratio, level=lev,
-                           level_kind="uniform" if isinstance(level, str) else "value", residual=f, slope=df,
-                           dvalue_dfixed=-aux[0] / df if df else float("nan"), forward_solves=n, level_solves=nlev,
-                           method="newton", converged=ok, history=hist, wall_time=time.perf_counter() - t0, u=aux[1])
+    return _threshold(model, theta, level, "P_ratio", "E_ratio", E_ratio, P0, bounds, u0, xtol, ftol, max_solves,
+                      throw, lambda n, f: f"no threshold pressure ratio found for E_ratio={E_ratio:g} in {bounds} "
+                                          f"after {n} solves (best |a − level| = {abs(f):.3g})")
 
 
 def threshold_stiffness(*, model, level=0.0, E0: float = 1.5, P_ratio: float = 1.0, theta=None, xtol: float = 1e-9,
                         ftol: float = 1e-11, max_solves: int = 30, bounds=(1.0, 20.0), throw: bool = True):
     """E ratio at which a patch of pressure ratio `P_ratio` (default 1: stiffened patch alone) reaches `level`."""
+    return _threshold(model, theta, level, "E_ratio", "P_ratio", P_ratio, E0, bounds, None, xtol, ftol, max_solves,
+                      throw, lambda n, f: f"no E ratio in {bounds} turns the stress radial at P_ratio={P_ratio:g} "
+                                          f"(best |a − level| = {abs(f):.3g} after {n} solves)")
+
+
+def _threshold(model, theta, level, variable, fixed_name, fixed_value, start, bounds, u0, xtol, ftol, max_solves,
+               throw, failure):
+    """Safeguarded Newton on `alignment(variable; fixed) = level` with implicit gradients, warm-started."""
     t0 = time.perf_counter()
     theta = theta or model.params()
     lev, nlev = alignment_level(model, level, theta)
-    state = {"u": None}
+    state = {"u": u0}
 
-    def fg(E):
-        th = theta.replace(E_ratio=E, P_ratio=P_ratio)
+    def fg(v):
+        th = theta.replace(**{variable: v, fixed_name: fixed_value})
         a, g, u, _ = model.alignment_and_grad(th, state["u"])
         state["u"] = u
-        return a - lev, float(g.E_ratio), (float(g.P_ratio), u)
+        return a - lev, float(getattr(g, variable)), (float(getattr(g, fixed_name)), u)
 
-    x, f, df, aux, n, ok, hist = _safeguarded_newton(fg, E0, bounds[0], bounds[1], xtol=xtol, ftol=ftol,
+    x, f, df, aux, n, ok, hist = _safeguarded_newton(fg, start, bounds[0], bounds[1], xtol=xtol, ftol=ftol,
                                                      max_solves=max_solves)
     if throw and not ok:
-        raise ConvergenceError(f"no E ratio in {bounds} turns the stress radial at P_ratio={P_ratio:g} "
-                               f"(best |a − level| = {abs(f):.3g} after {n} solves)", iterations=n, residual=abs(f))
-    return ThresholdResult(value=x, variable="E_ratio", fixed=P_ratio, level=lev,
+        raise ConvergenceError(failure(n, f), iterations=n, residual=abs(f))
+    return ThresholdResult(value=x, variable=variable, fixed=fixed_value, level=lev,
                            level_kind="uniform" if isinstance(level, str) else "value", residual=f, slope=df,
                            dvalue_dfixed=-aux[0] / df if df else float("nan"), forward_solves=n, level_solves=nlev,
                            method="newton", converged=ok, history=hist, wall_time=time.perf_counter() - t0, u=aux[1])
