@@ -157,12 +157,18 @@ def _scale_p(params: ShellParams, s: float) -> ShellParams:
 
 def _newton_level(fns, system, u, params, opts, ftol, stats):
     """Newton at one load level from `u`; returns (u, ‖r‖, converged)."""
-    t0 = time.perf_counter()
-    r, data = fns.residual_and_tangent(jnp.asarray(u), params)
-    r = np.asarray(r)
-    data = np.asarray(data)
-    stats["assembly"] += time.perf_counter() - t0
-    rn = float(np.linalg.norm(r))
+
+    def assemble(u):
+        t0 = time.perf_counter()
+        r, data = fns.residual_and_tangent(jnp.asarray(u), params)
+        r, data = np.asarray(r), np.asarray(data)
+        stats["assembly"] += time.perf_counter() - t0
+        return r, data, float(np.linalg.norm(r))
+
+    def negligible(du, u):
+        return np.max(np.abs(du)) <= opts.xtol * max(np.max(np.abs(u)), 1e-300)
+
+    r, data, rn = assemble(u)
     for _ in range(opts.max_iterations):
         if not np.isfinite(rn):
             return u, rn, False
@@ -193,16 +199,10 @@ def _newton_level(fns, system, u, params, opts, ftol, stats):
             print(f"  newton {stats['iterations']:3d}  |r| {rn:.3e} -> {rtn:.3e}  step {step:.3g}")
         if not accepted:
             # At the round-off floor the residual cannot decrease; a negligible step means converged.
-            tiny = np.max(np.abs(du)) <= opts.xtol * max(np.max(np.abs(u)), 1e-300)
-            return u, rn, bool(tiny)
+            return u, rn, bool(negligible(du, u))
         u = un
-        small_step = step == 1.0 and np.max(np.abs(du)) <= opts.xtol * max(np.max(np.abs(u)), 1e-300)
-        t0 = time.perf_counter()
-        r, data = fns.residual_and_tangent(jnp.asarray(u), params)
-        r = np.asarray(r)
-        data = np.asarray(data)
-        stats["assembly"] += time.perf_counter() - t0
-        rn = float(np.linalg.norm(r))
+        small_step = step == 1.0 and negligible(du, u)
+        r, data, rn = assemble(u)
         if small_step and np.isfinite(rn):
             return u, rn, True
     return u, rn, bool(rn <= ftol)
