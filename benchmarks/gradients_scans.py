@@ -1,4 +1,4 @@
-"""Implicit gradients, batched scans and threshold search on the differentiable wall (rhjax.implicit).
+"""Implicit gradients, batched scans and threshold search on the differentiable wall (rhjax.wall).
 
     python benchmarks/gradients_scans.py [--quick] [--out DIR]
 
@@ -29,7 +29,7 @@ from _common import Results, log, parse_args, timeit
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
-from rhjax.implicit import wall_model  # noqa: E402
+from rhjax.wall import wall_model  # noqa: E402
 from rhjax.threshold import bisection, threshold_curve, threshold_pressure  # noqa: E402
 
 

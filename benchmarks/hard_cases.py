@@ -14,7 +14,7 @@ One table of cases, shared with `tests/test_hard_cases.py` (marked slow):
   stated): RK4 dt at the stability limit `RK4_STABILITY / rop_lambda_max(y0)` and 1 % beyond it, D2 = 0.01
   and 100 (the latter with the stiff `kvaerno5`: RK4 would need ~10⁶ steps), many peaks (aspect 8),
   a long horizon (t_max = 1e9: must stop at the steady state, not run to t_max), float32.
-- **gradients**: `rhjax.implicit.WallModel.alignment_and_grad` on three shell cases and the implicit ROP
+- **gradients**: `rhjax.wall.WallModel.alignment_and_grad` on three shell cases and the implicit ROP
   equilibrium `rop_steady_state_newton` (jax.grad w.r.t. k2) on one ROP case; all must be finite.
 
 Outcome per case: `converged`, `raised <ErrorType>: message` or `unsupported: reason`; iterations (Newton
@@ -80,7 +80,7 @@ _MESHES: dict = {}
 
 
 def _cached_mesh(h, radius, annulus):
-    from rhjax.wallmesh import patch_mesh
+    from rhjax.mesh.wall import patch_mesh
 
     key = (h, radius, annulus)
     if key not in _MESHES:
@@ -89,7 +89,7 @@ def _cached_mesh(h, radius, annulus):
 
 
 def _shell(E_ratio=1.0, P_ratio=None, thickness=THICK, h=H, radius=R0, annulus=1.5, ratio_of="turgor"):
-    from rhjax.alignment import radial_alignment
+    from rhjax.analysis.alignment import radial_alignment
     from rhjax.shell import ShellMaterial, pressure_load, solve_shell
 
     mesh = _mesh(h, radius, annulus)
@@ -107,7 +107,7 @@ def _shell(E_ratio=1.0, P_ratio=None, thickness=THICK, h=H, radius=R0, annulus=1
 
 
 def _shell_grad(E_ratio, P_ratio):
-    from rhjax.implicit import wall_model
+    from rhjax.wall import wall_model
 
     model = wall_model(radius=R0, h=H, grading=4.0)
     theta = model.params(E_ratio=E_ratio, P_ratio=P_ratio, E=E, turgor=TURGOR, nu=NU, thickness=THICK)
@@ -133,13 +133,13 @@ AUXIN = 1.3
 
 
 def _cell(n=120, aspect=4.0):
-    from rhjax.cellmesh import cell_mesh
+    from rhjax.mesh.cell import cell_mesh
 
     return cell_mesh(n_compartments=n, aspect=aspect)
 
 
 def _limit(mesh, params):
-    from rhjax.rop import RK4_STABILITY, initial_state, rop_lambda_max, rop_system
+    from rhjax.rop.model import RK4_STABILITY, initial_state, rop_lambda_max, rop_system
 
     A = np.full(mesh.n, AUXIN)
     lam = rop_lambda_max(rop_system(mesh, A, params), initial_state(mesh, A, params))
@@ -147,8 +147,8 @@ def _limit(mesh, params):
 
 
 def _rop(n=120, aspect=4.0, dt_factor=None, solver="rk4", t_max=2e5, **pk):
-    from rhjax.patterns import find_peaks
-    from rhjax.rop import RopParams, solve_rop
+    from rhjax.analysis.peaks import find_peaks
+    from rhjax.rop.model import RopParams, solve_rop
 
     mesh = _cell(n, aspect)
     params = RopParams(**pk)
@@ -166,7 +166,7 @@ def _rop(n=120, aspect=4.0, dt_factor=None, solver="rk4", t_max=2e5, **pk):
 
 def _rop_grad(quick):
     """Implicit ROP equilibrium (custom_root): d(total active ROP)/d k2, must be finite."""
-    from rhjax.rop import RopParams, rop_steady_state_newton
+    from rhjax.rop.model import RopParams, rop_steady_state_newton
 
     out, (mesh, params, sol) = _rop(solver="kvaerno5")  # the default RK4 step oscillates on this cell
     area = jnp.asarray(mesh.area)
@@ -182,7 +182,7 @@ def _rop_grad(quick):
 
 
 def _rop_float32(quick):
-    from rhjax.rop import solve_rop
+    from rhjax.rop.model import solve_rop
 
     if "dtype" not in inspect.signature(solve_rop).parameters:
         raise Unsupported("solve_rop has no dtype option: auxin and y0 are cast to float (float64 under rhjax)")

@@ -18,7 +18,7 @@ Runs, all in one process on one machine (ratios are the reportable quantities):
   Laplacian (`laplacian(mesh).to_scipy()`), stopped by a terminal event on the same residual; a
   numba RK4 loop (CSR Laplacian) as the per-step floor, also run to the same steady state.
 - per-step cost of rhjax's RK4 vs numba (fixed step count), batched throughput (`jax.vmap` over
-  64 values of k2 of a `fori_loop` of `rhjax.rop.rk4_step`), compile times separately.
+  64 values of k2 of a `fori_loop` of `rhjax.rop.model.rk4_step`), compile times separately.
 
 Full mode: the default 286-compartment cell, several minutes. Quick mode (< 60 s): a 64-compartment
 cell (pattern sharper there, so the default step is 0.4× the limit), a few points, short caps.
@@ -40,9 +40,9 @@ import numpy as np  # noqa: E402
 import scipy.integrate  # noqa: E402
 import scipy.sparse  # noqa: E402
 
-from rhjax.auxin import AuxinParams, auxin_equilibrium  # noqa: E402
-from rhjax.cellmesh import cell_mesh  # noqa: E402
-from rhjax.rop import (RK4_STABILITY, RopParams, initial_state, rk4_step, rop_lambda_max,  # noqa: E402
+from rhjax.rop.auxin import AuxinParams, auxin_equilibrium  # noqa: E402
+from rhjax.mesh.cell import cell_mesh  # noqa: E402
+from rhjax.rop.model import (RK4_STABILITY, RopParams, initial_state, rk4_step, rop_lambda_max,  # noqa: E402
                        rop_steady_state_newton, rop_system, rop_vector_field, solve_rop)
 
 import inspect  # noqa: E402
@@ -103,13 +103,13 @@ def numpy_model(mesh, auxin, params):
 
 
 def _lap(mesh):
-    from rhjax.transport import laplacian
+    from rhjax.rop.transport import laplacian
 
     return laplacian(mesh)
 
 
 class EllLaplacian(eqx.Module):
-    """Benchmark-local alternative to `rhjax.transport.Laplacian`: padded neighbour lists (ELL).
+    """Benchmark-local alternative to `rhjax.rop.transport.Laplacian`: padded neighbour lists (ELL).
 
     `(Δu)_i = Σ_k w_ik (u[nbr_ik] − u_i)` with a gather instead of the edge list's two
     `segment_sum` scatters (XLA's CPU scatter is a serial loop, and is slower still under `vmap`).

@@ -11,7 +11,7 @@ Case: `patch_mesh(size=20, radius=2.5, h, grading=4)`, E = 100 MPa, soft patch E
 - **Newton tolerance sweep** at the scene default h = 1: errors against rtol = 1e-12 on the same mesh.
 - **Time split** (`sol.timings`): assembly (jitted residual + tangent), factorisation (+ solve),
   line search, rest; and the floor `Newton steps × one sparse factorisation` of the tangent at the
-  solution with the same `rhjax.sparse.factorize`.
+  solution with the same `rhjax.linalg.sparse.factorize`.
 - **float32**: the shell has no dtype option (float64 throughout, host sparse factorisation in
   float64); recorded as unsupported.
 
@@ -31,10 +31,10 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from rhjax.alignment import radial_alignment  # noqa: E402
+from rhjax.analysis.alignment import radial_alignment  # noqa: E402
 from rhjax.shell import NewtonOptions, ShellMaterial, get_system, pressure_load, shell_params, solve_shell  # noqa: E402
-from rhjax.sparse import factorize  # noqa: E402
-from rhjax.wallmesh import patch_mesh  # noqa: E402
+from rhjax.linalg.sparse import factorize  # noqa: E402
+from rhjax.mesh.wall import patch_mesh  # noqa: E402
 
 E, E_RATIO, NU, THICK, TURGOR = 100.0, 0.7, 0.2, 0.5, 0.2
 
@@ -144,7 +144,7 @@ def main():
     # --- float32
     R["float32"] = dict(supported=False, reason=(
         "solve_shell has no dtype option: materials, loads and geometry are cast to float (float64 under "
-        "rhjax's x64), the tangent is factorised on the host by rhjax.sparse (scipy/SuperLU, float64). "
+        "rhjax's x64), the tangent is factorised on the host by rhjax.linalg.sparse (scipy/SuperLU, float64). "
         "research/jax-notes.md §6: CHOLMOD and klujax are float64-only; f32 element Hessians were 2.1x "
         "faster there, but f32 CG stalled at a relative residual of 1e-5, above Newton's rtol 1e-9."))
 

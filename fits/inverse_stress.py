@@ -5,7 +5,7 @@ stress, `q = ((σ11 − σ22), 2σ12) / (σ11 + σ22)` in the deformed tangent b
 (σ1−σ2)/(σ1+σ2), angle = twice the principal direction; no eigenvectors, so differentiable), computed at
 the true parameters, plus Gaussian noise of standard deviation `--noise` on each component.
 Fit: least squares `mean |q(θ) − q_obs|²` over θ = (log E_ratio, log P_ratio) with optax Adam, each step one
-shell Newton + one adjoint solve (rhjax.implicit). Reports the recovery error. Writes inverse_stress.h5/.png.
+shell Newton + one adjoint solve (rhjax.wall). Reports the recovery error. Writes inverse_stress.h5/.png.
 
     python fits/inverse_stress.py [--quick] [--noise 0.02]
 """
@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rhjax.implicit import wall_model
+from rhjax.wall import wall_model
 from rhjax.io import atomic_h5
 from rhjax.shell.energy import build_geometry
 from rhjax.shell.stress import _components

@@ -1,6 +1,6 @@
 """Trade-off curve P*(E_ratio): pressure ratio a softened patch needs before the stress around it turns radial.
 
-For E ratios from 0.5 to 1.0, the patch/background turgor ratio P* where the radial alignment (rhjax.alignment)
+For E ratios from 0.5 to 1.0, the patch/background turgor ratio P* where the radial alignment (rhjax.analysis.alignment)
 reaches the uniform wall's value (level "uniform") and 0 (isotropic), by safeguarded Newton with implicit
 gradients continued along the curve (rhjax.threshold). Writes threshold_curve.h5 and threshold_curve.png.
 
@@ -12,7 +12,7 @@ import time
 import _common  # noqa: F401  (path, env, float64)
 import numpy as np
 
-from rhjax.implicit import wall_model
+from rhjax.wall import wall_model
 from rhjax.io import atomic_h5
 from rhjax.threshold import bisection, threshold_curve
 

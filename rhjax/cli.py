@@ -21,7 +21,7 @@ examples:
 
 
 def _cmd_scenes(args) -> int:
-    from .scenes import SCENES
+    from .scenes.registry import SCENES
 
     width = max(len(n) for n in SCENES)
     for name, scene in SCENES.items():
@@ -30,8 +30,8 @@ def _cmd_scenes(args) -> int:
 
 
 def _cmd_run(args) -> int:
-    from .scenes import get_scene
-    from .simulate import run_scene
+    from .scenes.registry import get_scene
+    from .scenes.run import run_scene
 
     scene = get_scene(args.scene)
     overrides = scene.parse_overrides(args.set or [])

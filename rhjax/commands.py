@@ -45,7 +45,7 @@ def _level(text: str):
 
 
 def _model(args):
-    from .implicit import wall_model
+    from .wall import wall_model
 
     return wall_model(h=float(args.h), radius=float(args.radius))
 
@@ -76,7 +76,7 @@ def _cmd_threshold(args) -> int:
 
 
 def _cmd_scan(args) -> int:
-    from .implicit import shell_point_fn
+    from .wall import shell_point_fn
     from .scan import run_scan
 
     axes = {"E_ratio": parse_range(args.e_ratio, "e-ratio"), "P_ratio": parse_range(args.p_ratio, "p-ratio")}

@@ -1,16 +1,16 @@
 """One differentiable chain: auxin → ROP equilibrium → wall fields → shell equilibrium → stress alignment.
 
-**Geometry.** The ROP model lives on the default cell `rhjax.cellmesh.cell_mesh()` (rectangle
+**Geometry.** The ROP model lives on the default cell `rhjax.mesh.cell.cell_mesh()` (rectangle
 `[0, 12.8] × [0, 3.2]` "length units", 4:1, basal end x = 0 with the auxin source). Its outer wall is
-`rhjax.wallmesh.rect_wall_mesh(80, 20, h, grading)` (µm; clamped outline), i.e. the scale is
+`rhjax.mesh.wall.rect_wall_mesh(80, 20, h, grading)` (µm; clamped outline), i.e. the scale is
 **1 length unit ↦ 6.25 µm** (`scale = wall_length / cell.length`) and the map is
 `x_cell = (x_wall + L/2) / scale`, `y_cell = (y_wall + W/2) / scale`: wall x = −40 µm is the basal end.
 
 **Chain** (all pure in `CoupledParams`, jittable, differentiable):
 
 1. auxin: `A = solve(D_a Δ − diag(s_out·sink + q), −(t + s_in·source))`, the equation of
-   `rhjax.auxin.auxin_equilibrium` with the Laplacian densified once on the host (jit-safe path).
-2. ROP: `rhjax.rop.rop_steady_state_newton(cell, A, RopParams(k2=…), y0)` (`lax.custom_root`: implicit
+   `rhjax.rop.auxin.auxin_equilibrium` with the Laplacian densified once on the host (jit-safe path).
+2. ROP: `rhjax.rop.model.rop_steady_state_newton(cell, A, RopParams(k2=…), y0)` (`lax.custom_root`: implicit
    gradients), started from the reference pattern `y0` that `solve_rop` (RK4 + polish) reached once at the
    base parameters, so the same patch is followed.
 3. Interpolation compartments → triangle centroids: a normalised Gaussian kernel (Nadaraya–Watson) on the
@@ -20,11 +20,11 @@
 4. Coupling law: `s_e = sigmoid((Ra_e − Ra_half) / Ra_width)`, `E_e = E·(1 + (E_ratio − 1) s_e)`,
    turgor `P_e = turgor·(1 + (P_ratio − 1) s_e)` and load `p_e = P_e − 1 atm` (paper §2.3, as
    `pressure_load(ratio_of="turgor")`). Always the follower path.
-5. Shell: the Newton + one-adjoint `custom_vjp` of `rhjax.implicit` (`_equilibrium`), driven by a
+5. Shell: the Newton + one-adjoint `custom_vjp` of `rhjax.wall` (`_equilibrium`), driven by a
    duck-typed model whose parameters are the per-element `ShellParams` directly.
 6. The patch the *mechanics* sees: centre `c = Σ A_e s_e x_e / Σ A_e s_e`, radius `R = sqrt(Σ A_e s_e / π)`
    (the equivalent-circle radius of the area where s ≈ 1; s is a sharp sigmoid, so Σ A s ≈ area{s > 0.5}).
-7. Alignment: the `rhjax.alignment` metric `(σ_rr − σ_θθ)/(σ_rr + σ_θθ)` about `c`, averaged with the
+7. Alignment: the `rhjax.analysis.alignment` metric `(σ_rr − σ_θθ)/(σ_rr + σ_θθ)` about `c`, averaged with the
    *smooth* annulus window `w_e = A_e σ((r_e − R)/δ) σ((1.5R − r_e)/δ)`, `δ = annulus_softness × h_local`
    (default 0.25 h), so the metric is differentiable in c and R (a hard mask on a moving circle is not).
    `radial_alignment_sharp` (host, hard mask via `alignment_function` on a `TriMesh` with the found
@@ -45,9 +45,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .alignment import radial_hoop
+from .analysis.alignment import radial_hoop
 from .errors import ConvergenceError, ParameterError
-from .implicit import EquilibriumInfo, ImplicitOptions, _equilibrium
+from .wall import EquilibriumInfo, ImplicitOptions, _equilibrium
 from .shell.assembly import ShellParams, residual, residual_and_tangent
 from .shell.loads import ATM
 from .shell.newton import get_system
@@ -108,7 +108,7 @@ class CoupledOutput(eqx.Module):
 
 
 class _FieldShell:
-    """Duck-typed model for `rhjax.implicit._equilibrium`: theta *is* a per-element `ShellParams`."""
+    """Duck-typed model for `rhjax.wall._equilibrium`: theta *is* a per-element `ShellParams`."""
 
     def __init__(self, mesh, options):
         self.mesh = mesh
@@ -154,10 +154,10 @@ class CoupledModel:
     def __init__(self, *, h=4.0, grading=2.0, wall_length=80.0, wall_width=20.0, n_compartments=286, mesh_seed=0,
                  auxin=None, rop=None, base=None, kernel_width=1.0, annulus_softness=0.25,
                  options: ImplicitOptions = ImplicitOptions(), init_seed=0):
-        from .cellmesh import cell_mesh  # noqa: PLC0415
-        from .rop import RopParams, solve_rop  # noqa: PLC0415
-        from .transport import laplacian  # noqa: PLC0415
-        from .wallmesh import rect_wall_mesh  # noqa: PLC0415
+        from .mesh.cell import cell_mesh  # noqa: PLC0415
+        from .rop.model import RopParams, solve_rop  # noqa: PLC0415
+        from .rop.transport import laplacian  # noqa: PLC0415
+        from .mesh.wall import rect_wall_mesh  # noqa: PLC0415
 
         self.cell = cell_mesh(n_compartments=n_compartments, seed=mesh_seed)
         self.wall = rect_wall_mesh(wall_length, wall_width, h, grading)
@@ -225,11 +225,11 @@ class CoupledModel:
         return jnp.linalg.solve(J, -(a["t"] + theta.s_in * self._src))
 
     def rop_of(self, theta: CoupledParams, auxin):
-        from .rop import RopParams, rop_steady_state_newton  # noqa: PLC0415
+        from .rop.model import RopParams, rop_steady_state_newton  # noqa: PLC0415
 
         params = RopParams(k2=theta.k2, **self.rop_fixed)
         Ra, Ri = rop_steady_state_newton(self.cell, auxin, params, self.y0)
-        from .rop import rop_system, rop_vector_field  # noqa: PLC0415
+        from .rop.model import rop_system, rop_vector_field  # noqa: PLC0415
 
         F = rop_vector_field(0.0, (Ra, Ri), rop_system(self.cell, auxin, params))
         res = jnp.maximum(jnp.max(jnp.abs(F[0])), jnp.max(jnp.abs(F[1]))) / jnp.maximum(jnp.max(Ra), jnp.max(Ri))
@@ -380,8 +380,8 @@ class CoupledModel:
         return best
 
     def sharp_alignment(self, out: CoupledOutput, theta: CoupledParams):
-        """Host: the `rhjax.alignment` metric with the hard annulus about the found patch."""
-        from .alignment import alignment_function  # noqa: PLC0415
+        """Host: the `rhjax.analysis.alignment` metric with the hard annulus about the found patch."""
+        from .analysis.alignment import alignment_function  # noqa: PLC0415
         from .shell.energy import ShellMaterial  # noqa: PLC0415
 
         m = dataclasses.replace(self.wall, patch_center=np.asarray(out.center), patch_radius=float(out.radius))

@@ -147,7 +147,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
 
     Returns the path of `report.md`.
     """
-    from .simulate import run_scene
+    from .scenes.run import run_scene
 
     out = Path(out)
     (out / "scenes").mkdir(parents=True, exist_ok=True)
@@ -168,7 +168,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
             bar.update()
     if bar is not None:
         bar.close()
-    from .plotting import paper_figure
+    from .plot import paper_figure
 
     figures = {fig: paper_figure(fig, [results[n] for n in group], out / f"{fig}.png")
                for fig, group in PAPER_FIGURES.items()}

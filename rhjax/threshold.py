@@ -1,6 +1,6 @@
 """Threshold search: where the stress around the patch turns radial (design.md §3, paper Fig 4B/4D).
 
-For a softened patch (E ratio < 1) the radial alignment `a(E_ratio, P_ratio)` (`rhjax.alignment`) grows with
+For a softened patch (E ratio < 1) the radial alignment `a(E_ratio, P_ratio)` (`rhjax.analysis.alignment`) grows with
 the pressure ratio; the *threshold* P* is the root of `a(E_ratio, P) = level`. The level is `0` (isotropic) by
 default, or `"uniform"`: the alignment of the uniform wall (E ratio = P ratio = 1) on the same mesh, since a
 clamped square is slightly anisotropic around its centre even then.
@@ -133,7 +133,7 @@ def threshold_pressure(E_ratio, *, model, level=0.0, P0: float = 2.0, theta=None
     **Main arguments:**
 
     - `E_ratio`: patch / background modulus.
-    - `model`: a `rhjax.implicit.WallModel` (mesh, ratio semantics).
+    - `model`: a `rhjax.wall.WallModel` (mesh, ratio semantics).
     - `level`: a number (default 0) or `"uniform"` (module docstring).
 
     **Other arguments:**

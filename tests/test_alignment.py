@@ -1,14 +1,14 @@
-"""The radial-alignment metric (rhjax.alignment, design.md §3) on synthetic deformed states (no solves)."""
+"""The radial-alignment metric (rhjax.analysis.alignment, design.md §3) on synthetic deformed states (no solves)."""
 
 import dataclasses
 
 import numpy as np
 import pytest
 
-from rhjax.alignment import alignment_function, annulus_mask, radial_alignment
+from rhjax.analysis.alignment import alignment_function, annulus_mask, radial_alignment
 from rhjax.shell import ShellMaterial
 from rhjax.shell.stress import membrane_stresses
-from rhjax.wallmesh import patch_mesh
+from rhjax.mesh.wall import patch_mesh
 
 
 @pytest.fixture(scope="module")

@@ -3,10 +3,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rhjax.auxin import AuxinParams, auxin_equilibrium, auxin_time_stepped, is_constant
-from rhjax.cellmesh import cell_mesh
+from rhjax.rop.auxin import AuxinParams, auxin_equilibrium, auxin_time_stepped, is_constant
+from rhjax.mesh.cell import cell_mesh
 from rhjax.errors import ParameterError, StabilityError
-from rhjax.transport import laplacian
+from rhjax.rop.transport import laplacian
 
 
 @pytest.fixture(scope="module")

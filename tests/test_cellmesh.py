@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from rhjax.cellmesh import DEFAULT_WIDTH, cell_mesh
+from rhjax.mesh.cell import DEFAULT_WIDTH, cell_mesh
 from rhjax.errors import MeshError, ParameterError
 
 

@@ -22,7 +22,7 @@ def model():
 
 @pytest.fixture(scope="module")
 def rop_peak(model):
-    from rhjax.patterns import rop_metrics
+    from rhjax.analysis.peaks import rop_metrics
 
     Ra, Ri = (np.asarray(v) for v in model.y0)
     return rop_metrics(model.cell, Ra, Ri, np.asarray(model.auxin_of(model.base)))
@@ -59,7 +59,7 @@ def test_gradients_match_central_differences(model):
 
 
 def test_auxin_path_matches_auxin_equilibrium(model):
-    from rhjax.auxin import AuxinParams, auxin_equilibrium
+    from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
 
     A = auxin_equilibrium(model.cell, AuxinParams(s_in=0.3))
     np.testing.assert_allclose(np.asarray(model.auxin_of(CoupledParams(s_in=0.3))), np.asarray(A), rtol=1e-12)
@@ -67,7 +67,7 @@ def test_auxin_path_matches_auxin_equilibrium(model):
 
 @pytest.mark.slow
 def test_scenes_run_and_save(tmp_path):
-    from rhjax.simulate import run_scene
+    from rhjax.scenes.run import run_scene
 
     res = {}
     for name in ("coupled-soft", "coupled-stiff", "coupled-pressure"):

@@ -4,7 +4,7 @@ import meshio
 import numpy as np
 
 from rhjax.export import export_paraview
-from rhjax.simulate import run_scene
+from rhjax.scenes.run import run_scene
 
 
 def test_rop_result_exports_polygons_with_cell_data(tmp_path):

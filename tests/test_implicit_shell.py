@@ -1,4 +1,4 @@
-"""Implicit gradients of the shell equilibrium (rhjax.implicit) against central finite differences."""
+"""Implicit gradients of the shell equilibrium (rhjax.wall) against central finite differences."""
 
 import jax
 import jax.numpy as jnp
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rhjax.errors import ConvergenceError, ParameterError
-from rhjax.implicit import PARAM_NAMES, WallParams, batched_sparse_solve, wall_model
+from rhjax.wall import PARAM_NAMES, WallParams, batched_sparse_solve, wall_model
 
 H = 4.0  # coarse mesh (~830 dofs): one compile of value-and-gradient serves the whole file
 FD_STEPS = {"E_ratio": 1e-4, "P_ratio": 1e-4, "E": 1e-2, "turgor": 1e-5, "nu": 1e-4, "thickness": 1e-5, "radius": 1e-4}
@@ -36,7 +36,7 @@ def _fd_errors(model, theta):
 
 @pytest.mark.slow  # compiles solve_shell's own programs (~30 s)
 def test_forward_matches_solve_shell(model):
-    from rhjax.alignment import radial_alignment
+    from rhjax.analysis.alignment import radial_alignment
     from rhjax.shell import ShellMaterial, pressure_load, solve_shell
 
     theta = model.params(E_ratio=0.7, P_ratio=2.0)
@@ -60,7 +60,7 @@ def test_gradients_match_central_differences(model, ratios):
 
 @pytest.mark.slow  # a second model compiles its own Newton (~30 s)
 def test_info_flags_inside_jit_and_error_outside(model):
-    from rhjax.implicit import ImplicitOptions, WallModel
+    from rhjax.wall import ImplicitOptions, WallModel
 
     strict = WallModel(model.mesh, options=ImplicitOptions(max_iterations=1))
     theta = strict.params(E_ratio=0.7, P_ratio=2.0)
@@ -81,7 +81,7 @@ def test_bad_parameters(model):
 
 
 def test_batched_solve_factorises_each_matrix():
-    from rhjax.sparse import build_pattern
+    from rhjax.linalg.sparse import build_pattern
 
     rows, cols = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
     pat = build_pattern(rows, cols, 3)

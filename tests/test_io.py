@@ -62,7 +62,7 @@ def test_sigkill_mid_write_leaves_a_readable_file(tmp_path):
 
 def test_scene_result_save_is_atomic(tmp_path):
     """`rhjax run` writes through `SceneResult.save`: a write that fails half-way keeps the previous file."""
-    from rhjax.simulate import SceneResult
+    from rhjax.scenes.run import SceneResult
 
     path = _write(tmp_path / "run.h5", 3.0)
     bad = SceneResult("demo", "rop", {"k2": 0.015}, {"rop_peaks": 9.0},

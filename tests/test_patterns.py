@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from rhjax.auxin import AuxinParams, auxin_equilibrium
-from rhjax.cellmesh import cell_mesh
+from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
+from rhjax.mesh.cell import cell_mesh
 from rhjax.errors import ParameterError
-from rhjax.patterns import find_peaks, peak_prominences, rop_metrics
-from rhjax.rop import RopParams, solve_rop
+from rhjax.analysis.peaks import find_peaks, peak_prominences, rop_metrics
+from rhjax.rop.model import RopParams, solve_rop
 
 
 @pytest.fixture(scope="module")

@@ -4,11 +4,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rhjax.auxin import AuxinParams, auxin_equilibrium
-from rhjax.cellmesh import cell_mesh
+from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
+from rhjax.mesh.cell import cell_mesh
 from rhjax.errors import ConvergenceError, ParameterError, StabilityError
-from rhjax.patterns import find_peaks, rop_balance_error
-from rhjax.rop import (
+from rhjax.analysis.peaks import find_peaks, rop_balance_error
+from rhjax.rop.model import (
     RK4, RK4_STABILITY, RopParams, initial_state, rk4_step, rop_lambda_max, rop_steady_state_newton, rop_system,
     rop_vector_field, solve_rop, uniform_fixed_point,
 )
@@ -135,7 +135,7 @@ def test_polish_reaches_the_plain_rk4_equilibrium(mesh, fig2a):
 def test_polish_refuses_a_saddle():
     # a two-spike state on a 12.8 × 3.2 cell is an unstable equilibrium at A = 1.3 (max Re λ ≈ +0.02):
     # Newton from near it converges, and the stability check is what must reject it
-    from rhjax.rop import _max_growth, _polish
+    from rhjax.rop.model import _max_growth, _polish
     mesh = cell_mesh(seed=2)
     c = mesh.centroids
     Ra = 0.3 + sum(6 * np.exp(-((c[:, 0] - x * mesh.length) ** 2 + (c[:, 1] - 0.5 * mesh.width) ** 2) / 0.245)

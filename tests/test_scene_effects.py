@@ -7,8 +7,8 @@ import textwrap
 import numpy as np
 import pytest
 
-import rhjax.auxin
-from rhjax.simulate import run_scene
+import rhjax.rop.auxin
+from rhjax.scenes.run import run_scene
 
 
 def _forbid(*_, **__):
@@ -16,8 +16,8 @@ def _forbid(*_, **__):
 
 
 def test_constant_auxin_scene_solves_no_auxin(monkeypatch):
-    monkeypatch.setattr(rhjax.auxin, "auxin_equilibrium", _forbid)
-    monkeypatch.setattr(rhjax.auxin, "auxin_time_stepped", _forbid)
+    monkeypatch.setattr(rhjax.rop.auxin, "auxin_equilibrium", _forbid)
+    monkeypatch.setattr(rhjax.rop.auxin, "auxin_time_stepped", _forbid)
     res = run_scene("fig2c", {"t_max": 20.0})
     np.testing.assert_allclose(res.groups["rop"]["auxin"], 1.2)
     assert res.metrics["auxin_gradient"] == 0.0
@@ -25,13 +25,13 @@ def test_constant_auxin_scene_solves_no_auxin(monkeypatch):
 
 def test_gradient_scene_does_solve_auxin(monkeypatch):
     calls = []
-    real = rhjax.auxin.auxin_equilibrium
+    real = rhjax.rop.auxin.auxin_equilibrium
 
     def counting(*a, **k):
         calls.append(1)
         return real(*a, **k)
 
-    monkeypatch.setattr(rhjax.auxin, "auxin_equilibrium", counting)
+    monkeypatch.setattr(rhjax.rop.auxin, "auxin_equilibrium", counting)
     res = run_scene("fig2a", {"t_max": 20.0})
     assert calls == [1]
     assert res.metrics["auxin_gradient"] == pytest.approx(0.2, abs=0.05)
@@ -40,9 +40,9 @@ def test_gradient_scene_does_solve_auxin(monkeypatch):
 def test_rop_scene_imports_no_mechanics():
     script = textwrap.dedent("""
         import sys
-        from rhjax.simulate import run_scene
+        from rhjax.scenes.run import run_scene
         run_scene("fig2b", {"t_max": 5.0})
-        loaded = [m for m in sys.modules if m.startswith(("rhjax.wallmesh", "rhjax.shell", "rhjax.sparse"))]
+        loaded = [m for m in sys.modules if m.startswith(("rhjax.mesh.wall", "rhjax.shell", "rhjax.linalg.sparse"))]
         assert not loaded, loaded
         print("clean")
     """)

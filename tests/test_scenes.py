@@ -3,7 +3,7 @@
 import pytest
 
 from rhjax.errors import ParameterError
-from rhjax.scenes import SCENES, get_scene
+from rhjax.scenes.registry import SCENES, get_scene
 
 
 def test_every_scene_resolves_with_valid_defaults():

@@ -8,8 +8,8 @@ import pytest
 
 from rhjax.shell import ShellMaterial, get_system, pressure_load, shell_params
 from rhjax.shell.energy import build_geometry, element_energy, second_fundamental_form, slot_positions
-from rhjax.sparse import to_scipy
-from rhjax.wallmesh import disc_mesh
+from rhjax.linalg.sparse import to_scipy
+from rhjax.mesh.wall import disc_mesh
 
 MAT = ShellMaterial(100.0, 0.2, 0.5)
 

@@ -8,10 +8,10 @@ import time
 import numpy as np
 import pytest
 
-from rhjax.alignment import radial_alignment, radial_alignment_uniform
+from rhjax.analysis.alignment import radial_alignment, radial_alignment_uniform
 from rhjax.shell import ShellMaterial, pressure_load, solve_shell
 from rhjax.shell.stress import membrane_stresses
-from rhjax.wallmesh import patch_mesh, rect_wall_mesh
+from rhjax.mesh.wall import patch_mesh, rect_wall_mesh
 
 
 @pytest.fixture(scope="module")

@@ -9,10 +9,10 @@ from scipy.optimize import brentq
 
 import scipy.sparse.linalg as spla
 
-from rhjax.alignment import radial_alignment
+from rhjax.analysis.alignment import radial_alignment
 from rhjax.shell import ShellMaterial, get_system, pressure_load, shell_params, solve_shell
-from rhjax.sparse import to_scipy
-from rhjax.wallmesh import disc_mesh, patch_mesh, square_plate_mesh
+from rhjax.linalg.sparse import to_scipy
+from rhjax.mesh.wall import disc_mesh, patch_mesh, square_plate_mesh
 
 
 def _radial_profile(mesh, sol):

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from rhjax.implicit import shell_point_fn, wall_model
+from rhjax.wall import shell_point_fn, wall_model
 from rhjax.scan import batched, run_scan
 from rhjax.threshold import bisection, threshold_curve, threshold_pressure, threshold_stiffness
 

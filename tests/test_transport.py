@@ -3,8 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rhjax.cellmesh import cell_mesh
-from rhjax.transport import laplacian
+from rhjax.mesh.cell import cell_mesh
+from rhjax.rop.transport import laplacian
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from rhjax.errors import MeshError, ParameterError
-from rhjax.wallmesh import DEFAULT_PATCH_RADIUS, MIN_ANGLE_BOUND, check_mesh, disc_mesh, min_angle, patch_mesh, rect_wall_mesh
+from rhjax.mesh.wall import DEFAULT_PATCH_RADIUS, MIN_ANGLE_BOUND, check_mesh, disc_mesh, min_angle, patch_mesh, rect_wall_mesh
 
 
 def test_patch_mesh_quality_and_determinism():

@@ -6,7 +6,7 @@ Public API:
 - `solve_shell(mesh, material, load, *, options=NewtonOptions(), x0=None) -> ShellSolution` (newton.py);
 - pure pieces for implicit gradients: `ShellParams`, `build_system`, `residual`,
   `residual_and_tangent`, `energy`, `potential`, `shell_functions` (assembly.py) and
-  `rhjax.sparse.sparse_solve`;
+  `rhjax.linalg.sparse.sparse_solve`;
 - stresses: `membrane_stresses`, `principal_stresses` (stress.py).
 """
 

@@ -8,7 +8,7 @@ For implicit differentiation (issue 4) the pieces are:
 - `residual_and_tangent(system, u, params) -> (r, data)`: with the tangent `∂r/∂u` as CSR data on
   `system.pattern` (symmetric values on the conservative path);
 - `energy(system, u, params)`: strain energy U, and `potential` = U − p V (conservative path only);
-- `rhjax.sparse.sparse_solve(system.pattern, data, b)`: differentiable sparse solve.
+- `rhjax.linalg.sparse.sparse_solve(system.pattern, data, b)`: differentiable sparse solve.
 
 `u` is the displacement of the free dofs (x, y, z of every unclamped node, node-major). All functions are
 pure in `(u, params)`; `system` is closed over (use `functools.partial` + `jax.jit`, or the jitted
@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..sparse import CSRPattern, assemble, build_pattern
+from ..linalg.sparse import CSRPattern, assemble, build_pattern
 from .energy import ShellGeometry, ShellMaterial, build_geometry, element_energy, slot_positions
 from .loads import PressureLoad, follower_forces, volume_energy
 

@@ -32,7 +32,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..errors import ConvergenceError, ParameterError, check_int, check_real
-from ..sparse import factorize
+from ..linalg.sparse import factorize
 from .assembly import ShellParams, build_system, positions, shell_functions, shell_params
 from .energy import ShellMaterial, validate_material
 from .loads import PressureLoad
@@ -213,7 +213,7 @@ def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: N
 
     **Main arguments:**
 
-    - `mesh`: a `rhjax.wallmesh.TriMesh` (outline clamped).
+    - `mesh`: a `rhjax.mesh.wall.TriMesh` (outline clamped).
     - `material`: `ShellMaterial` (scalars or per-element fields).
     - `load`: `PressureLoad` from `rhjax.shell.pressure_load`; a scalar p takes the conservative path
       (energy U − pV, symmetric tangent), a per-element p the follower path (unsymmetric tangent).

@@ -11,7 +11,7 @@ All stresses are *membrane* stresses (the mid-surface, constant per triangle), i
 
 Principal values are sorted descending (`[:, 0]` is the first / maximal principal stress); the
 directions are 3D unit vectors (for S in the reference plane, z = 0; for σ in the deformed tangent plane).
-Eigenvectors are ill-defined at isotropic points; use `rhjax.alignment` for smooth, differentiable metrics.
+Eigenvectors are ill-defined at isotropic points; use `rhjax.analysis.alignment` for smooth, differentiable metrics.
 """
 
 from __future__ import annotations

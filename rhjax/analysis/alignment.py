@@ -23,9 +23,9 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import ParameterError, check_real
-from .shell.energy import ShellMaterial, build_geometry
-from .shell.stress import _components
+from ..errors import ParameterError, check_real
+from ..shell.energy import ShellMaterial, build_geometry
+from ..shell.stress import _components
 
 __all__ = ["DEFAULT_ANNULUS", "alignment_function", "annulus_mask", "radial_alignment", "radial_alignment_uniform"]
 
@@ -90,8 +90,8 @@ def radial_alignment_uniform(mesh, material: ShellMaterial, load, *, annulus=DEF
 
     The background is the value outside the patch (`mesh.region == 0`). Returns `(alignment, solution)`.
     """
-    from .shell.loads import PressureLoad  # noqa: PLC0415
-    from .shell.newton import NewtonOptions, solve_shell  # noqa: PLC0415
+    from ..shell.loads import PressureLoad  # noqa: PLC0415
+    from ..shell.newton import NewtonOptions, solve_shell  # noqa: PLC0415
 
     out = mesh.region == 0
 

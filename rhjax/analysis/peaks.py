@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .cellmesh import CellMesh
-from .errors import ParameterError, check_real
+from ..mesh.cell import CellMesh
+from ..errors import ParameterError, check_real
 
 
 def peak_prominences(mesh: CellMesh, field) -> tuple[np.ndarray, np.ndarray]:
@@ -93,7 +93,7 @@ def rop_metrics(mesh: CellMesh, Ra, Ri, auxin, sol=None, params=None, *, promine
     - `rop_balance_error`: `rop_balance_error` with `params` (default: Table 1 `RopParams()`).
     """
     if params is None:
-        from .rop import RopParams
+        from ..rop.model import RopParams
 
         params = RopParams()
     del Ri  # part of the contract for future metrics; the current ones read Ra only

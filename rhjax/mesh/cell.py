@@ -22,7 +22,7 @@ import functools
 import numpy as np
 import scipy.spatial
 
-from .errors import MeshError, check_int, check_real
+from ..errors import MeshError, check_int, check_real
 
 DEFAULT_WIDTH = 3.2
 

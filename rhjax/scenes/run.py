@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import scenes as _scenes
-from .io import write_result
+from . import registry as _scenes
+from ..io import write_result
 
 
 @dataclasses.dataclass
@@ -60,7 +60,7 @@ def run_scene(name: str, overrides: Mapping[str, object] | None = None, *, quick
 
 
 ROP_METRIC_DOC = {
-    "rop_peaks": "number of distinct local maxima of Ra above the prominence threshold (see rhjax.patterns)",
+    "rop_peaks": "number of distinct local maxima of Ra above the prominence threshold (see rhjax.analysis.peaks)",
     "rop_peak_axial": "position of the highest Ra peak along the cell, 0 = basal end, 1 = apical end",
     "rop_peak_lateral": "position of the highest Ra peak across the cell, 0..1, 0.5 = centre",
     "auxin_gradient": "(max A - min A) / max A",
@@ -74,9 +74,9 @@ def _rop_fields(scene, p):
     """Mesh, auxin field and ROP equilibrium for a ROP scene; auxin is solved only if transported."""
     import jax.numpy as jnp
 
-    from .auxin import AuxinParams, auxin_equilibrium, auxin_time_stepped
-    from .cellmesh import cell_mesh
-    from .rop import solve_rop
+    from ..rop.auxin import AuxinParams, auxin_equilibrium, auxin_time_stepped
+    from ..mesh.cell import cell_mesh
+    from ..rop.model import solve_rop
 
     mesh = cell_mesh(n_compartments=p["n_compartments"], aspect=p["aspect"], seed=p["mesh_seed"])
     aux = AuxinParams(D_a=p["D_a"], t=p["t"], s_in=p["s_in"], s_out=p["s_out"], q=p["q"])
@@ -92,13 +92,13 @@ def _rop_fields(scene, p):
 
 
 def _rop_params(p):
-    from .rop import RopParams
+    from ..rop.model import RopParams
 
     return RopParams(**{k: p[k] for k in ("D1", "a", "r", "p", "k1", "k2", "c", "D2", "b", "e")})
 
 
 def _run_rop(scene, p) -> SceneResult:
-    from .patterns import rop_metrics
+    from ..analysis.peaks import rop_metrics
 
     t0 = time.perf_counter()
     mesh, auxin, sol = _rop_fields(scene, p)
@@ -122,7 +122,7 @@ def _run_rop(scene, p) -> SceneResult:
     }
 
     def plot(path):
-        from .plotting import plot_rop
+        from ..plot import plot_rop
         plot_rop(mesh, np.asarray(auxin), np.asarray(sol.Ra), path, title=f"{scene.name}: {scene.summary}",
                  peaks_metric=metrics)
 
@@ -130,13 +130,13 @@ def _run_rop(scene, p) -> SceneResult:
 
 
 def _run_shell(scene, p) -> SceneResult:
-    from .simulate_wall import run_wall_scene
+    from .shell import run_wall_scene
 
     return run_wall_scene(scene, p)
 
 
 def _run_coupled(scene, p) -> SceneResult:
-    from .simulate_coupled import run_coupled_scene
+    from .coupled import run_coupled_scene
 
     return run_coupled_scene(scene, p)
 

@@ -11,12 +11,12 @@ import time
 
 import numpy as np
 
-from .errors import ParameterError
-from .simulate import SceneResult
+from ..errors import ParameterError
+from .run import SceneResult
 
 SHELL_METRIC_DOC = {
     "radial_alignment": "area-weighted mean of (s_rr - s_tt)/(s_rr + s_tt) of the Cauchy membrane stress over the "
-                        "annulus R <= r <= 1.5R (+1 radial, -1 circumferential, 0 isotropic; rhjax.alignment)",
+                        "annulus R <= r <= 1.5R (+1 radial, -1 circumferential, 0 isotropic; rhjax.analysis.alignment)",
     "radial_alignment_uniform": "the same metric for the uniform wall (background E and pressure everywhere)",
     "w_max": "largest out-of-plane displacement",
     "w_center": "out-of-plane displacement at the patch centre (wall centre)",
@@ -48,13 +48,13 @@ def wall_mesh(p):
 
 @functools.lru_cache(maxsize=16)
 def _mesh(kind, a, b, h, grading):
-    from .wallmesh import patch_mesh, rect_wall_mesh
+    from ..mesh.wall import patch_mesh, rect_wall_mesh
 
     return rect_wall_mesh(a, b, h, grading) if kind == "rect" else patch_mesh(a, b, h, grading)
 
 
 def wall_material(mesh, p, effects, E_ratio=None):
-    from .shell import ShellMaterial
+    from ..shell import ShellMaterial
 
     if "patch_material" not in effects:
         return ShellMaterial(p["E"], p["nu"], p["thickness"])
@@ -63,7 +63,7 @@ def wall_material(mesh, p, effects, E_ratio=None):
 
 
 def wall_load(mesh, p, effects, P_ratio=None):
-    from .shell import pressure_load
+    from ..shell import pressure_load
 
     ratio = (p["P_ratio"] if P_ratio is None else P_ratio) if "patch_pressure" in effects else None
     return pressure_load(mesh, p["turgor"], patch_ratio=ratio, ratio_of=p["ratio_of"],
@@ -82,13 +82,13 @@ def _check_effects(scene, p):
 
 
 def _scenes():
-    from .scenes import SCENES
+    from .registry import SCENES
 
     return SCENES
 
 
 def _solve(mesh, material, load, p, x0=None):
-    from .shell import NewtonOptions, solve_shell
+    from ..shell import NewtonOptions, solve_shell
 
     return solve_shell(mesh, material, load, options=NewtonOptions(rtol=p["newton_rtol"]), x0=x0)
 
@@ -109,7 +109,7 @@ def _profile(mesh, sol, xs):
 
 
 def _stress_groups(mesh, sol, material, load):
-    from .shell.stress import membrane_stresses
+    from ..shell.stress import membrane_stresses
 
     st = membrane_stresses(mesh, sol.x, material)
     T = mesh.n_triangles
@@ -132,8 +132,8 @@ def _transverse(mesh, st):
 
 
 def run_wall_scene(scene, p) -> SceneResult:
-    """Run a `shell` scene (see `rhjax.scenes`): returns metrics, fields and a figure."""
-    from .alignment import radial_alignment, radial_alignment_uniform
+    """Run a `shell` scene (see `rhjax.scenes.registry`): returns metrics, fields and a figure."""
+    from ..analysis.alignment import radial_alignment, radial_alignment_uniform
 
     _check_effects(scene, p)
     tic = time.perf_counter()
@@ -181,14 +181,14 @@ def run_wall_scene(scene, p) -> SceneResult:
         "load": load.describe()}
 
     def plot(path):
-        from .plotting import plot_wall
+        from ..plot import plot_wall
         plot_wall(mesh, shell_group, path, scene=scene, metrics=metrics, groups=groups)
 
     return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot, mesh)
 
 
 def _pressure_sweep(mesh, p, effects):
-    from .alignment import radial_alignment
+    from ..analysis.alignment import radial_alignment
 
     ratios = np.linspace(1.0, p["sweep_max"], p["sweep_points"])
     curves = {"uniform_material": [], "patch_material": []}

@@ -36,8 +36,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .cellmesh import CellMesh
-from .errors import ConvergenceError, ParameterError, StabilityError, check_array, check_choice, check_int, check_real
+from ..mesh.cell import CellMesh
+from ..errors import ConvergenceError, ParameterError, StabilityError, check_array, check_choice, check_int, check_real
 from .transport import Laplacian, laplacian
 
 RK4_STABILITY = 2.785  # real-axis stability limit of classical RK4: |1 + z + z²/2 + z³/6 + z⁴/24| ≤ 1
@@ -312,7 +312,7 @@ def solve_rop(
     t_max = check_real("t_max", t_max, 0.0, lo_open=True)
     check_every = check_int("check_every", check_every, 1)
     if not isinstance(mesh, CellMesh):
-        raise ParameterError(f"parameter 'mesh': must be a rhjax.cellmesh.CellMesh, got {type(mesh).__name__}")
+        raise ParameterError(f"parameter 'mesh': must be a rhjax.mesh.cell.CellMesh, got {type(mesh).__name__}")
     auxin = check_array("auxin", auxin, (mesh.n,), 0.0, allow_scalar=True)
     check_int("seed", seed, 0)
     check_real("noise", noise, 0.0)

@@ -1,6 +1,6 @@
 """Differentiable shell equilibrium: a jittable Newton solve with implicit (adjoint) gradients.
 
-**What is differentiated.** The wall of `rhjax.wallmesh.patch_mesh` (clamped square, resolved patch circle)
+**What is differentiated.** The wall of `rhjax.mesh.wall.patch_mesh` (clamped square, resolved patch circle)
 as a pure function of seven scalars, the `WallParams` pytree:
 
 - `E_ratio`: patch modulus / background modulus; `E`: background modulus (MPa);
@@ -55,14 +55,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .alignment import DEFAULT_ANNULUS, annulus_mask, radial_hoop
+from .analysis.alignment import DEFAULT_ANNULUS, annulus_mask, radial_hoop
 from .errors import ConvergenceError, ParameterError, check_choice, check_real
 from .shell.assembly import ShellParams, residual, residual_and_tangent
 from .shell.energy import validate_material
 from .shell.loads import ATM
 from .shell.newton import get_system
 from .shell.stress import _components
-from .sparse import Factorization
+from .linalg.sparse import Factorization
 
 __all__ = [
     "EquilibriumInfo",
@@ -163,7 +163,7 @@ def batched_sparse_solve(pattern, data, b, *, transpose: bool = False):
     """Solve `A x = b` (or `Aᵀ x = b`) for CSR `A = (data, pattern)` by a SuperLU callback, vmappable in both.
 
     Not differentiable by itself (the implicit-gradient rule of `shell_equilibrium` is the only user).
-    Under `vmap` the matrix may be batched too (unlike `rhjax.sparse.sparse_solve`): every distinct matrix
+    Under `vmap` the matrix may be batched too (unlike `rhjax.linalg.sparse.sparse_solve`): every distinct matrix
     is factorised once, an unbatched one once for all right-hand sides.
     """
     shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
@@ -256,13 +256,13 @@ class WallModel:
 
     **Main arguments:**
 
-    - `mesh`: a `TriMesh` with a patch (`rhjax.wallmesh.patch_mesh`).
+    - `mesh`: a `TriMesh` with a patch (`rhjax.mesh.wall.patch_mesh`).
 
     **Other arguments:**
 
     - `ratio_of`: `"turgor"` (default) or `"load"`: meaning of `P_ratio` (see `rhjax.shell.pressure_load`).
     - `atmospheric_offset`: subtract 1 atm from turgor values (default True, paper §2.3).
-    - `annulus`: alignment annulus in multiples of R (default `(1, 1.5)`, `rhjax.alignment`).
+    - `annulus`: alignment annulus in multiples of R (default `(1, 1.5)`, `rhjax.analysis.alignment`).
     - `options`: `ImplicitOptions`.
 
     Methods (all pure in `theta`, jittable, differentiable): `shell_params`, `residual`, `initial_guess`,
@@ -388,7 +388,7 @@ class WallModel:
         return shell_equilibrium(self, theta, u0)
 
     def alignment_of(self, u, theta: WallParams):
-        """Radial alignment (`rhjax.alignment` definition) at displacement `u` on the morphed mesh."""
+        """Radial alignment (`rhjax.analysis.alignment` definition) at displacement `u` on the morphed mesh."""
         idx = self.ann_idx
         X = self.nodes(theta)
         x = self.positions(u, theta)
@@ -495,7 +495,7 @@ class WallModel:
 def wall_model(size: float = 20.0, radius: float = 2.5, h: float = 1.0, grading: float = 4.0,
                ratio_of: str = "turgor", atmospheric_offset: bool = True) -> WallModel:
     """Cached `WallModel` on `patch_mesh(size, radius, h, grading)` (so compiled functions are reused)."""
-    from .wallmesh import patch_mesh  # noqa: PLC0415
+    from .mesh.wall import patch_mesh  # noqa: PLC0415
 
     return WallModel(patch_mesh(size=size, radius=radius, h=h, grading=grading), ratio_of=ratio_of,
                      atmospheric_offset=atmospheric_offset)

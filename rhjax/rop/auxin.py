@@ -14,8 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .cellmesh import CellMesh
-from .errors import ConvergenceError, ParameterError, check_real
+from ..mesh.cell import CellMesh
+from ..errors import ConvergenceError, ParameterError, check_real
 from .transport import laplacian
 
 
@@ -129,7 +129,7 @@ def auxin_time_stepped(
 
     **Returns:** `(A, t_equilibrium, residual)`.
     """
-    from .rop import _rk4_steady, _check_dt
+    from .model import _rk4_steady, _check_dt
 
     _validate(params)
     J, f = auxin_operator(mesh, params)

@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from .errors import MeshError, ParameterError, check_real
+from ..errors import MeshError, ParameterError, check_real
 
 __all__ = [
     "DEFAULT_PATCH_RADIUS",
@@ -204,7 +204,7 @@ def _triangulate(vertices, segments, holes_regions, h, h_min, features, name, ma
     try:
         import triangle as tr
     except ImportError as exc:  # pragma: no cover - dependency declared in pyproject
-        raise ImportError("rhjax.wallmesh needs the 'triangle' package (pip install triangle)") from exc
+        raise ImportError("rhjax.mesh.wall needs the 'triangle' package (pip install triangle)") from exc
 
     geom = {"vertices": np.asarray(vertices, float), "segments": np.asarray(segments, np.int32)}
     if holes_regions:
@@ -295,7 +295,7 @@ def patch_mesh(
 
     - `h`: the one resolution parameter: the far-field edge length (µm). Edges on the patch circle and
       on the clamped outline are `h / grading`; the size grows with slope 1/2 away from them, so the
-      annulus R..1.5R used by `rhjax.alignment` and the clamp boundary layer (~0.8 µm wide at the paper's
+      annulus R..1.5R used by `rhjax.analysis.alignment` and the clamp boundary layer (~0.8 µm wide at the paper's
       load) are both refined. The default h = 1 (edges 0.25 µm on the circles and the clamp; 2.7k nodes,
       7.3k free dofs) gives `radial_alignment` within ~1 % of h = 0.5 for every paper scene.
 
@@ -305,7 +305,7 @@ def patch_mesh(
     - `radius`: patch radius R (µm); `DEFAULT_PATCH_RADIUS` = 2.5 µm.
     - `grading`: ratio of far-field to near-feature edge length (≥ 1).
     - `annulus_ratio`: also resolve the circle r = annulus_ratio·R by mesh edges (the outer edge of the
-      alignment annulus of `rhjax.alignment`, default 1.5), so the annulus is exact; `None` to omit.
+      alignment annulus of `rhjax.analysis.alignment`, default 1.5), so the annulus is exact; `None` to omit.
 
     Returns a `TriMesh` with `region == 1` inside the circle.
     """

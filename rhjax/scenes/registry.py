@@ -1,6 +1,6 @@
 """Scenes are data: a name, a model kind, the effects that are switched on and parameter values.
 
-`rhjax.simulate.run_scene` reads a scene and builds only what its effects call for: a scene
+`rhjax.scenes.run.run_scene` reads a scene and builds only what its effects call for: a scene
 without `auxin_transport` solves no auxin equation (auxin is the constant t/q), a ROP scene builds
 no wall mesh, a shell scene without `patch_material` or `patch_pressure` builds no patch fields.
 
@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 
-from .errors import ParameterError, check_choice, check_int, check_real
+from ..errors import ParameterError, check_choice, check_int, check_real
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +76,7 @@ ROP_PARAMS: dict[str, ParamSpec] = {
     "q": ParamSpec(2.0e-5, "1/s", "auxin degradation rate", **_POS),
     "D1": ParamSpec(0.01, "length^2/s", "active ROP diffusion rate", **_NONNEG),
     "a": ParamSpec(0.0, "conc/s", "active ROP production", **_NONNEG),
-    # r > 0: the uniform fixed point of the initial state is Ra* = (a + b)/r (rhjax.rop.uniform_fixed_point).
+    # r > 0: the uniform fixed point of the initial state is Ra* = (a + b)/r (rhjax.rop.model.uniform_fixed_point).
     "r": ParamSpec(0.01, "1/s", "active ROP degradation", **_POS),
     "p": ParamSpec(0.01, "1/s", "extra active ROP loss in boundary compartments", **_NONNEG),
     "k1": ParamSpec(0.01, "1/s", "constant ROP activation", **_NONNEG),

@@ -12,18 +12,18 @@ import time
 
 import numpy as np
 
-from .simulate import SceneResult
+from .run import SceneResult
 
 COUPLED_METRIC_DOC = {
     "patch_axial": "centre of the patch the mechanics sees (s-weighted centroid of the wall), 0 = basal, 1 = apical",
     "patch_lateral": "the same across the cell, 0..1, 0.5 = centre",
     "patch_radius": "equivalent-circle radius sqrt(sum A s / pi) of the ROP-switched wall area",
-    "rop_peak_axial": "position of the highest Ra peak along the cell (ROP model, rhjax.patterns), 0 = basal",
+    "rop_peak_axial": "position of the highest Ra peak along the cell (ROP model, rhjax.analysis.peaks), 0 = basal",
     "rop_peak_lateral": "position of the highest Ra peak across the cell (ROP model)",
     "radial_alignment": "area-weighted (smooth annulus R..1.5R about the found patch) mean of "
                         "(s_rr - s_tt)/(s_rr + s_tt): +1 radial, -1 circumferential (rhjax.coupled)",
     "radial_alignment_uniform": "the same metric and annulus for the uniform wall (E_ratio = P_ratio = 1)",
-    "radial_alignment_sharp": "the rhjax.alignment metric with the hard annulus about the found patch",
+    "radial_alignment_sharp": "the rhjax.analysis.alignment metric with the hard annulus about the found patch",
     "newton_iterations": "shell Newton steps (coupled wall)",
     "rop_residual": "relative ROP residual max|dy/dt| / max|y| after the Newton",
     "t_rop": "time of the ROP part: auxin + ROP Newton + interpolation + coupling law (compiled, s)",
@@ -35,18 +35,18 @@ COUPLED_METRIC_DOC = {
 
 
 def _theta(p):
-    from .coupled import CoupledParams
+    from ..coupled import CoupledParams
 
     return CoupledParams(**{k: p[k] for k in ("s_in", "k2", "E_ratio", "P_ratio", "Ra_half", "Ra_width", "E",
                                                "turgor", "nu", "thickness")})
 
 
 def run_coupled_scene(scene, p) -> SceneResult:
-    from .coupled import coupled_model
-    from .patterns import rop_metrics
-    from .rop import RopParams
-    from .shell.energy import ShellMaterial
-    from .shell.stress import membrane_stresses
+    from ..coupled import coupled_model
+    from ..analysis.peaks import rop_metrics
+    from ..rop.model import RopParams
+    from ..shell.energy import ShellMaterial
+    from ..shell.stress import membrane_stresses
 
     tic = time.perf_counter()
     model = coupled_model(p["h"], p["grading"], p["n_compartments"], p["mesh_seed"])
@@ -106,7 +106,7 @@ def plot_coupled(model, groups, metrics, path, *, title=""):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .plotting import _line_field_panel, field_on_cells
+    from ..plot import _line_field_panel, field_on_cells
 
     cpl, sh = groups["coupling"], groups["shell"]
     c, R = np.asarray(cpl["center"]), float(cpl["radius"])

@@ -16,7 +16,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 
-from .cellmesh import CellMesh
+from ..mesh.cell import CellMesh
 
 
 class Laplacian(eqx.Module):
