@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from .run import SceneResult
+from .result import SceneResult
 
 COUPLED_METRIC_DOC = {
     "patch_axial": "centre of the patch the mechanics sees (s-weighted centroid of the wall), 0 = basal, 1 = apical",

@@ -13,52 +13,8 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 
-from ..errors import ParameterError, check_choice, check_int, check_real
-
-
-@dataclasses.dataclass(frozen=True)
-class ParamSpec:
-    """Default, unit, allowed range and meaning of one scene parameter."""
-
-    default: object
-    unit: str
-    description: str
-    lo: float | None = None
-    hi: float | None = None
-    lo_open: bool = False
-    hi_open: bool = False
-    choices: tuple[str, ...] | None = None
-
-    def check(self, name: str, value):
-        if self.choices is not None:
-            return check_choice(name, value, self.choices)
-        if isinstance(self.default, bool):
-            if not isinstance(value, bool):
-                raise ParameterError(f"parameter '{name}' = {value!r}: must be true or false")
-            return value
-        if isinstance(self.default, int):
-            return check_int(name, value, self.lo, self.hi)
-        return check_real(name, value, self.lo, self.hi, lo_open=self.lo_open, hi_open=self.hi_open)
-
-    def parse(self, name: str, text: str):
-        """Parse a command-line value (as typed after `--set NAME=`) into the spec's type."""
-        text = text.strip()
-        try:
-            if self.choices is not None:
-                value = text
-            elif isinstance(self.default, bool):
-                low = text.lower()
-                if low not in ("true", "false", "1", "0", "yes", "no"):
-                    raise ValueError
-                value = low in ("true", "1", "yes")
-            elif isinstance(self.default, int):
-                value = int(text)
-            else:
-                value = float(text)
-        except ValueError:
-            kind = "one of " + ", ".join(self.choices) if self.choices else type(self.default).__name__
-            raise ParameterError(f"parameter '{name}': cannot read {text!r} as {kind}") from None
-        return self.check(name, value)
+from ..errors import ParameterError
+from ..spec import ParamSpec
 
 
 _POS = dict(lo=0.0, lo_open=True)

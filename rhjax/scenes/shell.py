@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from ..errors import ParameterError
-from .run import SceneResult
+from .result import SceneResult
 
 SHELL_METRIC_DOC = {
     "radial_alignment": "area-weighted mean of (s_rr - s_tt)/(s_rr + s_tt) of the Cauchy membrane stress over the "

@@ -1,0 +1,119 @@
+"""Parameter specs written once: default, unit, meaning and allowed range of every model parameter.
+
+A model's parameter pytree (`RopParams`, `AuxinParams`, `WallParams`, `CoupledParams`) declares each field
+with `param(default, unit, description, lo=..., hi=...)`. The field's value is converted to a float64 array,
+so a new value never recompiles a jitted function (equinox treats Python floats as static, arrays as
+traced), and its `ParamSpec` sits in the field's metadata. Everything else reads the spec from there:
+scene parameters (`rhjax.scenes`), the command line (`--set`, `rhjax threshold`, `rhjax scan`), the Python
+API's validation (`check_params`). One range per parameter, at every entry point.
+
+Non-model settings of a scene (mesh size, solver name, tolerances) are plain `ParamSpec`s in the scene
+registry.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from .errors import ParameterError, check_choice, check_int, check_real
+
+__all__ = ["ParamSpec", "check_params", "param", "specs"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamSpec:
+    """Default, unit, allowed range and meaning of one parameter."""
+
+    default: object
+    unit: str
+    description: str
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    choices: tuple[str, ...] | None = None
+
+    def check(self, name: str, value):
+        """`value` checked against the range (`ParameterError` naming `name` and the range otherwise)."""
+        if self.choices is not None:
+            return check_choice(name, value, self.choices)
+        if isinstance(self.default, bool):
+            if not isinstance(value, bool):
+                raise ParameterError(f"parameter '{name}' = {value!r}: must be true or false")
+            return value
+        if isinstance(self.default, int):
+            return check_int(name, value, self.lo, self.hi)
+        return check_real(name, value, self.lo, self.hi, lo_open=self.lo_open, hi_open=self.hi_open)
+
+    def parse(self, name: str, text: str):
+        """Parse a command-line value (as typed after `--set NAME=`) into the spec's type, then check it."""
+        text = text.strip()
+        try:
+            if self.choices is not None:
+                value = text
+            elif isinstance(self.default, bool):
+                low = text.lower()
+                if low not in ("true", "false", "1", "0", "yes", "no"):
+                    raise ValueError
+                value = low in ("true", "1", "yes")
+            elif isinstance(self.default, int):
+                value = int(text)
+            else:
+                value = float(text)
+        except ValueError:
+            kind = "one of " + ", ".join(self.choices) if self.choices else type(self.default).__name__
+            raise ParameterError(f"parameter '{name}': cannot read {text!r} as {kind}") from None
+        return self.check(name, value)
+
+
+def _as_float_array(v):
+    # Keep tracers and arrays as they are (vmap/grad pass them); Python numbers become f64 0-d arrays.
+    if isinstance(v, jax.core.Tracer):
+        return v
+    return jnp.asarray(v, dtype=float)
+
+
+def param(default: float, unit: str, description: str, *, lo: float | None = None, hi: float | None = None,
+          lo_open: bool = False, hi_open: bool = False):
+    """An `eqx.Module` field holding a traced number, with its `ParamSpec` in the metadata.
+
+    Example: `k2: jax.Array = param(0.015, "1/(conc^3 s)", "auxin-dependent ROP auto-activation", lo=0.0)`.
+    """
+    spec = ParamSpec(float(default), unit, description, lo, hi, lo_open, hi_open)
+    return eqx.field(default=float(default), converter=_as_float_array, metadata={"spec": spec})
+
+
+def specs(cls) -> dict[str, ParamSpec]:
+    """`{name: ParamSpec}` of a parameter class declared with `param` (in field order)."""
+    return {f.name: f.metadata["spec"] for f in dataclasses.fields(cls) if "spec" in f.metadata}
+
+
+def check_params(params):
+    """Check every concrete field of `params` against its spec; traced fields pass through.
+
+    Scalars are checked as numbers; arrays (a per-element field) element by element, naming the parameter.
+    Returns `params` so it can be used inline.
+    """
+    for name, spec in specs(type(params)).items():
+        v = getattr(params, name)
+        if isinstance(v, jax.core.Tracer):
+            continue
+        if jnp.ndim(v) == 0:
+            spec.check(name, v)
+        else:
+            import numpy as np  # noqa: PLC0415
+
+            a = np.asarray(v, float)
+            bad = ~np.isfinite(a)
+            if spec.lo is not None:
+                bad |= (a < spec.lo) | ((a == spec.lo) if spec.lo_open else False)
+            if spec.hi is not None:
+                bad |= (a > spec.hi) | ((a == spec.hi) if spec.hi_open else False)
+            if bad.any():
+                i = int(np.flatnonzero(bad)[0])
+                spec.check(f"{name}[{i}]", float(a.ravel()[i]))
+    return params
