@@ -1,0 +1,96 @@
+"""Test helpers written once: a finite-difference derivative check and a pytree comparison.
+
+`fd_check` compares a derivative (from `jax.grad`, `jax.jvp`, or one the caller already computed, e.g. by an
+implicit adjoint) with a central difference, component by component or along one direction, asserts the
+tolerance and returns the errors so a test can print them. `tree_allclose` compares two pytrees leaf by leaf.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["fd_check", "tree_allclose"]
+
+# Central-difference stencils: offsets (in units of the step) and weights; order 2 and order 4.
+_STENCILS = {2: ((1.0, -1.0), (0.5, -0.5)), 4: ((1.0, -1.0, 2.0, -2.0), (8 / 12, -8 / 12, -1 / 12, 1 / 12))}
+
+
+def _get(x, name):
+    return x[name] if isinstance(x, Mapping) else getattr(x, name)
+
+
+def _shifted(x, name, h):
+    """`x` with its component `name` moved by `h` (a dict key or a field of an `eqx.Module`)."""
+    if isinstance(x, Mapping):
+        return {**x, name: x[name] + h}
+    return eqx.tree_at(lambda t: getattr(t, name), x, getattr(x, name) + h)
+
+
+def _along(x, d, h):
+    return jax.tree.map(lambda a, b: a + h * b, x, d)
+
+
+def _central(f, step_fn, eps, order):
+    offsets, weights = _STENCILS[order]
+    return sum(w * float(f(step_fn(o * eps))) for o, w in zip(offsets, weights)) / eps
+
+
+def fd_check(f: Callable, x, direction=None, *, eps, rtol: float, atol: float = 0.0, derivative=None,
+             order: int = 2, names=None) -> dict:
+    """Check the derivative of the scalar function `f` at `x` against a central difference.
+
+    **Main arguments:**
+
+    - `f`: scalar function of `x` (anything `float()` accepts).
+    - `x`: the point: a dict of scalars, an `eqx.Module` of scalar fields, or any pytree when `direction` is given.
+    - `direction`: a pytree like `x`; the directional derivative along it is checked. `None`: each component
+      named in `names` (default: the keys of `eps` if it is a dict, else every key/field of `x`).
+    - `eps`: the difference step; a float, or `{name: step}` per component.
+    - `rtol`: passes when `|analytic - fd| <= rtol |fd| + atol`, for every component.
+
+    **Other arguments:**
+
+    - `atol`: absolute slack (for derivatives that vanish).
+    - `derivative`: the analytic derivative to test, when the caller has it already (a pytree like `x`, or the
+      directional derivative as a number); default `jax.grad(f)(x)` (`jax.jvp` along `direction`).
+    - `order`: 2 (three-point) or 4 (five-point) central difference.
+
+    Returns `{name: (analytic, fd, relative error)}` (the key is `"direction"` along a direction) and asserts,
+    naming the components that fail.
+    """
+    errors = {}
+    if direction is not None:
+        if derivative is None:
+            derivative = jax.jvp(f, (x,), (direction,))[1]
+        fd = _central(f, lambda h: _along(x, direction, h), eps, order)
+        errors["direction"] = (float(derivative), fd)
+    else:
+        if names is None:
+            names = list(eps) if isinstance(eps, Mapping) else (
+                list(x) if isinstance(x, Mapping) else [k for k in vars(x) if jnp.ndim(getattr(x, k)) == 0])
+        if derivative is None:
+            derivative = jax.grad(f)(x)
+        for name in names:
+            h = eps[name] if isinstance(eps, Mapping) else eps
+            fd = _central(f, lambda d, name=name: _shifted(x, name, d), h, order)
+            errors[name] = (float(_get(derivative, name)), fd)
+    out = {k: (a, fd, abs(a - fd) / max(abs(fd), 1e-300)) for k, (a, fd) in errors.items()}
+    bad = {k: v for k, v in out.items() if not (np.isfinite(v[0]) and abs(v[0] - v[1]) <= rtol * abs(v[1]) + atol)}
+    assert not bad, "derivative != central difference: " + ", ".join(
+        f"{k}: analytic {a:.10e} fd {fd:.10e} rel {r:.2e}" for k, (a, fd, r) in bad.items())
+    return out
+
+
+def tree_allclose(a, b, rtol: float = 1e-12, atol: float = 0.0) -> bool:
+    """True when `a` and `b` have the same tree structure and every pair of leaves is `np.allclose`."""
+    la, ta = jax.tree.flatten(a)
+    lb, tb = jax.tree.flatten(b)
+    if ta != tb:
+        return False
+    return all(np.shape(x) == np.shape(y) and np.allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+               for x, y in zip(la, lb))
