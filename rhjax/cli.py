@@ -1,12 +1,24 @@
-"""The `rhjax` command line."""
+"""The `rhjax` command line: every subcommand, registered here.
+
+`scenes`, `run`, `reproduce`, `export` drive the scenes and their files; `threshold` and `scan` drive the
+wall model (`rhjax.wall`) directly. Every option that is a model parameter is parsed and range-checked by
+that parameter's `ParamSpec` (the one the scenes and the Python API use), so one parameter has one range
+at every entry point. Models are imported only by the command that needs them.
+
+Exit status: 0 on success, 1 when a scan finished with points that did not converge, 2 on bad input or
+any other `rhjax` error (one line on stderr, no traceback), 130 on Ctrl-C.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
+
+import numpy as np
+
+from .errors import ParameterError, RhjaxError, check_int, check_real
 
 DESCRIPTION = """\
 rhjax: differentiable simulator of root-hair initiation (after Krupinski et al. 2016,
@@ -17,7 +29,17 @@ examples:
   rhjax scenes                         list the scenes (one per paper panel, and more)
   rhjax run fig2a                      run a scene, write fig2a.h5 and fig2a.png
   rhjax run fig2d --set t=0.14 --json  override a parameter, print metrics as JSON
+  rhjax reproduce --quick              every paper figure, HDF5 files and report.md in out/
+  rhjax threshold --e-ratio 0.7        pressure ratio at which a soft patch's stress turns radial
+  rhjax scan --e-ratio 0.5:1:6 --p-ratio 1:3:5 --out scan.h5   resumable (E ratio x P ratio) scan
+  rhjax export fig3b.h5                meshes and fields for ParaView
 """
+
+#: Largest number of points of one `a:b:n` range (a grid is their product).
+MAX_RANGE_POINTS = 100_000
+
+
+# ---------------------------------------------------------------------------------------------- scenes, run
 
 
 def _cmd_scenes(args) -> int:
@@ -68,10 +90,160 @@ def _cmd_export(args) -> int:
     return 0
 
 
+# ------------------------------------------------------------------------------------ threshold, scan
+
+
+def _spec(name: str):
+    """The `ParamSpec` of a wall parameter or setting (the one the shell scenes use)."""
+    from .scenes.registry import kind_specs
+
+    return kind_specs("shell")[name]
+
+
+class _SpecDefault:
+    """An option's default read from its spec only when shown by `--help`, so building the parser imports
+    no model."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def __str__(self) -> str:
+        return f"{_spec(self.name).default:g}"
+
+
+def _value(args, name: str, dest: str | None = None) -> float:
+    """The option `dest` (default `name`) parsed and range-checked by the spec of `name`."""
+    v = getattr(args, dest or name)
+    return _spec(name).default if isinstance(v, _SpecDefault) else _spec(name).parse(name, v)
+
+
+def parse_range(text: str, name: str) -> np.ndarray:
+    """`a:b:n` → `np.linspace(a, b, n)`; a single number → one value. Raises `ParameterError` otherwise."""
+    parts = str(text).split(":")
+    try:
+        if "_" in text:  # float("1_0") is 10: not what anyone typing a ratio means
+            raise ValueError
+        if len(parts) == 1:
+            vals = np.array([float(parts[0])])
+        elif len(parts) == 3:
+            a, b, n = float(parts[0]), float(parts[1]), int(parts[2])
+            if not 1 <= n <= MAX_RANGE_POINTS:
+                raise ValueError
+            vals = np.linspace(a, b, n)
+        else:
+            raise ValueError
+    except ValueError:
+        raise ParameterError(f"--{name} {text!r}: expected a:b:n (start, stop, 1 ≤ n ≤ {MAX_RANGE_POINTS} points) "
+                             "or a number") from None
+    if not np.all(np.isfinite(vals)) or np.any(vals <= 0):
+        raise ParameterError(f"--{name} {text!r}: ratios must be finite and > 0")
+    return vals
+
+
+def _ratios(args, name: str, dest: str) -> np.ndarray:
+    """A range option whose every value is checked by the spec of `name`."""
+    vals = parse_range(getattr(args, dest), dest.replace("_", "-"))
+    for v in (vals.min(), vals.max()):  # a range check: the extremes decide
+        _spec(name).check(name, float(v))
+    return vals
+
+
+def _level(text: str):
+    if text == "uniform":
+        return "uniform"
+    try:
+        value = float(text)
+    except ValueError:
+        raise ParameterError(f"--level {text!r}: must be a number or 'uniform'") from None
+    return check_real("level", value, -1.0, 1.0)
+
+
+def _model_and_base(args):
+    """The wall model of the options (`--h`, `--radius`) and its parameters (`--E`, `--turgor`)."""
+    from .wall import wall_model
+
+    h, radius = _value(args, "h"), _value(args, "radius")
+    E, turgor = _value(args, "E"), _value(args, "turgor")
+    model = wall_model(h=h, radius=radius)
+    return model, model.params(E=E, turgor=turgor), dict(h=h, radius=radius, E=E, turgor=turgor)
+
+
+def _cmd_threshold(args) -> int:
+    from .threshold import threshold_pressure
+
+    e_ratios = _ratios(args, "E_ratio", "e_ratio")
+    level = _level(args.level)
+    p0 = _value(args, "P_ratio", "p0")
+    model, base, fixed = _model_and_base(args)
+    rows = []
+    for e in e_ratios:
+        r = threshold_pressure(float(e), model=model, level=level, P0=p0, theta=base)
+        rows.append({"E_ratio": float(e), "P_star": r.value, "level": r.level, "level_kind": r.level_kind,
+                     "alignment_residual": r.residual, "dalignment_dP": r.slope, "dPstar_dE": r.dvalue_dfixed,
+                     "forward_solves": r.forward_solves, "level_solves": r.level_solves, "converged": r.converged,
+                     "h": fixed["h"], "n_free_dofs": int(model.system.n_free), "ratio_of": model.ratio_of})
+    if args.json:
+        print(json.dumps(rows[0] if len(rows) == 1 else rows))
+    else:
+        print(f"threshold pressure ratio (patch/background turgor) where radial alignment = {rows[0]['level']:.6g}"
+              f" ({rows[0]['level_kind']}); mesh h={fixed['h']:g}, {model.system.n_free} dofs")
+        for row in rows:
+            print(f"  E_ratio {row['E_ratio']:.4g}:  P* = {row['P_star']:.8g}   dP*/dE = {row['dPstar_dE']:.4g}"
+                  f"   ({row['forward_solves']} solves)")
+    return 0
+
+
+def _cmd_scan(args) -> int:
+    from .scan import run_scan
+    from .wall import shell_point_fn
+
+    axes = {"E_ratio": _ratios(args, "E_ratio", "e_ratio"), "P_ratio": _ratios(args, "P_ratio", "p_ratio")}
+    batch_size = check_int("batch-size", args.batch_size, 1, 4096)
+    model, base, fixed = _model_and_base(args)
+    # The ratios act independently (E_ratio on the material, P_ratio on the load): checking each axis
+    # value once covers the grid, in len(a) + len(b) checks instead of len(a) * len(b).
+    for e in axes["E_ratio"]:
+        model.validate(base.replace(E_ratio=float(e)))
+    for p in axes["P_ratio"]:
+        model.validate(base.replace(P_ratio=float(p)))
+    attrs = {"h": fixed["h"], "radius": fixed["radius"], "E_MPa": fixed["E"], "turgor_MPa": fixed["turgor"],
+             "ratio_of": model.ratio_of, "n_free_dofs": int(model.system.n_free)}
+    out = run_scan("shell_alignment", shell_point_fn(model, base), axes, args.out, batch_size=batch_size,
+                   progress=not args.no_progress, attrs=attrs)
+    bad = int(np.sum(out["converged"] < 1))
+    summary = {"out": str(args.out), "points": int(out["done"].size), "not_converged": bad,
+               "alignment_min": float(np.nanmin(out["alignment"])), "alignment_max": float(np.nanmax(out["alignment"]))}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"wrote {args.out}: {summary['points']} points, alignment in "
+              f"[{summary['alignment_min']:.4g}, {summary['alignment_max']:.4g}], {bad} not converged")
+    if bad:
+        print(f"rhjax: warning: {bad} of {summary['points']} points did not converge (converged = 0 in the file)",
+              file=sys.stderr)
+    return 1 if bad else 0
+
+
+# ------------------------------------------------------------------------------------------------ parser
+
+
+def _wall_options(p) -> None:
+    """Options shared by `threshold` and `scan`; parsed by their specs in `_model_and_base`."""
+    p.add_argument("--h", default="2.5", metavar="H",
+                   help="patch mesh size h (µm, default %(default)s; smaller is finer and slower: h=1 ≈ 7k dofs)")
+    p.add_argument("--radius", default=_SpecDefault("radius"), metavar="R", help="patch radius R (µm, default %(default)s)")
+    p.add_argument("--E", default=_SpecDefault("E"), metavar="E", help="background modulus (MPa, default %(default)s)")
+    p.add_argument("--turgor", default=_SpecDefault("turgor"), metavar="P",
+                   help="background turgor (MPa, default %(default)s; the load is turgor − 1 atm)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="rhjax", description=DESCRIPTION,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    """The `rhjax` parser with every subcommand (`func` holds each one's handler)."""
     from . import __version__
+
+    raw = argparse.RawDescriptionHelpFormatter
+    parser = argparse.ArgumentParser(prog="rhjax", description=DESCRIPTION, formatter_class=raw)
     parser.add_argument("--version", action="version", version=f"rhjax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -79,10 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="List every scene with its model kind and a one-line summary.")
     p.set_defaults(func=_cmd_scenes)
 
-    p = sub.add_parser("run", help="run one scene, write HDF5 + PNG, print its metrics",
+    p = sub.add_parser("run", help="run one scene, write HDF5 + PNG, print its metrics", formatter_class=raw,
                        description="Run a scene and write its results as a self-describing HDF5 file "
                                    "(groups params, metrics, mesh and one per model) and a PNG figure next to it.",
-                       formatter_class=argparse.RawDescriptionHelpFormatter,
                        epilog="example: rhjax run fig2a --set k2=0.02 --out runs/fig2a_k2.h5")
     p.add_argument("scene", help="scene name (see `rhjax scenes`)")
     p.add_argument("--out", metavar="FILE.h5", help="output file (default: SCENE.h5 in the current folder)")
@@ -92,6 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object on stdout")
     p.add_argument("--no-figure", action="store_true", help="skip the PNG figure")
     p.set_defaults(func=_cmd_run)
+
     p = sub.add_parser("reproduce", help="regenerate every result of the paper: HDF5, figures, report.md",
                        description="Run every paper scene (Figs 2A-D, 3A-E, 4A-D), write one HDF5 file and PNG per "
                                    "scene under OUT/scenes/, one figure per paper figure (OUT/fig2.png ...) and "
@@ -107,45 +279,44 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", help="an rhjax result .h5")
     p.add_argument("--out", metavar="FILE.vtu", help="output file (default: next to the input, .vtu)")
     p.set_defaults(func=_cmd_export)
-    _register_extra_commands(sub)
+
+    p = sub.add_parser(
+        "threshold", help="pressure ratio P* at which the stress around a patch turns radial", formatter_class=raw,
+        description="Find the patch/background turgor ratio P* where the radial alignment of the wall stress "
+                    "just outside the patch (area mean of (σrr−σθθ)/(σrr+σθθ) over R ≤ r ≤ 1.5R) equals a level, "
+                    "for a patch of modulus E_ratio × E. Safeguarded Newton with implicit gradients; the number "
+                    "of forward shell solves is reported.",
+        epilog="examples:\n  rhjax threshold --e-ratio 0.7\n  rhjax threshold --e-ratio 0.5:1.0:6 --level uniform --json")
+    p.add_argument("--e-ratio", required=True, metavar="X|a:b:n", help="patch/background modulus ratio (or a range)")
+    p.add_argument("--level", default="0", metavar="L|uniform",
+                   help="alignment level in [-1, 1] (default 0 = isotropic; 'uniform' = the uniform wall's value)")
+    p.add_argument("--p0", default="2.0", help="starting pressure ratio (default %(default)s)")
+    _wall_options(p)
+    p.set_defaults(func=_cmd_threshold)
+
+    p = sub.add_parser(
+        "scan", help="radial alignment on an (E ratio × pressure ratio) grid, to HDF5 (resumable)", formatter_class=raw,
+        description="Evaluate the radial alignment of the shell equilibrium on the grid E_ratio × P_ratio, in "
+                    "vmapped batches compiled once (sharded over all JAX devices), streamed to an HDF5 file "
+                    "after every batch; rerunning the same command resumes a killed scan.",
+        epilog="example:\n  rhjax scan --e-ratio 0.5:1.0:6 --p-ratio 1:3:5 --out scan.h5 --h 2.5")
+    p.add_argument("--e-ratio", required=True, metavar="a:b:n", help="E ratios: linspace(a, b, n)")
+    p.add_argument("--p-ratio", required=True, metavar="a:b:n", help="pressure (turgor) ratios: linspace(a, b, n)")
+    p.add_argument("--out", required=True, metavar="FILE.h5", help="output HDF5 file (resumed if it exists)")
+    p.add_argument("--batch-size", type=int, default=8, help="points per compiled batch (default %(default)s)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _wall_options(p)
+    p.set_defaults(func=_cmd_scan)
     return parser
 
 
-def _register_extra_commands(sub) -> None:
-    """Subcommands that live next to the features they drive (threshold, scan, reproduce, export)."""
-    import importlib
-
-    for module in ("rhjax.commands",):
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:
-                raise
-            continue
-        mod.register(sub)
-
-
-def _enable_compile_cache() -> None:
-    """Keep compiled programs between runs (~/.cache/rhjax/jax; RHJAX_NO_CACHE=1 turns it off):
-    the second `rhjax run` of a scene skips most of its compile time."""
-    if os.environ.get("RHJAX_NO_CACHE") == "1" or "JAX_COMPILATION_CACHE_DIR" in os.environ:
-        return
-    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "rhjax" / "jax"
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(cache)
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-
-
 def main(argv: list[str] | None = None) -> int:
-    # Single-threaded BLAS: OpenBLAS threads fight over small matrices on few cores (benchmarks/README.md).
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    _enable_compile_cache()
+    """Run the command line `argv` (default `sys.argv[1:]`); returns the exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
-    from .errors import RhjaxError
-
     try:
         return args.func(args)
     except RhjaxError as exc:

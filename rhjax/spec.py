@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from .errors import ParameterError, check_choice, check_int, check_real
 
-__all__ = ["ParamSpec", "check_params", "param", "specs"]
+__all__ = ["ParamSpec", "check_params", "from_values", "param", "specs"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +55,8 @@ class ParamSpec:
         try:
             if self.choices is not None:
                 value = text
+            elif "_" in text:  # Python reads "1_0" as 10: not what anyone typing a value means
+                raise ValueError
             elif isinstance(self.default, bool):
                 low = text.lower()
                 if low not in ("true", "false", "1", "0", "yes", "no"):
@@ -90,6 +92,12 @@ def param(default: float, unit: str, description: str, *, lo: float | None = Non
 def specs(cls) -> dict[str, ParamSpec]:
     """`{name: ParamSpec}` of a parameter class declared with `param` (in field order)."""
     return {f.name: f.metadata["spec"] for f in dataclasses.fields(cls) if "spec" in f.metadata}
+
+
+def from_values(cls, values):
+    """`cls(...)` from the entries of the mapping `values` that name one of its fields (e.g. a scene's resolved
+    parameters, which also hold mesh and solver settings)."""
+    return cls(**{f.name: values[f.name] for f in dataclasses.fields(cls) if f.name in values})
 
 
 def check_params(params):

@@ -59,7 +59,7 @@ def test_scan_compiles_once_and_matches_pointwise(model, tmp_path):
 
 def test_cli_ranges_and_help():
     from rhjax.cli import build_parser, main
-    from rhjax.commands import parse_range
+    from rhjax.cli import parse_range
     from rhjax.errors import ParameterError
 
     assert parse_range("0.5:1:3", "e-ratio").tolist() == [0.5, 0.75, 1.0]

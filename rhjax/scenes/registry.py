@@ -14,33 +14,18 @@ import dataclasses
 from collections.abc import Mapping
 
 from ..errors import ParameterError
-from ..spec import ParamSpec
+from ..spec import ParamSpec, specs
 
 
 _POS = dict(lo=0.0, lo_open=True)
 _NONNEG = dict(lo=0.0)
 
-#: Parameters of the molecular model (paper Table 1; "length" and "conc" are the paper's units).
-ROP_PARAMS: dict[str, ParamSpec] = {
+#: Settings of a ROP scene that are not model parameters: mesh, auxin solve, integrator, tolerances. The model
+#: parameters (paper Table 1) are the fields of `AuxinParams` and `RopParams` (`kind_specs`).
+ROP_SETTINGS: dict[str, ParamSpec] = {
     "n_compartments": ParamSpec(286, "1", "number of polygonal compartments on the outer membrane", lo=20, hi=20000),
     "aspect": ParamSpec(4.0, "1", "cell length / width", lo=1.0, hi=20.0),
     "mesh_seed": ParamSpec(0, "1", "seed of the centroidal Voronoi mesh", lo=0, hi=2**31 - 1),
-    "D_a": ParamSpec(5.0, "length^2/s", "auxin diffusion rate", **_NONNEG),
-    "t": ParamSpec(0.0, "conc/s", "auxin production throughout the cell", **_NONNEG),
-    "s_in": ParamSpec(0.25, "conc/s", "auxin production at the basal source", **_NONNEG),
-    "s_out": ParamSpec(0.31, "1/s", "auxin degradation at the apical sink", **_NONNEG),
-    "q": ParamSpec(2.0e-5, "1/s", "auxin degradation rate", **_POS),
-    "D1": ParamSpec(0.01, "length^2/s", "active ROP diffusion rate", **_NONNEG),
-    "a": ParamSpec(0.0, "conc/s", "active ROP production", **_NONNEG),
-    # r > 0: the uniform fixed point of the initial state is Ra* = (a + b)/r (rhjax.rop.model.uniform_fixed_point).
-    "r": ParamSpec(0.01, "1/s", "active ROP degradation", **_POS),
-    "p": ParamSpec(0.01, "1/s", "extra active ROP loss in boundary compartments", **_NONNEG),
-    "k1": ParamSpec(0.01, "1/s", "constant ROP activation", **_NONNEG),
-    "k2": ParamSpec(0.015, "1/(conc^3 s)", "auxin-dependent ROP auto-activation", **_NONNEG),
-    "c": ParamSpec(0.1, "1/s", "constant ROP inactivation", **_NONNEG),
-    "D2": ParamSpec(1.0, "length^2/s", "inactive ROP diffusion rate", **_NONNEG),
-    "b": ParamSpec(0.01, "conc/s", "inactive ROP production", **_NONNEG),
-    "e": ParamSpec(0.0, "1/s", "inactive ROP degradation", **_NONNEG),
     "auxin_method": ParamSpec("direct", "", "auxin equilibrium by one linear solve or by time stepping",
                               choices=("direct", "time")),
     "solver": ParamSpec("rk4", "", "ROP integrator", choices=("rk4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno5")),
@@ -53,7 +38,6 @@ ROP_PARAMS: dict[str, ParamSpec] = {
                             "to steady_tol; rk4 solver only)", lo=0.0, hi=1e-2),
     "init_seed": ParamSpec(0, "1", "seed of the small random perturbation of the initial state", lo=0, hi=2**31 - 1),
 }
-
 
 @dataclasses.dataclass(frozen=True)
 class Scene:
@@ -82,7 +66,8 @@ class Scene:
     paper: str = ""
 
     def specs(self) -> dict[str, ParamSpec]:
-        return PARAM_SPECS[self.kind]
+        """`{name: ParamSpec}` of every parameter of this scene's kind (`kind_specs`)."""
+        return kind_specs(self.kind)
 
     def resolve(self, overrides: Mapping[str, object] | None = None, *, quick: bool = False) -> dict:
         """All parameters of this scene: defaults, then scene values, quick values, overrides.
@@ -118,8 +103,9 @@ class Scene:
         return out
 
 
-#: Parameters of the wall mechanics (paper §2.3; µm, MPa).
-SHELL_PARAMS: dict[str, ParamSpec] = {
+#: Settings of a shell scene that are not `WallParams` fields: geometry, mesh, load convention, solver, sweep.
+#: `radius` is the patch radius the mesh is built with (the `WallParams.radius` of a built wall is fixed by it).
+SHELL_SETTINGS: dict[str, ParamSpec] = {
     "geometry": ParamSpec("patch", "", "square 20x20 µm wall with a central patch, or the elongated cell wall",
                           choices=("patch", "rect")),
     "size": ParamSpec(20.0, "µm", "side of the square wall", lo=1.0, hi=1000.0),
@@ -129,12 +115,6 @@ SHELL_PARAMS: dict[str, ParamSpec] = {
     "h": ParamSpec(1.0, "µm", "far-field mesh edge length (edges near the patch and clamp are h/grading)",
                    lo=0.05, hi=10.0),
     "grading": ParamSpec(4.0, "1", "far-field / near-feature edge length ratio", lo=1.0, hi=50.0),
-    "E": ParamSpec(100.0, "MPa", "Young's modulus of the wall", **_POS),
-    "E_ratio": ParamSpec(1.0, "1", "patch / wall Young's modulus (0.7 soft, 1.3 stiff in the paper)", lo=1e-3, hi=1e3),
-    "nu": ParamSpec(0.2, "1", "Poisson ratio", lo=-1.0, hi=0.5, lo_open=True, hi_open=True),
-    "thickness": ParamSpec(0.5, "µm", "wall thickness", lo=1e-3, hi=100.0),
-    "turgor": ParamSpec(0.2, "MPa", "turgor pressure", **_POS),
-    "P_ratio": ParamSpec(1.0, "1", "patch / wall pressure ratio (2 = the paper's 0.4 vs 0.2 MPa)", lo=1e-3, hi=1e3),
     "ratio_of": ParamSpec("turgor", "", "P_ratio multiplies the turgor (paper) or the applied load",
                           choices=("turgor", "load")),
     "atm_offset": ParamSpec(True, "", "applied load = turgor - 1 atm (paper §2.3)"),
@@ -143,8 +123,6 @@ SHELL_PARAMS: dict[str, ParamSpec] = {
     "sweep_max": ParamSpec(2.5, "1", "largest pressure ratio of the fig4d sweep (past the paper's 2, to show "
                                      "where a softened patch turns radial)", lo=1.0, hi=20.0),
 }
-
-PARAM_SPECS: dict[str, dict[str, ParamSpec]] = {"rop": ROP_PARAMS, "shell": SHELL_PARAMS}
 
 _CONSTANT_AUXIN = dict(D_a=0.0, s_in=0.0, s_out=0.0, q=0.1)
 
@@ -243,26 +221,71 @@ register(Scene(
     paper="Fig 4D: a large pressure difference is needed to turn the pattern radial.",
 ))
 
-#: Parameters of the coupled auxin → ROP → wall chain (rhjax.coupled): cell 12.8 × 3.2 length units ↦ wall
-#: 80 × 20 µm (1 length unit = 6.25 µm); the fixed auxin/ROP parameters are those of fig2a.
-COUPLED_PARAMS: dict[str, ParamSpec] = {
+#: Settings of a coupled scene (rhjax.coupled): cell 12.8 × 3.2 length units ↦ wall 80 × 20 µm (1 length unit =
+#: 6.25 µm); the model parameters are the fields of `CoupledParams`, the fixed auxin/ROP ones those of fig2a.
+COUPLED_SETTINGS: dict[str, ParamSpec] = {
     "n_compartments": ParamSpec(286, "1", "compartments of the cell mesh (ROP model)", lo=20, hi=20000),
     "mesh_seed": ParamSpec(0, "1", "seed of the cell mesh", lo=0, hi=2**31 - 1),
     "h": ParamSpec(3.0, "µm", "far-field edge length of the 80 x 20 µm wall mesh", lo=0.2, hi=5.0),
     "grading": ParamSpec(1.5, "1", "far-field / outline edge length ratio", lo=1.0, hi=50.0),
-    "s_in": ParamSpec(0.25, "conc/s", "auxin production at the basal source", **_NONNEG),
-    "k2": ParamSpec(0.015, "1/(conc^3 s)", "auxin-dependent ROP auto-activation", **_NONNEG),
-    "Ra_half": ParamSpec(5.0, "conc", "coupling law: active ROP at which the switch s is 1/2", **_POS),
-    "Ra_width": ParamSpec(0.5, "conc", "coupling law: width of the sigmoid switch s", **_POS),
-    "E_ratio": ParamSpec(1.0, "1", "Young's modulus where s = 1 / background (E = E0 (1 + (E_ratio - 1) s))",
-                         lo=1e-3, hi=1e3),
-    "P_ratio": ParamSpec(1.0, "1", "turgor where s = 1 / background turgor", lo=1e-3, hi=1e3),
-    "E": ParamSpec(100.0, "MPa", "background Young's modulus", **_POS),
-    "turgor": ParamSpec(0.2, "MPa", "background turgor (load = turgor - 1 atm)", **_POS),
-    "nu": ParamSpec(0.2, "1", "Poisson ratio", lo=-1.0, hi=0.5, lo_open=True, hi_open=True),
-    "thickness": ParamSpec(0.5, "µm", "wall thickness", lo=1e-3, hi=100.0),
 }
-PARAM_SPECS["coupled"] = COUPLED_PARAMS
+
+
+
+def _model_specs(kind: str) -> dict[str, ParamSpec]:
+    """The specs of the model parameters of `kind`, read from its parameter classes (imported for this kind
+    only: a ROP scene never imports the shell)."""
+    if kind == "rop":
+        from ..rop.auxin import AuxinParams
+        from ..rop.model import RopParams
+
+        declared = {**specs(AuxinParams), **specs(RopParams)}
+    elif kind == "shell":
+        from ..wall import WallParams
+
+        declared = specs(WallParams)
+    else:
+        from ..coupled import CoupledParams
+
+        declared = specs(CoupledParams)
+    return {**{k: v for k, v in _UNDECLARED.get(kind, {}).items() if k not in declared}, **declared}
+
+
+def kind_specs(kind: str) -> dict[str, ParamSpec]:
+    """`{name: ParamSpec}` of every parameter of a scene of `kind`: the model's parameters (from the
+    parameter classes), then the kind's settings."""
+    settings = {"rop": ROP_SETTINGS, "shell": SHELL_SETTINGS, "coupled": COUPLED_SETTINGS}
+    if kind not in settings:
+        raise ParameterError(f"unknown scene kind '{kind}'; known kinds: {', '.join(settings)}")
+    return {**_model_specs(kind), **settings[kind]}
+
+
+# TRANSITION (issue 11): the specs of model parameters whose class does not yet declare them with
+# `rhjax.spec.param`; each entry disappears as soon as its class declares it (`_model_specs`).
+_UNDECLARED: dict[str, dict[str, ParamSpec]] = {
+    "shell": {
+        "E": ParamSpec(100.0, "MPa", "Young's modulus of the wall", **_POS),
+        "E_ratio": ParamSpec(1.0, "1", "patch / wall Young's modulus (0.7 soft, 1.3 stiff in the paper)",
+                             lo=1e-3, hi=1e3),
+        "nu": ParamSpec(0.2, "1", "Poisson ratio", lo=-1.0, hi=0.5, lo_open=True, hi_open=True),
+        "thickness": ParamSpec(0.5, "µm", "wall thickness", lo=1e-3, hi=100.0),
+        "turgor": ParamSpec(0.2, "MPa", "turgor pressure", **_POS),
+        "P_ratio": ParamSpec(1.0, "1", "patch / wall pressure ratio (2 = the paper's 0.4 vs 0.2 MPa)", lo=1e-3, hi=1e3),
+    },
+    "coupled": {
+        "s_in": ParamSpec(0.25, "conc/s", "auxin production at the basal source", **_NONNEG),
+        "k2": ParamSpec(0.015, "1/(conc^3 s)", "auxin-dependent ROP auto-activation", **_NONNEG),
+        "Ra_half": ParamSpec(5.0, "conc", "coupling law: active ROP at which the switch s is 1/2", **_POS),
+        "Ra_width": ParamSpec(0.5, "conc", "coupling law: width of the sigmoid switch s", **_POS),
+        "E_ratio": ParamSpec(1.0, "1", "Young's modulus where s = 1 / background (E = E0 (1 + (E_ratio - 1) s))",
+                             lo=1e-3, hi=1e3),
+        "P_ratio": ParamSpec(1.0, "1", "turgor where s = 1 / background turgor", lo=1e-3, hi=1e3),
+        "E": ParamSpec(100.0, "MPa", "background Young's modulus", **_POS),
+        "turgor": ParamSpec(0.2, "MPa", "background turgor (load = turgor - 1 atm)", **_POS),
+        "nu": ParamSpec(0.2, "1", "Poisson ratio", lo=-1.0, hi=0.5, lo_open=True, hi_open=True),
+        "thickness": ParamSpec(0.5, "µm", "wall thickness", lo=1e-3, hi=100.0),
+    },
+}
 
 _COUPLED = frozenset({"auxin_transport", "rop", "shell", "coupling"})
 _COUPLED_QUICK = dict(h=4.0, grading=2.0)

@@ -25,6 +25,15 @@ class SceneResult:
     plot: Callable[[Path], None] | None = None
     mesh: object = None
 
+    @classmethod
+    def of_scene(cls, scene, params: dict, metrics, groups, units, descriptions, plot=None, mesh=None):
+        """A result of `scene` run with `params`: the units and descriptions of its parameters (from their
+        specs) come first, then the runner's `units`/`descriptions` of metrics and fields."""
+        specs = scene.specs()
+        return cls(scene.name, scene.kind, params, metrics, groups,
+                   {k: s.unit for k, s in specs.items()} | dict(units),
+                   {k: s.description for k, s in specs.items()} | dict(descriptions), plot, mesh)
+
     def save(self, path: str | Path, *, figure: bool = True) -> Path:
         """Write the HDF5 file (atomically) and, with `figure`, a PNG next to it."""
         path = Path(path)

@@ -1,0 +1,79 @@
+"""ROP scenes (paper Fig 2): cell mesh, auxin (solved only when it is transported), ROP equilibrium, metrics.
+
+A scene without `auxin_transport` solves no auxin equation: auxin is the constant `t/q`. Nothing here
+imports the wall mechanics.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..spec import from_values
+from .result import SceneResult
+
+ROP_METRIC_DOC = {
+    "rop_peaks": "number of distinct local maxima of Ra above the prominence threshold (see rhjax.analysis.peaks)",
+    "rop_peak_axial": "position of the highest Ra peak along the cell, 0 = basal end, 1 = apical end",
+    "rop_peak_lateral": "position of the highest Ra peak across the cell, 0..1, 0.5 = centre",
+    "auxin_gradient": "(max A - min A) / max A",
+    "t_equilibrium": "simulated RK4 time reached: where the Newton polish took over (default), or where the "
+                     "steady-state criterion was met without it",
+    "residual": "max|dy/dt| / max|y| at the returned state (1/s)",
+}
+
+UNITS = {"mesh/centroids": "length", "mesh/area": "length^2", "mesh/vertices": "length", "rop/Ra": "conc",
+         "rop/Ri": "conc", "rop/auxin": "conc", "t_equilibrium": "s", "residual": "conc/s", "wall_time": "s"}
+
+DESCRIPTIONS = {**ROP_METRIC_DOC,
+                "mesh/poly_vertices": "polygon i = vertices[poly_vertices[poly_offsets[i]:poly_offsets[i+1]]], CCW",
+                "mesh/boundary": "compartment has a wall on the cell outline (extra ROP loss p)",
+                "rop/Ra": "active ROP at equilibrium", "rop/Ri": "inactive ROP at equilibrium"}
+
+
+def rop_fields(scene, p):
+    """Mesh, auxin field and ROP equilibrium of a ROP scene with resolved parameters `p`."""
+    import jax.numpy as jnp
+
+    from ..mesh.cell import cell_mesh
+    from ..rop import auxin
+    from ..rop.model import RopParams
+    from ..rop.solve import solve_rop
+
+    mesh = cell_mesh(n_compartments=p["n_compartments"], aspect=p["aspect"], seed=p["mesh_seed"])
+    if "auxin_transport" in scene.effects:
+        # looked up on the module at call time, so the tests can count calls (tests/test_scene_effects.py)
+        solve = auxin.auxin_equilibrium if p["auxin_method"] == "direct" else auxin.auxin_time_stepped
+        A = solve(mesh, from_values(auxin.AuxinParams, p))
+    else:
+        A = jnp.full((mesh.n,), p["t"] / p["q"])
+    sol = solve_rop(mesh, A, from_values(RopParams, p), solver=p["solver"], dt=p["dt"] or None, rtol=p["rtol"],
+                    steady_tol=p["steady_tol"], t_max=p["t_max"], seed=p["init_seed"],
+                    polish=p["polish_tol"] > 0, polish_tol=p["polish_tol"] or 1e-5)
+    return mesh, A, sol
+
+
+def run_rop_scene(scene, p) -> SceneResult:
+    """Run a ROP scene with resolved parameters `p`: metrics, HDF5 groups `mesh` and `rop`, the Fig 2 plot."""
+    from ..analysis.peaks import rop_metrics
+    from ..rop.model import RopParams
+
+    t0 = time.perf_counter()
+    mesh, auxin, sol = rop_fields(scene, p)
+    metrics = {k: float(v) for k, v in rop_metrics(mesh, sol.Ra, sol.Ri, auxin, sol, from_values(RopParams, p)).items()}
+    metrics["wall_time"] = time.perf_counter() - t0
+    groups = {
+        "mesh": {"vertices": mesh.vertices, "poly_vertices": mesh.poly_vertices, "poly_offsets": mesh.poly_offsets,
+                 "centroids": mesh.centroids, "area": mesh.area, "boundary": mesh.boundary,
+                 "source": mesh.source, "sink": mesh.sink, "edges": mesh.edges},
+        "rop": {"Ra": np.asarray(sol.Ra), "Ri": np.asarray(sol.Ri), "auxin": np.asarray(auxin)},
+    }
+
+    def plot(path):
+        from ..plot import plot_rop
+
+        plot_rop(mesh, np.asarray(auxin), np.asarray(sol.Ra), path, title=f"{scene.name}: {scene.summary}",
+                 peaks_metric=metrics)
+
+    return SceneResult.of_scene(scene, p, metrics, groups, UNITS, DESCRIPTIONS, plot, mesh)
