@@ -11,7 +11,7 @@ $(BIN)/rhjax: pyproject.toml
 	$(BIN)/pip install --quiet -e '.[test,bench,export]'
 	touch $@
 
-.PHONY: install demo test test-slow
+.PHONY: install demo test test-slow graph
 install: $(BIN)/rhjax
 
 demo: install        ## regenerate the paper's results into out/ (figures, HDF5, report.md)
@@ -22,3 +22,6 @@ test: install        ## the default test tier (what CI runs)
 
 test-slow: install   ## long verification and hard-case checks
 	$(BIN)/python -m pytest -q -m slow
+
+graph:               ## the import graph of rhjax/ (levels, edges; fails on a cycle), from the code
+	$(PYTHON) tools/import_graph.py

@@ -91,11 +91,11 @@ result("alignment_soft", runs["fig3b"].metrics["radial_alignment"])
 result("alignment_stiff", runs["fig3c"].metrics["radial_alignment"])
 result("alignment_pressure", runs["fig4a"].metrics["radial_alignment"])''',
 "md:## Principal-stress line fields around the patch",
-'''from rhjax.plot import _close_up
+'''from rhjax.plot import close_up
 fig, axes = plt.subplots(1, 3, figsize=(15, 4.4), constrained_layout=True)
 for ax, name in zip(axes, ["fig3b", "fig3c", "fig4a"]):
     r = runs[name]
-    _close_up(ax, r.mesh, r.groups["shell"], r.metrics)
+    close_up(ax, r.mesh, r.groups["shell"], r.metrics)
     ax.set_title(name + ": " + ax.get_title(), fontsize=9)''',
 "md:## Deflection profiles: soft bulges, stiff flattens (Fig 3D)",
 '''d = run_scene("fig3d", overrides)

@@ -50,7 +50,7 @@ def _enable_compile_cache() -> None:
 
 _enable_compile_cache()
 
-__version__ = "0.1.0"
+from ._version import __version__ as __version__  # noqa: E402
 
 from .errors import ConvergenceError as ConvergenceError  # noqa: E402
 from .errors import MeshError as MeshError  # noqa: E402

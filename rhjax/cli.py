@@ -240,7 +240,7 @@ def _wall_options(p) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The `rhjax` parser with every subcommand (`func` holds each one's handler)."""
-    from . import __version__
+    from ._version import __version__
 
     raw = argparse.RawDescriptionHelpFormatter
     parser = argparse.ArgumentParser(prog="rhjax", description=DESCRIPTION, formatter_class=raw)

@@ -87,7 +87,9 @@ def resample_grid(centers, values, *, n=21, extent=None):
     return idx, pts
 
 
-def _line_field_panel(ax, mesh, shell, extent, n, title):
+def line_field_panel(ax, mesh, shell, extent, n, title):
+    """First-principal-stress directions of a shell result (`shell`: its HDF5 group) on an `n`-across grid
+    over `extent = (x0, x1, y0, y1)`, with the patch outline."""
     centers = mesh.centroids
     inside = ((centers[:, 0] >= extent[0]) & (centers[:, 0] <= extent[1])
               & (centers[:, 1] >= extent[2]) & (centers[:, 1] <= extent[3]))
@@ -142,13 +144,14 @@ def _sweep_panel(ax, sw, e_ratio):
     ax.set_title("alignment vs pressure ratio", fontsize=9)
 
 
-def _close_up(ax, mesh, shell, metrics, n=19, title=None):
+def close_up(ax, mesh, shell, metrics, n=19, title=None):
+    """`line_field_panel` over 3 patch radii around the patch, titled with the radial alignment metrics."""
     R = mesh.patch_radius
     c = np.asarray(mesh.patch_center)
     zoom = (c[0] - 3 * R, c[0] + 3 * R, c[1] - 3 * R, c[1] + 3 * R)
     al, au = metrics.get("radial_alignment"), metrics.get("radial_alignment_uniform")
-    _line_field_panel(ax, mesh, shell, zoom, n,
-                      title or f"close-up; radial alignment {al:+.3f} (uniform wall {au:+.3f})")
+    line_field_panel(ax, mesh, shell, zoom, n,
+                     title or f"close-up; radial alignment {al:+.3f} (uniform wall {au:+.3f})")
 
 
 def plot_wall(mesh, shell, path, *, scene, metrics, groups):
@@ -162,9 +165,9 @@ def plot_wall(mesh, shell, path, *, scene, metrics, groups):
     fig, axes = plt.subplots(1, ncols, figsize=size, constrained_layout=True, squeeze=False)
     axes = axes[0]
     n_full = 25 if mesh.patch_radius is not None else 48
-    _line_field_panel(axes[0], mesh, shell, (lo[0], hi[0], lo[1], hi[1]), n_full, "maximal principal stress directions")
+    line_field_panel(axes[0], mesh, shell, (lo[0], hi[0], lo[1], hi[1]), n_full, "maximal principal stress directions")
     if mesh.patch_radius is not None:
-        _close_up(axes[1], mesh, shell, metrics)
+        close_up(axes[1], mesh, shell, metrics)
     if "profiles" in groups:
         _profile_panel(axes[-1], mesh, groups["profiles"])
     if "sweep" in groups:
@@ -212,10 +215,10 @@ def paper_figure(fig: str, results, path):
                 _sweep_panel(ax, res.groups["sweep"], res.params["E_ratio"])
             elif mesh.patch_radius is None:
                 lo, hi = mesh.nodes.min(0), mesh.nodes.max(0)
-                _line_field_panel(ax, mesh, shell, (lo[0], hi[0], lo[1], hi[1]), 48,
+                line_field_panel(ax, mesh, shell, (lo[0], hi[0], lo[1], hi[1]), 48,
                                   f"{m['transverse_fraction']:.0%} of the wall: σ1 across the long axis")
             else:
-                _close_up(ax, mesh, shell, m, n=27 if "close_up" in res.groups or res.scene == "fig3e" else 19,
+                close_up(ax, mesh, shell, m, n=27 if "close_up" in res.groups or res.scene == "fig3e" else 19,
                           title=f"alignment {m['radial_alignment']:+.3f} (uniform {m['radial_alignment_uniform']:+.3f})")
             title = ax.get_title()
             ax.set_title("")

@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from . import __version__
+from ._version import __version__
 
 PAPER_FIGURES = {
     "fig2": ("fig2a", "fig2b", "fig2c", "fig2d"),

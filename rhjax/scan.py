@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import __version__
+from ._version import __version__
 from .errors import ParameterError
 from .io import atomic_h5
 

@@ -106,7 +106,7 @@ def plot_coupled(model, groups, metrics, path, *, title=""):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..plot import _line_field_panel, field_on_cells
+    from ..plot import field_on_cells, line_field_panel
 
     cpl, sh = groups["coupling"], groups["shell"]
     c, R = np.asarray(cpl["center"]), float(cpl["radius"])
@@ -128,7 +128,7 @@ def plot_coupled(model, groups, metrics, path, *, title=""):
     axes[1].set_title(f"wall E field (µm); found patch R = {R:.2f} µm, annulus R..1.5R", fontsize=9)
     m2 = dataclasses.replace(mesh, patch_center=c, patch_radius=R)
     ext = (c[0] - 3 * R, c[0] + 3 * R, max(-model.W / 2, c[1] - 3 * R), min(model.W / 2, c[1] + 3 * R))
-    _line_field_panel(axes[2], m2, sh, ext, 15,
+    line_field_panel(axes[2], m2, sh, ext, 15,
                       f"σ1 lines around the found patch: alignment {metrics['radial_alignment']:+.3f} "
                       f"(uniform {metrics['radial_alignment_uniform']:+.3f})")
     if title:
