@@ -1,9 +1,10 @@
 """Parameter scans: a grid of points evaluated in batches by one compiled function, streamed to HDF5.
 
-The batch function is `jax.jit(jax.vmap(point_fn))`, optionally with its batch axis sharded over
-every available device (`jax.sharding.NamedSharding` on a 1-D mesh), so the same code uses several
-CPU devices, GPUs or hosts (after `jax.distributed.initialize`). Batches are padded to one fixed
-size, so the function compiles once whatever the grid.
+The batch function is `jax.vmap(point_fn)` under one `jax.jit` with the point function static, optionally
+with its batch placed split over every available device (`jax.sharding.NamedSharding` on a 1-D mesh), so
+the same code uses several CPU devices, GPUs or hosts (after `jax.distributed.initialize`). Batches are
+padded to one fixed size, so a point function compiles once whatever the grid, and a second scan of it
+compiles nothing.
 
 Results go to an HDF5 file after every batch (atomically: a kill leaves the last complete batch
 on disk). Re-running the same scan on the same file resumes: finished points are read back, not
@@ -12,6 +13,7 @@ recomputed. A file written by another rhjax version, another scan name or anothe
 
 from __future__ import annotations
 
+import functools
 import itertools
 import json
 import os
@@ -28,19 +30,26 @@ from .errors import ParameterError
 from .io import atomic_h5
 
 
-def batched(point_fn: Callable, *, shard: bool = True) -> Callable:
-    """Compile `point_fn` (dict of scalars -> dict of scalars) into a batch function.
+@functools.partial(jax.jit, static_argnums=0)
+def _vmapped(point_fn: Callable, batch):
+    # `point_fn` is a static argument: JAX's own cache keys the compiled batch program on it (and on the
+    # batch's shapes and shardings), so scanning the same point function again compiles nothing.
+    return jax.vmap(point_fn)(batch)
 
-    With `shard` and more than one device the batch axis is split over all devices; the batch
-    size must then be a multiple of `jax.device_count()` (`run_scan` pads to ensure it).
+
+def batched(point_fn: Callable, *, shard: bool = True) -> Callable:
+    """The batch function of `point_fn` (dict of scalars -> dict of scalars): `jax.vmap(point_fn)`, jitted.
+
+    With `shard` and more than one device the batch is placed split over all devices and the compiled
+    program follows that placement; the batch size must then be a multiple of `jax.device_count()`
+    (`run_scan` pads to ensure it).
     """
-    fn = jax.vmap(point_fn)
     devices = jax.devices()
     if not shard or len(devices) == 1:
-        return jax.jit(fn)
+        return functools.partial(_vmapped, point_fn)
     mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-    return jax.jit(fn, in_shardings=sharding, out_shardings=sharding)
+    return lambda batch: _vmapped(point_fn, jax.device_put(batch, sharding))
 
 
 def grid_points(axes: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -1,4 +1,4 @@
-"""Test helpers written once: a finite-difference derivative check and a pytree comparison.
+"""Test helpers written once: a finite-difference derivative check, a pytree comparison, a compile counter.
 
 `fd_check` compares a derivative (from `jax.grad`, `jax.jvp`, or one the caller already computed, e.g. by an
 implicit adjoint) with a central difference, component by component or along one direction, asserts the
@@ -7,6 +7,7 @@ tolerance and returns the errors so a test can print them. `tree_allclose` compa
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable, Mapping
 
 import equinox as eqx
@@ -14,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["fd_check", "tree_allclose"]
+__all__ = ["count_compiles", "fd_check", "tree_allclose"]
 
 # Central-difference stencils: offsets (in units of the step) and weights; order 2 and order 4.
 _STENCILS = {2: ((1.0, -1.0), (0.5, -0.5)), 4: ((1.0, -1.0, 2.0, -2.0), (8 / 12, -8 / 12, -1 / 12, 1 / 12))}
@@ -94,3 +95,24 @@ def tree_allclose(a, b, rtol: float = 1e-12, atol: float = 0.0) -> bool:
         return False
     return all(np.shape(x) == np.shape(y) and np.allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
                for x, y in zip(la, lb))
+
+
+@contextlib.contextmanager
+def count_compiles():
+    """Count the XLA compilations requested inside the block (a persistent-cache hit counts too: it is a
+    program JAX did not find in memory). Yields a list that holds one entry per compilation once the block
+    has run: `with count_compiles() as c: ...; assert len(c) == 0`."""
+    import jax.monitoring
+    from jax._src.dispatch import BACKEND_COMPILE_EVENT
+
+    seen: list[str] = []
+
+    def listener(event, duration, **kw):
+        if event == BACKEND_COMPILE_EVENT:
+            seen.append(kw.get("fun_name", "?"))
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield seen
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import count_compiles
 from rhjax.errors import ParameterError
 from rhjax.scan import batched, run_scan
 
@@ -39,6 +40,18 @@ def test_scan_matches_pointwise_and_compiles_once(tmp_path):
     run_scan("toy2", counted, {"x": np.linspace(0, 1, 3), "y": [1.0]}, tmp_path / "t.h5",
              batch_size=4, progress=False, batch_fn=fn)
     assert len(traces) == 1
+
+
+def test_second_scan_of_the_same_point_function_compiles_nothing(tmp_path):
+    """`run_scan` twice on one point function, other values (same batch size): the batch program is JAX's
+    own cached one, no trace and no compile the second time."""
+    run_scan("toy", _toy, {"x": np.linspace(0, 1, 5), "y": [1.0, 2.0]}, tmp_path / "a.h5", batch_size=4,
+             progress=False)
+    with count_compiles() as compiles:
+        out = run_scan("toy", _toy, {"x": np.linspace(2, 3, 3), "y": [0.5, 1.5, 2.5]}, tmp_path / "b.h5",
+                       batch_size=4, progress=False)
+    assert compiles == [], compiles
+    np.testing.assert_allclose(out["g"], np.add.outer(np.linspace(2, 3, 3), [0.5, 1.5, 2.5]), rtol=1e-15)
 
 
 def test_resume_refuses_another_grid(tmp_path):
