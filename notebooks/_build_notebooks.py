@@ -26,14 +26,14 @@ rop = nb([
 "md:# The auxin–ROP model (paper §2.2, Fig 2)\n\nAuxin diffuses on the outer membrane of a root epidermal cell from a basal source to an apical sink (Eq 1); it drives ROP activation with self-feedback (Eqs 2–3). This notebook builds the cell, solves the auxin gradient, watches the active-ROP patch form, compares constant-auxin regimes and sweeps a parameter.",
 SETUP,
 "md:## The cell: 286 polygonal compartments (centroidal Voronoi)",
-'''from rhjax.mesh.cell import cell_mesh
+'''from rhjax import cell_mesh
 from rhjax.plot import field_on_cells
 mesh = cell_mesh()
 print(f"{mesh.n} compartments on a {mesh.length:g} x {mesh.width:g} cell; area sum {mesh.area.sum():.6g}")
 result("n_compartments", mesh.n)
 result("area_error", abs(mesh.area.sum() - mesh.length * mesh.width))''',
 "md:## Auxin equilibrium: one linear solve",
-'''from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
+'''from rhjax import AuxinParams, auxin_equilibrium
 A = auxin_equilibrium(mesh, AuxinParams())
 gradient = (A.max() - A.min()) / A.max()
 fig, ax = plt.subplots(figsize=(8, 2.4))
@@ -41,7 +41,8 @@ field_on_cells(ax, mesh, A, cmap="Greens", label="auxin (conc)")
 ax.set_title(f"auxin, gradient {gradient:.1%}")
 result("auxin_gradient", gradient)''',
 "md:## Patch formation over time\n\nRK4 with a constant step (the paper's method) from the uniform state plus 1 % noise; snapshots every few thousand seconds.",
-'''from rhjax.rop.model import RopParams, solve_rop, initial_state
+'''from rhjax import RopParams, solve_rop
+from rhjax.rop.model import initial_state
 from rhjax.analysis.peaks import rop_metrics
 params = RopParams()
 y = initial_state(mesh, A, params)
@@ -80,7 +81,7 @@ result("dgradient_dD_a", dg)''',
 wall = nb([
 "md:# The cell-wall mechanics (paper §2.3, Figs 3–4)\n\nThe outer wall as a St Venant–Kirchhoff shell, 20 × 20 × 0.5 µm, clamped, under turgor (0.2 MPa minus 1 atm). A circular patch (R = 2.5 µm) can be softer, stiffer or carry extra pressure. The radial-alignment metric is +1 when the maximal principal stress around the patch is radial, −1 when circumferential.",
 SETUP,
-'''from rhjax.scenes.run import run_scene
+'''from rhjax import run_scene
 overrides = {"h": 2.0} if QUICK else {}
 runs = {name: run_scene(name, overrides) for name in ["uniform", "fig3b", "fig3c", "fig4a"]}
 for name, r in runs.items():
@@ -127,9 +128,9 @@ acc = nb([
 SETUP,
 "md:## RK4 step: error against a fine-step reference on a short horizon",
 '''import time
-from rhjax.mesh.cell import cell_mesh
-from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
-from rhjax.rop.model import RopParams, rop_system, rop_vector_field, rk4_step, initial_state, rop_lambda_max, RK4_STABILITY
+from rhjax import AuxinParams, RopParams, auxin_equilibrium, cell_mesh
+from rhjax.rop.model import initial_state, rop_lambda_max, rop_system, rop_vector_field
+from rhjax.rop.rk4 import RK4_STABILITY, rk4_step
 mesh = cell_mesh(); A = auxin_equilibrium(mesh, AuxinParams()); params = RopParams()
 system = rop_system(mesh, A, params); y0 = initial_state(mesh, A, params)
 dt_max = RK4_STABILITY / rop_lambda_max(system, y0)
@@ -152,7 +153,7 @@ order = np.polyfit(np.log([r[0] for r in rows]), np.log([r[1] for r in rows]), 1
 result("rk4_observed_order", order)
 result("rk4_dt_limit", dt_max)''',
 "md:## Wall mesh: alignment and deflection against a finer mesh",
-'''from rhjax.scenes.run import run_scene
+'''from rhjax import run_scene
 hs = [4.0, 2.0] if QUICK else [2.0, 1.0, 0.7]
 out = []
 for h in hs:
@@ -169,8 +170,7 @@ trade = nb([
 "md:# The softening / pressure trade-off (paper Fig 4B/4D)\n\nHow much extra pressure does a softened patch need before the stress around it turns radial? rhjax answers with implicit gradients through the shell equilibrium: one forward Newton solve plus one adjoint solve per gradient, then a safeguarded Newton search on the scalar alignment.",
 SETUP,
 "md:## Gradients of the alignment through the equilibrium\n\nThe implicit gradient is checked against a central finite difference.",
-'''from rhjax.wall import wall_model
-from rhjax.threshold import threshold_pressure, threshold_curve, bisection
+'''from rhjax import threshold_curve, threshold_pressure, wall_model
 model = wall_model(h=4.0 if QUICK else 1.5)
 theta = model.params(E_ratio=0.7, P_ratio=2.0)
 a, g, u, info = model.alignment_and_grad(theta)
@@ -195,7 +195,7 @@ result("threshold_points", int(np.sum(curve["converged"])))
 result("P_star_decreases_with_E", float(np.all(np.diff(curve["P_star"]) < 0)))''',
 "md:## A vmap scan heat map of the alignment",
 '''from rhjax.wall import shell_point_fn
-from rhjax.scan import run_scan
+from rhjax import run_scan
 import tempfile
 axes_ = {"E_ratio": np.linspace(0.6, 1.3, 3 if QUICK else 8), "P_ratio": np.linspace(1.0, 3.0, 3 if QUICK else 9)}
 grid = run_scan("alignment", shell_point_fn(model), axes_, os.path.join(tempfile.mkdtemp(), "scan.h5"),
@@ -210,7 +210,7 @@ result("scan_points_done", grid["done"].sum())''',
 coupled = nb([
 "md:# One differentiable chain: auxin → ROP patch → wall properties → stress\n\nThe paper's 'main challenge': the ROP equilibrium on the cell membrane sets, through a sigmoid of active ROP, the Young's modulus (or the pressure) of the wall of the same cell; the alignment is measured around the patch the ROP model found, and its gradient flows back to the auxin source and the ROP rates through both equilibria.",
 SETUP,
-'''from rhjax.coupled import coupled_model, CoupledParams
+'''from rhjax import CoupledParams, coupled_model
 model = coupled_model(h=4.0)   # coarse wall mesh (the scenes use the same)
 theta = CoupledParams(E_ratio=0.7)
 a, g, out = model.value_and_grad(theta)
