@@ -61,3 +61,31 @@ def test_bad_input_exits_nonzero_without_traceback(args, message):
     assert proc.returncode == 2
     assert message in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_public_api_is_lazy_complete_and_what_the_readme_uses():
+    """`import rhjax` loads no model and no matplotlib; every name of `rhjax.__all__` resolves; the README's
+    Python examples use only names of `rhjax.__all__`."""
+    import ast
+    import re
+    from pathlib import Path
+
+    script = ("import sys, rhjax; loaded = sorted(m for m in sys.modules if m.startswith(('rhjax.', 'matplotlib')));"
+              "print(loaded); [getattr(rhjax, n) for n in rhjax.__all__]; print('resolved', len(rhjax.__all__))")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    loaded, resolved = proc.stdout.strip().splitlines()
+    assert loaded == "['rhjax._version', 'rhjax.errors']", loaded
+    import rhjax
+
+    assert resolved == f"resolved {len(rhjax.__all__)}"
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", readme, re.S)
+    assert blocks
+    for block in blocks:
+        for node in ast.walk(ast.parse(block)):
+            if isinstance(node, ast.ImportFrom):
+                assert node.module == "rhjax", ast.unparse(node)
+            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "rhjax":
+                assert node.attr in rhjax.__all__, node.attr
