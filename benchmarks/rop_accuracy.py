@@ -40,9 +40,9 @@ import numpy as np  # noqa: E402
 import scipy.integrate  # noqa: E402
 import scipy.sparse  # noqa: E402
 
-from rhjax.rop.auxin import AuxinParams, auxin_equilibrium  # noqa: E402
+from rhjax.rop import AuxinParams, auxin_equilibrium  # noqa: E402
 from rhjax.mesh.cell import cell_mesh  # noqa: E402
-from rhjax.rop.model import (RK4_STABILITY, RopParams, initial_state, rk4_step, rop_lambda_max,  # noqa: E402
+from rhjax.rop import (RK4_STABILITY, RopParams, initial_state, rk4_step, rop_lambda_max,  # noqa: E402
                        rop_steady_state_newton, rop_system, rop_vector_field, solve_rop)
 
 import inspect  # noqa: E402

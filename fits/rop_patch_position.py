@@ -17,11 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
+from rhjax.rop import AuxinParams, auxin_equilibrium
 from rhjax.mesh.cell import cell_mesh
 from rhjax.errors import ConvergenceError
 from rhjax.io import atomic_h5
-from rhjax.rop.model import RopParams, rop_steady_state_newton, solve_rop
+from rhjax.rop import RopParams, rop_steady_state_newton, solve_rop
 
 
 def position(mesh, log_s_in, y0):

@@ -220,9 +220,9 @@ class CoupledModel:
 
     # -- pieces of the chain (pure)
     def auxin_of(self, theta: CoupledParams):
-        a = self.aux
-        J = a["D_a"] * self._lap - jnp.diag(a["s_out"] * self._snk + a["q"])
-        return jnp.linalg.solve(J, -(a["t"] + theta.s_in * self._src))
+        from .rop.auxin import AuxinParams, auxin_equilibrium  # noqa: PLC0415
+
+        return auxin_equilibrium(self.cell, AuxinParams(s_in=theta.s_in, **self.aux))
 
     def rop_of(self, theta: CoupledParams, auxin):
         from .rop.model import RopParams, rop_steady_state_newton  # noqa: PLC0415

@@ -33,8 +33,9 @@ def test_equilibrium_residual_and_mass_balance(mesh):
     dA = p.D_a * lap.apply(A) + p.t + p.s_in * src - p.s_out * snk * A - p.q * A
     assert float(jnp.max(jnp.abs(dA))) < 1e-12
     a = mesh.area
-    influx = p.s_in * a[mesh.source].sum()
-    outflux = p.s_out * np.sum(a * mesh.sink * A) + p.q * np.sum(a * A)
+    s_in, s_out, q = (float(v) for v in (p.s_in, p.s_out, p.q))
+    influx = s_in * a[mesh.source].sum()
+    outflux = s_out * np.sum(a * mesh.sink * A) + q * np.sum(a * A)
     assert outflux == pytest.approx(influx, rel=1e-10)
 
 
@@ -54,7 +55,7 @@ def test_time_step_beyond_limit_raises(mesh):
 def test_constant_auxin_solves_nothing(mesh, monkeypatch):
     p = AuxinParams.constant(1.2)
     assert is_constant(p) and not is_constant(AuxinParams())
-    assert (p.t, p.q) == pytest.approx((0.12, 0.1))
+    assert (float(p.t), float(p.q)) == pytest.approx((0.12, 0.1))
 
     def boom(*a, **k):
         raise AssertionError("a constant-auxin scene must not solve")

@@ -9,9 +9,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
+from rhjax.rop import AuxinParams, auxin_equilibrium
 from rhjax.mesh.cell import cell_mesh
-from rhjax.rop.model import RopParams, rop_steady_state_newton, solve_rop
+from rhjax.rop import RopParams, rop_steady_state_newton, solve_rop
 
 NAMES = ("s_in", "s_out", "D_a", "k2", "k1", "D2", "c", "b")
 STEPS = {"s_in": 1e-5, "s_out": 1e-5, "D_a": 1e-4, "k2": 1e-7, "k1": 1e-7, "D2": 1e-5, "c": 1e-6, "b": 1e-7}

@@ -1,11 +1,11 @@
 import numpy as np
 import pytest
 
-from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
+from rhjax.rop import AuxinParams, auxin_equilibrium
 from rhjax.mesh.cell import cell_mesh
 from rhjax.errors import ParameterError
 from rhjax.analysis.peaks import find_peaks, peak_prominences, rop_metrics
-from rhjax.rop.model import RopParams, solve_rop
+from rhjax.rop import RopParams, solve_rop
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +51,7 @@ def test_metrics_keys(mesh):
 def fig2a(mesh):
     A = auxin_equilibrium(mesh, AuxinParams())
     sol = solve_rop(mesh, A)
-    return rop_metrics(mesh, sol.Ra, sol.Ri, A, sol)
+    return rop_metrics(mesh, sol.Ra, sol.Ri, A, sol, RopParams())
 
 
 def test_fig2a_one_basal_central_peak(fig2a):
@@ -65,7 +65,7 @@ def test_fig2a_one_basal_central_peak(fig2a):
 
 def _constant(mesh, level):
     sol = solve_rop(mesh, level, t_max=1e5)
-    return rop_metrics(mesh, sol.Ra, sol.Ri, level, sol)
+    return rop_metrics(mesh, sol.Ra, sol.Ri, level, sol, RopParams())
 
 
 @pytest.mark.slow

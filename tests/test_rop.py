@@ -4,14 +4,17 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
+from rhjax.rop import AuxinParams, auxin_equilibrium
 from rhjax.mesh.cell import cell_mesh
 from rhjax.errors import ConvergenceError, ParameterError, StabilityError
 from rhjax.analysis.peaks import find_peaks, rop_balance_error
-from rhjax.rop.model import (
-    RK4, RK4_STABILITY, RopParams, initial_state, rk4_step, rop_lambda_max, rop_steady_state_newton, rop_system,
-    rop_vector_field, solve_rop, uniform_fixed_point,
+from rhjax.rop import (
+    RK4, RK4_STABILITY, RopParams, initial_state, max_growth, newton_polish, rk4_step, rop_lambda_max, rop_steady_state_newton,
+    rop_system, rop_vector_field, solve_rop, uniform_fixed_point,
 )
+
+
+TABLE1 = dict(b=0.01, r=0.01, p=0.01)  # the balance error's rates of RopParams()
 
 
 @pytest.fixture(scope="module")
@@ -81,10 +84,10 @@ def test_fig2a_equilibrium_and_balance(mesh, fig2a):
     assert sol.converged and sol.residual <= 1e-8 and sol.solver == "rk4"
     # default: RK4 to residual 1e-5 (t ≈ 1.7e3), then the Newton polish; a stable equilibrium
     assert sol.polished and sol.max_growth < 0 and sol.t_equilibrium < 3000
-    assert rop_balance_error(mesh, sol.Ra, RopParams()) < 1e-5
+    assert rop_balance_error(mesh, sol.Ra, **TABLE1) < 1e-5
     Ra, Ri = rop_steady_state_newton(mesh, A, RopParams(), (sol.Ra, sol.Ri))
-    err = rop_balance_error(mesh, Ra, RopParams())
-    print(f"balance error after RK4 {rop_balance_error(mesh, sol.Ra, RopParams()):.2e}, after Newton {err:.2e}")
+    err = rop_balance_error(mesh, Ra, **TABLE1)
+    print(f"balance error after RK4 {rop_balance_error(mesh, sol.Ra, **TABLE1):.2e}, after Newton {err:.2e}")
     assert err <= 1e-8
     # Newton polishes, it does not jump to another pattern
     assert float(jnp.max(jnp.abs(Ra - sol.Ra))) < 1e-4 * float(jnp.max(sol.Ra))
@@ -135,16 +138,15 @@ def test_polish_reaches_the_plain_rk4_equilibrium(mesh, fig2a):
 def test_polish_refuses_a_saddle():
     # a two-spike state on a 12.8 × 3.2 cell is an unstable equilibrium at A = 1.3 (max Re λ ≈ +0.02):
     # Newton from near it converges, and the stability check is what must reject it
-    from rhjax.rop.model import _max_growth, _polish
     mesh = cell_mesh(seed=2)
     c = mesh.centroids
     Ra = 0.3 + sum(6 * np.exp(-((c[:, 0] - x * mesh.length) ** 2 + (c[:, 1] - 0.5 * mesh.width) ** 2) / 0.245)
                    for x in (0.25, 0.75))
     ri = 0.7 * float(uniform_fixed_point(RopParams(), 1.3)[1])
     sys_ = rop_system(mesh, 1.3, RopParams())
-    y, res = _polish(sys_, (jnp.asarray(Ra), jnp.full(mesh.n, ri)), 1e-8)
+    y, res = newton_polish(sys_, (jnp.asarray(Ra), jnp.full(mesh.n, ri)), 1e-8)
     assert float(res) <= 1e-8 and find_peaks(mesh, y[0]).size == 2
-    assert _max_growth(sys_, y) > 1e-3
+    assert max_growth(sys_, y) > 1e-3
 
 
 @pytest.mark.slow

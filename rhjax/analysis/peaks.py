@@ -70,15 +70,16 @@ def find_peaks(mesh: CellMesh, Ra, prominence: float = 0.1, flat_tol: float = 1e
     return idx[prom >= prominence * span]
 
 
-def rop_balance_error(mesh: CellMesh, Ra, params) -> float:
+def rop_balance_error(mesh: CellMesh, Ra, *, b: float, r: float, p: float) -> float:
     """Relative error of the total-ROP balance `b Σ a_i = Σ (r + p·boundary_i) Ra_i a_i`.
 
     Summing Eqs 2–3 with area weights cancels diffusion and activation, so at equilibrium the
-    inactive production balances active degradation (valid when `a = e = 0`).
+    inactive production `b` balances active degradation (`r`, plus `p` on the outline; valid when
+    `a = e = 0`).
     """
     a = mesh.area
-    prod = float(params.b) * a.sum()
-    loss = float(np.sum((float(params.r) + float(params.p) * mesh.boundary) * np.asarray(Ra) * a))
+    prod = float(b) * a.sum()
+    loss = float(np.sum((float(r) + float(p) * mesh.boundary) * np.asarray(Ra) * a))
     return float(abs(prod - loss) / abs(prod))
 
 
@@ -90,12 +91,9 @@ def rop_metrics(mesh: CellMesh, Ra, Ri, auxin, sol=None, params=None, *, promine
     - `rop_peak_lateral`: y/width of the highest peak (0.5 = centre line), NaN without peaks;
     - `auxin_gradient`: `(max A − min A)/max A`;
     - `t_equilibrium`, `residual`: from `sol` (a `RopSolution`), NaN if not given;
-    - `rop_balance_error`: `rop_balance_error` with `params` (default: Table 1 `RopParams()`).
+    - `rop_balance_error`: `rop_balance_error` with the rates `b`, `r`, `p` read from `params` (a
+      `RopParams`, or anything with those attributes); NaN if not given.
     """
-    if params is None:
-        from ..rop.model import RopParams
-
-        params = RopParams()
     del Ri  # part of the contract for future metrics; the current ones read Ra only
     peaks = find_peaks(mesh, Ra, prominence)
     A = np.broadcast_to(np.asarray(auxin, dtype=float), (mesh.n,))
@@ -104,6 +102,8 @@ def rop_metrics(mesh: CellMesh, Ra, Ri, auxin, sol=None, params=None, *, promine
         axial, lateral = x / mesh.length, y / mesh.width
     else:
         axial = lateral = float("nan")
+    balance = (float("nan") if params is None
+               else rop_balance_error(mesh, Ra, b=params.b, r=params.r, p=params.p))
     return {
         "rop_peaks": int(peaks.size),
         "rop_peak_axial": float(axial),
@@ -111,5 +111,5 @@ def rop_metrics(mesh: CellMesh, Ra, Ri, auxin, sol=None, params=None, *, promine
         "auxin_gradient": float((A.max() - A.min()) / A.max()) if A.max() > 0 else 0.0,
         "t_equilibrium": float(sol.t_equilibrium) if sol is not None else float("nan"),
         "residual": float(sol.residual) if sol is not None else float("nan"),
-        "rop_balance_error": rop_balance_error(mesh, Ra, params),
+        "rop_balance_error": balance,
     }

@@ -1,0 +1,36 @@
+"""The molecular model: auxin (Eq 1) and ROP (Eqs 2–3) on a compartment mesh.
+
+Layers, each importing only the ones above it: `transport` (the finite-volume Laplacian), `rk4` (the
+classical RK4 pieces), `auxin` (Eq 1), `model` (ROP parameters, vector field, Jacobian), `solve`
+(`solve_rop` and the Newton polish).
+"""
+
+from .auxin import AuxinParams as AuxinParams
+from .auxin import auxin_equilibrium as auxin_equilibrium
+from .auxin import auxin_operator as auxin_operator
+from .auxin import auxin_time_stepped as auxin_time_stepped
+from .auxin import is_constant as is_constant
+from .model import RopParams as RopParams
+from .model import RopSystem as RopSystem
+from .model import initial_state as initial_state
+from .model import max_growth as max_growth
+from .model import reaction_jacobian_blocks as reaction_jacobian_blocks
+from .model import rop_jacobian as rop_jacobian
+from .model import rop_lambda_max as rop_lambda_max
+from .model import rop_reaction as rop_reaction
+from .model import rop_system as rop_system
+from .model import rop_vector_field as rop_vector_field
+from .model import uniform_fixed_point as uniform_fixed_point
+from .rk4 import RK4 as RK4
+from .rk4 import RK4_STABILITY as RK4_STABILITY
+from .rk4 import check_rk4_step as check_rk4_step
+from .rk4 import relative_residual as relative_residual
+from .rk4 import rk4_step as rk4_step
+from .rk4 import rk4_until_steady as rk4_until_steady
+from .solve import SOLVERS as SOLVERS
+from .solve import RopSolution as RopSolution
+from .solve import newton_polish as newton_polish
+from .solve import rop_steady_state_newton as rop_steady_state_newton
+from .solve import solve_rop as solve_rop
+from .transport import Laplacian as Laplacian
+from .transport import laplacian as laplacian

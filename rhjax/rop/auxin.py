@@ -16,11 +16,13 @@ import numpy as np
 
 from ..mesh.cell import CellMesh
 from ..errors import ConvergenceError, ParameterError, check_real
+from ..spec import check_params, param
+from .rk4 import check_rk4_step, rk4_until_steady
 from .transport import laplacian
 
 
 class AuxinParams(eqx.Module):
-    """Parameters of Eq 1 (Table 1; defaults = Fig 2A, the gradient case).
+    """Parameters of Eq 1 (Table 1; defaults = Fig 2A, the gradient case); every field a traced float64 array.
 
     - `D_a`: auxin diffusion rate (length²/s), 5.0.
     - `t`: production everywhere (conc/s), 0.
@@ -28,14 +30,16 @@ class AuxinParams(eqx.Module):
     - `s_out`: degradation rate in the sink compartments (1/s), 0.31.
     - `q`: degradation rate everywhere (1/s), 2e-5.
 
-    Figs 2B–D use `D_a = s_in = s_out = 0`, `q = 0.1` and `t = 0.11, 0.12, 0.13` (A = t/q).
+    Figs 2B–D use `D_a = s_in = s_out = 0`, `q = 0.1` and `t = 0.11, 0.12, 0.13` (A = t/q). Ranges:
+    `rhjax.spec.specs(AuxinParams)`; besides, `q` and `s_out` must not both be 0 (no degradation).
     """
 
-    D_a: float | jax.Array = 5.0
-    t: float | jax.Array = 0.0
-    s_in: float | jax.Array = 0.25
-    s_out: float | jax.Array = 0.31
-    q: float | jax.Array = 2.0e-5
+    D_a: jax.Array = param(5.0, "length^2/s", "auxin diffusion rate", lo=0.0)
+    t: jax.Array = param(0.0, "conc/s", "auxin production throughout the cell", lo=0.0)
+    s_in: jax.Array = param(0.25, "conc/s", "auxin production at the basal source", lo=0.0)
+    s_out: jax.Array = param(0.31, "1/s", "auxin degradation at the apical sink", lo=0.0)
+    # q = 0 is physical when the sink degrades (s_out > 0); `validate` refuses q = s_out = 0.
+    q: jax.Array = param(2.0e-5, "1/s", "auxin degradation rate", lo=0.0)
 
     @classmethod
     def constant(cls, level: float, q: float = 0.1) -> "AuxinParams":
@@ -44,18 +48,16 @@ class AuxinParams(eqx.Module):
         q = check_real("q", q, 0.0, lo_open=True)
         return cls(D_a=0.0, t=level * q, s_in=0.0, s_out=0.0, q=q)
 
+    def validate(self) -> "AuxinParams":
+        """Concrete values in their ranges (`rhjax.spec.check_params`) and some degradation (`q` or `s_out` > 0)."""
+        check_params(self)
+        if _concrete(self.q) and _concrete(self.s_out) and float(self.q) == 0 and float(self.s_out) == 0:
+            raise ParameterError("auxin has no equilibrium: q = 0 and s_out = 0 leave no degradation")
+        return self
+
 
 def _concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
-
-
-def _validate(params: AuxinParams) -> None:
-    for name in ("D_a", "t", "s_in", "s_out", "q"):
-        v = getattr(params, name)
-        if _concrete(v):
-            check_real(name, v, 0.0)
-    if all(_concrete(getattr(params, k)) for k in ("q", "s_out")) and float(params.q) == 0 and float(params.s_out) == 0:
-        raise ParameterError("auxin has no equilibrium: q = 0 and s_out = 0 leave no degradation")
 
 
 def is_constant(params: AuxinParams) -> bool:
@@ -94,7 +96,7 @@ def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> ja
 
     **Returns:** `A`, shape `(N,)`.
     """
-    _validate(params)
+    params.validate()
     if is_constant(params):
         return jnp.full((mesh.n,), params.t / params.q)
     J, f = auxin_operator(mesh, params)
@@ -114,7 +116,8 @@ def auxin_time_stepped(
     """Equilibrium auxin by integrating Eq 1 from `A = 0` with classical RK4 until steady.
 
     Slower than `auxin_equilibrium` (which it exists to cross-check); it stops once
-    `max_i |dA_i/dt| ≤ steady_tol · max(1, max_i |A_i|)`, tested every `check_every` steps.
+    `max_i |dA_i/dt| ≤ steady_tol · max_i |A_i|` (`rhjax.rop.rk4.relative_residual`), tested every
+    `check_every` steps.
 
     **Main arguments:**
 
@@ -122,28 +125,28 @@ def auxin_time_stepped(
 
     **Other arguments:**
 
-    - `dt`: RK4 step; default 0.9× the stability limit `2.785 / λ_max(J)`. Larger raises
+    - `dt`: RK4 step; default 0.8× the stability limit `2.785 / λ_max(J)`. Larger raises
       `StabilityError`.
     - `steady_tol`, `t_max`, `check_every`: steady-state criterion and time limit.
     - `throw`: raise `ConvergenceError` if not steady by `t_max` (else return what was reached).
 
     **Returns:** `(A, t_equilibrium, residual)`.
     """
-    from .model import _rk4_steady, _check_dt
-
-    _validate(params)
+    params.validate()
     J, f = auxin_operator(mesh, params)
     lam = float(np.abs(np.linalg.eigvals(np.asarray(J))).max())
-    dt = _check_dt(dt, lam, "auxin (D_a Δ − s_out·sink − q)")
-    lap = laplacian(mesh)
+    dt = check_rk4_step(dt, lam, "auxin (D_a Δ − s_out·sink − q)")
     decay = params.s_out * jnp.asarray(mesh.sink, dtype=float) + params.q
-
-    def rhs(y):  # sparse edge-list apply: cheaper per step than the dense J
-        return params.D_a * lap.apply(y) + f - decay * y
-
-    A, t, res, steps = _rk4_steady(rhs, jnp.zeros(mesh.n), dt, steady_tol, t_max, check_every)
+    # a Partial over arrays (not a fresh closure), so the RK4 loop compiles once per mesh size
+    rhs = jax.tree_util.Partial(_auxin_rate, laplacian(mesh), params.D_a, f, decay)
+    A, t, res, steps = rk4_until_steady(rhs, jnp.zeros(mesh.n), dt, steady_tol, t_max, check_every)
     res = float(res)
     if throw and not res <= steady_tol:
         raise ConvergenceError(f"auxin not steady by t_max={t_max:g}: residual {res:.3g}", iterations=int(steps),
                                residual=res)
     return A, float(t), res
+
+
+def _auxin_rate(lap, D_a, f, decay, y):
+    # the sparse edge-list apply: cheaper per step than the dense J
+    return D_a * lap.apply(y) + f - decay * y

@@ -1,0 +1,120 @@
+"""Classical RK4 pieces shared by the auxin and ROP equations: one step, a run to steady state, the
+step-size check and the same scheme as a diffrax solver.
+
+**Steady-state criterion**: the relative residual `max_i |f_i(y)| / max_i |y_i|` (over every leaf of
+the state pytree; units 1/s). `rk4_until_steady` stops when it is `≤ tol`.
+
+**Stability**: classical RK4 is stable on the negative real axis for `dt·λ ≤ 2.785` (`RK4_STABILITY`:
+`|1 + z + z²/2 + z³/6 + z⁴/24| ≤ 1`), so a step beyond `2.785/λ_max` of the Jacobian diverges.
+"""
+
+from __future__ import annotations
+
+from typing import ClassVar
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import StabilityError, check_real
+
+__all__ = ["RK4", "RK4_STABILITY", "check_rk4_step", "max_abs", "relative_residual", "rk4_step", "rk4_until_steady"]
+
+RK4_STABILITY = 2.785  # real-axis stability limit of classical RK4: |1 + z + z²/2 + z³/6 + z⁴/24| ≤ 1
+
+
+def max_abs(tree) -> jax.Array:
+    """`max |x|` over every leaf of a pytree."""
+    return jnp.max(jnp.stack([jnp.max(jnp.abs(x)) for x in jax.tree_util.tree_leaves(tree)]))
+
+
+def relative_residual(fy, y) -> jax.Array:
+    """The steady-state residual `max|f(y)| / max|y|` of the module docstring, from `fy = f(y)`."""
+    return max_abs(fy) / max_abs(y)
+
+
+def check_rk4_step(dt, lam: float, what: str) -> float:
+    """The RK4 step for a system whose Jacobian has spectral radius ≤ `lam`.
+
+    `dt=None` gives 0.8× the stability limit `RK4_STABILITY / lam`; a given `dt` beyond the limit raises
+    `StabilityError` naming `what` (the system) and the limit.
+    """
+    limit = RK4_STABILITY / lam
+    if dt is None:
+        return 0.8 * limit
+    dt = check_real("dt", dt, 0.0, lo_open=True)
+    if dt > limit:
+        raise StabilityError(
+            f"RK4 step dt={dt:g} is beyond the stability limit dt·λ_max ≤ {RK4_STABILITY} of {what}: "
+            f"λ_max = {lam:.4g}, so dt must be ≤ {limit:.4g} (dt·λ_max = {dt * lam:.3g})"
+        )
+    return dt
+
+
+def rk4_step(f, y, dt):
+    """One classical RK4 step of the autonomous `dy/dt = f(y)` (y any pytree)."""
+    add = lambda u, *vs: jax.tree_util.tree_map(lambda u0, *w: u0 + sum(w), u, *vs)  # noqa: E731
+    sc = lambda s, v: jax.tree_util.tree_map(lambda w: s * w, v)  # noqa: E731
+    k1 = f(y)
+    k2 = f(add(y, sc(dt / 2, k1)))
+    k3 = f(add(y, sc(dt / 2, k2)))
+    k4 = f(add(y, sc(dt, k3)))
+    return add(y, sc(dt / 6, k1), sc(dt / 3, k2), sc(dt / 3, k3), sc(dt / 6, k4))
+
+
+def rk4_until_steady(f, y0, dt, tol, t_max, check_every: int):
+    """Fixed-step RK4 from `y0` until `relative_residual ≤ tol` (tested every `check_every` steps) or `t_max`.
+
+    **Main arguments:**
+
+    - `f`: the autonomous vector field `f(y)`; pass a `jax.tree_util.Partial` (or an `eqx.Module`) whose
+      data are arrays, so that the loop compiles once per shape, not once per call.
+    - `y0`: initial state (pytree of arrays).
+    - `dt`, `tol`, `t_max`: step, residual tolerance and time limit (traced: new values compile nothing).
+
+    **Other arguments:**
+
+    - `check_every`: steps between two residual tests (static).
+
+    **Returns:** `(y, t, residual, steps)`; a NaN residual also stops the loop.
+    """
+    # arrays before the jit boundary: equinox would make Python floats static (one compile per value)
+    dt, tol, t_max = (jnp.asarray(v, dtype=float) for v in (dt, tol, t_max))
+    return _rk4_until_steady(f, y0, dt, tol, t_max, check_every)
+
+
+@eqx.filter_jit
+def _rk4_until_steady(f, y0, dt, tol, t_max, check_every):
+    max_chunks = jnp.ceil(t_max / (dt * check_every))
+
+    def cond(c):
+        _, k, res = c
+        return (res > tol) & (k < max_chunks)  # a NaN residual also stops the loop
+
+    def body(c):
+        y, k, _ = c
+        y = jax.lax.fori_loop(0, check_every, lambda _, u: rk4_step(f, u, dt), y)
+        return y, k + 1, relative_residual(f(y), y)
+
+    y, k, res = jax.lax.while_loop(cond, body, (y0, jnp.asarray(0.0), relative_residual(f(y0), y0)))
+    return y, k * check_every * dt, res, k * check_every
+
+
+_rk4_tableau = diffrax.ButcherTableau(
+    c=np.array([0.5, 0.5, 1.0]),
+    b_sol=np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6]),
+    b_error=np.zeros(4),  # no embedded method: use only with a constant step
+    a_lower=(np.array([0.5]), np.array([0.0, 0.5]), np.array([0.0, 0.0, 1.0])),
+)
+
+
+class RK4(diffrax.AbstractERK):
+    """Classical 4th-order Runge–Kutta as a diffrax solver (diffrax 0.7 has none). Constant step sizes only."""
+
+    tableau: ClassVar[diffrax.ButcherTableau] = _rk4_tableau
+    interpolation_cls: ClassVar = diffrax.ThirdOrderHermitePolynomialInterpolation.from_k
+
+    def order(self, terms):
+        return 4
