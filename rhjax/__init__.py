@@ -53,6 +53,7 @@ _enable_compile_cache()
 from ._version import __version__ as __version__  # noqa: E402
 
 from .errors import ConvergenceError as ConvergenceError  # noqa: E402
+from .errors import FileError as FileError  # noqa: E402
 from .errors import MeshError as MeshError  # noqa: E402
 from .errors import ParameterError as ParameterError  # noqa: E402
 from .errors import RhjaxError as RhjaxError  # noqa: E402
@@ -101,7 +102,7 @@ def __getattr__(name: str):
     return getattr(importlib.import_module(_LAZY[name], __name__), name)
 
 
-__all__ = sorted(["ConvergenceError", "MeshError", "ParameterError", "RhjaxError", "StabilityError", "__version__",
+__all__ = sorted(["ConvergenceError", "FileError", "MeshError", "ParameterError", "RhjaxError", "StabilityError", "__version__",
                   *_LAZY])
 
 

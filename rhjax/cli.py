@@ -52,16 +52,21 @@ def _cmd_scenes(args) -> int:
 
 
 def _cmd_run(args) -> int:
+    from .io import check_writable, exclusive
     from .scenes.registry import get_scene
+    from .scenes.result import SceneResult
     from .scenes.run import run_scene
 
     scene = get_scene(args.scene)
     overrides = scene.parse_overrides(args.set or [])
-    out = Path(args.out or f"{scene.name}.h5")
-    if not args.json:
-        print(f"running {scene.name}: {scene.summary}", file=sys.stderr)
-    result = run_scene(scene.name, overrides, quick=args.quick)
-    result.save(out, figure=not args.no_figure)
+    out = check_writable(args.out or f"{scene.name}.h5")  # before the run, not after it
+    if not args.no_figure:
+        check_writable(SceneResult.figure_path(out))
+    with exclusive(out):
+        if not args.json:
+            print(f"running {scene.name}: {scene.summary}", file=sys.stderr)
+        result = run_scene(scene.name, overrides, quick=args.quick)
+        result.save(out, figure=not args.no_figure)
     if args.json:
         print(json.dumps(result.metrics))
     else:
@@ -69,7 +74,11 @@ def _cmd_run(args) -> int:
         for k, v in result.metrics.items():
             unit = result.units.get(k, "")
             print(f"  {k:<28} {v:.6g} {unit}")
-        print(f"wrote {out}" + ("" if args.no_figure else f" and {out.with_suffix('.png')}"))
+        print(f"wrote {out}" + ("" if args.no_figure else f" and {SceneResult.figure_path(out)}"))
+    if result.metrics.get("converged", 1.0) < 1.0:
+        print(f"rhjax: error: {scene.name} did not converge: {result.warning or 'see the metrics'} "
+              f"(the state reached is in {out}, for inspection)", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -317,14 +326,32 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
+    import signal
+
+    interrupted = []
+
+    def on_sigint(signum, frame):
+        # Remember the Ctrl-C before raising: when it lands inside a JAX host callback (the sparse solves),
+        # XLA re-raises it as a runtime error, which must still be reported as an interruption.
+        interrupted.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         return args.func(args)
     except RhjaxError as exc:
-        print(f"rhjax: error: {exc}", file=sys.stderr)
-        return 2
+        if not interrupted:
+            print(f"rhjax: error: {exc}", file=sys.stderr)
+            return 2
     except KeyboardInterrupt:
-        print("rhjax: interrupted", file=sys.stderr)
-        return 130
+        pass
+    except Exception:
+        if not interrupted:
+            raise
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    print("rhjax: interrupted (files written so far are complete; rerun a scan to resume it)", file=sys.stderr)
+    return 130
 
 
 if __name__ == "__main__":

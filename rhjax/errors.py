@@ -34,6 +34,11 @@ class StabilityError(RhjaxError, ValueError):
     """An explicit time step lies beyond the stability limit of the scheme."""
 
 
+class FileError(RhjaxError, OSError):
+    """A file cannot be read or written: it names the file and what is wrong (missing, a folder, not
+    writable, not an rhjax file, truncated or corrupt, being written by another process)."""
+
+
 def _fmt_interval(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
     left = "(" if lo_open or lo is None else "["
     right = ")" if hi_open or hi is None else "]"

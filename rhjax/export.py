@@ -3,6 +3,11 @@
 Works from any rhjax HDF5 result: the compartment polygons of a ROP run (cell data: every
 per-compartment array of the `rop` group) and the deformed wall of a shell run (point data:
 per-node arrays; cell data: per-element arrays of the `shell` group).
+
+The file is read through `rhjax.io` (a missing, truncated or foreign file is a `FileError`) and its
+meshes are checked before anything is written: polygon offsets that do not partition the vertex list,
+vertex or node indices out of range, a wall without triangles are refused with the reason (`MeshError`).
+Each output is written atomically: an earlier export is replaced only by a complete one.
 """
 
 from __future__ import annotations
@@ -12,7 +17,11 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .errors import ParameterError
+from .errors import MeshError, ParameterError
+from .io import atomic_path, check_writable, open_h5, reading
+
+#: Output formats by suffix (meshio writes each; VTU is ParaView's native unstructured grid).
+FORMATS = {".vtu": "vtu", ".xdmf": "xdmf", ".vtk": "vtk"}
 
 
 def _cell_data(group, n_cells):
@@ -23,53 +32,104 @@ def _cell_data(group, n_cells):
     return data
 
 
-def export_paraview(h5_path: str | Path, out: str | Path | None = None) -> list[Path]:
-    """Write the meshes and fields of `h5_path` as `.vtu` (or `.xdmf`, by `out`'s suffix).
+def _indices(path, name, a, n_points, ndim):
+    """`a` as an integer index array of `ndim` dims into `n_points` points, or a `MeshError` saying why not."""
+    a = np.asarray(a)
+    if a.ndim != ndim or not np.issubdtype(a.dtype, np.integer):
+        raise MeshError(f"{path}: '{name}' must be {ndim}-D integer indices, found shape {a.shape}, dtype {a.dtype}")
+    if a.size and (a.min() < 0 or a.max() >= n_points):
+        raise MeshError(f"{path}: '{name}' indexes points {a.min()}..{a.max()}, but there are {n_points} points")
+    return a
 
-    Returns the files written (one per mesh found in the file: cell membrane, wall).
+
+def _membrane(path, f):
+    """Vertices, polygon blocks (one per polygon size, order kept) and cell data of the membrane mesh."""
+    with reading(path, "group 'mesh'"):
+        m = f["mesh"]
+        verts = np.asarray(m["vertices"][()], float)
+        off, pv = m["poly_offsets"][()], m["poly_vertices"][()]
+    if verts.ndim != 2 or verts.shape[1] != 2:
+        raise MeshError(f"{path}: 'mesh/vertices' must have shape (N, 2), found {verts.shape}")
+    pv = _indices(path, "mesh/poly_vertices", pv, len(verts), 1)
+    off = np.asarray(off)
+    if (off.ndim != 1 or len(off) < 2 or off[0] != 0 or off[-1] != len(pv) or np.any(np.diff(off) < 3)):
+        raise MeshError(f"{path}: 'mesh/poly_offsets' must rise from 0 to len(poly_vertices) = {len(pv)} in steps "
+                        f"of at least 3 (one polygon each); found {len(off)} offsets from {off[:1]} to {off[-1:]}")
+    polys = [pv[a:b] for a, b in zip(off[:-1], off[1:])]
+    # meshio groups polygons of equal size into one block; keep the original order by one block per size
+    blocks, order = [], []
+    for size in sorted({len(p) for p in polys}):
+        ids = [i for i, p in enumerate(polys) if len(p) == size]
+        blocks.append(("polygon" if size > 4 else {3: "triangle", 4: "quad"}[size], np.array([polys[i] for i in ids])))
+        order.append(ids)
+    cell_data = {}
+    for gname in ("rop", "mesh"):
+        if gname in f:
+            with reading(path, f"group '{gname}'"):
+                for k, v in _cell_data(f[gname], len(polys)).items():
+                    cell_data[k] = [v[0][ids] for ids in order]
+    return np.column_stack([verts, np.zeros(len(verts))]), blocks, cell_data
+
+
+def _wall(path, f):
+    """Points, triangles, point data and cell data of the (deformed) wall."""
+    with reading(path, "group 'shell'"):
+        s = f["shell"]
+        if "triangles" not in s or ("nodes" not in s and "nodes_deformed" not in s):
+            raise MeshError(f"{path}: group 'shell' has no wall mesh (it needs 'triangles' and 'nodes')")
+        tri = s["triangles"][()]
+        pts = s["nodes_deformed"][()] if "nodes_deformed" in s else np.column_stack(
+            [s["nodes"][()], np.zeros(len(s["nodes"]))])
+        pts = np.asarray(pts, float)
+        point_data = {k: s[k][()] for k in s if isinstance(s[k], h5py.Dataset)
+                      and s[k].shape[:1] == (len(pts),) and k not in ("nodes", "nodes_deformed")}
+        cell_data = {k: [v[0]] for k, v in _cell_data(s, len(tri)).items() if k != "triangles"}
+    tri = _indices(path, "shell/triangles", tri, len(pts), 2)
+    if tri.shape[1] != 3 or len(tri) == 0:
+        raise MeshError(f"{path}: 'shell/triangles' must have shape (T, 3) with T > 0, found {tri.shape}")
+    return pts, tri, point_data, cell_data
+
+
+def export_paraview(h5_path: str | Path, out: str | Path | None = None) -> list[Path]:
+    """Write the meshes and fields of `h5_path` as `.vtu` (or `.xdmf`, `.vtk`, by `out`'s suffix).
+
+    **Main arguments:**
+
+    - `h5_path`: an rhjax result file (`rhjax run`, `SceneResult.save`).
+    - `out`: output file; default next to the input, `.vtu`. With both a membrane and a wall in the file,
+      two files are written, `OUT_membrane.vtu` and `OUT_wall.vtu`.
+
+    Returns the files written. Raises `FileError` (unreadable input, unwritable output), `MeshError`
+    (inconsistent mesh), `ParameterError` (unknown output format, nothing to export).
     """
     import meshio
 
     h5_path = Path(h5_path)
-    if not h5_path.exists():
-        raise ParameterError(f"parameter 'file' = {str(h5_path)!r}: no such file")
     out = Path(out) if out else h5_path.with_suffix(".vtu")
-    written = []
-    with h5py.File(h5_path, "r") as f:
-        if "mesh" in f and "poly_offsets" in f["mesh"]:
-            m = f["mesh"]
-            verts = np.column_stack([m["vertices"][()], np.zeros(len(m["vertices"]))])
-            off, pv = m["poly_offsets"][()], m["poly_vertices"][()]
-            polys = [pv[a:b] for a, b in zip(off[:-1], off[1:])]
-            # meshio groups polygons of equal size into one block; keep the original order by
-            # emitting one block per compartment-size run.
-            blocks, order = [], []
-            for size in sorted({len(p) for p in polys}):
-                ids = [i for i, p in enumerate(polys) if len(p) == size]
-                blocks.append(("polygon" if size > 4 else {3: "triangle", 4: "quad"}[size],
-                               np.array([polys[i] for i in ids])))
-                order.append(ids)
-            cell_data = {}
-            for gname in ("rop", "mesh"):
-                if gname in f:
-                    for k, v in _cell_data(f[gname], len(polys)).items():
-                        arr = v[0]
-                        cell_data[k] = [arr[ids] for ids in order]
-            path = out if "shell" not in f else out.with_name(out.stem + "_membrane" + out.suffix)
-            meshio.write(path, meshio.Mesh(verts, blocks, cell_data=cell_data))
-            written.append(path)
-        if "shell" in f:
-            s = f["shell"]
-            tri = s["triangles"][()]
-            pts = s["nodes_deformed"][()] if "nodes_deformed" in s else np.column_stack(
-                [s["nodes"][()], np.zeros(len(s["nodes"]))])
-            point_data = {k: s[k][()] for k in s if isinstance(s[k], h5py.Dataset)
-                          and s[k].shape[:1] == (len(pts),) and k not in ("nodes", "nodes_deformed")}
-            cell_data = {k: [v[0]] for k, v in _cell_data(s, len(tri)).items() if k != "triangles"}
-            path = out if "mesh" not in f or "poly_offsets" not in f["mesh"] else out.with_name(
-                out.stem + "_wall" + out.suffix)
-            meshio.write(path, meshio.Mesh(pts, [("triangle", tri)], point_data=point_data, cell_data=cell_data))
-            written.append(path)
-    if not written:
+    if out.suffix.lower() not in FORMATS:
+        raise ParameterError(f"--out {str(out)!r}: unknown format '{out.suffix}'; use one of {', '.join(FORMATS)}")
+    meshes = []
+    with open_h5(h5_path) as f:
+        with reading(h5_path, "its groups"):
+            has_membrane = "mesh" in f and "poly_offsets" in f["mesh"]
+            has_wall = "shell" in f
+        if has_membrane:
+            verts, blocks, cell_data = _membrane(h5_path, f)
+            path = out if not has_wall else out.with_name(out.stem + "_membrane" + out.suffix)
+            meshes.append((path, meshio.Mesh(verts, blocks, cell_data=cell_data)))
+        if has_wall:
+            pts, tri, point_data, cell_data = _wall(h5_path, f)
+            path = out if not has_membrane else out.with_name(out.stem + "_wall" + out.suffix)
+            meshes.append((path, meshio.Mesh(pts, [("triangle", tri)], point_data=point_data, cell_data=cell_data)))
+    if not meshes:
         raise ParameterError(f"file {str(h5_path)!r} holds no mesh group rhjax can export")
-    return written
+    for path, _ in meshes:  # every output checked before the first is written
+        check_writable(path)
+    for path, mesh in meshes:
+        fmt = FORMATS[path.suffix.lower()]
+        # XDMF inline (XML): its default HDF5 side file would be named after the temporary, and `NAME.h5`
+        # could be the result file itself
+        kw = {"data_format": "XML"} if fmt == "xdmf" else {}
+        with atomic_path(path) as tmp:
+            meshio.write(tmp, mesh, file_format=fmt, **kw)
+    return [path for path, _ in meshes]

@@ -1,6 +1,6 @@
-"""Self-describing HDF5 result files, written atomically.
+"""Files: every read and write of rhjax goes through here, and every failure becomes a `FileError`.
 
-Layout (the contract later tools rely on):
+Result files are self-describing HDF5. Layout (the contract later tools rely on):
 
 * root attributes: `scene`, `rhjax_version`, `created` (ISO 8601, UTC), `kind`;
 * group `params`: every scene parameter as an attribute; the attribute `_units` is a JSON object
@@ -9,18 +9,25 @@ Layout (the contract later tools rely on):
 * one group per model (`mesh`, `rop`, `shell`, ...): arrays, each with `units`/`description` attributes
   where known.
 
-A file is first written under a temporary name in the same folder, flushed and fsynced, then moved
-over the destination with `os.replace`, so a run killed mid-write leaves either the previous file or
-none, never a truncated one.
+Writing (`atomic_path`, `atomic_h5`): a file (HDF5, PNG, VTU, report) is first written under a hidden
+temporary name in the destination folder, flushed and fsynced, then moved over the destination with
+`os.replace`; a run that fails or is interrupted leaves the previous file or none, never a truncated one,
+and removes its temporary. A temporary left by a killed process (its name holds the pid) is removed by the
+next write to the same file. Files get the usual mode (0666 less the umask, e.g. 0644).
+
+One writer per file (`exclusive`): a lock file `NAME.lock` holds the writer's pid; a second process
+refuses with that pid. Reading (`open_h5`, `read_result`): a missing file, a folder, a file that is not
+HDF5, not written by rhjax, truncated or corrupt raises a `FileError` naming the file and the problem.
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime as _dt
+import errno
 import json
 import os
-import tempfile
+import secrets
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -28,35 +35,218 @@ import h5py
 import numpy as np
 
 from ._version import __version__
+from .errors import FileError, RhjaxError
+
+__all__ = ["atomic_h5", "atomic_path", "check_writable", "exclusive", "open_h5", "read_result", "reading",
+           "write_result"]
+
+
+# ------------------------------------------------------------------------------------------------ errors
+
+
+def _reason(exc: BaseException, writing: bool = False) -> str:
+    """What an OS or HDF5 error means, in words."""
+    code = getattr(exc, "errno", None)
+    text = str(exc)
+    if isinstance(exc, IsADirectoryError) or code == errno.EISDIR:
+        return "is a folder, not a file"
+    if isinstance(exc, (NotADirectoryError, FileExistsError)) or code in (errno.ENOTDIR, errno.EEXIST):
+        return "a part of the path is a file, not a folder"
+    if isinstance(exc, FileNotFoundError) or code == errno.ENOENT:
+        return "the folder does not accept new files" if writing else "no such file"
+    if isinstance(exc, PermissionError) or code in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return f"permission denied: the {'folder is not writable' if writing else 'file is not readable'}"
+    if code == errno.ENAMETOOLONG:
+        return "file name too long"
+    if code == errno.ENOSPC:
+        return "no space left on the device"
+    low = text.lower()
+    if "file signature not found" in low:
+        return "not an HDF5 file"
+    if "truncated" in low or "eof" in low:
+        return "file is truncated"
+    return f"corrupt or unreadable ({text.splitlines()[0] if text else type(exc).__name__})"
 
 
 @contextlib.contextmanager
-def atomic_h5(path: str | os.PathLike, mode: str = "w"):
-    """Open `path` for writing through a temporary file that replaces it only on success.
+def reading(path, what: str = ""):
+    """Turn OS/HDF5 errors raised while reading `what` of `path` into a `FileError`:
+    `"r.h5: cannot read group 'mesh': file is truncated"`."""
+    try:
+        yield
+    except RhjaxError:
+        raise
+    except (OSError, RuntimeError, KeyError, ValueError, TypeError) as exc:
+        where = f"cannot read {what}: " if what else ""
+        raise FileError(f"{path}: {where}{_reason(exc)}") from None
+
+
+# ----------------------------------------------------------------------------------------------- writing
+
+
+def _mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def check_writable(path) -> Path:
+    """`path` as a `Path` once a file can be written there: its folder exists (created if need be) and is
+    writable, and `path` itself is not a folder. `FileError` naming the file and the problem otherwise.
+    Call it before a long computation, so the run does not fail at the end."""
+    path = Path(path)
+    try:
+        if path.is_dir():
+            raise IsADirectoryError(errno.EISDIR, "is a folder", str(path))
+        if len(path.name.encode()) > 200:  # room for the temporary's prefix and suffix (NAME_MAX is 255)
+            raise OSError(errno.ENAMETOOLONG, "file name too long")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        probe = _temporary(path)  # a real write: permissions, read-only file systems, ACLs, quotas
+        probe.touch()
+        probe.unlink()
+    except OSError as exc:
+        raise FileError(f"cannot write {path}: {_reason(exc, writing=True)}") from None
+    return path
+
+
+def _temporary(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
+
+
+def _temporaries(path: Path):
+    return path.parent.glob(f".{path.name}.*.tmp{path.suffix}")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _remove_stale_temporaries(path: Path) -> None:
+    """Temporaries of `path` whose writer (the pid in the name) no longer runs: left by a SIGKILL."""
+    for tmp in _temporaries(path):
+        try:
+            pid = int(tmp.name[len(path.name) + 2:].split(".")[0])
+        except ValueError:
+            continue
+        if pid != os.getpid() and not _alive(pid):
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+
+@contextlib.contextmanager
+def atomic_path(path):
+    """Yield a temporary path next to `path` (same suffix, so writers that infer the format from it work);
+    on success it is fsynced and moved over `path`, on any failure it is removed and `path` is untouched.
+
+    Example: `with atomic_path("fig.png") as tmp: fig.savefig(tmp)`.
+    """
+    path = check_writable(path)
+    _remove_stale_temporaries(path)
+    tmp = _temporary(path)
+    try:
+        try:
+            yield tmp
+        except OSError as exc:
+            if exc.filename not in (str(tmp), tmp):
+                raise
+            raise FileError(f"cannot write {path}: {_reason(exc, writing=True)}") from None
+        try:
+            with open(tmp, "rb+") as fh:
+                os.fsync(fh.fileno())
+            os.chmod(tmp, _mode())
+            os.replace(tmp, path)
+        except OSError as exc:
+            raise FileError(f"cannot write {path}: {_reason(exc, writing=True)}") from None
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+@contextlib.contextmanager
+def atomic_h5(path, mode: str = "w"):
+    """Open `path` for writing as HDF5 through a temporary file that replaces it only on success.
 
     With `mode="a"` the existing file (if any) is copied first, so appends are atomic too.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        if mode == "a" and path.exists():
-            with open(path, "rb") as src, open(tmp, "wb") as dst:
-                dst.write(src.read())
-            f = h5py.File(tmp, "a")
-        else:
-            f = h5py.File(tmp, "w")
+    with atomic_path(path) as tmp:
+        try:
+            if mode == "a" and Path(path).exists():
+                with open(path, "rb") as src, open(tmp, "wb") as dst:
+                    dst.write(src.read())
+                f = h5py.File(tmp, "a")
+            else:
+                f = h5py.File(tmp, "w")
+        except OSError as exc:
+            raise FileError(f"cannot write {path}: {_reason(exc, writing=True)}") from None
         with f:
             yield f
             f.flush()
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
+
+
+@contextlib.contextmanager
+def exclusive(path):
+    """Hold the lock `path.lock` (holding this pid) while the block writes `path`.
+
+    A second process asking for the same file gets a `FileError` naming the holder's pid; a lock whose
+    holder no longer runs (killed) is taken over.
+    """
+    path = Path(path)
+    lock = path.with_name(path.name + ".lock")
+    check_writable(path)
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, _mode())
+            break
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text().strip() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid and _alive(pid) and pid != os.getpid():
+                raise FileError(f"{path} is being written by process {pid} (lock {lock}): wait for it to finish, "
+                                "or remove the lock if no such process runs") from None
+            with contextlib.suppress(FileNotFoundError):
+                lock.unlink()
+        except OSError as exc:
+            raise FileError(f"cannot write {path}: {_reason(exc, writing=True)}") from None
+    else:
+        raise FileError(f"cannot lock {path}: {lock} keeps reappearing")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(f"{os.getpid()}\n")
+        yield path
+    finally:
         with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+            lock.unlink()
+
+
+# ------------------------------------------------------------------------------------------------ reading
+
+
+@contextlib.contextmanager
+def open_h5(path, *, kind: str | None = None):
+    """Open an rhjax HDF5 file for reading; `FileError` if it is missing, a folder, not HDF5, not written by
+    rhjax (no `rhjax_version` attribute), of another `kind` (e.g. `"scan"`), truncated or corrupt."""
+    path = Path(path)
+    if path.is_dir():
+        raise FileError(f"cannot read {path}: is a folder, not a file")
+    with reading(path):
+        f = h5py.File(path, "r")
+    with f:
+        with reading(path, "the root attributes"):
+            version = f.attrs.get("rhjax_version")
+            found = f.attrs.get("kind")
+        if version is None:
+            raise FileError(f"{path}: not an rhjax file (no 'rhjax_version' attribute)")
+        if kind is not None and found != kind:
+            raise FileError(f"{path}: holds a '{found}' result, not a '{kind}' file")
+        yield f
 
 
 def _attr_value(value):
@@ -128,16 +318,18 @@ def write_result(
 def read_result(path: str | os.PathLike) -> dict:
     """Read a result file back into plain Python: `{attrs, params, metrics, <group>: {...}}`."""
     out: dict = {}
-    with h5py.File(path, "r") as f:
+    with open_h5(path) as f:
         out["attrs"] = {k: _decode(v) for k, v in f.attrs.items()}
-        for gname, g in f.items():
-            if gname == "params":
-                out["params"] = {k: _decode(v) for k, v in g.attrs.items() if k != "_units"}
-                out["units"] = json.loads(g.attrs.get("_units", "{}"))
-            elif gname == "metrics":
-                out["metrics"] = {k: g[k][()].item() for k in g}
-            else:
-                out[gname] = {k: g[k][()] for k in g if isinstance(g[k], h5py.Dataset)}
+        for gname in f:
+            with reading(path, f"group '{gname}'"):
+                g = f[gname]
+                if gname == "params":
+                    out["params"] = {k: _decode(v) for k, v in g.attrs.items() if k != "_units"}
+                    out["units"] = json.loads(g.attrs.get("_units", "{}"))
+                elif gname == "metrics":
+                    out["metrics"] = {k: g[k][()].item() for k in g}
+                else:
+                    out[gname] = {k: g[k][()] for k in g if isinstance(g[k], h5py.Dataset)}
     return out
 
 

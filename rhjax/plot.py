@@ -216,10 +216,10 @@ def paper_figure(fig: str, results, path):
             elif mesh.patch_radius is None:
                 lo, hi = mesh.nodes.min(0), mesh.nodes.max(0)
                 line_field_panel(ax, mesh, shell, (lo[0], hi[0], lo[1], hi[1]), 48,
-                                  f"{m['transverse_fraction']:.0%} of the wall: σ1 across the long axis")
+                                 f"{m['transverse_fraction']:.0%} of the wall: σ1 across the long axis")
             else:
                 close_up(ax, mesh, shell, m, n=27 if "close_up" in res.groups or res.scene == "fig3e" else 19,
-                          title=f"alignment {m['radial_alignment']:+.3f} (uniform {m['radial_alignment_uniform']:+.3f})")
+                         title=f"alignment {m['radial_alignment']:+.3f} (uniform {m['radial_alignment_uniform']:+.3f})")
             title = ax.get_title()
             ax.set_title("")
             ax.set_title(f"{letter}  {res.scene}: {title}", loc="left", fontsize=9)

@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ._version import __version__
+from .io import atomic_path, check_writable
 
 PAPER_FIGURES = {
     "fig2": ("fig2a", "fig2b", "fig2c", "fig2d"),
@@ -149,8 +150,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
     """
     from .scenes.run import run_scene
 
-    out = Path(out)
-    (out / "scenes").mkdir(parents=True, exist_ok=True)
+    out = check_writable(Path(out) / "report.md").parent
+    check_writable(out / "scenes" / "fig2a.h5")
     names = [n for group in PAPER_FIGURES.values() for n in group]
     results, times = {}, {}
     bar = None
@@ -170,8 +171,11 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
         bar.close()
     from .plot import paper_figure
 
-    figures = {fig: paper_figure(fig, [results[n] for n in group], out / f"{fig}.png")
-               for fig, group in PAPER_FIGURES.items()}
+    figures = {}
+    for fig, group in PAPER_FIGURES.items():
+        figures[fig] = out / f"{fig}.png"
+        with atomic_path(figures[fig]) as tmp:
+            paper_figure(fig, [results[n] for n in group], tmp)
     return _write_report(out, results, times, figures, quick)
 
 
@@ -196,9 +200,8 @@ def _write_report(out, results, times, figures, quick) -> Path:
     for name, t in times.items():
         lines.append(f"| {name} | {t:.1f} | `scenes/{name}.h5` |")
     path = out / "report.md"
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    tmp.replace(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
     return path
 
 

@@ -20,14 +20,13 @@ import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
-import h5py
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ._version import __version__
 from .errors import ParameterError
-from .io import atomic_h5
+from .io import atomic_h5, exclusive, open_h5, reading
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -59,8 +58,20 @@ def grid_points(axes: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {n: pts[:, i] for i, n in enumerate(names)}
 
 
-def _signature(name: str, axes: Mapping[str, np.ndarray]) -> str:
-    return json.dumps({"name": name, "axes": {k: np.asarray(v, float).round(14).tolist() for k, v in axes.items()}})
+def _jsonable(v):
+    if isinstance(v, (np.generic, np.ndarray)):
+        return np.asarray(v).tolist()
+    return v if isinstance(v, (int, float, str, bool, type(None), list, dict)) else str(v)
+
+
+def _signature(name: str, axes: Mapping[str, np.ndarray], attrs: Mapping[str, object] | None) -> dict:
+    """What makes two scans the same: the name, the grid and every fixed parameter (`attrs`)."""
+    return {"name": name, "axes": {k: np.asarray(v, float).round(14).tolist() for k, v in axes.items()},
+            "fixed": {k: _jsonable(v) for k, v in (attrs or {}).items()}}
+
+
+#: Largest grid `run_scan` accepts (its points are held in memory): split a larger scan into several files.
+MAX_POINTS = 10_000_000
 
 
 def run_scan(
@@ -90,7 +101,8 @@ def run_scan(
     - `shard`: split each batch over all devices.
     - `progress`: show a progress bar (tqdm) on stderr.
     - `batch_fn`: an already compiled batch function (reuse one across scans to avoid recompiling).
-    - `attrs`: extra root attributes (e.g. fixed parameters and their units).
+    - `attrs`: the fixed parameters of the scan (every one that changes a result), stored as root attributes;
+      a resume with a different value is refused, naming the parameter.
 
     Returns `{output: array of shape [len(a) for a in axes.values()]}`, plus the `done` mask.
     """
@@ -100,14 +112,24 @@ def run_scan(
         v = np.asarray(v, float)
         if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)):
             raise ParameterError(f"scan axis '{k}': must be a non-empty 1-D array of finite values")
-    n_dev = jax.device_count() if shard else 1
-    batch_size = max(1, -(-int(batch_size) // n_dev) * n_dev)
     shape = tuple(len(v) for v in axes.values())
+    n = int(np.prod(shape, dtype=float))
+    if n > MAX_POINTS:
+        raise ParameterError(f"scan grid of {' x '.join(map(str, shape))} = {n:.3g} points: more than {MAX_POINTS:.0e}; "
+                             "split it into several scans")
+    n_dev = jax.device_count() if shard else 1
+    # A batch is allocated (and computed) whole: never much larger than the grid. Capped at the power of two
+    # above the grid size, so small grids of different sizes still share one compiled batch size.
+    batch_size = max(1, min(int(batch_size), 1 << (n - 1).bit_length()))
+    batch_size = -(-batch_size // n_dev) * n_dev
     points = grid_points(axes)
-    n = len(next(iter(points.values())))
-    signature = _signature(name, axes)
-    out = Path(out)
+    signature = _signature(name, axes, attrs)
+    with exclusive(out) as out:
+        return _scan(name, point_fn, axes, out, points, shape, n, signature, batch_size, shard, progress, batch_fn,
+                     attrs)
 
+
+def _scan(name, point_fn, axes, out, points, shape, n, signature, batch_size, shard, progress, batch_fn, attrs):
     done = np.zeros(n, bool)
     results: dict[str, np.ndarray] = {}
     if out.exists():
@@ -142,16 +164,23 @@ def run_scan(
     return grid
 
 
-def _load_for_resume(path: Path, signature: str):
-    with h5py.File(path, "r") as f:
+def _load_for_resume(path: Path, signature: dict):
+    refuse = "refusing to resume (use another --out or delete the file)"
+    with open_h5(path, kind="scan") as f, reading(path, "the scan"):
         version = f.attrs.get("rhjax_version")
         if version != __version__:
-            raise ParameterError(
-                f"scan file {path} was written by rhjax {version}, this is {__version__}: "
-                "refusing to resume (use another --out or delete the file)")
-        if f.attrs.get("signature") != signature:
-            raise ParameterError(
-                f"scan file {path} holds a different scan (name or grid differs): refusing to resume")
+            raise ParameterError(f"scan file {path} was written by rhjax {version}, this is {__version__}: {refuse}")
+        stored = json.loads(f.attrs.get("signature", "{}"))
+        if stored.get("name") != signature["name"]:
+            raise ParameterError(f"scan file {path} holds a different scan ('{stored.get('name')}', not "
+                                 f"'{signature['name']}'): {refuse}")
+        if stored.get("axes") != signature["axes"]:
+            raise ParameterError(f"scan file {path} holds a different scan (its grid differs): {refuse}")
+        old, new = stored.get("fixed", {}), signature["fixed"]
+        for k in sorted(set(old) | set(new)):
+            if old.get(k) != new.get(k):
+                raise ParameterError(f"scan file {path} was made with {k} = {old.get(k)}, this scan has {k} = "
+                                     f"{new.get(k)}: {refuse}")
         done = f["done"][()].reshape(-1).astype(bool)
         results = {k: f["results"][k][()].reshape(-1) for k in f["results"]}
     return done, results
@@ -161,7 +190,7 @@ def _save(path, signature, name, axes, points, done, results, attrs):
     with atomic_h5(path) as f:
         f.attrs["rhjax_version"] = __version__
         f.attrs["scan"] = name
-        f.attrs["signature"] = signature
+        f.attrs["signature"] = json.dumps(signature)
         f.attrs["kind"] = "scan"
         for k, v in (attrs or {}).items():
             f.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v, default=str)

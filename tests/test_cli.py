@@ -10,6 +10,14 @@ import pytest
 RHJAX = [sys.executable, "-m", "rhjax.cli"]
 
 
+def _umask():
+    import os
+
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def _run(*args, cwd=None):
     return subprocess.run([*RHJAX, *args], capture_output=True, text=True, cwd=cwd)
 
@@ -32,10 +40,15 @@ def test_scenes_one_line_each():
 def test_run_writes_self_describing_h5_png_and_json(tmp_path):
     out = tmp_path / "sub" / "b.h5"
     proc = _run("run", "fig2b", "--set", "t_max=5", "--set", "k2=0.02", "--json", "--out", str(out))
-    assert proc.returncode == 0, proc.stderr
+    # t_max = 5 s stops the run before its steady state: the files are written, the exit status says so
+    assert proc.returncode == 1, proc.stderr
+    assert "rhjax: error: fig2b did not converge: no steady state by t_max = 5 s" in proc.stderr
+    assert "Traceback" not in proc.stderr
     metrics = json.loads(proc.stdout)
     for key in ("rop_peaks", "rop_peak_axial", "rop_peak_lateral", "auxin_gradient", "t_equilibrium", "residual"):
         assert key in metrics
+    assert metrics["converged"] == 0.0
+    assert oct(out.stat().st_mode & 0o777) == oct(0o666 & ~_umask())
     assert out.with_suffix(".png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with h5py.File(out) as f:
         assert f.attrs["scene"] == "fig2b" and "rhjax_version" in f.attrs and "created" in f.attrs

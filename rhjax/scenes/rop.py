@@ -7,6 +7,7 @@ imports the wall mechanics.
 from __future__ import annotations
 
 import time
+import warnings
 
 import numpy as np
 
@@ -21,6 +22,8 @@ ROP_METRIC_DOC = {
     "t_equilibrium": "simulated RK4 time reached: where the Newton polish took over (default), or where the "
                      "steady-state criterion was met without it",
     "residual": "max|dy/dt| / max|y| at the returned state (1/s)",
+    "converged": "1 when the returned state meets the steady-state criterion (residual <= steady_tol), else 0: "
+                 "the run stopped at t_max and its pattern is not an equilibrium",
 }
 
 UNITS = {"mesh/centroids": "length", "mesh/area": "length^2", "mesh/vertices": "length", "rop/Ra": "conc",
@@ -62,7 +65,13 @@ def run_rop_scene(scene, p) -> SceneResult:
     t0 = time.perf_counter()
     mesh, auxin, sol = rop_fields(scene, p)
     metrics = {k: float(v) for k, v in rop_metrics(mesh, sol.Ra, sol.Ri, auxin, sol, from_values(RopParams, p)).items()}
+    metrics["converged"] = float(sol.converged)
     metrics["wall_time"] = time.perf_counter() - t0
+    warning = "" if sol.converged else (
+        f"no steady state by t_max = {p['t_max']:g} s: residual {float(sol.residual):.3g} > steady_tol "
+        f"{p['steady_tol']:g} (raise t_max)")
+    if warning:
+        warnings.warn(f"scene {scene.name}: {warning}", stacklevel=3)
     groups = {
         "mesh": {"vertices": mesh.vertices, "poly_vertices": mesh.poly_vertices, "poly_offsets": mesh.poly_offsets,
                  "centroids": mesh.centroids, "area": mesh.area, "boundary": mesh.boundary,
@@ -76,4 +85,4 @@ def run_rop_scene(scene, p) -> SceneResult:
         plot_rop(mesh, np.asarray(auxin), np.asarray(sol.Ra), path, title=f"{scene.name}: {scene.summary}",
                  peaks_metric=metrics)
 
-    return SceneResult.of_scene(scene, p, metrics, groups, UNITS, DESCRIPTIONS, plot, mesh)
+    return SceneResult.of_scene(scene, p, metrics, groups, UNITS, DESCRIPTIONS, plot, mesh, warning)

@@ -2,13 +2,17 @@
 its kind (`rhjax.scenes.rop`, `.shell`, `.coupled`).
 
 Each runner builds exactly the pieces its scene's effects call for and imports its models when it runs,
-so a ROP scene never imports (let alone builds) the shell mechanics.
+so a ROP scene never imports (let alone builds) the shell mechanics. A field holding NaN or Inf is never
+returned as a result (`ConvergenceError` naming the field).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 
+import numpy as np
+
+from ..errors import ConvergenceError
 from .registry import get_scene
 from .result import SceneResult
 
@@ -44,4 +48,17 @@ def run_scene(name: str, overrides: Mapping[str, object] | None = None, *, quick
     """
     scene = get_scene(name)
     params = scene.resolve(overrides, quick=quick)
-    return _runner(scene.kind)(scene, params)
+    return _check_finite(_runner(scene.kind)(scene, params))
+
+
+def _check_finite(result: SceneResult) -> SceneResult:
+    """A field with NaN or Inf is a failed solve, never a result: `ConvergenceError` naming the field."""
+    for gname, arrays in result.groups.items():
+        for k, v in arrays.items():
+            a = np.asarray(v)
+            if a.dtype.kind in "fc" and not np.all(np.isfinite(a)):
+                bad = int(np.count_nonzero(~np.isfinite(a)))
+                raise ConvergenceError(f"scene {result.scene}: field '{gname}/{k}' holds {bad} of {a.size} values "
+                                       "that are NaN or Inf: the solve failed (try a smaller step or other "
+                                       "parameters)")
+    return result
