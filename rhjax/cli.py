@@ -204,6 +204,7 @@ def _cmd_threshold(args) -> int:
 
 def _cmd_scan(args) -> int:
     from .scan import run_scan
+    from .spec import specs
     from .wall import shell_point_fn
 
     axes = {"E_ratio": _ratios(args, "E_ratio", "e_ratio"), "P_ratio": _ratios(args, "P_ratio", "p_ratio")}
@@ -215,8 +216,11 @@ def _cmd_scan(args) -> int:
         model.validate(base.replace(E_ratio=float(e)))
     for p in axes["P_ratio"]:
         model.validate(base.replace(P_ratio=float(p)))
-    attrs = {"h": fixed["h"], "radius": fixed["radius"], "E_MPa": fixed["E"], "turgor_MPa": fixed["turgor"],
-             "ratio_of": model.ratio_of, "n_free_dofs": int(model.system.n_free)}
+    # Every fixed value that changes a result, so that a resume with another one is refused by name:
+    # the mesh (h, radius), the load convention and every WallParams field that is not an axis.
+    attrs = {"h": fixed["h"], "mesh_radius": fixed["radius"], "ratio_of": model.ratio_of, "atm_offset": model.offset,
+             "n_free_dofs": int(model.system.n_free),
+             **{k: float(getattr(base, k)) for k in specs(type(base)) if k not in axes}}
     out = run_scan("shell_alignment", shell_point_fn(model, base), axes, args.out, batch_size=batch_size,
                    progress=not args.no_progress, attrs=attrs)
     bad = int(np.sum(out["converged"] < 1))
@@ -326,6 +330,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
+    import logging
     import signal
 
     interrupted = []
@@ -336,6 +341,12 @@ def main(argv: list[str] | None = None) -> int:
         interrupted.append(signum)
         raise KeyboardInterrupt
 
+    def not_after_ctrl_c(record) -> bool:
+        # JAX logs the KeyboardInterrupt raised inside a callback with its traceback: not news to the user
+        return not interrupted
+
+    callback_log = logging.getLogger("jax._src.callback")
+    callback_log.addFilter(not_after_ctrl_c)
     previous = signal.signal(signal.SIGINT, on_sigint)
     try:
         return args.func(args)
@@ -350,6 +361,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
     finally:
         signal.signal(signal.SIGINT, previous)
+        callback_log.removeFilter(not_after_ctrl_c)
     print("rhjax: interrupted (files written so far are complete; rerun a scan to resume it)", file=sys.stderr)
     return 130
 

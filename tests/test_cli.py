@@ -102,3 +102,77 @@ def test_public_api_is_lazy_complete_and_what_the_readme_uses():
                 assert node.module == "rhjax", ast.unparse(node)
             if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "rhjax":
                 assert node.attr in rhjax.__all__, node.attr
+
+
+def test_compile_cache_is_on_at_import_and_reused_by_a_second_process(tmp_path):
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "RHJAX_NO_CACHE")}
+    env.update(XDG_CACHE_HOME=str(tmp_path), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    script = ("import rhjax, jax, jax.numpy as jnp; hits = []\n"
+              "jax.monitoring.register_event_listener("
+              "lambda e, **k: hits.append(e) if e == '/jax/compilation_cache/cache_hits' else None)\n"
+              "jax.jit(lambda x: jnp.sin(x) * 3.0)(jnp.ones(7)).block_until_ready()\n"
+              "print(jax.config.jax_compilation_cache_dir, len(hits))")
+    runs = [subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env) for _ in range(2)]
+    assert all(r.returncode == 0 for r in runs), runs[-1].stderr[-2000:]
+    (where, first), (_, second) = (r.stdout.split() for r in runs)
+    assert where == str(tmp_path / "rhjax" / "jax") and any((tmp_path / "rhjax" / "jax").iterdir())
+    assert int(first) == 0 and int(second) >= 1  # the second process loads what the first compiled
+
+
+_CTRL_C_IN_A_CALLBACK = """
+import os, signal, sys, time
+import jax, jax.numpy as jnp
+import rhjax.cli as cli
+
+def host(x):  # a host callback, as the sparse solves are: Ctrl-C lands inside it
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(0.2)
+    return x
+
+def command(args):
+    jax.jit(lambda x: jax.pure_callback(host, jax.ShapeDtypeStruct((), jnp.float64), x))(1.0).block_until_ready()
+    return 0
+
+cli._cmd_scenes = command
+sys.exit(cli.main(["scenes"]))
+"""
+
+
+def test_ctrl_c_inside_a_jax_callback_exits_130_interrupted_without_traceback():
+    proc = subprocess.run([sys.executable, "-c", _CTRL_C_IN_A_CALLBACK], capture_output=True, text=True)
+    assert proc.returncode == 130, proc.stderr[-2000:]
+    assert "rhjax: interrupted" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize("out, message", [
+    ("fig.png", r"cannot write .*fig.png: the result is HDF5 and its figure goes next to it as .png"),
+    (".", r"cannot write .*: is a folder, not a file"),
+    ("/proc/b.h5", r"cannot write /proc/b.h5: the folder does not accept new files"),
+])
+def test_run_checks_its_outputs_before_running(tmp_path, out, message):
+    import re
+
+    proc = _run("run", "fig2b", "--out", out, cwd=tmp_path)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert re.search("rhjax: error: " + message, proc.stderr), proc.stderr
+    assert "running fig2b" not in proc.stderr  # refused before the run
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("args, message", [
+    (("run", "fig3b", "--set", "E_ratio=1_0"), r"parameter 'E_ratio': cannot read '1_0' as float"),
+    (("threshold", "--e-ratio", "1e-4"), r"parameter 'E_ratio' = 0.0001: must be in \[0.001, 1000\]"),
+    (("threshold", "--e-ratio", "0.7", "--E", "-1"), r"parameter 'E' = -1: must be in \(0, inf\)"),
+    (("scan", "--e-ratio", "0.5:1:3", "--p-ratio", "1:2000:3", "--out", "s.h5"),
+     r"parameter 'P_ratio' = 2000: must be in \[0.001, 1000\]"),
+    (("scan", "--e-ratio", "0.5:1:3", "--p-ratio", "1:2:3", "--out", "s.h5", "--batch-size", "0"),
+     r"parameter 'batch-size' = 0: must be an integer in \[1, 4096\]"),
+])
+def test_threshold_and_scan_options_use_the_parameter_specs(tmp_path, args, message):
+    import re
+
+    proc = _run(*args, cwd=tmp_path)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert re.search("rhjax: error: " + message, proc.stderr), proc.stderr

@@ -1,6 +1,7 @@
 """ParaView export reads back with meshio: polygons with ROP cell data, the wall with stresses."""
 
 import meshio
+import pytest
 import numpy as np
 
 from rhjax.export import export_paraview
@@ -16,3 +17,64 @@ def test_rop_result_exports_polygons_with_cell_data(tmp_path):
     assert n_cells == len(res.groups["rop"]["Ra"])
     ra = np.concatenate(m.cell_data["Ra"])
     np.testing.assert_allclose(np.sort(ra), np.sort(res.groups["rop"]["Ra"]))
+
+
+def _membrane_file(path, offsets, poly_vertices, n_vertices=6):
+    from rhjax.io import write_result
+
+    return write_result(path, scene="demo", kind="rop", params={}, metrics={},
+                        groups={"mesh": {"vertices": np.random.default_rng(0).random((n_vertices, 2)),
+                                         "poly_offsets": np.asarray(offsets), "poly_vertices": np.asarray(poly_vertices)}})
+
+
+@pytest.mark.parametrize("offsets, poly_vertices, message", [
+    ([0, 3, 7], [0, 1, 2, 3, 4, 5], r"'mesh/poly_offsets' must rise from 0 to len\(poly_vertices\) = 6"),
+    ([0, 2, 6], [0, 1, 2, 3, 4, 5], r"in steps of at least 3"),
+    ([0, 3, 6], [0, 1, 2, 3, 4, 9], r"'mesh/poly_vertices' indexes points 0..9, but there are 6 points"),
+    ([0, 3, 6], [0.0, 1, 2, 3, 4, 5], r"'mesh/poly_vertices' must be 1-D integer indices"),
+])
+def test_inconsistent_membrane_mesh_is_refused_with_the_reason(tmp_path, offsets, poly_vertices, message):
+    from rhjax.errors import MeshError
+
+    h5 = _membrane_file(tmp_path / "m.h5", offsets, poly_vertices)
+    with pytest.raises(MeshError, match=message):
+        export_paraview(h5)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.h5"]
+
+
+def test_wall_without_triangles_and_unknown_format_are_refused(tmp_path):
+    from rhjax.errors import MeshError, ParameterError
+    from rhjax.io import write_result
+
+    h5 = write_result(tmp_path / "w.h5", scene="demo", kind="shell", params={}, metrics={},
+                      groups={"shell": {"nodes": np.zeros((3, 2))}})
+    with pytest.raises(MeshError, match="group 'shell' has no wall mesh"):
+        export_paraview(h5)
+    with pytest.raises(ParameterError, match=r"unknown format '.png'; use one of .vtu, .xdmf, .vtk"):
+        export_paraview(h5, tmp_path / "w.png")
+
+
+def test_good_export_is_kept_when_a_later_one_fails(tmp_path):
+    h5 = _membrane_file(tmp_path / "m.h5", [0, 3, 6], [0, 1, 2, 3, 4, 5])
+    (vtu,) = export_paraview(h5)
+    before = vtu.read_bytes()
+    _membrane_file(h5, [0, 3, 6], [0, 1, 2, 3, 4, 99])
+    with pytest.raises(Exception, match="indexes points"):
+        export_paraview(h5)
+    assert vtu.read_bytes() == before
+
+
+@pytest.mark.parametrize("content, message", [
+    (b"", r"x.h5: not an HDF5 file"),
+    (b"not hdf5 at all\n", r"x.h5: not an HDF5 file"),
+])
+def test_cli_export_of_a_bad_file_exits_2_with_a_message(tmp_path, content, message):
+    import re
+    import subprocess
+    import sys
+
+    (tmp_path / "x.h5").write_bytes(content)
+    proc = subprocess.run([sys.executable, "-m", "rhjax.cli", "export", str(tmp_path / "x.h5")],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
+    assert re.search(r"rhjax: error: .*" + message, proc.stderr), proc.stderr

@@ -71,3 +71,103 @@ def test_scene_result_save_is_atomic(tmp_path):
         bad.save(path, figure=False)
     assert read_result(path)["metrics"]["rop_peaks"] == 3.0
     assert os.listdir(tmp_path) == ["run.h5"]
+
+
+# ------------------------------------------------------------------ every file failure is a FileError naming it
+
+
+def _corrupt(tmp_path, kind):
+    good = _write(tmp_path / "good.h5", 1.0)
+    data = good.read_bytes()
+    path = tmp_path / f"{kind}.h5"
+    if kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "truncated":
+        path.write_bytes(data[: len(data) * 9 // 10])
+    elif kind == "random":
+        path.write_bytes(np.random.default_rng(0).bytes(4096))
+    elif kind == "text":
+        path.write_text("Ra,Ri\n1,2\n")
+    elif kind == "foreign":
+        with h5py.File(path, "w") as f:
+            f["x"] = 1.0
+    elif kind == "folder":
+        path.mkdir()
+    return path
+
+
+@pytest.mark.parametrize("kind, message", [
+    ("missing", r"missing.h5: no such file"),
+    ("empty", r"empty.h5: not an HDF5 file"),
+    ("truncated", r"truncated.h5: file is truncated"),
+    ("random", r"random.h5: not an HDF5 file"),
+    ("text", r"text.h5: not an HDF5 file"),
+    ("foreign", r"foreign.h5: not an rhjax file \(no 'rhjax_version' attribute\)"),
+    ("folder", r"cannot read .*folder.h5: is a folder, not a file"),
+])
+def test_unreadable_files_raise_file_error_naming_file_and_problem(tmp_path, kind, message):
+    from rhjax.errors import FileError
+
+    path = tmp_path / "missing.h5" if kind == "missing" else _corrupt(tmp_path, kind)
+    with pytest.raises(FileError, match=message):
+        read_result(path)
+
+
+@pytest.mark.parametrize("where, message", [
+    ("folder", r"cannot write .*: is a folder, not a file"),
+    ("under_a_file", r"cannot write .*: a part of the path is a file, not a folder"),
+    ("long_name", r"cannot write .*: file name too long"),
+    ("proc", r"cannot write /proc/r.h5: the folder does not accept new files"),
+])
+def test_unwritable_destinations_raise_file_error_and_leave_no_file(tmp_path, where, message):
+    from rhjax.errors import FileError
+
+    path = {"folder": tmp_path, "under_a_file": tmp_path / "good.h5" / "r.h5",
+            "long_name": tmp_path / ("x" * 240 + ".h5"), "proc": "/proc/r.h5"}[where]
+    _write(tmp_path / "good.h5", 1.0)
+    with pytest.raises(FileError, match=message):
+        _write(path, 2.0)
+    assert sorted(os.listdir(tmp_path)) == ["good.h5"]
+    assert read_result(tmp_path / "good.h5")["metrics"]["rop_peaks"] == 1.0
+
+
+def test_files_get_the_usual_mode_and_a_killed_writers_temporary_is_removed(tmp_path):
+    from rhjax.io import atomic_path
+
+    mask = os.umask(0)
+    os.umask(mask)
+    path = _write(tmp_path / "r.h5", 1.0)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask
+    # a temporary whose writer no longer runs (pid 2**22 + 1 is above Linux's pid_max default) ...
+    stale = tmp_path / ".r.h5.4194305.deadbeef.tmp.h5"
+    stale.write_bytes(b"half a file")
+    mine = tmp_path / f".r.h5.{os.getpid()}.cafe.tmp.h5"  # ... and one of a live writer
+    mine.write_bytes(b"in progress")
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(b"new")
+    assert not stale.exists() and mine.exists() and path.read_bytes() == b"new"
+
+
+def test_one_writer_per_file_second_process_refused_with_the_holders_pid(tmp_path):
+    from rhjax.errors import FileError
+    from rhjax.io import exclusive
+
+    path = tmp_path / "scan.h5"
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import sys, time
+        from rhjax.io import exclusive
+        with exclusive({str(path)!r}):
+            print("locked", flush=True)
+            time.sleep(60)
+    """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(FileError, match=rf"scan.h5 is being written by process {holder.pid} \(lock .*scan.h5.lock\)"):
+            with exclusive(path):
+                pass
+    finally:
+        holder.kill()
+        holder.wait()
+    with exclusive(path):  # the killed holder's lock is taken over
+        assert (tmp_path / "scan.h5.lock").read_text().strip() == str(os.getpid())
+    assert not (tmp_path / "scan.h5.lock").exists()

@@ -8,6 +8,7 @@ import textwrap
 
 import h5py
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -141,3 +142,46 @@ def test_sharded_scan_equals_unsharded_on_four_cpu_devices(tmp_path):
     proc = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "OK (9, 5)" in proc.stdout
+
+
+def test_resume_with_another_fixed_parameter_is_refused_naming_it(tmp_path):
+    run_scan("toy", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False,
+             attrs={"h": 2.5, "E": 100.0})
+    with pytest.raises(ParameterError, match=r"s.h5 was made with E = 100.0, this scan has E = 120.0: refusing"):
+        run_scan("toy", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False,
+                 attrs={"h": 2.5, "E": 120.0})
+    with pytest.raises(ParameterError, match=r"was made with turgor = None, this scan has turgor = 0.3"):
+        run_scan("toy", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False,
+                 attrs={"h": 2.5, "E": 100.0, "turgor": 0.3})
+    same = run_scan("toy", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False,
+                    attrs={"h": 2.5, "E": 100.0})
+    assert same["done"].all()
+
+
+def test_scan_refuses_a_file_another_live_process_writes(tmp_path):
+    from rhjax.errors import FileError
+
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        (tmp_path / "s.h5.lock").write_text(f"{other.pid}\n")
+        with pytest.raises(FileError, match=rf"s.h5 is being written by process {other.pid}"):
+            run_scan("toy", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
+        assert not (tmp_path / "s.h5").exists()
+    finally:
+        other.kill()
+        other.wait()
+
+
+def test_batch_never_much_larger_than_the_grid(tmp_path):
+    shapes = []
+
+    def point(p):
+        return {"f": p["x"] * 2.0}
+
+    def batch_fn(batch):
+        shapes.append(batch["x"].shape)
+        return jax.vmap(point)(batch)
+
+    run_scan("toy", point, {"x": np.arange(3.0)}, tmp_path / "s.h5", batch_size=100_000, shard=False,
+             progress=False, batch_fn=batch_fn)
+    assert shapes == [(4,)]
