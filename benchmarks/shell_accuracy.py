@@ -32,7 +32,9 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rhjax.analysis.alignment import radial_alignment  # noqa: E402
-from rhjax.shell import NewtonOptions, ShellMaterial, get_system, pressure_load, shell_params, solve_shell  # noqa: E402
+import equinox as eqx  # noqa: E402
+
+from rhjax.shell import NewtonOptions, ShellMaterial, pressure_load, residual_and_tangent, shell_params, shell_system, solve_shell  # noqa: E402
 from rhjax.linalg.sparse import factorize  # noqa: E402
 from rhjax.mesh.wall import patch_mesh  # noqa: E402
 
@@ -65,28 +67,27 @@ def solve_timed(mesh, mat, load, rtol=1e-9):
     jax.block_until_ready(sol.x)
     wall = time.perf_counter() - tic
     t = dict(sol.timings)
-    rest = t["total"] - t["assembly"] - t["factorisation"] - t["line_search"]
-    return sol, dict(wall_s=wall, total_s=t["total"], assembly_s=t["assembly"], factorisation_s=t["factorisation"],
-                     line_search_s=t["line_search"], rest_s=rest, iterations=sol.iterations, load_steps=sol.load_steps,
-                     residual_norm=sol.residual_norm, converged=bool(sol.converged))
+    return sol, dict(wall_s=wall, total_s=t["total"], setup_s=t["setup"], newton_s=t["newton"],
+                     iterations=sol.iterations, load_steps=sol.load_steps, residual_norm=sol.residual_norm)
 
 
 def factor_floor(mesh, mat, load, sol, repeats):
     """Minimum time of one `factorize` (+ one solve) of the tangent at `sol`, and of one assembly."""
-    system, fns = get_system(mesh, load.follower)
+    system = shell_system(mesh)
     params = shell_params(mat, load)
     u = jnp.asarray(sol.u)
-    r, data = fns.residual_and_tangent(u, params)
+    tangent = eqx.filter_jit(residual_and_tangent)
+    r, data = tangent(system, u, params)
     data = np.asarray(data)
     r = np.asarray(r)
     tf, ta = [], []
     for _ in range(repeats):
         tic = time.perf_counter()
-        lu = factorize(data, system.pattern, symmetric_values=not system.follower)
+        lu = factorize(data, system.pattern, symmetric_values=not params.follower)
         lu.solve(r)
         tf.append(time.perf_counter() - tic)
         tic = time.perf_counter()
-        out = fns.residual_and_tangent(u, params)
+        out = tangent(system, u, params)
         np.asarray(out[0]), np.asarray(out[1])
         ta.append(time.perf_counter() - tic)
     return dict(factor_solve_min_s=min(tf), factor_solve_median_s=float(np.median(tf)), assembly_min_s=min(ta),
@@ -112,6 +113,10 @@ def main():
                    w_centre=centre_deflection(mesh, sol), alignment=radial_alignment(mesh, sol, mat),
                    first_call_s=t1["wall_s"], compile_est_s=t1["wall_s"] - t2["wall_s"], **t2, **fl)
         row["floor_s"] = row["iterations"] * row["factor_solve_min_s"]
+        # The Newton is one compiled loop: its split is estimated from one assembly / factorisation × steps.
+        row["assembly_s"] = row["iterations"] * row["assembly_min_s"]
+        row["factorisation_s"] = row["floor_s"]
+        row["rest_s"] = row["total_s"] - row["assembly_s"] - row["factorisation_s"]
         row["ratio_total_vs_floor"] = row["total_s"] / row["floor_s"] if row["floor_s"] > 0 else None
         row["assembly_us_per_element"] = row["assembly_min_s"] / mesh.n_triangles * 1e6
         rows.append(row)
@@ -152,8 +157,7 @@ def main():
     default = next((r for r in rows if abs(r["h"] - 1.0) < 1e-9), rows[-1])
     R["default"] = dict(h=default["h"], ratio_total_vs_floor=default["ratio_total_vs_floor"],
                         split=dict(assembly=default["assembly_s"], factorisation=default["factorisation_s"],
-                                   line_search=default["line_search_s"], rest=default["rest_s"],
-                                   total=default["total_s"]))
+                                   rest=default["rest_s"], total=default["total_s"], estimated=True))
     R["targets"] = dict(newton_within_2x_floor=dict(value=default["ratio_total_vs_floor"], target="<= 2",
                                                     met=bool(default["ratio_total_vs_floor"] <= 2), h=default["h"]))
     plot(R)
@@ -162,8 +166,7 @@ def main():
                            ("err_w", "err w", ".1e"), ("alignment", "alignment", ".5f"),
                            ("err_alignment", "err align", ".1e"), ("iterations", "Newton", "d"),
                            ("total_s", "total s", ".3g"), ("assembly_s", "assembly", ".3g"),
-                           ("factorisation_s", "factor", ".3g"), ("line_search_s", "line search", ".3g"),
-                           ("rest_s", "rest", ".3g"), ("floor_s", "floor", ".3g"),
+                           ("factorisation_s", "factor", ".3g"), ("rest_s", "rest", ".3g"), ("floor_s", "floor", ".3g"),
                            ("ratio_total_vs_floor", "total/floor", ".2f"), ("compile_est_s", "compile", ".3g")]))
     print()
     print(fmt_table(trows, [("rtol", "rtol", ".0e"), ("err_w", "err w", ".1e"), ("err_alignment", "err align", ".1e"),
@@ -192,8 +195,8 @@ def plot(R):
     allr = R["mesh_sweep"]
     x = np.arange(len(allr))
     bottom = np.zeros(len(allr))
-    for key, lab in (("assembly_s", "assembly"), ("factorisation_s", "factorisation"),
-                     ("line_search_s", "line search"), ("rest_s", "rest")):
+    for key, lab in (("assembly_s", "assembly (est.)"), ("factorisation_s", "factorisation (est.)"),
+                     ("rest_s", "rest: line search, callbacks")):
         v = np.array([r[key] for r in allr])
         ax[1].bar(x, v, bottom=bottom, label=lab)
         bottom += v

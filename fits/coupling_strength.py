@@ -27,7 +27,6 @@ def main():
     h, grading = (4.0, 2.0) if args.quick else (3.0, 1.5)
     t0 = time.perf_counter()
     model = coupled_model(h, grading)
-    model.share_compiled = True
     base = CoupledParams(E_ratio=args.E_ratio)
     a_uni = model.value_and_grad(base.replace(E_ratio=1.0, P_ratio=1.0))[0]
     level = a_uni if args.level == "uniform" else float(args.level)

@@ -18,10 +18,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rhjax.wall import wall_model
 from rhjax.io import atomic_h5
-from rhjax.shell.energy import build_geometry
-from rhjax.shell.stress import _components
+from rhjax.shell import positions, tangent_stress
+from rhjax.wall import wall_model
 
 
 def main():
@@ -37,19 +36,12 @@ def main():
     mesh = model.mesh
     r = np.hypot(*(mesh.centroids - mesh.patch_center).T)
     idx = np.flatnonzero(r <= 3 * model.R0)
-    tri = jnp.asarray(mesh.triangles[idx])
-    dm_inv = build_geometry(mesh).dm_inv[:, :, idx]
 
     def field(theta, u0=None):
-        u, info = model.equilibrium(theta, u0)
-        x = model.positions(u, theta)
-
-        class M:
-            E = model.shell_params(theta).E[idx]
-            nu = theta.nu
-            thickness = theta.thickness
-
-        _, (c11, c12, c22), *_ = _components(x, tri, dm_inv, M)
+        system = model.system_for(theta)
+        u, info = model.equilibrium(theta, u0, system)
+        st = tangent_stress(system, positions(system, u), model.shell_params(theta).material)
+        c11, c12, c22 = (c[idx] for c in st.sigma)
         tr = c11 + c22
         return jnp.stack([(c11 - c22) / tr, 2 * c12 / tr]), (u, info)
 

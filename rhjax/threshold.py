@@ -30,6 +30,7 @@ import time
 import numpy as np
 
 from .errors import ConvergenceError, ParameterError, check_real
+from .spec import specs
 
 __all__ = ["ThresholdResult", "alignment_level", "bisection", "threshold_curve", "threshold_pressure",
            "threshold_stiffness"]
@@ -80,6 +81,11 @@ def alignment_level(model, level=0.0, theta=None):
         a, _, _ = model.alignment_value(theta.replace(E_ratio=1.0, P_ratio=1.0))
         return a, 1
     return check_real("level", level), 0
+
+
+def _spec(theta, name):
+    """The range of `name` declared by the model's parameter class (one range at every entry point)."""
+    return specs(type(theta))[name]
 
 
 def _safeguarded_newton(fg, x0, lo, hi, *, xtol, ftol, max_solves):
@@ -143,7 +149,8 @@ def threshold_pressure(E_ratio, *, model, level=0.0, P0: float = 2.0, theta=None
     - `xtol`, `ftol`: stop on a step/bracket ≤ xtol or |a − level| ≤ ftol; `max_solves`: budget.
     - `bounds`: search interval of the pressure ratio; `throw`: raise `ConvergenceError` if not found.
     """
-    E_ratio = check_real("E_ratio", E_ratio, 0.0, lo_open=True)
+    theta = theta or model.params()
+    E_ratio = float(_spec(theta, "E_ratio").check("E_ratio", E_ratio))
     return _threshold(model, theta, level, "P_ratio", "E_ratio", E_ratio, P0, bounds, u0, xtol, ftol, max_solves,
                       throw, lambda n, f: f"no threshold pressure ratio found for E_ratio={E_ratio:g} in {bounds} "
                                           f"after {n} solves (best |a − level| = {abs(f):.3g})")
@@ -230,6 +237,8 @@ def threshold_curve(E_ratios, *, model, level=0.0, P0: float = 2.0, theta=None, 
     if E.ndim != 1 or E.size == 0:
         raise ParameterError("parameter 'E_ratios' must be a non-empty 1-D sequence")
     theta = theta or model.params()
+    for e in E:
+        _spec(theta, "E_ratio").check("E_ratio", float(e))
     lev, nlev = alignment_level(model, level, theta)
     out = {k: np.full(E.size, np.nan) for k in ("P_star", "residual", "slope", "dP_dE")}
     solves = np.zeros(E.size, int)

@@ -5,9 +5,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from rhjax.analysis.alignment import alignment_function, annulus_mask, radial_alignment
-from rhjax.shell import ShellMaterial
-from rhjax.shell.stress import membrane_stresses
+import jax.numpy as jnp
+
+from rhjax.analysis.alignment import Annulus, alignment, annulus_mask, radial_alignment
+from rhjax.shell import ShellMaterial, membrane_stresses, shell_system, tangent_stress
 from rhjax.mesh.wall import patch_mesh
 
 
@@ -71,7 +72,7 @@ def test_matches_eigenvector_form(mesh):
     """a = (σ1 − σ2)/(σ1 + σ2) · cos 2θ, θ the angle between the first principal direction and e_r."""
     mat = ShellMaterial(100.0, 0.2, 0.5)
     x = _generic_state(mesh.nodes)
-    st = membrane_stresses(mesh, x, mat)
+    st = membrane_stresses(shell_system(mesh), x, mat)
     m = annulus_mask(mesh)
     s1, s2 = np.asarray(st.sigma_principal)[m].T
     e1 = np.asarray(st.sigma_directions)[m, 0]
@@ -84,4 +85,18 @@ def test_matches_eigenvector_form(mesh):
     ref = np.sum(w * (s1 - s2) / (s1 + s2) * cos2) / w.sum()
     assert np.all(s2 > 0)
     assert abs(ref) > 1e-3
-    assert float(alignment_function(mesh)(x, mat)) == pytest.approx(ref, rel=1e-9, abs=1e-12)
+    assert radial_alignment(mesh, x, mat) == pytest.approx(ref, rel=1e-9, abs=1e-12)
+
+
+def test_smooth_window_tends_to_the_hard_one(mesh):
+    """The smooth annulus (sigmoid edges of width δ) gives the hard-annulus value as δ → 0 (the circles are
+    mesh edges, so no centroid sits on them)."""
+    mat = ShellMaterial(100.0, 0.2, 0.5)
+    x = jnp.asarray(_generic_state(mesh.nodes))
+    system = shell_system(mesh)
+    st = tangent_stress(system, x, mat)
+    args = (st, system.centroids(), jnp.asarray(mesh.patch_center), mesh.patch_radius)
+    hard = float(alignment(*args, Annulus(), system.geom.area))
+    assert hard == pytest.approx(radial_alignment(mesh, x, mat), rel=1e-12)
+    soft = [float(alignment(*args, Annulus(softness=d), system.geom.area)) for d in (0.3, 1e-4)]
+    assert abs(soft[1] - hard) < 1e-9 < abs(soft[0] - hard)

@@ -1,7 +1,7 @@
 """The coupled chain auxin → ROP → wall (rhjax.coupled): patch location, stress rules, end-to-end gradients.
 
-Fast tier: one coarse model (h = 4 µm wall, ~540 triangles) and one compiled value-and-gradient program
-(`share_compiled`): every value below, the FD values included, comes from it.
+Fast tier: one coarse model (h = 4 µm wall, ~540 triangles) and one compiled value-and-gradient program:
+every value below, the FD values included, comes from it (`_run`).
 """
 
 import numpy as np
@@ -15,9 +15,12 @@ FD_STEPS = {"s_in": 1e-5, "k2": 1e-6, "E_ratio": 1e-4, "P_ratio": 1e-4, "Ra_half
 
 @pytest.fixture(scope="module")
 def model():
-    m = coupled_model(H, GRADING)
-    m.share_compiled = True
-    return m
+    return coupled_model(H, GRADING)
+
+
+def _run(model, theta):
+    """`(out, out_uniform)` as `CoupledModel.run`, from the value-and-gradient program (one compile)."""
+    return tuple(model.value_and_grad(th)[2] for th in (theta, theta.replace(E_ratio=1.0, P_ratio=1.0)))
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +32,7 @@ def rop_peak(model):
 
 
 def test_patch_is_where_rop_puts_it(model, rop_peak):
-    out, _ = model.run(CoupledParams(E_ratio=0.7))
+    out, _ = _run(model, CoupledParams(E_ratio=0.7))
     ax, lat = model.axial_lateral(out.center)
     assert rop_peak["rop_peaks"] >= 1
     assert abs(ax - rop_peak["rop_peak_axial"]) < 0.05, (ax, rop_peak["rop_peak_axial"])
@@ -41,7 +44,7 @@ def test_patch_is_where_rop_puts_it(model, rop_peak):
 @pytest.mark.parametrize("kw, sign", [(dict(E_ratio=0.7), -1), (dict(E_ratio=1.3), +1), (dict(P_ratio=2.0), +1)],
                          ids=["soft", "stiff", "pressure"])
 def test_stress_rules_as_hand_placed_patch(model, kw, sign):
-    out, uni = model.run(CoupledParams(**kw))
+    out, uni = _run(model, CoupledParams(**kw))
     d = float(out.alignment) - float(uni.alignment)
     assert sign * d > 0.005, (kw, float(out.alignment), float(uni.alignment))
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rhjax.errors import ConvergenceError, ParameterError
-from rhjax.wall import PARAM_NAMES, WallParams, batched_sparse_solve, wall_model
+from rhjax.wall import PARAM_NAMES, wall_model
 
 H = 4.0  # coarse mesh (~830 dofs): one compile of value-and-gradient serves the whole file
 FD_STEPS = {"E_ratio": 1e-4, "P_ratio": 1e-4, "E": 1e-2, "turgor": 1e-5, "nu": 1e-4, "thickness": 1e-5, "radius": 1e-4}
@@ -14,9 +14,7 @@ FD_STEPS = {"E_ratio": 1e-4, "P_ratio": 1e-4, "E": 1e-2, "turgor": 1e-5, "nu": 1
 
 @pytest.fixture(scope="module")
 def model():
-    m = wall_model(h=H)
-    m.share_compiled = True  # FD values come from the same compiled program
-    return m
+    return wall_model(h=H)
 
 
 def _fd_errors(model, theta):
@@ -26,25 +24,19 @@ def _fd_errors(model, theta):
     for name in PARAM_NAMES:
         h = FD_STEPS[name]
         x = float(getattr(theta, name))
-        ap, _, _ = model.alignment_value(theta.replace(**{name: x + h}), u)
-        am, _, _ = model.alignment_value(theta.replace(**{name: x - h}), u)
+        # FD values from the same compiled program as the gradient (one compile for the file)
+        ap = model.alignment_and_grad(theta.replace(**{name: x + h}), u)[0]
+        am = model.alignment_and_grad(theta.replace(**{name: x - h}), u)[0]
         fd = (ap - am) / (2 * h)
         ga = float(getattr(g, name))
         errs[name] = (ga, fd, abs(ga - fd) / max(abs(fd), 1e-12))
     return a, g, errs
 
 
-@pytest.mark.slow  # compiles solve_shell's own programs (~30 s)
-def test_forward_matches_solve_shell(model):
-    from rhjax.analysis.alignment import radial_alignment
-    from rhjax.shell import ShellMaterial, pressure_load, solve_shell
-
-    theta = model.params(E_ratio=0.7, P_ratio=2.0)
-    a, u, info = model.alignment_value(theta)
-    mat = ShellMaterial.with_patch(model.mesh, 100.0, 70.0)
-    sol = solve_shell(model.mesh, mat, pressure_load(model.mesh, 0.2, patch_ratio=2.0))
-    assert float(jnp.max(jnp.abs(sol.u - u))) < 1e-8 * float(jnp.max(jnp.abs(u)))
-    assert a == pytest.approx(radial_alignment(model.mesh, sol, mat), abs=1e-9)
+def test_value_of_the_paper_point(model):
+    """The soft patch with doubled turgor on the coarse mesh (the value both former solvers gave, to 2e-16)."""
+    a, _, _, info = model.alignment_and_grad(model.params(E_ratio=0.7, P_ratio=2.0))
+    assert bool(info.converged) and a == pytest.approx(-0.003206958922, abs=1e-12)
 
 
 @pytest.mark.parametrize("ratios", [(0.7, 2.0), (1.0, 1.0)], ids=["softened", "isotropic"])
@@ -60,9 +52,10 @@ def test_gradients_match_central_differences(model, ratios):
 
 @pytest.mark.slow  # a second model compiles its own Newton (~30 s)
 def test_info_flags_inside_jit_and_error_outside(model):
-    from rhjax.wall import ImplicitOptions, WallModel
+    from rhjax.shell import NewtonOptions
+    from rhjax.wall import WallModel
 
-    strict = WallModel(model.mesh, options=ImplicitOptions(max_iterations=1))
+    strict = WallModel(model.mesh, options=NewtonOptions(max_iterations=1))
     theta = strict.params(E_ratio=0.7, P_ratio=2.0)
     u, info = jax.jit(strict.equilibrium)(theta)
     assert not bool(info.converged) and np.isfinite(float(info.residual_norm))
@@ -80,8 +73,8 @@ def test_bad_parameters(model):
         model.params(nu=0.7)
 
 
-def test_batched_solve_factorises_each_matrix():
-    from rhjax.linalg.sparse import build_pattern
+def test_one_solve_batched_in_matrix_and_rhs_with_a_vjp():
+    from rhjax.linalg.sparse import build_pattern, solve, sparse_solve
 
     rows, cols = np.meshgrid(np.arange(3), np.arange(3), indexing="ij")
     pat = build_pattern(rows, cols, 3)
@@ -89,8 +82,23 @@ def test_batched_solve_factorises_each_matrix():
     data = jnp.asarray(A[pat.rows, pat.indices])
     datas = jnp.stack([data, 2 * data])
     b = jnp.asarray([1.0, 2.0, 3.0])
-    x = jax.vmap(lambda d: batched_sparse_solve(pat, d, b))(datas)
+    x = jax.vmap(lambda d: solve(pat, d, b))(datas)
     np.testing.assert_allclose(x[0], np.linalg.solve(A, b), rtol=1e-12)
     np.testing.assert_allclose(x[1], np.linalg.solve(2 * A, b), rtol=1e-12)
-    xt = jax.vmap(lambda v: batched_sparse_solve(pat, data, v, transpose=True))(jnp.eye(3))
+    xt = jax.vmap(lambda v: solve(pat, data, v, transpose=True))(jnp.eye(3))
     np.testing.assert_allclose(xt, np.linalg.inv(A.T).T, rtol=1e-12)
+    # `where` skips a system (its solution is 0)
+    xw = jax.vmap(lambda d, w: solve(pat, d, b, where=w))(datas, jnp.asarray([True, False]))
+    np.testing.assert_allclose(xw[1], 0.0)
+    np.testing.assert_allclose(xw[0], x[0], rtol=1e-15)
+    # reverse mode: d/dA and d/db of c·x against the dense formulas, both orientations
+    c = jnp.asarray([0.3, -1.0, 2.0])
+    for transpose in (False, True):
+        M = A.T if transpose else A
+        gd, gb = jax.grad(lambda d, v: c @ sparse_solve(pat, d, v, transpose=transpose), argnums=(0, 1))(data, b)
+        lam = np.linalg.solve(M.T, c)
+        xs = np.linalg.solve(M, b)
+        dM = -np.outer(lam, xs)
+        dA = dM.T if transpose else dM
+        np.testing.assert_allclose(gb, lam, rtol=1e-12)
+        np.testing.assert_allclose(gd, dA[pat.rows, pat.indices], rtol=1e-12)

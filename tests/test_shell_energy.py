@@ -6,12 +6,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from rhjax.shell import ShellMaterial, get_system, pressure_load, shell_params
+from rhjax.shell import ShellMaterial, potential, pressure_load, residual, residual_and_tangent, shell_params, shell_system
 from rhjax.shell.energy import build_geometry, element_energy, second_fundamental_form, slot_positions
 from rhjax.linalg.sparse import to_scipy
 from rhjax.mesh.wall import disc_mesh
 
 MAT = ShellMaterial(100.0, 0.2, 0.5)
+_residual = eqx.filter_jit(residual)
 
 
 @pytest.fixture(scope="module")
@@ -83,18 +84,18 @@ def test_force_patch_test(small):
 @pytest.mark.parametrize("follower", [False, True])
 def test_tangent_matches_finite_differences(small, follower):
     mesh, _ = small
-    system, fns = get_system(mesh, follower)
+    system = shell_system(mesh)
     load = pressure_load(mesh, 0.2, force_follower=follower)
     params = shell_params(MAT, load)
     rng = np.random.default_rng(0)
     if follower:  # a non-uniform follower pressure: its load stiffness is unsymmetric
         params = eqx.tree_at(lambda p: p.p, params, jnp.asarray(0.1 + 0.05 * rng.random(mesh.n_triangles)))
     u = 0.3 * rng.standard_normal(system.n_free)
-    r, data = fns.residual_and_tangent(jnp.asarray(u), params)
+    r, data = eqx.filter_jit(residual_and_tangent)(system, jnp.asarray(u), params)
     K = to_scipy(data, system.pattern)
     d = rng.standard_normal(system.n_free)
     eps = 1e-6
-    rr = lambda v: np.asarray(fns.residual(jnp.asarray(v), params))
+    rr = lambda v: np.asarray(_residual(system, jnp.asarray(v), params))
     fd = (rr(u + eps * d) - rr(u - eps * d)) / (2 * eps)
     assert np.linalg.norm(K @ d - fd) / np.linalg.norm(fd) < 1e-7
     np.testing.assert_allclose(np.asarray(r), rr(u), rtol=1e-12, atol=1e-12)
@@ -104,7 +105,7 @@ def test_tangent_matches_finite_differences(small, follower):
     else:
         assert asym < 1e-10 * abs(K).max()
         # and the residual is the gradient of the potential U - pV
-        g = jax.grad(lambda v: fns.potential(v, params))(jnp.asarray(u))
+        g = jax.grad(lambda v: potential(system, v, params))(jnp.asarray(u))
         np.testing.assert_allclose(np.asarray(r), np.asarray(g), rtol=1e-10, atol=1e-10)
 
 
@@ -126,8 +127,8 @@ def test_conservative_and_follower_residuals_agree(small):
     rng = np.random.default_rng(2)
     out = []
     for follower in (False, True):
-        system, fns = get_system(mesh, follower)
+        system = shell_system(mesh)
         params = shell_params(MAT, pressure_load(mesh, 0.2, force_follower=follower))
         u = 0.4 * rng.standard_normal(system.n_free) if not out else out[0][0]
-        out.append((u, np.asarray(fns.residual(jnp.asarray(u), params))))
+        out.append((u, np.asarray(_residual(system, jnp.asarray(u), params))))
     np.testing.assert_allclose(out[1][1], out[0][1], rtol=1e-11, atol=1e-11)

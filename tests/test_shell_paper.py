@@ -8,9 +8,9 @@ import time
 import numpy as np
 import pytest
 
-from rhjax.analysis.alignment import radial_alignment, radial_alignment_uniform
-from rhjax.shell import ShellMaterial, pressure_load, solve_shell
-from rhjax.shell.stress import membrane_stresses
+from rhjax.analysis.alignment import radial_alignment
+from rhjax.scenes.shell import radial_alignment_uniform
+from rhjax.shell import ShellMaterial, membrane_stresses, pressure_load, shell_system, solve_shell
 from rhjax.mesh.wall import patch_mesh, rect_wall_mesh
 
 
@@ -79,7 +79,7 @@ def test_rect_wall_first_principal_across_long_axis():  # Fig 3A
     mesh = rect_wall_mesh(80.0, 20.0, h=2.5)
     mat = ShellMaterial(100.0, 0.2, 0.5)
     sol = solve_shell(mesh, mat, pressure_load(mesh, 0.2))
-    st = membrane_stresses(mesh, sol.x, mat)
+    st = membrane_stresses(shell_system(mesh), sol.x, mat)
     d1 = np.asarray(st.sigma_directions[:, 0])
     c = mesh.centroids
     central = np.abs(c[:, 0]) < 30.0

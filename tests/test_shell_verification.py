@@ -10,7 +10,9 @@ from scipy.optimize import brentq
 import scipy.sparse.linalg as spla
 
 from rhjax.analysis.alignment import radial_alignment
-from rhjax.shell import ShellMaterial, get_system, pressure_load, shell_params, solve_shell
+import equinox as eqx
+
+from rhjax.shell import ShellMaterial, pressure_load, residual_and_tangent, shell_params, shell_system, solve_shell
 from rhjax.linalg.sparse import to_scipy
 from rhjax.mesh.wall import disc_mesh, patch_mesh, square_plate_mesh
 
@@ -29,9 +31,9 @@ def _linear_plate(mesh, E=100.0, nu=0.3, t=0.5, q=1e-4):
     """Small-deflection (linear) plate: one solve K u = f with the shell tangent at the flat reference, where
     it is exactly the discrete Kirchhoff plate (bending) plus the in-plane membrane block. Returns the
     centre deflection divided by q a⁴/D, a = the disc radius / the square's side (10 µm here)."""
-    system, fns = get_system(mesh, False)
+    system = shell_system(mesh)
     params = shell_params(ShellMaterial(E, nu, t), pressure_load(mesh, q, atmospheric_offset=False))
-    r, data = fns.residual_and_tangent(jnp.zeros(system.n_free), params)
+    r, data = eqx.filter_jit(residual_and_tangent)(system, jnp.zeros(system.n_free), params)
     du = spla.spsolve(to_scipy(data, system.pattern).tocsc(), -np.asarray(r))
     w = np.zeros(mesh.n_nodes)
     w[~mesh.fixed] = du[2::3]

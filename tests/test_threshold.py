@@ -10,9 +10,7 @@ from rhjax.threshold import bisection, threshold_curve, threshold_pressure, thre
 
 @pytest.fixture(scope="module")
 def model():
-    m = wall_model(h=4.0)
-    m.share_compiled = True
-    return m
+    return wall_model(h=4.0)
 
 
 def test_newton_agrees_with_bisection_in_fewer_solves(model):
@@ -37,6 +35,38 @@ def test_curve_continuation_and_stiff_patch(model):
     s = threshold_stiffness(model=model, E0=1.5, bounds=(0.5, 20.0))
     print(f"stiff patch alone: alignment = 0 at E_ratio {s.value:.8f} ({s.forward_solves} solves)")
     assert s.converged and 0.5 < s.value < 1.5
+
+
+def test_curve_on_new_ratios_compiles_nothing(model):
+    """A second threshold curve on the same model, at other E ratios, reuses every compiled program: the
+    parameters are traced arrays, never static values."""
+    import jax
+
+    threshold_curve([0.7, 0.8], model=model, P0=2.0)
+    events = []
+    recording = [True]
+
+    def listener(event, duration, **kw):
+        if recording[0] and event in ("/jax/core/compile/jaxpr_trace_duration",
+                                      "/jax/core/compile/backend_compile_duration"):
+            events.append(event)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        c = threshold_curve([0.65, 0.75], model=model, P0=2.0)
+        assert c["converged"].all()
+        assert events == [], events
+        jax.jit(lambda v: v * 0.123 + 4.56)(1.0)  # the listener does see a compile
+        assert events
+    finally:
+        recording[0] = False
+
+
+def test_ratio_ranges_are_the_scene_ranges(model):
+    from rhjax.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="E_ratio"):
+        threshold_pressure(1e-4, model=model)
 
 
 def test_scan_compiles_once_and_matches_pointwise(model, tmp_path):

@@ -1,40 +1,67 @@
 """Radial-stress alignment around the patch (design.md §3): a smooth, eigenvector-free metric.
 
-**Definition.** For every triangle whose *reference* centroid lies in the annulus
-`a_in·R ≤ |X_c − X_0| ≤ a_out·R` (default 1 ≤ r/R ≤ 1.5: just outside the patch, where its influence has
-not faded; `patch_mesh` resolves both circles by mesh edges, so the annulus is exact):
+**Definition.** For every triangle in the window about the patch centre X_0 (default the *hard* annulus
+`a_in·R ≤ |X_c − X_0| ≤ a_out·R` of reference centroids X_c, 1 ≤ r/R ≤ 1.5: just outside the patch, where its
+influence has not faded; `patch_mesh` resolves both circles by mesh edges, so the annulus is exact):
 
-- σ: the Cauchy membrane stress of the triangle (`rhjax.shell.stress`), in its deformed tangent plane;
+- σ: the Cauchy membrane stress of the triangle (`rhjax.shell.stress.tangent_stress`), in its deformed
+  tangent plane;
 - e_r: the reference radial direction `(X_c − X_0, 0)` projected on the deformed tangent plane and
   normalised; e_θ = n × e_r;
 - `a = (σ_rr − σ_θθ) / (σ_rr + σ_θθ)`, with σ_rr = e_r·σ·e_r, σ_θθ = e_θ·σ·e_θ; since
   σ_rr − σ_θθ = (σ1 − σ2) cos 2(θ1 − θ_r), a is +(σ1−σ2)/(σ1+σ2) for radial, −… for circumferential
   first principal stress, 0 for isotropic stress;
-- `radial_alignment` = Σ A_ref a / Σ A_ref over the annulus triangles (A_ref: reference area).
+- `alignment` = Σ w a / Σ w with `w = A_ref × window` (A_ref: reference area).
 
+A *smooth* window (`Annulus(softness=δ)`, `w_e = A_e σ((r_e − a_in R)/δ) σ((a_out R − r_e)/δ)`) makes the metric
+differentiable in the centre and the radius (the coupled chain, where the patch moves with the parameters).
 The metric is smooth in the positions (no eigenvectors), so it can be differentiated through the
 equilibrium. A clamped square is slightly anisotropic around its centre even when uniform, so every scene
-should be compared with `radial_alignment_uniform`, the same metric on the same mesh with the background
-material and load everywhere.
+should be compared with the same metric for the uniform wall (`rhjax.scenes.shell.radial_alignment_uniform`).
+
+This module computes metrics of given stresses; it runs no solver and knows no model.
 """
 
 from __future__ import annotations
 
+import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ParameterError, check_real
-from ..shell.energy import ShellMaterial, build_geometry
-from ..shell.stress import _components
+from ..shell.assembly import shell_system
+from ..shell.energy import ShellMaterial
+from ..shell.stress import TangentStress, tangent_stress
 
-__all__ = ["DEFAULT_ANNULUS", "alignment_function", "annulus_mask", "radial_alignment", "radial_alignment_uniform"]
+__all__ = ["DEFAULT_ANNULUS", "Annulus", "alignment", "annulus_mask", "radial_alignment"]
 
 #: Default annulus (inner, outer) as multiples of the patch radius.
 DEFAULT_ANNULUS = (1.0, 1.5)
 
 
+class Annulus(eqx.Module):
+    """The alignment window `inner·R ≤ r ≤ outer·R` (static multiples of the radius R).
+
+    `softness`: `None` for the hard window (indicator of the reference centroid), or the width δ (µm; scalar
+    or per element `(T,)`) of the sigmoid edges of the smooth window (module docstring).
+    """
+
+    inner: float = eqx.field(static=True, default=DEFAULT_ANNULUS[0])
+    outer: float = eqx.field(static=True, default=DEFAULT_ANNULUS[1])
+    softness: jax.Array | None = None
+
+    def __call__(self, r, radius):
+        """Window value `(T,)` at the distances `r` from the centre."""
+        if self.softness is None:
+            return ((r >= self.inner * radius) & (r <= self.outer * radius)).astype(r.dtype)
+        d = self.softness
+        return jax.nn.sigmoid((r - self.inner * radius) / d) * jax.nn.sigmoid((self.outer * radius - r) / d)
+
+
 def annulus_mask(mesh, annulus=DEFAULT_ANNULUS) -> np.ndarray:
-    """Bool `(T,)`: triangles whose reference centroid lies in the annulus (multiples of R)."""
+    """Bool `(T,)` (host): triangles whose reference centroid lies in the hard annulus (multiples of R);
+    raises `ParameterError` for a mesh without a patch, a bad annulus or an empty one."""
     if mesh.patch_radius is None:
         raise ParameterError("radial alignment needs a mesh with a patch (mesh.patch_radius is None)")
     a_in = check_real("annulus[0]", annulus[0], 0.0)
@@ -46,7 +73,7 @@ def annulus_mask(mesh, annulus=DEFAULT_ANNULUS) -> np.ndarray:
     return mask
 
 
-def radial_hoop(c11, c12, c22, t1, t2, rad):
+def _radial_hoop(c11, c12, c22, t1, t2, rad):
     """σ_rr and σ_θθ of tangent-plane stresses `(c11, c12, c22)` in the basis `(t1, t2)` (3, T), for the
     radial direction `rad` (3, T) projected on that plane (element axis last)."""
     a1 = jnp.sum(rad * t1, axis=0)
@@ -59,48 +86,37 @@ def radial_hoop(c11, c12, c22, t1, t2, rad):
     return srr, stt
 
 
-def alignment_function(mesh, annulus=DEFAULT_ANNULUS):
-    """Pure jittable `f(x (N, 3), material) -> scalar` computing `radial_alignment` (for gradients)."""
-    mask = annulus_mask(mesh, annulus)
-    idx = np.flatnonzero(mask)
-    tri = jnp.asarray(mesh.triangles[idx])
-    dm_inv = build_geometry(mesh).dm_inv[:, :, idx]
-    w = mesh.areas[idx]
-    w = jnp.asarray(w / w.sum())
-    rad = mesh.centroids[idx] - mesh.patch_center
-    rad = jnp.asarray(np.concatenate([rad, np.zeros((idx.size, 1))], axis=1).T)  # (3, Ta)
+def alignment(stress: TangentStress, centroids, center, radius, window: Annulus, areas):
+    """Radial alignment (module docstring) of the stresses `stress` (pure, jittable, differentiable).
 
-    def f(x, material: ShellMaterial):
-        mat = ShellMaterial(*(jnp.asarray(v)[idx] if jnp.ndim(v) == 1 else v for v in (material.E, material.nu, material.thickness)))
-        _, (c11, c12, c22), t1, t2, n = _components(jnp.asarray(x), tri, dm_inv, mat)
-        srr, stt = radial_hoop(c11, c12, c22, t1, t2, rad)
-        return jnp.sum(w * (srr - stt) / (srr + stt))
+    **Main arguments:**
 
-    return f
+    - `stress`: `rhjax.shell.stress.tangent_stress(system, x, material)`.
+    - `centroids (T, 2)`: reference centroids; `center (2,)`, `radius`: the patch.
+    - `window`: an `Annulus` (hard or smooth).
+    - `areas (T,)`: reference areas (weights; a zero area excludes a triangle, e.g. one without free node).
+
+    Triangles with zero weight or exactly zero mean stress (σ_rr + σ_θθ = 0: unstressed) are left out.
+    """
+    rel = centroids - center[None, :]
+    r = jnp.sqrt(jnp.sum(rel * rel, axis=1))
+    rad = jnp.concatenate([rel, jnp.zeros((rel.shape[0], 1), rel.dtype)], axis=1).T
+    srr, stt = _radial_hoop(*stress.sigma, stress.t1, stress.t2, rad)
+    den = srr + stt
+    w = areas * window(r, radius)
+    ok = (w > 0) & (den != 0)
+    a = jnp.where(ok, (srr - stt) / jnp.where(ok, den, 1.0), 0.0)
+    w = jnp.where(ok, w, 0.0)
+    return jnp.sum(w * a) / jnp.sum(w)
 
 
 def radial_alignment(mesh, sol, material: ShellMaterial, *, annulus=DEFAULT_ANNULUS) -> float:
-    """Radial alignment (module docstring) of the solution `sol` (a `ShellSolution` or positions `(N, 3)`)."""
-    x = getattr(sol, "x", sol)
-    return float(alignment_function(mesh, annulus)(x, material))
-
-
-def radial_alignment_uniform(mesh, material: ShellMaterial, load, *, annulus=DEFAULT_ANNULUS, options=None):
-    """The same metric for the *uniform* wall on the same mesh: background E/ν/t and background pressure.
-
-    The background is the value outside the patch (`mesh.region == 0`). Returns `(alignment, solution)`.
-    """
-    from ..shell.loads import PressureLoad  # noqa: PLC0415
-    from ..shell.newton import NewtonOptions, solve_shell  # noqa: PLC0415
-
-    out = mesh.region == 0
-
-    def bg(v):
-        v = np.asarray(v)
-        return float(v) if v.ndim == 0 else float(np.median(v[out]))
-
-    umat = ShellMaterial(bg(material.E), bg(material.nu), bg(material.thickness))
-    info = tuple((k, v) for k, v in load.info if k in ("turgor_MPa", "atmospheric_offset_MPa", "load_MPa", "ratio_of"))
-    uload = PressureLoad(p=jnp.asarray(bg(load.p)), follower=False, info=info + (("path", "conservative"),))
-    sol = solve_shell(mesh, umat, uload, options=options or NewtonOptions())
-    return radial_alignment(mesh, sol, umat, annulus=annulus), sol
+    """Host: the hard-annulus alignment about the mesh's patch of `sol` (a `ShellSolution` or positions
+    `(N, 3)`) with `material`; the geometry is the mesh's (cached) `ShellSystem`."""
+    annulus_mask(mesh, annulus)  # validates the mesh and the annulus
+    x = jnp.asarray(getattr(sol, "x", sol))
+    system = shell_system(mesh)
+    st = tangent_stress(system, x, material)
+    a = alignment(st, system.centroids(), jnp.asarray(mesh.patch_center, float), float(mesh.patch_radius),
+                  Annulus(*annulus), system.geom.area)
+    return float(a)

@@ -1,4 +1,4 @@
-"""Fixed-pattern sparse matrices: element scatter into CSR, host factorisation, a differentiable solve.
+"""Fixed-pattern sparse matrices: element scatter into CSR, host factorisation, one differentiable solve.
 
 The pattern of a finite-element tangent never changes, so it is built once on the host (`np.unique` of
 the element (row, col) keys) together with an *entry map*: for every element-matrix entry the position
@@ -8,11 +8,19 @@ of its CSR slot (or a dump slot `nnz` for entries on fixed dofs). Assembly is th
 Factorisation is scipy's SuperLU (`splu`) with a symmetric ordering (`MMD_AT_PLUS_A`, `SymmetricMode`),
 pip-only. The CSR arrays of `A` are handed to SuperLU as the CSC arrays of `Aᵀ` (no conversion) and
 solved with `trans="T"`.
+
+**The one callback.** `solve` is the only way from JAX to SuperLU: a `pure_callback` with
+`vmap_method="expand_dims"`, so both the matrix and the right-hand side may carry batch axes. The host
+routine factorises every *distinct* matrix once and solves all right-hand sides that share it with that one
+factorisation (an unbatched matrix under a batched right-hand side, e.g. every row of a `jacrev`, costs one
+factorisation); systems switched off by `where` are not factorised at all (a Newton batch whose member has
+converged stops paying). `sparse_solve` is the same solve with a `custom_vjp` (one transposed solve).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from functools import partial
 
 import jax
@@ -21,7 +29,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["CSRPattern", "assemble", "build_pattern", "factorize", "sparse_solve", "to_scipy"]
+__all__ = ["CSRPattern", "Factorization", "assemble", "build_pattern", "factorize", "solve", "sparse_solve",
+           "to_scipy"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -32,6 +41,9 @@ class CSRPattern:
     - `entry_map (M,)`: CSR position of each flattened element entry, `nnz` for dropped ones.
     - `rows (nnz,)`: row of every stored entry (for transposes and VJPs).
     - `symmetric`: the pattern (not necessarily the values) is symmetric.
+
+    Equal and hashed by content (a digest of `n`, `indptr`, `indices`, taken once): a pattern is a static
+    argument of compiled programs, so two builds of the same mesh share them.
     """
 
     n: int
@@ -40,6 +52,20 @@ class CSRPattern:
     entry_map: np.ndarray
     rows: np.ndarray
     symmetric: bool
+    digest: bytes = dataclasses.field(default=b"", repr=False)
+
+    def __post_init__(self):
+        if not self.digest:
+            h = hashlib.sha1(np.int64(self.n).tobytes())
+            h.update(np.ascontiguousarray(self.indptr, np.int64).tobytes())
+            h.update(np.ascontiguousarray(self.indices, np.int64).tobytes())
+            object.__setattr__(self, "digest", h.digest())
+
+    def __hash__(self):
+        return hash(self.digest)
+
+    def __eq__(self, other):
+        return isinstance(other, CSRPattern) and self.digest == other.digest
 
     @property
     def nnz(self) -> int:
@@ -64,10 +90,14 @@ def build_pattern(rows: np.ndarray, cols: np.ndarray, n: int) -> CSRPattern:
     return CSRPattern(n=n, indptr=indptr, indices=c.astype(np.int32), entry_map=entry_map, rows=r, symmetric=symmetric)
 
 
-def assemble(values: jnp.ndarray, pattern: CSRPattern) -> jnp.ndarray:
-    """CSR data `(nnz,)` from flattened element entries `values (M,)` (same order as the entry map)."""
-    out = jax.ops.segment_sum(values.ravel(), jnp.asarray(pattern.entry_map), num_segments=pattern.nnz + 1)
-    return out[: pattern.nnz]
+def assemble(values: jnp.ndarray, entry_map: jnp.ndarray, nnz: int) -> jnp.ndarray:
+    """CSR data `(nnz,)` from flattened element entries `values (M,)` and their CSR slots `entry_map (M,)`.
+
+    The entry map is an argument (not read from the pattern) so that it can be passed into a compiled
+    program as data instead of being baked in as a constant (`CSRPattern.entry_map` is its host copy).
+    """
+    out = jax.ops.segment_sum(values.ravel(), entry_map, num_segments=nnz + 1)
+    return out[:nnz]
 
 
 def to_scipy(data, pattern: CSRPattern) -> sp.csr_matrix:
@@ -98,47 +128,70 @@ def factorize(data, pattern: CSRPattern, *, symmetric_values: bool = True) -> Fa
     return Factorization(data, pattern, symmetric_values=symmetric_values)
 
 
-def _host_solve(pattern, transpose, data, b):
-    f = Factorization(data, pattern, symmetric_values=False)
-    b = np.asarray(b)
-    if b.ndim == 1:
-        return f.solve(b, transpose=transpose)
-    # vmap_method="expand_dims": one factorisation, many right-hand sides (leading batch axes).
-    flat = b.reshape(-1, b.shape[-1])
-    return np.stack([f.solve(v, transpose=transpose) for v in flat]).reshape(b.shape)
+def _host_solve(pattern, transpose, symmetric, data, b, where):
+    """Solve every (matrix, right-hand side) pair of the broadcast leading axes; one factorisation per
+    distinct matrix, none for pairs with `where` False (their solution is 0). A singular matrix gives NaN."""
+    data, b, where = np.asarray(data, float), np.asarray(b, float), np.asarray(where, bool)
+    lead = np.broadcast_shapes(data.shape[:-1], b.shape[:-1], where.shape)
+    mats = data.reshape(-1, data.shape[-1])
+    which = np.broadcast_to(np.arange(mats.shape[0]).reshape(data.shape[:-1]), lead).ravel()
+    rhs = np.broadcast_to(b, lead + b.shape[-1:]).reshape(-1, b.shape[-1])
+    active = np.broadcast_to(where, lead).ravel()
+    out = np.zeros_like(rhs)
+    for m in np.unique(which[active]):
+        members = np.flatnonzero((which == m) & active)
+        try:
+            lu = Factorization(mats[m], pattern, symmetric_values=symmetric)
+        except RuntimeError:  # singular: NaN, which the Newton turns into a failure flag
+            out[members] = np.nan
+            continue
+        for i in members:
+            out[i] = lu.solve(rhs[i], transpose=transpose)
+    return out.reshape(lead + b.shape[-1:])
 
 
-def _callback_solve(pattern, transpose, data, b):
-    shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
-    return jax.pure_callback(
-        partial(_host_solve, pattern, transpose), shape, data, b, vmap_method="expand_dims"
-    )
+def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric: bool = False, where=True):
+    """Solve `A x = b` (or `Aᵀ x = b`) for the CSR matrix `A = (data, pattern)` inside `jit` (not differentiable).
 
+    **Main arguments:** `pattern` (static), `data (..., nnz)`, `b (..., n)`; under `vmap` either may be batched.
 
-@partial(jax.custom_vjp, nondiff_argnums=(0,))
-def sparse_solve(pattern: CSRPattern, data: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
-    """Solve `A x = b` for the CSR matrix `A = (data, pattern)`, inside `jit`, differentiable in both.
+    **Other arguments:**
 
-    A `pure_callback` to SuperLU (host). Reverse mode: `b̄ = A⁻ᵀ x̄` (one transposed solve) and
-    `Ā_ij = −b̄_i x_j` on the stored entries. `vmap` over `b` batches right-hand sides in one call.
+    - `transpose`: solve with `Aᵀ`.
+    - `symmetric`: the values are symmetric (pivot on the diagonal only; module docstring of `Factorization`).
+    - `where`: bool (broadcast against the leading axes): systems with False are skipped and return 0.
     """
-    return _callback_solve(pattern, False, data, b)
+    shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
+    return jax.pure_callback(partial(_host_solve, pattern, bool(transpose), bool(symmetric)), shape, data, b,
+                             jnp.asarray(where, bool), vmap_method="expand_dims")
 
 
-def _solve_fwd(pattern, data, b):
-    x = _callback_solve(pattern, False, data, b)
+@partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
+def _sparse_solve(pattern, transpose, symmetric, data, b):
+    return solve(pattern, data, b, transpose=transpose, symmetric=symmetric)
+
+
+def _solve_fwd(pattern, transpose, symmetric, data, b):
+    x = solve(pattern, data, b, transpose=transpose, symmetric=symmetric)
     return x, (data, x)
 
 
-def _solve_bwd(pattern, res, xbar):
+def _solve_bwd(pattern, transpose, symmetric, res, xbar):
     data, x = res
-    bbar = _callback_solve(pattern, True, data, xbar)
-    rows = jnp.asarray(pattern.rows)
-    cols = jnp.asarray(pattern.indices)
-    dbar = -jnp.take(bbar, rows, axis=-1) * jnp.take(x, cols, axis=-1)
-    if dbar.ndim > 1:
+    bbar = solve(pattern, data, xbar, transpose=not transpose, symmetric=symmetric)
+    rows, cols = jnp.asarray(pattern.rows), jnp.asarray(pattern.indices)
+    # A x = b: Ā = −b̄ xᵀ; Aᵀ x = b: Ā = −x b̄ᵀ (on the stored entries only).
+    left, right = (x, bbar) if transpose else (bbar, x)
+    dbar = -jnp.take(left, rows, axis=-1) * jnp.take(right, cols, axis=-1)
+    if dbar.ndim > data.ndim:  # several right-hand sides share one matrix
         dbar = dbar.reshape(-1, dbar.shape[-1]).sum(axis=0)
     return dbar, bbar
 
 
-sparse_solve.defvjp(_solve_fwd, _solve_bwd)
+_sparse_solve.defvjp(_solve_fwd, _solve_bwd)
+
+
+def sparse_solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric: bool = False):
+    """`solve` with a reverse-mode rule: `b̄ = A⁻ᵀ x̄` (one transposed solve, one factorisation for all
+    right-hand sides) and `Ā_ij = −b̄_i x_j` on the stored entries. `b (k, n)` solves k right-hand sides."""
+    return _sparse_solve(pattern, bool(transpose), bool(symmetric), data, b)

@@ -35,18 +35,16 @@ COUPLED_METRIC_DOC = {
 
 
 def _theta(p):
-    from ..coupled import CoupledParams
+    from ..coupled import PARAM_NAMES, CoupledParams
 
-    return CoupledParams(**{k: p[k] for k in ("s_in", "k2", "E_ratio", "P_ratio", "Ra_half", "Ra_width", "E",
-                                               "turgor", "nu", "thickness")})
+    return CoupledParams(**{k: p[k] for k in PARAM_NAMES})
 
 
 def run_coupled_scene(scene, p) -> SceneResult:
     from ..coupled import coupled_model
     from ..analysis.peaks import rop_metrics
     from ..rop.model import RopParams
-    from ..shell.energy import ShellMaterial
-    from ..shell.stress import membrane_stresses
+    from ..shell import ShellMaterial, membrane_stresses
 
     tic = time.perf_counter()
     model = coupled_model(p["h"], p["grading"], p["n_compartments"], p["mesh_seed"])
@@ -67,7 +65,7 @@ def run_coupled_scene(scene, p) -> SceneResult:
     mesh = model.wall
     mat = ShellMaterial(np.asarray(out.E), float(theta.nu), float(theta.thickness))
     x = np.asarray(model.positions(out.u))
-    st = membrane_stresses(mesh, x, mat)
+    st = membrane_stresses(model.system, x, mat)
     cell = model.cell
     groups = {
         "rop": {"Ra": np.asarray(out.Ra), "Ri": np.asarray(out.Ri), "auxin": np.asarray(out.auxin)},

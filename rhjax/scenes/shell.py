@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import time
 
+import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ParameterError
@@ -87,10 +88,37 @@ def _scenes():
     return SCENES
 
 
-def _solve(mesh, material, load, p, x0=None):
-    from ..shell import NewtonOptions, solve_shell
+def _options(p):
+    from ..shell import NewtonOptions
 
-    return solve_shell(mesh, material, load, options=NewtonOptions(rtol=p["newton_rtol"]), x0=x0)
+    return NewtonOptions(rtol=p["newton_rtol"])
+
+
+def _solve(mesh, material, load, p, x0=None):
+    from ..shell import solve_shell
+
+    return solve_shell(mesh, material, load, options=_options(p), x0=x0)
+
+
+def radial_alignment_uniform(mesh, material, load, *, annulus=None, options=None):
+    """The alignment metric for the *uniform* wall on the same mesh: background E/ν/t and background pressure.
+
+    The background is the value outside the patch (`mesh.region == 0`). Returns `(alignment, solution)`.
+    """
+    from ..analysis.alignment import DEFAULT_ANNULUS, radial_alignment
+    from ..shell import NewtonOptions, PressureLoad, ShellMaterial, solve_shell
+
+    out = mesh.region == 0
+
+    def bg(v):
+        v = np.asarray(v)
+        return float(v) if v.ndim == 0 else float(np.median(v[out]))
+
+    umat = ShellMaterial(bg(material.E), bg(material.nu), bg(material.thickness))
+    info = tuple((k, v) for k, v in load.info if k in ("turgor_MPa", "atmospheric_offset_MPa", "load_MPa", "ratio_of"))
+    uload = PressureLoad(p=jnp.asarray(bg(load.p)), follower=False, info=info + (("path", "conservative"),))
+    sol = solve_shell(mesh, umat, uload, options=options or NewtonOptions())
+    return radial_alignment(mesh, sol, umat, annulus=annulus or DEFAULT_ANNULUS), sol
 
 
 def _deflection(mesh, sol):
@@ -109,9 +137,9 @@ def _profile(mesh, sol, xs):
 
 
 def _stress_groups(mesh, sol, material, load):
-    from ..shell.stress import membrane_stresses
+    from ..shell import membrane_stresses, shell_system
 
-    st = membrane_stresses(mesh, sol.x, material)
+    st = membrane_stresses(shell_system(mesh), sol.x, material)
     T = mesh.n_triangles
     return st, {
         "nodes": mesh.nodes, "nodes_deformed": np.asarray(sol.x), "triangles": mesh.triangles,
@@ -133,7 +161,7 @@ def _transverse(mesh, st):
 
 def run_wall_scene(scene, p) -> SceneResult:
     """Run a `shell` scene (see `rhjax.scenes.registry`): returns metrics, fields and a figure."""
-    from ..analysis.alignment import radial_alignment, radial_alignment_uniform
+    from ..analysis.alignment import radial_alignment
 
     _check_effects(scene, p)
     tic = time.perf_counter()
@@ -154,7 +182,8 @@ def run_wall_scene(scene, p) -> SceneResult:
     else:
         metrics["radial_alignment"] = radial_alignment(mesh, sol, material)
         if effects & {"patch_material", "patch_pressure"}:
-            metrics["radial_alignment_uniform"], uniform_sol = radial_alignment_uniform(mesh, material, load)
+            metrics["radial_alignment_uniform"], uniform_sol = radial_alignment_uniform(mesh, material, load,
+                                                                                        options=_options(p))
         else:
             metrics["radial_alignment_uniform"], uniform_sol = metrics["radial_alignment"], sol
         extra["uniform"] = uniform_sol

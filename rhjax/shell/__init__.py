@@ -2,53 +2,51 @@
 
 Public API:
 
-- `ShellMaterial`, `pressure_load` / `PressureLoad`, `ATM` (energy.py, loads.py);
-- `solve_shell(mesh, material, load, *, options=NewtonOptions(), x0=None) -> ShellSolution` (newton.py);
-- pure pieces for implicit gradients: `ShellParams`, `build_system`, `residual`,
-  `residual_and_tangent`, `energy`, `potential`, `shell_functions` (assembly.py) and
-  `rhjax.linalg.sparse.sparse_solve`;
-- stresses: `membrane_stresses`, `principal_stresses` (stress.py).
+- material and load: `ShellMaterial` (energy.py), `pressure_load` / `PressureLoad`, `ATM` (loads.py);
+- the host solve: `solve_shell(mesh, material, load, *, options=NewtonOptions(), x0=None) -> ShellSolution`;
+- the pure pieces (`eqx.filter_jit` them): `shell_system(mesh) -> ShellSystem`, `ShellParams`,
+  `shell_params(material, load)`, `residual`, `residual_and_tangent`, `energy`, `potential`, `positions`
+  (assembly.py); `equilibrium(system, params, u0, options) -> (u, EquilibriumInfo)`, the one Newton with its
+  implicit adjoint, and `membrane_guess` (newton.py);
+- stresses: `tangent_stress`, `membrane_stresses` (stress.py).
 """
 
 from .assembly import (
-    ShellFunctions,
     ShellParams,
     ShellSystem,
-    build_system,
     energy,
     positions,
     potential,
     residual,
     residual_and_tangent,
-    shell_functions,
     shell_params,
+    shell_system,
 )
-from .energy import ShellGeometry, ShellMaterial, build_geometry, element_energy, lame_plane_stress
+from .energy import ShellMaterial
 from .loads import ATM, PressureLoad, pressure_load
-from .newton import NewtonOptions, ShellSolution, get_system, solve_shell
+from .newton import EquilibriumInfo, NewtonOptions, ShellSolution, equilibrium, membrane_guess, solve_shell
+from .stress import membrane_stresses, tangent_stress
 
 __all__ = [
     "ATM",
+    "EquilibriumInfo",
     "NewtonOptions",
     "PressureLoad",
-    "ShellFunctions",
-    "ShellGeometry",
     "ShellMaterial",
     "ShellParams",
     "ShellSolution",
     "ShellSystem",
-    "build_geometry",
-    "build_system",
-    "element_energy",
     "energy",
-    "get_system",
-    "lame_plane_stress",
+    "equilibrium",
+    "membrane_guess",
+    "membrane_stresses",
+    "pressure_load",
     "positions",
     "potential",
-    "pressure_load",
     "residual",
     "residual_and_tangent",
-    "shell_functions",
     "shell_params",
+    "shell_system",
     "solve_shell",
+    "tangent_stress",
 ]

@@ -1,55 +1,60 @@
 """Global shell system: free dofs, parameters pytree, residual and CSR tangent as pure jittable functions.
 
-For implicit differentiation (issue 4) the pieces are:
-
-- `ShellParams(E, nu, thickness, p)`: the differentiable parameters (each a scalar or per-element `(T,)`);
-- `system = build_system(mesh, follower=...)`: static data (geometry, dof maps, CSR pattern);
+- `ShellParams(E, nu, thickness, p, follower)`: the differentiable parameters (each a scalar or per-element
+  `(T,)`) and the load path (static);
+- `system = shell_system(mesh)`: the mesh's data as a pytree (`ShellSystem`): reference geometry, dof maps,
+  CSR pattern, the shape of the membrane guess; built once per mesh object;
 - `residual(system, u, params) -> (n_free,)`: `∇U(u) − f_p(u)` (follower) or `∇(U − p V)` (conservative);
 - `residual_and_tangent(system, u, params) -> (r, data)`: with the tangent `∂r/∂u` as CSR data on
   `system.pattern` (symmetric values on the conservative path);
 - `energy(system, u, params)`: strain energy U, and `potential` = U − p V (conservative path only);
-- `rhjax.linalg.sparse.sparse_solve(system.pattern, data, b)`: differentiable sparse solve.
+- `positions(system, u)`, `external_force_norm(system, params)`.
 
-`u` is the displacement of the free dofs (x, y, z of every unclamped node, node-major). All functions are
-pure in `(u, params)`; `system` is closed over (use `functools.partial` + `jax.jit`, or the jitted
-`ShellFunctions` bundle from `shell_functions`).
+`u` is the displacement of the free dofs (x, y, z of every unclamped node, node-major). Every function is
+pure in `(system, u, params)`; jit them with `eqx.filter_jit` (the system's arrays are then arguments of
+the compiled program, its pattern a static key).
 """
 
 from __future__ import annotations
 
-import dataclasses
+import functools
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from ..linalg.sparse import CSRPattern, assemble, build_pattern
 from .energy import ShellGeometry, ShellMaterial, build_geometry, element_energy, slot_positions
 from .loads import PressureLoad, follower_forces, volume_energy
 
 __all__ = [
-    "ShellFunctions",
     "ShellParams",
     "ShellSystem",
     "build_system",
     "energy",
+    "external_force_norm",
+    "membrane_bump",
     "positions",
     "potential",
     "residual",
     "residual_and_tangent",
-    "shell_functions",
     "shell_params",
+    "shell_system",
 ]
 
 
 class ShellParams(eqx.Module):
-    """Differentiable parameters: `E`, `nu`, `thickness`, `p` (MPa, µm), each scalar or `(T,)`."""
+    """Differentiable parameters: `E`, `nu`, `thickness`, `p` (MPa, µm), each scalar or `(T,)`; `follower`
+    (static): the load path (True: follower residual, unsymmetric tangent; False: conservative U − pV)."""
 
-    E: jnp.ndarray
-    nu: jnp.ndarray
-    thickness: jnp.ndarray
-    p: jnp.ndarray
+    E: jax.Array
+    nu: jax.Array
+    thickness: jax.Array
+    p: jax.Array
+    follower: bool = eqx.field(static=True, default=True)
 
     @property
     def material(self) -> ShellMaterial:
@@ -57,29 +62,71 @@ class ShellParams(eqx.Module):
 
 
 def shell_params(material: ShellMaterial, load: PressureLoad) -> ShellParams:
-    return ShellParams(material.E, material.nu, material.thickness, load.p)
+    return ShellParams(material.E, material.nu, material.thickness, load.p, load.follower)
 
 
-@dataclasses.dataclass(frozen=True, eq=False)
-class ShellSystem:
-    """Static data of one mesh and load path (host numpy + device arrays), built once by `build_system`."""
+class ShellSystem(eqx.Module):
+    """The data of one wall mesh as a pytree; build with `shell_system(mesh)`.
 
-    mesh: object
+    **Dynamic** (float leaves, differentiable): `geom` (`ShellGeometry`), `x_ref (N, 3)` reference positions,
+    `bump (n_free,)`/`bump_radius`: the membrane guess's shape (`membrane_bump`).
+    **Index maps** (int leaves: arguments of compiled programs, not constants): `free (n_free,)` flat
+    indices into the `(3N,)` positions, `res_map (3S·T,)` free dof of each element residual entry (SoA
+    order, `n_free` if clamped), `entry_map (M,)` CSR slot of each element tangent entry.
+    **Static:** `pattern` (`CSRPattern`, hashed by content).
+    """
+
     geom: ShellGeometry
-    follower: bool
-    x_ref: np.ndarray  # (N, 3)
-    free: np.ndarray  # (n_free,) flat indices into the (3N,) position vector
-    slot_dofs: np.ndarray  # (T, 3S) free-dof index of each stencil entry, -1 if clamped
-    res_map: np.ndarray  # (3S*T,) free dof of each element residual entry (SoA order), n_free if clamped
-    pattern: CSRPattern
+    x_ref: jax.Array
+    bump: jax.Array
+    bump_radius: jax.Array
+    free: jax.Array
+    res_map: jax.Array
+    entry_map: jax.Array
+    pattern: CSRPattern = eqx.field(static=True)
 
     @property
     def n_free(self) -> int:
         return int(self.free.shape[0])
 
+    @property
+    def n_triangles(self) -> int:
+        return int(self.geom.area.shape[0])
 
-def build_system(mesh, *, follower: bool) -> ShellSystem:
-    """Geometry, dof maps and the fixed CSR tangent pattern of `mesh` (host side, once)."""
+    @property
+    def triangles(self) -> jax.Array:
+        return self.geom.slots[:, :3]  # slots 0-2 are the element's own vertices
+
+    def centroids(self) -> jax.Array:
+        """Reference centroids `(T, 2)`."""
+        return jnp.mean(self.x_ref[self.triangles][:, :, :2], axis=1)
+
+
+def membrane_bump(mesh) -> tuple[np.ndarray, float]:
+    """Shape of a clamped membrane bulge: the P1 Poisson solution −Δφ = 1, φ = 0 on the clamp.
+
+    Returns `(phi / max phi (N,), a_eq)` with `a_eq = 2 sqrt(max φ)` the radius of the disc of equal
+    peak (for a disc of radius a, max φ = a²/4). Used to start Newton near the pressurised membrane.
+    """
+    X, tri = mesh.nodes, mesh.triangles
+    p = X[tri]
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    # P1 Laplacian (cotangent form via gradients of barycentric functions).
+    g = np.stack([p[:, 2] - p[:, 1], p[:, 0] - p[:, 2], p[:, 1] - p[:, 0]], axis=1)  # edge opposite each vertex
+    ke = np.einsum("tid,tjd->tij", g, g) / (4 * area)[:, None, None]
+    n = mesh.n_nodes
+    L = sp.csr_matrix((ke.ravel(), (np.repeat(tri, 3, axis=1).ravel(), np.tile(tri, (1, 3)).ravel())), shape=(n, n))
+    m = np.zeros(n)
+    np.add.at(m, tri.ravel(), np.repeat(area / 3, 3))
+    fr = ~mesh.fixed
+    phi = np.zeros(n)
+    phi[fr] = spla.spsolve(L[fr][:, fr].tocsc(), m[fr])
+    return phi / phi.max(), 2.0 * np.sqrt(max(phi.max(), 1e-30))
+
+
+def build_system(mesh) -> ShellSystem:
+    """Geometry, dof maps, the fixed CSR tangent pattern and the membrane-guess shape of `mesh` (host, once)."""
     geom = build_geometry(mesh)
     n = mesh.n_nodes
     x_ref = np.concatenate([mesh.nodes, np.zeros((n, 1))], axis=1)
@@ -89,7 +136,7 @@ def build_system(mesh, *, follower: bool) -> ShellSystem:
     free = np.flatnonzero(np.repeat(freen, 3))
     slots = np.asarray(geom.slots)
     nd = 3 * slots.shape[1]
-    slot_dofs = dof[slots].reshape(slots.shape[0], nd)  # (T, 3·S)
+    slot_dofs = dof[slots].reshape(slots.shape[0], nd)  # (T, 3·S) free dof of each stencil entry, -1 if clamped
     nf = free.shape[0]
     # SoA residual (3S, T) → free dofs.
     rd = slot_dofs.T
@@ -98,12 +145,27 @@ def build_system(mesh, *, follower: bool) -> ShellSystem:
     rows = np.broadcast_to(rd[None, :, :], (nd, nd, rd.shape[1]))
     cols = np.broadcast_to(rd[:, None, :], (nd, nd, rd.shape[1]))
     pattern = build_pattern(rows, cols, nf)
-    return ShellSystem(mesh, geom, bool(follower), x_ref, free, slot_dofs, res_map, pattern)
+    shape, a_eq = membrane_bump(mesh)
+    bump = np.zeros((n, 3))
+    bump[:, 2] = shape
+    i32 = lambda a: jnp.asarray(a, jnp.int32)  # noqa: E731
+    return ShellSystem(geom=geom, x_ref=jnp.asarray(x_ref), bump=jnp.asarray(bump.ravel()[free]),
+                       bump_radius=jnp.asarray(a_eq), free=i32(free), res_map=i32(res_map),
+                       entry_map=i32(pattern.entry_map), pattern=pattern)
+
+
+# The host build costs a geometry (edge-patch least-squares fits) and `np.unique` over 36²·T tangent keys
+# (~1 s at h = 1); a scene or a test solves one mesh several times. Keyed on the mesh *object* (`TriMesh`
+# hashes by identity and is immutable by convention), bounded, and holding the mesh so an id is never reused.
+@functools.lru_cache(maxsize=16)
+def shell_system(mesh) -> ShellSystem:
+    """The `ShellSystem` of `mesh`, built once per mesh object (`build_system`)."""
+    return build_system(mesh)
 
 
 def positions(system: ShellSystem, u) -> jnp.ndarray:
     """Deformed node positions `(N, 3)` from free-dof displacements `u`."""
-    x = jnp.asarray(system.x_ref).ravel().at[jnp.asarray(system.free)].add(u)
+    x = system.x_ref.ravel().at[system.free].add(u)
     return x.reshape(-1, 3)
 
 
@@ -117,7 +179,7 @@ def _element_residual_fn(system: ShellSystem, params: ShellParams):
     geom = system.geom
     mat = params.material
 
-    if system.follower:
+    if params.follower:
 
         def r(X):
             g = jax.grad(lambda Y: jnp.sum(element_energy(Y, geom, mat)))(X)
@@ -136,7 +198,7 @@ def _element_residual_fn(system: ShellSystem, params: ShellParams):
 
 
 def _scatter_residual(system: ShellSystem, re):
-    out = jax.ops.segment_sum(re.ravel(), jnp.asarray(system.res_map), num_segments=system.n_free + 1)
+    out = jax.ops.segment_sum(re.ravel(), system.res_map, num_segments=system.n_free + 1)
     return out[: system.n_free]
 
 
@@ -157,7 +219,18 @@ def element_tangents(system: ShellSystem, u, params: ShellParams):
 def residual_and_tangent(system: ShellSystem, u, params: ShellParams):
     """Residual `(n_free,)` and tangent CSR data `(nnz,)` on `system.pattern`."""
     re, K = element_tangents(system, u, params)
-    return _scatter_residual(system, re), assemble(K.ravel(), system.pattern)
+    return _scatter_residual(system, re), assemble(K.ravel(), system.entry_map, system.pattern.nnz)
+
+
+def external_force_norm(system: ShellSystem, params: ShellParams) -> jnp.ndarray:
+    """‖f_ext‖₂ on the free dofs at the reference: `p_e A_e / 3` along z on each vertex (both load paths:
+    the conservative `∇(pV)` of the flat reference is the same force)."""
+    fe = jnp.broadcast_to(params.p * system.geom.area / 3.0, (system.n_triangles,))
+    nd = system.res_map.shape[0] // system.n_triangles
+    zrows = jnp.zeros((nd, system.n_triangles), fe.dtype).at[jnp.array([2, 5, 8])].set(
+        jnp.broadcast_to(fe, (3, system.n_triangles)))  # z rows of slots 0-2
+    f = _scatter_residual(system, zrows)
+    return jnp.sqrt(jnp.sum(f * f))
 
 
 def energy(system: ShellSystem, u, params: ShellParams) -> jnp.ndarray:
@@ -170,29 +243,3 @@ def potential(system: ShellSystem, u, params: ShellParams) -> jnp.ndarray:
     X = _stencil(system, u)
     q = slot_positions(X, system.geom)
     return jnp.sum(element_energy(X, system.geom, params.material) + volume_energy(q[0], q[1], q[2], params.p))
-
-
-class ShellFunctions(eqx.Module):
-    """Jitted `residual`, `residual_and_tangent`, `energy` closed over one static `ShellSystem`."""
-
-    system: ShellSystem = eqx.field(static=True)
-
-    @eqx.filter_jit
-    def residual(self, u, params):
-        return residual(self.system, u, params)
-
-    @eqx.filter_jit
-    def residual_and_tangent(self, u, params):
-        return residual_and_tangent(self.system, u, params)
-
-    @eqx.filter_jit
-    def energy(self, u, params):
-        return energy(self.system, u, params)
-
-    @eqx.filter_jit
-    def potential(self, u, params):
-        return potential(self.system, u, params)
-
-
-def shell_functions(system: ShellSystem) -> ShellFunctions:
-    return ShellFunctions(system)

@@ -195,7 +195,7 @@ def build_geometry(mesh, *, ridge: float = 1e-9, host: bool = False) -> ShellGeo
     nu_k = np.stack([t_edge[..., 1], -t_edge[..., 0]], axis=2)  # outward unit normal (CCW triangles)
     ee, kk = np.nonzero(interior)
     # patch points of edge (e, k): e's 3 vertices, e's apexes, f's apexes (includes e's vertex k) -> 9 with one repeat
-    pe = np.concatenate([tri[ee], apex[ee], np.where(True, opp[f[ee, kk]], -1)], axis=1)  # (Ei, 9)
+    pe = np.concatenate([tri[ee], apex[ee], opp[f[ee, kk]]], axis=1)  # (Ei, 9)
     valid = pe >= 0
     for s in range(1, pe.shape[1]):
         valid[:, s] &= ~np.any(pe[:, :s] == pe[:, s : s + 1], axis=1)

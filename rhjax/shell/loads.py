@@ -29,7 +29,7 @@ import numpy as np
 from ..errors import ParameterError, check_choice, check_real
 from .energy import _cross, _dot
 
-__all__ = ["ATM", "PressureLoad", "follower_forces", "pressure_load", "volume_energy"]
+__all__ = ["ATM", "PressureLoad", "follower_forces", "patch_fields", "patch_loads", "pressure_load", "volume_energy"]
 
 #: One standard atmosphere, MPa.
 ATM = 0.101325
@@ -89,7 +89,7 @@ def pressure_load(
         # The patch load must be > 0: ratio·turgor > offset ("turgor") or ratio > 0 ("load").
         r_min = off / turgor if ratio_of == "turgor" else 0.0
         r = check_real("patch_ratio", patch_ratio, r_min, lo_open=True)
-        p1 = r * turgor - off if ratio_of == "turgor" else r * p0
+        p1 = float(patch_loads(turgor, r, ratio_of=ratio_of, offset=off)[1])
     if p1 is not None and mesh.patch_radius is None:
         raise ParameterError("a patch pressure needs a mesh with a patch (mesh.patch_radius is None)")
     info = [
@@ -113,6 +113,20 @@ def pressure_load(
     if verbose:
         print(f"[rhjax.shell] pressure: {load.describe()}")
     return load
+
+
+def patch_loads(turgor, ratio, *, ratio_of: str = "turgor", offset: float = ATM):
+    """`(p_bg, p_patch)` (MPa): the applied loads of background and patch from the background `turgor` and a
+    patch `ratio` (module docstring: `"turgor"` → patch turgor = ratio·turgor, `"load"` → patch load =
+    ratio·background load), both offset by `offset` (1 atm by default). Traceable."""
+    p_bg = turgor - offset
+    return p_bg, (ratio * turgor - offset if ratio_of == "turgor" else ratio * p_bg)
+
+
+def patch_fields(E, E_ratio, p_bg, p_patch, s):
+    """Per-element `(E_e, p_e)` for a patch indicator `s (T,)` (0 outside, 1 inside, or a smooth switch):
+    `E_e = E (1 + (E_ratio − 1) s)`, `p_e = p_bg + (p_patch − p_bg) s`. Traceable."""
+    return E * (1.0 + (E_ratio - 1.0) * s), p_bg + (p_patch - p_bg) * s
 
 
 def follower_forces(q0, q1, q2, p):

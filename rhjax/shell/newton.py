@@ -1,63 +1,77 @@
-"""Newton solver for the shell equilibrium: `solve_shell`, the one entry point.
-
-Each Newton step runs one jitted call (element residuals + 36 SoA jvps + `segment_sum` into the fixed
-CSR pattern) and one host SuperLU factorisation. The loop itself is Python (host factorisation).
+"""The shell equilibrium: one damped Newton (`equilibrium`, jittable, implicit adjoint) and its host driver
+`solve_shell` (checks, initial guess, load continuation, errors).
 
 **The flat start.** A flat membrane has only bending (D-level) out-of-plane stiffness, so a plain Newton
 step from the reference overshoots by orders of magnitude at the paper's load (p a⁴/(E t⁴) ≈ 320). The
-solver therefore starts from a smooth *membrane guess*: the shape of the Poisson solution
-(−Δφ = 1, φ = 0 on the clamped outline) scaled to Hencky's centre deflection
+solver therefore starts from a smooth *membrane guess* (`membrane_guess`): the shape of the Poisson solution
+(−Δφ = 1, φ = 0 on the clamped outline, `ShellSystem.bump`) scaled to Hencky's centre deflection
 `w0 ≈ 0.65 a (p a/(E t))^{1/3}` of an equivalent clamped disc (a = 2√φ_max). That state is stretched
-everywhere, so its tangent is positive definite, and Newton converges quadratically from it. If a
-step still fails (line search stalls, non-finite values, too many iterations), the solver falls back
-to load continuation: geometric load levels from `continuation_start` to 1, each level started from
-the previous solution, with the step halved on failure.
+everywhere, so its tangent is positive definite, and Newton converges quadratically from it.
 
-**Line search.** Backtracking on ½‖r‖² (the Newton direction is a descent direction of it for any exact
-tangent, symmetric or not), Armijo constant 1e-4, halving down to `min_step`.
+**Newton** (`equilibrium`): one `lax.while_loop` whose body holds a single tangent assembly
+(`residual_and_tangent`), a single sparse solve (`rhjax.linalg.sparse.solve`, SuperLU on the host) and a
+backtracking line search on ‖r‖₂ (the Newton direction is a descent direction of ½‖r‖² for any exact
+tangent, symmetric or not), Armijo constant 1e-4, halving down to `min_step`. Converged when
+‖r‖₂ ≤ `rtol`·‖f_ext‖₂ + `atol` (f_ext: the pressure force at the reference) or a full step changes u by
+≤ `xtol`·‖u‖∞ (the round-off floor). Nothing raises inside `jit`: the status is `EquilibriumInfo`.
 
-**Convergence.** ‖r‖₂ ≤ `rtol`·‖f_ext‖₂ + `atol`, with f_ext the pressure force at the reference;
-otherwise `ConvergenceError(iterations, residual)` is raised.
+**Implicit adjoint** (`jax.custom_vjp`): at the solution u*, with the tangent K = ∂r/∂u at u* kept from the
+last loop iteration, one transposed solve `Kᵀ λ = ū` and `(system, params)‾ = −(∂r/∂(system, params))ᵀ λ`
+(one `jax.vjp` of the residual in the system's float leaves — the reference geometry — and the parameters).
+The Newton iterations are never differentiated; `jacrev` of several outputs solves all adjoint right-hand
+sides with one factorisation. A caller that maps its own parameters θ to `(system, params)` (the radius
+morph of `rhjax.wall`) gets dθ by ordinary autodiff of that map. The tangent at u* is not factorised in
+the forward pass (convergence is tested before a step is solved), so the adjoint factorises it once.
+
+**Load continuation** (`solve_shell`, host): if the solve from the guess fails (line search stalls, non-finite
+values, too many iterations), geometric load levels from `continuation_start` to 1 follow, each level an
+`equilibrium` call started from the previous solution, the step halved on failure; then
+`ConvergenceError(iterations, residual)`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
+from functools import partial
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from ..errors import ConvergenceError, ParameterError, check_int, check_real
-from ..linalg.sparse import factorize
-from .assembly import ShellParams, build_system, positions, shell_functions, shell_params
+from ..linalg.sparse import solve
+from .assembly import ShellParams, ShellSystem, energy, external_force_norm, positions, residual, residual_and_tangent
+from .assembly import shell_params, shell_system
 from .energy import ShellMaterial, validate_material
 from .loads import PressureLoad
 
-__all__ = ["NewtonOptions", "ShellSolution", "solve_shell", "get_system"]
+__all__ = ["EquilibriumInfo", "NewtonOptions", "ShellSolution", "continuation", "equilibrium", "membrane_guess",
+           "solve_shell"]
 
 
 @dataclasses.dataclass(frozen=True)
 class NewtonOptions:
-    """Options of `solve_shell`.
+    """Options of the shell Newton (static: hashable, part of the compiled program's key).
 
-    - `rtol`, `atol`: residual tolerance ‖r‖ ≤ rtol‖f_ext‖ + atol (µN).
+    - `rtol`, `atol`: converged when ‖r‖₂ ≤ rtol‖f_ext‖₂ + atol (µN). The default 1e-11 is near the
+      round-off floor of the residual on the paper's meshes (≈ 1e-14 relative), so that the solution is exact
+      to well below the 1e-5 finite-difference steps the gradient checks use (their error scales as
+      rtol / step); the scenes pass their own `newton_rtol` (1e-9, ample for the figures).
     - `xtol`: also converged when a full Newton step changes u by ≤ xtol·‖u‖∞ (the round-off floor of
       the residual can sit above rtol‖f_ext‖ for tiny loads).
-    - `max_iterations`: Newton steps per load level.
-    - `min_step`: smallest line-search step before a level is declared failed.
+    - `max_iterations`: Newton steps per solve (per load level in the continuation).
+    - `min_step`: smallest line-search step before a solve is declared failed.
     - `continuation_start`: first load level of the fallback continuation (fraction of the load).
     - `max_levels`: most load levels the fallback may use.
-    - `initial_guess`: `"membrane"` (scaled Poisson bump, default) or `"flat"`.
-    - `verbose`: print one line per Newton step.
+    - `initial_guess`: `"membrane"` (scaled Poisson bump, default) or `"flat"` (`solve_shell` only).
+    - `verbose`: print one line per solve (`solve_shell`, host).
     """
 
-    rtol: float = 1e-9
-    atol: float = 1e-12
-    xtol: float = 1e-11
+    rtol: float = 1e-11
+    atol: float = 1e-13
+    xtol: float = 1e-12
     max_iterations: int = 40
     min_step: float = 1.0 / 64
     continuation_start: float = 0.05
@@ -77,14 +91,178 @@ class NewtonOptions:
             raise ParameterError("parameter 'initial_guess' must be 'membrane' or 'flat'")
 
 
+class EquilibriumInfo(eqx.Module):
+    """Status of one Newton solve (finite arrays, vmappable): `converged` (bool), `iterations` (accepted
+    steps), `residual_norm` (‖r‖₂, µN), `tolerance` (the target rtol‖f_ext‖ + atol)."""
+
+    converged: jax.Array
+    iterations: jax.Array
+    residual_norm: jax.Array
+    tolerance: jax.Array
+
+
+def membrane_guess(system: ShellSystem, params: ShellParams) -> jax.Array:
+    """Membrane initial guess `(n_free,)` (module docstring) from the mean load, modulus and thickness
+    (pure: works on host values and traced ones)."""
+    pbar, Ebar, tbar = jnp.mean(params.p), jnp.mean(params.E), jnp.mean(params.thickness)
+    a = system.bump_radius
+    w0 = 0.65 * a * jnp.cbrt(jnp.abs(pbar) * a / (Ebar * tbar)) * jnp.sign(pbar)
+    return w0 * system.bump
+
+
+def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
+    """`(u, tangent data at u, EquilibriumInfo)` (module docstring)."""
+    nrm = lambda v: jnp.sqrt(jnp.sum(v * v))  # noqa: E731
+    ftol = opts.rtol * external_force_norm(system, params) + opts.atol
+    symmetric = not params.follower
+
+    # state: u, tangent data at u, ‖r(u)‖, steps taken, done, converged, last step negligible, last LS failed
+    def body(s):
+        u, _, _, it, _, _, small, ls_failed = s
+        r, data = residual_and_tangent(system, u, params)
+        rn = nrm(r)
+        finite = jnp.isfinite(rn)
+        converged = finite & ((rn <= ftol) | small)
+        stop = converged | ls_failed | ~finite | (it >= opts.max_iterations)
+        # A stopped solve (and a converged member of a vmapped batch) is not factorised.
+        du = -solve(system.pattern, data, r, symmetric=symmetric, where=~stop)
+        du_ok = jnp.all(jnp.isfinite(du))
+        du = jnp.where(du_ok, du, 0.0)
+
+        def ls_cond(c):
+            step, rt = c
+            ok = jnp.isfinite(rt) & (rt <= (1.0 - 1e-4 * step) * rn)
+            return (~ok) & (step >= opts.min_step) & ~stop
+
+        def ls_body(c):
+            step = 0.5 * c[0]
+            return step, nrm(residual(system, u + step * du, params))
+
+        step, rt = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(2.0), jnp.asarray(jnp.inf)))
+        accepted = du_ok & jnp.isfinite(rt) & (rt <= (1.0 - 1e-4 * step) * rn) & ~stop
+        umax = jnp.maximum(jnp.max(jnp.abs(u)), 1e-300)
+        negligible = du_ok & (jnp.max(jnp.abs(du)) <= opts.xtol * umax)
+        un = jnp.where(accepted, u + step * du, u)
+        # a rejected but negligible step is the round-off floor: converged
+        conv = converged | (~stop & ~accepted & negligible & finite)
+        failed_ls = ~stop & ~accepted & ~negligible
+        new_small = accepted & (step == 1.0) & negligible
+        return (un, data, rn, it + jnp.where(accepted, 1, 0), stop | conv, conv, new_small, failed_ls)
+
+    f = jnp.asarray(False)
+    init = (u0, jnp.zeros(system.pattern.nnz, u0.dtype), jnp.asarray(jnp.inf, u0.dtype), jnp.asarray(0), f, f, f, f)
+    u, data, rn, it, _, conv, _, _ = jax.lax.while_loop(lambda s: ~s[4], body, init)
+    info = EquilibriumInfo(converged=conv, iterations=it, residual_norm=jnp.where(jnp.isfinite(rn), rn, jnp.inf),
+                           tolerance=ftol)
+    return u, data, info
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _equilibrium(options, system, params, u0):
+    u, _, info = _newton(system, params, u0, options)
+    return u, info
+
+
+def _equilibrium_fwd(options, system, params, u0):
+    u, data, info = _newton(system, params, u0, options)
+    return (u, info), (system, params, u, data)
+
+
+def _zero_cotangent(x):
+    return jnp.zeros_like(x) if jnp.issubdtype(x.dtype, jnp.inexact) else np.zeros(x.shape, jax.dtypes.float0)
+
+
+def _equilibrium_bwd(options, res, cts):
+    system, params, u, data = res
+    lam = solve(system.pattern, data, cts[0], transpose=True, symmetric=not params.follower)
+    diff, rest = eqx.partition((system, params), eqx.is_inexact_array)
+
+    def r_of(d):
+        sys_, par = eqx.combine(d, rest)
+        return residual(sys_, u, par)
+
+    _, vjp = jax.vjp(r_of, diff)
+    (g,) = vjp(-lam)
+    g = jax.tree.map(lambda gi, x: _zero_cotangent(x) if gi is None else gi, g, (system, params),
+                     is_leaf=lambda v: v is None)
+    return g[0], g[1], jnp.zeros_like(u)
+
+
+_equilibrium.defvjp(_equilibrium_fwd, _equilibrium_bwd)
+
+
+def equilibrium(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions()):
+    """Static equilibrium `u*` of the wall `system` under `params`, as a differentiable function.
+
+    The shape of optimistix's `root_find(residual, Newton, u0, args=(system, params), adjoint=ImplicitAdjoint())`.
+
+    **Main arguments:**
+
+    - `system`: `ShellSystem` (e.g. `shell_system(mesh)`, or one with a moved reference geometry).
+    - `params`: `ShellParams` (scalars or per-element fields; `params.follower` picks the load path).
+    - `u0`: starting displacement of the free dofs (`membrane_guess(system, params)` or a neighbouring
+      solution); not differentiated.
+
+    **Other arguments:**
+
+    - `options`: `NewtonOptions` (static).
+
+    **Returns:** `(u*, EquilibriumInfo)`; inside `jit` check `info.converged` (nothing raises there). The
+    gradient is `−(∂r/∂(system, params))ᵀ K⁻ᵀ ū` with K the tangent at u* (module docstring).
+    """
+    u, info = _equilibrium(options, system, params, jax.lax.stop_gradient(jnp.asarray(u0, float)))
+    return u, jax.tree_util.tree_map(jax.lax.stop_gradient, info)
+
+
+_equilibrium_jit = eqx.filter_jit(equilibrium)
+_energy_jit = eqx.filter_jit(energy)
+
+
+def _scale_p(params: ShellParams, s: float) -> ShellParams:
+    return eqx.tree_at(lambda q: q.p, params, params.p * s)
+
+
+def continuation(system: ShellSystem, params: ShellParams, options: NewtonOptions = NewtonOptions()):
+    """Host: load continuation from the reference over `equilibrium` (module docstring).
+
+    Returns `(u, EquilibriumInfo, levels, iterations)`; raises `ConvergenceError` when it stalls.
+    """
+    u_prev, lam_prev, lam = jnp.zeros(system.n_free), 0.0, options.continuation_start
+    levels = iterations = 0
+    rn = float("inf")
+    while True:
+        levels += 1
+        if levels > options.max_levels:
+            raise ConvergenceError(f"shell Newton failed: load continuation stalled at level {lam_prev:.4g} "
+                                   f"after {iterations} iterations (|r| = {rn:.3e})", iterations=iterations, residual=rn)
+        pl = _scale_p(params, lam)
+        guess = u_prev if lam_prev > 0 else membrane_guess(system, pl)
+        u, info = _equilibrium_jit(system, pl, guess, options)
+        iterations += int(info.iterations)
+        rn = float(info.residual_norm)
+        if options.verbose:
+            print(f"  load level {lam:.4g}: {int(info.iterations)} Newton steps, |r| {rn:.3e}, "
+                  f"converged {bool(info.converged)}")
+        if bool(info.converged):
+            if lam >= 1.0:
+                return u, info, levels, iterations
+            u_prev, lam_prev = u, lam
+            lam = min(1.0, lam * 2.0)
+        else:
+            lam = lam_prev + 0.5 * (lam - lam_prev)
+            if lam - lam_prev < 1e-4:
+                raise ConvergenceError(f"shell Newton failed at load level {lam:.4g} (|r| = {rn:.3e})",
+                                       iterations=iterations, residual=rn)
+
+
 class ShellSolution(eqx.Module):
     """Result of `solve_shell`.
 
     - `x (N, 3)`: deformed node positions; `u (n_free,)`: free-dof displacements.
-    - `iterations`: total Newton steps (all levels); `load_steps`: load levels used (1 = direct).
-    - `residual_norm`: final ‖r‖₂ (µN); `energy`: strain energy U (µN·µm); `converged`: True.
-    - `load_path`: `"conservative"` or `"follower"`; `timings`: seconds per phase (`assembly` = jitted
-      residual + tangent incl. the first call's compile, `compile`, `factorisation`, `line_search`, `total`).
+    - `iterations`: accepted Newton steps (all load levels); `load_steps`: load levels used (1 = direct).
+    - `residual_norm`: final ‖r‖₂ (µN); `energy`: strain energy U (µN·µm).
+    - `load_path`: `"conservative"` or `"follower"`; `timings`: seconds per phase (`setup`: checks, system,
+      guess; `newton`: the `equilibrium` calls, the first call's compile included; `total`).
     """
 
     x: jnp.ndarray
@@ -92,7 +270,6 @@ class ShellSolution(eqx.Module):
     iterations: int = eqx.field(static=True)
     residual_norm: float = eqx.field(static=True)
     energy: float = eqx.field(static=True)
-    converged: bool = eqx.field(static=True)
     load_steps: int = eqx.field(static=True)
     load_path: str = eqx.field(static=True)
     timings: tuple = eqx.field(static=True)
@@ -101,115 +278,9 @@ class ShellSolution(eqx.Module):
         return dict(self.timings)[key]
 
 
-_SYSTEMS: dict = {}
-
-
-def get_system(mesh, follower: bool):
-    """Cached `(ShellSystem, ShellFunctions)` of a mesh and load path (built once per mesh object)."""
-    key = (id(mesh), bool(follower))
-    hit = _SYSTEMS.get(key)
-    if hit is None or hit[0].mesh is not mesh:
-        system = build_system(mesh, follower=follower)
-        hit = (system, shell_functions(system))
-        if len(_SYSTEMS) > 16:
-            _SYSTEMS.clear()
-        _SYSTEMS[key] = hit
-    return hit
-
-
-def membrane_bump(mesh) -> tuple[np.ndarray, float]:
-    """Shape of a clamped membrane bulge: the P1 Poisson solution −Δφ = 1, φ = 0 on the clamp.
-
-    Returns `(phi / max phi (N,), a_eq)` with `a_eq = 2 sqrt(max φ)` the radius of the disc of equal
-    peak (for a disc of radius a, max φ = a²/4). Used to start Newton near the pressurised membrane.
-    """
-    X, tri = mesh.nodes, mesh.triangles
-    p = X[tri]
-    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-    area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-    # P1 Laplacian (cotangent form via gradients of barycentric functions).
-    g = np.stack([p[:, 2] - p[:, 1], p[:, 0] - p[:, 2], p[:, 1] - p[:, 0]], axis=1)  # edge opposite each vertex
-    ke = np.einsum("tid,tjd->tij", g, g) / (4 * area)[:, None, None]
-    n = mesh.n_nodes
-    L = sp.csr_matrix((ke.ravel(), (np.repeat(tri, 3, axis=1).ravel(), np.tile(tri, (1, 3)).ravel())), shape=(n, n))
-    m = np.zeros(n)
-    np.add.at(m, tri.ravel(), np.repeat(area / 3, 3))
-    fr = ~mesh.fixed
-    phi = np.zeros(n)
-    phi[fr] = spla.spsolve(L[fr][:, fr].tocsc(), m[fr])
-    return phi / phi.max(), 2.0 * np.sqrt(max(phi.max(), 1e-30))
-
-
-def _membrane_guess(system, params: ShellParams) -> np.ndarray:
-    shape, a = membrane_bump(system.mesh)
-    pbar = float(np.mean(np.asarray(params.p)))
-    Ebar = float(np.mean(np.asarray(params.E)))
-    tbar = float(np.mean(np.asarray(params.thickness)))
-    w0 = 0.65 * a * np.cbrt(abs(pbar) * a / (Ebar * tbar)) * np.sign(pbar)
-    d = np.zeros_like(system.x_ref)
-    d[:, 2] = w0 * shape
-    return d.ravel()[system.free]
-
-
-def _scale_p(params: ShellParams, s: float) -> ShellParams:
-    return eqx.tree_at(lambda q: q.p, params, params.p * s)
-
-
-def _newton_level(fns, system, u, params, opts, ftol, stats):
-    """Newton at one load level from `u`; returns (u, ‖r‖, converged)."""
-
-    def assemble(u):
-        t0 = time.perf_counter()
-        r, data = fns.residual_and_tangent(jnp.asarray(u), params)
-        r, data = np.asarray(r), np.asarray(data)
-        stats["assembly"] += time.perf_counter() - t0
-        return r, data, float(np.linalg.norm(r))
-
-    def negligible(du, u):
-        return np.max(np.abs(du)) <= opts.xtol * max(np.max(np.abs(u)), 1e-300)
-
-    r, data, rn = assemble(u)
-    for _ in range(opts.max_iterations):
-        if not np.isfinite(rn):
-            return u, rn, False
-        if rn <= ftol:
-            return u, rn, True
-        t0 = time.perf_counter()
-        try:
-            lu = factorize(data, system.pattern, symmetric_values=not system.follower)
-            du = -lu.solve(r)
-        except RuntimeError:  # singular factor
-            return u, rn, False
-        stats["factorisation"] += time.perf_counter() - t0
-        stats["iterations"] += 1
-        if not np.all(np.isfinite(du)):
-            return u, rn, False
-        t0 = time.perf_counter()
-        step, accepted = 1.0, False
-        while step >= opts.min_step:
-            un = u + step * du
-            rt = np.asarray(fns.residual(jnp.asarray(un), params))
-            rtn = float(np.linalg.norm(rt))
-            if np.isfinite(rtn) and rtn <= (1.0 - 1e-4 * step) * rn:
-                accepted = True
-                break
-            step *= 0.5
-        stats["line_search"] += time.perf_counter() - t0
-        if opts.verbose:
-            print(f"  newton {stats['iterations']:3d}  |r| {rn:.3e} -> {rtn:.3e}  step {step:.3g}")
-        if not accepted:
-            # At the round-off floor the residual cannot decrease; a negligible step means converged.
-            return u, rn, bool(negligible(du, u))
-        u = un
-        small_step = step == 1.0 and negligible(du, u)
-        r, data, rn = assemble(u)
-        if small_step and np.isfinite(rn):
-            return u, rn, True
-    return u, rn, bool(rn <= ftol)
-
-
-def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: NewtonOptions = NewtonOptions(), x0=None) -> ShellSolution:
-    """Static equilibrium of the clamped wall `mesh` of `material` under the pressure `load`.
+def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: NewtonOptions = NewtonOptions(),
+                x0=None) -> ShellSolution:
+    """Static equilibrium of the clamped wall `mesh` of `material` under the pressure `load` (host driver).
 
     **Main arguments:**
 
@@ -236,66 +307,30 @@ def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: N
         raise ParameterError("pressure must be finite")
     if jnp.ndim(load.p) == 1 and not load.follower:
         raise ParameterError("a per-element pressure needs the follower path (PressureLoad.follower=True)")
-    system, fns = get_system(mesh, load.follower)
+    system = shell_system(mesh)
     params = shell_params(material, load)
-    stats = {"assembly": 0.0, "factorisation": 0.0, "line_search": 0.0, "iterations": 0}
-
-    u_ref = np.zeros(system.n_free)
-    f_ext = np.asarray(fns.residual(jnp.asarray(u_ref), _scale_p(params, 1.0))) - np.asarray(
-        fns.residual(jnp.asarray(u_ref), _scale_p(params, 0.0))
-    )
-    ftol_full = opts_tol = options.rtol * float(np.linalg.norm(f_ext)) + options.atol
-    del opts_tol
     if x0 is not None:
         x0 = np.asarray(x0, float)
         if x0.shape != (mesh.n_nodes, 3) or not np.all(np.isfinite(x0)):
             raise ParameterError(f"x0 must be a finite ({mesh.n_nodes}, 3) array")
-        u0 = (x0 - system.x_ref).ravel()[system.free]
+        u0 = jnp.asarray((x0 - np.asarray(system.x_ref)).ravel()[np.asarray(system.free)])
     elif options.initial_guess == "membrane":
-        u0 = _membrane_guess(system, params)
+        u0 = membrane_guess(system, params)
     else:
-        u0 = u_ref.copy()
-
-    u, rn, ok = _newton_level(fns, system, u0, params, options, ftol_full, stats)
-    levels = 1
-    if not ok:
-        # Load continuation from the reference: geometric levels, step halved on failure.
-        u_prev, lam_prev = u_ref.copy(), 0.0
-        lam = options.continuation_start
-        levels = 0
-        while True:
-            levels += 1
-            if levels > options.max_levels:
-                raise ConvergenceError(
-                    f"shell Newton failed: load continuation stalled at level {lam_prev:.4g} "
-                    f"after {stats['iterations']} iterations (|r| = {rn:.3e})",
-                    iterations=stats["iterations"], residual=rn,
-                )
-            pl = _scale_p(params, lam)
-            guess = u_prev if lam_prev > 0 else _membrane_guess(system, pl)
-            u, rn, ok = _newton_level(fns, system, guess, pl, options, options.rtol * lam * np.linalg.norm(f_ext) + options.atol, stats)
-            if ok:
-                if lam >= 1.0:
-                    break
-                u_prev, lam_prev = u, lam
-                lam = min(1.0, lam * 2.0 if lam_prev > 0 else lam)
-            else:
-                lam = lam_prev + 0.5 * (lam - lam_prev)
-                if lam - lam_prev < 1e-4:
-                    raise ConvergenceError(
-                        f"shell Newton failed at load level {lam:.4g} (|r| = {rn:.3e})",
-                        iterations=stats["iterations"], residual=rn,
-                    )
-    U = float(fns.energy(jnp.asarray(u), params))
-    x = positions(system, jnp.asarray(u))
-    total = time.perf_counter() - t_start
-    timings = (
-        ("assembly", stats["assembly"]),
-        ("factorisation", stats["factorisation"]),
-        ("line_search", stats["line_search"]),
-        ("total", total),
-    )
+        u0 = jnp.zeros(system.n_free)
+    t_newton = time.perf_counter()
+    u, info = _equilibrium_jit(system, params, u0, options)
+    iterations, levels = int(info.iterations), 1
+    if options.verbose:
+        print(f"  shell Newton: {iterations} steps, |r| {float(info.residual_norm):.3e}, "
+              f"converged {bool(info.converged)}")
+    if not bool(info.converged):
+        u, info, levels, more = continuation(system, params, options)
+        iterations += more
+    t_done = time.perf_counter()
     return ShellSolution(
-        x=x, u=jnp.asarray(u), iterations=stats["iterations"], residual_norm=rn, energy=U, converged=True,
-        load_steps=levels, load_path="follower" if system.follower else "conservative", timings=timings,
+        x=positions(system, u), u=u, iterations=iterations, residual_norm=float(info.residual_norm),
+        energy=float(_energy_jit(system, u, params)), load_steps=levels,
+        load_path="follower" if params.follower else "conservative",
+        timings=(("setup", t_newton - t_start), ("newton", t_done - t_newton), ("total", time.perf_counter() - t_start)),
     )

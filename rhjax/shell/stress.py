@@ -17,11 +17,28 @@ Eigenvectors are ill-defined at isotropic points; use `rhjax.analysis.alignment`
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 
+from .assembly import ShellSystem
 from .energy import ShellMaterial, _cross, _dot, deformation_gradient, lame_plane_stress, membrane_strain
 
-__all__ = ["MembraneStress", "membrane_stresses", "principal_2x2"]
+
+__all__ = ["MembraneStress", "TangentStress", "membrane_stresses", "principal_2x2", "tangent_stress"]
+
+
+class TangentStress(eqx.Module):
+    """Membrane stress components per element (element axis last), from `tangent_stress`.
+
+    `S = (s11, s12, s22)`: 2nd Piola-Kirchhoff in the reference frame; `sigma = (c11, c12, c22)`: Cauchy in
+    the orthonormal deformed tangent basis `t1` (along r_,x), `t2 = n × t1`; `t1, t2, n`: `(3, T)`.
+    """
+
+    S: tuple
+    sigma: tuple
+    t1: jax.Array
+    t2: jax.Array
+    n: jax.Array
 
 
 class MembraneStress(eqx.Module):
@@ -46,14 +63,16 @@ def principal_2x2(a11, a12, a22):
     return m + d, m - d, phi
 
 
-def _components(x, tri, geom_dm_inv, material: ShellMaterial):
+def tangent_stress(system: ShellSystem, x, material: ShellMaterial) -> TangentStress:
+    """Membrane stresses of every element of `system` at deformed positions `x (N, 3)` (pure, jittable,
+    differentiable in `x`, the material and the system's reference geometry `geom.dm_inv`).
+
+    `material` fields are scalars or per-element `(T,)`.
+    """
+    tri = system.triangles
     q0, q1, q2 = (x[tri[:, k]].T for k in range(3))  # (3, T)
-
-    class _G:  # minimal duck-typed geometry for deformation_gradient / membrane_strain
-        dm_inv = geom_dm_inv
-
-    fx, fy = deformation_gradient(q0, q1, q2, _G)
-    e11, e12, e22 = membrane_strain(q0, q1, q2, _G)
+    fx, fy = deformation_gradient(q0, q1, q2, system.geom)
+    e11, e12, e22 = membrane_strain(q0, q1, q2, system.geom)
     lam, mu = lame_plane_stress(material.E, material.nu)
     tr = e11 + e22
     s11, s12, s22 = lam * tr + 2 * mu * e11, 2 * mu * e12, lam * tr + 2 * mu * e22
@@ -61,28 +80,22 @@ def _components(x, tri, geom_dm_inv, material: ShellMaterial):
     n = n / jnp.sqrt(_dot(n, n))[None]
     t1 = fx / jnp.sqrt(_dot(fx, fx))[None]
     t2 = _cross(n, t1)
-    # F in the tangent basis: [[t1·fx, t1·fy], [0, t2·fy]] (t2·fx = 0 by construction).
+    # F in the tangent basis: [[t1·fx, t1·fy], [0, t2·fy]] (t2·fx = 0 by construction); σ_t = F2 S F2ᵀ / J.
     f11, f12, f22 = _dot(t1, fx), _dot(t1, fy), _dot(t2, fy)
     J = f11 * f22
-    # σ_t = F2 S F2ᵀ / J
     g11 = f11 * s11 + f12 * s12
     g12 = f11 * s12 + f12 * s22
-    g21 = f22 * s12
     g22 = f22 * s22
     c11 = (g11 * f11 + g12 * f12) / J
     c12 = (g12 * f22) / J
     c22 = (g22 * f22) / J
-    del g21
-    return (s11, s12, s22), (c11, c12, c22), t1, t2, n
+    return TangentStress((s11, s12, s22), (c11, c12, c22), t1, t2, n)
 
 
-def membrane_stresses(mesh, x, material: ShellMaterial) -> MembraneStress:
-    """Membrane stresses of every triangle of `mesh` at deformed positions `x (N, 3)` (jittable in x)."""
-    from .energy import build_geometry  # noqa: PLC0415  (host-side, cached by caller if needed)
-
-    geom = build_geometry(mesh)
-    x = jnp.asarray(x)
-    (s11, s12, s22), (c11, c12, c22), t1, t2, n = _components(x, jnp.asarray(mesh.triangles), geom.dm_inv, material)
+def membrane_stresses(system: ShellSystem, x, material: ShellMaterial) -> MembraneStress:
+    """`tangent_stress` as tensors, principal values and directions, element axis first (jittable in x)."""
+    ts = tangent_stress(system, jnp.asarray(x), material)
+    (s11, s12, s22), (c11, c12, c22), t1, t2, n = ts.S, ts.sigma, ts.t1, ts.t2, ts.n
     T = s11.shape[0]
     S = jnp.stack([jnp.stack([s11, s12], -1), jnp.stack([s12, s22], -1)], -2)
     st = jnp.stack([jnp.stack([c11, c12], -1), jnp.stack([c12, c22], -1)], -2)
