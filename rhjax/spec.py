@@ -73,10 +73,14 @@ class ParamSpec:
 
 
 def _as_float_array(v):
-    # Keep tracers and arrays as they are (vmap/grad pass them); Python numbers become f64 0-d arrays.
+    # Keep tracers as they are (vmap/grad pass them); numbers and arrays become f64 arrays. A value that is
+    # not a number at all is kept too, so that `check_params` refuses it naming the parameter and its range.
     if isinstance(v, jax.core.Tracer):
         return v
-    return jnp.asarray(v, dtype=float)
+    try:
+        return jnp.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        return v
 
 
 def param(default: float, unit: str, description: str, *, lo: float | None = None, hi: float | None = None,

@@ -365,9 +365,10 @@ def test_solve_rop_initial_state_values(cell, kwargs, message):
 # ---------------------------------------------------------- a time step beyond the RK4 limit (CLI-reachable)
 
 
-def test_cli_dt_beyond_rk4_limit_exits_2_without_traceback():
+def test_cli_dt_beyond_rk4_limit_exits_2_without_traceback(tmp_path):
+    # (the output is checked before the run: it must be writable for the run to start and meet the step check)
     _assert_cli_error(_cli("run", "fig2b", "--no-figure", "--set", "dt=100", "--set", "n_compartments=40",
-                           "--set", "aspect=2", "--out", "/dev/null/x.h5"),
+                           "--set", "aspect=2", "--out", str(tmp_path / "x.h5")),
                       r"RK4 step dt=100 is beyond the stability limit .* so dt must be ≤ [0-9.]+")
 
 
@@ -376,3 +377,48 @@ def test_dt_beyond_rk4_limit_in_api(cell):
 
     with pytest.raises(StabilityError, match=r"RK4 step dt=1000 is beyond the stability limit dt·λ_max ≤ 2.785"):
         solve_rop(cell, 1.2, RopParams(), dt=1000.0, t_max=1.0)
+
+
+# ------------------------------------------------------------------------- read-outs that cannot lie (issue 14)
+
+
+def test_a_weakly_modulated_field_has_no_peak():
+    """Constant auxin 0.5, D2 = 1e-6, k1 = 1000: Ra varies by ~40 % (max/min 1.4); that is no patch."""
+    res = run_scene("fig2b", {"t": 0.05, "D2": 1e-6, "k1": 1000.0, "n_compartments": 60, "aspect": 2.0})
+    ra = res.groups["rop"]["Ra"]
+    assert res.metrics["converged"] == 1.0 and 1.1 < ra.max() / ra.min() < 2.0
+    assert res.metrics["rop_peaks"] == 0
+
+
+def test_nan_in_a_field_is_an_error_not_a_read_out(cell):
+    from rhjax.analysis.peaks import find_peaks, rop_metrics
+
+    ra = np.linspace(0.1, 5.0, cell.n)
+    ra[7] = NAN
+    with pytest.raises(ParameterError, match=r"field 'Ra' holds 1 NaN/Inf values \(first at compartment 7\)"):
+        find_peaks(cell, ra)
+    with pytest.raises(ParameterError, match=r"field 'auxin' holds 40 NaN/Inf values"):
+        rop_metrics(cell, np.linspace(0.1, 5.0, cell.n), None, np.full(cell.n, NAN))
+
+
+def test_scene_with_a_nan_field_raises_naming_it(monkeypatch):
+    import rhjax.scenes.rop as rop_scenes
+    from rhjax.errors import ConvergenceError
+
+    real = rop_scenes.rop_fields
+
+    def poisoned(scene, p):
+        mesh, auxin, sol = real(scene, p)
+        return mesh, np.where(np.arange(mesh.n) == 3, NAN, np.asarray(auxin)), sol
+
+    monkeypatch.setattr(rop_scenes, "rop_fields", poisoned)
+    with pytest.raises((ConvergenceError, ParameterError), match=r"'auxin'.* NaN"):
+        run_scene("fig2b", {"t_max": 5.0, "n_compartments": 40, "aspect": 2.0})
+
+
+def test_cli_run_stopped_at_t_max_exits_1_saying_so(tmp_path):
+    proc = _cli("run", "fig2a", "--no-figure", "--set", "t_max=10", "--set", "n_compartments=40", "--set", "aspect=2",
+                "--out", str(tmp_path / "a.h5"))
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert "rhjax: error: fig2a did not converge: no steady state by t_max = 10 s" in proc.stderr
+    assert (tmp_path / "a.h5").exists()

@@ -53,16 +53,29 @@ def peak_prominences(mesh: CellMesh, field) -> tuple[np.ndarray, np.ndarray]:
     return idx, np.array([prom[k] for k in idx])
 
 
-def find_peaks(mesh: CellMesh, Ra, prominence: float = 0.1, flat_tol: float = 1e-3) -> np.ndarray:
+def finite_field(name: str, field) -> np.ndarray:
+    """`field` as a float array, or `ParameterError` if it holds NaN or Inf: no read-out of a failed solve."""
+    u = np.asarray(field, dtype=float)
+    bad = ~np.isfinite(u)
+    if bad.any():
+        raise ParameterError(f"field '{name}' holds {int(bad.sum())} NaN/Inf values (first at compartment "
+                             f"{int(np.flatnonzero(bad.ravel())[0])}): no read-out of a failed solve")
+    return u
+
+
+def find_peaks(mesh: CellMesh, Ra, prominence: float = 0.1, flat_tol: float = 0.5) -> np.ndarray:
     """Indices of distinct peaks of `Ra`, highest first.
 
     A peak is a local maximum over the compartment graph whose topographic prominence
-    (`peak_prominences`) is at least `prominence × (max Ra − min Ra)`. A field whose range is below
-    `flat_tol × max|Ra|` has no peaks ("low activation throughout", paper Fig 2B).
+    (`peak_prominences`) is at least `prominence × (max Ra − min Ra)`. A field needs a contrast to have
+    peaks at all: when its relative range `(max Ra − min Ra) / max|Ra|` is below `flat_tol` (default 0.5:
+    the highest compartment less than twice the lowest) it has none ("low activation throughout", paper
+    Fig 2B): a 17–36 % modulation is not a patch. The paper's patches have max/min ≈ 330–390.
+    A field with NaN or Inf is refused (`ParameterError`).
     """
     prominence = check_real("prominence", prominence, 0.0, 1.0, lo_open=True)
-    flat_tol = check_real("flat_tol", flat_tol, 0.0)
-    u = np.asarray(Ra, dtype=float)
+    flat_tol = check_real("flat_tol", flat_tol, 0.0, 1.0)
+    u = finite_field("Ra", Ra)
     span = u.max() - u.min()
     if span <= flat_tol * np.abs(u).max():
         return np.zeros(0, dtype=np.int64)
@@ -96,7 +109,7 @@ def rop_metrics(mesh: CellMesh, Ra, Ri, auxin, sol=None, params=None, *, promine
     """
     del Ri  # part of the contract for future metrics; the current ones read Ra only
     peaks = find_peaks(mesh, Ra, prominence)
-    A = np.broadcast_to(np.asarray(auxin, dtype=float), (mesh.n,))
+    A = np.broadcast_to(finite_field("auxin", auxin), (mesh.n,))
     if peaks.size:
         x, y = mesh.centroids[peaks[0]]
         axial, lateral = x / mesh.length, y / mesh.width
