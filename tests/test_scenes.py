@@ -36,7 +36,7 @@ def test_unknown_parameter_lists_valid_names():
         ("k2", r"--set expects NAME=VALUE"),
         ("k2=abc", r"parameter 'k2': cannot read 'abc' as float"),
         ("k2=-1", r"parameter 'k2' = -1: must be in \[0, inf\)"),
-        ("q=0", r"parameter 'q' = 0: must be in \(0, inf\)"),
+        ("r=0", r"parameter 'r' = 0: must be in \(0, inf\)"),
         ("k2=nan", r"parameter 'k2' = nan: must be finite"),
         ("n_compartments=2.5", r"parameter 'n_compartments': cannot read '2.5' as int"),
         ("n_compartments=5", r"parameter 'n_compartments' = 5: must be an integer in \[20, 20000\]"),
@@ -46,3 +46,11 @@ def test_unknown_parameter_lists_valid_names():
 def test_malformed_overrides_name_parameter_and_range(item, message):
     with pytest.raises(ParameterError, match=message):
         get_scene("fig2a").parse_overrides([item])
+
+
+def test_constant_auxin_needs_degradation():
+    """q = 0 is allowed where auxin is transported to a sink; with constant auxin A = t/q it is refused."""
+    from rhjax.scenes.run import run_scene
+
+    with pytest.raises(ParameterError, match=r"parameter 'q' = 0: scene 'fig2c' has constant auxin A = t/q"):
+        run_scene("fig2c", {"q": 0.0})

@@ -239,16 +239,14 @@ def _model_specs(kind: str) -> dict[str, ParamSpec]:
         from ..rop.auxin import AuxinParams
         from ..rop.model import RopParams
 
-        declared = {**specs(AuxinParams), **specs(RopParams)}
-    elif kind == "shell":
+        return {**specs(AuxinParams), **specs(RopParams)}
+    if kind == "shell":
         from ..wall import WallParams
 
-        declared = specs(WallParams)
-    else:
-        from ..coupled import CoupledParams
+        return specs(WallParams)
+    from ..coupled import CoupledParams
 
-        declared = specs(CoupledParams)
-    return {**{k: v for k, v in _UNDECLARED.get(kind, {}).items() if k not in declared}, **declared}
+    return specs(CoupledParams)
 
 
 def kind_specs(kind: str) -> dict[str, ParamSpec]:
@@ -259,33 +257,6 @@ def kind_specs(kind: str) -> dict[str, ParamSpec]:
         raise ParameterError(f"unknown scene kind '{kind}'; known kinds: {', '.join(settings)}")
     return {**_model_specs(kind), **settings[kind]}
 
-
-# TRANSITION (issue 11): the specs of model parameters whose class does not yet declare them with
-# `rhjax.spec.param`; each entry disappears as soon as its class declares it (`_model_specs`).
-_UNDECLARED: dict[str, dict[str, ParamSpec]] = {
-    "shell": {
-        "E": ParamSpec(100.0, "MPa", "Young's modulus of the wall", **_POS),
-        "E_ratio": ParamSpec(1.0, "1", "patch / wall Young's modulus (0.7 soft, 1.3 stiff in the paper)",
-                             lo=1e-3, hi=1e3),
-        "nu": ParamSpec(0.2, "1", "Poisson ratio", lo=-1.0, hi=0.5, lo_open=True, hi_open=True),
-        "thickness": ParamSpec(0.5, "µm", "wall thickness", lo=1e-3, hi=100.0),
-        "turgor": ParamSpec(0.2, "MPa", "turgor pressure", **_POS),
-        "P_ratio": ParamSpec(1.0, "1", "patch / wall pressure ratio (2 = the paper's 0.4 vs 0.2 MPa)", lo=1e-3, hi=1e3),
-    },
-    "coupled": {
-        "s_in": ParamSpec(0.25, "conc/s", "auxin production at the basal source", **_NONNEG),
-        "k2": ParamSpec(0.015, "1/(conc^3 s)", "auxin-dependent ROP auto-activation", **_NONNEG),
-        "Ra_half": ParamSpec(5.0, "conc", "coupling law: active ROP at which the switch s is 1/2", **_POS),
-        "Ra_width": ParamSpec(0.5, "conc", "coupling law: width of the sigmoid switch s", **_POS),
-        "E_ratio": ParamSpec(1.0, "1", "Young's modulus where s = 1 / background (E = E0 (1 + (E_ratio - 1) s))",
-                             lo=1e-3, hi=1e3),
-        "P_ratio": ParamSpec(1.0, "1", "turgor where s = 1 / background turgor", lo=1e-3, hi=1e3),
-        "E": ParamSpec(100.0, "MPa", "background Young's modulus", **_POS),
-        "turgor": ParamSpec(0.2, "MPa", "background turgor (load = turgor - 1 atm)", **_POS),
-        "nu": ParamSpec(0.2, "1", "Poisson ratio", lo=-1.0, hi=0.5, lo_open=True, hi_open=True),
-        "thickness": ParamSpec(0.5, "µm", "wall thickness", lo=1e-3, hi=100.0),
-    },
-}
 
 _COUPLED = frozenset({"auxin_transport", "rop", "shell", "coupling"})
 _COUPLED_QUICK = dict(h=4.0, grading=2.0)

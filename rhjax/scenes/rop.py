@@ -11,6 +11,7 @@ import warnings
 
 import numpy as np
 
+from ..errors import ParameterError
 from ..spec import from_values
 from .result import SceneResult
 
@@ -44,6 +45,8 @@ def rop_fields(scene, p):
     from ..rop.model import RopParams
     from ..rop.solve import solve_rop
 
+    if "auxin_transport" not in scene.effects and p["q"] == 0:
+        raise ParameterError(f"parameter 'q' = 0: scene '{scene.name}' has constant auxin A = t/q, so q must be > 0")
     mesh = cell_mesh(n_compartments=p["n_compartments"], aspect=p["aspect"], seed=p["mesh_seed"])
     if "auxin_transport" in scene.effects:
         # looked up on the module at call time, so the tests can count calls (tests/test_scene_effects.py)
