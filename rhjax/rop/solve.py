@@ -33,7 +33,7 @@ from ..mesh.cell import CellMesh
 from .model import RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_system, rop_vector_field
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
 
-__all__ = ["SOLVERS", "RopSolution", "newton_polish", "rop_steady_state_newton", "solve_rop"]
+__all__ = ["SOLVERS", "RopSolution", "SteadyState", "newton_polish", "rop_steady_state_newton", "solve_rop"]
 
 
 class RopSolution(eqx.Module):
@@ -189,17 +189,30 @@ def newton_polish(system: RopSystem, y, steady_tol: float):
     return (z[:n], z[n:]), res
 
 
+class SteadyState(eqx.Module):
+    """diffrax `Event` condition: `max|f(y)| < tol · max|y|` (the module docstring's criterion), `f` the full
+    right-hand side as the solver sees it (`solver.func`). `tol` is an array, so a new value compiles nothing
+    (`diffrax.steady_state_event` builds a fresh closure per call, which `eqx.filter_jit` would recompile)."""
+
+    tol: jax.Array
+
+    def __call__(self, t, y, args, *, terms, solver, **kwargs):
+        return max_abs(solver.func(terms, t, y, args)) < self.tol * max_abs(y)
+
+
 def _solve_diffrax(system, y0, solver, dt, lam, rtol, atol, steady_tol, t_max, max_steps):
     term = diffrax.ODETerm(rop_vector_field)
-    event = diffrax.Event(diffrax.steady_state_event(rtol=steady_tol, atol=0.0, norm=max_abs))
+    event = diffrax.Event(SteadyState(jnp.asarray(steady_tol, dtype=float)))
     if solver == "rk4-diffrax":
         dt = check_rk4_step(dt, lam, _ROP)
         slv, ctrl = RK4(), diffrax.ConstantStepSize()
     else:
         slv = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "kvaerno5": diffrax.Kvaerno5}[solver]()
-        ctrl = diffrax.PIDController(rtol=rtol, atol=atol, pcoeff=0.3, icoeff=0.4, norm=max_abs)
+        ctrl = diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
+                                     pcoeff=0.3, icoeff=0.4, norm=max_abs)
         dt = RK4_STABILITY / lam if dt is None else dt
-    sol = _diffeqsolve(term, slv, ctrl, event, y0, system, dt, t_max, max_steps)
+    sol = _diffeqsolve(term, slv, ctrl, event, y0, system, jnp.asarray(dt, dtype=float),
+                       jnp.asarray(t_max, dtype=float), max_steps)
     y = tuple(u[-1] for u in sol.ys)
     res = relative_residual(rop_vector_field(0.0, y, system), y)
     return y, sol.ts[-1], res, sol.stats["num_accepted_steps"]

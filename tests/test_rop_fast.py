@@ -1,0 +1,60 @@
+"""The ROP solver compiles once per mesh: parameters, step, tolerances, time limit and seed are traced."""
+
+import contextlib
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from rhjax.mesh.cell import cell_mesh
+from rhjax.rop import RopParams, solve_rop
+
+_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/backend_compile_duration")
+
+
+@contextlib.contextmanager
+def count_compiles():
+    """`{event: count}` of JAX traces and backend compiles inside the block (a persistent-cache hit still
+    traces, so a recompile cannot hide behind the cache)."""
+    counts = {e: 0 for e in _EVENTS}
+
+    def listener(event, duration, **kwargs):
+        if event in counts:
+            counts[event] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        yield counts
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+
+
+@pytest.fixture(scope="module")
+def small():
+    mesh = cell_mesh(n_compartments=40, aspect=2.0)
+    return mesh, solve_rop(mesh, 1.2)
+
+
+def test_no_recompile_for_new_values(small):
+    mesh, ref = small
+    assert ref.converged and ref.polished
+    with count_compiles() as n:  # the counter sees a new program
+        jax.jit(lambda x: x * 3.0 + 1.0)(jnp.ones(7))
+    assert n["/jax/core/compile/jaxpr_trace_duration"] >= 1
+    near = (ref.Ra * 1.001, ref.Ri)  # RK4 reaches polish_tol quickly, then Newton and the stability check run
+    solve_rop(mesh, 1.2, y0=near)  # warm: every program of the polished path compiled
+    solve_rop(mesh, 1.2, t_max=5.0)  # and of the unpolished one
+    calls = [
+        dict(params=RopParams(k2=0.0151), y0=near),
+        dict(params=RopParams(k2=0.0149, D2=0.9, c=0.11), y0=near),
+        dict(dt=0.5 * ref.t_equilibrium / ref.n_steps, y0=near),
+        dict(steady_tol=3e-9, polish_tol=2e-5, y0=near),
+        dict(t_max=7.0),
+        dict(seed=3, t_max=5.0),
+        dict(seed=4, noise=0.02, t_max=6.0),
+    ]
+    for kw in calls:
+        with count_compiles() as n:
+            sol = solve_rop(mesh, kw.pop("auxin", 1.2), **kw)
+        assert bool(jnp.all(jnp.isfinite(sol.Ra))) and sol.polished == ("y0" in kw)
+        assert n == {e: 0 for e in _EVENTS}, (kw, n)
