@@ -6,8 +6,8 @@ one adjoint solve) → a smooth patch position (Ra⁴-weighted axial centroid, `
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import pytest
+from helpers import fd_check
 
 from rhjax.rop import AuxinParams, auxin_equilibrium
 from rhjax.mesh.cell import cell_mesh
@@ -43,9 +43,5 @@ def test_rop_gradients_match_central_differences(setup):
     f = lambda th: patch_position(mesh, y0, th)  # noqa: E731
     x0, g = jax.value_and_grad(f)(theta)
     assert float(x0) == pytest.approx(float(f(theta)), rel=1e-12)
-    for k in NAMES:
-        h = STEPS[k]
-        fd = (float(f({**theta, k: theta[k] + h})) - float(f({**theta, k: theta[k] - h}))) / (2 * h)
-        rel = abs(float(g[k]) - fd) / abs(fd)
-        print(f"{k:6s} implicit {float(g[k]): .10e}  fd {fd: .10e}  rel {rel:.2e}")
-        assert np.isfinite(float(g[k])) and rel <= 1e-5, (k, float(g[k]), fd)
+    for k, (ga, fd, rel) in fd_check(f, theta, eps=STEPS, names=NAMES, rtol=1e-5, derivative=g).items():
+        print(f"{k:6s} implicit {ga: .10e}  fd {fd: .10e}  rel {rel:.2e}")

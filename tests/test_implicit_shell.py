@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import fd_check
 
 from rhjax.errors import ConvergenceError, ParameterError
 from rhjax.wall import PARAM_NAMES, wall_model
@@ -20,17 +21,9 @@ def model():
 def _fd_errors(model, theta):
     a, g, u, info = model.alignment_and_grad(theta)
     assert bool(info.converged)
-    errs = {}
-    for name in PARAM_NAMES:
-        h = FD_STEPS[name]
-        x = float(getattr(theta, name))
-        # FD values from the same compiled program as the gradient (one compile for the file)
-        ap = model.alignment_and_grad(theta.replace(**{name: x + h}), u)[0]
-        am = model.alignment_and_grad(theta.replace(**{name: x - h}), u)[0]
-        fd = (ap - am) / (2 * h)
-        ga = float(getattr(g, name))
-        errs[name] = (ga, fd, abs(ga - fd) / max(abs(fd), 1e-12))
-    return a, g, errs
+    # FD values from the same compiled program as the gradient (one compile for the file)
+    f = lambda th: model.alignment_and_grad(th, u)[0]  # noqa: E731
+    return a, g, fd_check(f, theta, eps=FD_STEPS, names=PARAM_NAMES, rtol=1e-5, derivative=g)
 
 
 def test_value_of_the_paper_point(model):
@@ -45,9 +38,6 @@ def test_gradients_match_central_differences(model, ratios):
     a, g, errs = _fd_errors(model, theta)
     for name, (ga, fd, rel) in errs.items():
         print(f"{ratios} {name:10s} implicit {ga: .10e}  fd {fd: .10e}  rel {rel:.2e}")
-    assert all(np.isfinite(float(getattr(g, n))) for n in PARAM_NAMES)
-    for name, (ga, fd, rel) in errs.items():
-        assert rel <= 1e-5, (name, ga, fd, rel)
 
 
 @pytest.mark.slow  # a second model compiles its own Newton (~30 s)
