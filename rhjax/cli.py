@@ -203,11 +203,12 @@ def _cmd_threshold(args) -> int:
 
 
 def _cmd_scan(args) -> int:
-    from .scan import run_scan
+    from .scan import check_grid, run_scan
     from .spec import specs
     from .wall import shell_point_fn
 
     axes = {"E_ratio": _ratios(args, "E_ratio", "e_ratio"), "P_ratio": _ratios(args, "P_ratio", "p_ratio")}
+    check_grid(axes)  # before the wall model is built
     batch_size = check_int("batch-size", args.batch_size, 1, 4096)
     model, base, fixed = _model_and_base(args)
     # The ratios act independently (E_ratio on the material, P_ratio on the load): checking each axis

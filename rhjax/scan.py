@@ -74,6 +74,16 @@ def _signature(name: str, axes: Mapping[str, np.ndarray], attrs: Mapping[str, ob
 MAX_POINTS = 10_000_000
 
 
+def check_grid(axes: Mapping[str, np.ndarray]) -> tuple[tuple[int, ...], int]:
+    """`(shape, number of points)` of the grid, or `ParameterError` when it exceeds `MAX_POINTS`."""
+    shape = tuple(len(v) for v in axes.values())
+    n = int(np.prod(shape, dtype=float))
+    if n > MAX_POINTS:
+        raise ParameterError(f"scan grid of {' x '.join(map(str, shape))} = {n:.3g} points: more than {MAX_POINTS:.0e}; "
+                             "split it into several scans")
+    return shape, n
+
+
 def run_scan(
     name: str,
     point_fn: Callable,
@@ -112,11 +122,7 @@ def run_scan(
         v = np.asarray(v, float)
         if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)):
             raise ParameterError(f"scan axis '{k}': must be a non-empty 1-D array of finite values")
-    shape = tuple(len(v) for v in axes.values())
-    n = int(np.prod(shape, dtype=float))
-    if n > MAX_POINTS:
-        raise ParameterError(f"scan grid of {' x '.join(map(str, shape))} = {n:.3g} points: more than {MAX_POINTS:.0e}; "
-                             "split it into several scans")
+    shape, n = check_grid(axes)
     n_dev = jax.device_count() if shard else 1
     # A batch is allocated (and computed) whole: never much larger than the grid. Capped at the power of two
     # above the grid size, so small grids of different sizes still share one compiled batch size.

@@ -169,6 +169,9 @@ def test_run_checks_its_outputs_before_running(tmp_path, out, message):
      r"parameter 'P_ratio' = 2000: must be in \[0.001, 1000\]"),
     (("scan", "--e-ratio", "0.5:1:3", "--p-ratio", "1:2:3", "--out", "s.h5", "--batch-size", "0"),
      r"parameter 'batch-size' = 0: must be an integer in \[1, 4096\]"),
+    (("scan", "--e-ratio", "0.5:1:100000", "--p-ratio", "1:2:100000", "--out", "s.h5"),
+     r"scan grid of 100000 x 100000 = 1e\+10 points: more than 1e\+07; split it"),
+    (("reproduce", "--out", "/proc/out"), r"cannot write /proc/out/report.md: "),
 ])
 def test_threshold_and_scan_options_use_the_parameter_specs(tmp_path, args, message):
     import re

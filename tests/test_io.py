@@ -171,3 +171,26 @@ def test_one_writer_per_file_second_process_refused_with_the_holders_pid(tmp_pat
     with exclusive(path):  # the killed holder's lock is taken over
         assert (tmp_path / "scan.h5.lock").read_text().strip() == str(os.getpid())
     assert not (tmp_path / "scan.h5.lock").exists()
+
+
+def test_sigkill_while_a_figure_is_written_keeps_the_old_figure(tmp_path):
+    """Every output (PNG, VTU, report) goes through `atomic_path`: a kill mid-write keeps the earlier file, and
+    the next write removes the killed writer's temporary."""
+    from rhjax.io import atomic_path
+
+    png = tmp_path / "fig.png"
+    png.write_bytes(b"old figure")
+    script = textwrap.dedent(f"""
+        import os, signal
+        from rhjax.io import atomic_path
+        with atomic_path({str(png)!r}) as tmp:
+            tmp.write_bytes(b"half a new fig")
+            os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True)
+    assert proc.returncode == -signal.SIGKILL
+    assert png.read_bytes() == b"old figure"
+    assert len(list(tmp_path.glob(".fig.png.*.tmp.png"))) == 1
+    with atomic_path(png) as tmp:
+        tmp.write_bytes(b"new figure")
+    assert png.read_bytes() == b"new figure" and sorted(os.listdir(tmp_path)) == ["fig.png"]
