@@ -53,8 +53,16 @@ class Laplacian(eqx.Module):
         return scipy.sparse.diags(1.0 / np.asarray(self.area)) @ (-self.stiffness_scipy())
 
     def to_dense(self) -> jax.Array:
-        """The operator as a dense `(N, N)` array (for small meshes and direct solves)."""
-        return jnp.asarray(self.to_scipy().toarray())
+        """The operator as a dense `(N, N)` array (for small meshes and direct solves).
+
+        Built with jax scatters, not scipy, so it also works when the mesh arrays are traced (a mesh held by an
+        `eqx.Module` passed through `eqx.filter_jit`); equal to `to_scipy().toarray()`.
+        """
+        w = self.weight
+        K = jnp.zeros((self.n, self.n), dtype=w.dtype)
+        K = K.at[self.i, self.j].add(-w).at[self.j, self.i].add(-w)
+        K = K - jnp.diag(jnp.sum(K, axis=1))
+        return -K / self.area[:, None]
 
     def lambda_max(self) -> float:
         """Largest eigenvalue magnitude of `-Δ` (real, since `Δ` is similar to a symmetric matrix).
