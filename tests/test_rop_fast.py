@@ -58,3 +58,37 @@ def test_no_recompile_for_new_values(small):
             sol = solve_rop(mesh, kw.pop("auxin", 1.2), **kw)
         assert bool(jnp.all(jnp.isfinite(sol.Ra))) and sol.polished == ("y0" in kw)
         assert n == {e: 0 for e in _EVENTS}, (kw, n)
+
+
+def test_etdrk4_compiles_once_and_matches_rk4(small):
+    mesh, ref = small
+    sol = solve_rop(mesh, 1.2, solver="etdrk4")
+    assert sol.converged and sol.polished and sol.max_growth < 0
+    assert float(jnp.max(jnp.abs(sol.Ra - ref.Ra))) <= 1e-8 * float(jnp.max(ref.Ra))
+    with count_compiles() as n:
+        s2 = solve_rop(mesh, 1.2, RopParams(k2=0.0151), solver="etdrk4", rtol=2e-6, t_max=9e4)
+    assert s2.polished and n == {e: 0 for e in _EVENTS}, n
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["fig2a", "fig2b", "fig2c", "fig2d"])
+def test_etdrk4_lands_on_the_fine_rk4_equilibrium(name):
+    """Equilibria are not unique, so the fast path must follow the trajectory into the same basin: on every ROP
+    scene its polished equilibrium equals that of RK4 at half the default step, and is linearly stable."""
+    from rhjax.rop import AuxinParams, auxin_equilibrium, rop_lambda_max, rop_system, initial_state
+    from rhjax.rop.rk4 import RK4_STABILITY
+    from rhjax.scenes.registry import get_scene
+    from rhjax.spec import from_values
+
+    p = get_scene(name).resolve()
+    mesh = cell_mesh(n_compartments=p["n_compartments"], aspect=p["aspect"], seed=p["mesh_seed"])
+    A = auxin_equilibrium(mesh, from_values(AuxinParams, p))
+    P = from_values(RopParams, p)
+    lam = rop_lambda_max(rop_system(mesh, A, P), initial_state(mesh, A, P))
+    fine = solve_rop(mesh, A, P, dt=0.4 * RK4_STABILITY / lam, t_max=p["t_max"])
+    fast = solve_rop(mesh, A, P, solver="etdrk4", t_max=p["t_max"])
+    rel = float(jnp.linalg.norm(fast.Ra - fine.Ra) / jnp.linalg.norm(fine.Ra))
+    print(f"{name}: fine RK4 {fine.n_steps} steps {fine.wall_time:.1f}s, ETDRK4 {fast.n_steps} steps "
+          f"{fast.wall_time:.1f}s, |dRa|/|Ra| {rel:.1e}, growth {fast.max_growth:.2e}")
+    assert fine.polished and fast.polished and fast.residual <= 1e-8
+    assert rel <= 1e-8 and fast.max_growth < 0

@@ -1,8 +1,8 @@
 """The molecular model: auxin (Eq 1) and ROP (Eqs 2–3) on a compartment mesh.
 
 Layers, each importing only the ones above it: `transport` (the finite-volume Laplacian), `rk4` (the
-classical RK4 pieces), `auxin` (Eq 1), `model` (ROP parameters, vector field, Jacobian), `solve`
-(`solve_rop` and the Newton polish).
+classical RK4 pieces), `etdrk4` (the diagonalised Laplacian and the exponential ETDRK4 diffrax solver),
+`auxin` (Eq 1), `model` (ROP parameters, vector field, Jacobian), `solve` (`solve_rop` and the Newton polish).
 """
 
 from .auxin import AuxinParams as AuxinParams
@@ -10,6 +10,10 @@ from .auxin import auxin_equilibrium as auxin_equilibrium
 from .auxin import auxin_operator as auxin_operator
 from .auxin import auxin_time_stepped as auxin_time_stepped
 from .auxin import is_constant as is_constant
+from .etdrk4 import ETDRK4 as ETDRK4
+from .etdrk4 import SpectralDiffusion as SpectralDiffusion
+from .etdrk4 import phi_functions as phi_functions
+from .etdrk4 import spectral_diffusion as spectral_diffusion
 from .model import RopParams as RopParams
 from .model import RopSystem as RopSystem
 from .model import initial_state as initial_state
@@ -29,6 +33,7 @@ from .rk4 import rk4_step as rk4_step
 from .rk4 import rk4_until_steady as rk4_until_steady
 from .solve import SOLVERS as SOLVERS
 from .solve import RopSolution as RopSolution
+from .solve import SteadyState as SteadyState
 from .solve import newton_polish as newton_polish
 from .solve import rop_steady_state_newton as rop_steady_state_newton
 from .solve import solve_rop as solve_rop

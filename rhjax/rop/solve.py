@@ -30,7 +30,9 @@ import numpy as np
 
 from ..errors import ConvergenceError, ParameterError, StabilityError, check_array, check_choice, check_int, check_real
 from ..mesh.cell import CellMesh
-from .model import RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_system, rop_vector_field
+from .etdrk4 import ETDRK4, spectral_diffusion
+from .model import (RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction, rop_system,
+                    rop_vector_field)
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
 
 __all__ = ["SOLVERS", "RopSolution", "SteadyState", "newton_polish", "rop_steady_state_newton", "solve_rop"]
@@ -61,7 +63,7 @@ class RopSolution(eqx.Module):
     max_growth: float = float("nan")
 
 
-SOLVERS = ("rk4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno5")
+SOLVERS = ("rk4", "etdrk4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno5")
 _ROP = "the ROP system (D2·λ_max(−Δ) + reaction)"
 
 
@@ -98,21 +100,27 @@ def solve_rop(
     - `auxin`: auxin field `(N,)` (e.g. `auxin_equilibrium(mesh, AuxinParams())`) or a scalar.
     - `params`: `RopParams`.
     - `solver`: `"rk4"` (paper's method: classical RK4, constant step, hand-written `while_loop`
-      testing the steady state every `check_every` steps), `"rk4-diffrax"` (the same scheme through
+      testing the steady state every `check_every` steps), `"etdrk4"` (exponential ETDRK4,
+      `rhjax.rop.etdrk4`: diffusion exact in the eigenbasis of the mesh, reaction explicit, adaptive
+      step with an embedded error estimate; on Fig 2A's cell it is limited by the reaction's own
+      stiffness, ≈ 12/s at the patch, see benchmarks/README.md), `"rk4-diffrax"` (the same RK4 through
       diffrax with a steady-state `Event`), `"tsit5"`, `"dopri5"` (adaptive explicit, PID
       controller), `"kvaerno5"` (adaptive implicit, stiff).
 
     **Other arguments:**
 
     - `dt`: RK4 step; default 0.8× the stability limit `2.785/λ` with λ from `rop_lambda_max` at
-      `y0`; a larger step raises `StabilityError`. For adaptive solvers: the initial step.
-    - `rtol`, `atol`: adaptive step-size tolerances.
+      `y0`; a larger step raises `StabilityError`. For adaptive solvers (`etdrk4` included): the
+      initial step (default `2.785/λ`).
+    - `rtol`, `atol`: adaptive step-size tolerances (`etdrk4`: RMS norm; 1e-6 follows the RK4
+      trajectory into the same basin on every Fig 2 scene, tests/test_rop_fast.py; looser steps sit at
+      the reaction's stability edge and the residual stalls).
     - `steady_tol`: equilibrium when the relative residual (module docstring) is ≤ this.
     - `t_max`: give up at this time; `max_steps`: step cap for diffrax solvers.
     - `y0`: initial `(Ra, Ri)`; default `initial_state(mesh, auxin, params, seed=seed, noise=noise)`.
     - `throw`: raise `ConvergenceError` instead of returning `converged=False`.
-    - `polish`, `polish_tol`, `polish_max_change`: the Newton polish of the module docstring (only
-      for `solver="rk4"`; `polish=False` is plain RK4 to `steady_tol`). No effect when
+    - `polish`, `polish_tol`, `polish_max_change`: the Newton polish of the module docstring (for
+      `solver="rk4"` and `"etdrk4"`; `polish=False` integrates to `steady_tol`). No effect when
       `polish_tol ≤ steady_tol`.
 
     **Returns:** a `RopSolution`. A state that turned non-finite raises `StabilityError`.
@@ -142,12 +150,19 @@ def solve_rop(
 
     tic = time.perf_counter()
     polished, growth = False, float("nan")
-    if solver == "rk4":
-        dt = check_rk4_step(dt, lam, _ROP)
+    if solver in ("rk4", "etdrk4"):
+        if solver == "rk4":
+            dt = check_rk4_step(dt, lam, _ROP)
+            advance = lambda y, tol, t_left: rk4_until_steady(f, y, dt, tol, t_left, check_every)  # noqa: E731
+        else:
+            etd = _etdrk4_solver(system)
+            dt = RK4_STABILITY / lam if dt is None else check_real("dt", dt, 0.0, lo_open=True)
+            advance = lambda y, tol, t_left: _solve_etdrk4(etd, system, y, dt, rtol, atol, tol, t_left,  # noqa: E731
+                                                           max_steps)
         polish_tol = check_real("polish_tol", polish_tol, 0.0, lo_open=True)
         polish_max_change = check_real("polish_max_change", polish_max_change, 0.0, lo_open=True)
         first_tol = max(polish_tol, steady_tol) if polish else steady_tol
-        y, t, res, n = rk4_until_steady(f, y0, dt, first_tol, t_max, check_every)
+        y, t, res, n = advance(y0, first_tol, t_max)
         if first_tol > steady_tol and float(res) <= first_tol:
             y_new, res_new = newton_polish(system, y, steady_tol)
             change = float(jnp.max(jnp.abs(y_new[0] - y[0])) / jnp.max(jnp.abs(y[0])))
@@ -157,7 +172,7 @@ def solve_rop(
             if polished:
                 y, res = y_new, res_new
             else:  # a saddle, a far jump or no convergence: keep stepping, as without the polish
-                y, t2, res, n2 = rk4_until_steady(f, y, dt, steady_tol, t_max - float(t), check_every)
+                y, t2, res, n2 = advance(y, steady_tol, t_max - float(t))
                 t, n = t + t2, n + n2
     else:
         y, t, res, n = _solve_diffrax(system, y0, solver, dt, lam, rtol, atol, steady_tol, t_max, max_steps)
@@ -202,7 +217,6 @@ class SteadyState(eqx.Module):
 
 def _solve_diffrax(system, y0, solver, dt, lam, rtol, atol, steady_tol, t_max, max_steps):
     term = diffrax.ODETerm(rop_vector_field)
-    event = diffrax.Event(SteadyState(jnp.asarray(steady_tol, dtype=float)))
     if solver == "rk4-diffrax":
         dt = check_rk4_step(dt, lam, _ROP)
         slv, ctrl = RK4(), diffrax.ConstantStepSize()
@@ -211,11 +225,17 @@ def _solve_diffrax(system, y0, solver, dt, lam, rtol, atol, steady_tol, t_max, m
         ctrl = diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
                                      pcoeff=0.3, icoeff=0.4, norm=max_abs)
         dt = RK4_STABILITY / lam if dt is None else dt
-    sol = _diffeqsolve(term, slv, ctrl, event, y0, system, jnp.asarray(dt, dtype=float),
+    return _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps)
+
+
+def _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps):
+    """`diffeqsolve` from `y0` until the steady-state criterion `≤ steady_tol` (an `Event`) or `t_max`;
+    `(y, t, residual, accepted steps)`. Every number goes in as an array: new values compile nothing."""
+    event = diffrax.Event(SteadyState(jnp.asarray(steady_tol, dtype=float)))
+    sol = _diffeqsolve(term, slv, ctrl, event, tuple(y0), system, jnp.asarray(dt, dtype=float),
                        jnp.asarray(t_max, dtype=float), max_steps)
     y = tuple(u[-1] for u in sol.ys)
-    res = relative_residual(rop_vector_field(0.0, y, system), y)
-    return y, sol.ts[-1], res, sol.stats["num_accepted_steps"]
+    return y, sol.ts[-1], relative_residual(rop_vector_field(0.0, y, system), y), sol.stats["num_accepted_steps"]
 
 
 @eqx.filter_jit
@@ -224,6 +244,18 @@ def _diffeqsolve(term, slv, ctrl, event, y0, system, dt, t_max, max_steps):
         term, slv, t0=0.0, t1=t_max, dt0=dt, y0=y0, args=system, saveat=diffrax.SaveAt(t1=True),
         stepsize_controller=ctrl, event=event, max_steps=max_steps, throw=False,
     )
+
+
+def _etdrk4_solver(system: RopSystem) -> ETDRK4:
+    """ETDRK4 for Eqs 2–3: diffusion `(D1 Δ, D2 Δ)` exact in the eigenbasis of the mesh, the reaction explicit."""
+    return ETDRK4(spectral_diffusion(system.lap), (system.params.D1, system.params.D2))
+
+
+def _solve_etdrk4(etd, system, y0, dt, rtol, atol, steady_tol, t_max, max_steps):
+    # RMS error norm (diffrax's default): the error is weighed over the whole field, not at its worst compartment
+    ctrl = diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
+                                 pcoeff=0.3, icoeff=0.4)
+    return _integrate(diffrax.ODETerm(rop_reaction), etd, ctrl, system, y0, dt, steady_tol, t_max, max_steps)
 
 
 def _flat_field(system: RopSystem):

@@ -1,0 +1,68 @@
+"""ROP fast path (issue 13): time to the fig2a equilibrium, RK4 + polish vs ETDRK4 + polish vs scipy BDF.
+
+One process, one mesh (286 compartments), the same initial state. rhjax runs are timed warm (second call;
+the first call's compile is reported beside it); each rhjax equilibrium is Newton-polished to residual
+≤ 1e-13. scipy `solve_ivp` BDF with the sparse analytic Jacobian (`rop_accuracy.numpy_model`) runs to
+residual 1e-8 (the issue's peer). Distances are ‖ΔRa‖₂/‖Ra‖₂ to the RK4 equilibrium at half the default
+step (the "fine RK4" of tests/test_rop_fast.py).
+
+Writes `results/rop_fast.json`.
+"""
+
+from __future__ import annotations
+
+import time
+
+import _common  # noqa: F401  (x64, thread settings)
+from _common import Results, log, parse_args
+from rop_accuracy import numpy_model, run_scipy
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+from rhjax.mesh.cell import cell_mesh  # noqa: E402
+from rhjax.rop import (AuxinParams, RK4_STABILITY, RopParams, auxin_equilibrium, initial_state,  # noqa: E402
+                       rop_lambda_max, rop_system, solve_rop)
+
+
+def main():
+    args = parse_args(__doc__.splitlines()[0])
+    R = Results("rop_fast", quick=args.quick, out=args.out)
+    mesh = cell_mesh(n_compartments=64 if args.quick else 286)
+    A = auxin_equilibrium(mesh, AuxinParams())
+    P = RopParams()
+    y0 = initial_state(mesh, A, P)
+    lam = rop_lambda_max(rop_system(mesh, A, P), y0)
+    fine = solve_rop(mesh, A, P, dt=0.4 * RK4_STABILITY / lam)
+    ref = np.asarray(fine.Ra)
+
+    def dist(Ra):
+        return float(np.linalg.norm(np.asarray(Ra) - ref) / np.linalg.norm(ref))
+
+    rows = []
+    for label, kw in [("rhjax rk4 + polish (default)", {}), ("rhjax etdrk4 + polish", dict(solver="etdrk4"))]:
+        tic = time.perf_counter()
+        first = solve_rop(mesh, A, P, **kw)
+        t_first = time.perf_counter() - tic
+        warm = min((solve_rop(mesh, A, P, **kw) for _ in range(2)), key=lambda s: s.wall_time)
+        rows.append(dict(label=label, run_s=warm.wall_time, first_call_s=t_first, n_steps=warm.n_steps,
+                         t_equilibrium=warm.t_equilibrium, residual=warm.residual, polished=warm.polished,
+                         max_growth=warm.max_growth, dist_to_fine_rk4=dist(warm.Ra)))
+        del first
+    model = numpy_model(mesh, A, P)
+    z0 = np.concatenate([np.asarray(y0[0]), np.asarray(y0[1])])
+    o = run_scipy("BDF", 1e-6, 1e-8, 2e5, 120.0, model, z0)
+    z = o.pop("z")
+    rows.append(dict(label="scipy BDF sparse Jacobian rtol=1e-6 to residual 1e-8", run_s=o["wall_s"],
+                     n_steps=o.get("n_steps"), nlu=o.get("nlu"), t_equilibrium=o.get("t_equilibrium"),
+                     residual=o.get("residual"), dist_to_fine_rk4=None if z is None else dist(z[:mesh.n])))
+    R["fine_rk4"] = dict(n_steps=fine.n_steps, run_s=fine.wall_time, polished=fine.polished)
+    R["rows"] = rows
+    for r in rows:
+        log({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in r.items()})
+    R.write()
+
+
+if __name__ == "__main__":
+    jax.config.update("jax_enable_x64", True)
+    main()
