@@ -6,6 +6,7 @@ every value below, the FD values included, comes from it (`_run`).
 
 import numpy as np
 import pytest
+from helpers import fd_check
 
 from rhjax.coupled import CoupledParams, coupled_model
 
@@ -53,12 +54,8 @@ def test_gradients_match_central_differences(model):
     """End-to-end gradient through auxin, the ROP custom_root and the shell custom_vjp (rel err <= 1e-5)."""
     theta = CoupledParams(E_ratio=1.3, P_ratio=1.5)
     a, g, _ = model.value_and_grad(theta)
-    for name, h in FD_STEPS.items():
-        x = float(getattr(theta, name))
-        f = lambda d: model.value_and_grad(theta.replace(**{name: x + d}))[0]  # noqa: B023, E731
-        fd = (8 * (f(h) - f(-h)) - (f(2 * h) - f(-2 * h))) / (12 * h)  # 4-point central difference, O(h^4)
-        ga = float(getattr(g, name))
-        assert abs(ga - fd) <= 1e-5 * abs(fd) + 1e-9, (name, ga, fd, abs(ga - fd) / abs(fd))
+    f = lambda th: model.value_and_grad(th)[0]  # noqa: E731
+    fd_check(f, theta, eps=FD_STEPS, rtol=1e-5, atol=1e-9, derivative=g, order=4)  # O(h^4) central difference
 
 
 def test_auxin_path_matches_auxin_equilibrium(model):
