@@ -139,7 +139,7 @@ def _cell(n=120, aspect=4.0):
 
 
 def _limit(mesh, params):
-    from rhjax.rop.model import RK4_STABILITY, initial_state, rop_lambda_max, rop_system
+    from rhjax.rop import RK4_STABILITY, initial_state, rop_lambda_max, rop_system
 
     A = np.full(mesh.n, AUXIN)
     lam = rop_lambda_max(rop_system(mesh, A, params), initial_state(mesh, A, params))
@@ -148,7 +148,7 @@ def _limit(mesh, params):
 
 def _rop(n=120, aspect=4.0, dt_factor=None, solver="rk4", t_max=2e5, **pk):
     from rhjax.analysis.peaks import find_peaks
-    from rhjax.rop.model import RopParams, solve_rop
+    from rhjax.rop import RopParams, solve_rop
 
     mesh = _cell(n, aspect)
     params = RopParams(**pk)
@@ -166,7 +166,7 @@ def _rop(n=120, aspect=4.0, dt_factor=None, solver="rk4", t_max=2e5, **pk):
 
 def _rop_grad(quick):
     """Implicit ROP equilibrium (custom_root): d(total active ROP)/d k2, must be finite."""
-    from rhjax.rop.model import RopParams, rop_steady_state_newton
+    from rhjax.rop import RopParams, rop_steady_state_newton
 
     out, (mesh, params, sol) = _rop(solver="kvaerno5")  # the default RK4 step oscillates on this cell
     area = jnp.asarray(mesh.area)
@@ -182,7 +182,7 @@ def _rop_grad(quick):
 
 
 def _rop_float32(quick):
-    from rhjax.rop.model import solve_rop
+    from rhjax.rop import solve_rop
 
     if "dtype" not in inspect.signature(solve_rop).parameters:
         raise Unsupported("solve_rop has no dtype option: auxin and y0 are cast to float (float64 under rhjax)")

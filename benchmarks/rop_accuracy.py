@@ -18,7 +18,7 @@ Runs, all in one process on one machine (ratios are the reportable quantities):
   Laplacian (`laplacian(mesh).to_scipy()`), stopped by a terminal event on the same residual; a
   numba RK4 loop (CSR Laplacian) as the per-step floor, also run to the same steady state.
 - per-step cost of rhjax's RK4 vs numba (fixed step count), batched throughput (`jax.vmap` over
-  64 values of k2 of a `fori_loop` of `rhjax.rop.model.rk4_step`), compile times separately.
+  64 values of k2 of a `fori_loop` of `rhjax.rop.rk4_step`), compile times separately.
 
 Full mode: the default 286-compartment cell, several minutes. Quick mode (< 60 s): a 64-compartment
 cell (pattern sharper there, so the default step is 0.4× the limit), a few points, short caps.

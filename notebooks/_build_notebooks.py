@@ -42,7 +42,7 @@ ax.set_title(f"auxin, gradient {gradient:.1%}")
 result("auxin_gradient", gradient)''',
 "md:## Patch formation over time\n\nRK4 with a constant step (the paper's method) from the uniform state plus 1 % noise; snapshots every few thousand seconds.",
 '''from rhjax import RopParams, solve_rop
-from rhjax.rop.model import initial_state
+from rhjax.rop import initial_state
 from rhjax.analysis.peaks import rop_metrics
 params = RopParams()
 y = initial_state(mesh, A, params)
@@ -129,7 +129,7 @@ SETUP,
 "md:## RK4 step: error against a fine-step reference on a short horizon",
 '''import time
 from rhjax import AuxinParams, RopParams, auxin_equilibrium, cell_mesh
-from rhjax.rop.model import initial_state, rop_lambda_max, rop_system, rop_vector_field
+from rhjax.rop import initial_state, rop_lambda_max, rop_system, rop_vector_field
 from rhjax.rop.rk4 import RK4_STABILITY, rk4_step
 mesh = cell_mesh(); A = auxin_equilibrium(mesh, AuxinParams()); params = RopParams()
 system = rop_system(mesh, A, params); y0 = initial_state(mesh, A, params)

@@ -10,7 +10,7 @@
 
 1. auxin: `A = solve(D_a Δ − diag(s_out·sink + q), −(t + s_in·source))`, the equation of
    `rhjax.rop.auxin.auxin_equilibrium` with the Laplacian densified once on the host (jit-safe path).
-2. ROP: `rhjax.rop.model.rop_steady_state_newton(cell, A, RopParams(k2=…), y0)` (`lax.custom_root`: implicit
+2. ROP: `rhjax.rop.rop_steady_state_newton(cell, A, RopParams(k2=…), y0)` (`lax.custom_root`: implicit
    gradients), started from the reference pattern `y0` that `solve_rop` (RK4 + polish) reached once at the
    base parameters, so the same patch is followed.
 3. Interpolation compartments → triangle centroids: a normalised Gaussian kernel (Nadaraya–Watson) on the
@@ -208,11 +208,11 @@ class CoupledModel(eqx.Module):
         return auxin_equilibrium(self.cell, AuxinParams(s_in=theta.s_in, **self.aux))
 
     def rop_of(self, theta: CoupledParams, auxin):
-        from .rop.model import RopParams, rop_steady_state_newton  # noqa: PLC0415
+        from .rop import RopParams, rop_steady_state_newton  # noqa: PLC0415
 
         params = RopParams(k2=theta.k2, **self.rop_fixed)
         Ra, Ri = rop_steady_state_newton(self.cell, auxin, params, self.y0)
-        from .rop.model import rop_system, rop_vector_field  # noqa: PLC0415
+        from .rop import rop_system, rop_vector_field  # noqa: PLC0415
 
         F = rop_vector_field(0.0, (Ra, Ri), rop_system(self.cell, auxin, params))
         res = jnp.maximum(jnp.max(jnp.abs(F[0])), jnp.max(jnp.abs(F[1]))) / jnp.maximum(jnp.max(Ra), jnp.max(Ri))

@@ -128,7 +128,7 @@ def test_nonfinite_floats_in_shell_api(wall, call, message):
 def test_nonfinite_floats_in_rop_api(cell):
     from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
     from rhjax.mesh.cell import cell_mesh
-    from rhjax.rop.model import RopParams, solve_rop
+    from rhjax.rop import RopParams, solve_rop
 
     with pytest.raises(ParameterError, match=r"parameter 'k2' = nan: must be finite, in \[0, inf\)"):
         solve_rop(cell, 1.2, RopParams(k2=NAN), t_max=1.0)
@@ -288,7 +288,7 @@ def test_solve_shell_material_of_wrong_shape(wall):
 
 
 def test_string_where_float_expected(wall, cell):
-    from rhjax.rop.model import RopParams, solve_rop
+    from rhjax.rop import RopParams, solve_rop
 
     with pytest.raises(ParameterError, match=r"parameter 'E' has dtype <U3: must be real numbers in \(0, inf\)"):
         validate_material("abc", 0.2, 0.5)
@@ -305,7 +305,7 @@ def test_string_where_float_expected(wall, cell):
 
 
 def test_rop_initial_state_of_wrong_shape(cell):
-    from rhjax.rop.model import RopParams, solve_rop
+    from rhjax.rop import RopParams, solve_rop
 
     n = cell.n
     with pytest.raises(ParameterError, match=rf"parameter 'y0\[0\]' has shape \(3,\): must have shape \({n},\)"):
@@ -339,7 +339,7 @@ def test_check_array_helper_names_shape_dtype_and_range():
     ],
 )
 def test_solve_rop_auxin_of_wrong_shape_or_value(cell, auxin, message):
-    from rhjax.rop.model import RopParams, solve_rop
+    from rhjax.rop import RopParams, solve_rop
 
     with pytest.raises(ParameterError, match=message):
         solve_rop(cell, auxin, RopParams(), t_max=1.0)
@@ -355,7 +355,7 @@ def test_solve_rop_auxin_of_wrong_shape_or_value(cell, auxin, message):
     ],
 )
 def test_solve_rop_initial_state_values(cell, kwargs, message):
-    from rhjax.rop.model import RopParams, solve_rop
+    from rhjax.rop import RopParams, solve_rop
 
     params = RopParams(r=kwargs.pop("params_r")) if "params_r" in kwargs else RopParams()
     with pytest.raises(ParameterError, match=message):
@@ -373,7 +373,7 @@ def test_cli_dt_beyond_rk4_limit_exits_2_without_traceback(tmp_path):
 
 
 def test_dt_beyond_rk4_limit_in_api(cell):
-    from rhjax.rop.model import RopParams, solve_rop
+    from rhjax.rop import RopParams, solve_rop
 
     with pytest.raises(StabilityError, match=r"RK4 step dt=1000 is beyond the stability limit dt·λ_max ≤ 2.785"):
         solve_rop(cell, 1.2, RopParams(), dt=1000.0, t_max=1.0)

@@ -191,17 +191,3 @@ def max_growth(system: RopSystem, y) -> float:
     ≈ 0.4 s at N = 286 with one OpenBLAS thread).
     """
     return float(np.linalg.eigvals(np.asarray(rop_jacobian(system, y))).real.max())
-
-
-# TRANSITION (issue 11): names that moved out of this module, still readable as `rhjax.rop.model.X` until the
-# callers outside rhjax/rop import them from `rhjax.rop` (looked up on use, so this module imports nothing above it).
-_MOVED = {"solve_rop": "solve", "RopSolution": "solve", "SOLVERS": "solve", "rop_steady_state_newton": "solve",
-          "RK4": "rk4", "RK4_STABILITY": "rk4", "rk4_step": "rk4"}
-
-
-def __getattr__(name: str):
-    if name not in _MOVED:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    import importlib  # noqa: PLC0415
-
-    return getattr(importlib.import_module(f".{_MOVED[name]}", __package__), name)
