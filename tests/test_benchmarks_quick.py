@@ -60,7 +60,7 @@ def test_shell_accuracy_quick(tmp_path):
     rows = d["mesh_sweep"]
     assert rows and all(_num(r[k]) for r in rows for k in ("w_centre", "alignment", "total_s", "assembly_s",
                                                             "factorisation_s", "floor_s", "ratio_total_vs_floor"))
-    assert all(r["converged"] for r in rows)
+    # (no `converged` column: `solve_shell` raises `ConvergenceError` instead of returning an unconverged row)
     assert any(r["status"] == "ok" and _num(r["err_w"]) for r in d["tolerance_sweep"]["rows"])
     assert d["float32"]["supported"] in (True, False)
 
