@@ -55,8 +55,8 @@ from .shell.newton import EquilibriumInfo, NewtonOptions, continuation, equilibr
 from .shell.stress import tangent_stress
 from .spec import check_params, param, specs
 
-__all__ = ["PARAM_NAMES", "WallModel", "WallParams", "alignment_and_grad", "alignment_value", "shell_point_fn",
-           "solve", "wall_model"]
+__all__ = ["PARAM_NAMES", "FieldGradients", "WallModel", "WallParams", "alignment_and_grad",
+           "alignment_field_gradients", "alignment_value", "shell_point_fn", "solve", "wall_model"]
 
 
 # ----------------------------------------------------------------------------------------- parameters
@@ -160,7 +160,8 @@ class WallModel(eqx.Module):
 
     Pure methods (jittable, differentiable in `theta`): `shell_params`, `system_for`, `initial_guess`,
     `equilibrium`, `alignment_of`, `alignment`, `positions`. Host helpers (checked, raising):
-    `solve`, `alignment_value`, `alignment_and_grad` (the module functions of the same names).
+    `solve`, `alignment_value`, `alignment_and_grad`, `alignment_field_gradients` (the module functions of
+    the same names).
     """
 
     system: ShellSystem
@@ -255,24 +256,30 @@ class WallModel(eqx.Module):
         return membrane_guess(self.system, self.shell_params(theta))
 
     # -- differentiable quantities
-    def equilibrium(self, theta: WallParams, u0=None, system=None):
-        """`(u*, EquilibriumInfo)`; differentiable in `theta` (implicit adjoint of the shell Newton)."""
+    def equilibrium(self, theta: WallParams, u0=None, system=None, params=None):
+        """`(u*, EquilibriumInfo)`; differentiable in `theta` (implicit adjoint of the shell Newton).
+        `system`/`params`: the morphed system and the `ShellParams` if already built (e.g. perturbed fields)."""
         system = self.system_for(theta) if system is None else system
-        params = self.shell_params(theta)
+        params = self.shell_params(theta) if params is None else params
         u0 = membrane_guess(self.system, params) if u0 is None else u0
         return equilibrium(system, params, u0, self.options)
 
-    def alignment_of(self, u, theta: WallParams, system=None):
+    def alignment_of(self, u, theta: WallParams, system=None, params=None):
         """Radial alignment (`rhjax.analysis.alignment`, hard annulus) at displacement `u` on the morphed mesh."""
         system = self.system_for(theta) if system is None else system
-        st = tangent_stress(system, positions(system, u), self.shell_params(theta).material)
+        params = self.shell_params(theta) if params is None else params
+        st = tangent_stress(system, positions(system, u), params.material)
         return alignment(st, system.centroids(), self.center, theta.radius, Annulus(*self.annulus), system.geom.area)
 
-    def alignment(self, theta: WallParams, u0=None):
-        """`(alignment, (u*, info))`: radial alignment of the equilibrium, differentiable in `theta`."""
+    def alignment(self, theta: WallParams, u0=None, fields=None):
+        """`(alignment, (u*, info))`: radial alignment of the equilibrium, differentiable in `theta` and in
+        `fields = (dE (T,), dp (T,))`, per-element increments added to E and p (default none)."""
         system = self.system_for(theta)  # one geometry evaluation for the solve and the metric
-        u, info = self.equilibrium(theta, u0, system)
-        return self.alignment_of(u, theta, system), (u, info)
+        params = self.shell_params(theta)
+        if fields is not None:
+            params = eqx.tree_at(lambda q: (q.E, q.p), params, (params.E + fields[0], params.p + fields[1]))
+        u, info = self.equilibrium(theta, u0, system, params)
+        return self.alignment_of(u, theta, system, params), (u, info)
 
     # -- host helpers (module functions below)
     def solve(self, theta: WallParams, u0=None, *, fallback: bool = True):
@@ -283,6 +290,9 @@ class WallModel(eqx.Module):
 
     def alignment_and_grad(self, theta: WallParams, u0=None):
         return alignment_and_grad(self, theta, u0)
+
+    def alignment_field_gradients(self, theta: WallParams, u0=None):
+        return alignment_field_gradients(self, theta, u0)
 
 
 # The lru_cache keeps one model (hence one mesh, one ShellSystem, one set of compiled programs) per argument
@@ -317,8 +327,18 @@ def _alignment_program(model: WallModel, theta, u0):
 
 
 @eqx.filter_jit
-def _alignment_and_grad_program(model: WallModel, theta, u0):
-    return jax.value_and_grad(lambda th: model.alignment(th, u0), has_aux=True)(theta)
+def _alignment_and_grad_program(model: WallModel, theta, u0, fields):
+    """Value, `WallParams` gradient and per-element (E, p) gradients from one adjoint: the fields enter as
+    increments (zero unless asked), so `alignment_and_grad` and `alignment_field_gradients` share this one
+    program."""
+    f = lambda th, d: model.alignment(th, u0, fields=d)  # noqa: E731
+    (a, aux), (g, (gE, gp)) = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(theta, fields)
+    return (a, aux), g, FieldGradients(E=gE, p=gp)
+
+
+def _no_fields(model: WallModel):
+    zero = jnp.zeros(model.system.n_triangles)
+    return zero, zero
 
 
 def _retry(model: WallModel, theta, u0, program, info_of):
@@ -360,8 +380,40 @@ def alignment_value(model: WallModel, theta: WallParams, u0=None):
 def alignment_and_grad(model: WallModel, theta: WallParams, u0=None):
     """Host: `(alignment, grad (WallParams), u*, info)`: one forward Newton + one adjoint solve."""
     model.validate(theta)
-    (a, (u, info)), g = _retry(model, theta, u0, _alignment_and_grad_program, lambda o: o[0][1][1])
+    program = functools.partial(_grad_program_with, _no_fields(model))
+    (a, (u, info)), g, _ = _retry(model, theta, u0, program, lambda o: o[0][1][1])
     return float(a), g, u, info
+
+
+def _grad_program_with(fields, model, theta, u0):
+    return _alignment_and_grad_program(model, theta, u0, fields)
+
+
+class FieldGradients(eqx.Module):
+    """Sensitivity maps of the alignment: `E (T,)` = ∂a/∂E_e (1/MPa) and `p (T,)` = ∂a/∂p_e (1/MPa), the
+    derivative in the modulus and the applied load of each triangle e (total: through the equilibrium and
+    the stress). Plot them per triangle (`model.mesh.triangles`); `FieldGradients.E · δE` is the first-order
+    change of the alignment under a modulus change δE (MPa)."""
+
+    E: jax.Array
+    p: jax.Array
+
+
+def alignment_field_gradients(model: WallModel, theta: WallParams, u0=None, fields=None):
+    """Host: `(alignment, FieldGradients, u*, info)`: the alignment's gradient with respect to the per-element
+    modulus and load fields, from the same adjoint (and compiled program) as `alignment_and_grad`: one
+    forward Newton + one transposed solve.
+
+    **Main arguments:** `model`, `theta` (`WallParams`).
+
+    **Other arguments:** `u0`: start of the Newton; `fields`: `(dE (T,), dp (T,))` increments (MPa) added to
+    the modulus and load fields of `theta` (default zero), e.g. to check the map by finite differences.
+    """
+    model.validate(theta)
+    fields = _no_fields(model) if fields is None else tuple(jnp.asarray(f, float) for f in fields)
+    program = functools.partial(_grad_program_with, fields)
+    (a, (u, info)), _, fg = _retry(model, theta, u0, program, lambda o: o[0][1][1])
+    return float(a), fg, u, info
 
 
 def shell_point_fn(model: WallModel, theta: WallParams | None = None):

@@ -128,7 +128,7 @@ def factorize(data, pattern: CSRPattern, *, symmetric_values: bool = True) -> Fa
     return Factorization(data, pattern, symmetric_values=symmetric_values)
 
 
-def _host_solve(pattern, transpose, symmetric, data, b, where):
+def _host_solve(pattern, transpose, data, b, where, symmetric):
     """Solve every (matrix, right-hand side) pair of the broadcast leading axes; one factorisation per
     distinct matrix, none for pairs with `where` False (their solution is 0). A singular matrix gives NaN."""
     data, b, where = np.asarray(data, float), np.asarray(b, float), np.asarray(where, bool)
@@ -137,11 +137,12 @@ def _host_solve(pattern, transpose, symmetric, data, b, where):
     which = np.broadcast_to(np.arange(mats.shape[0]).reshape(data.shape[:-1]), lead).ravel()
     rhs = np.broadcast_to(b, lead + b.shape[-1:]).reshape(-1, b.shape[-1])
     active = np.broadcast_to(where, lead).ravel()
+    sym = np.broadcast_to(np.asarray(symmetric, bool), lead).ravel()
     out = np.zeros_like(rhs)
     for m in np.unique(which[active]):
         members = np.flatnonzero((which == m) & active)
         try:
-            lu = Factorization(mats[m], pattern, symmetric_values=symmetric)
+            lu = Factorization(mats[m], pattern, symmetric_values=bool(sym[members[0]]))
         except RuntimeError:  # singular: NaN, which the Newton turns into a failure flag
             out[members] = np.nan
             continue
@@ -150,20 +151,21 @@ def _host_solve(pattern, transpose, symmetric, data, b, where):
     return out.reshape(lead + b.shape[-1:])
 
 
-def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric: bool = False, where=True):
+def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric=False, where=True):
     """Solve `A x = b` (or `Aᵀ x = b`) for the CSR matrix `A = (data, pattern)` inside `jit` (not differentiable).
 
     **Main arguments:** `pattern` (static), `data (..., nnz)`, `b (..., n)`; under `vmap` either may be batched.
 
     **Other arguments:**
 
-    - `transpose`: solve with `Aᵀ`.
-    - `symmetric`: the values are symmetric (pivot on the diagonal only; module docstring of `Factorization`).
+    - `transpose`: solve with `Aᵀ` (static).
+    - `symmetric`: bool, may be traced: the values are symmetric (pivot on the diagonal only; module
+      docstring of `Factorization`).
     - `where`: bool (broadcast against the leading axes): systems with False are skipped and return 0.
     """
     shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
-    return jax.pure_callback(partial(_host_solve, pattern, bool(transpose), bool(symmetric)), shape, data, b,
-                             jnp.asarray(where, bool), vmap_method="expand_dims")
+    return jax.pure_callback(partial(_host_solve, pattern, bool(transpose)), shape, data, b,
+                             jnp.asarray(where, bool), jnp.asarray(symmetric, bool), vmap_method="expand_dims")
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))

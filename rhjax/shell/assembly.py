@@ -1,7 +1,7 @@
 """Global shell system: free dofs, parameters pytree, residual and CSR tangent as pure jittable functions.
 
 - `ShellParams(E, nu, thickness, p, follower)`: the differentiable parameters (each a scalar or per-element
-  `(T,)`) and the load path (static);
+  `(T,)`) and the load path (a bool array: both paths are one program);
 - `system = shell_system(mesh)`: the mesh's data as a pytree (`ShellSystem`): reference geometry, dof maps,
   CSR pattern, the shape of the membrane guess; built once per mesh object;
 - `residual(system, u, params) -> (n_free,)`: `∇U(u) − f_p(u)` (follower) or `∇(U − p V)` (conservative);
@@ -28,7 +28,7 @@ import scipy.sparse.linalg as spla
 
 from ..linalg.sparse import CSRPattern, assemble, build_pattern
 from .energy import ShellGeometry, ShellMaterial, build_geometry, element_energy, slot_positions
-from .loads import PressureLoad, follower_forces, volume_energy
+from .loads import PressureLoad, pressure_forces, volume_energy
 
 __all__ = [
     "ShellParams",
@@ -46,19 +46,34 @@ __all__ = [
 ]
 
 
-class ShellParams(eqx.Module):
-    """Differentiable parameters: `E`, `nu`, `thickness`, `p` (MPa, µm), each scalar or `(T,)`; `follower`
-    (static): the load path (True: follower residual, unsymmetric tangent; False: conservative U − pV)."""
+def _float_array(v):
+    return jnp.asarray(v, jnp.float64)
 
-    E: jax.Array
-    nu: jax.Array
-    thickness: jax.Array
-    p: jax.Array
-    follower: bool = eqx.field(static=True, default=True)
+
+class ShellParams(eqx.Module):
+    """Differentiable parameters: `E`, `nu`, `thickness`, `p` (MPa, µm), each scalar or `(T,)`, and the load
+    path `follower` (a 0-d bool *array*, True: follower residual ∇U − f_p, unsymmetric tangent; False:
+    conservative ∇(U − pV), symmetric tangent).
+
+    Every field is an array leaf, so neither a value nor the load path is part of a compiled program's key:
+    with `as_fields` (per-element E and p) all wall scenes on one mesh run the same program.
+    """
+
+    E: jax.Array = eqx.field(converter=_float_array)
+    nu: jax.Array = eqx.field(converter=_float_array)
+    thickness: jax.Array = eqx.field(converter=_float_array)
+    p: jax.Array = eqx.field(converter=_float_array)
+    follower: jax.Array = eqx.field(converter=lambda v: jnp.asarray(v, bool), default=True)
 
     @property
     def material(self) -> ShellMaterial:
         return ShellMaterial(self.E, self.nu, self.thickness)
+
+    def as_fields(self, n_triangles: int) -> "ShellParams":
+        """The same parameters with `E` and `p` per element `(T,)` (scalars broadcast): the canonical shapes
+        of the compiled wall programs (a uniform wall is a uniform field, not another program)."""
+        full = lambda v: jnp.broadcast_to(v, (n_triangles,))  # noqa: E731
+        return eqx.tree_at(lambda q: (q.E, q.p), self, (full(self.E), full(self.p)))
 
 
 def shell_params(material: ShellMaterial, load: PressureLoad) -> ShellParams:
@@ -179,21 +194,12 @@ def _element_residual_fn(system: ShellSystem, params: ShellParams):
     geom = system.geom
     mat = params.material
 
-    if params.follower:
+    def r(X):
+        g = jax.grad(lambda Y: jnp.sum(element_energy(Y, geom, mat)))(X)
+        q = slot_positions(X, geom)
+        f = pressure_forces(q[0], q[1], q[2], params.p, params.follower)
+        return g - jnp.concatenate([f, jnp.zeros((X.shape[0] - f.shape[0], f.shape[1]), f.dtype)])
 
-        def r(X):
-            g = jax.grad(lambda Y: jnp.sum(element_energy(Y, geom, mat)))(X)
-            q = slot_positions(X, geom)
-            f = follower_forces(q[0], q[1], q[2], params.p)
-            return g - jnp.concatenate([f, f, f, jnp.zeros((X.shape[0] - 9, f.shape[1]), f.dtype)])
-
-    else:
-
-        def pi(Y):
-            q = slot_positions(Y, geom)
-            return jnp.sum(element_energy(Y, geom, mat) + volume_energy(q[0], q[1], q[2], params.p))
-
-        r = jax.grad(pi)
     return r
 
 

@@ -29,7 +29,8 @@ import numpy as np
 from ..errors import ParameterError, check_choice, check_real
 from .energy import _cross, _dot
 
-__all__ = ["ATM", "PressureLoad", "follower_forces", "patch_fields", "patch_loads", "pressure_load", "volume_energy"]
+__all__ = ["ATM", "PressureLoad", "follower_forces", "patch_fields", "patch_loads", "pressure_forces", "pressure_load",
+           "volume_energy"]
 
 #: One standard atmosphere, MPa.
 ATM = 0.101325
@@ -134,6 +135,20 @@ def follower_forces(q0, q1, q2, p):
     a = 0.5 * _cross(q1 - q0, q2 - q0)
     p = jnp.asarray(p)
     return a * (p / 3.0 if p.ndim == 0 else (p / 3.0)[None])
+
+
+def pressure_forces(q0, q1, q2, p, follower):
+    """Nodal pressure forces `(9, T)` on the vertices of each triangle, on either load path.
+
+    `follower` (bool, may be traced): the follower force `p a_f / 3` on each vertex; otherwise the
+    conservative `∇(p q0·(q1×q2)/6) = p/6 (q1×q2, q2×q0, q0×q1)`. Both are computed and one is selected,
+    so the two load paths are one compiled program (the selection is exact: no blending of values).
+    """
+    f = follower_forces(q0, q1, q2, p)
+    p6 = jnp.asarray(p) / 6.0
+    p6 = p6 if p6.ndim == 0 else p6[None]
+    c = [p6 * _cross(q1, q2), p6 * _cross(q2, q0), p6 * _cross(q0, q1)]
+    return jnp.where(follower, jnp.concatenate([f, f, f]), jnp.concatenate(c))
 
 
 def volume_energy(q0, q1, q2, p):

@@ -114,7 +114,7 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
     """`(u, tangent data at u, EquilibriumInfo)` (module docstring)."""
     nrm = lambda v: jnp.sqrt(jnp.sum(v * v))  # noqa: E731
     ftol = opts.rtol * external_force_norm(system, params) + opts.atol
-    symmetric = not params.follower
+    symmetric = ~params.follower  # traced: both load paths are one program
 
     # state: u, tangent data at u, ‖r(u)‖, steps taken, done, converged, last step negligible, last LS failed
     def body(s):
@@ -174,7 +174,7 @@ def _zero_cotangent(x):
 
 def _equilibrium_bwd(options, res, cts):
     system, params, u, data = res
-    lam = solve(system.pattern, data, cts[0], transpose=True, symmetric=not params.follower)
+    lam = solve(system.pattern, data, cts[0], transpose=True, symmetric=~params.follower)
     diff, rest = eqx.partition((system, params), eqx.is_inexact_array)
 
     def r_of(d):
@@ -308,7 +308,8 @@ def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: N
     if jnp.ndim(load.p) == 1 and not load.follower:
         raise ParameterError("a per-element pressure needs the follower path (PressureLoad.follower=True)")
     system = shell_system(mesh)
-    params = shell_params(material, load)
+    # Per-element E and p on both load paths: every wall scene on this mesh runs one compiled program.
+    params = shell_params(material, load).as_fields(T)
     if x0 is not None:
         x0 = np.asarray(x0, float)
         if x0.shape != (mesh.n_nodes, 3) or not np.all(np.isfinite(x0)):
@@ -331,6 +332,6 @@ def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: N
     return ShellSolution(
         x=positions(system, u), u=u, iterations=iterations, residual_norm=float(info.residual_norm),
         energy=float(_energy_jit(system, u, params)), load_steps=levels,
-        load_path="follower" if params.follower else "conservative",
+        load_path="follower" if bool(params.follower) else "conservative",
         timings=(("setup", t_newton - t_start), ("newton", t_done - t_newton), ("total", time.perf_counter() - t_start)),
     )
