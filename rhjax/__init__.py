@@ -15,7 +15,7 @@ Every name above is importable from `rhjax`; each is imported on first use, so `
 no model (and never matplotlib), and a ROP run never imports the shell.
 
 Importing rhjax switches JAX to float64 (every verification in this package is made in double
-precision) and turns on JAX's persistent compile cache in `~/.cache/rhjax/jax` (`$XDG_CACHE_HOME`;
+precision; an entry point called after x64 was switched off again raises `PrecisionError`) and turns on JAX's persistent compile cache in `~/.cache/rhjax/jax` (`$XDG_CACHE_HOME`;
 `RHJAX_NO_CACHE=1` turns it off, `JAX_COMPILATION_CACHE_DIR` chooses another folder), so a second run
 of the same program skips its compile time.
 """
@@ -56,6 +56,7 @@ from .errors import ConvergenceError as ConvergenceError  # noqa: E402
 from .errors import FileError as FileError  # noqa: E402
 from .errors import MeshError as MeshError  # noqa: E402
 from .errors import ParameterError as ParameterError  # noqa: E402
+from .errors import PrecisionError as PrecisionError  # noqa: E402
 from .errors import RhjaxError as RhjaxError  # noqa: E402
 from .errors import StabilityError as StabilityError  # noqa: E402
 
@@ -102,7 +103,8 @@ def __getattr__(name: str):
     return getattr(importlib.import_module(_LAZY[name], __name__), name)
 
 
-__all__ = sorted(["ConvergenceError", "FileError", "MeshError", "ParameterError", "RhjaxError", "StabilityError", "__version__",
+__all__ = sorted(["ConvergenceError", "FileError", "MeshError", "ParameterError", "PrecisionError", "RhjaxError",
+                  "StabilityError", "__version__",
                   *_LAZY])
 
 

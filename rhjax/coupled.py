@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .analysis.alignment import Annulus, alignment
-from .errors import ConvergenceError, ParameterError
+from .errors import ConvergenceError, ParameterError, check_call
 from .rop.auxin import AuxinParams
 from .rop.model import RopParams
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
@@ -350,4 +350,5 @@ def _wall_part(model: CoupledModel, sp_, s):
 @functools.lru_cache(maxsize=8)
 def coupled_model(h: float = 4.0, grading: float = 2.0, n_compartments: int = 286, mesh_seed: int = 0) -> CoupledModel:
     """Cached `CoupledModel` with the default (Fig 2A) auxin and ROP parameters."""
+    check_call("coupled_model")  # float64 on
     return CoupledModel(h=h, grading=grading, n_compartments=n_compartments, mesh_seed=mesh_seed)

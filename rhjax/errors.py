@@ -148,3 +148,61 @@ def check_array(
         what = "must be finite, in" if not np.isfinite(v) else "must be in"
         raise ParameterError(f"parameter '{name}{where}' = {v:g}: {what} {interval}{more}")
     return arr
+
+
+class PrecisionError(RhjaxError, RuntimeError):
+    """JAX is set to single precision (x64 off): rhjax computes, and was verified, in float64 only."""
+
+
+def check_x64(where: str) -> None:
+    """`PrecisionError` when JAX's x64 mode is off: every solver tolerance and every verification in rhjax is
+    made in float64, and with x64 off JAX silently computes in float32 (`import rhjax` turns x64 on; this
+    catches a later `jax.config.update("jax_enable_x64", False)`)."""
+    import jax
+
+    if not jax.config.jax_enable_x64:
+        raise PrecisionError(
+            f"{where}: rhjax needs float64, but JAX's x64 mode is off (jax_enable_x64=False), so JAX would compute "
+            "in float32, below the solvers' tolerances; turn it back on with "
+            "jax.config.update('jax_enable_x64', True)")
+
+
+#: How to make an argument of each public type, for the message when something else was passed.
+_MADE_BY = {
+    "CellMesh": "rhjax.cell_mesh(...)",
+    "TriMesh": "rhjax.patch_mesh(...) or rhjax.rect_wall_mesh(...)",
+    "WallModel": "rhjax.wall_model(...)",
+    "PressureLoad": "rhjax.pressure_load(mesh, ...)",
+}
+
+
+def _type_names(cls) -> str:
+    classes = cls if isinstance(cls, tuple) else (cls,)
+    return " or ".join("None" if c is type(None) else c.__name__ for c in classes)
+
+
+def check_call(where: str, **expected) -> None:
+    """The checks at the top of a public function, before anything is built or traced: float64 on
+    (`check_x64`), and each `name=(value, cls)` an instance of `cls` (a class or a tuple of them).
+
+    Raises `ParameterError` naming the function, the argument, the expected type (and how to make one) and
+    the type received, e.g. `solve_rop: parameter 'params' must be a RopParams, got dict: write
+    RopParams(k2=0.02)`.
+    """
+    from collections.abc import Mapping
+
+    check_x64(where)
+    for name, (value, cls) in expected.items():
+        if isinstance(value, cls):
+            continue
+        want = _type_names(cls)
+        first = cls[0] if isinstance(cls, tuple) else cls
+        made = f" (made by {_MADE_BY[first.__name__]})" if first.__name__ in _MADE_BY else ""
+        hint = ""
+        if isinstance(value, Mapping) and not made:
+            # a dict of parameters where a parameter object is expected: show the spelling that works
+            items = ", ".join(f"{k}={v!r}" for k, v in list(value.items())[:4]) + (", ..." if len(value) > 4 else "")
+            hint = f": write {first.__name__}({items})"
+        article = "an" if want[0] in "AEIOU" else "a"
+        raise ParameterError(f"{where}: parameter '{name}' must be {article} {want}{made}, got {type(value).__name__}"
+                             f"{hint}")

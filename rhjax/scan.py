@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._version import __version__
-from .errors import ParameterError
+from .errors import ParameterError, check_call
 from .io import atomic_h5, exclusive, open_h5, reading
 
 
@@ -116,6 +116,10 @@ def run_scan(
 
     Returns `{output: array of shape [len(a) for a in axes.values()]}`, plus the `done` mask.
     """
+    check_call("run_scan", name=(name, str), axes=(axes, Mapping), out=(out, (str, os.PathLike)))
+    if not callable(point_fn):
+        raise ParameterError(f"run_scan: parameter 'point_fn' must be a function of a dict of scalars, got "
+                             f"{type(point_fn).__name__}")
     if not axes:
         raise ParameterError("parameter 'axes': a scan needs at least one axis")
     for k, v in axes.items():

@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from .errors import ConvergenceError, ParameterError, check_real
+from .errors import ConvergenceError, ParameterError, check_call, check_real
 from .spec import specs
 
 __all__ = ["ThresholdResult", "alignment_level", "bisection", "threshold_curve", "threshold_pressure",
@@ -149,6 +149,9 @@ def threshold_pressure(E_ratio, *, model, level=0.0, P0: float = 2.0, theta=None
     - `xtol`, `ftol`: stop on a step/bracket ≤ xtol or |a − level| ≤ ftol; `max_solves`: budget.
     - `bounds`: search interval of the pressure ratio; `throw`: raise `ConvergenceError` if not found.
     """
+    from .wall import WallModel, WallParams  # noqa: PLC0415 - the wall is imported by what uses it
+
+    check_call("threshold_pressure", model=(model, WallModel), theta=(theta, (WallParams, type(None))))
     theta = theta or model.params()
     E_ratio = float(_spec(theta, "E_ratio").check("E_ratio", E_ratio))
     return _threshold(model, theta, level, "P_ratio", "E_ratio", E_ratio, P0, bounds, u0, xtol, ftol, max_solves,
@@ -232,6 +235,9 @@ def threshold_curve(E_ratios, *, model, level=0.0, P0: float = 2.0, theta=None, 
     Returns a dict of arrays: `E_ratio`, `P_star`, `residual`, `slope` (∂a/∂P at P*), `dP_dE`,
     `forward_solves`, `converged`, and scalars `level`, `level_solves`, `wall_time`.
     """
+    from .wall import WallModel, WallParams  # noqa: PLC0415
+
+    check_call("threshold_curve", model=(model, WallModel), theta=(theta, (WallParams, type(None))))
     t0 = time.perf_counter()
     E = np.asarray(E_ratios, float)
     if E.ndim != 1 or E.size == 0:

@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .analysis.alignment import DEFAULT_ANNULUS, Annulus, alignment, annulus_mask
-from .errors import ConvergenceError, ParameterError, check_choice
+from .errors import ConvergenceError, ParameterError, check_call, check_choice
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.energy import build_geometry
 from .shell.loads import ATM, patch_fields, patch_loads
@@ -303,6 +303,8 @@ def wall_model(size: float = 20.0, radius: float = 2.5, h: float = 1.0, grading:
                ratio_of: str = "turgor", atmospheric_offset: bool = True) -> WallModel:
     """Cached `WallModel` on `patch_mesh(size, radius, h, grading)`."""
     from .mesh.wall import patch_mesh  # noqa: PLC0415
+
+    check_call("wall_model")  # float64 on
 
     return WallModel(patch_mesh(size=size, radius=radius, h=h, grading=grading), ratio_of=ratio_of,
                      atmospheric_offset=atmospheric_offset)

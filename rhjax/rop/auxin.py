@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..mesh.cell import CellMesh
-from ..errors import ConvergenceError, ParameterError, check_real
+from ..errors import ConvergenceError, ParameterError, check_call, check_real
 from ..spec import check_params, param
 from .rk4 import check_rk4_step, rk4_until_steady
 from .transport import laplacian
@@ -96,6 +96,7 @@ def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> ja
 
     **Returns:** `A`, shape `(N,)`.
     """
+    check_call("auxin_equilibrium", mesh=(mesh, CellMesh), params=(params, AuxinParams))
     params.validate()
     if is_constant(params):
         return jnp.full((mesh.n,), params.t / params.q)
@@ -132,6 +133,7 @@ def auxin_time_stepped(
 
     **Returns:** `(A, t_equilibrium, residual)`.
     """
+    check_call("auxin_time_stepped", mesh=(mesh, CellMesh), params=(params, AuxinParams))
     params.validate()
     J, f = auxin_operator(mesh, params)
     lam = float(np.abs(np.linalg.eigvals(np.asarray(J))).max())

@@ -9,10 +9,11 @@ returned as a result (`ConvergenceError` naming the field).
 from __future__ import annotations
 
 from collections.abc import Mapping
+from types import NoneType
 
 import numpy as np
 
-from ..errors import ConvergenceError
+from ..errors import ConvergenceError, check_call
 from .registry import get_scene
 from .result import SceneResult
 
@@ -46,6 +47,7 @@ def run_scene(name: str, overrides: Mapping[str, object] | None = None, *, quick
 
     Returns a `SceneResult` (metrics, fields; `.save(path)` writes the HDF5 file and the figure).
     """
+    check_call("run_scene", name=(name, str), overrides=(overrides, (Mapping, NoneType)))
     scene = get_scene(name)
     params = scene.resolve(overrides, quick=quick)
     return _check_finite(_runner(scene.kind)(scene, params))

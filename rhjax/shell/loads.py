@@ -26,7 +26,7 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import ParameterError, check_choice, check_real
+from ..errors import ParameterError, check_call, check_choice, check_real
 from .energy import _cross, _dot
 
 __all__ = ["ATM", "PressureLoad", "follower_forces", "patch_fields", "patch_loads", "pressure_forces", "pressure_load",
@@ -77,6 +77,9 @@ def pressure_load(
     - `force_follower`: use the follower residual path even for a uniform load (for tests).
     - `verbose`: print the resolved loads.
     """
+    from ..mesh.wall import TriMesh  # noqa: PLC0415
+
+    check_call("pressure_load", mesh=(mesh, TriMesh))
     check_choice("ratio_of", ratio_of, {"turgor", "load"})
     off = ATM if atmospheric_offset else 0.0
     turgor = check_real("turgor", turgor, off, lo_open=True)

@@ -1,0 +1,117 @@
+"""Issue 14, items 5 and 6: misuse of the Python API gets a named rhjax error naming the function, the argument,
+what was expected and what came; an entry point called with JAX's x64 mode off refuses, naming float64.
+
+Every check runs before anything is built or traced (`rhjax.errors.check_call`), so these tests compile nothing.
+"""
+
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+import rhjax
+from rhjax.errors import ParameterError
+
+
+@pytest.fixture(scope="module")
+def cell():
+    return rhjax.cell_mesh(20, aspect=1.0)
+
+
+@pytest.fixture(scope="module")
+def wall():
+    return rhjax.patch_mesh(h=4.0)
+
+
+CASES = {
+    "solve_rop params dict": (lambda c, w: rhjax.solve_rop(c, 1.0, {"k2": 0.02}),
+                              r"solve_rop: parameter 'params' must be a RopParams, got dict: write RopParams\(k2=0.02\)"),
+    "solve_rop wall mesh": (lambda c, w: rhjax.solve_rop(w, 1.0),
+                            r"solve_rop: parameter 'mesh' must be a CellMesh \(made by rhjax.cell_mesh\(...\)\), "
+                            "got TriMesh"),
+    "auxin_equilibrium list": (lambda c, w: rhjax.auxin_equilibrium([1.0, 2.0, 3.0]),
+                               r"auxin_equilibrium: parameter 'mesh' must be a CellMesh .*got list"),
+    "auxin_equilibrium params dict": (lambda c, w: rhjax.auxin_equilibrium(c, {"D_a": 1.0}),
+                                      r"parameter 'params' must be an AuxinParams, got dict: write AuxinParams\(D_a=1.0\)"),
+    "pressure_load cell mesh": (lambda c, w: rhjax.pressure_load(c),
+                                r"pressure_load: parameter 'mesh' must be a TriMesh \(made by rhjax.patch_mesh"),
+    "solve_shell material dict": (lambda c, w: rhjax.solve_shell(w, {"E": 100.0}, rhjax.pressure_load(w)),
+                                  r"solve_shell: parameter 'material' must be a ShellMaterial, got dict"),
+    "solve_shell load None": (lambda c, w: rhjax.solve_shell(w, rhjax.ShellMaterial(), None),
+                              r"solve_shell: parameter 'load' must be a PressureLoad \(made by rhjax.pressure_load"),
+    "solve_shell cell mesh": (lambda c, w: rhjax.solve_shell(c, rhjax.ShellMaterial(), None),
+                              r"solve_shell: parameter 'mesh' must be a TriMesh"),
+    "threshold_pressure model None": (lambda c, w: rhjax.threshold_pressure(0.7, model=None),
+                                      r"threshold_pressure: parameter 'model' must be a WallModel \(made by "
+                                      r"rhjax.wall_model\(...\)\), got NoneType"),
+    "threshold_curve model str": (lambda c, w: rhjax.threshold_curve([0.7], model="wall"),
+                                  r"threshold_curve: parameter 'model' must be a WallModel"),
+    "run_scene name int": (lambda c, w: rhjax.run_scene(3), r"run_scene: parameter 'name' must be a str, got int"),
+    "run_scene overrides list": (lambda c, w: rhjax.run_scene("fig2a", ["k2=1"]),
+                                 r"run_scene: parameter 'overrides' must be a Mapping or None, got list"),
+    "run_scan axes list": (lambda c, w: rhjax.run_scan("s", lambda p: p, [1.0], "s.h5"),
+                           r"run_scan: parameter 'axes' must be a Mapping, got list"),
+    "run_scan point_fn int": (lambda c, w: rhjax.run_scan("s", 3, {"a": [1.0]}, "s.h5"),
+                              r"run_scan: parameter 'point_fn' must be a function"),
+    "run_scan out int": (lambda c, w: rhjax.run_scan("s", lambda p: p, {"a": [1.0]}, 5),
+                         r"run_scan: parameter 'out' must be a str or PathLike, got int"),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_wrong_argument_types_name_the_function_argument_and_expected_type(case, cell, wall, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # nothing may be written, but if it were, not into the repository
+    call, message = CASES[case]
+    with pytest.raises(ParameterError, match=message):
+        call(cell, wall)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_threshold_theta_of_the_wrong_type_is_named():
+    model = rhjax.wall_model(h=4.0)
+    with pytest.raises(ParameterError, match=r"threshold_pressure: parameter 'theta' must be a WallParams or None, "
+                                             r"got dict: write WallParams\(E=100.0\)"):
+        rhjax.threshold_pressure(0.7, model=model, theta={"E": 100.0})
+
+
+def test_x64_off_after_import_is_refused_naming_float64():
+    """With x64 switched off after `import rhjax`, every computing entry point refuses (JAX would otherwise
+    run in float32, below the solvers' tolerances); the CPU-only mesh builders keep working (numpy float64)."""
+    script = textwrap.dedent("""
+        import jax, rhjax
+        cell = rhjax.cell_mesh(20, aspect=1.0)
+        wall = rhjax.patch_mesh(h=4.0)
+        jax.config.update("jax_enable_x64", False)
+        calls = {"solve_rop": lambda: rhjax.solve_rop(cell, 1.0),
+                 "auxin_equilibrium": lambda: rhjax.auxin_equilibrium(cell),
+                 "wall_model": lambda: rhjax.wall_model(h=4.0),
+                 "coupled_model": lambda: rhjax.coupled_model(),
+                 "pressure_load": lambda: rhjax.pressure_load(wall),
+                 "run_scene": lambda: rhjax.run_scene("fig2a"),
+                 "run_scan": lambda: rhjax.run_scan("s", lambda p: p, {"a": [1.0]}, "never.h5")}
+        for name, call in calls.items():
+            try:
+                call()
+                print(name, "ran")
+            except rhjax.PrecisionError as exc:
+                print(name, "refused:", exc)
+        print("mesh", rhjax.cell_mesh(24, aspect=1.0).n)
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = proc.stdout.strip().splitlines()
+    assert len(lines) == 8, proc.stdout
+    for line in lines[:-1]:
+        name = line.split()[0]
+        assert line.startswith(f"{name} refused: {name}: rhjax needs float64, but JAX's x64 mode is off"), line
+        assert "jax.config.update('jax_enable_x64', True)" in line
+    assert lines[-1] == "mesh 24"
+
+
+def test_jax_enable_x64_0_in_the_environment_is_overridden_by_import_rhjax():
+    script = "import rhjax; print(rhjax.RopParams().k2.dtype, rhjax.auxin_equilibrium(rhjax.cell_mesh(20, aspect=1.0)).dtype)"
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
+                          env={**__import__("os").environ, "JAX_ENABLE_X64": "0"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split() == ["float64", "float64"]
