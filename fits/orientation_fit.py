@@ -1,0 +1,382 @@
+"""Fit the patch (E ratio, pressure ratio, radius) to a measured microtubule-orientation field, with error bars.
+
+**What is measured.** Cortical microtubules align with the maximal principal stress, and an image gives
+their orientation as an *undirected* angle θ (θ ≡ θ + π) per image region. The data are such angles on a
+regular grid of pixels (spacing `spacing`, default 1 µm) within `window`·R₀ of the patch centre, with
+Gaussian angle jitter and a contiguous angular sector of the image missing.
+
+**What the model predicts at a pixel.** The Cauchy membrane stress of every triangle in its deformed
+tangent basis (`rhjax.shell.tangent_stress`: t1 along the deformed x line, so the angle is the image angle
+to first order in the wall slope) is seen through a Gaussian blur of width `ℓ_j = max(blur, √A)` (A: the
+area of the nearest triangle; the orientation analysis of an image averages over a ~1 µm window) centred on
+the *fixed* pixel position: `(d, s, t)_j = Σ_i K_ji (σ11 − σ22, 2σ12, σ11 + σ22)_i`, `K_ji ∝ A_i
+exp(−|x_j − c_i(θ)|² / 2ℓ_j²)` with `c_i(θ)` the morphed centroids. The pixels do not move with the patch
+radius, so the radius is seen where it is in an image: in the position of the pattern. The nematic
+orientation is the normalised tensor `q_j = (d, s)_j / t_j`: |q| is the stress anisotropy (σ1−σ2)/(σ1+σ2),
+its angle is 2θ_σ1 — no eigenvector, smooth at isotropic points.
+
+**Misfit.** With `n_j = (cos 2θ_obs, sin 2θ_obs)`, `n⊥_j = (−sin 2θ_obs, cos 2θ_obs)`:
+
+    L = Σ_j m_j (|q_j|_ε − q_j·n_j)  =  Σ_j m_j w_j (1 − cos 2(θ_obs,j − θ_σ1,j))
+
+with w_j = |q_j| the anisotropy (`|q|_ε = √(|q|² + ε²)` keeps it differentiable at q = 0) and `m_j` the
+0/1 mask of present pixels. For Gauss–Newton the same misfit is a sum of squares of the signed residuals
+
+    r_j = m_j (q_j·n⊥_j) / √(|q_j|_ε + q_j·n_j)     (r_j² = m_j w_j (1 − cos 2Δ_j) up to O(ε²)),
+
+r_j ≈ √(2 w_j) (θ_σ1,j − θ_obs,j) near the fit. The parameters are z = log(E_ratio, P_ratio, R);
+gradients go through the wall equilibrium by its implicit adjoint (`WallModel.equilibrium`): `jax.grad`
+for the optax loop, `jax.jacrev` (one factorisation for all rows) for the Jacobian.
+
+**Error bars (`error_bars`).** The estimator minimises a weighted misfit, so its covariance is the sandwich
+`C = (JᵀJ)⁻¹ Jᵀ D J (JᵀJ)⁻¹` with `D = diag(Var r_j) = diag(2 w_j v)`, `v = Var(sin ε) = (1 − e^{−2s²})/2` for
+Gaussian jitter s. `se` uses the *known* jitter; `se_hat` the jitter estimated from the residuals
+(`v̂ = Σ r² / Σ 2 m w · n/(n − 3)`), reported as `jitter_hat_deg`. `crb` is the Cramér–Rao bound (Fisher
+information Σ g gᵀ / s² of the angles, g = J/√(2w)) of an efficient, unweighted estimator. The smallest
+eigenvector of JᵀJ is the near-degenerate direction in log space.
+
+    python fits/orientation_fit.py [--quick] [--replicates 10] [--out DIR]
+
+writes `orientation_fit.h5` / `.png` and a `RESULT {json}` line.
+"""
+
+from __future__ import annotations
+
+import time
+
+import _common  # noqa: F401  (path, float64)
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from rhjax.errors import ConvergenceError, ParameterError
+from rhjax.shell import tangent_stress
+from rhjax.wall import WallModel, wall_model
+
+__all__ = ["FIT_NAMES", "Pixels", "error_bars", "field", "fit_adam", "fit_lm", "jacobian", "misfit", "orientation",
+           "pixels", "residuals", "synthetic", "take", "theta_of"]
+
+FIT_NAMES = ("E_ratio", "P_ratio", "radius")
+EPS = 1e-3  # smoothing of |q| (anisotropies in the window are 0.01 … 0.6)
+
+
+# ------------------------------------------------------------------------------------- observation
+
+
+class Pixels(eqx.Module):
+    """Fixed observation points and the blur through which the model is seen (module docstring).
+
+    `xy (n, 2)`: pixel positions (µm, reference plane); `ell (n,)`: blur widths; `src (m,)`: the triangles that
+    may contribute (those with a free node within reach); `phi`, `r` (host): polar angle and distance / R₀ of
+    each pixel about the patch centre (for masks and plots).
+    """
+
+    xy: jax.Array
+    ell: jax.Array
+    src: jax.Array
+    phi: np.ndarray
+    r: np.ndarray
+
+
+def pixels(model: WallModel, *, window: float = 3.0, spacing: float = 1.0, blur: float = 1.0) -> Pixels:
+    """Host: a square pixel grid of `spacing` (µm) centred on the patch, kept within `window`·R₀."""
+    mesh = model.mesh
+    c0 = np.asarray(mesh.patch_center, float)
+    R0 = model.R0
+    k = np.arange(-np.floor(window * R0 / spacing), np.floor(window * R0 / spacing) + 1) * spacing
+    xy = np.stack(np.meshgrid(k, k, indexing="ij"), -1).reshape(-1, 2)
+    xy = xy[np.hypot(*xy.T) <= window * R0 + 1e-9] + c0
+    cen = np.asarray(mesh.centroids)
+    area = np.asarray(model.system.geom.area)
+    nearest = np.argmin(((xy[:, None, :] - cen[None]) ** 2).sum(-1), axis=1)
+    ell = np.maximum(blur, np.sqrt(area[nearest]))
+    free_tri = ~np.all(np.asarray(mesh.fixed)[np.asarray(mesh.triangles)], axis=1)
+    reach = window * R0 + 0.35 * 1.5 * R0 + 4 * ell.max()  # + the largest radius-morph displacement
+    src = np.flatnonzero(free_tri & (np.hypot(*(cen - c0).T) <= reach))
+    rel = xy - c0
+    return Pixels(jnp.asarray(xy), jnp.asarray(ell), jnp.asarray(src), np.arctan2(rel[:, 1], rel[:, 0]),
+                  np.hypot(*rel.T) / R0)
+
+
+def theta_of(model: WallModel, z, base=None):
+    """`WallParams` with (E_ratio, P_ratio, radius) = exp(z) and the rest from `base` (default the model's)."""
+    base = model.params() if base is None else base
+    return base.replace(E_ratio=jnp.exp(z[0]), P_ratio=jnp.exp(z[1]), radius=jnp.exp(z[2]))
+
+
+def orientation(model: WallModel, pix: Pixels, theta, u0=None):
+    """`(q (n, 2), (u*, info))`: the blurred nematic stress tensor at the pixels (pure, differentiable)."""
+    system = model.system_for(theta)
+    u, info = model.equilibrium(theta, u0, system)
+    st = tangent_stress(system, model.positions(u, theta), model.shell_params(theta).material)
+    c11, c12, c22 = (c[pix.src] for c in st.sigma)
+    comps = jnp.stack([c11 - c22, 2 * c12, c11 + c22], axis=1)  # (m, 3)
+    cen = system.centroids()[pix.src]
+    area = system.geom.area[pix.src]
+    d2 = jnp.sum((pix.xy[:, None, :] - cen[None]) ** 2, axis=-1)
+    logk = jnp.log(area)[None] - d2 / (2 * pix.ell[:, None] ** 2)
+    K = jax.nn.softmax(logk, axis=1)  # normalised weights, stable for far triangles
+    d, s, t = (K @ comps).T
+    return jnp.stack([d / t, s / t], axis=1), (u, info)
+
+
+def _dirs(angle):
+    return jnp.stack([jnp.cos(2 * angle), jnp.sin(2 * angle)], 1), jnp.stack([-jnp.sin(2 * angle), jnp.cos(2 * angle)], 1)
+
+
+def residuals(q, angle, mask, wfix=None):
+    """Signed nematic residuals `r (n,)` and anisotropies `w (n,)` (module docstring); `Σ r²` is the misfit.
+
+    The weight enters as `stop_gradient(√w)`: the fit solves `Σ w sin 2Δ ∂θ_σ1 = 0`, which has zero mean at
+    the truth for any symmetric jitter; differentiating the weight too adds `Σ ∂w (1 − cos 2Δ)`, whose mean
+    `2v Σ ∂w` is not zero (the fit then prefers parameters that make the misfitting pixels isotropic:
+    a bias of the order of the error bars, measured in fits/README.md). `wfix`: use these weights instead
+    (the LM acceptance test compares trial points with the weights of the current one).
+    """
+    n, nperp = _dirs(angle)
+    w = jnp.sqrt(jnp.sum(q * q, axis=1) + EPS**2)
+    qh = q / w[:, None]
+    wk = jax.lax.stop_gradient(w) if wfix is None else jnp.asarray(wfix)
+    return mask * jnp.sqrt(wk) * jnp.sum(qh * nperp, 1) / jnp.sqrt(1 + jnp.sum(qh * n, 1)), w
+
+
+def misfit(q, angle, mask):
+    """`Σ m w (1 − cos 2Δ)` as `Σ m sg(|q|_ε) (1 − q̂·n)` (the optax loss; weights as in `residuals`)."""
+    n, _ = _dirs(angle)
+    w = jnp.sqrt(jnp.sum(q * q, axis=1) + EPS**2)
+    return jnp.sum(mask * jax.lax.stop_gradient(w) * (1 - jnp.sum(q * n, 1) / w))
+
+
+def synthetic(q_true, pix: Pixels, rng, *, jitter_deg: float = 10.0, missing: float = 0.3, sector_start=None):
+    """Host: `(angle (n,), mask (n,))`: the true σ1 angles plus Gaussian jitter, with a contiguous sector of
+    `missing`·360° (starting at `sector_start` rad, default drawn from `rng`) removed."""
+    q = np.asarray(q_true)
+    ang = 0.5 * np.arctan2(q[:, 1], q[:, 0]) + np.deg2rad(jitter_deg) * rng.standard_normal(q.shape[0])
+    start = rng.uniform(0, 2 * np.pi) if sector_start is None else sector_start
+    inside = np.mod(pix.phi - start, 2 * np.pi) < missing * 2 * np.pi
+    mask = np.where((pix.r > 0) & inside, 0.0, 1.0)  # the centre pixel has no polar angle: always kept
+    return np.mod(ang, np.pi), mask
+
+
+# ------------------------------------------------------------------------------------- programs
+
+
+def take(pix: Pixels, idx) -> Pixels:
+    """The pixels `idx` (a fit only needs the present ones: fewer Jacobian rows)."""
+    idx = np.asarray(idx)
+    return Pixels(pix.xy[idx], pix.ell[idx], pix.src, pix.phi[idx], pix.r[idx])
+
+
+@eqx.filter_jit
+def _field_program(model, pix, z, u0):
+    q, (u, info) = orientation(model, pix, theta_of(model, z), u0)
+    return q, u, info
+
+
+@eqx.filter_jit
+def _jacobian_program(model, pix, z, angle, mask, u0):
+    def f(z):
+        q, (u, info) = orientation(model, pix, theta_of(model, z), u0)
+        r, w = residuals(q, angle, mask)
+        return r, (r, w, u, info)
+
+    J, (r, w, u, info) = jax.jacrev(f, has_aux=True)(z)
+    return r, J, w, u, info
+
+
+@eqx.filter_jit
+def _misfit_program(model, pix, z, angle, mask, u0):
+    def f(z):
+        q, (u, info) = orientation(model, pix, theta_of(model, z), u0)
+        return misfit(q, angle, mask), (u, info)
+
+    return jax.value_and_grad(f, has_aux=True)(z)
+
+
+def _start(model, z, u0):
+    """A converged start for the differentiable programs: the checked host solve (continuation fallback)."""
+    u, _ = model.solve(model.validate(theta_of(model, jnp.asarray(z))), u0)
+    return u
+
+
+def _run(program, model, *args, u0, info_of):
+    """`program(model, *args, u0)` (args[1] = z); if its Newton fails, again from the checked host solve."""
+    args = tuple(a if isinstance(a, Pixels) else jnp.asarray(a) for a in args)
+    out = program(model, *args, u0)
+    if not bool(info_of(out).converged):
+        out = program(model, *args, _start(model, args[1], u0))
+        if not bool(info_of(out).converged):
+            raise ConvergenceError("shell Newton failed inside the fit program")
+    return out
+
+
+def field(model, pix, z, u0=None):
+    """Host: `(q (n, 2), u*)` at z."""
+    u0 = _start(model, z, None) if u0 is None else u0
+    q, u, _ = _run(_field_program, model, pix, z, u0=u0, info_of=lambda o: o[2])
+    return q, u
+
+
+def jacobian(model, pix, z, angle, mask, u0=None):
+    """Host: `(r, J (n, 3), w, u*)` at z (J = ∂r/∂ log(E_ratio, P_ratio, R), reverse mode through the adjoint)."""
+    u0 = _start(model, z, None) if u0 is None else u0
+    r, J, w, u, _ = _run(_jacobian_program, model, pix, z, angle, mask, u0=u0, info_of=lambda o: o[4])
+    return np.asarray(r), np.asarray(J), np.asarray(w), u
+
+
+def _valid(model, z) -> bool:
+    try:
+        model.validate(theta_of(model, jnp.asarray(z)))
+        return True
+    except ParameterError:
+        return False
+
+
+# ------------------------------------------------------------------------------------- optimisers
+
+
+def fit_lm(model, pix, angle, mask, z0, *, max_iter: int = 40, se_tol: float = 0.05, lam0: float = 1e-2):
+    """Levenberg–Marquardt on the residuals, weights re-frozen at every accepted point (IRLS; host loop).
+
+    Step `(JᵀJ + λ diag JᵀJ) δ = −Jᵀr` with the exact J (`jacobian`: reverse mode through the adjoint);
+    accepted when Σr² with the weights of the current point decreases (λ / 3, new J), else λ × 4; a step
+    leaving the model's valid range (the radius morph) is rejected. Converged when the Gauss–Newton step is
+    below `se_tol` × its own standard errors (residual-estimated jitter): the re-weighting makes the
+    iteration linear (rate ~0.45 measured), so the last digits cost many Jacobians and move the fit by a
+    negligible fraction of its error bar. Only present pixels (`mask` > 0) are used.
+
+    Returns a dict with `z`, `misfit` (Σ w (1 − cos 2Δ)), `iterations` (trial points), `jacobian_evals`,
+    `history` (z, misfit per accepted step) and `r`, `J`, `w` (all pixels, zero rows where missing) at the optimum.
+    """
+    keep = np.flatnonzero(np.asarray(mask) > 0)
+    pk, ak, mk = take(pix, keep), np.asarray(angle)[keep], np.ones(keep.size)
+    z = np.asarray(z0, float)
+    r, J, w, u = jacobian(model, pk, z, ak, mk, _start(model, z, None))
+    lam, hist, nj, it, fresh = lam0, [(*z, float(r @ r))], 1, 0, True
+    while it < max_iter:
+        A, g = J.T @ J, J.T @ r
+        if fresh:
+            se = error_bars(J, r, w, mk, 10.0)["se_hat"]  # the jitter value cancels in se_hat
+            if np.max(np.abs(np.linalg.solve(A, -g)) / se) < se_tol:
+                break
+        fresh = False
+        it += 1
+        dz = np.linalg.solve(A + lam * np.diag(np.diag(A)), -g)
+        zn = z + dz
+        if not _valid(model, zn):
+            lam *= 4
+            continue
+        qn, un = field(model, pk, zn, u)
+        rn = np.asarray(residuals(qn, ak, mk, w)[0])
+        if float(rn @ rn) < float(r @ r):
+            z, lam, fresh = zn, max(lam / 3, 1e-7), True
+            r, J, w, u = jacobian(model, pk, z, ak, mk, un)
+            nj += 1
+            hist.append((*z, float(r @ r)))
+        else:
+            lam *= 4
+            if lam > 1e8:
+                break
+    out = {}  # back on all pixels (zero rows where missing) for error_bars
+    for k, a in (("r", r), ("J", J), ("w", w)):
+        b = np.zeros((np.size(mask),) + np.shape(a)[1:])
+        b[keep] = a
+        out[k] = b
+    return {"z": z, "misfit": float(r @ r), "iterations": it, "jacobian_evals": nj, "history": np.array(hist),
+            "u": u, **out}
+
+
+def fit_adam(model, pix, angle, mask, z0, *, steps: int = 200, lr: float = 0.03):
+    """optax Adam on `misfit` in log space (pure init/update loop, Newton warm-started from the last step).
+    Returns a dict with `z`, `misfit`, `history` (z, misfit per step)."""
+    keep = np.flatnonzero(np.asarray(mask) > 0)
+    pk, ak, mk = take(pix, keep), np.asarray(angle)[keep], np.ones(keep.size)
+    z = jnp.asarray(z0, float)
+    u = _start(model, z, None)
+    opt = optax.adam(lr)
+    state = opt.init(z)
+    hist = []
+    for _ in range(steps):
+        (L, (u, info)), g = _run(_misfit_program, model, pk, z, ak, mk, u0=u, info_of=lambda o: o[0][1][1])
+        hist.append((*np.asarray(z), float(L)))
+        upd, state = opt.update(g, state)
+        zn = optax.apply_updates(z, upd)
+        z = zn if _valid(model, zn) else z  # a step out of the morph range is dropped (rare: small lr)
+    return {"z": np.asarray(z), "misfit": hist[-1][-1], "history": np.array(hist)}
+
+
+# ------------------------------------------------------------------------------------- error bars
+
+
+def error_bars(J, r, w, mask, jitter_deg: float) -> dict:
+    """Host: standard errors (log space) and correlations of the fit from the Jacobian (module docstring).
+
+    Returns `cov`, `se` (known jitter), `se_hat` (jitter estimated from `r`), `jitter_hat_deg`, `corr`,
+    `crb` (Cramér–Rao SEs), `eigvals`, `eigvecs` of JᵀJ (ascending; column 0 the near-degenerate direction).
+    """
+    J, r, w, mask = (np.asarray(a, float) for a in (J, r, w, mask))
+    s = np.deg2rad(jitter_deg)
+    v = (1 - np.exp(-2 * s * s)) / 2
+    A = J.T @ J
+    Ai = np.linalg.inv(A)
+    B = J.T @ ((2 * w * mask)[:, None] * J)
+    cov = v * Ai @ B @ Ai
+    n, p = mask.sum(), J.shape[1]
+    v_hat = float(r @ r) / float(np.sum(2 * w * mask)) * n / (n - p)
+    se = np.sqrt(np.diag(cov))
+    G = J / np.sqrt(2 * np.where(mask > 0, w, 1.0))[:, None]
+    crb = np.sqrt(np.diag(np.linalg.inv(G.T @ G / (s * s))))
+    ev, V = np.linalg.eigh(A)
+    V = V * np.sign(V[1:2, :] + 1e-300)  # sign convention: P_ratio component ≥ 0
+    return {"cov": cov, "se": se, "se_hat": se * np.sqrt(v_hat / v),
+            "jitter_hat_deg": float(np.rad2deg(np.sqrt(-0.5 * np.log(max(1 - 2 * v_hat, 1e-300))))),
+            "corr": cov / np.outer(se, se), "crb": crb, "eigvals": ev, "eigvecs": V}
+
+
+# ------------------------------------------------------------------------------------- study
+
+
+def true_field(model, pix, truth):
+    """Host: the noise-free blurred field q (n, 2) at `truth` = (E_ratio, P_ratio, R)."""
+    q, _ = field(model, pix, np.log(np.asarray(truth, float)))
+    return np.asarray(q)
+
+
+def replicates(model, pix, truth, n, *, jitter_deg=10.0, missing=0.3, sector_start=0.25 * np.pi, z0=None,
+               seed0=0, log=print):
+    """Host: `n` noise replicates (seeds seed0…), each fitted by LM from `z0` (default log(1, 1.5, 0.9 R₀)),
+    with its own error bars. Returns a list of dicts (fit + `error_bars` + `seed`)."""
+    q = true_field(model, pix, truth)
+    z0 = np.log([1.0, 1.5, 0.9 * model.R0]) if z0 is None else np.asarray(z0)
+    out = []
+    for k in range(n):
+        angle, mask = synthetic(q, pix, np.random.default_rng(seed0 + k), jitter_deg=jitter_deg, missing=missing,
+                                sector_start=sector_start)
+        t0 = time.perf_counter()
+        fit = fit_lm(model, pix, angle, mask, z0)
+        eb = error_bars(fit["J"], fit["r"], fit["w"], mask, jitter_deg)
+        rec = {**fit, **eb, "seed": seed0 + k, "angle": angle, "mask": mask, "time": time.perf_counter() - t0}
+        out.append(rec)
+        zt = np.log(truth)
+        log(f"  seed {seed0 + k}: fit {np.round(np.exp(fit['z']), 4)}  se(log) {np.round(eb['se'], 4)}  "
+            f"|z−z_true|/se {np.round(np.abs(fit['z'] - zt) / eb['se'], 2)}  {fit['jacobian_evals']} J, "
+            f"jitter_hat {eb['jitter_hat_deg']:.2f}°, {rec['time']:.1f} s")
+    return out
+
+
+def summary(reps, truth) -> dict:
+    """Coverage (truth within the fit's own 2σ, per parameter), replicate spread vs mean reported SE."""
+    Z = np.array([r["z"] for r in reps])
+    SE = np.array([r["se"] for r in reps])
+    zt = np.log(np.asarray(truth, float))
+    spread = Z.std(axis=0, ddof=1)
+    return {"n": len(reps), "within_2se": (np.abs(Z - zt) <= 2 * SE).sum(axis=0).tolist(),
+            "within_2se_all": int(np.all(np.abs(Z - zt) <= 2 * SE, axis=1).sum()),
+            "mean_fit": np.exp(Z.mean(axis=0)).tolist(), "bias_log": (Z.mean(axis=0) - zt).tolist(),
+            "spread_log": spread.tolist(), "mean_se_log": SE.mean(axis=0).tolist(),
+            "se_over_spread": (SE.mean(axis=0) / spread).tolist(),
+            "mean_corr": np.mean([r["corr"] for r in reps], axis=0).tolist(),
+            "degenerate_direction": np.mean([r["eigvecs"][:, 0] for r in reps], axis=0).tolist(),
+            "jitter_hat_deg": float(np.mean([r["jitter_hat_deg"] for r in reps]))}
