@@ -1,10 +1,14 @@
-"""ROP fast path (issue 13): time to the fig2a equilibrium, RK4 + polish vs ETDRK4 + polish vs scipy BDF.
+"""ROP fast path (issue 13): time to the fig2a equilibrium, RK4 / ETDRK4 / Rodas4 (+ polish) vs scipy BDF; batches.
 
 One process, one mesh (286 compartments), the same initial state. rhjax runs are timed warm (second call;
 the first call's compile is reported beside it); each rhjax equilibrium is Newton-polished to residual
 ≤ 1e-13. scipy `solve_ivp` BDF with the sparse analytic Jacobian (`rop_accuracy.numpy_model`) runs to
 residual 1e-8 (the issue's peer). Distances are ‖ΔRa‖₂/‖Ra‖₂ to the RK4 equilibrium at half the default
 step (the "fine RK4" of tests/test_rop_fast.py).
+
+Batches: 64 parameter sets (k2 spread ±5 %, seeds 0..63) by `solve_rop_batch` (one vmapped Rodas4 solve)
+against 64 sequential single solves of the same path (`solve_rop(solver="rodas4", polish=False,
+steady_tol=1e-10)`), both warm; throughput ratio = sequential time / batched time.
 
 Writes `results/rop_fast.json`.
 """
@@ -22,7 +26,30 @@ import numpy as np  # noqa: E402
 
 from rhjax.mesh.cell import cell_mesh  # noqa: E402
 from rhjax.rop import (AuxinParams, RK4_STABILITY, RopParams, auxin_equilibrium, initial_state,  # noqa: E402
-                       rop_lambda_max, rop_system, solve_rop)
+                       rop_lambda_max, rop_system, solve_rop, solve_rop_batch)
+
+
+def batch(mesh, A, b):
+    k2 = 0.015 * (1 + 0.05 * np.linspace(-1, 1, b))
+    seeds = list(range(b))
+    solve_rop_batch(mesh, A, RopParams(k2=k2), seeds=seeds)  # compile
+    tic = time.perf_counter()
+    out = solve_rop_batch(mesh, A, RopParams(k2=k2), seeds=seeds)
+    jax.block_until_ready(out.Ra)
+    t_batch = time.perf_counter() - tic
+    ys = [initial_state(mesh, A, RopParams(k2=float(k)), seed=s) for k, s in zip(k2, seeds)]
+    one = dict(solver="rodas4", polish=False, steady_tol=1e-10)
+    solve_rop(mesh, A, RopParams(k2=float(k2[0])), y0=ys[0], **one)  # compile
+    tic = time.perf_counter()
+    sols = [solve_rop(mesh, A, RopParams(k2=float(k)), y0=y, **one) for k, y in zip(k2, ys)]
+    t_seq = time.perf_counter() - tic
+    diff = max(float(np.max(np.abs(np.asarray(out.Ra[k]) - np.asarray(s.Ra))) / float(np.max(s.Ra)))
+               for k, s in enumerate(sols))
+    r = dict(members=b, batched_s=t_batch, sequential_s=t_seq, throughput_ratio=t_seq / t_batch,
+             max_member_diff=diff, converged=int(np.sum(np.asarray(out.converged))),
+             steps_min_max=[int(np.min(out.n_steps)), int(np.max(out.n_steps))])
+    log(r)
+    return r
 
 
 def main():
@@ -40,7 +67,11 @@ def main():
         return float(np.linalg.norm(np.asarray(Ra) - ref) / np.linalg.norm(ref))
 
     rows = []
-    for label, kw in [("rhjax rk4 + polish (default)", {}), ("rhjax etdrk4 + polish", dict(solver="etdrk4"))]:
+    for label, kw in [("rhjax rk4 + polish (default)", {}), ("rhjax etdrk4 + polish", dict(solver="etdrk4")),
+                      ("rhjax rodas4 + polish", dict(solver="rodas4")),
+                      ("rhjax rodas4 rtol 1e-3 + polish", dict(solver="rodas4", rtol=1e-3)),
+                      ("rhjax rodas4 to 1e-10, no polish, no stability check",
+                       dict(solver="rodas4", polish=False, steady_tol=1e-10))]:
         tic = time.perf_counter()
         first = solve_rop(mesh, A, P, **kw)
         t_first = time.perf_counter() - tic
@@ -56,6 +87,7 @@ def main():
     rows.append(dict(label="scipy BDF sparse Jacobian rtol=1e-6 to residual 1e-8", run_s=o["wall_s"],
                      n_steps=o.get("n_steps"), nlu=o.get("nlu"), t_equilibrium=o.get("t_equilibrium"),
                      residual=o.get("residual"), dist_to_fine_rk4=None if z is None else dist(z[:mesh.n])))
+    R["batch"] = batch(mesh, A, 8 if args.quick else 64)
     R["fine_rk4"] = dict(n_steps=fine.n_steps, run_s=fine.wall_time, polished=fine.polished)
     R["rows"] = rows
     for r in rows:

@@ -1,6 +1,7 @@
 """The ROP solver compiles once per mesh: parameters, step, tolerances, time limit and seed are traced."""
 
 import contextlib
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -70,25 +71,34 @@ def test_etdrk4_compiles_once_and_matches_rk4(small):
     assert s2.polished and n == {e: 0 for e in _EVENTS}, n
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("name", ["fig2a", "fig2b", "fig2c", "fig2d"])
-def test_etdrk4_lands_on_the_fine_rk4_equilibrium(name):
-    """Equilibria are not unique, so the fast path must follow the trajectory into the same basin: on every ROP
-    scene its polished equilibrium equals that of RK4 at half the default step, and is linearly stable."""
-    from rhjax.rop import AuxinParams, auxin_equilibrium, rop_lambda_max, rop_system, initial_state
+@functools.lru_cache(maxsize=None)
+def _scene_and_fine_rk4(name):
+    """A Fig 2 scene's mesh, auxin field and parameters, and its equilibrium by RK4 at half the default step."""
+    from rhjax.rop import initial_state, rop_lambda_max, rop_system
     from rhjax.rop.rk4 import RK4_STABILITY
     from rhjax.scenes.registry import get_scene
+    from rhjax.scenes.rop import rop_fields
     from rhjax.spec import from_values
 
-    p = get_scene(name).resolve()
-    mesh = cell_mesh(n_compartments=p["n_compartments"], aspect=p["aspect"], seed=p["mesh_seed"])
-    A = auxin_equilibrium(mesh, from_values(AuxinParams, p))
+    scene = get_scene(name)
+    p = scene.resolve()
+    mesh, A, _ = rop_fields(scene, {**p, "t_max": 1.0, "polish_tol": 0.0})  # the scene's mesh and auxin field
     P = from_values(RopParams, p)
     lam = rop_lambda_max(rop_system(mesh, A, P), initial_state(mesh, A, P))
-    fine = solve_rop(mesh, A, P, dt=0.4 * RK4_STABILITY / lam, t_max=p["t_max"])
-    fast = solve_rop(mesh, A, P, solver="etdrk4", t_max=p["t_max"])
+    return mesh, A, P, p["t_max"], solve_rop(mesh, A, P, dt=0.4 * RK4_STABILITY / lam, t_max=p["t_max"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("solver", ["etdrk4", "rodas4"])
+@pytest.mark.parametrize("name", ["fig2a", "fig2b", "fig2c", "fig2d"])
+def test_fast_paths_land_on_the_fine_rk4_equilibrium(name, solver):
+    """Equilibria are not unique, so a fast path must follow the trajectory into the same basin: on every ROP
+    scene (its own auxin field) its polished equilibrium equals that of RK4 at half the default step, and is
+    linearly stable."""
+    mesh, A, P, t_max, fine = _scene_and_fine_rk4(name)
+    fast = solve_rop(mesh, A, P, solver=solver, t_max=t_max)
     rel = float(jnp.linalg.norm(fast.Ra - fine.Ra) / jnp.linalg.norm(fine.Ra))
-    print(f"{name}: fine RK4 {fine.n_steps} steps {fine.wall_time:.1f}s, ETDRK4 {fast.n_steps} steps "
-          f"{fast.wall_time:.1f}s, |dRa|/|Ra| {rel:.1e}, growth {fast.max_growth:.2e}")
-    assert fine.polished and fast.polished and fast.residual <= 1e-8
+    print(f"{name}: fine RK4 {fine.n_steps} steps {fine.wall_time:.1f}s, {solver} {fast.n_steps} steps "
+          f"{fast.wall_time:.2f}s, |dRa|/|Ra| {rel:.1e}, growth {fast.max_growth:.2e}")
+    assert fine.polished and fast.polished and fast.residual <= 1e-10
     assert rel <= 1e-8 and fast.max_growth < 0

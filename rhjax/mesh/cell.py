@@ -17,12 +17,11 @@ central peak.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import numpy as np
 import scipy.spatial
 
-from ..errors import MeshError, check_int, check_real
+from ..errors import MeshError, cached, check_int, check_real
 
 DEFAULT_WIDTH = 3.2
 
@@ -142,7 +141,7 @@ def _rows(mesh_adj: list[set[int]], seed_mask: np.ndarray, rows: int) -> np.ndar
     return mask
 
 
-@functools.lru_cache(maxsize=32)
+@cached(maxsize=32)
 def cell_mesh(
     n_compartments: int = 286,
     aspect: float = 4.0,
@@ -275,3 +274,20 @@ def _check_quality(n, length, width, area, edges, edge_length, edge_distance, bo
         raise MeshError("a compartment has no neighbour")
     if source.sum() == 0 or sink.sum() == 0 or np.any(source & sink):
         raise MeshError("source and sink sets must be non-empty and disjoint; use fewer rows")
+
+
+def outline_sides(mesh: CellMesh) -> dict[str, np.ndarray]:
+    """Which compartments have a wall on each side of the rectangle: `{"basal": x = 0, "apical": x = length,
+    "lower": y = 0, "upper": y = width}`, each an `(N,)` bool array (a wall: two polygon corners on that side).
+
+    For a boundary loss on some edges only, e.g. `rop_system(..., boundary=sides["lower"] | sides["upper"])`
+    (`solve_rop(..., boundary=...)`); their union is `mesh.boundary`.
+    """
+    tol = 1e-7 * max(mesh.length, mesh.width)
+    lines = {"basal": (0, 0.0), "apical": (0, mesh.length), "lower": (1, 0.0), "upper": (1, mesh.width)}
+    out = {}
+    for side, (axis, value) in lines.items():
+        on = np.abs(mesh.vertices[:, axis] - value) <= tol
+        counts = np.add.reduceat(on[mesh.poly_vertices].astype(int), mesh.poly_offsets[:-1])
+        out[side] = counts >= 2
+    return out

@@ -2,7 +2,7 @@
 
 Layers, each importing only the ones above it: `transport` (the finite-volume Laplacian), `rk4` (the
 classical RK4 pieces), `etdrk4` (the diagonalised Laplacian and the exponential ETDRK4 diffrax solver),
-`auxin` (Eq 1), `model` (ROP parameters, vector field, Jacobian), `solve` (`solve_rop` and the Newton polish).
+`rosenbrock` (the L-stable Rodas4 diffrax solver), `auxin` (Eq 1), `model` (ROP parameters, vector field, Jacobian), `solve` (`solve_rop` and the Newton polish).
 """
 
 from .auxin import AuxinParams as AuxinParams
@@ -14,6 +14,7 @@ from .etdrk4 import ETDRK4 as ETDRK4
 from .etdrk4 import SpectralDiffusion as SpectralDiffusion
 from .etdrk4 import phi_functions as phi_functions
 from .etdrk4 import spectral_diffusion as spectral_diffusion
+from .model import RopJacobian as RopJacobian
 from .model import RopParams as RopParams
 from .model import RopSystem as RopSystem
 from .model import initial_state as initial_state
@@ -31,11 +32,16 @@ from .rk4 import check_rk4_step as check_rk4_step
 from .rk4 import relative_residual as relative_residual
 from .rk4 import rk4_step as rk4_step
 from .rk4 import rk4_until_steady as rk4_until_steady
+from .rosenbrock import DenseLU as DenseLU
+from .rosenbrock import Rodas4 as Rodas4
+from .solve import RODAS4_RTOL as RODAS4_RTOL
 from .solve import SOLVERS as SOLVERS
+from .solve import RopBatch as RopBatch
 from .solve import RopSolution as RopSolution
 from .solve import SteadyState as SteadyState
 from .solve import newton_polish as newton_polish
 from .solve import rop_steady_state_newton as rop_steady_state_newton
 from .solve import solve_rop as solve_rop
+from .solve import solve_rop_batch as solve_rop_batch
 from .transport import Laplacian as Laplacian
 from .transport import laplacian as laplacian

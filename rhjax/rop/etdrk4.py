@@ -31,7 +31,6 @@ All transforms are dense matrix products against the eigenbasis (the species sta
 
 from __future__ import annotations
 
-from typing import ClassVar
 
 import diffrax
 import equinox as eqx
@@ -39,6 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .rk4 import AdaptiveOneStep
 from .transport import Laplacian
 
 __all__ = ["ETDRK4", "SpectralDiffusion", "phi_functions", "spectral_diffusion"]
@@ -112,7 +112,7 @@ def _unstack(Y, like):
     return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(like), leaves)
 
 
-class ETDRK4(diffrax.AbstractSolver):
+class ETDRK4(AdaptiveOneStep):
     """ETDRK4 (Cox–Matthews) with an embedded second-order error estimate (module docstring).
 
     **Arguments:**
@@ -128,18 +128,6 @@ class ETDRK4(diffrax.AbstractSolver):
 
     diffusion: SpectralDiffusion
     coefficients: object
-
-    term_structure: ClassVar = diffrax.AbstractTerm
-    interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
-
-    def order(self, terms):
-        return 4
-
-    def error_order(self, terms):
-        return 3
-
-    def init(self, terms, t0, t1, y0, args):
-        return None
 
     def _rates(self):
         c = jnp.stack([jnp.asarray(v, dtype=float) for v in jax.tree_util.tree_leaves(self.coefficients)])

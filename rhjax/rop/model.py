@@ -23,12 +23,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.linalg
+import scipy.sparse.linalg
 
 from ..mesh.cell import CellMesh
 from ..spec import check_params, param
 from .transport import Laplacian, laplacian
 
-__all__ = ["RopParams", "RopSystem", "initial_state", "max_growth", "reaction_jacobian_blocks", "rop_jacobian",
+__all__ = ["RopJacobian", "RopParams", "RopSystem", "initial_state", "max_growth", "reaction_jacobian_blocks", "rop_jacobian",
            "rop_lambda_max", "rop_reaction", "rop_system", "rop_vector_field", "uniform_fixed_point"]
 
 
@@ -68,10 +70,15 @@ class RopSystem(eqx.Module):
     params: RopParams
 
 
-def rop_system(mesh: CellMesh, auxin, params: RopParams) -> RopSystem:
-    """Bundle `mesh`, an auxin field `(N,)` (or a scalar) and `params` into the ODE's `args`."""
+def rop_system(mesh: CellMesh, auxin, params: RopParams, boundary=None) -> RopSystem:
+    """Bundle `mesh`, an auxin field `(N,)` (or a scalar) and `params` into the ODE's `args`.
+
+    `boundary`: the weight `(N,)` of the outline loss `p` per compartment (default `mesh.boundary`: every
+    compartment with an outline wall; e.g. `rhjax.mesh.cell.outline_sides(mesh)["lower"]` for one side only).
+    """
     A = jnp.broadcast_to(jnp.asarray(auxin, dtype=float), (mesh.n,))
-    return RopSystem(laplacian(mesh), A, jnp.asarray(mesh.boundary, dtype=float), params)
+    w = mesh.boundary if boundary is None else boundary
+    return RopSystem(laplacian(mesh), A, jnp.broadcast_to(jnp.asarray(w, dtype=float), (mesh.n,)), params)
 
 
 def _rates(y, args: RopSystem, diffusion: bool):
@@ -172,6 +179,26 @@ def reaction_jacobian_blocks(system: RopSystem, y) -> jax.Array:
     return jnp.stack([col_a, col_i], axis=-1)
 
 
+class RopJacobian(eqx.Module):
+    """The exact Jacobian of Eqs 2–3 assembled from its structure, as `(t, y, system) -> (2N, 2N)` (order `[Ra; Ri]`).
+
+    `J = [[D1 Δ + diag(∂ₐfₐ), diag(∂ᵢfₐ)], [diag(∂ₐfᵢ), D2 Δ + diag(∂ᵢfᵢ)]]`: the constant dense Laplacian
+    `laplacian` (`Laplacian.to_dense()`, built once per mesh) plus the local reaction blocks
+    (`reaction_jacobian_blocks`, two forward-mode products), instead of `2N` forward-mode products through
+    the edge list. Equal to `rop_jacobian` (tests/test_rop_rosenbrock.py); the `jacobian` of `Rodas4`.
+    """
+
+    laplacian: jax.Array
+
+    def __call__(self, t, y, system: RopSystem) -> jax.Array:
+        del t  # autonomous
+        B = reaction_jacobian_blocks(system, y)
+        P, L = system.params, self.laplacian
+        top = jnp.concatenate([P.D1 * L + jnp.diag(B[:, 0, 0]), jnp.diag(B[:, 0, 1])], axis=1)
+        bottom = jnp.concatenate([jnp.diag(B[:, 1, 0]), P.D2 * L + jnp.diag(B[:, 1, 1])], axis=1)
+        return jnp.concatenate([top, bottom], axis=0)
+
+
 def rop_lambda_max(system: RopSystem, y) -> float:
     """Gershgorin bound on the spectral radius of the Jacobian of Eqs 2–3 at state `y`.
 
@@ -184,10 +211,25 @@ def rop_lambda_max(system: RopSystem, y) -> float:
     return float(max(float(P.D1) * lam_l + rows[:, 0].max(), float(P.D2) * lam_l + rows[:, 1].max()))
 
 
-def max_growth(system: RopSystem, y) -> float:
+def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
     """Largest real part of the eigenvalues of the Jacobian of Eqs 2–3 at `y` (1/s; < 0: linearly stable).
 
-    The Jacobian is `rop_jacobian`; its spectrum is computed densely on the host (`numpy.linalg.eigvals`;
-    ≈ 0.4 s at N = 286 with one OpenBLAS thread).
+    `method="dense"`: every eigenvalue of `rop_jacobian` on the host (`numpy.linalg.eigvals`; ≈ 0.4 s at
+    N = 286 with one OpenBLAS thread). `method="arnoldi"`: a few eigenvalues of the Cayley transform
+    `C = (σI − J)⁻¹(σI + J)`, σ = 1/s, by ARPACK (`scipy.sparse.linalg.eigs`, one LU of `σI − J`). `C` maps
+    `Re λ < 0` into the unit disc and `Re λ > 0` outside it, so its largest-modulus eigenvalues always
+    include an unstable one if there is one (the sign is exact), and with σ between the slow (≈ 1e-3/s) and
+    fast (≈ 45/s) rates they are the slowest modes, whose largest real part is returned (equal to the dense
+    value to ~1e-9 relative on Fig 2A, tests/test_rop_rosenbrock.py); ≈ 0.1 s at N = 286.
     """
-    return float(np.linalg.eigvals(np.asarray(rop_jacobian(system, y))).real.max())
+    if method == "dense":
+        return float(np.linalg.eigvals(np.asarray(rop_jacobian(system, y))).real.max())
+    if method != "arnoldi":
+        raise ValueError(f"max_growth: method must be 'dense' or 'arnoldi', got {method!r}")
+    J = np.asarray(RopJacobian(system.lap.to_dense())(0.0, y, system))
+    n, sigma = J.shape[0], 1.0
+    lu = scipy.linalg.lu_factor(sigma * np.eye(n) - J)
+    op = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v: scipy.linalg.lu_solve(lu, sigma * v + J @ v),
+                                            dtype=float)
+    mu = scipy.sparse.linalg.eigs(op, k=4, which="LM", tol=1e-10, ncv=20, v0=np.ones(n), return_eigenvectors=False)
+    return float((sigma * (mu - 1) / (mu + 1)).real.max())

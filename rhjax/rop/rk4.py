@@ -20,7 +20,7 @@ import numpy as np
 
 from ..errors import StabilityError, check_real
 
-__all__ = ["RK4", "RK4_STABILITY", "check_rk4_step", "max_abs", "relative_residual", "rk4_step", "rk4_until_steady"]
+__all__ = ["RK4", "RK4_STABILITY", "AdaptiveOneStep", "check_rk4_step", "max_abs", "relative_residual", "rk4_step", "rk4_until_steady"]
 
 RK4_STABILITY = 2.785  # real-axis stability limit of classical RK4: |1 + z + z²/2 + z³/6 + z⁴/24| ≤ 1
 
@@ -118,3 +118,21 @@ class RK4(diffrax.AbstractERK):
 
     def order(self, terms):
         return 4
+
+
+class AdaptiveOneStep(diffrax.AbstractSolver):
+    """What the adaptive one-step solvers of `rhjax.rop` (`ETDRK4`, `Rodas4`) share: order 4 with an embedded
+    error estimate of order 3 (for diffrax's step-size controllers), no solver state carried between steps, and
+    linear interpolation between step ends (the ROP solves save only the end state)."""
+
+    term_structure: ClassVar = diffrax.AbstractTerm
+    interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
+
+    def order(self, terms):
+        return 4
+
+    def error_order(self, terms):
+        return 3
+
+    def init(self, terms, t0, t1, y0, args):
+        return None

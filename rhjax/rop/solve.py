@@ -31,11 +31,13 @@ import numpy as np
 from ..errors import ConvergenceError, ParameterError, StabilityError, check_array, check_choice, check_int, check_real
 from ..mesh.cell import CellMesh
 from .etdrk4 import ETDRK4, spectral_diffusion
-from .model import (RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction, rop_system,
+from .model import (RopJacobian, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction, rop_system,
                     rop_vector_field)
+from .rosenbrock import Rodas4
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
 
-__all__ = ["SOLVERS", "RopSolution", "SteadyState", "newton_polish", "rop_steady_state_newton", "solve_rop"]
+__all__ = ["RODAS4_RTOL", "SOLVERS", "RopBatch", "RopSolution", "SteadyState", "newton_polish",
+           "rop_steady_state_newton", "solve_rop", "solve_rop_batch"]
 
 
 class RopSolution(eqx.Module):
@@ -63,7 +65,8 @@ class RopSolution(eqx.Module):
     max_growth: float = float("nan")
 
 
-SOLVERS = ("rk4", "etdrk4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno5")
+SOLVERS = ("rk4", "etdrk4", "rodas4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno5")
+RODAS4_RTOL = 1e-4  # lands on the fine-RK4 equilibrium on fig2a-d (tests/test_rop_rosenbrock.py)
 _ROP = "the ROP system (D2·λ_max(−Δ) + reaction)"
 
 
@@ -78,7 +81,7 @@ def solve_rop(
     *,
     solver: str = "rk4",
     dt: float | None = None,
-    rtol: float = 1e-6,
+    rtol: float | None = None,
     atol: float = 1e-9,
     steady_tol: float = 1e-8,
     t_max: float = 2e5,
@@ -91,13 +94,15 @@ def solve_rop(
     polish: bool = True,
     polish_tol: float = 1e-5,
     polish_max_change: float = 0.05,
+    boundary=None,
 ) -> RopSolution:
     """Integrate Eqs 2–3 from `y0` until steady state.
 
     **Main arguments:**
 
     - `mesh`: the `CellMesh`.
-    - `auxin`: auxin field `(N,)` (e.g. `auxin_equilibrium(mesh, AuxinParams())`) or a scalar.
+    - `auxin`: auxin field `(N,)` (e.g. `auxin_equilibrium(mesh, AuxinParams())`), a scalar, or a function
+      `auxin(x, y)` of the compartment centroids (e.g. `lambda x, y: np.exp(-1.5 * x / mesh.length)`).
     - `params`: `RopParams`.
     - `solver`: `"rk4"` (paper's method: classical RK4, constant step, hand-written `while_loop`
       testing the steady state every `check_every` steps), `"etdrk4"` (exponential ETDRK4,
@@ -105,14 +110,18 @@ def solve_rop(
       step with an embedded error estimate; on Fig 2A's cell it is limited by the reaction's own
       stiffness, ≈ 12/s at the patch, see benchmarks/README.md), `"rk4-diffrax"` (the same RK4 through
       diffrax with a steady-state `Event`), `"tsit5"`, `"dopri5"` (adaptive explicit, PID
-      controller), `"kvaerno5"` (adaptive implicit, stiff).
+      controller), `"kvaerno5"` (adaptive implicit, stiff), `"rodas4"` (linearly implicit Rosenbrock,
+      `rhjax.rop.rosenbrock.Rodas4`: L-stable, the exact Jacobian `RopJacobian` factorised once per step,
+      no step limit; then the same polish, its stability check by Arnoldi, `max_growth(method="arnoldi")`;
+      the fastest path to an equilibrium, benchmarks/README.md).
 
     **Other arguments:**
 
     - `dt`: RK4 step; default 0.8× the stability limit `2.785/λ` with λ from `rop_lambda_max` at
       `y0`; a larger step raises `StabilityError`. For adaptive solvers (`etdrk4` included): the
-      initial step (default `2.785/λ`).
-    - `rtol`, `atol`: adaptive step-size tolerances (`etdrk4`: RMS norm; 1e-6 follows the RK4
+      initial step (default `2.785/λ`; `rodas4`: diffrax's initial-step heuristic).
+    - `rtol`, `atol`: adaptive step-size tolerances; `rtol=None`: `RODAS4_RTOL` (1e-4) for `rodas4`, else
+      1e-6 (`etdrk4`, `rodas4`: RMS norm; for `etdrk4` 1e-6 follows the RK4
       trajectory into the same basin on every Fig 2 scene, tests/test_rop_fast.py; looser steps sit at
       the reaction's stability edge and the residual stalls).
     - `steady_tol`: equilibrium when the relative residual (module docstring) is ≤ this.
@@ -120,8 +129,11 @@ def solve_rop(
     - `y0`: initial `(Ra, Ri)`; default `initial_state(mesh, auxin, params, seed=seed, noise=noise)`.
     - `throw`: raise `ConvergenceError` instead of returning `converged=False`.
     - `polish`, `polish_tol`, `polish_max_change`: the Newton polish of the module docstring (for
-      `solver="rk4"` and `"etdrk4"`; `polish=False` integrates to `steady_tol`). No effect when
+      `solver="rk4"`, `"etdrk4"` and `"rodas4"`; `polish=False` integrates to `steady_tol`). No effect when
       `polish_tol ≤ steady_tol`.
+
+    - `boundary`: `(N,)` weight of the outline loss `p` per compartment (`rop_system`; default
+      `mesh.boundary`; `rhjax.mesh.cell.outline_sides` gives each side of the rectangle).
 
     **Returns:** a `RopSolution`. A state that turned non-finite raises `StabilityError`.
     """
@@ -132,33 +144,48 @@ def solve_rop(
     check_every = check_int("check_every", check_every, 1)
     if not isinstance(mesh, CellMesh):
         raise ParameterError(f"parameter 'mesh': must be a rhjax.mesh.cell.CellMesh, got {type(mesh).__name__}")
+    if callable(auxin):
+        auxin = np.asarray(auxin(mesh.centroids[:, 0], mesh.centroids[:, 1]), dtype=float)
     auxin = check_array("auxin", auxin, (mesh.n,), 0.0, allow_scalar=True)
+    if boundary is not None:
+        boundary = check_array("boundary", boundary, (mesh.n,), 0.0)
     check_int("seed", seed, 0)
     check_real("noise", noise, 0.0)
     if y0 is not None:
         if not isinstance(y0, (tuple, list)) or len(y0) != 2:
             raise ParameterError(f"parameter 'y0': must be a pair (Ra, Ri) of ({mesh.n},) arrays")
         y0 = tuple(check_array(f"y0[{k}]", v, (mesh.n,), 0.0) for k, v in enumerate(y0))
-    system = rop_system(mesh, auxin, params)
+    system = rop_system(mesh, auxin, params, boundary)
     if y0 is None:
         y0 = initial_state(mesh, system.auxin, params, seed=seed, noise=noise)
     y0 = tuple(jnp.asarray(u, dtype=float) for u in y0)
-    lam = rop_lambda_max(system, y0)
+    # the explicit step bound (a dense eigenvalue problem of the Laplacian): Rodas4 has no step limit
+    lam = None if solver == "rodas4" else rop_lambda_max(system, y0)
+    if rtol is None:
+        rtol = RODAS4_RTOL if solver == "rodas4" else 1e-6
     # a Partial (a pytree: static function, traced `system`) so that the jitted loops are compiled
     # once per mesh size, not once per call as a fresh closure would be
     f = jax.tree_util.Partial(_field_of_state, system)
 
     tic = time.perf_counter()
     polished, growth = False, float("nan")
-    if solver in ("rk4", "etdrk4"):
+    if solver in ("rk4", "etdrk4", "rodas4"):
         if solver == "rk4":
             dt = check_rk4_step(dt, lam, _ROP)
             advance = lambda y, tol, t_left: rk4_until_steady(f, y, dt, tol, t_left, check_every)  # noqa: E731
         else:
-            etd = _etdrk4_solver(system)
-            dt = RK4_STABILITY / lam if dt is None else check_real("dt", dt, 0.0, lo_open=True)
-            advance = lambda y, tol, t_left: _solve_etdrk4(etd, system, y, dt, rtol, atol, tol, t_left,  # noqa: E731
-                                                           max_steps)
+            term, slv = _stiff_solver(system, solver)
+            if dt is not None:
+                dt = check_real("dt", dt, 0.0, lo_open=True)
+            elif solver == "etdrk4":
+                dt = RK4_STABILITY / lam
+            # RMS error norm (diffrax's default): the error is weighed over the whole field, not at its worst
+            # compartment. Rodas4: an I controller (20 % fewer steps than the PID on fig2a)
+            gains = dict(pcoeff=0.3, icoeff=0.4) if solver == "etdrk4" else {}
+            ctrl = diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
+                                         **gains)
+            advance = lambda y, tol, t_left: _integrate(term, slv, ctrl, system, y, dt, tol, t_left,  # noqa: E731
+                                                        max_steps)
         polish_tol = check_real("polish_tol", polish_tol, 0.0, lo_open=True)
         polish_max_change = check_real("polish_max_change", polish_max_change, 0.0, lo_open=True)
         first_tol = max(polish_tol, steady_tol) if polish else steady_tol
@@ -167,7 +194,8 @@ def solve_rop(
             y_new, res_new = newton_polish(system, y, steady_tol)
             change = float(jnp.max(jnp.abs(y_new[0] - y[0])) / jnp.max(jnp.abs(y[0])))
             if float(res_new) <= steady_tol and change <= polish_max_change:
-                growth = max_growth(system, y_new)
+                # Rodas4's whole path is ~0.1 s: a dense eigenvalue problem (0.4 s at N = 286) would dominate it
+                growth = max_growth(system, y_new, method="arnoldi" if solver == "rodas4" else "dense")
                 polished = growth < 0
             if polished:
                 y, res = y_new, res_new
@@ -180,9 +208,10 @@ def solve_rop(
     wall = time.perf_counter() - tic
     res = float(res)
     if not (np.isfinite(res) and all(bool(jnp.all(jnp.isfinite(u))) for u in y)):
+        limit = "" if lam is None else f"; RK4 limit at y0 is dt ≤ {RK4_STABILITY / lam:.4g}"
         raise StabilityError(
-            f"ROP state became non-finite with solver {solver!r} (dt={dt}); RK4 limit at y0 is "
-            f"dt ≤ {RK4_STABILITY / lam:.4g} and the Jacobian grows as the pattern sharpens: use a smaller dt"
+            f"ROP state became non-finite with solver {solver!r} (dt={dt}){limit} and the Jacobian grows as the "
+            f"pattern sharpens: use a smaller dt (Rodas4: a smaller rtol)"
         )
     converged = res <= steady_tol
     if throw and not converged:
@@ -232,7 +261,7 @@ def _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps):
     """`diffeqsolve` from `y0` until the steady-state criterion `≤ steady_tol` (an `Event`) or `t_max`;
     `(y, t, residual, accepted steps)`. Every number goes in as an array: new values compile nothing."""
     event = diffrax.Event(SteadyState(jnp.asarray(steady_tol, dtype=float)))
-    sol = _diffeqsolve(term, slv, ctrl, event, tuple(y0), system, jnp.asarray(dt, dtype=float),
+    sol = _diffeqsolve(term, slv, ctrl, event, tuple(y0), system, None if dt is None else jnp.asarray(dt, dtype=float),
                        jnp.asarray(t_max, dtype=float), max_steps)
     y = tuple(u[-1] for u in sol.ys)
     return y, sol.ts[-1], relative_residual(rop_vector_field(0.0, y, system), y), sol.stats["num_accepted_steps"]
@@ -246,16 +275,14 @@ def _diffeqsolve(term, slv, ctrl, event, y0, system, dt, t_max, max_steps):
     )
 
 
-def _etdrk4_solver(system: RopSystem) -> ETDRK4:
-    """ETDRK4 for Eqs 2–3: diffusion `(D1 Δ, D2 Δ)` exact in the eigenbasis of the mesh, the reaction explicit."""
-    return ETDRK4(spectral_diffusion(system.lap), (system.params.D1, system.params.D2))
-
-
-def _solve_etdrk4(etd, system, y0, dt, rtol, atol, steady_tol, t_max, max_steps):
-    # RMS error norm (diffrax's default): the error is weighed over the whole field, not at its worst compartment
-    ctrl = diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
-                                 pcoeff=0.3, icoeff=0.4)
-    return _integrate(diffrax.ODETerm(rop_reaction), etd, ctrl, system, y0, dt, steady_tol, t_max, max_steps)
+def _stiff_solver(system: RopSystem, solver: str):
+    """`(term, diffrax solver)` of a polished adaptive path. `"etdrk4"`: diffusion `(D1 Δ, D2 Δ)` exact in the
+    eigenbasis of the mesh, the term the reaction alone. `"rodas4"`: the full field, its exact structured
+    Jacobian (`RopJacobian`) factorised once per step."""
+    if solver == "etdrk4":
+        return diffrax.ODETerm(rop_reaction), ETDRK4(spectral_diffusion(system.lap), (system.params.D1,
+                                                                                      system.params.D2))
+    return diffrax.ODETerm(rop_vector_field), Rodas4(RopJacobian(system.lap.to_dense()))
 
 
 def _flat_field(system: RopSystem):
@@ -319,3 +346,110 @@ def _newton(system, z0, tol, max_iter):
 
     z = jax.lax.custom_root(F, z0, solve, tangent_solve)
     return z, jnp.max(jnp.abs(F(z))) / jnp.max(jnp.abs(z))
+
+
+class RopBatch(eqx.Module):
+    """Result of `solve_rop_batch`: a leading batch axis `B` on every field.
+
+    `Ra`, `Ri` `(B, N)`; `t_equilibrium`, `residual` `(B,)`; `n_steps` `(B,)` accepted Rodas4 steps;
+    `converged` `(B,)` bool (`residual ≤ steady_tol`); `max_growth` `(B,)` (NaN unless `stability=True`).
+    """
+
+    Ra: jax.Array
+    Ri: jax.Array
+    t_equilibrium: jax.Array
+    residual: jax.Array
+    n_steps: jax.Array
+    converged: jax.Array
+    max_growth: jax.Array
+
+
+def _batched(x, b, shape):
+    x = jnp.asarray(x, dtype=float)
+    return jnp.broadcast_to(x, (b, *shape)) if x.ndim == len(shape) else x
+
+
+@eqx.filter_jit
+def _rodas4_core(base: RopSystem, params: RopParams, auxin, y0, dt, rtol, atol, steady_tol, t_max, max_steps):
+    """The pure, vmappable Rodas4 solve: one member `(params, auxin (N,), y0)` to `residual ≤ steady_tol`."""
+    system = RopSystem(base.lap, auxin, base.boundary, params)
+    term, slv = _stiff_solver(system, "rodas4")
+    ctrl = diffrax.PIDController(rtol=rtol, atol=atol)
+    return _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps)
+
+
+@eqx.filter_jit
+def _rodas4_batch(base, params, auxin, y0, dt, rtol, atol, steady_tol, t_max, max_steps):
+    return jax.vmap(_rodas4_core, in_axes=(None, 0, 0, 0, None, None, None, None, None, None))(
+        base, params, auxin, y0, dt, rtol, atol, steady_tol, t_max, max_steps)
+
+
+def solve_rop_batch(
+    mesh: CellMesh,
+    auxin,
+    params: RopParams,
+    *,
+    y0=None,
+    seeds=None,
+    noise: float = 0.01,
+    rtol: float = RODAS4_RTOL,
+    atol: float = 1e-9,
+    steady_tol: float = 1e-10,
+    t_max: float = 2e5,
+    max_steps: int = 100_000,
+    stability: bool = False,
+) -> RopBatch:
+    """Solve Eqs 2–3 to equilibrium for a batch of parameter sets, auxin fields and initial states at once.
+
+    One `jax.vmap` of the Rodas4 path (`solve_rop(solver="rodas4", polish=False)`: adaptive L-stable steps
+    straight to `steady_tol`, which they reach as Newton-like steps); each member equals that single solve to
+    round-off (tests/test_rop_batch.py). One compile per mesh and batch size.
+
+    **Main arguments:**
+
+    - `mesh`: the `CellMesh` (shared by the batch).
+    - `auxin`: `(N,)` or a scalar (shared) or `(B, N)` (one field per member).
+    - `params`: `RopParams` whose fields are scalars (shared) or `(B,)` arrays (e.g. `RopParams(k2=ks)`); `B`
+      is the longest leading axis among `params`, `auxin`, `y0` and `seeds`.
+
+    **Other arguments:**
+
+    - `y0`: `(Ra, Ri)`, each `(N,)` or `(B, N)`; default `initial_state` of each member (its parameters and
+      auxin) with seed `seeds[k]` (default `0` for every member) and `noise`.
+    - `rtol`, `atol`, `steady_tol`, `t_max`, `max_steps`: as in `solve_rop` (all traced but `max_steps`).
+    - `stability`: compute every member's `max_growth(method="arnoldi")` on the host afterwards.
+
+    **Returns:** a `RopBatch`.
+    """
+    if not isinstance(mesh, CellMesh):
+        raise ParameterError(f"parameter 'mesh': must be a rhjax.mesh.cell.CellMesh, got {type(mesh).__name__}")
+    params.validate()
+    n = mesh.n
+    leaves = [jnp.asarray(v) for v in jax.tree_util.tree_leaves(params)]
+    sizes = [v.shape[0] for v in leaves if v.ndim == 1] + ([jnp.shape(auxin)[0]] if jnp.ndim(auxin) == 2 else [])
+    if y0 is not None:
+        sizes += [jnp.asarray(u).shape[0] for u in y0 if jnp.ndim(u) == 2]
+    if seeds is not None:
+        sizes.append(len(seeds))
+    b = max(sizes, default=1)
+    if any(s != b for s in sizes):
+        raise ParameterError(f"solve_rop_batch: batch sizes disagree: {sorted(set(sizes))}")
+    P = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(jnp.asarray(v, dtype=float), (b,)), params)
+    A = _batched(auxin, b, (n,)) if jnp.ndim(auxin) else jnp.full((b, n), float(auxin))
+    if y0 is None:
+        seeds = [0] * b if seeds is None else [check_int("seeds[k]", s, 0) for s in seeds]
+        Pk = [jax.tree_util.tree_map(lambda v: v[k], P) for k in range(b)]
+        ys = [initial_state(mesh, A[k], Pk[k], seed=seeds[k], noise=noise) for k in range(b)]
+        y0 = tuple(jnp.stack([y[s] for y in ys]) for s in range(2))
+    else:
+        y0 = tuple(_batched(u, b, (n,)) for u in y0)
+    base = rop_system(mesh, jnp.ones(n), RopParams())
+    num = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  (arrays: new values compile nothing)
+    y, t, res, steps = _rodas4_batch(base, P, A, y0, None, num(rtol), num(atol), num(steady_tol), num(t_max),
+                                     max_steps)
+    growth = jnp.full((b,), jnp.nan)
+    if stability:
+        growth = jnp.asarray([max_growth(RopSystem(base.lap, A[k], base.boundary,
+                                                   jax.tree_util.tree_map(lambda v: v[k], P)),
+                                         (y[0][k], y[1][k]), method="arnoldi") for k in range(b)])
+    return RopBatch(y[0], y[1], t, res, steps, res <= steady_tol, growth)

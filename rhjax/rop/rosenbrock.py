@@ -1,0 +1,113 @@
+"""A linearly implicit, L-stable Rosenbrock method (Rodas4) as a diffrax solver.
+
+The ROP system is stiff twice over: diffusion (`D2 λ_max(−Δ)` ≈ 45/s caps RK4 at dt ≈ 0.06 s) and the
+reaction itself (local 2×2 blocks reach −12/s in the patch, which caps an exponential integrator with an
+explicit reaction, `rhjax.rop.etdrk4`), while the pattern forms over thousands of seconds. A Rosenbrock
+method treats the whole Jacobian implicitly but solves only *linear* systems: with `J = ∂f/∂y` at the step
+start and `G = I/(hγ) − J`, each stage is
+
+    G K_i = f(t₀ + α_i h, y₀ + Σ_{j<i} a_ij K_j) + Σ_{j<i} (c_ij / h) K_j + h γ_i ∂f/∂t,
+    y₁ = y₀ + Σ m_i K_i,          error = Σ e_i K_i,
+
+(the transformed form of Hairer & Wanner, *Solving ODEs II*, §IV.7), so one factorisation of `G` serves
+all six stages of a step. The coefficients are those of RODAS4 (Hairer & Wanner 1996, §VI.4, γ = 1/4): order
+4 with an embedded order-3 solution, L-stable and stiffly accurate, so a large step damps every fast mode
+instead of oscillating, and near an equilibrium the step grows without bound (`h → ∞` is a Newton step).
+
+The Jacobian must be exact (a Rosenbrock method is not a W-method: a stale `J` costs order and stability).
+`Rodas4(jacobian=...)` takes a function `(t, y, args) -> (n, n)` of the raveled state (`jax.flatten_util`
+order); without one it is `jax.jacfwd` of the vector field. `linear_solver` factors `G` (`DenseLU`: LAPACK
+`getrf` through `jax.scipy.linalg.lu_factor`; vmappable).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, ClassVar
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+from jax.flatten_util import ravel_pytree
+
+from .rk4 import AdaptiveOneStep
+
+__all__ = ["DenseLU", "Rodas4"]
+
+
+class DenseLU(eqx.Module):
+    """Dense LU with partial pivoting (`jax.scipy.linalg.lu_factor` / `lu_solve`)."""
+
+    def factor(self, G):
+        return jsl.lu_factor(G)
+
+    def solve(self, factors, b):
+        return jsl.lu_solve(factors, b)
+
+
+def _lower(rows):
+    s = len(rows) + 1
+    out = np.zeros((s, s))
+    for i, r in enumerate(rows, start=1):
+        out[i, : len(r)] = r
+    return out
+
+
+# RODAS4 (Hairer & Wanner 1996), transformed form of the module docstring.
+_M = (1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950, 1.0, 1.0)
+_A = _lower([(1.544,), (0.9466785280815826, 0.2557011698983284),
+             (3.314825187068521, 2.896124015972201, 0.9986419139977817), _M[:4], _M[:5]])
+_C = _lower([(-5.6688,), (-2.430093356833875, -0.2063599157091915),
+             (-0.1073529058151375, -9.594562251023355, -20.47028614809616),
+             (7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160),
+             (8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136, -6.058818238834054)])
+_ALPHA = (0.0, 0.386, 0.21, 0.63, 1.0, 1.0)
+_GAMMA_I = (0.25, -0.1043, 0.1035, -0.0362, 0.0, 0.0)
+_E = (0.0, 0.0, 0.0, 0.0, 0.0, 1.0)  # y₁ minus the embedded order-3 solution: the last stage itself
+
+
+class Rodas4(AdaptiveOneStep):
+    """RODAS4 (module docstring) for `diffeqsolve`, with any step-size controller (error order 3).
+
+    **Arguments:**
+
+    - `jacobian`: `(t, y, args) -> (n, n)`, the exact Jacobian of the vector field with respect to the raveled
+      state (`jax.flatten_util.ravel_pytree(y)` order); pass an `eqx.Module` or a `jax.tree_util.Partial` so a
+      new value of its data compiles nothing. `None`: `jax.jacfwd` of the vector field.
+    - `linear_solver`: factors `G = I/(hγ) − J` once per step (`factor(G)`, `solve(factors, b)`); `DenseLU()`.
+    """
+
+    jacobian: Callable | None = None
+    linear_solver: DenseLU = DenseLU()
+    gamma: ClassVar[float] = 0.25
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        del solver_state, made_jump
+        h = t1 - t0
+        z0, unravel = ravel_pytree(y0)
+
+        def f(t, z):
+            return ravel_pytree(terms.vf(t, unravel(z), args))[0]
+
+        if self.jacobian is None:
+            J = jax.jacfwd(lambda z: f(t0, z))(z0)
+        else:
+            J = self.jacobian(t0, y0, args)
+        f_t = jax.jvp(lambda t: f(t, z0), (t0,), (jnp.ones_like(t0),))[1]  # zero (and folded away) if autonomous
+        factors = self.linear_solver.factor(jnp.eye(z0.shape[0], dtype=z0.dtype) / (h * self.gamma) - J)
+        K = []
+        for i in range(len(_M)):
+            zi = z0 + sum((_A[i, j] * K[j] for j in range(i) if _A[i, j] != 0.0), jnp.zeros_like(z0))
+            rhs = f(t0 + _ALPHA[i] * h, zi) + sum((_C[i, j] / h * K[j] for j in range(i)), jnp.zeros_like(z0))
+            if _GAMMA_I[i] != 0.0:
+                rhs = rhs + h * _GAMMA_I[i] * f_t
+            K.append(self.linear_solver.solve(factors, rhs))
+        z1 = z0 + sum(m * k for m, k in zip(_M, K))
+        err = sum(e * k for e, k in zip(_E, K) if e != 0.0)
+        y1 = unravel(z1)
+        return y1, unravel(err), dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
+
+    def func(self, terms, t0, y0, args):
+        return terms.vf(t0, y0, args)

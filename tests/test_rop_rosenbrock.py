@@ -1,0 +1,56 @@
+"""The Rodas4 path to a ROP equilibrium: the method's order and L-stability, the structured Jacobian, the Arnoldi
+stability check, one compile per mesh (the same equilibrium as fine RK4 on every Fig 2 scene: test_rop_fast.py)."""
+
+import diffrax
+import jax.numpy as jnp
+import numpy as np
+
+from rhjax.rop import (RopJacobian, RopParams, Rodas4, initial_state, max_growth, rop_jacobian, rop_system,
+                       solve_rop)
+from test_rop_fast import _EVENTS, count_compiles, small  # noqa: F401  (the 40-compartment fixture)
+
+
+def _vf(t, y, args):  # nonlinear, non-autonomous (exercises the ∂f/∂t term)
+    return (-y[0] ** 2 + jnp.cos(t) + y[1], -(y[1] - jnp.sin(t)) * y[0])
+
+
+def _fixed(solver, n, vf=_vf, y0=(jnp.array(1.0), jnp.array(0.0)), t1=2.0):
+    return diffrax.diffeqsolve(diffrax.ODETerm(vf), solver, 0.0, t1, t1 / n, y0,
+                               stepsize_controller=diffrax.ConstantStepSize(), max_steps=10_000).ys
+
+
+def test_rodas4_is_fourth_order_and_l_stable():
+    ref = diffrax.diffeqsolve(diffrax.ODETerm(_vf), diffrax.Dopri8(), 0.0, 2.0, 1e-3, (jnp.array(1.0), jnp.array(0.0)),
+                              stepsize_controller=diffrax.PIDController(rtol=1e-14, atol=1e-14), max_steps=100_000).ys
+    err = [abs(float(_fixed(Rodas4(), n)[0][0] - ref[0][0])) for n in (40, 80)]
+    assert np.log2(err[0] / err[1]) > 3.7, err
+    # L-stable: one step of h·λ = −1e8 damps to ~0 (RK4 would blow up, an A-stable trapezoid would give −1)
+    y = _fixed(Rodas4(), 1, vf=lambda t, y, a: -1e8 * y, y0=jnp.array(1.0), t1=1.0)
+    assert abs(float(y[0])) < 1e-6
+    # the default Jacobian (jax.jacfwd) and a given one agree
+    jac = lambda t, y, a: jnp.array([[-2 * y[0], 1.0], [-(y[1] - jnp.sin(t)), -y[0]]])  # noqa: E731
+    a, b = _fixed(Rodas4(), 20), _fixed(Rodas4(jacobian=jac), 20)
+    assert abs(float(a[0][0] - b[0][0])) < 1e-14
+
+
+def test_structured_jacobian_and_arnoldi_growth(small):
+    mesh, ref = small
+    system = rop_system(mesh, 1.2, RopParams())
+    y0 = initial_state(mesh, 1.2, RopParams())
+    for y in (y0, (ref.Ra, ref.Ri)):
+        J = RopJacobian(system.lap.to_dense())(0.0, y, system)
+        assert float(jnp.max(jnp.abs(J - rop_jacobian(system, y)))) <= 1e-12 * float(jnp.max(jnp.abs(J)))
+    # the uniform start is Turing-unstable, the equilibrium stable: the sign and the value agree with dense
+    for y, sign in ((y0, 1), ((ref.Ra, ref.Ri), -1)):
+        dense, arnoldi = max_growth(system, y), max_growth(system, y, method="arnoldi")
+        assert np.sign(dense) == sign == np.sign(arnoldi) and abs(arnoldi - dense) <= 1e-8 * abs(dense), (dense, arnoldi)
+
+
+def test_rodas4_matches_rk4_and_compiles_once(small):
+    mesh, ref = small
+    sol = solve_rop(mesh, 1.2, solver="rodas4")
+    assert sol.converged and sol.polished and sol.max_growth < 0 and sol.n_steps < ref.n_steps / 50
+    assert float(jnp.max(jnp.abs(sol.Ra - ref.Ra))) <= 1e-8 * float(jnp.max(ref.Ra))
+    with count_compiles() as n:
+        s2 = solve_rop(mesh, 1.2, RopParams(k2=0.0151, D2=0.9), solver="rodas4", rtol=2e-4, t_max=9e4, seed=2)
+    assert s2.converged and n == {e: 0 for e in _EVENTS}, n
