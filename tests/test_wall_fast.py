@@ -42,7 +42,7 @@ def test_field_gradients_match_central_differences(model):
     assert bool(info.converged) and fg.E.shape == fg.p.shape == (model.system.n_triangles,)
     # the same value and parameter gradient as alignment_and_grad (one program, zero increments)
     a2, g, _, _ = model.alignment_and_grad(theta)
-    assert a == a2
+    assert a == pytest.approx(a2, abs=1e-14)  # round-off: PARDISO's scaling comes from its first matrix
     # chain rule: ∂a/∂E (uniform background modulus) = Σ_e ∂a/∂E_e ∂E_e/∂E
     chi = np.asarray(model.chi)
     dE_dE = 1.0 + (float(theta.E_ratio) - 1.0) * chi
@@ -61,3 +61,47 @@ def test_field_gradients_match_central_differences(model):
             fd = (fp - fm) / (2 * eps)
             print(f"{name}_{e} (r/R {r[e]:.2f}): adjoint {float(grad[e]): .10e} fd {fd: .10e}")
             assert float(grad[e]) == pytest.approx(fd, rel=1e-6, abs=1e-6 * float(jnp.max(jnp.abs(grad))))
+
+
+@pytest.mark.parametrize("solver", ["superlu", "pardiso"])
+def test_solvers_transpose_batch_and_refinement(solver):
+    """Both direct solvers solve A x = b and Aᵀ x = b on a shell tangent; a batch factorises each distinct
+    matrix once (in threads); a solve `near` a kept factorisation refines on it and factorises nothing."""
+    import jax
+    import equinox as eqx
+
+    from rhjax.linalg.sparse import POOL, pardiso_available, solve, to_scipy
+    from rhjax.mesh.wall import patch_mesh
+    from rhjax.shell import pressure_load, shell_params, shell_system, ShellMaterial
+    from rhjax.shell.assembly import residual_and_tangent
+
+    if solver == "pardiso" and not pardiso_available():
+        pytest.skip("pypardiso not installed")
+    mesh = patch_mesh(h=4.0)
+    system = shell_system(mesh)
+    params = shell_params(ShellMaterial.with_patch(mesh, 100.0, 70.0), pressure_load(mesh, 0.2, patch_ratio=2.0))
+    rng = np.random.default_rng(0)
+    u = 0.05 * rng.standard_normal(system.n_free)
+    _, data = eqx.filter_jit(residual_and_tangent)(system, jnp.asarray(u), params)
+    _, data2 = eqx.filter_jit(residual_and_tangent)(system, jnp.asarray(u * (1 + 1e-7)), params)
+    K = to_scipy(data, system.pattern)
+    b = rng.standard_normal((3, system.n_free))
+    POOL.clear()
+    f0 = POOL.counts["factorizations"]
+    x = jax.jit(lambda d, b: solve(system.pattern, d, b, solver=solver))(data, b)  # 3 rhs, one matrix
+    xt = jax.jit(lambda d, b: solve(system.pattern, d, b, transpose=True, solver=solver))(data, b[0])
+    assert POOL.counts["factorizations"] - f0 == 1  # the transposed solve reused the factors
+    np.testing.assert_allclose(K @ np.asarray(x).T, b.T, atol=1e-9 * np.abs(b).max())
+    np.testing.assert_allclose(K.T @ np.asarray(xt), b[0], atol=1e-9 * np.abs(b).max())
+    # a batch of two distinct matrices: two factorisations, solved in threads
+    xb = jax.vmap(lambda d: solve(system.pattern, d, b[0], solver=solver))(jnp.stack([data, data2]))
+    assert POOL.counts["factorizations"] - f0 == 2  # data was kept, data2 is new
+    np.testing.assert_allclose(K @ np.asarray(xb[0]), b[0], atol=1e-9 * np.abs(b).max())
+    # near: data2's factors are kept; a solve with data refines on them
+    POOL.clear()
+    solve_near = jax.jit(lambda d, n, b: solve(system.pattern, d, b, transpose=True, solver=solver, near=n))
+    jax.jit(lambda d, b: solve(system.pattern, d, b, solver=solver))(data2, b[0])
+    f1, r1 = POOL.counts["factorizations"], POOL.counts["refined_solves"]
+    xn = solve_near(data, data2, b[1])
+    assert POOL.counts["factorizations"] == f1 and POOL.counts["refined_solves"] == r1 + 1
+    np.testing.assert_allclose(K.T @ np.asarray(xn), b[1], atol=1e-11 * np.abs(b).max())

@@ -5,11 +5,15 @@ the element (row, col) keys) together with an *entry map*: for every element-mat
 of its CSR slot (or a dump slot `nnz` for entries on fixed dofs). Assembly is then one
 `jax.ops.segment_sum` (jax-notes §2: 53 ms for 3.2M entries; `BCOO.sum_duplicates` is ~50× slower).
 
-Factorisation is scipy's SuperLU (`splu`) with a symmetric ordering (`MMD_AT_PLUS_A`, `SymmetricMode`),
-pip-only. The CSR arrays of `A` are handed to SuperLU as the CSC arrays of `Aᵀ` (no conversion) and
-solved with `trans="T"`.
+**Solvers** (`solver=`, `resolve_solver`): MKL PARDISO (`PardisoFactorization`, pip `pypardiso`, x86-64) where
+importable, with its symbolic analysis once per pattern and a numeric factorisation per matrix; otherwise
+scipy's SuperLU (`Factorization`, symmetric ordering `MMD_AT_PLUS_A`, `SymmetricMode`; the CSR arrays of `A`
+are handed over as the CSC arrays of `Aᵀ` and solved with `trans="T"`), which always works.
+Factorisations are kept in a bounded pool keyed by pattern and the digest of the values (`_FactorPool`), so
+a later solve with the same matrix (the adjoint after the forward) factorises nothing, and a solve `near`
+a kept matrix refines on its factors.
 
-**The one callback.** `solve` is the only way from JAX to SuperLU: a `pure_callback` with
+**The one callback.** `solve` is the only way from JAX to the solvers: a `pure_callback` with
 `vmap_method="expand_dims"`, so both the matrix and the right-hand side may carry batch axes. The host
 routine factorises every *distinct* matrix once and solves all right-hand sides that share it with that one
 factorisation (an unbatched matrix under a batched right-hand side, e.g. every row of a `jacrev`, costs one
@@ -21,6 +25,10 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
+import threading
+from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from functools import partial
 
 import jax
@@ -29,8 +37,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["CSRPattern", "Factorization", "assemble", "build_pattern", "factorize", "solve", "sparse_solve",
-           "to_scipy"]
+__all__ = ["POOL", "SOLVERS", "CSRPattern", "Factorization", "PardisoFactorization", "assemble", "build_pattern",
+           "factorize", "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -107,6 +115,8 @@ def to_scipy(data, pattern: CSRPattern) -> sp.csr_matrix:
 class Factorization:
     """SuperLU factors of a CSR matrix; `solve(b)` solves `A x = b`, `solve(b, transpose=True)` `Aᵀ x = b`."""
 
+    name = "superlu"
+
     def __init__(self, data, pattern: CSRPattern, *, symmetric_values: bool = True):
         # CSR(A) == CSC(Aᵀ): factor Aᵀ without a format conversion, solve with trans="T".
         at = sp.csc_matrix((np.asarray(data, float), pattern.indices, pattern.indptr), shape=(pattern.n, pattern.n))
@@ -124,13 +134,219 @@ class Factorization:
 
 
 def factorize(data, pattern: CSRPattern, *, symmetric_values: bool = True) -> Factorization:
-    """Host factorisation of the CSR matrix `(data, pattern)`."""
+    """Host SuperLU factorisation of the CSR matrix `(data, pattern)`."""
     return Factorization(data, pattern, symmetric_values=symmetric_values)
 
 
-def _host_solve(pattern, transpose, data, b, where, symmetric):
+class PardisoFactorization:
+    """MKL PARDISO (through `pypardiso`'s ctypes binding, real unsymmetric, `mtype=11`) on one pattern.
+
+    The symbolic analysis (phase 11: METIS ordering, symbolic factorisation) is done once, when the handle
+    is made; `refactor(data)` is the numeric factorisation only (phase 22), `solve(b, transpose)` phase 33
+    (`iparm[11] = 2`: `Aᵀ x = b` with the same factors). Measured on the default h = 1 follower tangent
+    (7,281 dofs, one thread): analysis 0.10–0.19 s, numeric factorisation 0.14–0.17 s, SuperLU 0.26–0.43 s.
+    The unsymmetric factorisation is used on both load paths: a symmetric (SPD) factor of the follower
+    tangent's symmetric part is 2× cheaper, but refining it against the unsymmetric tangent gains only ~20×
+    per sweep (benchmarks/README.md), which costs more solves than it saves.
+    """
+
+    name = "pardiso"
+
+    def __init__(self, pattern: CSRPattern, *, matching: bool = True):
+        from pypardiso import PyPardisoSolver  # noqa: PLC0415  (optional: x86-64 wheels only)
+
+        self.pattern = pattern
+        self._s = PyPardisoSolver(mtype=11)
+        it = self._s.iparm
+        it[0] = 1  # explicit iparm (iparm[0] = 0 would reset them all to defaults, transpose included)
+        it[1] = 2  # METIS nested dissection
+        it[9] = 13  # pivot perturbation 1e-13
+        # scaling and weighted matching (the unsymmetric defaults) are computed from the values in the
+        # analysis, hence the analysis runs with the first matrix (phase 12) and later ones reuse it (22)
+        it[10] = it[12] = int(matching)
+        self._a = sp.csr_matrix((np.zeros(pattern.nnz), pattern.indices, pattern.indptr), shape=(pattern.n,) * 2)
+        self._analysed = False
+
+    def _call(self, phase, b, transpose=False):
+        self._s.iparm[11] = 2 if transpose else 0
+        self._s.set_phase(phase)
+        return self._s._call_pardiso(self._a, b)
+
+    def refactor(self, data):
+        self._a.data[:] = np.asarray(data, float)
+        self._call(22 if self._analysed else 12, np.zeros((self.pattern.n, 1)))
+        self._analysed = True
+        return self
+
+    def solve(self, b, transpose: bool = False):
+        x = self._call(33, np.asfortranarray(np.asarray(b, float).reshape(self.pattern.n, -1)), transpose)
+        return x.reshape(np.shape(b))
+
+
+def pardiso_available() -> bool:
+    """MKL PARDISO importable (`pip install pypardiso`; x86-64)."""
+    try:
+        import pypardiso  # noqa: F401,PLC0415
+    except Exception:  # noqa: BLE001  (missing wheel or MKL library: fall back to SuperLU)
+        return False
+    return True
+
+
+SOLVERS = ("pardiso", "superlu")
+
+
+def resolve_solver(solver: str = "auto") -> str:
+    """The direct solver that will run: `"auto"` is PARDISO where importable, else SuperLU (always works)."""
+    if solver == "auto":
+        return "pardiso" if pardiso_available() else "superlu"
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown sparse solver {solver!r}; choose 'auto', {', '.join(map(repr, SOLVERS))}")
+    if solver == "pardiso" and not pardiso_available():
+        raise ValueError("solver 'pardiso' needs pypardiso (pip install pypardiso; x86-64)")
+    return solver
+
+
+def _digest(data) -> bytes:
+    return hashlib.blake2b(np.ascontiguousarray(data).view(np.uint8), digest_size=16).digest()
+
+
+class _Slot:
+    def __init__(self):
+        self.factor, self.digest, self.busy = None, None, False
+
+
+class _FactorPool:
+    """Factorisations kept between callbacks: keyed by (pattern, solver), each slot remembers the digest of
+    the matrix it holds.
+
+    Why a cache: a callback is stateless, but (1) PARDISO's symbolic analysis belongs to the pattern and is
+    reused by every Newton step's numeric factorisation, and (2) the adjoint's transposed solve reuses the
+    forward's last factorisation (found by the digest of its values) instead of factorising again. Bounded:
+    `slots` handles per pattern (one per concurrent batch member; the least recently used is refactored),
+    `patterns` patterns (least recently used dropped). A slot is checked out while a thread uses it.
+    """
+
+    def __init__(self, slots: int, patterns: int = 4):
+        self.slots, self.patterns = slots, patterns
+        self._lock = threading.Lock()
+        self._pools: OrderedDict = OrderedDict()
+        self.counts = {"factorizations": 0, "refined_solves": 0}  # for tests and benchmarks
+
+    def count(self, key, k=1):
+        with self._lock:
+            self.counts[key] += k
+
+    def _pool(self, key):
+        pool = self._pools.get(key)
+        if pool is None:
+            pool = self._pools[key] = []
+            while len(self._pools) > self.patterns:
+                self._pools.popitem(last=False)
+        self._pools.move_to_end(key)
+        return pool
+
+    def checkout(self, pattern, solver, digest):
+        """`(slot, hit)`: the free slot holding `digest` (hit) or one to factorise into (LRU or new)."""
+        with self._lock:
+            pool = self._pool((pattern, solver))
+            for i, sl in enumerate(pool):
+                if not sl.busy and sl.digest == digest:
+                    pool.append(pool.pop(i))  # most recently used last
+                    sl.busy = True
+                    return sl, True
+            free = [sl for sl in pool if not sl.busy]
+            if free and len(pool) >= self.slots:
+                sl = free[0]
+                pool.remove(sl)
+            else:
+                sl = _Slot()
+                if len(pool) >= self.slots:  # all busy: a temporary slot, not kept
+                    sl.busy = True
+                    return sl, False
+            pool.append(sl)
+            sl.busy = True
+            return sl, False
+
+    def has(self, pattern, solver, digest) -> bool:
+        with self._lock:
+            return any(sl.digest == digest for sl in self._pools.get((pattern, solver), ()))
+
+    def release(self, sl):
+        with self._lock:
+            sl.busy = False
+
+    def clear(self):
+        with self._lock:
+            self._pools.clear()
+
+
+POOL = _FactorPool(slots=max(4, os.cpu_count() or 1))
+
+
+def _factorize_into(sl, data, pattern, solver, symmetric, digest):
+    POOL.count("factorizations")
+    if solver == "pardiso":
+        sl.factor = (sl.factor if sl.factor is not None else PardisoFactorization(pattern)).refactor(data)
+        if not np.all(np.isfinite(sl.factor.solve(np.ones(pattern.n)))):
+            raise RuntimeError("singular matrix")
+    else:
+        sl.factor = Factorization(data, pattern, symmetric_values=symmetric)
+    sl.digest = digest
+
+
+def _refine(pattern, data, b, factor, transpose, tol=1e-13, sweeps=12):
+    """Solve with the matrix `data` by iterative refinement on the factors of a nearby matrix; None when the
+    sweeps do not contract (then the caller factorises `data` itself)."""
+    A = to_scipy(data, pattern)
+    A = A.T if transpose else A
+    x = factor.solve(b, transpose=transpose)
+    bn, prev = np.linalg.norm(b), np.inf
+    for _ in range(sweeps):
+        r = b - A @ x
+        rn = np.linalg.norm(r)
+        if rn <= tol * bn:
+            return x
+        if not np.isfinite(rn) or rn > 0.5 * prev:
+            return None
+        prev = rn
+        x = x + factor.solve(r, transpose=transpose)
+    return None
+
+
+def _solve_group(pattern, solver, transpose, mat, sym, rhs, near):
+    """Solutions for the right-hand sides `rhs (k, n)` that share the matrix `mat` (module docstring)."""
+    if near is not None and np.any(near):
+        dn = _digest(near)
+        if POOL.has(pattern, solver, dn):
+            sl, hit = POOL.checkout(pattern, solver, dn)
+            try:
+                if hit:
+                    xs = [_refine(pattern, mat, r, sl.factor, transpose) for r in rhs]
+                    if all(x is not None for x in xs):
+                        POOL.count("refined_solves", len(xs))
+                        return np.stack(xs)
+            finally:
+                POOL.release(sl)
+    d = _digest(mat)
+    sl, hit = POOL.checkout(pattern, solver, d)
+    try:
+        if not hit:
+            try:
+                _factorize_into(sl, mat, pattern, solver, sym, d)
+            except Exception as err:  # a singular matrix gives NaN (the Newton's failure flag)
+                sl.digest = None
+                if not isinstance(err, RuntimeError) and type(err).__name__ != "PyPardisoError":
+                    raise
+                return np.full_like(rhs, np.nan)
+        return np.stack([sl.factor.solve(r, transpose=transpose) for r in rhs])
+    finally:
+        POOL.release(sl)
+
+
+def _host_solve(pattern, transpose, solver, data, b, where, symmetric, near):
     """Solve every (matrix, right-hand side) pair of the broadcast leading axes; one factorisation per
-    distinct matrix, none for pairs with `where` False (their solution is 0). A singular matrix gives NaN."""
+    distinct matrix (in parallel threads: both solvers release the GIL), none for pairs with `where` False
+    (their solution is 0). A singular matrix gives NaN."""
     data, b, where = np.asarray(data, float), np.asarray(b, float), np.asarray(where, bool)
     lead = np.broadcast_shapes(data.shape[:-1], b.shape[:-1], where.shape)
     mats = data.reshape(-1, data.shape[-1])
@@ -138,20 +354,29 @@ def _host_solve(pattern, transpose, data, b, where, symmetric):
     rhs = np.broadcast_to(b, lead + b.shape[-1:]).reshape(-1, b.shape[-1])
     active = np.broadcast_to(where, lead).ravel()
     sym = np.broadcast_to(np.asarray(symmetric, bool), lead).ravel()
+    nears = None
+    if near is not None:
+        near = np.asarray(near, float)
+        nears = np.broadcast_to(near, lead + near.shape[-1:]).reshape(-1, near.shape[-1])
     out = np.zeros_like(rhs)
-    for m in np.unique(which[active]):
-        members = np.flatnonzero((which == m) & active)
-        try:
-            lu = Factorization(mats[m], pattern, symmetric_values=bool(sym[members[0]]))
-        except RuntimeError:  # singular: NaN, which the Newton turns into a failure flag
-            out[members] = np.nan
-            continue
-        for i in members:
-            out[i] = lu.solve(rhs[i], transpose=transpose)
+    groups = [np.flatnonzero((which == m) & active) for m in np.unique(which[active])]
+
+    def run(members):
+        i0 = members[0]
+        out[members] = _solve_group(pattern, solver, transpose, mats[which[i0]], bool(sym[i0]), rhs[members],
+                                    None if nears is None else nears[i0])
+
+    if len(groups) > 1:
+        with ThreadPoolExecutor(max_workers=min(len(groups), POOL.slots)) as ex:
+            list(ex.map(run, groups))
+    else:
+        for g in groups:
+            run(g)
     return out.reshape(lead + b.shape[-1:])
 
 
-def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric=False, where=True):
+def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric=False, where=True,
+          solver: str = "auto", near=None):
     """Solve `A x = b` (or `Aᵀ x = b`) for the CSR matrix `A = (data, pattern)` inside `jit` (not differentiable).
 
     **Main arguments:** `pattern` (static), `data (..., nnz)`, `b (..., n)`; under `vmap` either may be batched.
@@ -159,13 +384,20 @@ def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric=Fa
     **Other arguments:**
 
     - `transpose`: solve with `Aᵀ` (static).
-    - `symmetric`: bool, may be traced: the values are symmetric (pivot on the diagonal only; module
-      docstring of `Factorization`).
+    - `symmetric`: bool, may be traced: the values are symmetric (SuperLU pivots on the diagonal only).
     - `where`: bool (broadcast against the leading axes): systems with False are skipped and return 0.
+    - `solver`: `"auto"` (PARDISO where importable, else SuperLU), `"pardiso"` or `"superlu"` (static;
+      `resolve_solver`).
+    - `near`: values `(..., nnz)` of a nearby matrix on the same pattern (e.g. the last factorised Newton
+      tangent): if its factorisation is still kept, `A` is solved by iterative refinement on it instead of
+      being factorised (falling back to a factorisation when the refinement does not contract).
     """
     shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
-    return jax.pure_callback(partial(_host_solve, pattern, bool(transpose)), shape, data, b,
-                             jnp.asarray(where, bool), jnp.asarray(symmetric, bool), vmap_method="expand_dims")
+    fn = partial(_host_solve, pattern, bool(transpose), resolve_solver(solver))
+    args = (data, b, jnp.asarray(where, bool), jnp.asarray(symmetric, bool))
+    if near is None:
+        return jax.pure_callback(lambda *a: fn(*a, None), shape, *args, vmap_method="expand_dims")
+    return jax.pure_callback(fn, shape, *args, near, vmap_method="expand_dims")
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))

@@ -207,7 +207,8 @@ def run_wall_scene(scene, p) -> SceneResult:
         "shell/sigma_directions": "unit principal directions (3D, deformed tangent plane) per triangle",
         "shell/triangles": "node indices per triangle (CCW in the reference plane)",
         "shell/region": "1 inside the patch, 0 outside",
-        "load": load.describe()}
+        "load": load.describe(),
+        "solver": f"sparse direct solver of the shell Newton: {sol.solver} (rhjax.linalg.sparse)"}
 
     def plot(path):
         from ..plot import plot_wall

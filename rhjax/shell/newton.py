@@ -21,7 +21,9 @@ last loop iteration, one transposed solve `Kᵀ λ = ū` and `(system, params)�
 The Newton iterations are never differentiated; `jacrev` of several outputs solves all adjoint right-hand
 sides with one factorisation. A caller that maps its own parameters θ to `(system, params)` (the radius
 morph of `rhjax.wall`) gets dθ by ordinary autodiff of that map. The tangent at u* is not factorised in
-the forward pass (convergence is tested before a step is solved), so the adjoint factorises it once.
+the forward pass (convergence is tested before a step is solved); the adjoint solves with it by iterative
+refinement on the last Newton step's factorisation, kept by `rhjax.linalg.sparse` (it differs from K(u*)
+by the last, negligible step: one or two sweeps), and factorises K(u*) only if that is gone or fails.
 
 **Load continuation** (`solve_shell`, host): if the solve from the guess fails (line search stalls, non-finite
 values, too many iterations), geometric load levels from `continuation_start` to 1 follow, each level an
@@ -40,8 +42,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import ConvergenceError, ParameterError, check_int, check_real
-from ..linalg.sparse import solve
+from ..errors import ConvergenceError, ParameterError, check_call, check_int, check_real
+from ..linalg.sparse import resolve_solver, solve
 from .assembly import ShellParams, ShellSystem, energy, external_force_norm, positions, residual, residual_and_tangent
 from .assembly import shell_params, shell_system
 from .energy import ShellMaterial, validate_material
@@ -67,6 +69,8 @@ class NewtonOptions:
     - `max_levels`: most load levels the fallback may use.
     - `initial_guess`: `"membrane"` (scaled Poisson bump, default) or `"flat"` (`solve_shell` only).
     - `verbose`: print one line per solve (`solve_shell`, host).
+    - `solver`: sparse direct solver, `"auto"` (PARDISO where importable, else SuperLU), `"pardiso"` or
+      `"superlu"` (`rhjax.linalg.sparse.resolve_solver`); the one that ran is `EquilibriumInfo.solver`.
     """
 
     rtol: float = 1e-11
@@ -78,6 +82,7 @@ class NewtonOptions:
     max_levels: int = 64
     initial_guess: str = "membrane"
     verbose: bool = False
+    solver: str = "auto"
 
     def __post_init__(self):
         check_real("rtol", self.rtol, 0.0, 1.0)
@@ -89,16 +94,22 @@ class NewtonOptions:
         check_int("max_levels", self.max_levels, 1)
         if self.initial_guess not in ("membrane", "flat"):
             raise ParameterError("parameter 'initial_guess' must be 'membrane' or 'flat'")
+        try:
+            resolve_solver(self.solver)
+        except ValueError as err:
+            raise ParameterError(str(err)) from None
 
 
 class EquilibriumInfo(eqx.Module):
     """Status of one Newton solve (finite arrays, vmappable): `converged` (bool), `iterations` (accepted
-    steps), `residual_norm` (‖r‖₂, µN), `tolerance` (the target rtol‖f_ext‖ + atol)."""
+    steps), `residual_norm` (‖r‖₂, µN), `tolerance` (the target rtol‖f_ext‖ + atol); `solver` (static): the
+    sparse direct solver that ran (`"pardiso"` or `"superlu"`)."""
 
     converged: jax.Array
     iterations: jax.Array
     residual_norm: jax.Array
     tolerance: jax.Array
+    solver: str = eqx.field(static=True, default="superlu")
 
 
 def membrane_guess(system: ShellSystem, params: ShellParams) -> jax.Array:
@@ -111,21 +122,24 @@ def membrane_guess(system: ShellSystem, params: ShellParams) -> jax.Array:
 
 
 def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
-    """`(u, tangent data at u, EquilibriumInfo)` (module docstring)."""
+    """`(u, tangent data at u, data of the last factorised tangent, EquilibriumInfo)` (module docstring)."""
     nrm = lambda v: jnp.sqrt(jnp.sum(v * v))  # noqa: E731
     ftol = opts.rtol * external_force_norm(system, params) + opts.atol
     symmetric = ~params.follower  # traced: both load paths are one program
+    solver = resolve_solver(opts.solver)
 
-    # state: u, tangent data at u, ‖r(u)‖, steps taken, done, converged, last step negligible, last LS failed
+    # state: u, tangent data at u, last factorised tangent data, ‖r(u)‖, steps taken, done, converged, last step
+    # negligible, last LS failed
     def body(s):
-        u, _, _, it, _, _, small, ls_failed = s
+        u, _, data_f, _, it, _, _, small, ls_failed = s
         r, data = residual_and_tangent(system, u, params)
         rn = nrm(r)
         finite = jnp.isfinite(rn)
         converged = finite & ((rn <= ftol) | small)
         stop = converged | ls_failed | ~finite | (it >= opts.max_iterations)
         # A stopped solve (and a converged member of a vmapped batch) is not factorised.
-        du = -solve(system.pattern, data, r, symmetric=symmetric, where=~stop)
+        du = -solve(system.pattern, data, r, symmetric=symmetric, where=~stop, solver=solver)
+        data_f = jnp.where(stop, data_f, data)  # the adjoint refines on this factorisation (kept in the pool)
         du_ok = jnp.all(jnp.isfinite(du))
         du = jnp.where(du_ok, du, 0.0)
 
@@ -147,25 +161,26 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
         conv = converged | (~stop & ~accepted & negligible & finite)
         failed_ls = ~stop & ~accepted & ~negligible
         new_small = accepted & (step == 1.0) & negligible
-        return (un, data, rn, it + jnp.where(accepted, 1, 0), stop | conv, conv, new_small, failed_ls)
+        return (un, data, data_f, rn, it + jnp.where(accepted, 1, 0), stop | conv, conv, new_small, failed_ls)
 
     f = jnp.asarray(False)
-    init = (u0, jnp.zeros(system.pattern.nnz, u0.dtype), jnp.asarray(jnp.inf, u0.dtype), jnp.asarray(0), f, f, f, f)
-    u, data, rn, it, _, conv, _, _ = jax.lax.while_loop(lambda s: ~s[4], body, init)
+    zeros = jnp.zeros(system.pattern.nnz, u0.dtype)
+    init = (u0, zeros, zeros, jnp.asarray(jnp.inf, u0.dtype), jnp.asarray(0), f, f, f, f)
+    u, data, data_f, rn, it, _, conv, _, _ = jax.lax.while_loop(lambda s: ~s[5], body, init)
     info = EquilibriumInfo(converged=conv, iterations=it, residual_norm=jnp.where(jnp.isfinite(rn), rn, jnp.inf),
-                           tolerance=ftol)
-    return u, data, info
+                           tolerance=ftol, solver=solver)
+    return u, data, data_f, info
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _equilibrium(options, system, params, u0):
-    u, _, info = _newton(system, params, u0, options)
+    u, _, _, info = _newton(system, params, u0, options)
     return u, info
 
 
 def _equilibrium_fwd(options, system, params, u0):
-    u, data, info = _newton(system, params, u0, options)
-    return (u, info), (system, params, u, data)
+    u, data, data_f, info = _newton(system, params, u0, options)
+    return (u, info), (system, params, u, data, data_f)
 
 
 def _zero_cotangent(x):
@@ -173,8 +188,11 @@ def _zero_cotangent(x):
 
 
 def _equilibrium_bwd(options, res, cts):
-    system, params, u, data = res
-    lam = solve(system.pattern, data, cts[0], transpose=True, symmetric=~params.follower)
+    system, params, u, data, data_f = res
+    # K(u*) itself was never factorised (convergence is tested before a solve): refine on the last Newton
+    # step's factors, which differ from K(u*) by the (negligible) last step (`solve(near=)`).
+    lam = solve(system.pattern, data, cts[0], transpose=True, symmetric=~params.follower,
+                solver=resolve_solver(options.solver), near=data_f)
     diff, rest = eqx.partition((system, params), eqx.is_inexact_array)
 
     def r_of(d):
@@ -262,7 +280,8 @@ class ShellSolution(eqx.Module):
     - `iterations`: accepted Newton steps (all load levels); `load_steps`: load levels used (1 = direct).
     - `residual_norm`: final ‖r‖₂ (µN); `energy`: strain energy U (µN·µm).
     - `load_path`: `"conservative"` or `"follower"`; `timings`: seconds per phase (`setup`: checks, system,
-      guess; `newton`: the `equilibrium` calls, the first call's compile included; `total`).
+      guess; `newton`: the `equilibrium` calls, the first call's compile included; `total`); `solver`: the
+      sparse direct solver that ran (`EquilibriumInfo.solver`).
     """
 
     x: jnp.ndarray
@@ -273,6 +292,7 @@ class ShellSolution(eqx.Module):
     load_steps: int = eqx.field(static=True)
     load_path: str = eqx.field(static=True)
     timings: tuple = eqx.field(static=True)
+    solver: str = eqx.field(static=True, default="superlu")
 
     def timing(self, key: str) -> float:
         return dict(self.timings)[key]
@@ -297,6 +317,10 @@ def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: N
 
     Raises `ConvergenceError` when no load path converges, `ParameterError` on bad inputs.
     """
+    from ..mesh.wall import TriMesh  # noqa: PLC0415
+
+    check_call("solve_shell", mesh=(mesh, TriMesh), material=(material, ShellMaterial), load=(load, PressureLoad),
+               options=(options, NewtonOptions))
     t_start = time.perf_counter()
     validate_material(material.E, material.nu, material.thickness)
     T = mesh.n_triangles
@@ -334,4 +358,5 @@ def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: N
         energy=float(_energy_jit(system, u, params)), load_steps=levels,
         load_path="follower" if bool(params.follower) else "conservative",
         timings=(("setup", t_newton - t_start), ("newton", t_done - t_newton), ("total", time.perf_counter() - t_start)),
+        solver=info.solver,
     )
