@@ -237,13 +237,14 @@ def _valid(model, z) -> bool:
 # ------------------------------------------------------------------------------------- optimisers
 
 
-def fit_lm(model, pix, angle, mask, z0, *, max_iter: int = 40, se_tol: float = 0.05, lam0: float = 1e-2):
+def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: int = 40, se_tol: float = 0.05,
+           lam0: float = 1e-2):
     """Levenberg–Marquardt on the residuals, weights re-frozen at every accepted point (IRLS; host loop).
 
     Step `(JᵀJ + λ diag JᵀJ) δ = −Jᵀr` with the exact J (`jacobian`: reverse mode through the adjoint);
     accepted when Σr² with the weights of the current point decreases (λ / 3, new J), else λ × 4; a step
     leaving the model's valid range (the radius morph) is rejected. Converged when the Gauss–Newton step is
-    below `se_tol` × its own standard errors (residual-estimated jitter): the re-weighting makes the
+    below `se_tol` × its own standard errors (at the jitter `jitter_deg`): the re-weighting makes the
     iteration linear (rate ~0.45 measured), so the last digits cost many Jacobians and move the fit by a
     negligible fraction of its error bar. Only present pixels (`mask` > 0) are used.
 
@@ -258,7 +259,7 @@ def fit_lm(model, pix, angle, mask, z0, *, max_iter: int = 40, se_tol: float = 0
     while it < max_iter:
         A, g = J.T @ J, J.T @ r
         if fresh:
-            se = error_bars(J, r, w, mk, 10.0)["se_hat"]  # the jitter value cancels in se_hat
+            se = error_bars(J, r, w, mk, jitter_deg)["se"]
             if np.max(np.abs(np.linalg.solve(A, -g)) / se) < se_tol:
                 break
         fresh = False
@@ -355,7 +356,7 @@ def replicates(model, pix, truth, n, *, jitter_deg=10.0, missing=0.3, sector_sta
         angle, mask = synthetic(q, pix, np.random.default_rng(seed0 + k), jitter_deg=jitter_deg, missing=missing,
                                 sector_start=sector_start)
         t0 = time.perf_counter()
-        fit = fit_lm(model, pix, angle, mask, z0)
+        fit = fit_lm(model, pix, angle, mask, z0, jitter_deg=jitter_deg)
         eb = error_bars(fit["J"], fit["r"], fit["w"], mask, jitter_deg)
         rec = {**fit, **eb, "seed": seed0 + k, "angle": angle, "mask": mask, "time": time.perf_counter() - t0}
         out.append(rec)
@@ -380,3 +381,104 @@ def summary(reps, truth) -> dict:
             "mean_corr": np.mean([r["corr"] for r in reps], axis=0).tolist(),
             "degenerate_direction": np.mean([r["eigvecs"][:, 0] for r in reps], axis=0).tolist(),
             "jitter_hat_deg": float(np.mean([r["jitter_hat_deg"] for r in reps]))}
+
+
+# ------------------------------------------------------------------------------------- script
+
+
+def _plot(path, pix, rep0, reps, truth, mean_cov):
+    import matplotlib  # noqa: PLC0415
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # noqa: PLC0415
+
+    fig, ax = plt.subplots(1, 3, figsize=(13, 4.2))
+    xy, m = np.asarray(pix.xy), rep0["mask"] > 0
+    a = rep0["angle"]
+    ax[0].quiver(xy[m, 0], xy[m, 1], np.cos(a[m]), np.sin(a[m]), color="k", headwidth=0, headlength=0,
+                 headaxislength=0, pivot="mid", scale=25)
+    ax[0].plot(xy[~m, 0], xy[~m, 1], ".", color="0.8", label="missing")
+    R = truth[2]
+    t = np.linspace(0, 2 * np.pi, 200)
+    for f, ls in ((1, "-"), (1.5, "--")):
+        ax[0].plot(f * R * np.cos(t), f * R * np.sin(t), "r" + ls, lw=1)
+    ax[0].set_aspect("equal")
+    ax[0].set_title("data: MT angles (10° jitter), patch and annulus")
+    ax[0].set_xlabel("x (µm)")
+    ax[0].set_ylabel("y (µm)")
+    Z = np.exp(np.array([r["z"] for r in reps]))
+    for k, (i, j) in enumerate(((0, 1), (0, 2))):
+        axk = ax[k + 1]
+        axk.plot(Z[:, i], Z[:, j], "o", ms=4, label="fits (noise replicates)")
+        axk.plot(truth[i], truth[j], "r*", ms=12, label="truth")
+        C = mean_cov[np.ix_([i, j], [i, j])]
+        ev, V = np.linalg.eigh(C)
+        e = V @ (2 * np.sqrt(ev)[:, None] * np.stack([np.cos(t), np.sin(t)]))  # 2σ in log space
+        axk.plot(truth[i] * np.exp(e[0]), truth[j] * np.exp(e[1]), "r-", lw=1, label="2σ (mean Fisher/sandwich)")
+        axk.set_xlabel("patch / wall stiffness (E ratio)")
+        axk.set_ylabel(["patch / wall pressure (P ratio)", "patch radius R (µm)"][k])
+        axk.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main():
+    from rhjax.io import atomic_h5  # noqa: PLC0415
+
+    p = _common.parser(__doc__)
+    p.add_argument("--replicates", type=int, default=10)
+    p.add_argument("--jitter", type=float, default=10.0, help="angle noise (degrees, Gaussian)")
+    p.add_argument("--missing", type=float, default=0.3, help="fraction of the annulus missing (one sector)")
+    p.add_argument("--adam", type=int, default=0, help="also fit replicate 0 with optax Adam for this many steps")
+    args = p.parse_args()
+    out = _common.out_dir(args)
+    h = 4.0 if args.quick else 2.5
+    truth = (0.7, 2.0, 2.5)
+    t0 = time.perf_counter()
+    model = wall_model(h=h)
+    pix = pixels(model)
+    print(f"mesh h={h}: {model.system.n_free} dofs; {pix.xy.shape[0]} pixels (1 µm grid, r ≤ 3R), "
+          f"jitter {args.jitter}°, {100 * args.missing:.0f} % sector missing")
+    reps = replicates(model, pix, truth, args.replicates, jitter_deg=args.jitter, missing=args.missing)
+    summ = summary(reps, truth)
+    adam = None
+    if args.adam:
+        r0 = reps[0]
+        ta = time.perf_counter()
+        adam = fit_adam(model, pix, r0["angle"], r0["mask"], np.log([1.0, 1.5, 0.9 * model.R0]), steps=args.adam)
+        adam["time"] = time.perf_counter() - ta
+        print(f"  Adam {args.adam} steps on seed 0: {np.round(np.exp(adam['z']), 4)} (LM {np.round(np.exp(r0['z']), 4)}), "
+              f"misfit {adam['misfit']:.6f} vs LM {r0['misfit']:.6f}, {adam['time']:.1f} s vs {r0['time']:.1f} s")
+    wall = time.perf_counter() - t0
+    json_summary = summ
+    print(json_summary)
+    with atomic_h5(out / "orientation_fit.h5") as f:
+        f.attrs["kind"] = "fit_orientation"
+        f.attrs["truth"] = np.asarray(truth)
+        f.attrs["h"] = h
+        f.attrs["jitter_deg"] = args.jitter
+        f.attrs["missing"] = args.missing
+        f.attrs["wall_time_s"] = wall
+        f["pixels"] = np.asarray(pix.xy)
+        f["fit"] = np.exp(np.array([r["z"] for r in reps]))
+        f["fit"].attrs["columns"] = "E_ratio, P_ratio, radius"
+        for k in ("se", "se_hat", "crb", "corr", "cov", "eigvecs", "eigvals"):
+            f[k] = np.array([r[k] for r in reps])
+        f["se"].attrs["note"] = "standard errors of log(E_ratio, P_ratio, R), sandwich with the known jitter"
+        f["jacobian_evals"] = np.array([r["jacobian_evals"] for r in reps])
+        f["time_s"] = np.array([r["time"] for r in reps])
+        f["angle_seed0"] = reps[0]["angle"]
+        f["mask"] = reps[0]["mask"]
+        if adam is not None:
+            f["adam_history"] = adam["history"]
+    _plot(out / "orientation_fit.png", pix, reps[0], reps, truth, np.mean([r["cov"] for r in reps], axis=0))
+    res = {**json_summary, "truth": truth, "h": h, "wall_time": wall,
+           "jacobian_evals": [r["jacobian_evals"] for r in reps]}
+    if adam is not None:
+        res["adam"] = {"fit": np.exp(adam["z"]).tolist(), "misfit": adam["misfit"], "time": adam["time"],
+                       "lm_fit": np.exp(reps[0]["z"]).tolist(), "lm_misfit": reps[0]["misfit"], "lm_time": reps[0]["time"]}
+    _common.report(res)
+
+
+if __name__ == "__main__":
+    main()

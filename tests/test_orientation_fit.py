@@ -1,0 +1,63 @@
+"""The microtubule-orientation fit (fits/orientation_fit.py) recovers (E ratio, P ratio, R) with honest error bars.
+
+Synthetic data: truth E 0.7, P 2.0, R 2.5 µm on the coarse wall (`wall_model(h=4)`), 1 µm pixel grid within
+3R, 10° Gaussian angle jitter, a 108° sector (30 % of the annulus) missing. Fits start at (1.0, 1.5, 2.25).
+"""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "fits"))
+
+import orientation_fit as of  # noqa: E402
+
+from rhjax.wall import wall_model  # noqa: E402
+
+TRUTH = (0.7, 2.0, 2.5)
+Z_TRUE = np.log(TRUTH)
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = wall_model(h=4)
+    pix = of.pixels(model)
+    return model, pix, of.true_field(model, pix, TRUTH)
+
+
+def _data(q, pix, seed, jitter=10.0):
+    return of.synthetic(q, pix, np.random.default_rng(seed), jitter_deg=jitter, sector_start=0.25 * np.pi)
+
+
+def test_noise_free_recovery_and_error_bars(setup):
+    """Without jitter the fit lands on the truth from a start far off it (the pipeline and the gradients are
+    right); with jitter one replicate lies within its 2σ and the residuals give back the jitter."""
+    model, pix, q = setup
+    ann = (pix.r >= 1) & (pix.r <= 1.5)
+    angle, mask = _data(q, pix, 0, jitter=0.0)
+    assert 0.25 <= 1 - mask[ann].mean() <= 0.35  # the missing sector takes ~30 % of the annulus
+    z0 = np.log([1.0, 1.5, 2.25])
+    fit = of.fit_lm(model, pix, angle, mask, z0)
+    assert np.max(np.abs(fit["z"] - Z_TRUE)) < 2e-3
+    assert fit["misfit"] < 1e-6
+    angle, mask = _data(q, pix, 1)
+    fit = of.fit_lm(model, pix, angle, mask, z0)
+    eb = of.error_bars(fit["J"], fit["r"], fit["w"], mask, 10.0)
+    assert np.all(np.abs(fit["z"] - Z_TRUE) <= 2 * eb["se"])
+    assert 7.5 < eb["jitter_hat_deg"] < 12.5
+    assert np.all(eb["se"] >= 0.95 * eb["crb"])  # the weighted fit does not beat the Cramér–Rao bound
+    assert eb["corr"][0, 1] < -0.5  # softening and extra pressure trade off (same-sign field change)
+
+
+@pytest.mark.slow
+def test_ten_replicates_coverage_and_spread(setup):
+    """10 noise replicates (seeds 0–9): the truth is within each fit's own 2σ for every parameter in ≥ 9 of
+    10, and the mean reported standard error is within a factor 1.5 of the replicate spread."""
+    model, pix, _ = setup
+    reps = of.replicates(model, pix, TRUTH, 10, log=lambda *a: None)
+    s = of.summary(reps, TRUTH)
+    assert min(s["within_2se"]) >= 9, s
+    ratio = np.asarray(s["se_over_spread"])
+    assert np.all((ratio > 1 / 1.5) & (ratio < 1.5)), s
