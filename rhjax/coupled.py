@@ -38,7 +38,6 @@ compiled by `eqx.filter_jit` (JAX's own cache: once per model and program).
 from __future__ import annotations
 
 import dataclasses
-import functools
 import time
 
 import equinox as eqx
@@ -47,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .analysis.alignment import Annulus, alignment
-from .errors import ConvergenceError, ParameterError, check_call
+from .errors import ConvergenceError, ParameterError, cached, check_call
 from .rop.auxin import AuxinParams
 from .rop.model import RopParams
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
@@ -347,7 +346,7 @@ def _wall_part(model: CoupledModel, sp_, s):
 
 # One model per argument set: the reference ROP solve and the interpolation matrix cost seconds, and the
 # scenes, fits and tests ask for the same model again (its compiled programs are keyed on it).
-@functools.lru_cache(maxsize=8)
+@cached(maxsize=8)
 def coupled_model(h: float = 4.0, grading: float = 2.0, n_compartments: int = 286, mesh_seed: int = 0) -> CoupledModel:
     """Cached `CoupledModel` with the default (Fig 2A) auxin and ROP parameters."""
     check_call("coupled_model")  # float64 on

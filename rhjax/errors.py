@@ -206,3 +206,56 @@ def check_call(where: str, **expected) -> None:
         article = "an" if want[0] in "AEIOU" else "a"
         raise ParameterError(f"{where}: parameter '{name}' must be {article} {want}{made}, got {type(value).__name__}"
                              f"{hint}")
+
+
+def cached(maxsize: int = 32):
+    """`functools.lru_cache` for a public factory of numbers and strings (meshes, models), refusing an unhashable
+    argument (a list, an array) by name with `ParameterError` rather than lru_cache's `TypeError: unhashable
+    type`. `factory.__wrapped__` is the uncached function."""
+    import functools
+    import inspect
+
+    def decorate(fn):
+        inner = functools.lru_cache(maxsize=maxsize)(fn)
+        signature = inspect.signature(fn)
+
+        @functools.wraps(fn)
+        def factory(*args, **kwargs):
+            try:
+                hash((args, tuple(kwargs.items())))
+            except TypeError:
+                for name, value in signature.bind(*args, **kwargs).arguments.items():
+                    try:
+                        hash(value)
+                    except TypeError:
+                        raise ParameterError(f"{fn.__name__}: parameter '{name}' = {value!r}: must be a number or a "
+                                             f"string, not {type(value).__name__}") from None
+            return inner(*args, **kwargs)
+
+        factory.cache_info, factory.cache_clear = inner.cache_info, inner.cache_clear
+        return factory
+
+    return decorate
+
+
+def check_solution(where: str, name: str, value, *, nonnegative: bool = False, hint: str = ""):
+    """`value` (a solver's result) when it is finite (and, with `nonnegative`, ≥ 0 up to rounding), else
+    `ConvergenceError` naming the function, the field, how many entries failed and `hint` (the likely cause).
+
+    Host-side: a traced value (under `jit`, `grad`, `vmap`) is returned unchecked.
+    """
+    import jax
+    import numpy as np
+
+    if isinstance(value, jax.core.Tracer):
+        return value
+    a = np.asarray(value, float)
+    bad = ~np.isfinite(a)
+    what = "NaN or Inf"
+    if nonnegative and not bad.any():
+        bad = a < -1e-9 * max(float(np.abs(a).max(initial=0.0)), 1e-300)
+        what = f"negative (min {a.min():.3g})"
+    if bad.any():
+        raise ConvergenceError(f"{where}: {int(bad.sum())} of {a.size} values of '{name}' are {what}"
+                               + (f": {hint}" if hint else ""))
+    return value

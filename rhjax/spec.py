@@ -18,6 +18,7 @@ import dataclasses
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .errors import ParameterError, check_choice, check_int, check_real
 
@@ -114,11 +115,9 @@ def check_params(params):
         v = getattr(params, name)
         if isinstance(v, jax.core.Tracer):
             continue
-        if jnp.ndim(v) == 0:
+        if np.ndim(v) == 0:
             spec.check(name, v)
         else:
-            import numpy as np  # noqa: PLC0415
-
             a = np.asarray(v, float)
             bad = ~np.isfinite(a)
             if spec.lo is not None:

@@ -47,7 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .analysis.alignment import DEFAULT_ANNULUS, Annulus, alignment, annulus_mask
-from .errors import ConvergenceError, ParameterError, check_call, check_choice
+from .errors import ConvergenceError, ParameterError, cached, check_call, check_choice
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.energy import build_geometry
 from .shell.loads import ATM, patch_fields, patch_loads
@@ -298,7 +298,7 @@ class WallModel(eqx.Module):
 # The lru_cache keeps one model (hence one mesh, one ShellSystem, one set of compiled programs) per argument
 # set: building a patch mesh and its system costs seconds, and the threshold and scan commands, the scenes
 # and the tests ask for the same few models again and again.
-@functools.lru_cache(maxsize=8)
+@cached(maxsize=8)
 def wall_model(size: float = 20.0, radius: float = 2.5, h: float = 1.0, grading: float = 4.0,
                ratio_of: str = "turgor", atmospheric_offset: bool = True) -> WallModel:
     """Cached `WallModel` on `patch_mesh(size, radius, h, grading)`."""

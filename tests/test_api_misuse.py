@@ -115,3 +115,24 @@ def test_jax_enable_x64_0_in_the_environment_is_overridden_by_import_rhjax():
                           env={**__import__("os").environ, "JAX_ENABLE_X64": "0"})
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.split() == ["float64", "float64"]
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda: rhjax.cell_mesh([20]), r"cell_mesh: parameter 'n_compartments' = \[20\]: must be a number or a string, "
+                                    "not list"),
+    (lambda: rhjax.patch_mesh(h=[1.0]), r"patch_mesh: parameter 'h' = \[1.0\]: must be a number"),
+    (lambda: rhjax.wall_model(h=[1.0]), r"wall_model: parameter 'h' = \[1.0\]: must be a number"),
+])
+def test_cached_factories_name_an_unhashable_argument(call, message):
+    with pytest.raises(ParameterError, match=message):
+        call()
+
+
+def test_auxin_without_a_unique_equilibrium_is_refused(cell):
+    """Found by tests/test_properties.py: q = D_a = 0 (singular), and q ≈ 0 without a sink (LU garbage)."""
+    with pytest.raises(ParameterError, match=r"no unique equilibrium: q = 0 and D_a = 0"):
+        rhjax.auxin_equilibrium(cell, rhjax.AuxinParams(D_a=0.0, s_in=0.0, s_out=1.0, q=0.0))
+    with pytest.raises(rhjax.ConvergenceError, match=r"auxin_equilibrium: \d+ of 24 values of 'A' are "
+                                                     r"(negative|NaN or Inf).*singular or too ill-conditioned"):
+        rhjax.auxin_equilibrium(rhjax.cell_mesh(24, aspect=1.5),
+                                rhjax.AuxinParams(D_a=3.0, s_in=1.0, s_out=0.0, q=1.1754943508222875e-38))

@@ -3,7 +3,7 @@
 Every mesh is a flat reference configuration in the (x, y) plane, in µm, with counter-clockwise
 triangles, so the reference normal is +z and turgor pushes towards +z.
 
-The factories are cached (`functools.lru_cache`): equal arguments return the *same* `TriMesh` object
+The factories are cached (`rhjax.errors.cached`, an lru_cache): equal arguments return the *same* `TriMesh` object
 (immutable by convention: do not write into its arrays), so `rhjax.shell.newton.get_system` reuses its
 compiled functions across callers. `factory.__wrapped__` builds a fresh mesh.
 
@@ -21,12 +21,11 @@ normal to the edge is zero (a clamp, not a hinge); see `rhjax.shell.energy`.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 
 import numpy as np
 
-from ..errors import MeshError, ParameterError, check_real
+from ..errors import MeshError, ParameterError, cached, check_real
 
 __all__ = [
     "DEFAULT_PATCH_RADIUS",
@@ -281,7 +280,7 @@ def _finish(nodes, tris, region, on_outline, center, radius, name) -> TriMesh:
     return check_mesh(mesh)
 
 
-@functools.lru_cache(maxsize=32)
+@cached(maxsize=32)
 def patch_mesh(
     size: float = 20.0,
     radius: float = DEFAULT_PATCH_RADIUS,
@@ -350,7 +349,7 @@ def patch_mesh(
     return _finish(nodes, tris, region, on, (0.0, 0.0), radius, f"patch(size={size:g},R={radius:g},h={h:g},g={grading:g})")
 
 
-@functools.lru_cache(maxsize=32)
+@cached(maxsize=32)
 def rect_wall_mesh(length: float = 80.0, width: float = 20.0, h: float = 1.0, grading: float = 2.0) -> TriMesh:
     """Elongated rectangular outer wall `[-L/2, L/2] × [-W/2, W/2]` (paper Fig 3A), clamped outline.
 
@@ -376,7 +375,7 @@ def rect_wall_mesh(length: float = 80.0, width: float = 20.0, h: float = 1.0, gr
     )
 
 
-@functools.lru_cache(maxsize=32)
+@cached(maxsize=32)
 def disc_mesh(radius: float = 10.0, h: float = 0.5, *, patch_radius: float | None = None, grading: float = 1.0) -> TriMesh:
     """Clamped disc of `radius` centred at the origin (verification against axisymmetric solutions).
 
@@ -413,7 +412,7 @@ def disc_mesh(radius: float = 10.0, h: float = 0.5, *, patch_radius: float | Non
 _PLATE_PATTERNS = ("right", "crisscross", "unionjack", "unstructured")
 
 
-@functools.lru_cache(maxsize=32)
+@cached(maxsize=32)
 def square_plate_mesh(n: int = 16, size: float = 10.0, pattern: str = "right") -> TriMesh:
     """Clamped square plate `[-size/2, size/2]²` for bending verification (no patch).
 

@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..mesh.cell import CellMesh
-from ..errors import ConvergenceError, ParameterError, check_call, check_real
+from ..errors import ConvergenceError, ParameterError, check_call, check_real, check_solution
 from ..spec import check_params, param
 from .rk4 import check_rk4_step, rk4_until_steady
 from .transport import laplacian
@@ -53,6 +53,9 @@ class AuxinParams(eqx.Module):
         check_params(self)
         if _concrete(self.q) and _concrete(self.s_out) and float(self.q) == 0 and float(self.s_out) == 0:
             raise ParameterError("auxin has no equilibrium: q = 0 and s_out = 0 leave no degradation")
+        if all(_concrete(v) and float(v) == 0 for v in (self.q, self.D_a)) and not is_constant(self):
+            raise ParameterError("auxin has no unique equilibrium: q = 0 and D_a = 0 leave the compartments outside "
+                                 "the sink with neither degradation nor diffusion to it (give q > 0 or D_a > 0)")
         return self
 
 
@@ -101,7 +104,8 @@ def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> ja
     if is_constant(params):
         return jnp.full((mesh.n,), params.t / params.q)
     J, f = auxin_operator(mesh, params)
-    return jnp.linalg.solve(J, -f)
+    return check_solution("auxin_equilibrium", "A", jnp.linalg.solve(J, -f), nonnegative=True,
+                          hint="the linear system is singular or too ill-conditioned (degradation q, s_out ≈ 0?)")
 
 
 def auxin_time_stepped(
