@@ -57,6 +57,7 @@ from .errors import FileError as FileError  # noqa: E402
 from .errors import MeshError as MeshError  # noqa: E402
 from .errors import ParameterError as ParameterError  # noqa: E402
 from .errors import PrecisionError as PrecisionError  # noqa: E402
+from .errors import ResourceError as ResourceError  # noqa: E402
 from .errors import RhjaxError as RhjaxError  # noqa: E402
 from .errors import StabilityError as StabilityError  # noqa: E402
 
@@ -103,7 +104,7 @@ def __getattr__(name: str):
     return getattr(importlib.import_module(_LAZY[name], __name__), name)
 
 
-__all__ = sorted(["ConvergenceError", "FileError", "MeshError", "ParameterError", "PrecisionError", "RhjaxError",
+__all__ = sorted(["ConvergenceError", "FileError", "MeshError", "ParameterError", "PrecisionError", "ResourceError", "RhjaxError",
                   "StabilityError", "__version__",
                   *_LAZY])
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,10 @@ MAX_RANGE_POINTS = 100_000
 # ---------------------------------------------------------------------------------------------- scenes, run
 
 
+def _warn(message: str) -> None:
+    print(f"rhjax: warning: {message}", file=sys.stderr)
+
+
 def _cmd_scenes(args) -> int:
     from .scenes.registry import SCENES
 
@@ -57,15 +62,21 @@ def _cmd_run(args) -> int:
     from .scenes.result import SceneResult
     from .scenes.run import run_scene
 
+    from .resources import CostWarning, check_cost, progress, scene_cost
+
     scene = get_scene(args.scene)
     overrides = scene.parse_overrides(args.set or [])
+    cost = check_cost(f"rhjax run {scene.name}", scene_cost(scene, scene.resolve(overrides, quick=args.quick)),
+                      warn=_warn)
     out = check_writable(args.out or f"{scene.name}.h5")  # before the run, not after it
     if not args.no_figure:
         check_writable(SceneResult.figure_path(out))
     with exclusive(out):
         if not args.json:
             print(f"running {scene.name}: {scene.summary}", file=sys.stderr)
-        result = run_scene(scene.name, overrides, quick=args.quick)
+        with progress(cost.seconds, scene.name, enabled=not args.json), warnings.catch_warnings():
+            warnings.simplefilter("ignore", CostWarning)  # already said above, as the command line says things
+            result = run_scene(scene.name, overrides, quick=args.quick)
         result.save(out, figure=not args.no_figure)
     if args.json:
         print(json.dumps(result.metrics))
@@ -203,13 +214,17 @@ def _cmd_threshold(args) -> int:
 
 
 def _cmd_scan(args) -> int:
+    from .resources import check_cost, shell_cost, wall_dofs
     from .scan import check_grid, run_scan
     from .spec import specs
     from .wall import shell_point_fn
 
     axes = {"E_ratio": _ratios(args, "E_ratio", "e_ratio"), "P_ratio": _ratios(args, "P_ratio", "p_ratio")}
-    check_grid(axes)  # before the wall model is built
+    _, n_points = check_grid(axes)  # before the wall model is built
     batch_size = check_int("batch-size", args.batch_size, 1, 4096)
+    check_cost(f"rhjax scan of {n_points} points", shell_cost(wall_dofs(20.0, _value(args, "h"), 4.0), n_points,
+                                                              batch=min(batch_size, n_points)), warn=_warn,
+               hint="use a smaller --batch-size or a coarser --h")
     model, base, fixed = _model_and_base(args)
     # The ratios act independently (E_ratio on the material, P_ratio on the load): checking each axis
     # value once covers the grid, in len(a) + len(b) checks instead of len(a) * len(b).
@@ -346,9 +361,14 @@ def main(argv: list[str] | None = None) -> int:
         # JAX logs the KeyboardInterrupt raised inside a callback with its traceback: not news to the user
         return not interrupted
 
+    def show_warning(message, category, filename, lineno, file=None, line=None):
+        # a warning of the Python API (a long run, no convergence) as the command line says things: one line
+        print(f"rhjax: warning: {message}", file=sys.stderr)
+
     callback_log = logging.getLogger("jax._src.callback")
     callback_log.addFilter(not_after_ctrl_c)
     previous = signal.signal(signal.SIGINT, on_sigint)
+    previous_show, warnings.showwarning = warnings.showwarning, show_warning
     try:
         return args.func(args)
     except RhjaxError as exc:
@@ -362,6 +382,7 @@ def main(argv: list[str] | None = None) -> int:
             raise
     finally:
         signal.signal(signal.SIGINT, previous)
+        warnings.showwarning = previous_show
         callback_log.removeFilter(not_after_ctrl_c)
     print("rhjax: interrupted (files written so far are complete; rerun a scan to resume it)", file=sys.stderr)
     return 130

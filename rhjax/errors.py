@@ -150,6 +150,10 @@ def check_array(
     return arr
 
 
+class ResourceError(RhjaxError, MemoryError):
+    """A run would need more memory than is available (the message gives the estimate, `rhjax.resources`)."""
+
+
 class PrecisionError(RhjaxError, RuntimeError):
     """JAX is set to single precision (x64 off): rhjax computes, and was verified, in float64 only."""
 

@@ -146,13 +146,21 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
     - `quick`: the scenes' quick settings (coarser wall meshes), for a look in well under a minute
       of simulation.
 
-    Returns the path of `report.md`.
+    Returns the path of `report.md`. The whole run's memory and time are estimated first (`rhjax.resources`):
+    `ResourceError` when a scene cannot fit in memory, a `CostWarning` when it all should take more than a few
+    minutes.
     """
+    from .resources import Cost, check_cost, scene_cost
+    from .scenes.registry import get_scene
     from .scenes.run import run_scene
 
     out = check_writable(Path(out) / "report.md").parent
     check_writable(out / "scenes" / "fig2a.h5")
     names = [n for group in PAPER_FIGURES.values() for n in group]
+    costs = [scene_cost(get_scene(n), get_scene(n).resolve(quick=quick)) for n in names]
+    largest = max(costs, key=lambda c: c.memory)
+    check_cost(f"reproduce{' --quick' if quick else ''}", Cost(largest.memory, sum(c.seconds for c in costs),
+                                                               f"{len(names)} scenes, the largest {largest.basis}"))
     results, times = {}, {}
     bar = None
     if progress:

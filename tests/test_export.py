@@ -78,3 +78,39 @@ def test_cli_export_of_a_bad_file_exits_2_with_a_message(tmp_path, content, mess
                           capture_output=True, text=True)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr
     assert re.search(r"rhjax: error: .*" + message, proc.stderr), proc.stderr
+
+
+def test_sigkill_during_export_keeps_the_earlier_export_and_the_input(tmp_path):
+    """`rhjax export` killed while meshio writes: the earlier VTU and the input file are untouched, and the next
+    export replaces the VTU and removes the killed writer's temporary."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import textwrap
+
+    from rhjax.io import read_result
+
+    h5 = _membrane_file(tmp_path / "m.h5", [0, 3, 6], [0, 1, 2, 3, 4, 5])
+    (vtu,) = export_paraview(h5)
+    before, input_before = vtu.read_bytes(), h5.read_bytes()
+    script = textwrap.dedent(f"""
+        import os, signal, meshio
+        from rhjax.cli import main
+
+        def write_then_die(path, *args, **kwargs):
+            with open(path, "wb") as fh:
+                fh.write(b"<VTKFile half written")
+                fh.flush()
+            os.kill(os.getpid(), signal.SIGKILL)
+
+        meshio.write = write_then_die
+        main(["export", {str(h5)!r}])
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    assert vtu.read_bytes() == before and h5.read_bytes() == input_before
+    assert read_result(h5)["attrs"]["kind"] == "rop"
+    assert len([p for p in os.listdir(tmp_path) if p.endswith(".tmp.vtu")]) == 1
+    assert export_paraview(h5) == [vtu]
+    assert meshio.read(vtu).points.shape == (6, 3) and sorted(os.listdir(tmp_path)) == ["m.h5", "m.vtu"]

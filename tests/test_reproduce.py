@@ -3,6 +3,7 @@
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from rhjax.reproduce import CHECKS, PAPER_FIGURES, agreement_table
@@ -37,3 +38,44 @@ def test_report_agreement_column(quick_run):
             assert verdict == "yes" or check.explained in verdict, (check.figure, verdict)
         else:
             assert verdict == "yes", (check.figure, verdict)
+
+
+def test_sigkill_during_reproduce_keeps_every_earlier_output(tmp_path):
+    """`rhjax reproduce` killed while it writes its first scene's HDF5 file: the earlier run's scene files,
+    figures and report are untouched (every output is written to a temporary and renamed)."""
+    import signal
+    import textwrap
+
+    from rhjax.io import read_result, write_result
+
+    out = tmp_path / "out"
+    (out / "scenes").mkdir(parents=True)
+    first = next(iter(PAPER_FIGURES.values()))[0]
+    earlier = {out / "report.md": b"earlier report", out / "fig2.png": b"earlier figure",
+               out / "scenes" / f"{first}.png": b"earlier scene figure"}
+    for path, data in earlier.items():
+        path.write_bytes(data)
+    h5 = write_result(out / "scenes" / f"{first}.h5", scene=first, kind="rop", params={}, metrics={"rop_peaks": 1.0},
+                      groups={"rop": {"Ra": np.arange(3.0)}})
+    script = textwrap.dedent(f"""
+        import os, signal
+        import numpy as np
+        import rhjax.scenes.run
+        from rhjax.cli import main
+        from rhjax.scenes.result import SceneResult
+
+        class DiesWhenWritten:
+            def __array__(self, dtype=None, copy=None):
+                os.kill(os.getpid(), signal.SIGKILL)
+
+        def run_scene(name, overrides=None, quick=False):
+            return SceneResult(name, "rop", {{}}, {{"rop_peaks": 2.0}}, {{"rop": {{"Ra": DiesWhenWritten()}}}}, {{}}, {{}})
+
+        rhjax.scenes.run.run_scene = run_scene
+        main(["reproduce", "--quick", "--no-progress", "--out", {str(out)!r}])
+    """)
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    for path, data in earlier.items():
+        assert path.read_bytes() == data, path
+    assert read_result(h5)["metrics"]["rop_peaks"] == 1.0

@@ -45,11 +45,17 @@ def run_scene(name: str, overrides: Mapping[str, object] | None = None, *, quick
 
     - `quick`: use the scene's quick settings (smaller meshes, looser tolerances).
 
+    Before anything is built the run's memory and time are estimated (`rhjax.resources`): `ResourceError`
+    when it cannot fit in the available memory, a `CostWarning` when it should take more than a few minutes.
+
     Returns a `SceneResult` (metrics, fields; `.save(path)` writes the HDF5 file and the figure).
     """
     check_call("run_scene", name=(name, str), overrides=(overrides, (Mapping, NoneType)))
+    from ..resources import check_cost, scene_cost
+
     scene = get_scene(name)
     params = scene.resolve(overrides, quick=quick)
+    check_cost(f"scene {name}", scene_cost(scene, params))  # refuses what cannot fit, warns of a long run
     return _check_finite(_runner(scene.kind)(scene, params))
 
 

@@ -1,0 +1,187 @@
+"""Cost known before it is paid: memory and time of a scene or a scan estimated from its size, checked against
+the machine before anything is built.
+
+**Memory.** ROP (and the ROP half of a coupled scene): the dense operators of `N` compartments — the auxin
+matrix, the densified Laplacian and its LU (`3 N²` float64) — and the dense `2N × 2N` Jacobian of the
+stability check with `numpy.linalg.eigvals`' copy and workspace (`3 (2N)²`). Wall: free dofs from the mesh
+size (below), the tangent in CSR with `CSR_NNZ_PER_ROW` entries per row (measured: 774k entries at 7281 dofs,
+benchmarks/README.md §2), its sparse LU with `LU_FILL` × that many entries (value + index: 12 bytes each), and
+`ELEMENT_COPIES` arrays of one `36 × 36` float64 element tangent per triangle (12-node stencil, 3 dofs each;
+the copies are autodiff intermediates and element data), plus `BASE_MEMORY` for the runtime. `ELEMENT_COPIES`
+and `BASE_MEMORY` are calibrated to the peak resident memory measured here (`/usr/bin/time -v rhjax run uniform
+--set h=H --no-figure`: 942 MB at h = 2, 2343 dofs; 1345 MB at h = 1, 7281 dofs: 82 kB per dof). The ROP
+memory model is not calibrated (at the default 286 compartments it is a few MB). Refused (`ResourceError`)
+when the sum exceeds the available memory.
+
+**Time.** Measured on the project's 2-core machine (benchmarks/README.md): RK4 `ROP_SECONDS_PER_STEP` per step
+at 286 compartments (34 200 steps in 6.9 s, §1b), scaling with `N`; the default step shrinks as `1/N` (the
+diffusion limit) and a run reaches its steady state at about `ROP_T_EQUILIBRIUM` s of simulated time (fig2a:
+1675 s, §1b); the dense stability check `ROP_EIG_SECONDS` at 286 compartments, scaling as `N³`. Wall:
+`SHELL_SECONDS_PER_DOF_STEP` per free dof and Newton step (5.76 s for 5 steps at 7281 dofs, 27.2 s for 6 at
+22 884, §2), `SHELL_NEWTON_STEPS` steps a solve, plus the compile. Warned above `WARN_SECONDS`.
+
+Free dofs of `patch_mesh(size, h, grading)` ≈ `4161 (size/20)² / h² + 3120 (size/20)(grading/4) / h`, fitted to the
+measured 7281 (h = 1) and 22 884 (h = 0.5) dofs of benchmarks/README.md §2 (it overestimates coarse meshes:
+1040 for the measured 834 at h = 4); a rectangle `L × W` uses `L·W` for `size²` and `(L + W)/2` for `size`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+import sys
+
+from .errors import ResourceError
+
+CSR_NNZ_PER_ROW = 106
+LU_FILL = 5.5
+ELEMENT_COPIES = 10
+BASE_MEMORY = 0.75e9
+ROP_SECONDS_PER_STEP = 2.0e-4
+ROP_REFERENCE_N = 286
+ROP_REFERENCE_DT = 0.05
+ROP_T_EQUILIBRIUM = 2000.0
+ROP_EIG_SECONDS = 0.4
+SHELL_SECONDS_PER_DOF_STEP = 2.0e-4
+SHELL_NEWTON_STEPS = 6
+COMPILE_SECONDS = 40.0
+WARN_SECONDS = 180.0
+
+
+class CostWarning(UserWarning):
+    """A run is estimated to take longer than `WARN_SECONDS`."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Cost:
+    """Estimated peak memory (bytes) and wall time (s) of a run, and what they were estimated from."""
+
+    memory: float
+    seconds: float
+    basis: str
+
+    def __add__(self, other: "Cost") -> "Cost":
+        # the two halves of a coupled scene run one after the other, on one runtime
+        return Cost(max(self.memory, other.memory), self.seconds + other.seconds, f"{self.basis}; {other.basis}")
+
+
+def _gb(b: float) -> str:
+    return f"{b / 1e9:.3g} GB"
+
+
+def _duration(s: float) -> str:
+    if s < 120:
+        return f"{s:.0f} s"
+    if s < 7200:
+        return f"{s / 60:.0f} min"
+    return f"{s / 3600:.3g} h"
+
+
+def wall_dofs(size: float | None = None, h: float = 1.0, grading: float = 4.0, *, length: float | None = None,
+              width: float | None = None) -> int:
+    """Estimated free dofs of a patch wall of side `size` (or a `length × width` rectangle) at mesh size `h`."""
+    area = size * size if size is not None else length * width
+    side = size if size is not None else (length + width) / 2
+    return int(4161 * area / 400 / h**2 + 3120 * (side / 20) * (grading / 4) / h)
+
+
+def rop_cost(n: int, dt: float = 0.0, t_max: float = 2e5) -> Cost:
+    """Cost of one ROP solve on `n` compartments with RK4 step `dt` (0: automatic)."""
+    memory = BASE_MEMORY + 8.0 * (3 * n**2 + 3 * (2 * n) ** 2)
+    dt_auto = ROP_REFERENCE_DT * ROP_REFERENCE_N / n
+    steps = min(t_max, ROP_T_EQUILIBRIUM) / (dt if dt > 0 else dt_auto)
+    seconds = steps * ROP_SECONDS_PER_STEP * max(1.0, n / ROP_REFERENCE_N) + ROP_EIG_SECONDS * (n / ROP_REFERENCE_N) ** 3
+    return Cost(memory, seconds, f"{n} compartments, ~{steps:.3g} RK4 steps of dt = {dt if dt > 0 else dt_auto:.3g} s")
+
+
+def shell_cost(dofs: int, solves: int = 1, batch: int = 1) -> Cost:
+    """Cost of `solves` wall solves of `dofs` free dofs, `batch` of them held in memory at once (a scan batch)."""
+    nnz = CSR_NNZ_PER_ROW * dofs
+    triangles = 2 * dofs / 3
+    memory = BASE_MEMORY + batch * (12.0 * nnz * (1 + LU_FILL) + ELEMENT_COPIES * 8.0 * 36**2 * triangles)
+    seconds = COMPILE_SECONDS + solves * SHELL_NEWTON_STEPS * dofs * SHELL_SECONDS_PER_DOF_STEP
+    at_once = f", {batch} at once" if batch > 1 else ""
+    return Cost(memory, seconds, f"{dofs:,} free wall dofs, {nnz:.3g} tangent entries, {solves} solve(s){at_once}")
+
+
+def scene_cost(scene, p) -> Cost:
+    """Estimated cost of the scene `scene` with resolved parameters `p` (`Scene.resolve`)."""
+    if scene.kind == "rop":
+        return rop_cost(int(p["n_compartments"]), float(p["dt"]), float(p["t_max"]))
+    if scene.kind == "shell":
+        solves = 1 + (1 if scene.effects - {"shell"} else 0) + (int(p["sweep_points"]) if "pressure_sweep" in
+                                                               scene.effects else 0)
+        if p["geometry"] == "rect":
+            return shell_cost(wall_dofs(h=p["h"], grading=p["grading"], length=p["length"], width=p["width"]), solves)
+        return shell_cost(wall_dofs(p["size"], p["h"], p["grading"]), solves)
+    return rop_cost(int(p["n_compartments"])) + shell_cost(wall_dofs(h=p["h"], grading=p["grading"], length=80.0,
+                                                                     width=20.0), 2)
+
+
+def available_memory() -> float:
+    """Bytes of memory available now: `MemAvailable` of /proc/meminfo, else free physical pages (`os.sysconf`)."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return float(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return math.inf
+
+
+def check_cost(what: str, cost: Cost, warn=None, hint: str = "use a coarser mesh or fewer compartments") -> Cost:
+    """Refuse `cost` (`ResourceError`) when it needs more memory than is available; call `warn(message)` when it
+    is estimated above `WARN_SECONDS` (default: `warnings.warn(message, CostWarning)`)."""
+    avail = available_memory()
+    if cost.memory > avail:
+        raise ResourceError(f"{what} needs about {_gb(cost.memory)} of memory ({cost.basis}), more than the "
+                            f"{_gb(avail)} available: {hint}")
+    if cost.seconds > WARN_SECONDS:
+        message = (f"{what} is estimated to take about {_duration(cost.seconds)} ({cost.basis}; "
+                   f"{_gb(cost.memory)} of memory)")
+        if warn is None:
+            import warnings
+
+            warnings.warn(message, CostWarning, stacklevel=3)
+        else:
+            warn(message)
+    return cost
+
+
+@contextlib.contextmanager
+def progress(seconds: float, desc: str, enabled: bool = True, minimum: float = 10.0):
+    """A tqdm bar on stderr over the estimated `seconds` of a run that reports no progress of its own (one
+    compiled solve): elapsed time against the estimate, so a long run is told from a hang. Off when not
+    `enabled` (`--json`) or for runs estimated under `minimum` seconds."""
+    if not enabled or seconds < minimum:
+        yield
+        return
+    import threading
+    import time
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=round(seconds), desc=f"{desc} (estimated)", unit="s", file=sys.stderr,
+               bar_format="{desc}: {percentage:3.0f}%|{bar}| {elapsed} of ~{total} s")
+    stop = threading.Event()
+
+    def tick():
+        t0 = time.monotonic()
+        while not stop.wait(1.0):
+            bar.n = min(round(time.monotonic() - t0), bar.total)  # never past the estimate: it may be low
+            bar.refresh()
+
+    thread = threading.Thread(target=tick, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
+        bar.close()
