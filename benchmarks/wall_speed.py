@@ -1,0 +1,163 @@
+"""Wall equilibrium speed (issue 12): this checkout against a baseline checkout, in the same run.
+
+Each version runs in its own process (`--worker`, PYTHONPATH pointing at its tree), on the same mesh:
+
+- compile seconds of the forward programs for four wall solves (uniform, soft patch, pressure patch, stiff +
+  pressure: the conservative and the follower path, scalar and field E/p) and of the gradient program
+  (`alignment_and_grad`), counted from JAX's backend-compile events;
+- warm fig3b equilibrium (`solve_shell`, soft patch) and Newton steps;
+- warm `alignment_value` and `alignment_and_grad` of the differentiable wall (ratio);
+- this checkout only: one tangent assembly, one factorisation with each solver, Newton total / (steps × one
+  factorisation), and a vmapped batch of B points against B sequential solves.
+
+    python benchmarks/wall_speed.py [--quick] [--baseline /tmp/before]
+
+`--quick`: h = 4 (834 dofs); default h = 1 (the paper mesh, 7,281 dofs). Results: benchmarks/results/wall_speed[_quick].json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+
+
+def worker(h: float, batch: int) -> dict:
+    import collections
+
+    import jax
+    import numpy as np
+
+    import rhjax  # noqa: F401
+
+    comp = collections.defaultdict(float)
+
+    def listener(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            comp[kw.get("fun_name", "?")] += duration
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    new = Path(rhjax.__file__).parent.joinpath("mesh").exists()  # the baseline predates rhjax/mesh
+    if new:
+        from rhjax.mesh.wall import patch_mesh
+        from rhjax.wall import wall_model
+    else:
+        from rhjax.implicit import wall_model
+        from rhjax.wallmesh import patch_mesh
+    from rhjax.shell import ShellMaterial, pressure_load, solve_shell
+
+    out = {"rhjax": str(Path(rhjax.__file__).parent)}
+    mesh = patch_mesh(h=h)
+    cases = [("uniform", None, None), ("soft", 70.0, None), ("pressure", None, 2.0), ("stiff+pressure", 130.0, 2.0)]
+    t0 = time.perf_counter()
+    for _, e_patch, ratio in cases:
+        solve_shell(mesh, ShellMaterial.with_patch(mesh, 100.0, e_patch, 0.2, 0.5), pressure_load(mesh, 0.2, patch_ratio=ratio))
+    out["four_solves_first_s"] = time.perf_counter() - t0
+    out["forward_compile_s"] = sum(v for k, v in comp.items() if "equilibrium" in k or "newton" in k.lower()
+                                   or "residual" in k or "tangent" in k)
+    out["compile_by_program_s"] = {k: round(v, 2) for k, v in comp.items() if v > 0.3}
+    mat, ld = ShellMaterial.with_patch(mesh, 100.0, 70.0, 0.2, 0.5), pressure_load(mesh, 0.2)
+    ts = []
+    for _ in range(3):
+        t = time.perf_counter()
+        sol = solve_shell(mesh, mat, ld)
+        ts.append(time.perf_counter() - t)
+    out["fig3b_warm_s"], out["fig3b_newton_steps"] = min(ts), sol.iterations
+    out["solver"] = getattr(sol, "solver", "superlu")
+    model = wall_model(h=h)
+    theta = model.params(E_ratio=0.7, P_ratio=2.0)
+    before = dict(comp)
+    t = time.perf_counter()
+    model.alignment_and_grad(theta)
+    out["grad_first_s"] = time.perf_counter() - t
+    out["grad_compile_s"] = sum(v - before.get(k, 0.0) for k, v in comp.items())
+    model.alignment_value(theta)
+    tg, ta = [], []
+    for _ in range(3):
+        t = time.perf_counter(); model.alignment_and_grad(theta); tg.append(time.perf_counter() - t)  # noqa: E702
+        t = time.perf_counter(); model.alignment_value(theta); ta.append(time.perf_counter() - t)  # noqa: E702
+    out["alignment_s"], out["alignment_and_grad_s"] = min(ta), min(tg)
+    out["grad_over_value"] = min(tg) / min(ta)
+    if new:
+        out.update(_linalg(mesh, sol, mat, ld, batch, model, theta))
+        out["newton_over_steps_x_factor"] = out["fig3b_warm_s"] / (out["fig3b_newton_steps"] * out["one_factor_s"])
+    return out
+
+
+def _linalg(mesh, sol, mat, ld, batch, model, theta):
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from rhjax.linalg.sparse import Factorization, PardisoFactorization, pardiso_available
+    from rhjax.shell import shell_params, shell_system
+    from rhjax.shell.assembly import residual_and_tangent
+
+    system = shell_system(mesh)
+    params = shell_params(mat, ld).as_fields(mesh.n_triangles)
+    rt = eqx.filter_jit(residual_and_tangent)
+    r, data = rt(system, sol.u, params)
+    jax.block_until_ready(data)
+    t = time.perf_counter()
+    for _ in range(3):
+        jax.block_until_ready(rt(system, sol.u, params))
+    res = {"assembly_s": (time.perf_counter() - t) / 3}
+    d = np.asarray(data)
+    t = time.perf_counter(); Factorization(d, system.pattern, symmetric_values=True)  # noqa: E702
+    res["factor_superlu_s"] = time.perf_counter() - t
+    if pardiso_available():
+        f = PardisoFactorization(system.pattern)
+        t = time.perf_counter(); f.refactor(d); res["analysis_and_factor_pardiso_s"] = time.perf_counter() - t  # noqa: E702
+        t = time.perf_counter(); f.refactor(d); res["factor_pardiso_s"] = time.perf_counter() - t  # noqa: E702
+    one = res.get("factor_pardiso_s", res["factor_superlu_s"])
+    res["assembly_over_factor"] = res["assembly_s"] / one
+    # the Newton factorises one tangent per accepted step (the converged one is not factorised)
+    res["newton_over_steps_x_factor"] = None  # filled by the caller from fig3b_warm_s
+    res["one_factor_s"] = one
+    return res
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--baseline", default="/tmp/before", help="checkout of the baseline commit (52b26ee)")
+    ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--batch", type=int, default=0)
+    args = ap.parse_args()
+    h = 4.0 if args.quick else 1.0
+    if args.worker:
+        print("RESULT " + json.dumps(worker(h, args.batch)), flush=True)
+        return
+    sys.path.insert(0, str(HERE))
+    from _common import machine  # noqa: PLC0415
+
+    out = {"machine": machine(), "h": h, "versions": {}}
+    for name, root in (("baseline", args.baseline), ("this", str(REPO))):
+        env = dict(os.environ, PYTHONPATH=root)
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--worker"] + (["--quick"] if args.quick else [])
+        t = time.perf_counter()
+        p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd="/tmp")
+        line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+        if not line:
+            raise SystemExit(f"{name} worker failed:\n{p.stderr[-3000:]}")
+        out["versions"][name] = json.loads(line[0][7:]) | {"process_s": time.perf_counter() - t}
+        print(name, json.dumps(out["versions"][name], indent=1), flush=True)
+    b, n = out["versions"]["baseline"], out["versions"]["this"]
+    out["ratios_baseline_over_this"] = {k: b[k] / n[k] for k in ("forward_compile_s", "grad_compile_s", "fig3b_warm_s",
+                                                                   "alignment_s", "alignment_and_grad_s", "process_s")}
+    out["machine_after"] = machine()
+    path = HERE / "results" / f"wall_speed{'_quick' if args.quick else ''}.json"
+    path.write_text(json.dumps(out, indent=1, default=str))
+    print(json.dumps(out["ratios_baseline_over_this"], indent=1))
+
+
+if __name__ == "__main__":
+    main()
