@@ -5,8 +5,8 @@ import diffrax
 import jax.numpy as jnp
 import numpy as np
 
-from rhjax.rop import (RopJacobian, RopParams, Rodas4, initial_state, max_growth, rop_jacobian, rop_system,
-                       solve_rop)
+from rhjax.rop import (DenseLU, RopJacobian, RopParams, Rodas4, initial_state, max_growth, rop_jacobian,
+                       rop_linear_solver, rop_system, solve_rop)
 from test_rop_fast import _EVENTS, count_compiles, small  # noqa: F401  (the 40-compartment fixture)
 
 
@@ -43,7 +43,23 @@ def test_structured_jacobian_and_arnoldi_growth(small):
     # the uniform start is Turing-unstable, the equilibrium stable: the sign and the value agree with dense
     for y, sign in ((y0, 1), ((ref.Ra, ref.Ri), -1)):
         dense, arnoldi = max_growth(system, y), max_growth(system, y, method="arnoldi")
-        assert np.sign(dense) == sign == np.sign(arnoldi) and abs(arnoldi - dense) <= 1e-8 * abs(dense), (dense, arnoldi)
+        assert np.sign(dense) == sign == np.sign(arnoldi), (dense, arnoldi)
+        assert abs(arnoldi - dense) <= 1e-8 * abs(dense), (dense, arnoldi)
+
+
+def test_banded_lu_solves_like_dense(small):
+    mesh, ref = small
+    system = rop_system(mesh, 1.2, RopParams())
+    J = RopJacobian(system.lap.to_dense())(0.0, (ref.Ra, ref.Ri), system)
+    b = jnp.asarray(np.random.default_rng(0).standard_normal(J.shape[0]))
+    for min_block in (0, 30):
+        lu = rop_linear_solver(system.lap, min_block=min_block)
+        assert lu.block * lu.blocks >= J.shape[0] and (min_block == 0 or lu.block >= min_block)
+        for h in (0.1, 1e5):  # the first steps and the Newton-like last ones
+            G = jnp.eye(J.shape[0]) / (0.25 * h) - J
+            x = lu.solve(lu.factor(G), b)
+            assert float(jnp.max(jnp.abs(x - DenseLU().solve(DenseLU().factor(G), b)))) <= 1e-10 * float(
+                jnp.max(jnp.abs(x)))
 
 
 def test_rodas4_matches_rk4_and_compiles_once(small):

@@ -32,6 +32,7 @@ from .rk4 import check_rk4_step as check_rk4_step
 from .rk4 import relative_residual as relative_residual
 from .rk4 import rk4_step as rk4_step
 from .rk4 import rk4_until_steady as rk4_until_steady
+from .rosenbrock import BandedLU as BandedLU
 from .rosenbrock import DenseLU as DenseLU
 from .rosenbrock import Rodas4 as Rodas4
 from .solve import RODAS4_RTOL as RODAS4_RTOL
@@ -40,6 +41,7 @@ from .solve import RopBatch as RopBatch
 from .solve import RopSolution as RopSolution
 from .solve import SteadyState as SteadyState
 from .solve import newton_polish as newton_polish
+from .solve import rop_linear_solver as rop_linear_solver
 from .solve import rop_steady_state_newton as rop_steady_state_newton
 from .solve import solve_rop as solve_rop
 from .solve import solve_rop_batch as solve_rop_batch

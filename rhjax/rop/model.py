@@ -30,8 +30,8 @@ from ..mesh.cell import CellMesh
 from ..spec import check_params, param
 from .transport import Laplacian, laplacian
 
-__all__ = ["RopJacobian", "RopParams", "RopSystem", "initial_state", "max_growth", "reaction_jacobian_blocks", "rop_jacobian",
-           "rop_lambda_max", "rop_reaction", "rop_system", "rop_vector_field", "uniform_fixed_point"]
+__all__ = ["RopJacobian", "RopParams", "RopSystem", "initial_state", "max_growth", "reaction_jacobian_blocks",
+           "rop_jacobian", "rop_lambda_max", "rop_reaction", "rop_system", "rop_vector_field", "uniform_fixed_point"]
 
 
 class RopParams(eqx.Module):

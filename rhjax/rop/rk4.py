@@ -20,7 +20,8 @@ import numpy as np
 
 from ..errors import StabilityError, check_real
 
-__all__ = ["RK4", "RK4_STABILITY", "AdaptiveOneStep", "check_rk4_step", "max_abs", "relative_residual", "rk4_step", "rk4_until_steady"]
+__all__ = ["RK4", "RK4_STABILITY", "AdaptiveOneStep", "check_rk4_step", "max_abs", "relative_residual", "rk4_step",
+           "rk4_until_steady"]
 
 RK4_STABILITY = 2.785  # real-axis stability limit of classical RK4: |1 + z + z²/2 + z³/6 + z⁴/24| ≤ 1
 

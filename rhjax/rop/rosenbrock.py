@@ -17,7 +17,8 @@ instead of oscillating, and near an equilibrium the step grows without bound (`h
 The Jacobian must be exact (a Rosenbrock method is not a W-method: a stale `J` costs order and stability).
 `Rodas4(jacobian=...)` takes a function `(t, y, args) -> (n, n)` of the raveled state (`jax.flatten_util`
 order); without one it is `jax.jacfwd` of the vector field. `linear_solver` factors `G` (`DenseLU`: LAPACK
-`getrf` through `jax.scipy.linalg.lu_factor`; vmappable).
+`getrf` through `jax.scipy.linalg.lu_factor`; `BandedLU`: block-tridiagonal elimination after a bandwidth-reducing
+ordering, for the sparse Jacobians of mesh problems; both vmappable).
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ from jax.flatten_util import ravel_pytree
 
 from .rk4 import AdaptiveOneStep
 
-__all__ = ["DenseLU", "Rodas4"]
+__all__ = ["BandedLU", "DenseLU", "Rodas4"]
 
 
 class DenseLU(eqx.Module):
@@ -45,6 +46,84 @@ class DenseLU(eqx.Module):
 
     def solve(self, factors, b):
         return jsl.lu_solve(factors, b)
+
+
+class BandedLU(eqx.Module):
+    """LU of a sparse matrix with a fixed pattern as a block-tridiagonal matrix (no fill outside the band).
+
+    Build with `BandedLU.from_pattern(rows, cols, n)`: a reverse Cuthill–McKee ordering of the pattern (host,
+    scipy, once per mesh) gives half-bandwidth β, and the permuted matrix, cut into `⌈n/β⌉` blocks of size β
+    (padded with the identity), is block tridiagonal. `factor` is block Gaussian elimination (a `lax.scan`;
+    partial pivoting inside each diagonal block, none between blocks, so meant for matrices like
+    `I/(hγ) − J` whose diagonal blocks dominate), `O(n β²)` flops instead of `O(n³)`: at N = 286 compartments
+    (572 unknowns, β = 25) ≈ 1e6 flops against 1.2e8 for `DenseLU`. Vmappable.
+
+    `perm` `(n,)`: the ordering; `block`, `blocks`: β and the block count (static).
+    """
+
+    perm: jax.Array
+    block: int = eqx.field(static=True)
+    blocks: int = eqx.field(static=True)
+
+    @classmethod
+    def from_pattern(cls, rows, cols, n: int, min_block: int = 0) -> "BandedLU":
+        """From the (row, column) positions of every possibly nonzero entry of the `(n, n)` matrix; blocks of
+        `max(β, min_block)` (fewer, larger blocks: fewer sequential steps of the elimination)."""
+        import scipy.sparse
+        from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+        rows, cols = np.asarray(rows), np.asarray(cols)
+        pattern = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
+        pattern = (pattern + pattern.T + scipy.sparse.eye(n)).tocsr()
+        perm = np.asarray(reverse_cuthill_mckee(pattern, symmetric_mode=True))
+        rank = np.empty(n, dtype=int)
+        rank[perm] = np.arange(n)
+        beta = max(int(np.abs(rank[rows] - rank[cols]).max(initial=0)), 1, min_block)
+        return cls(jnp.asarray(perm), beta, -(-n // beta))
+
+    def _padded(self, G):
+        m, nb, n = self.block, self.blocks, G.shape[0]
+        Gp = jnp.eye(m * nb, dtype=G.dtype).at[:n, :n].set(G[self.perm][:, self.perm])
+        return Gp.reshape(nb, m, nb, m)
+
+    def factor(self, G):
+        Gb = self._padded(G)
+        k = np.arange(self.blocks)
+        D, L, U = Gb[k, :, k, :], Gb[k[1:], :, k[:-1], :], Gb[k[:-1], :, k[1:], :]
+
+        def eliminate(S_prev, lu):  # S_k = D_k − L_k S_{k−1}⁻¹ U_{k−1}
+            d, low, up = lu
+            fac = jsl.lu_factor(S_prev)
+            X = jsl.lu_solve(fac, up)
+            return d - low @ X, (fac, X)
+
+        S_last, (facs, X) = jax.lax.scan(eliminate, D[0], (D[1:], L, U))
+        last = jsl.lu_factor(S_last)
+        facs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), facs, last)
+        return facs, X, L
+
+    def solve(self, factors, b):
+        (lus, pivs), X, L = factors
+        m, nb, n = self.block, self.blocks, b.shape[0]
+        bp = jnp.zeros(m * nb, dtype=b.dtype).at[:n].set(b[self.perm]).reshape(nb, m)
+
+        def forward(z_prev, inp):  # z_k = S_k⁻¹ (b_k − L_k z_{k−1})
+            lu, piv, low, bk = inp
+            z = jsl.lu_solve((lu, piv), bk - low @ z_prev)
+            return z, z
+
+        z0 = jsl.lu_solve((lus[0], pivs[0]), bp[0])
+        _, z = jax.lax.scan(forward, z0, (lus[1:], pivs[1:], L, bp[1:]))
+        z = jnp.concatenate([z0[None], z])
+
+        def backward(x_next, inp):  # x_k = z_k − X_k x_{k+1}
+            zk, Xk = inp
+            x = zk - Xk @ x_next
+            return x, x
+
+        _, x = jax.lax.scan(backward, z[-1], (z[:-1], X), reverse=True)
+        xp = jnp.concatenate([x, z[-1:]]).reshape(-1)[:n]
+        return jnp.zeros_like(b).at[self.perm].set(xp)
 
 
 def _lower(rows):
@@ -76,11 +155,12 @@ class Rodas4(AdaptiveOneStep):
     - `jacobian`: `(t, y, args) -> (n, n)`, the exact Jacobian of the vector field with respect to the raveled
       state (`jax.flatten_util.ravel_pytree(y)` order); pass an `eqx.Module` or a `jax.tree_util.Partial` so a
       new value of its data compiles nothing. `None`: `jax.jacfwd` of the vector field.
-    - `linear_solver`: factors `G = I/(hγ) − J` once per step (`factor(G)`, `solve(factors, b)`); `DenseLU()`.
+    - `linear_solver`: factors `G = I/(hγ) − J` once per step (`factor(G)`, `solve(factors, b)`): `DenseLU()`
+      (default) or `BandedLU.from_pattern(...)` for a sparse Jacobian.
     """
 
     jacobian: Callable | None = None
-    linear_solver: DenseLU = DenseLU()
+    linear_solver: DenseLU | BandedLU = DenseLU()
     gamma: ClassVar[float] = 0.25
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):

@@ -28,17 +28,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import (ConvergenceError, ParameterError, StabilityError, check_array, check_call, check_choice, check_int,
-                      check_real)
+from ..errors import ConvergenceError, ParameterError, StabilityError, check_array, check_choice, check_int, check_real
 from ..mesh.cell import CellMesh
 from .etdrk4 import ETDRK4, spectral_diffusion
-from .model import (RopJacobian, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction, rop_system,
-                    rop_vector_field)
-from .rosenbrock import Rodas4
+from .model import (RopJacobian, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction,
+                    rop_system, rop_vector_field)
+from .rosenbrock import BandedLU, DenseLU, Rodas4
+from .transport import Laplacian
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
 
 __all__ = ["RODAS4_RTOL", "SOLVERS", "RopBatch", "RopSolution", "SteadyState", "newton_polish",
-           "rop_steady_state_newton", "solve_rop", "solve_rop_batch"]
+           "rop_linear_solver", "rop_steady_state_newton", "solve_rop", "solve_rop_batch"]
 
 
 class RopSolution(eqx.Module):
@@ -138,7 +138,6 @@ def solve_rop(
 
     **Returns:** a `RopSolution`. A state that turned non-finite raises `StabilityError`.
     """
-    check_call("solve_rop", mesh=(mesh, CellMesh), params=(params, RopParams))
     check_choice("solver", solver, SOLVERS)
     params.validate()
     steady_tol = check_real("steady_tol", steady_tol, 0.0, lo_open=True)
@@ -176,7 +175,8 @@ def solve_rop(
             dt = check_rk4_step(dt, lam, _ROP)
             advance = lambda y, tol, t_left: rk4_until_steady(f, y, dt, tol, t_left, check_every)  # noqa: E731
         else:
-            term, slv = _stiff_solver(system, solver)
+            linear = rop_linear_solver(system.lap) if solver == "rodas4" else None
+            term, slv = _stiff_solver(system, solver, linear)
             if dt is not None:
                 dt = check_real("dt", dt, 0.0, lo_open=True)
             elif solver == "etdrk4":
@@ -277,14 +277,27 @@ def _diffeqsolve(term, slv, ctrl, event, y0, system, dt, t_max, max_steps):
     )
 
 
-def _stiff_solver(system: RopSystem, solver: str):
+def _stiff_solver(system: RopSystem, solver: str, linear=DenseLU()):
     """`(term, diffrax solver)` of a polished adaptive path. `"etdrk4"`: diffusion `(D1 Δ, D2 Δ)` exact in the
     eigenbasis of the mesh, the term the reaction alone. `"rodas4"`: the full field, its exact structured
     Jacobian (`RopJacobian`) factorised once per step."""
     if solver == "etdrk4":
         return diffrax.ODETerm(rop_reaction), ETDRK4(spectral_diffusion(system.lap), (system.params.D1,
                                                                                       system.params.D2))
-    return diffrax.ODETerm(rop_vector_field), Rodas4(RopJacobian(system.lap.to_dense()))
+    return diffrax.ODETerm(rop_vector_field), Rodas4(RopJacobian(system.lap.to_dense()), linear)
+
+
+def rop_linear_solver(lap: Laplacian, kind: str = "banded", min_block: int = 0):
+    """How `Rodas4` factorises `I/(hγ) − J` for the ROP system on a mesh: `"banded"` (`BandedLU` on the pattern
+    of `J`: the Laplacian's edges within each species plus the local Ra–Ri couplings; host set-up once per mesh)
+    or `"dense"` (`DenseLU`)."""
+    if kind == "dense":
+        return DenseLU()
+    i, j, n = np.asarray(lap.i), np.asarray(lap.j), lap.n
+    k = np.arange(n)
+    rows = np.concatenate([i, j, i + n, j + n, k, k + n])
+    cols = np.concatenate([j, i, j + n, i + n, k + n, k])
+    return BandedLU.from_pattern(rows, cols, 2 * n, min_block)
 
 
 def _flat_field(system: RopSystem):
@@ -372,18 +385,19 @@ def _batched(x, b, shape):
 
 
 @eqx.filter_jit
-def _rodas4_core(base: RopSystem, params: RopParams, auxin, y0, dt, rtol, atol, steady_tol, t_max, max_steps):
+def _rodas4_core(base: RopSystem, linear, params: RopParams, auxin, y0, dt, rtol, atol, steady_tol, t_max,
+                 max_steps):
     """The pure, vmappable Rodas4 solve: one member `(params, auxin (N,), y0)` to `residual ≤ steady_tol`."""
     system = RopSystem(base.lap, auxin, base.boundary, params)
-    term, slv = _stiff_solver(system, "rodas4")
+    term, slv = _stiff_solver(system, "rodas4", linear)
     ctrl = diffrax.PIDController(rtol=rtol, atol=atol)
     return _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps)
 
 
 @eqx.filter_jit
-def _rodas4_batch(base, params, auxin, y0, dt, rtol, atol, steady_tol, t_max, max_steps):
-    return jax.vmap(_rodas4_core, in_axes=(None, 0, 0, 0, None, None, None, None, None, None))(
-        base, params, auxin, y0, dt, rtol, atol, steady_tol, t_max, max_steps)
+def _rodas4_batch(base, linear, params, auxin, y0, dt, rtol, atol, steady_tol, t_max, max_steps):
+    return jax.vmap(_rodas4_core, in_axes=(None, None, 0, 0, 0, None, None, None, None, None, None))(
+        base, linear, params, auxin, y0, dt, rtol, atol, steady_tol, t_max, max_steps)
 
 
 def solve_rop_batch(
@@ -447,8 +461,8 @@ def solve_rop_batch(
         y0 = tuple(_batched(u, b, (n,)) for u in y0)
     base = rop_system(mesh, jnp.ones(n), RopParams())
     num = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  (arrays: new values compile nothing)
-    y, t, res, steps = _rodas4_batch(base, P, A, y0, None, num(rtol), num(atol), num(steady_tol), num(t_max),
-                                     max_steps)
+    y, t, res, steps = _rodas4_batch(base, rop_linear_solver(base.lap), P, A, y0, None, num(rtol), num(atol),
+                                     num(steady_tol), num(t_max), max_steps)
     growth = jnp.full((b,), jnp.nan)
     if stability:
         growth = jnp.asarray([max_growth(RopSystem(base.lap, A[k], base.boundary,
