@@ -39,7 +39,7 @@ def test_noise_free_recovery_and_error_bars(setup):
     angle, mask = _data(q, pix, 0, jitter=0.0)
     assert 0.25 <= 1 - mask[ann].mean() <= 0.35  # the missing sector takes ~30 % of the annulus
     z0 = np.log([1.0, 1.5, 2.25])
-    fit = of.fit_lm(model, pix, angle, mask, z0)
+    fit = of.fit_lm(model, pix, angle, mask, z0, se_tol=1e-3)  # zero residuals: Gauss–Newton is quadratic here
     assert np.max(np.abs(fit["z"] - Z_TRUE)) < 2e-3
     assert fit["misfit"] < 1e-6
     angle, mask = _data(q, pix, 1)
