@@ -26,6 +26,7 @@ import time
 import _common
 from _common import Results, log, parse_args, timeit
 
+import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -49,7 +50,7 @@ def main():
     model = wall_model(h=C["h"])
     R["model_build_s"] = time.perf_counter() - tic
     theta = model.params(E_ratio=0.7, P_ratio=1.5)
-    u0 = jax.jit(model.initial_guess)(theta)
+    u0 = eqx.filter_jit(model.initial_guess)(theta)
 
     fwd = jax.jit(lambda th, u: model.alignment(th, u)[0])
     vg = jax.jit(jax.value_and_grad(lambda th, u: model.alignment(th, u)[0]))
