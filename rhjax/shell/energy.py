@@ -226,11 +226,13 @@ def build_geometry(mesh, *, ridge: float = 1e-9, host: bool = False) -> ShellGeo
 # ---------------------------------------------------------------- element kernels (SoA, elementwise over T)
 
 
-def _cross(a, b):
+def vec_cross(a, b):
+    """Cross product of 3-vectors stored component-first (`(3, ...)` structure-of-arrays layout)."""
     return jnp.stack([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def _dot(a, b):
+def vec_dot(a, b):
+    """Dot product of 3-vectors stored component-first (`(3, ...)`)."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
@@ -254,7 +256,7 @@ def deformation_gradient(q0, q1, q2, geom: ShellGeometry):
 def membrane_strain(q0, q1, q2, geom: ShellGeometry):
     """Green-Lagrange membrane strain components (E11, E12, E22), each `(T,)`."""
     fx, fy = deformation_gradient(q0, q1, q2, geom)
-    return 0.5 * (_dot(fx, fx) - 1.0), 0.5 * _dot(fx, fy), 0.5 * (_dot(fy, fy) - 1.0)
+    return 0.5 * (vec_dot(fx, fx) - 1.0), 0.5 * vec_dot(fx, fy), 0.5 * (vec_dot(fy, fy) - 1.0)
 
 
 def membrane_energy(q, geom: ShellGeometry, material: ShellMaterial):
@@ -265,8 +267,8 @@ def membrane_energy(q, geom: ShellGeometry, material: ShellMaterial):
 
 def second_fundamental_form(q, geom: ShellGeometry):
     """(b11, b12, b22) `(T,)` of the deformed surface in reference coordinates (divergence form)."""
-    n = _cross(q[1] - q[0], q[2] - q[0])
-    n = n / jnp.sqrt(_dot(n, n))[None]
+    n = vec_cross(q[1] - q[0], q[2] - q[0])
+    n = n / jnp.sqrt(vec_dot(n, n))[None]
     c = geom.curv
     B = [[None, None], [None, None]]
     for al in range(2):
@@ -274,7 +276,7 @@ def second_fundamental_form(q, geom: ShellGeometry):
             g = c[al, be, 0][None] * q[0]
             for s in range(1, len(q)):
                 g = g + c[al, be, s][None] * q[s]
-            B[al][be] = _dot(g, n) + geom.clamp[be] * n[al]
+            B[al][be] = vec_dot(g, n) + geom.clamp[be] * n[al]
     return B[0][0], 0.5 * (B[0][1] + B[1][0]), B[1][1]
 
 

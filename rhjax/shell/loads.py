@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ParameterError, check_call, check_choice, check_real
-from .energy import _cross, _dot
+from .energy import vec_cross, vec_dot
 
 __all__ = ["ATM", "PressureLoad", "follower_forces", "patch_fields", "patch_loads", "pressure_forces", "pressure_load",
            "volume_energy"]
@@ -135,7 +135,7 @@ def patch_fields(E, E_ratio, p_bg, p_patch, s):
 
 def follower_forces(q0, q1, q2, p):
     """Follower nodal force `(3, T)` (same on the 3 vertices) of a pressure `p` on each deformed triangle."""
-    a = 0.5 * _cross(q1 - q0, q2 - q0)
+    a = 0.5 * vec_cross(q1 - q0, q2 - q0)
     p = jnp.asarray(p)
     return a * (p / 3.0 if p.ndim == 0 else (p / 3.0)[None])
 
@@ -150,10 +150,10 @@ def pressure_forces(q0, q1, q2, p, follower):
     f = follower_forces(q0, q1, q2, p)
     p6 = jnp.asarray(p) / 6.0
     p6 = p6 if p6.ndim == 0 else p6[None]
-    c = [p6 * _cross(q1, q2), p6 * _cross(q2, q0), p6 * _cross(q0, q1)]
+    c = [p6 * vec_cross(q1, q2), p6 * vec_cross(q2, q0), p6 * vec_cross(q0, q1)]
     return jnp.where(follower, jnp.concatenate([f, f, f]), jnp.concatenate(c))
 
 
 def volume_energy(q0, q1, q2, p):
     """Potential of a uniform pressure per element, `−p · q0·(q1×q2)/6` `(T,)`."""
-    return -p * _dot(q0, _cross(q1, q2)) / 6.0
+    return -p * vec_dot(q0, vec_cross(q1, q2)) / 6.0

@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from .assembly import ShellSystem
-from .energy import ShellMaterial, _cross, _dot, deformation_gradient, lame_plane_stress, membrane_strain
+from .energy import ShellMaterial, vec_cross, vec_dot, deformation_gradient, lame_plane_stress, membrane_strain
 
 
 __all__ = ["MembraneStress", "TangentStress", "membrane_stresses", "principal_2x2", "tangent_stress"]
@@ -76,12 +76,12 @@ def tangent_stress(system: ShellSystem, x, material: ShellMaterial) -> TangentSt
     lam, mu = lame_plane_stress(material.E, material.nu)
     tr = e11 + e22
     s11, s12, s22 = lam * tr + 2 * mu * e11, 2 * mu * e12, lam * tr + 2 * mu * e22
-    n = _cross(q1 - q0, q2 - q0)
-    n = n / jnp.sqrt(_dot(n, n))[None]
-    t1 = fx / jnp.sqrt(_dot(fx, fx))[None]
-    t2 = _cross(n, t1)
+    n = vec_cross(q1 - q0, q2 - q0)
+    n = n / jnp.sqrt(vec_dot(n, n))[None]
+    t1 = fx / jnp.sqrt(vec_dot(fx, fx))[None]
+    t2 = vec_cross(n, t1)
     # F in the tangent basis: [[t1·fx, t1·fy], [0, t2·fy]] (t2·fx = 0 by construction); σ_t = F2 S F2ᵀ / J.
-    f11, f12, f22 = _dot(t1, fx), _dot(t1, fy), _dot(t2, fy)
+    f11, f12, f22 = vec_dot(t1, fx), vec_dot(t1, fy), vec_dot(t2, fy)
     J = f11 * f22
     g11 = f11 * s11 + f12 * s12
     g12 = f11 * s12 + f12 * s22
