@@ -89,7 +89,7 @@ def _cached_mesh(h, radius, annulus):
 
 
 def _shell(E_ratio=1.0, P_ratio=None, thickness=THICK, h=H, radius=R0, annulus=1.5, ratio_of="turgor"):
-    from rhjax.analysis.alignment import radial_alignment
+    from rhjax.shell.stress import radial_alignment
     from rhjax.shell import ShellMaterial, pressure_load, solve_shell
 
     mesh = _mesh(h, radius, annulus)

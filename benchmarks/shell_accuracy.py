@@ -31,7 +31,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from rhjax.analysis.alignment import radial_alignment  # noqa: E402
+from rhjax.shell.stress import radial_alignment  # noqa: E402
 import equinox as eqx  # noqa: E402
 
 from rhjax.shell import NewtonOptions, ShellMaterial, pressure_load, residual_and_tangent, shell_params, shell_system, solve_shell  # noqa: E402

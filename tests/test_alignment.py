@@ -7,7 +7,8 @@ import pytest
 
 import jax.numpy as jnp
 
-from rhjax.analysis.alignment import Annulus, alignment, annulus_mask, radial_alignment
+from rhjax.analysis.alignment import Annulus, alignment, annulus_mask
+from rhjax.shell.stress import radial_alignment
 from rhjax.shell import ShellMaterial, membrane_stresses, shell_system, tangent_stress
 from rhjax.mesh.wall import patch_mesh
 

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from rhjax.analysis.alignment import radial_alignment
+from rhjax.shell.stress import radial_alignment
 from rhjax.scenes.shell import radial_alignment_uniform
 from rhjax.shell import ShellMaterial, membrane_stresses, pressure_load, shell_system, solve_shell
 from rhjax.mesh.wall import patch_mesh, rect_wall_mesh

@@ -9,7 +9,7 @@ from scipy.optimize import brentq
 
 import scipy.sparse.linalg as spla
 
-from rhjax.analysis.alignment import radial_alignment
+from rhjax.shell.stress import radial_alignment
 import equinox as eqx
 
 from rhjax.shell import ShellMaterial, pressure_load, residual_and_tangent, shell_params, shell_system, solve_shell

@@ -30,11 +30,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ParameterError, check_real
-from ..shell.assembly import shell_system
-from ..shell.energy import ShellMaterial
-from ..shell.stress import TangentStress, tangent_stress
 
-__all__ = ["DEFAULT_ANNULUS", "Annulus", "alignment", "annulus_mask", "radial_alignment"]
+__all__ = ["DEFAULT_ANNULUS", "Annulus", "alignment", "annulus_mask"]
 
 #: Default annulus (inner, outer) as multiples of the patch radius.
 DEFAULT_ANNULUS = (1.0, 1.5)
@@ -86,12 +83,13 @@ def _radial_hoop(c11, c12, c22, t1, t2, rad):
     return srr, stt
 
 
-def alignment(stress: TangentStress, centroids, center, radius, window: Annulus, areas):
+def alignment(stress, centroids, center, radius, window: Annulus, areas):
     """Radial alignment (module docstring) of the stresses `stress` (pure, jittable, differentiable).
 
     **Main arguments:**
 
-    - `stress`: `rhjax.shell.stress.tangent_stress(system, x, material)`.
+    - `stress`: a `rhjax.shell.stress.TangentStress` (`sigma = (c11, c12, c22)` in the tangent frame `t1`, `t2`),
+      e.g. `tangent_stress(system, x, material)`.
     - `centroids (T, 2)`: reference centroids; `center (2,)`, `radius`: the patch.
     - `window`: an `Annulus` (hard or smooth).
     - `areas (T,)`: reference areas (weights; a zero area excludes a triangle, e.g. one without free node).
@@ -108,15 +106,3 @@ def alignment(stress: TangentStress, centroids, center, radius, window: Annulus,
     a = jnp.where(ok, (srr - stt) / jnp.where(ok, den, 1.0), 0.0)
     w = jnp.where(ok, w, 0.0)
     return jnp.sum(w * a) / jnp.sum(w)
-
-
-def radial_alignment(mesh, sol, material: ShellMaterial, *, annulus=DEFAULT_ANNULUS) -> float:
-    """Host: the hard-annulus alignment about the mesh's patch of `sol` (a `ShellSolution` or positions
-    `(N, 3)`) with `material`; the geometry is the mesh's (cached) `ShellSystem`."""
-    annulus_mask(mesh, annulus)  # validates the mesh and the annulus
-    x = jnp.asarray(getattr(sol, "x", sol))
-    system = shell_system(mesh)
-    st = tangent_stress(system, x, material)
-    a = alignment(st, system.centroids(), jnp.asarray(mesh.patch_center, float), float(mesh.patch_radius),
-                  Annulus(*annulus), system.geom.area)
-    return float(a)

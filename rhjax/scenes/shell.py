@@ -105,7 +105,8 @@ def radial_alignment_uniform(mesh, material, load, *, annulus=None, options=None
 
     The background is the value outside the patch (`mesh.region == 0`). Returns `(alignment, solution)`.
     """
-    from ..analysis.alignment import DEFAULT_ANNULUS, radial_alignment
+    from ..analysis.alignment import DEFAULT_ANNULUS
+    from ..shell.stress import radial_alignment
     from ..shell import NewtonOptions, PressureLoad, ShellMaterial, solve_shell
 
     out = mesh.region == 0
@@ -161,7 +162,7 @@ def _transverse(mesh, st):
 
 def run_wall_scene(scene, p) -> SceneResult:
     """Run a `shell` scene (see `rhjax.scenes.registry`): returns metrics, fields and a figure."""
-    from ..analysis.alignment import radial_alignment
+    from ..shell.stress import radial_alignment
 
     _check_effects(scene, p)
     tic = time.perf_counter()
@@ -218,7 +219,7 @@ def run_wall_scene(scene, p) -> SceneResult:
 
 
 def _pressure_sweep(mesh, p, effects):
-    from ..analysis.alignment import radial_alignment
+    from ..shell.stress import radial_alignment
 
     ratios = np.linspace(1.0, p["sweep_max"], p["sweep_points"])
     curves = {"uniform_material": [], "patch_material": []}

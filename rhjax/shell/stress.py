@@ -20,11 +20,12 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .assembly import ShellSystem
+from ..analysis.alignment import DEFAULT_ANNULUS, Annulus, alignment, annulus_mask
+from .assembly import ShellSystem, shell_system
 from .energy import ShellMaterial, vec_cross, vec_dot, deformation_gradient, lame_plane_stress, membrane_strain
 
 
-__all__ = ["MembraneStress", "TangentStress", "membrane_stresses", "principal_2x2", "tangent_stress"]
+__all__ = ["MembraneStress", "TangentStress", "membrane_stresses", "principal_2x2", "radial_alignment", "tangent_stress"]
 
 
 class TangentStress(eqx.Module):
@@ -113,3 +114,15 @@ def membrane_stresses(system: ShellSystem, x, material: ShellMaterial) -> Membra
         S_principal=jnp.stack([sp1, sp2], -1), S_directions=jnp.stack([d1, d2], 1),
         sigma_principal=jnp.stack([cp1, cp2], -1), sigma_directions=jnp.stack([e1, e2], 1),
     )
+
+
+def radial_alignment(mesh, sol, material: ShellMaterial, *, annulus=DEFAULT_ANNULUS) -> float:
+    """Host (the convenience of `rhjax.analysis.alignment.alignment` for a solved patch wall): the hard-annulus alignment about the mesh's patch of `sol` (a `ShellSolution` or positions
+    `(N, 3)`) with `material`; the geometry is the mesh's (cached) `ShellSystem`."""
+    annulus_mask(mesh, annulus)  # validates the mesh and the annulus
+    x = jnp.asarray(getattr(sol, "x", sol))
+    system = shell_system(mesh)
+    st = tangent_stress(system, x, material)
+    a = alignment(st, system.centroids(), jnp.asarray(mesh.patch_center, float), float(mesh.patch_radius),
+                  Annulus(*annulus), system.geom.area)
+    return float(a)
