@@ -8,7 +8,7 @@ $(BIN)/rhjax: pyproject.toml
 	$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "rhjax needs Python >= 3.11"'
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test,bench,export]'
+	$(BIN)/pip install --quiet -e '.[test,bench,export,cluster]'
 	touch $@
 
 .PHONY: install demo test test-slow graph

@@ -214,10 +214,10 @@ def _cmd_threshold(args) -> int:
 
 
 def _cmd_scan(args) -> int:
+    import contextlib
+
     from .resources import check_cost, shell_cost, wall_dofs
-    from .scan import check_grid, run_scan
-    from .spec import specs
-    from .wall import shell_point_fn
+    from .scan import check_grid
 
     axes = {"E_ratio": _ratios(args, "E_ratio", "e_ratio"), "P_ratio": _ratios(args, "P_ratio", "p_ratio")}
     _, n_points = check_grid(axes)  # before the wall model is built
@@ -225,6 +225,23 @@ def _cmd_scan(args) -> int:
     check_cost(f"rhjax scan of {n_points} points", shell_cost(wall_dofs(20.0, _value(args, "h"), 4.0), n_points,
                                                               batch=min(batch_size, n_points)), warn=_warn,
                hint="use a smaller --batch-size or a coarser --h")
+    with contextlib.ExitStack() as stack:
+        client = None
+        if args.workers is not None or args.scheduler is not None:
+            from .distributed import cluster_client
+
+            workers = None if args.workers is None else check_int("workers", args.workers, 1, 1024)
+            # Connected before the model is built, so a wrong address fails at once.
+            client = stack.enter_context(cluster_client(workers=workers, scheduler=args.scheduler))
+        return _scan_on(args, axes, batch_size, client)
+
+
+def _scan_on(args, axes, batch_size, client) -> int:
+    """`rhjax scan` once the grid is checked: build the wall model and scan it (on `client`'s workers if given)."""
+    from .scan import run_scan
+    from .spec import specs
+    from .wall import shell_point_fn
+
     model, base, fixed = _model_and_base(args)
     # The ratios act independently (E_ratio on the material, P_ratio on the load): checking each axis
     # value once covers the grid, in len(a) + len(b) checks instead of len(a) * len(b).
@@ -238,7 +255,7 @@ def _cmd_scan(args) -> int:
              "n_free_dofs": int(model.system.n_free),
              **{k: float(getattr(base, k)) for k in specs(type(base)) if k not in axes}}
     out = run_scan("shell_alignment", shell_point_fn(model, base), axes, args.out, batch_size=batch_size,
-                   progress=not args.no_progress, attrs=attrs)
+                   progress=not args.no_progress, attrs=attrs, client=client)
     bad = int(np.sum(out["converged"] < 1))
     summary = {"out": str(args.out), "points": int(out["done"].size), "not_converged": bad,
                "alignment_min": float(np.nanmin(out["alignment"])), "alignment_max": float(np.nanmax(out["alignment"]))}
@@ -334,6 +351,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="FILE.h5", help="output HDF5 file (resumed if it exists)")
     p.add_argument("--batch-size", type=int, default=8, help="points per compiled batch (default %(default)s)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=int, metavar="N",
+                       help="run the batches on a local Dask cluster of N worker processes (needs rhjax[cluster])")
+    where.add_argument("--scheduler", metavar="ADDRESS",
+                       help="run the batches on the workers of the Dask scheduler at ADDRESS (tcp://HOST:PORT); "
+                            "this process still writes --out")
     _wall_options(p)
     p.set_defaults(func=_cmd_scan)
     return parser

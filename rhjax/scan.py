@@ -21,7 +21,6 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ._version import __version__
@@ -95,6 +94,8 @@ def run_scan(
     progress: bool = True,
     batch_fn: Callable | None = None,
     attrs: Mapping[str, object] | None = None,
+    client=None,
+    retries: int = 3,
 ) -> dict[str, np.ndarray]:
     """Evaluate `point_fn` on the grid `axes`, resumably, and return every output on the grid.
 
@@ -113,6 +114,11 @@ def run_scan(
     - `batch_fn`: an already compiled batch function (reuse one across scans to avoid recompiling).
     - `attrs`: the fixed parameters of the scan (every one that changes a result), stored as root attributes;
       a resume with a different value is refused, naming the parameter.
+    - `client`: a `distributed.Client` (see `rhjax.distributed.cluster_client`): the batches run on its workers,
+      this process stays the only writer of `out` (same file, same resume). `point_fn` must then be
+      picklable: a module-level function or a `functools.partial` of one. `shard` applies on each worker.
+    - `retries`: with `client`, times a batch that raised is re-run (a batch whose worker died is re-run
+      by Dask anyway).
 
     Returns `{output: array of shape [len(a) for a in axes.values()]}`, plus the `done` mask.
     """
@@ -127,7 +133,11 @@ def run_scan(
         if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)):
             raise ParameterError(f"scan axis '{k}': must be a non-empty 1-D array of finite values")
     shape, n = check_grid(axes)
-    n_dev = jax.device_count() if shard else 1
+    if client is not None and batch_fn is not None:
+        raise ParameterError("run_scan: 'batch_fn' is a compiled local function; with 'client' the workers compile "
+                             "their own, give only 'point_fn'")
+    # With a client the batches are split over the workers' devices, not this process's.
+    n_dev = jax.device_count() if shard and client is None else 1
     # A batch is allocated (and computed) whole: never much larger than the grid. Capped at the power of two
     # above the grid size, so small grids of different sizes still share one compiled batch size.
     batch_size = max(1, min(int(batch_size), 1 << (n - 1).bit_length()))
@@ -135,27 +145,40 @@ def run_scan(
     points = grid_points(axes)
     signature = _signature(name, axes, attrs)
     with exclusive(out) as out:
-        return _scan(name, point_fn, axes, out, points, shape, n, signature, batch_size, shard, progress, batch_fn,
-                     attrs)
+        if client is None:
+            fn = batch_fn or batched(point_fn, shard=shard)
+
+            def run(batches):
+                return ((idx, jax.device_get(fn(batch))) for idx, batch in batches)
+        else:
+            from .distributed import dask_batches
+            run = functools.partial(dask_batches, client, functools.partial(batched, point_fn, shard=shard),
+                                    retries=retries)
+        return _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs)
 
 
-def _scan(name, point_fn, axes, out, points, shape, n, signature, batch_size, shard, progress, batch_fn, attrs):
+def _pending_batches(points, todo, batch_size):
+    """`(indices, batch)` for the points `todo`, each batch padded to `batch_size` by repeating its last point."""
+    for start in range(0, len(todo), batch_size):
+        idx = todo[start:start + batch_size]
+        pad = np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])])
+        yield idx, {k: np.asarray(v[pad]) for k, v in points.items()}
+
+
+def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs):
+    # `run` maps the pending batches to their `(indices, outputs)`, in any order (a cluster returns them
+    # as they finish); each is written to the file before the next is taken.
     done = np.zeros(n, bool)
     results: dict[str, np.ndarray] = {}
     if out.exists():
         done, results = _load_for_resume(out, signature)
 
-    fn = batch_fn or batched(point_fn, shard=shard)
     todo = np.flatnonzero(~done)
     bar = None
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=n, initial=n - len(todo), desc=name, unit="pt")
-    for start in range(0, len(todo), batch_size):
-        idx = todo[start:start + batch_size]
-        pad = np.concatenate([idx, np.full(batch_size - len(idx), idx[-1])])
-        batch = {k: jnp.asarray(v[pad]) for k, v in points.items()}
-        outputs = jax.device_get(fn(batch))
+    for idx, outputs in run(_pending_batches(points, todo, batch_size)):
         for k, v in outputs.items():
             v = np.asarray(v)[: len(idx)]
             if k not in results:

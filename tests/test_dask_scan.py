@@ -1,0 +1,155 @@
+"""Scans on a 2-worker Dask `LocalCluster`: same numbers as one process, a killed worker's batch is re-run,
+and a killed client resumes computing only the missing points."""
+
+import functools
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import h5py
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+distributed = pytest.importorskip("distributed", reason="Dask scans need the optional extra rhjax[cluster]")
+import cloudpickle  # noqa: E402  (a dependency of distributed)
+
+from rhjax.distributed import ClusterError, cluster_client  # noqa: E402
+from rhjax.scan import run_scan  # noqa: E402
+
+# The workers cannot import this test module: send its point functions by value.
+cloudpickle.register_pickle_by_value(sys.modules[__name__])
+
+AXES = {"x": np.linspace(0.0, 1.0, 6), "y": np.linspace(1.0, 2.0, 4)}
+
+
+def _toy(p):
+    return {"f": jnp.sin(p["x"]) * p["y"] ** 2 + jnp.exp(-p["x"] * p["y"]), "g": p["x"] + p["y"]}
+
+
+def _logged(p, log, die_at=None, marker=None):
+    """`_toy`, appending each computed point to `log`; the worker process dies the first time it reaches
+    the point x == `die_at` (the `marker` file remembers it died once)."""
+    def record(x, y):
+        if die_at is not None and x == die_at and not os.path.exists(marker):
+            open(marker, "w").close()
+            os._exit(1)
+        with open(log, "a") as fh:
+            fh.write(json.dumps([float(x), float(y)]) + "\n")
+        time.sleep(0.02)  # a batch takes a moment, so a client can be killed between batches
+        return np.float64(0)
+
+    z = jax.pure_callback(record, jax.ShapeDtypeStruct((), jnp.float64), p["x"], p["y"], vmap_method="sequential")
+    out = _toy(p)
+    return {"f": out["f"] + z, "g": out["g"]}
+
+
+def _points(log):
+    return [tuple(json.loads(line)) for line in log.read_text().splitlines()]
+
+
+@pytest.fixture(scope="module")
+def client():
+    with cluster_client(workers=2) as c:
+        yield c
+
+
+def test_two_worker_scan_equals_the_single_process_scan(client, tmp_path):
+    local = run_scan("toy", _toy, AXES, tmp_path / "local.h5", batch_size=4, progress=False)
+    dask = run_scan("toy", _toy, AXES, tmp_path / "dask.h5", batch_size=4, progress=False, client=client)
+    assert dask["done"].all()
+    for k in ("f", "g"):
+        np.testing.assert_allclose(dask[k], local[k], rtol=0, atol=1e-10)
+    with h5py.File(tmp_path / "dask.h5") as f, h5py.File(tmp_path / "local.h5") as g:
+        assert f.attrs["signature"] == g.attrs["signature"]  # the same file: a scan may resume on either
+        np.testing.assert_allclose(f["results/f"][()], g["results/f"][()], rtol=0, atol=1e-10)
+
+
+def test_a_killed_worker_s_batch_is_rerun_and_nothing_is_lost(client, tmp_path):
+    log, marker = tmp_path / "log.jsonl", tmp_path / "died"
+    die_at = float(AXES["x"][3])
+    fn = functools.partial(_logged, log=str(log), die_at=die_at, marker=str(marker))
+    out = run_scan("toy", fn, AXES, tmp_path / "s.h5", batch_size=4, progress=False, client=client)
+    assert marker.exists(), "no worker was killed"
+    assert out["done"].all()
+    X, Y = np.meshgrid(AXES["x"], AXES["y"], indexing="ij")
+    np.testing.assert_allclose(out["f"], np.sin(X) * Y ** 2 + np.exp(-X * Y), rtol=0, atol=1e-10)
+    computed = _points(log)
+    assert set(computed) == {(x, y) for x in AXES["x"] for y in AXES["y"]}
+    # Recomputed: the killed batch (x == die_at, batch_size 4), and any batch the dead worker had finished
+    # but the client not yet gathered (Dask keeps results on the worker that made them); whole batches only.
+    twice = {pt for pt in computed if computed.count(pt) > 1}
+    assert max(map(computed.count, computed)) <= 2
+    assert (die_at, AXES["y"][0]) not in twice  # it died before logging its first point, then ran once
+    for x in {x for x, _ in twice}:
+        assert {(x, y) for y in AXES["y"]} <= twice
+
+
+_CLIENT = textwrap.dedent("""
+    import functools, sys
+    import cloudpickle
+    import test_dask_scan as t
+    from rhjax.distributed import cluster_client
+    from rhjax.scan import run_scan
+    cloudpickle.register_pickle_by_value(t)
+    log, out = sys.argv[1], sys.argv[2]
+    with cluster_client(workers=2) as client:
+        run_scan("toy", functools.partial(t._logged, log=log), t.AXES, out, batch_size=2, progress=False,
+                 client=client)
+""")
+
+
+def test_a_killed_client_resumes_computing_only_the_missing_points(client, tmp_path):
+    log, out = tmp_path / "log.jsonl", tmp_path / "s.h5"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")]))
+    # Its own process group, so the client and its local cluster's workers die together.
+    proc = subprocess.Popen([sys.executable, "-c", _CLIENT, str(log), str(out)], env=env, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    done_before = None
+    try:
+        deadline = time.monotonic() + 50
+        while time.monotonic() < deadline and proc.poll() is None:
+            try:
+                with h5py.File(out) as f:
+                    done_before = f["done"][()].copy()
+            except (OSError, KeyError):
+                done_before = None
+            if done_before is not None and done_before.sum() >= 4:
+                break
+            time.sleep(0.05)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        stderr = proc.communicate()[1].decode()
+    assert done_before is not None and 4 <= done_before.sum() < done_before.size, stderr[-2000:]
+    with h5py.File(out) as f:  # the file as the client left it
+        done_before = f["done"][()]
+    n_first = len(_points(log))
+    resumed = run_scan("toy", functools.partial(_logged, log=str(log)), AXES, out, batch_size=2, progress=False,
+                       client=client)
+    assert resumed["done"].all()
+    np.testing.assert_allclose(resumed["g"], np.add.outer(AXES["x"], AXES["y"]), rtol=0, atol=1e-12)
+    finished = {(float(AXES["x"][i]), float(AXES["y"][j])) for i, j in zip(*np.nonzero(done_before))}
+    second = _points(log)[n_first:]
+    assert not finished & set(second), "finished points were recomputed"
+    assert len(second) == len(set(second)) == done_before.size - done_before.sum()
+
+
+def test_a_bad_scheduler_address_is_a_named_error():
+    with pytest.raises(ClusterError, match="no Dask scheduler at 'tcp://127.0.0.1:9'"):
+        with cluster_client(scheduler="tcp://127.0.0.1:9", timeout=2):
+            pass
+
+
+def test_cli_scan_on_a_bad_scheduler_exits_2_naming_it(capsys):
+    from rhjax.cli import main
+
+    rc = main(["scan", "--e-ratio", "0.5:1:2", "--p-ratio", "1:2:2", "--out", "unused.h5", "--no-progress",
+               "--scheduler", "tcp://127.0.0.1:9"])
+    assert rc == 2
+    assert "no Dask scheduler at 'tcp://127.0.0.1:9'" in capsys.readouterr().err
