@@ -5,8 +5,8 @@ import diffrax
 import jax.numpy as jnp
 import numpy as np
 
-from rhjax.rop import (DenseLU, RopJacobian, RopParams, Rodas4, initial_state, max_growth, rop_jacobian,
-                       rop_linear_solver, rop_system, solve_rop)
+from rhjax.rop import (DenseLU, RopJacobian, RopJacobianValues, RopParams, Rodas4, initial_state, max_growth,
+                       rop_jacobian, rop_jacobian_pattern, rop_linear_solver, rop_system, solve_rop)
 from test_rop_fast import _EVENTS, count_compiles, small  # noqa: F401  (the 40-compartment fixture)
 
 
@@ -40,6 +40,9 @@ def test_structured_jacobian_and_arnoldi_growth(small):
     for y in (y0, (ref.Ra, ref.Ri)):
         J = RopJacobian(system.lap.to_dense())(0.0, y, system)
         assert float(jnp.max(jnp.abs(J - rop_jacobian(system, y)))) <= 1e-12 * float(jnp.max(jnp.abs(J)))
+        rows, cols = rop_jacobian_pattern(system.lap)
+        Js = jnp.zeros_like(J).at[rows, cols].add(RopJacobianValues()(0.0, y, system))
+        assert float(jnp.max(jnp.abs(Js - J))) <= 1e-12 * float(jnp.max(jnp.abs(J)))
     # the uniform start is Turing-unstable, the equilibrium stable: the sign and the value agree with dense
     for y, sign in ((y0, 1), ((ref.Ra, ref.Ri), -1)):
         dense, arnoldi = max_growth(system, y), max_growth(system, y, method="arnoldi")
@@ -57,9 +60,11 @@ def test_banded_lu_solves_like_dense(small):
         assert lu.block * lu.blocks >= J.shape[0] and (min_block == 0 or lu.block >= min_block)
         for h in (0.1, 1e5):  # the first steps and the Newton-like last ones
             G = jnp.eye(J.shape[0]) / (0.25 * h) - J
-            x = lu.solve(lu.factor(G), b)
-            assert float(jnp.max(jnp.abs(x - DenseLU().solve(DenseLU().factor(G), b)))) <= 1e-10 * float(
-                jnp.max(jnp.abs(x)))
+            dense = DenseLU().solve(DenseLU().factor(G), b)
+            values = RopJacobianValues()(0.0, (ref.Ra, ref.Ri), system)
+            for factors in (lu.factor(G), lu.factor_shifted(values, 1 / (0.25 * h))):  # from G, from J's values
+                x = lu.solve(factors, b)
+                assert float(jnp.max(jnp.abs(x - dense))) <= 1e-10 * float(jnp.max(jnp.abs(x)))
 
 
 def test_rodas4_matches_rk4_and_compiles_once(small):

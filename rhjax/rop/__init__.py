@@ -15,12 +15,14 @@ from .etdrk4 import SpectralDiffusion as SpectralDiffusion
 from .etdrk4 import phi_functions as phi_functions
 from .etdrk4 import spectral_diffusion as spectral_diffusion
 from .model import RopJacobian as RopJacobian
+from .model import RopJacobianValues as RopJacobianValues
 from .model import RopParams as RopParams
 from .model import RopSystem as RopSystem
 from .model import initial_state as initial_state
 from .model import max_growth as max_growth
 from .model import reaction_jacobian_blocks as reaction_jacobian_blocks
 from .model import rop_jacobian as rop_jacobian
+from .model import rop_jacobian_pattern as rop_jacobian_pattern
 from .model import rop_lambda_max as rop_lambda_max
 from .model import rop_reaction as rop_reaction
 from .model import rop_system as rop_system

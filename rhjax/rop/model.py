@@ -31,7 +31,8 @@ from ..spec import check_params, param
 from .transport import Laplacian, laplacian
 
 __all__ = ["RopJacobian", "RopParams", "RopSystem", "initial_state", "max_growth", "reaction_jacobian_blocks",
-           "rop_jacobian", "rop_lambda_max", "rop_reaction", "rop_system", "rop_vector_field", "uniform_fixed_point"]
+           "RopJacobianValues", "rop_jacobian", "rop_jacobian_pattern", "rop_lambda_max", "rop_reaction", "rop_system",
+           "rop_vector_field", "uniform_fixed_point"]
 
 
 class RopParams(eqx.Module):
@@ -197,6 +198,33 @@ class RopJacobian(eqx.Module):
         top = jnp.concatenate([P.D1 * L + jnp.diag(B[:, 0, 0]), jnp.diag(B[:, 0, 1])], axis=1)
         bottom = jnp.concatenate([jnp.diag(B[:, 1, 0]), P.D2 * L + jnp.diag(B[:, 1, 1])], axis=1)
         return jnp.concatenate([top, bottom], axis=0)
+
+
+def rop_jacobian_pattern(lap: Laplacian) -> tuple[np.ndarray, np.ndarray]:
+    """`(rows, cols)` of every entry of the Jacobian of Eqs 2–3 that can be nonzero (order `[Ra; Ri]`, host arrays):
+    each wall `(i, j)` in both directions and both species, then the local couplings `Ra_k ↔ Ri_k`, then the
+    diagonals. The order of `RopJacobianValues`."""
+    i, j, n = np.asarray(lap.i), np.asarray(lap.j), lap.n
+    k = np.arange(n)
+    rows = np.concatenate([i, j, i + n, j + n, k, k + n, k, k + n])
+    cols = np.concatenate([j, i, j + n, i + n, k + n, k, k, k + n])
+    return rows, cols
+
+
+class RopJacobianValues(eqx.Module):
+    """The exact Jacobian of Eqs 2–3 as the values `(nnz,)` of `rop_jacobian_pattern(lap)`, `(t, y, system) -> J`:
+    no dense matrix (the `jacobian` of `Rodas4` with a `BandedLU`). Equal to `RopJacobian` entry by entry
+    (tests/test_rop_rosenbrock.py)."""
+
+    def __call__(self, t, y, system: RopSystem) -> jax.Array:
+        del t  # autonomous
+        lap, P = system.lap, system.params
+        B = reaction_jacobian_blocks(system, y)
+        w = lap.weight
+        lap_ij, lap_ji = w / lap.area[lap.i], w / lap.area[lap.j]  # Δ's off-diagonal entries (i, j) and (j, i)
+        lap_kk = -(jax.ops.segment_sum(w, lap.i, lap.n) + jax.ops.segment_sum(w, lap.j, lap.n)) / lap.area
+        return jnp.concatenate([P.D1 * lap_ij, P.D1 * lap_ji, P.D2 * lap_ij, P.D2 * lap_ji, B[:, 0, 1], B[:, 1, 0],
+                                P.D1 * lap_kk + B[:, 0, 0], P.D2 * lap_kk + B[:, 1, 1]])
 
 
 def rop_lambda_max(system: RopSystem, y) -> float:

@@ -44,6 +44,10 @@ class DenseLU(eqx.Module):
     def factor(self, G):
         return jsl.lu_factor(G)
 
+    def factor_shifted(self, J, shift):
+        """Factors of `shift·I − J` for a dense `J`."""
+        return jsl.lu_factor(shift * jnp.eye(J.shape[0], dtype=J.dtype) - J)
+
     def solve(self, factors, b):
         return jsl.lu_solve(factors, b)
 
@@ -62,6 +66,8 @@ class BandedLU(eqx.Module):
     """
 
     perm: jax.Array
+    slot: jax.Array  # per pattern entry: its place in the flat (D, L, U) block storage
+    diag_slot: jax.Array  # per padded unknown: its diagonal place in D
     block: int = eqx.field(static=True)
     blocks: int = eqx.field(static=True)
 
@@ -78,8 +84,29 @@ class BandedLU(eqx.Module):
         perm = np.asarray(reverse_cuthill_mckee(pattern, symmetric_mode=True))
         rank = np.empty(n, dtype=int)
         rank[perm] = np.arange(n)
-        beta = max(int(np.abs(rank[rows] - rank[cols]).max(initial=0)), 1, min_block)
-        return cls(jnp.asarray(perm), beta, -(-n // beta))
+        m = max(int(np.abs(rank[rows] - rank[cols]).max(initial=0)), 1, min_block)
+        nb = -(-n // m)
+        pr, pc = rank[rows], rank[cols]
+        kr, kc, a, b = pr // m, pc // m, pr % m, pc % m
+        # flat storage: D_k (nb blocks), then L_k (block row k + 1, column k; nb − 1), then U_k (row k, column k + 1)
+        block_index = np.where(kr == kc, kr, np.where(kr == kc + 1, nb + kr - 1, 2 * nb - 1 + kr))
+        slot = block_index * m * m + a * m + b
+        idx = np.arange(nb * m)
+        diag_slot = (idx // m) * m * m + (idx % m) * (m + 1)
+        return cls(jnp.asarray(perm), jnp.asarray(slot), jnp.asarray(diag_slot), m, nb)
+
+    def factor_shifted(self, J, shift):
+        """Factors of `shift·I − J`: `J` dense `(n, n)`, or the values `(nnz,)` of the pattern entries given to
+        `from_pattern` (in that order; repeated entries add), which builds the band blocks without a dense matrix."""
+        if J.ndim == 2:
+            return self.factor(shift * jnp.eye(J.shape[0], dtype=J.dtype) - J)
+        m, nb, n = self.block, self.blocks, self.perm.shape[0]
+        flat = jnp.zeros((3 * nb - 2) * m * m, dtype=J.dtype).at[self.slot].add(-J)
+        flat = flat.at[self.diag_slot].add(jnp.where(jnp.arange(nb * m) < n, shift, 1.0))
+        D = flat[: nb * m * m].reshape(nb, m, m)
+        L = flat[nb * m * m: (2 * nb - 1) * m * m].reshape(nb - 1, m, m)
+        U = flat[(2 * nb - 1) * m * m:].reshape(nb - 1, m, m)
+        return self._eliminate(D, L, U)
 
     def _padded(self, G):
         m, nb, n = self.block, self.blocks, G.shape[0]
@@ -87,9 +114,12 @@ class BandedLU(eqx.Module):
         return Gp.reshape(nb, m, nb, m)
 
     def factor(self, G):
+        """Factors of a dense `(n, n)` matrix with (at most) the pattern of `from_pattern`."""
         Gb = self._padded(G)
         k = np.arange(self.blocks)
-        D, L, U = Gb[k, :, k, :], Gb[k[1:], :, k[:-1], :], Gb[k[:-1], :, k[1:], :]
+        return self._eliminate(Gb[k, :, k, :], Gb[k[1:], :, k[:-1], :], Gb[k[:-1], :, k[1:], :])
+
+    def _eliminate(self, D, L, U):
 
         def eliminate(S_prev, lu):  # S_k = D_k − L_k S_{k−1}⁻¹ U_{k−1}
             d, low, up = lu
@@ -152,11 +182,12 @@ class Rodas4(AdaptiveOneStep):
 
     **Arguments:**
 
-    - `jacobian`: `(t, y, args) -> (n, n)`, the exact Jacobian of the vector field with respect to the raveled
-      state (`jax.flatten_util.ravel_pytree(y)` order); pass an `eqx.Module` or a `jax.tree_util.Partial` so a
-      new value of its data compiles nothing. `None`: `jax.jacfwd` of the vector field.
-    - `linear_solver`: factors `G = I/(hγ) − J` once per step (`factor(G)`, `solve(factors, b)`): `DenseLU()`
-      (default) or `BandedLU.from_pattern(...)` for a sparse Jacobian.
+    - `jacobian`: `(t, y, args) -> J`, the exact Jacobian of the vector field with respect to the raveled state
+      (`jax.flatten_util.ravel_pytree(y)` order): dense `(n, n)`, or with a `BandedLU` the `(nnz,)` values of its
+      pattern; pass an `eqx.Module` or a `jax.tree_util.Partial` so a new value of its data compiles nothing.
+      `None`: `jax.jacfwd` of the vector field (dense).
+    - `linear_solver`: factors `G = I/(hγ) − J` once per step (`factor_shifted(J, 1/(hγ))`,
+      `solve(factors, b)`): `DenseLU()` (default) or `BandedLU.from_pattern(...)` for a sparse Jacobian.
     """
 
     jacobian: Callable | None = None
@@ -176,7 +207,7 @@ class Rodas4(AdaptiveOneStep):
         else:
             J = self.jacobian(t0, y0, args)
         f_t = jax.jvp(lambda t: f(t, z0), (t0,), (jnp.ones_like(t0),))[1]  # zero (and folded away) if autonomous
-        factors = self.linear_solver.factor(jnp.eye(z0.shape[0], dtype=z0.dtype) / (h * self.gamma) - J)
+        factors = self.linear_solver.factor_shifted(J, 1.0 / (h * self.gamma))
         K = []
         for i in range(len(_M)):
             zi = z0 + sum((_A[i, j] * K[j] for j in range(i) if _A[i, j] != 0.0), jnp.zeros_like(z0))

@@ -31,8 +31,8 @@ import numpy as np
 from ..errors import ConvergenceError, ParameterError, StabilityError, check_array, check_choice, check_int, check_real
 from ..mesh.cell import CellMesh
 from .etdrk4 import ETDRK4, spectral_diffusion
-from .model import (RopJacobian, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction,
-                    rop_system, rop_vector_field)
+from .model import (RopJacobian, RopJacobianValues, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction,
+                    rop_jacobian_pattern, rop_system, rop_vector_field)
 from .rosenbrock import BandedLU, DenseLU, Rodas4
 from .transport import Laplacian
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
@@ -284,7 +284,8 @@ def _stiff_solver(system: RopSystem, solver: str, linear=DenseLU()):
     if solver == "etdrk4":
         return diffrax.ODETerm(rop_reaction), ETDRK4(spectral_diffusion(system.lap), (system.params.D1,
                                                                                       system.params.D2))
-    return diffrax.ODETerm(rop_vector_field), Rodas4(RopJacobian(system.lap.to_dense()), linear)
+    jac = RopJacobianValues() if isinstance(linear, BandedLU) else RopJacobian(system.lap.to_dense())
+    return diffrax.ODETerm(rop_vector_field), Rodas4(jac, linear)
 
 
 def rop_linear_solver(lap: Laplacian, kind: str = "banded", min_block: int = 0):
@@ -293,11 +294,7 @@ def rop_linear_solver(lap: Laplacian, kind: str = "banded", min_block: int = 0):
     or `"dense"` (`DenseLU`)."""
     if kind == "dense":
         return DenseLU()
-    i, j, n = np.asarray(lap.i), np.asarray(lap.j), lap.n
-    k = np.arange(n)
-    rows = np.concatenate([i, j, i + n, j + n, k, k + n])
-    cols = np.concatenate([j, i, j + n, i + n, k + n, k])
-    return BandedLU.from_pattern(rows, cols, 2 * n, min_block)
+    return BandedLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n, min_block)
 
 
 def _flat_field(system: RopSystem):
