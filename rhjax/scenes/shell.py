@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import time
+import warnings
 
 import jax.numpy as jnp
 import numpy as np
@@ -24,6 +25,9 @@ SHELL_METRIC_DOC = {
     "newton_iterations": "Newton steps over all load levels",
     "residual": "final equilibrium residual norm",
     "load_steps": "load levels used (1 = no continuation needed)",
+    "max_strain": "largest principal Green-Lagrange membrane strain (the SVK law is credible below 0.1)",
+    "valid": "1 when strain and deflection are in the range where the thin SVK wall model is credible, else 0 "
+             "(the reason is in the run's warning)",
     "transverse_fraction": "area fraction of the wall whose first principal stress is closer to the short "
                            "(transverse) axis than to the long axis",
     "transverse_order": "area-weighted mean of cos 2(angle between first principal stress and the transverse axis)",
@@ -129,6 +133,37 @@ def _deflection(mesh, sol):
     return float(w.max()), float(w[i0])
 
 
+#: Validity of the St Venant–Kirchhoff law: it is a large-*rotation*, small-*strain* model. Beyond ~10 %
+#: Green–Lagrange strain its stress–strain response is no longer a credible wall law (it softens unphysically in
+#: compression and is linear in E where real walls stiffen), so a result there is flagged, not refused.
+MAX_VALID_STRAIN = 0.10
+
+
+def _max_strain(mesh, sol) -> float:
+    """Largest principal Green–Lagrange membrane strain over the triangles (host numpy; F from the edge vectors)."""
+    X, x, tri = np.asarray(mesh.nodes), np.asarray(sol.x), np.asarray(mesh.triangles)
+    dX = np.stack([X[tri[:, 1]] - X[tri[:, 0]], X[tri[:, 2]] - X[tri[:, 0]]], axis=2)  # (T, 2, 2)
+    dx = np.stack([x[tri[:, 1]] - x[tri[:, 0]], x[tri[:, 2]] - x[tri[:, 0]]], axis=2)  # (T, 3, 2)
+    F = dx @ np.linalg.inv(dX)  # (T, 3, 2)
+    Egl = 0.5 * (np.swapaxes(F, 1, 2) @ F - np.eye(2))
+    return float(np.abs(np.linalg.eigvalsh(Egl)).max())
+
+
+def _validity(mesh, sol) -> tuple[dict, str]:
+    """Metrics `max_strain` and `valid` (1/0) and a warning text when the result is physically dubious."""
+    strain, (w_max, _) = _max_strain(mesh, sol), _deflection(mesh, sol)
+    extent = np.ptp(np.asarray(mesh.nodes), axis=0)
+    problems = []
+    if strain > MAX_VALID_STRAIN:
+        problems.append(f"largest membrane strain {strain:.3g} exceeds the small-strain range of the "
+                        f"St Venant-Kirchhoff law ({MAX_VALID_STRAIN:g})")
+    if w_max > 0.5 * float(extent.min()):
+        half = 0.5 * float(extent.min())
+        problems.append(f"deflection {w_max:.3g} µm is larger than half the wall's width ({half:.3g} µm): "
+                        "a balloon, not a wall")
+    return {"max_strain": strain, "valid": float(not problems)}, "; ".join(problems)
+
+
 def _profile(mesh, sol, xs):
     import matplotlib.tri as mtri
 
@@ -175,6 +210,10 @@ def run_wall_scene(scene, p) -> SceneResult:
     w_max, w_center = _deflection(mesh, sol)
     metrics = {"w_max": w_max, "w_center": w_center, "newton_iterations": sol.iterations,
                "residual": sol.residual_norm, "load_steps": sol.load_steps, "energy": sol.energy}
+    validity, warning = _validity(mesh, sol)
+    metrics.update(validity)
+    if warning:
+        warnings.warn(f"scene {scene.name}: {warning}", stacklevel=2)
     metrics.update({k: v for k, v in load.info if isinstance(v, float) and k.endswith("ratio")})
     groups = {"shell": shell_group}
     extra = {}
@@ -215,7 +254,7 @@ def run_wall_scene(scene, p) -> SceneResult:
         from ..plot import plot_wall
         plot_wall(mesh, shell_group, path, scene=scene, metrics=metrics, groups=groups)
 
-    return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot, mesh)
+    return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot, mesh, warning)
 
 
 def _pressure_sweep(mesh, p, effects):
