@@ -140,6 +140,27 @@ def test_a_killed_client_resumes_computing_only_the_missing_points(client, tmp_p
     assert len(second) == len(set(second)) == done_before.size - done_before.sum()
 
 
+def _fails_once(p, marker):
+    """`_toy`, raising (not dying) the first time it runs anywhere."""
+    def check(x):
+        if not os.path.exists(marker):
+            open(marker, "w").close()
+            raise RuntimeError("transient failure")
+        return np.float64(0)
+
+    return {"f": _toy(p)["f"] + jax.pure_callback(check, jax.ShapeDtypeStruct((), jnp.float64), p["x"],
+                                                  vmap_method="sequential")}
+
+
+def test_a_batch_that_raised_is_retried_and_one_that_keeps_raising_stops_the_scan(client, tmp_path):
+    fn = functools.partial(_fails_once, marker=str(tmp_path / "failed"))
+    out = run_scan("toy", fn, AXES, tmp_path / "s.h5", batch_size=8, progress=False, client=client, retries=1)
+    assert out["done"].all()
+    (tmp_path / "failed").unlink()
+    with pytest.raises(RuntimeError, match="transient failure"):
+        run_scan("toy", fn, AXES, tmp_path / "t.h5", batch_size=8, progress=False, client=client, retries=0)
+
+
 def test_a_bad_scheduler_address_is_a_named_error():
     with pytest.raises(ClusterError, match="no Dask scheduler at 'tcp://127.0.0.1:9'"):
         with cluster_client(scheduler="tcp://127.0.0.1:9", timeout=2):
