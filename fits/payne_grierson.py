@@ -5,9 +5,12 @@ model of Eqs 2–3 without boundary loss (no-flux walls, p = 0), without active 
 degradation (a = e = 0), and with a *prescribed* auxin profile α(x) = exp(−ν x/L) that falls from the basal
 end. Their Set A (restated in `research/rop-anchors.md` §2): L = 50, L_y = 20 µm; D1 = 0.1, D2 = 10 µm²/s;
 k1 = b = 0.01; c = 0.1; r = 0.01; k20 = 0.1 /s; ν = 1.5. Expected: one ROP spot at the high-auxin (basal) end.
-Measured here with 120 compartments (spacing ≈ 2.9 µm, coarser than the spot, ε·L ≈ 1 µm): a stable
-equilibrium with peaks at x/L = 0.03 (basal) and 0.44; resolving the published single spot needs a finer mesh
-(`--n`; not yet checked against the FreeFEM reference).
+Measured here (random 1 % start, seed 0): 120 compartments (spacing ≈ 2.9 µm, coarser than the spot,
+ε·L ≈ 1 µm): a stable equilibrium with peaks at x/L = 0.03 and 0.44; 400 compartments: peaks at x/L = 0.095
+and 0.51 (max Ra 19.1, min 0.038; 159 Rodas4 steps, 18 s with compile on a loaded 2-core box). So two spots,
+the basal one strongest, not the single basal spot expected: not yet checked against the FreeFEM reference
+(finer meshes, the published initial state, and the 2-D stripe/spot multiplicity of Breña-Medina 2015 are the
+open questions).
 
 Everything below uses public names only: `rhjax.cell_mesh` (the rectangle: `aspect = 50/20`, `width = 20`),
 `rhjax.RopParams` (every rate a parameter), `rhjax.solve_rop` (auxin as a function of position, `solver="rodas4"`),
