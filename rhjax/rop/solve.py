@@ -28,7 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import ConvergenceError, ParameterError, StabilityError, check_array, check_choice, check_int, check_real
+from ..errors import (ConvergenceError, ParameterError, StabilityError, check_array, check_call, check_choice, check_int,
+                      check_real)
 from ..mesh.cell import CellMesh
 from .etdrk4 import ETDRK4, spectral_diffusion
 from .model import (RopJacobian, RopJacobianValues, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction,
@@ -138,6 +139,7 @@ def solve_rop(
 
     **Returns:** a `RopSolution`. A state that turned non-finite raises `StabilityError`.
     """
+    check_call("solve_rop", mesh=(mesh, CellMesh), params=(params, RopParams))
     check_choice("solver", solver, SOLVERS)
     params.validate()
     steady_tol = check_real("steady_tol", steady_tol, 0.0, lo_open=True)
