@@ -109,6 +109,24 @@ def test_tangent_matches_finite_differences(small, follower):
         np.testing.assert_allclose(np.asarray(r), np.asarray(g), rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("follower", [False, True])
+def test_structured_tangent_equals_dense_autodiff(small, follower):
+    """The assembled tangent (9 jvps + transposes + the closed-form far bending block, scattered as 3×3
+    node blocks) is the dense `jacfwd` of the residual to round-off, with E and p fields on both paths."""
+    mesh, _ = small
+    system = shell_system(mesh)
+    rng = np.random.default_rng(5)
+    params = shell_params(MAT, pressure_load(mesh, 0.2, force_follower=follower)).as_fields(mesh.n_triangles)
+    params = eqx.tree_at(lambda p: p.E, params, jnp.asarray(60.0 + 80.0 * rng.random(mesh.n_triangles)))
+    if follower:
+        params = eqx.tree_at(lambda p: p.p, params, jnp.asarray(0.1 + 0.05 * rng.random(mesh.n_triangles)))
+    u = jnp.asarray(0.3 * rng.standard_normal(system.n_free))
+    _, data = eqx.filter_jit(residual_and_tangent)(system, u, params)
+    K = to_scipy(data, system.pattern).toarray()
+    dense = np.asarray(jax.jacfwd(lambda v: residual(system, v, params))(u))
+    assert np.abs(K - dense).max() < 1e-12 * np.abs(dense).max()
+
+
 def test_element_hessian_matches_finite_differences(small):
     """The 18x18 element tangents themselves (SoA jvps) against central differences of the gradient."""
     mesh, geom = small

@@ -37,7 +37,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["POOL", "SOLVERS", "CSRPattern", "Factorization", "PardisoFactorization", "assemble", "build_pattern",
+__all__ = ["POOL", "SOLVERS", "CSRPattern", "Factorization", "PardisoFactorization", "assemble", "assemble_blocks",
+           "build_block_pattern", "build_pattern",
            "factorize", "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
 
 
@@ -96,6 +97,41 @@ def build_pattern(rows: np.ndarray, cols: np.ndarray, n: int) -> CSRPattern:
     tkeys = c * n + r
     symmetric = bool(np.array_equal(np.sort(tkeys), uniq))
     return CSRPattern(n=n, indptr=indptr, indices=c.astype(np.int32), entry_map=entry_map, rows=r, symmetric=symmetric)
+
+
+def build_block_pattern(rows: np.ndarray, cols: np.ndarray, n_blocks: int, b: int):
+    """Pattern of an `(n_blocks·b)²` matrix assembled from dense `b × b` blocks at block `(rows, cols)`
+    (negative indices are dropped: a clamped node).
+
+    Returns `(pattern, block_map, gather, n_unique)`: `block_map (M,)` the block slot of every element block
+    (`n_unique` for dropped ones), `gather (nnz,)` the position of every CSR entry in the flat accumulator
+    `(n_unique, b, b)` (row-major within a block). `assemble_blocks` is then a scatter of `M` rows of `b²`
+    values (a ninth of the indices of a scalar scatter at b = 3, and contiguous) and one gather.
+    """
+    rows = np.asarray(rows, np.int64).ravel()
+    cols = np.asarray(cols, np.int64).ravel()
+    ok = (rows >= 0) & (cols >= 0)
+    uniq, inv = np.unique(rows[ok] * n_blocks + cols[ok], return_inverse=True)
+    block_map = np.full(rows.shape[0], uniq.shape[0], np.int64)
+    block_map[ok] = inv
+    br, bc = uniq // n_blocks, uniq % n_blocks
+    a = np.arange(b)
+    shape = (uniq.shape[0], b, b)  # [block, row comp, col comp]
+    dof_r = np.broadcast_to(br[:, None, None] * b + a[None, :, None], shape)
+    dof_c = np.broadcast_to(bc[:, None, None] * b + a[None, None, :], shape)
+    n = n_blocks * b
+    pattern = build_pattern(dof_r, dof_c, n)
+    gather = np.empty(pattern.nnz, np.int64)
+    gather[pattern.entry_map] = np.arange(dof_r.size)  # every dof entry of a block is one CSR entry
+    return pattern, block_map, gather, int(uniq.shape[0])
+
+
+def assemble_blocks(values: jnp.ndarray, block_map: jnp.ndarray, gather: jnp.ndarray, n_unique: int) -> jnp.ndarray:
+    """CSR data `(nnz,)` from element blocks `values (M, b, b)` at block slots `block_map (M,)`
+    (`build_block_pattern`; slot `n_unique` is dropped)."""
+    m, b = values.shape[0], values.shape[1]
+    acc = jax.ops.segment_sum(values.reshape(m, b * b), block_map, num_segments=n_unique + 1)
+    return acc[:n_unique].reshape(-1)[gather]
 
 
 def assemble(values: jnp.ndarray, entry_map: jnp.ndarray, nnz: int) -> jnp.ndarray:

@@ -26,8 +26,9 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..linalg.sparse import CSRPattern, assemble, build_pattern
-from .energy import ShellGeometry, ShellMaterial, build_geometry, element_energy, slot_positions
+from ..linalg.sparse import CSRPattern, assemble_blocks, build_block_pattern
+from .energy import (ShellGeometry, ShellMaterial, build_geometry, element_energy, lame_plane_stress, slot_positions,
+                     vec_cross, vec_dot)
 from .loads import PressureLoad, pressure_forces, volume_energy
 
 __all__ = [
@@ -87,8 +88,9 @@ class ShellSystem(eqx.Module):
     `bump (n_free,)`/`bump_radius`: the membrane guess's shape (`membrane_bump`).
     **Index maps** (int leaves: arguments of compiled programs, not constants): `free (n_free,)` flat
     indices into the `(3N,)` positions, `res_map (3S·T,)` free dof of each element residual entry (SoA
-    order, `n_free` if clamped), `entry_map (M,)` CSR slot of each element tangent entry.
-    **Static:** `pattern` (`CSRPattern`, hashed by content).
+    order, `n_free` if clamped), `block_map (M,)` accumulator slot of each 3×3 element tangent block (in
+    the order of `_tangent_node_pairs`), `gather (nnz,)` the accumulator entry of each CSR entry.
+    **Static:** `pattern` (`CSRPattern`, hashed by content), `n_blocks` (distinct free node pairs).
     """
 
     geom: ShellGeometry
@@ -97,7 +99,9 @@ class ShellSystem(eqx.Module):
     bump_radius: jax.Array
     free: jax.Array
     res_map: jax.Array
-    entry_map: jax.Array
+    block_map: jax.Array
+    gather: jax.Array
+    n_blocks: int = eqx.field(static=True)
     pattern: CSRPattern = eqx.field(static=True)
 
     @property
@@ -156,17 +160,35 @@ def build_system(mesh) -> ShellSystem:
     # SoA residual (3S, T) → free dofs.
     rd = slot_dofs.T
     res_map = np.where(rd >= 0, rd, nf).ravel()
-    # Tangent entries come out as K[k, i, e] = ∂r_i/∂X_k (k = tangent direction): row i, col k.
-    rows = np.broadcast_to(rd[None, :, :], (nd, nd, rd.shape[1]))
-    cols = np.broadcast_to(rd[:, None, :], (nd, nd, rd.shape[1]))
-    pattern = build_pattern(rows, cols, nf)
+    # The tangent is scattered as 3×3 node blocks (row node, column node) in the block order of
+    # `_tangent_node_pairs`; clamped nodes are dropped.
+    node = np.where(freen, np.cumsum(freen) - 1, -1)  # free node index (free dofs are node-major)
+    rnode, cnode = _tangent_node_pairs(node[slots].T)
+    pattern, block_map, gather, n_blocks = build_block_pattern(rnode, cnode, int(freen.sum()), 3)
     shape, a_eq = membrane_bump(mesh)
     bump = np.zeros((n, 3))
     bump[:, 2] = shape
     i32 = lambda a: jnp.asarray(a, jnp.int32)  # noqa: E731
     return ShellSystem(geom=geom, x_ref=jnp.asarray(x_ref), bump=jnp.asarray(bump.ravel()[free]),
                        bump_radius=jnp.asarray(a_eq), free=i32(free), res_map=i32(res_map),
-                       entry_map=i32(pattern.entry_map), pattern=pattern)
+                       block_map=i32(block_map), gather=i32(gather), n_blocks=n_blocks, pattern=pattern)
+
+
+def _tangent_node_pairs(slot_node):
+    """(row node, column node) of every 3×3 block `residual_and_tangent` scatters, from the node of each
+    slot `slot_node (S, T)`, flattened in its order: own columns (column slot < 3, any row slot), their
+    transposes (own row slot, far column slot), far-far."""
+    o = OWN_DOFS // 3
+    own, far = slot_node[:o], slot_node[o:]
+    S = slot_node.shape[0]
+    r1 = np.broadcast_to(slot_node[None, :], (o, S) + slot_node.shape[1:])  # [col slot, row slot, T]
+    c1 = np.broadcast_to(own[:, None], r1.shape)
+    r2 = np.broadcast_to(own[:, None], (o, S - o) + slot_node.shape[1:])  # [row slot, col slot, T]
+    c2 = np.broadcast_to(far[None, :], r2.shape)
+    r3 = np.broadcast_to(far[None, :], (S - o, S - o) + slot_node.shape[1:])  # [col slot, row slot, T]
+    c3 = np.broadcast_to(far[:, None], r3.shape)
+    cat = lambda *a: np.concatenate([x.ravel() for x in a])  # noqa: E731
+    return cat(r1, r2, r3), cat(c1, c2, c3)
 
 
 # The host build costs a geometry (edge-patch least-squares fits) and `np.unique` over 36²·T tangent keys
@@ -213,19 +235,76 @@ def residual(system: ShellSystem, u, params: ShellParams) -> jnp.ndarray:
     return _scatter_residual(system, _element_residual_fn(system, params)(_stencil(system, u)))
 
 
-def element_tangents(system: ShellSystem, u, params: ShellParams):
-    """Element residuals `(3S, T)` and tangents `K[k, i, e] = ∂r_i/∂X_k` `(3S, 3S, T)` (SoA jvps; S slots)."""
+#: Stencil dofs of the element's own vertices (slots 0-2): the only ones the membrane, the pressure load and
+#: the normal of the bending element depend on.
+OWN_DOFS = 9
+
+
+def _bending_far_block(X, geom, material):
+    """`∂²U/∂X_a∂X_b` for the dofs a, b of slots 3.. (`(3S−9, 3S−9, T)`, direction first), in closed form.
+
+    Only the bending energy depends on those dofs, through `b_k = Σ_s w_ks q_s·n + (clamp terms in n)` — linear
+    in them (the normal n is the own triangle's) — and W is quadratic in b, so the block is exactly its
+    Gauss-Newton part: `A t³/12 · (w_s D w_s') n_c n_c'`, with `D = ∂²W/∂b²` (b = (b11, b12, b22)).
+    """
+    q = slot_positions(X, geom)
+    n = vec_cross(q[1] - q[0], q[2] - q[0])
+    n = n / jnp.sqrt(vec_dot(n, n))[None]
+    c = geom.curv[:, :, 3:]  # (2, 2, S−3, T)
+    w = jnp.stack([c[0, 0], 0.5 * (c[0, 1] + c[1, 0]), c[1, 1]])  # (3, S−3, T): ∂b_k/∂q_s = w_ks n
+    lam, mu = lame_plane_stress(material.E, material.nu)
+    lam, mu = jnp.broadcast_to(lam, n.shape[1:])[None], jnp.broadcast_to(mu, n.shape[1:])[None]  # (1, T)
+    # D w: D = [[λ+2μ, 0, λ], [0, 4μ, 0], [λ, 0, λ+2μ]]
+    Dw = jnp.stack([(lam + 2 * mu) * w[0] + lam * w[2], 4 * mu * w[1], lam * w[0] + (lam + 2 * mu) * w[2]])
+    t = material.thickness
+    scale = jnp.broadcast_to(geom.area * t * t * t / 12.0, n.shape[1:])
+    M = jnp.einsum("kst,kut->sut", w, Dw) * scale[None, None]  # (S−3, S−3, T)
+    blk = M[:, None, :, None, :] * n[None, :, None, None, :] * n[None, None, None, :, :]  # (s, c, s', c', T)
+    ns = M.shape[0]
+    return blk.reshape(3 * ns, 3 * ns, -1)
+
+
+def _tangent_blocks(system: ShellSystem, u, params: ShellParams):
     X = _stencil(system, u)
     re, lin = jax.linearize(_element_residual_fn(system, params), X)
-    nd = X.shape[0]
-    basis = jnp.broadcast_to(jnp.eye(nd, dtype=X.dtype)[:, :, None], (nd, nd, X.shape[1]))
-    return re, jax.vmap(lin)(basis)
+    nd, nt = X.shape
+    basis = jnp.broadcast_to(jnp.eye(OWN_DOFS, nd, dtype=X.dtype)[:, :, None], (OWN_DOFS, nd, nt))
+    # `lax.map`, not `vmap`: as a loop body the jvp cannot be fused into the block transposes and the
+    # scatter that consume it, which XLA otherwise does in a layout that makes the jvp ~2× dearer.
+    k_own = jax.lax.map(lin, basis)  # (9, 3S, T)
+    return re, k_own, _bending_far_block(X, system.geom, params.material)
+
+
+def element_tangents(system: ShellSystem, u, params: ShellParams):
+    """Element residuals `(3S, T)` and tangents `K[k, i, e] = ∂r_i/∂X_k` `(3S, 3S, T)` (SoA; S slots).
+
+    Autodiff where the physics is nonlinear, closed form where it is not: only the 9 own-vertex dofs carry
+    the membrane, the (follower) pressure and the normal, so 9 `jvp`s of the element residual give every
+    column `K[k<9]` exactly, on both load paths. The rows `i<9` of the far columns are their transposes (the
+    far dofs see only the strain energy, whose Hessian is symmetric, and the load has no far rows), and the
+    far-far block is `_bending_far_block`: a quarter of the 3S jvps of a dense autodiff tangent, equal to it
+    to round-off (tests/test_shell_energy.py). `residual_and_tangent` scatters the three blocks without
+    forming this dense array.
+    """
+    re, k_own, far = _tangent_blocks(system, u, params)
+    k_far = jnp.concatenate([jnp.swapaxes(k_own[:, OWN_DOFS:], 0, 1), far], axis=1)  # (3S−9, 3S, T)
+    return re, jnp.concatenate([k_own, k_far], axis=0)
 
 
 def residual_and_tangent(system: ShellSystem, u, params: ShellParams):
     """Residual `(n_free,)` and tangent CSR data `(nnz,)` on `system.pattern`."""
-    re, K = element_tangents(system, u, params)
-    return _scatter_residual(system, re), assemble(K.ravel(), system.entry_map, system.pattern.nnz)
+    re, k_own, far = _tangent_blocks(system, u, params)
+    o, nt = OWN_DOFS // 3, re.shape[1]
+    S = re.shape[0] // 3
+    # Blocks [row comp, col comp] per (slot pair, element), in the order of `_tangent_node_pairs`.
+    k = k_own.reshape(o, 3, S, 3, nt)  # [col slot, col comp, row slot, row comp, T]
+    own = jnp.transpose(k, (0, 2, 4, 3, 1))
+    tr = jnp.transpose(k[:, :, o:], (0, 2, 4, 1, 3))  # transposes: row = the direction's own slot
+    f = far.reshape(S - o, 3, S - o, 3, nt)
+    far_b = jnp.transpose(f, (0, 2, 4, 3, 1))
+    blocks = jnp.concatenate([own.reshape(-1, 3, 3), tr.reshape(-1, 3, 3), far_b.reshape(-1, 3, 3)])
+    return (_scatter_residual(system, re),
+            assemble_blocks(blocks, system.block_map, system.gather, system.n_blocks))
 
 
 def external_force_norm(system: ShellSystem, params: ShellParams) -> jnp.ndarray:

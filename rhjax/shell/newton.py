@@ -8,15 +8,15 @@ solver therefore starts from a smooth *membrane guess* (`membrane_guess`): the s
 `w0 ≈ 0.65 a (p a/(E t))^{1/3}` of an equivalent clamped disc (a = 2√φ_max). That state is stretched
 everywhere, so its tangent is positive definite, and Newton converges quadratically from it.
 
-**Newton** (`equilibrium`): one `lax.while_loop` whose body holds a single tangent assembly
-(`residual_and_tangent`), a single sparse solve (`rhjax.linalg.sparse.solve`, SuperLU on the host) and a
+**Newton** (`equilibrium`): one `lax.while_loop` whose body holds a residual, a single tangent assembly
+(`residual_and_tangent`, skipped on the confirming iteration), a single sparse solve (`rhjax.linalg.sparse.solve`, SuperLU on the host) and a
 backtracking line search on ‖r‖₂ (the Newton direction is a descent direction of ½‖r‖² for any exact
 tangent, symmetric or not), Armijo constant 1e-4, halving down to `min_step`. Converged when
 ‖r‖₂ ≤ `rtol`·‖f_ext‖₂ + `atol` (f_ext: the pressure force at the reference) or a full step changes u by
 ≤ `xtol`·‖u‖∞ (the round-off floor). Nothing raises inside `jit`: the status is `EquilibriumInfo`.
 
-**Implicit adjoint** (`jax.custom_vjp`): at the solution u*, with the tangent K = ∂r/∂u at u* kept from the
-last loop iteration, one transposed solve `Kᵀ λ = ū` and `(system, params)‾ = −(∂r/∂(system, params))ᵀ λ`
+**Implicit adjoint** (`jax.custom_vjp`): at the solution u*, with the tangent K = ∂r/∂u at u* (assembled by the
+backward pass: the forward's confirming iteration assembles only the residual), one transposed solve `Kᵀ λ = ū` and `(system, params)‾ = −(∂r/∂(system, params))ᵀ λ`
 (one `jax.vjp` of the residual in the system's float leaves — the reference geometry — and the parameters).
 The Newton iterations are never differentiated; `jacrev` of several outputs solves all adjoint right-hand
 sides with one factorisation. A caller that maps its own parameters θ to `(system, params)` (the radius
@@ -122,24 +122,25 @@ def membrane_guess(system: ShellSystem, params: ShellParams) -> jax.Array:
 
 
 def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
-    """`(u, tangent data at u, data of the last factorised tangent, EquilibriumInfo)` (module docstring)."""
+    """`(u, data of the last factorised tangent, EquilibriumInfo)` (module docstring)."""
     nrm = lambda v: jnp.sqrt(jnp.sum(v * v))  # noqa: E731
     ftol = opts.rtol * external_force_norm(system, params) + opts.atol
     symmetric = ~params.follower  # traced: both load paths are one program
     solver = resolve_solver(opts.solver)
 
-    # state: u, tangent data at u, last factorised tangent data, ‖r(u)‖, steps taken, done, converged, last step
-    # negligible, last LS failed
+    # state: u, last factorised tangent data, ‖r(u)‖, steps taken, done, converged, last step negligible,
+    # last LS failed
     def body(s):
-        u, _, data_f, _, it, _, _, small, ls_failed = s
-        r, data = residual_and_tangent(system, u, params)
+        u, data_f, _, it, _, _, small, ls_failed = s
+        r = residual(system, u, params)
         rn = nrm(r)
         finite = jnp.isfinite(rn)
         converged = finite & ((rn <= ftol) | small)
         stop = converged | ls_failed | ~finite | (it >= opts.max_iterations)
-        # A stopped solve (and a converged member of a vmapped batch) is not factorised.
+        # The confirming iteration assembles only the residual (the tangent costs ~30 residuals); under
+        # `vmap` the cond is a select, and a stopped member is at least not factorised (`where`).
+        data = jax.lax.cond(stop, lambda: data_f, lambda: residual_and_tangent(system, u, params)[1])
         du = -solve(system.pattern, data, r, symmetric=symmetric, where=~stop, solver=solver)
-        data_f = jnp.where(stop, data_f, data)  # the adjoint refines on this factorisation (kept in the pool)
         du_ok = jnp.all(jnp.isfinite(du))
         du = jnp.where(du_ok, du, 0.0)
 
@@ -161,26 +162,26 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
         conv = converged | (~stop & ~accepted & negligible & finite)
         failed_ls = ~stop & ~accepted & ~negligible
         new_small = accepted & (step == 1.0) & negligible
-        return (un, data, data_f, rn, it + jnp.where(accepted, 1, 0), stop | conv, conv, new_small, failed_ls)
+        return (un, data, rn, it + jnp.where(accepted, 1, 0), stop | conv, conv, new_small, failed_ls)
 
     f = jnp.asarray(False)
     zeros = jnp.zeros(system.pattern.nnz, u0.dtype)
-    init = (u0, zeros, zeros, jnp.asarray(jnp.inf, u0.dtype), jnp.asarray(0), f, f, f, f)
-    u, data, data_f, rn, it, _, conv, _, _ = jax.lax.while_loop(lambda s: ~s[5], body, init)
+    init = (u0, zeros, jnp.asarray(jnp.inf, u0.dtype), jnp.asarray(0), f, f, f, f)
+    u, data_f, rn, it, _, conv, _, _ = jax.lax.while_loop(lambda s: ~s[4], body, init)
     info = EquilibriumInfo(converged=conv, iterations=it, residual_norm=jnp.where(jnp.isfinite(rn), rn, jnp.inf),
                            tolerance=ftol, solver=solver)
-    return u, data, data_f, info
+    return u, data_f, info
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _equilibrium(options, system, params, u0):
-    u, _, _, info = _newton(system, params, u0, options)
+    u, _, info = _newton(system, params, u0, options)
     return u, info
 
 
 def _equilibrium_fwd(options, system, params, u0):
-    u, data, data_f, info = _newton(system, params, u0, options)
-    return (u, info), (system, params, u, data, data_f)
+    u, data_f, info = _newton(system, params, u0, options)
+    return (u, info), (system, params, u, data_f)
 
 
 def _zero_cotangent(x):
@@ -188,9 +189,11 @@ def _zero_cotangent(x):
 
 
 def _equilibrium_bwd(options, res, cts):
-    system, params, u, data, data_f = res
-    # K(u*) itself was never factorised (convergence is tested before a solve): refine on the last Newton
-    # step's factors, which differ from K(u*) by the (negligible) last step (`solve(near=)`).
+    system, params, u, data_f = res
+    # K(u*) is assembled here, for the adjoint only (the forward's confirming iteration assembled only the
+    # residual), and never factorised: refine on the last Newton step's factors, which differ from K(u*) by
+    # the (negligible) last step (`solve(near=)`).
+    data = residual_and_tangent(system, u, params)[1]
     lam = solve(system.pattern, data, cts[0], transpose=True, symmetric=~params.follower,
                 solver=resolve_solver(options.solver), near=data_f)
     diff, rest = eqx.partition((system, params), eqx.is_inexact_array)
