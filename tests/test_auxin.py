@@ -72,7 +72,9 @@ def test_differentiable_wrt_params(mesh):
         return (jnp.max(A) - jnp.min(A)) / jnp.max(A) + jnp.mean(A)
 
     g = jax.grad(mean_grad, argnums=(0, 1))(0.25, 5.0)
-    h = 1e-6
+    # h = 1e-4: truncation O(h²) ≈ 1e-9 relative; at 1e-6 the round-off of the dense solve (≈ 1e-13 in A)
+    # already moves the D_a quotient by 2e-6 (measured: FD at 1e-3, 1e-4, 1e-5 agree with grad to 3e-8)
+    h = 1e-4
     fd = ((mean_grad(0.25 + h, 5.0) - mean_grad(0.25 - h, 5.0)) / (2 * h),
           (mean_grad(0.25, 5.0 + h) - mean_grad(0.25, 5.0 - h)) / (2 * h))
     np.testing.assert_allclose(g, fd, rtol=1e-6)

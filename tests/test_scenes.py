@@ -13,6 +13,13 @@ def test_every_scene_resolves_with_valid_defaults():
         scene.resolve(quick=True)
 
 
+def test_scene_solver_choices_are_the_rop_solvers():
+    from rhjax.rop.solve import SOLVERS
+    from rhjax.scenes.registry import ROP_SETTINGS, ROP_SOLVERS
+
+    assert ROP_SOLVERS == SOLVERS and ROP_SETTINGS["solver"].default in SOLVERS
+
+
 def test_constant_auxin_scenes_have_the_papers_levels():
     for name, level in [("fig2b", 1.1), ("fig2c", 1.2), ("fig2d", 1.3)]:
         p = get_scene(name).resolve()

@@ -20,6 +20,10 @@ from ..spec import ParamSpec, specs
 _POS = dict(lo=0.0, lo_open=True)
 _NONNEG = dict(lo=0.0)
 
+#: `rhjax.rop.solve.SOLVERS`, spelled out so that the registry (and `rhjax --help`) does not import the ROP
+#: solvers; tests/test_scenes.py holds the two equal.
+ROP_SOLVERS = ("rk4", "etdrk4", "rodas4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno5")
+
 #: Settings of a ROP scene that are not model parameters: mesh, auxin solve, integrator, tolerances. The model
 #: parameters (paper Table 1) are the fields of `AuxinParams` and `RopParams` (`kind_specs`).
 ROP_SETTINGS: dict[str, ParamSpec] = {
@@ -28,14 +32,18 @@ ROP_SETTINGS: dict[str, ParamSpec] = {
     "mesh_seed": ParamSpec(0, "1", "seed of the centroidal Voronoi mesh", lo=0, hi=2**31 - 1),
     "auxin_method": ParamSpec("direct", "", "auxin equilibrium by one linear solve or by time stepping",
                               choices=("direct", "time")),
-    "solver": ParamSpec("rk4", "", "ROP integrator", choices=("rk4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno5")),
+    # rodas4 lands on the equilibrium of RK4 at half its default step on every Fig 2 scene (≤ 1e-8,
+    # tests/test_rop_fast.py) at a tenth of RK4's time (benchmarks/README.md); "rk4" is the paper's method.
+    "solver": ParamSpec("rodas4", "", "ROP integrator (rodas4: L-stable Rosenbrock, no step limit; rk4: the "
+                        "paper's explicit method)", choices=ROP_SOLVERS),
     "dt": ParamSpec(0.0, "s", "RK4 step (0 = automatic, a safe fraction of the stability limit)", **_NONNEG),
-    "rtol": ParamSpec(1e-6, "1", "relative tolerance of adaptive solvers", lo=1e-14, hi=1e-1),
+    "rtol": ParamSpec(0.0, "1", "relative tolerance of adaptive solvers (0 = the solver's default: 1e-4 for "
+                      "rodas4, 1e-6 otherwise)", lo=0.0, hi=1e-1),
     "steady_tol": ParamSpec(1e-8, "1/s", "steady state when max|dy/dt| / max|y| falls below this", lo=1e-14, hi=1e-2),
     "t_max": ParamSpec(2.0e5, "s", "give up (and say so) if no steady state by this time", **_POS),
     "polish_tol": ParamSpec(1e-5, "1/s", "RK4 hands over to a Newton polish once the relative residual is below this "
                             "(accepted only if Newton converges to a linearly stable state nearby; 0 = off: plain RK4 "
-                            "to steady_tol; rk4 solver only)", lo=0.0, hi=1e-2),
+                            "to steady_tol; rk4, etdrk4 and rodas4)", lo=0.0, hi=1e-2),
     "init_seed": ParamSpec(0, "1", "seed of the small random perturbation of the initial state", lo=0, hi=2**31 - 1),
 }
 
