@@ -210,10 +210,13 @@ class Results(dict):
         return path
 
 
-def parse_args(description: str) -> argparse.Namespace:
+def parse_args(description: str, extra=None) -> argparse.Namespace:
+    """`--quick`, `--out`, and whatever `extra(parser)` adds."""
     ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--quick", action="store_true", help="few points, short horizons (< 60 s)")
     ap.add_argument("--out", default=None, help=f"results folder (default {RESULTS_DIR})")
+    if extra is not None:
+        extra(ap)
     return ap.parse_args()
 
 

@@ -52,8 +52,45 @@ def batch(mesh, A, b):
     return r
 
 
+def scaling(sizes, budget):
+    """Rodas4 + banded polish against scipy BDF (sparse Jacobian) on the fig2a set-up at each compartment count:
+    warm seconds, first-call seconds, the distance between the two equilibria; exponents of t ∝ N^k."""
+    out = []
+    for n in sizes:
+        mesh = cell_mesh(n_compartments=n)
+        A = auxin_equilibrium(mesh, AuxinParams())
+        P = RopParams()
+        y0 = initial_state(mesh, A, P)
+        tic = time.perf_counter()
+        solve_rop(mesh, A, P, solver="rodas4", y0=y0)
+        first = time.perf_counter() - tic
+        warm = solve_rop(mesh, A, P, solver="rodas4", y0=y0)
+        o = run_scipy("BDF", 1e-6, 1e-8, 2e5, budget, numpy_model(mesh, A, P),
+                      np.concatenate([np.asarray(y0[0]), np.asarray(y0[1])]))
+        z = o.pop("z")
+        ra = np.asarray(warm.Ra)
+        row = dict(n=n, rodas4_run_s=warm.wall_time, rodas4_first_call_s=first, rodas4_steps=warm.n_steps,
+                   rodas4_residual=warm.residual, polished=warm.polished, max_growth=warm.max_growth,
+                   bdf_run_s=o["wall_s"], bdf_converged=o["converged"], bdf_steps=o.get("n_steps"),
+                   dist_rodas4_bdf=None if z is None else float(np.linalg.norm(z[:n] - ra) / np.linalg.norm(ra)))
+        row["bdf_over_rodas4"] = row["bdf_run_s"] / row["rodas4_run_s"]
+        log({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})
+        out.append(row)
+    ln = np.log([r["n"] for r in out])
+    exps = {k: float(np.polyfit(ln, np.log([r[k] for r in out]), 1)[0]) for k in ("rodas4_run_s", "bdf_run_s")}
+    return dict(rows=out, exponents=exps)
+
+
 def main():
-    args = parse_args(__doc__.splitlines()[0])
+    args = parse_args(__doc__.splitlines()[0], lambda ap: ap.add_argument(
+        "--scaling", default="", help="comma-separated compartment counts: only the Rodas4-vs-BDF scaling run "
+        "(e.g. 286,1000,4000; writes results/rop_scaling.json)"))
+    if args.scaling:
+        R = Results("rop_scaling", quick=False, out=args.out)
+        R["scaling"] = scaling([int(v) for v in args.scaling.split(",")], 600.0)
+        log(R["scaling"]["exponents"])
+        R.write()
+        return
     R = Results("rop_fast", quick=args.quick, out=args.out)
     mesh = cell_mesh(n_compartments=64 if args.quick else 286)
     A = auxin_equilibrium(mesh, AuxinParams())

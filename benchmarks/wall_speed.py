@@ -10,7 +10,7 @@ Each version runs in its own process (`--worker`, PYTHONPATH pointing at its tre
 - this checkout only: one tangent assembly, one factorisation with each solver, Newton total / (steps × one
   factorisation), and a vmapped batch of B points against B sequential solves.
 
-    python benchmarks/wall_speed.py [--quick] [--baseline /tmp/before]
+    python benchmarks/wall_speed.py [--quick] [--baseline /tmp/before] [--previous /tmp/prev]
 
 `--quick`: h = 4 (834 dofs); default h = 1 (the paper mesh, 7,281 dofs). Results: benchmarks/results/wall_speed[_quick].json.
 """
@@ -129,6 +129,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--baseline", default="/tmp/before", help="checkout of the baseline commit (52b26ee)")
+    ap.add_argument("--previous", default="", help="checkout of the previous main, measured in the same run")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--batch", type=int, default=0)
     args = ap.parse_args()
@@ -140,8 +141,9 @@ def main():
     from _common import machine  # noqa: PLC0415
 
     out = {"machine": machine(), "h": h, "versions": {}}
-    for name, root in (("baseline", args.baseline), ("this", str(REPO))):
-        env = dict(os.environ, PYTHONPATH=root)
+    runs = [("baseline", args.baseline)] + ([("previous", args.previous)] if args.previous else []) + [("this", str(REPO))]
+    for name, root in runs:
+        env = dict(os.environ, PYTHONPATH=root, RHJAX_NO_CACHE="1")  # compile seconds are cold compiles
         cmd = [sys.executable, str(Path(__file__).resolve()), "--worker"] + (["--quick"] if args.quick else [])
         t = time.perf_counter()
         p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd="/tmp")
@@ -150,13 +152,17 @@ def main():
             raise SystemExit(f"{name} worker failed:\n{p.stderr[-3000:]}")
         out["versions"][name] = json.loads(line[0][7:]) | {"process_s": time.perf_counter() - t}
         print(name, json.dumps(out["versions"][name], indent=1), flush=True)
-    b, n = out["versions"]["baseline"], out["versions"]["this"]
-    out["ratios_baseline_over_this"] = {k: b[k] / n[k] for k in ("forward_compile_s", "grad_compile_s", "fig3b_warm_s",
-                                                                   "alignment_s", "alignment_and_grad_s", "process_s")}
+    n = out["versions"]["this"]
+    keys = ("forward_compile_s", "grad_compile_s", "fig3b_warm_s", "alignment_s", "alignment_and_grad_s", "process_s")
+    for name, _ in runs[:-1]:
+        b = out["versions"][name]
+        out[f"ratios_{name}_over_this"] = {k: b[k] / n[k] for k in keys}
+        if "assembly_s" in b:
+            out[f"ratios_{name}_over_this"]["assembly_s"] = b["assembly_s"] / n["assembly_s"]
     out["machine_after"] = machine()
     path = HERE / "results" / f"wall_speed{'_quick' if args.quick else ''}.json"
     path.write_text(json.dumps(out, indent=1, default=str))
-    print(json.dumps(out["ratios_baseline_over_this"], indent=1))
+    print(json.dumps({k: v for k, v in out.items() if k.startswith("ratios")}, indent=1))
 
 
 if __name__ == "__main__":

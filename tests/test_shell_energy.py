@@ -112,7 +112,8 @@ def test_tangent_matches_finite_differences(small, follower):
 @pytest.mark.parametrize("follower", [False, True])
 def test_structured_tangent_equals_dense_autodiff(small, follower):
     """The assembled tangent (9 jvps + transposes + the closed-form far bending block, scattered as 3×3
-    node blocks) is the dense `jacfwd` of the residual to round-off, with E and p fields on both paths."""
+    node blocks) is the Jacobian of the residual to round-off (against forward-mode jvps), with E and p fields on
+    both paths."""
     mesh, _ = small
     system = shell_system(mesh)
     rng = np.random.default_rng(5)
@@ -122,9 +123,12 @@ def test_structured_tangent_equals_dense_autodiff(small, follower):
         params = eqx.tree_at(lambda p: p.p, params, jnp.asarray(0.1 + 0.05 * rng.random(mesh.n_triangles)))
     u = jnp.asarray(0.3 * rng.standard_normal(system.n_free))
     _, data = eqx.filter_jit(residual_and_tangent)(system, u, params)
-    K = to_scipy(data, system.pattern).toarray()
-    dense = np.asarray(jax.jacfwd(lambda v: residual(system, v, params))(u))
-    assert np.abs(K - dense).max() < 1e-12 * np.abs(dense).max()
+    K = to_scipy(data, system.pattern)
+    # 24 random directions (jvps of the residual) test every entry a dense jacfwd would, at a fraction of it
+    V = rng.standard_normal((24, system.n_free))
+    jv = eqx.filter_jit(jax.vmap(lambda v: jax.jvp(lambda w: residual(system, w, params), (u,), (v,))[1]))
+    ref = np.asarray(jv(jnp.asarray(V)))
+    assert np.abs((K @ V.T).T - ref).max() < 1e-12 * np.abs(ref).max()
 
 
 def test_element_hessian_matches_finite_differences(small):

@@ -367,7 +367,7 @@ def test_solve_rop_initial_state_values(cell, kwargs, message):
 
 def test_cli_dt_beyond_rk4_limit_exits_2_without_traceback(tmp_path):
     # (the output is checked before the run: it must be writable for the run to start and meet the step check)
-    _assert_cli_error(_cli("run", "fig2b", "--no-figure", "--set", "dt=100", "--set", "n_compartments=40",
+    _assert_cli_error(_cli("run", "fig2b", "--no-figure", "--set", "solver=rk4", "--set", "dt=100", "--set", "n_compartments=40",
                            "--set", "aspect=2", "--out", str(tmp_path / "x.h5")),
                       r"RK4 step dt=100 is beyond the stability limit .* so dt must be ≤ [0-9.]+")
 

@@ -173,11 +173,12 @@ def solve_rop(
     tic = time.perf_counter()
     polished, growth = False, float("nan")
     if solver in ("rk4", "etdrk4", "rodas4"):
+        # rodas4 factorises banded (its steps and its polish); rk4 and etdrk4 keep the dense polish
+        linear = rop_linear_solver(system.lap) if solver == "rodas4" else None
         if solver == "rk4":
             dt = check_rk4_step(dt, lam, _ROP)
             advance = lambda y, tol, t_left: rk4_until_steady(f, y, dt, tol, t_left, check_every)  # noqa: E731
         else:
-            linear = rop_linear_solver(system.lap) if solver == "rodas4" else None
             term, slv = _stiff_solver(system, solver, linear)
             if dt is not None:
                 dt = check_real("dt", dt, 0.0, lo_open=True)
@@ -195,7 +196,7 @@ def solve_rop(
         first_tol = max(polish_tol, steady_tol) if polish else steady_tol
         y, t, res, n = advance(y0, first_tol, t_max)
         if first_tol > steady_tol and float(res) <= first_tol:
-            y_new, res_new = newton_polish(system, y, steady_tol)
+            y_new, res_new = newton_polish(system, y, steady_tol, linear)
             change = float(jnp.max(jnp.abs(y_new[0] - y[0])) / jnp.max(jnp.abs(y[0])))
             if float(res_new) <= steady_tol and change <= polish_max_change:
                 # Rodas4's whole path is ~0.1 s: a dense eigenvalue problem (0.4 s at N = 286) would dominate it
@@ -226,14 +227,16 @@ def solve_rop(
     return RopSolution(y[0], y[1], float(t), res, int(n), solver, bool(converged), wall, polished, growth)
 
 
-def newton_polish(system: RopSystem, y, steady_tol: float):
+def newton_polish(system: RopSystem, y, steady_tol: float, linear: BandedLU | None = None):
     """Newton from `y` to `residual ≤ min(1e-13, steady_tol/100)`; returns `((Ra, Ri), residual)`.
 
     At most 25 iterations: from `polish_tol = 1e-5` it takes a handful (quadratic convergence), and a
     start outside the basin should fall back to RK4 quickly rather than grind through step halvings.
+    `linear`: a `BandedLU` of the Jacobian's pattern (`rop_linear_solver`) factorises the exact Jacobian
+    values (`RopJacobianValues`) in `O(N β²)`; `None`: `jax.jacfwd` and a dense solve, `O(N³)`.
     """
     n = system.auxin.shape[0]
-    z, res = _newton(system, jnp.concatenate([y[0], y[1]]), jnp.asarray(min(1e-13, steady_tol / 100)), 25)
+    z, res = _newton(system, jnp.concatenate([y[0], y[1]]), jnp.asarray(min(1e-13, steady_tol / 100)), 25, linear)
     return (z[:n], z[n:]), res
 
 
@@ -332,14 +335,21 @@ def rop_steady_state_newton(mesh: CellMesh, auxin, params: RopParams, y0, *, tol
 
 
 @eqx.filter_jit
-def _newton(system, z0, tol, max_iter):
+def _newton(system, z0, tol, max_iter, linear=None):
     F = _flat_field(system)
+    n = system.auxin.shape[0]
+
+    def newton_step(z, Fz):
+        if linear is None:
+            return jnp.linalg.solve(jax.jacfwd(F)(z), -Fz)
+        J = RopJacobianValues()(0.0, (z[:n], z[n:]), system)
+        return linear.solve(linear.factor_shifted(J, 0.0), Fz)  # (0·I − J) dz = F
 
     def solve(F, z0):
         def step(c):
             z, k, _ = c
             Fz = F(z)
-            dz = jnp.linalg.solve(jax.jacfwd(F)(z), -Fz)
+            dz = newton_step(z, Fz)
             f0 = jnp.max(jnp.abs(Fz))
 
             def shrink(s):  # halve until ‖F‖∞ does not grow (at most 10 times)
