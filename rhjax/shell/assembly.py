@@ -266,9 +266,12 @@ def _bending_far_block(X, geom, material):
 
 def _tangent_blocks(system: ShellSystem, u, params: ShellParams):
     X = _stencil(system, u)
-    re, lin = jax.linearize(_element_residual_fn(system, params), X)
-    nd, nt = X.shape
-    basis = jnp.broadcast_to(jnp.eye(OWN_DOFS, nd, dtype=X.dtype)[:, :, None], (OWN_DOFS, nd, nt))
+    r = _element_residual_fn(system, params)
+    far = X[OWN_DOFS:]
+    # linearised in the own dofs only, so no tangent flows through the 27 far positions (known zero)
+    re, lin = jax.linearize(lambda own: r(jnp.concatenate([own, far])), X[:OWN_DOFS])
+    nt = X.shape[1]
+    basis = jnp.broadcast_to(jnp.eye(OWN_DOFS, dtype=X.dtype)[:, :, None], (OWN_DOFS, OWN_DOFS, nt))
     # `lax.map`, not `vmap`: as a loop body the jvp cannot be fused into the block transposes and the
     # scatter that consume it, which XLA otherwise does in a layout that makes the jvp ~2× dearer.
     k_own = jax.lax.map(lin, basis)  # (9, 3S, T)
