@@ -103,7 +103,7 @@ class _GeometryOfScale:
     def __init__(self, mesh, center, rnode, r_a, r_b):
         self.mesh, self.center, self.rnode, self.r_a, self.r_b = mesh, center, rnode, r_a, r_b
         floats, _ = eqx.partition(build_geometry(mesh, host=True), eqx.is_inexact_array)
-        leaves, self.treedef = jax.tree_util.tree_flatten(floats)
+        leaves = jax.tree_util.tree_leaves(floats)  # (no treedef is kept: a Module's does not survive pickling)
         self.shapes = [jax.ShapeDtypeStruct(np.shape(v), np.float64) for v in leaves]
         self.fn = self._make()
 
@@ -137,8 +137,9 @@ class _GeometryOfScale:
 
     def __call__(self, s, like):
         """The morphed `ShellGeometry`: float leaves from the callback, integer leaves from `like`."""
-        floats = jax.tree_util.tree_unflatten(self.treedef, self.fn(s))
-        return eqx.combine(floats, eqx.filter(like, eqx.is_inexact_array, inverse=True))
+        template, ints = eqx.partition(like, eqx.is_inexact_array)
+        floats = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), self.fn(s))
+        return eqx.combine(floats, ints)
 
 
 # ------------------------------------------------------------------------------------------ the model
