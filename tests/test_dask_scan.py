@@ -174,3 +174,28 @@ def test_cli_scan_on_a_bad_scheduler_exits_2_naming_it(capsys):
                "--scheduler", "tcp://127.0.0.1:9"])
     assert rc == 2
     assert "no Dask scheduler at 'tcp://127.0.0.1:9'" in capsys.readouterr().err
+
+
+def test_the_wall_model_survives_the_trip_to_a_worker():
+    """What a worker receives: a pickled wall model whose geometry morph still builds the reference geometry
+    (a kept PyTreeDef of an equinox Module unpickled as '_Missing' and failed every batch on the workers)."""
+    from rhjax.wall import wall_model
+
+    model = wall_model(h=4.0)
+    back = cloudpickle.loads(cloudpickle.dumps(model))
+    geom = back.geometry(jnp.asarray(1.0), back.system.geom)
+    for a, b in zip(jax.tree_util.tree_leaves(geom), jax.tree_util.tree_leaves(model.system.geom)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_two_worker_scan_of_the_wall_equals_the_single_process_scan(client, tmp_path):
+    from rhjax.wall import shell_point_fn, wall_model
+
+    model = wall_model(h=4.0)
+    axes = {"E_ratio": np.linspace(0.5, 1.0, 4), "P_ratio": np.array([1.0, 2.0])}
+    point = shell_point_fn(model, model.params())
+    local = run_scan("wall", point, axes, tmp_path / "local.h5", batch_size=4, progress=False)
+    dask = run_scan("wall", point, axes, tmp_path / "dask.h5", batch_size=4, progress=False, client=client)
+    assert dask["done"].all() and dask["converged"].all()
+    np.testing.assert_allclose(dask["alignment"], local["alignment"], rtol=0, atol=1e-10)
