@@ -244,7 +244,7 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
 
     `method="dense"`: every eigenvalue of `rop_jacobian` on the host (`numpy.linalg.eigvals`; ≈ 0.4 s at
     N = 286 with one OpenBLAS thread). `method="arnoldi"`: a few eigenvalues of the Cayley transform
-    `C = (σI − J)⁻¹(σI + J)`, σ = 1/s, by ARPACK (`scipy.sparse.linalg.eigs`, one LU of `σI − J`). `C` maps
+    `C = (σI − J)⁻¹(σI + J)`, σ = 1/s, by ARPACK (`scipy.sparse.linalg.eigs`, one sparse LU of `σI − J`). `C` maps
     `Re λ < 0` into the unit disc and `Re λ > 0` outside it, so its largest-modulus eigenvalues always
     include an unstable one if there is one (the sign is exact), and with σ between the slow (≈ 1e-3/s) and
     fast (≈ 45/s) rates they are the slowest modes, whose largest real part is returned (equal to the dense
@@ -254,10 +254,14 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
         return float(np.linalg.eigvals(np.asarray(rop_jacobian(system, y))).real.max())
     if method != "arnoldi":
         raise ValueError(f"max_growth: method must be 'dense' or 'arnoldi', got {method!r}")
-    J = np.asarray(RopJacobian(system.lap.to_dense())(0.0, y, system))
-    n, sigma = J.shape[0], 1.0
-    lu = scipy.linalg.lu_factor(sigma * np.eye(n) - J)
-    op = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v: scipy.linalg.lu_solve(lu, sigma * v + J @ v),
-                                            dtype=float)
-    mu = scipy.sparse.linalg.eigs(op, k=4, which="LM", tol=1e-10, ncv=20, v0=np.ones(n), return_eigenvectors=False)
+    # sparse throughout (the exact Jacobian values on their pattern, a sparse LU): ARPACK may need thousands
+    # of products when slow modes cluster near μ = 1, and dense ones cost O(N²) each (19 s at N = 1000)
+    rows, cols = rop_jacobian_pattern(system.lap)
+    n, sigma = 2 * system.lap.n, 1.0
+    J = scipy.sparse.csc_matrix((np.asarray(RopJacobianValues()(0.0, y, system)), (rows, cols)), shape=(n, n))
+    lu = scipy.sparse.linalg.splu((sigma * scipy.sparse.identity(n, format="csc") - J).tocsc())
+    op = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v: lu.solve(sigma * v + J @ v), dtype=float)
+    # ncv 40: 2.4x fewer products than 20 at N = 1000 (2,593 vs 6,264), the same value to 3e-10
+    mu = scipy.sparse.linalg.eigs(op, k=4, which="LM", tol=1e-10, ncv=min(40, n - 1), v0=np.ones(n),
+                                  return_eigenvectors=False)
     return float((sigma * (mu - 1) / (mu + 1)).real.max())
