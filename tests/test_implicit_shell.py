@@ -47,7 +47,7 @@ def test_info_flags_inside_jit_and_error_outside(model):
 
     strict = WallModel(model.mesh, options=NewtonOptions(max_iterations=1))
     theta = strict.params(E_ratio=0.7, P_ratio=2.0)
-    u, info = jax.jit(strict.equilibrium)(theta)
+    u, info = jax.jit(lambda th: strict.equilibrium(th))(theta)  # (a bound method of a Module is not hashable)
     assert not bool(info.converged) and np.isfinite(float(info.residual_norm))
     assert bool(jnp.all(jnp.isfinite(u)))
     with pytest.raises(ConvergenceError, match="failed after"):
