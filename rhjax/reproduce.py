@@ -150,16 +150,17 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
     `ResourceError` when a scene cannot fit in memory, a `CostWarning` when it all should take more than a few
     minutes.
     """
-    from .resources import Cost, check_cost, scene_cost
+    from .resources import Cost, check_cost, scene_cost, scenes_cost
     from .scenes.registry import get_scene
     from .scenes.run import run_scene
 
     out = check_writable(Path(out) / "report.md").parent
     check_writable(out / "scenes" / "fig2a.h5")
     names = [n for group in PAPER_FIGURES.values() for n in group]
-    costs = [scene_cost(get_scene(n), get_scene(n).resolve(quick=quick)) for n in names]
-    largest = max(costs, key=lambda c: c.memory)
-    check_cost(f"reproduce{' --quick' if quick else ''}", Cost(largest.memory, sum(c.seconds for c in costs),
+    pairs = [(get_scene(n), get_scene(n).resolve(quick=quick)) for n in names]
+    largest = max((scene_cost(s, p) for s, p in pairs), key=lambda c: c.memory)
+    total = scenes_cost(pairs)
+    check_cost(f"reproduce{' --quick' if quick else ''}", Cost(total.memory, total.seconds,
                                                                f"{len(names)} scenes, the largest {largest.basis}"))
     results, times = {}, {}
     bar = None

@@ -16,9 +16,11 @@ when the sum exceeds the available memory.
 **Time.** Measured on the project's 2-core machine (benchmarks/README.md): RK4 `ROP_SECONDS_PER_STEP` per step
 at 286 compartments (34 200 steps in 6.9 s, §1b), scaling with `N`; the default step shrinks as `1/N` (the
 diffusion limit) and a run reaches its steady state at about `ROP_T_EQUILIBRIUM` s of simulated time (fig2a:
-1675 s, §1b); the dense stability check `ROP_EIG_SECONDS` at 286 compartments, scaling as `N³`. Wall:
-`SHELL_SECONDS_PER_DOF_STEP` per free dof and Newton step (5.76 s for 5 steps at 7281 dofs, 27.2 s for 6 at
-22 884, §2), `SHELL_NEWTON_STEPS` steps a solve, plus the compile. Warned above `WARN_SECONDS`.
+1675 s, §1b); the dense stability check `ROP_EIG_SECONDS` at 286 compartments, scaling as `N³`. Rodas4 (the
+scenes' default): 0.18 s at 286 compartments, t ∝ N^1.9 up to 2000 (§1c scaling), plus `ROP_COMPILE_SECONDS`.
+Wall: `SHELL_SECONDS_PER_DOF_STEP` per free dof and Newton step (0.98 s for 5 steps at 7281 dofs, §2b, rounded
+up), `SHELL_NEWTON_STEPS` steps a solve, plus the compile (`COMPILE_SECONDS`: forward 6 s, gradient 16 s at
+h = 1, §2b). Warned above `WARN_SECONDS`.
 
 Free dofs of `patch_mesh(size, h, grading)` ≈ `4161 (size/20)² / h² + 3120 (size/20)(grading/4) / h`, fitted to the
 measured 7281 (h = 1) and 22 884 (h = 0.5) dofs of benchmarks/README.md §2 (it overestimates coarse meshes:
@@ -44,9 +46,12 @@ ROP_REFERENCE_N = 286
 ROP_REFERENCE_DT = 0.05
 ROP_T_EQUILIBRIUM = 2000.0
 ROP_EIG_SECONDS = 0.4
-SHELL_SECONDS_PER_DOF_STEP = 2.0e-4
+ROP_RODAS4_SECONDS = 0.2
+ROP_RODAS4_EXPONENT = 1.9
+ROP_COMPILE_SECONDS = 5.0
+SHELL_SECONDS_PER_DOF_STEP = 3.0e-5
 SHELL_NEWTON_STEPS = 6
-COMPILE_SECONDS = 40.0
+COMPILE_SECONDS = 20.0
 WARN_SECONDS = 180.0
 
 
@@ -87,9 +92,13 @@ def wall_dofs(size: float | None = None, h: float = 1.0, grading: float = 4.0, *
     return int(4161 * area / 400 / h**2 + 3120 * (side / 20) * (grading / 4) / h)
 
 
-def rop_cost(n: int, dt: float = 0.0, t_max: float = 2e5) -> Cost:
-    """Cost of one ROP solve on `n` compartments with RK4 step `dt` (0: automatic)."""
+def rop_cost(n: int, dt: float = 0.0, t_max: float = 2e5, solver: str = "rk4") -> Cost:
+    """Cost of one ROP solve on `n` compartments: RK4 with step `dt` (0: automatic), or `solver="rodas4"`
+    (adaptive steps: `ROP_RODAS4_SECONDS (n/286)^ROP_RODAS4_EXPONENT` plus its compile)."""
     memory = BASE_MEMORY + 8.0 * (3 * n**2 + 3 * (2 * n) ** 2)
+    if solver == "rodas4":
+        seconds = ROP_COMPILE_SECONDS + ROP_RODAS4_SECONDS * (n / ROP_REFERENCE_N) ** ROP_RODAS4_EXPONENT
+        return Cost(memory, seconds, f"{n} compartments, Rodas4")
     dt_auto = ROP_REFERENCE_DT * ROP_REFERENCE_N / n
     steps = min(t_max, ROP_T_EQUILIBRIUM) / (dt if dt > 0 else dt_auto)
     seconds = steps * ROP_SECONDS_PER_STEP * max(1.0, n / ROP_REFERENCE_N) + ROP_EIG_SECONDS * (n / ROP_REFERENCE_N) ** 3
@@ -109,15 +118,30 @@ def shell_cost(dofs: int, solves: int = 1, batch: int = 1) -> Cost:
 def scene_cost(scene, p) -> Cost:
     """Estimated cost of the scene `scene` with resolved parameters `p` (`Scene.resolve`)."""
     if scene.kind == "rop":
-        return rop_cost(int(p["n_compartments"]), float(p["dt"]), float(p["t_max"]))
+        return rop_cost(int(p["n_compartments"]), float(p["dt"]), float(p["t_max"]), str(p["solver"]))
     if scene.kind == "shell":
         solves = 1 + (1 if scene.effects - {"shell"} else 0) + (int(p["sweep_points"]) if "pressure_sweep" in
                                                                scene.effects else 0)
         if p["geometry"] == "rect":
             return shell_cost(wall_dofs(h=p["h"], grading=p["grading"], length=p["length"], width=p["width"]), solves)
         return shell_cost(wall_dofs(p["size"], p["h"], p["grading"]), solves)
-    return rop_cost(int(p["n_compartments"])) + shell_cost(wall_dofs(h=p["h"], grading=p["grading"], length=80.0,
+    return rop_cost(int(p["n_compartments"]), solver=str(p.get("solver", "rk4"))) + shell_cost(wall_dofs(h=p["h"], grading=p["grading"], length=80.0,
                                                                      width=20.0), 2)
+
+
+def scenes_cost(scenes_and_params) -> Cost:
+    """Cost of running several scenes in one process (`rhjax reproduce`): the sum of `scene_cost`, except that
+    a wall mesh seen before is not compiled again (every wall scene on one mesh runs the same programs)."""
+    total, seen = None, set()
+    for scene, p in scenes_and_params:
+        c = scene_cost(scene, p)
+        if scene.kind == "shell":
+            mesh = tuple(p.get(k) for k in ("geometry", "size", "h", "grading", "length", "width", "radius"))
+            if mesh in seen:
+                c = dataclasses.replace(c, seconds=c.seconds - COMPILE_SECONDS)
+            seen.add(mesh)
+        total = c if total is None else Cost(max(total.memory, c.memory), total.seconds + c.seconds, total.basis)
+    return total
 
 
 def available_memory() -> float:

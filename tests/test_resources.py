@@ -69,14 +69,14 @@ def test_run_scene_and_reproduce_refuse_before_building_anything(memory_16gb, tm
 
 def test_a_long_run_is_announced_with_its_estimate(memory_16gb, no_solve, tmp_path, capsys):
     with pytest.raises(_WouldRun):
-        cli.main(["run", "fig2a", "--set", "dt=1e-4", "--out", str(tmp_path / "r.h5"), "--json"])
+        cli.main(["run", "fig2a", "--set", "solver=rk4", "--set", "dt=1e-4", "--out", str(tmp_path / "r.h5"), "--json"])
     err = capsys.readouterr().err
     assert ("rhjax: warning: rhjax run fig2a is estimated to take about 67 min (286 compartments, ~2e+07 RK4 "
             "steps of dt = 0.0001 s") in err, err
     from rhjax.scenes.registry import get_scene
 
     with pytest.warns(resources.CostWarning, match=r"scene fig2a is estimated to take about 67 min"):
-        resources.check_cost("scene fig2a", resources.scene_cost(get_scene("fig2a"), get_scene("fig2a").resolve({"dt": 1e-4})))
+        resources.check_cost("scene fig2a", resources.scene_cost(get_scene("fig2a"), get_scene("fig2a").resolve({"dt": 1e-4, "solver": "rk4"})))
 
 
 def test_default_runs_are_neither_refused_nor_announced(memory_16gb):
