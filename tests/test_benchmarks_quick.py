@@ -55,6 +55,7 @@ def test_rop_accuracy_quick(tmp_path):
     assert d["batched"]["batch"] >= 64 and d["batched"]["member_vs_single_maxdiff"] < 1e-10
 
 
+@pytest.mark.slow  # ~50 s; the shell solver itself is covered by the default tier
 def test_shell_accuracy_quick(tmp_path):
     d = _run("shell_accuracy.py", tmp_path, 900)
     rows = d["mesh_sweep"]

@@ -31,17 +31,26 @@ def _data(q, pix, seed, jitter=10.0):
     return of.synthetic(q, pix, np.random.default_rng(seed), jitter_deg=jitter, sector_start=0.25 * np.pi)
 
 
-def test_noise_free_recovery_and_error_bars(setup):
+Z0 = np.log([1.0, 1.5, 2.25])
+
+
+@pytest.mark.slow  # ~55 s: the zero-residual fit runs to se_tol 1e-3
+def test_noise_free_recovery(setup):
     """Without jitter the fit lands on the truth from a start far off it (the pipeline and the gradients are
-    right); with jitter one replicate lies within its 2σ and the residuals give back the jitter."""
+    right)."""
     model, pix, q = setup
     ann = (pix.r >= 1) & (pix.r <= 1.5)
     angle, mask = _data(q, pix, 0, jitter=0.0)
     assert 0.25 <= 1 - mask[ann].mean() <= 0.35  # the missing sector takes ~30 % of the annulus
-    z0 = np.log([1.0, 1.5, 2.25])
-    fit = of.fit_lm(model, pix, angle, mask, z0, se_tol=1e-3)  # zero residuals: Gauss–Newton is quadratic here
+    fit = of.fit_lm(model, pix, angle, mask, Z0, se_tol=1e-3)  # zero residuals: Gauss–Newton is quadratic here
     assert np.max(np.abs(fit["z"] - Z_TRUE)) < 2e-3
     assert fit["misfit"] < 1e-6
+
+
+def test_one_jittered_replicate_within_its_error_bars(setup):
+    """With jitter one replicate lies within its 2σ and the residuals give back the jitter."""
+    model, pix, q = setup
+    z0 = Z0
     angle, mask = _data(q, pix, 1)
     fit = of.fit_lm(model, pix, angle, mask, z0)
     eb = of.error_bars(fit["J"], fit["r"], fit["w"], mask, 10.0)
