@@ -2,8 +2,10 @@
 
 The pattern of a finite-element tangent never changes, so it is built once on the host (`np.unique` of
 the element (row, col) keys) together with an *entry map*: for every element-matrix entry the position
-of its CSR slot (or a dump slot `nnz` for entries on fixed dofs). Assembly is then one
-`jax.ops.segment_sum` (jax-notes §2: 53 ms for 3.2M entries; `BCOO.sum_duplicates` is ~50× slower).
+of its CSR slot (or a dump slot `nnz` for entries on fixed dofs). Element matrices made of dense `b × b`
+node blocks (`build_block_pattern`) are assembled as one `jax.ops.segment_sum` of `b²`-wide rows into the
+distinct blocks and one gather into CSR order (`assemble_blocks`: a ninth of the indices of a scalar scatter
+at b = 3; `BCOO.sum_duplicates` is ~50× slower than a segment sum, jax-notes §2).
 
 **Solvers** (`solver=`, `resolve_solver`): MKL PARDISO (`PardisoFactorization`, pip `pypardiso`, x86-64) where
 importable, with its symbolic analysis once per pattern and a numeric factorisation per matrix; otherwise
@@ -37,7 +39,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["POOL", "SOLVERS", "CSRPattern", "Factorization", "PardisoFactorization", "assemble", "assemble_blocks",
+__all__ = ["POOL", "SOLVERS", "CSRPattern", "Factorization", "PardisoFactorization", "assemble_blocks",
            "build_block_pattern", "build_pattern",
            "factorize", "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
 
@@ -132,16 +134,6 @@ def assemble_blocks(values: jnp.ndarray, block_map: jnp.ndarray, gather: jnp.nda
     m, b = values.shape[0], values.shape[1]
     acc = jax.ops.segment_sum(values.reshape(m, b * b), block_map, num_segments=n_unique + 1)
     return acc[:n_unique].reshape(-1)[gather]
-
-
-def assemble(values: jnp.ndarray, entry_map: jnp.ndarray, nnz: int) -> jnp.ndarray:
-    """CSR data `(nnz,)` from flattened element entries `values (M,)` and their CSR slots `entry_map (M,)`.
-
-    The entry map is an argument (not read from the pattern) so that it can be passed into a compiled
-    program as data instead of being baked in as a constant (`CSRPattern.entry_map` is its host copy).
-    """
-    out = jax.ops.segment_sum(values.ravel(), entry_map, num_segments=nnz + 1)
-    return out[:nnz]
 
 
 def to_scipy(data, pattern: CSRPattern) -> sp.csr_matrix:

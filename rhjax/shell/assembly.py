@@ -28,7 +28,7 @@ import scipy.sparse.linalg as spla
 
 from ..linalg.sparse import CSRPattern, assemble_blocks, build_block_pattern
 from .energy import (ShellGeometry, ShellMaterial, build_geometry, element_energy, lame_plane_stress, slot_positions,
-                     vec_cross, vec_dot)
+                     unit_normal)
 from .loads import PressureLoad, pressure_forces, volume_energy
 
 __all__ = [
@@ -248,8 +248,7 @@ def _bending_far_block(X, geom, material):
     Gauss-Newton part: `A t³/12 · (w_s D w_s') n_c n_c'`, with `D = ∂²W/∂b²` (b = (b11, b12, b22)).
     """
     q = slot_positions(X, geom)
-    n = vec_cross(q[1] - q[0], q[2] - q[0])
-    n = n / jnp.sqrt(vec_dot(n, n))[None]
+    n = unit_normal(q[0], q[1], q[2])
     c = geom.curv[:, :, 3:]  # (2, 2, S−3, T)
     w = jnp.stack([c[0, 0], 0.5 * (c[0, 1] + c[1, 0]), c[1, 1]])  # (3, S−3, T): ∂b_k/∂q_s = w_ks n
     lam, mu = lame_plane_stress(material.E, material.nu)

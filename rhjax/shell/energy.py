@@ -52,6 +52,7 @@ __all__ = [
     "lame_plane_stress",
     "membrane_energy",
     "membrane_strain",
+    "unit_normal",
 ]
 
 
@@ -265,10 +266,15 @@ def membrane_energy(q, geom: ShellGeometry, material: ShellMaterial):
     return geom.area * material.thickness * _W(e11, e12, e22, lam, mu)
 
 
+def unit_normal(q0, q1, q2):
+    """Unit normal `(3, T)` of the deformed triangles `(q0, q1, q2)` (counter-clockwise: +z at the reference)."""
+    n = vec_cross(q1 - q0, q2 - q0)
+    return n / jnp.sqrt(vec_dot(n, n))[None]
+
+
 def second_fundamental_form(q, geom: ShellGeometry):
     """(b11, b12, b22) `(T,)` of the deformed surface in reference coordinates (divergence form)."""
-    n = vec_cross(q[1] - q[0], q[2] - q[0])
-    n = n / jnp.sqrt(vec_dot(n, n))[None]
+    n = unit_normal(q[0], q[1], q[2])
     c = geom.curv
     B = [[None, None], [None, None]]
     for al in range(2):

@@ -22,7 +22,8 @@ import jax.numpy as jnp
 
 from ..analysis.alignment import DEFAULT_ANNULUS, Annulus, alignment, annulus_mask
 from .assembly import ShellSystem, shell_system
-from .energy import ShellMaterial, vec_cross, vec_dot, deformation_gradient, lame_plane_stress, membrane_strain
+from .energy import (ShellMaterial, deformation_gradient, lame_plane_stress, membrane_strain, unit_normal, vec_cross,
+                     vec_dot)
 
 
 __all__ = ["MembraneStress", "TangentStress", "membrane_stresses", "principal_2x2", "radial_alignment", "tangent_stress"]
@@ -77,8 +78,7 @@ def tangent_stress(system: ShellSystem, x, material: ShellMaterial) -> TangentSt
     lam, mu = lame_plane_stress(material.E, material.nu)
     tr = e11 + e22
     s11, s12, s22 = lam * tr + 2 * mu * e11, 2 * mu * e12, lam * tr + 2 * mu * e22
-    n = vec_cross(q1 - q0, q2 - q0)
-    n = n / jnp.sqrt(vec_dot(n, n))[None]
+    n = unit_normal(q0, q1, q2)
     t1 = fx / jnp.sqrt(vec_dot(fx, fx))[None]
     t2 = vec_cross(n, t1)
     # F in the tangent basis: [[t1·fx, t1·fy], [0, t2·fy]] (t2·fx = 0 by construction); σ_t = F2 S F2ᵀ / J.
