@@ -6,9 +6,10 @@ the first call's compile is reported beside it); each rhjax equilibrium is Newto
 residual 1e-8 (the issue's peer). Distances are ‖ΔRa‖₂/‖Ra‖₂ to the RK4 equilibrium at half the default
 step (the "fine RK4" of tests/test_rop_fast.py).
 
-Batches: 64 parameter sets (k2 spread ±5 %, seeds 0..63) by `solve_rop_batch` (one vmapped Rodas4 solve)
-against 64 sequential single solves of the same path (`solve_rop(solver="rodas4", polish=False,
-steady_tol=1e-10)`), both warm; throughput ratio = sequential time / batched time.
+Batches: 64 parameter sets (k2 spread ±5 %, seeds 0..63) by `solve_rop_batch` (default: vmapped chunks of 4
+members, one thread per core; and the whole batch as one vmap on one thread) against 64 sequential single
+solves of the same path (`solve_rop(solver="rodas4", polish=False, steady_tol=1e-10)`), all warm;
+throughput ratio = sequential time / batched time.
 
 Writes `results/rop_fast.json`.
 """
@@ -32,20 +33,26 @@ from rhjax.rop import (AuxinParams, RK4_STABILITY, RopParams, auxin_equilibrium,
 def batch(mesh, A, b):
     k2 = 0.015 * (1 + 0.05 * np.linspace(-1, 1, b))
     seeds = list(range(b))
-    solve_rop_batch(mesh, A, RopParams(k2=k2), seeds=seeds)  # compile
-    tic = time.perf_counter()
-    out = solve_rop_batch(mesh, A, RopParams(k2=k2), seeds=seeds)
-    jax.block_until_ready(out.Ra)
-    t_batch = time.perf_counter() - tic
+
+    def timed_batch(**kw):
+        solve_rop_batch(mesh, A, RopParams(k2=k2), seeds=seeds, **kw)  # compile
+        tic = time.perf_counter()
+        out = solve_rop_batch(mesh, A, RopParams(k2=k2), seeds=seeds, **kw)
+        jax.block_until_ready(out.Ra)
+        return out, time.perf_counter() - tic
+
+    out, t_batch = timed_batch()  # default: chunks of ≤ 4 members, one thread per core
+    one_vmap, t_one_vmap = timed_batch(chunk=b, threads=1)  # the whole batch as one vmap on one thread
     ys = [initial_state(mesh, A, RopParams(k2=float(k)), seed=s) for k, s in zip(k2, seeds)]
     one = dict(solver="rodas4", polish=False, steady_tol=1e-10)
     solve_rop(mesh, A, RopParams(k2=float(k2[0])), y0=ys[0], **one)  # compile
     tic = time.perf_counter()
     sols = [solve_rop(mesh, A, RopParams(k2=float(k)), y0=y, **one) for k, y in zip(k2, ys)]
     t_seq = time.perf_counter() - tic
-    diff = max(float(np.max(np.abs(np.asarray(out.Ra[k]) - np.asarray(s.Ra))) / float(np.max(s.Ra)))
-               for k, s in enumerate(sols))
-    r = dict(members=b, batched_s=t_batch, sequential_s=t_seq, throughput_ratio=t_seq / t_batch,
+    diff = max(float(np.max(np.abs(np.asarray(o.Ra[k]) - np.asarray(s.Ra))) / float(np.max(s.Ra)))
+               for o in (out, one_vmap) for k, s in enumerate(sols))
+    r = dict(members=b, batched_s=t_batch, one_vmap_one_thread_s=t_one_vmap, sequential_s=t_seq,
+             throughput_ratio=t_seq / t_batch, one_vmap_throughput_ratio=t_seq / t_one_vmap,
              max_member_diff=diff, converged=int(np.sum(np.asarray(out.converged))),
              steps_min_max=[int(np.min(out.n_steps)), int(np.max(out.n_steps))])
     log(r)

@@ -32,3 +32,23 @@ def test_batch_equals_single_solves():
     assert float(jnp.max(jnp.abs(two.Ra[1] - one.Ra))) <= 1e-10 * float(jnp.max(one.Ra))
     with pytest.raises(ParameterError, match="batch sizes"):
         solve_rop_batch(mesh, A, RopParams(k2=k2))
+
+
+def test_chunks_in_threads_equal_one_vmap_and_compile_once():
+    """The batch as chunks run in threads (the default) equals the whole batch as one vmap member by member (the
+    padded members of the last chunk are dropped), and a new batch of parameter values with the same chunk size
+    compiles nothing."""
+    from helpers import count_compiles
+
+    mesh = cell_mesh(n_compartments=40, aspect=2.0)
+    k2 = np.linspace(0.015, 0.016, 5)
+    whole = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), seeds=range(5), chunk=5, threads=1)
+    chunked = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), seeds=range(5), chunk=2, threads=2)
+    assert chunked.Ra.shape == (5, mesh.n) and chunked.n_steps.shape == (5,)
+    assert float(jnp.max(jnp.abs(chunked.Ra - whole.Ra))) <= 1e-12 * float(jnp.max(whole.Ra))
+    assert np.array_equal(np.asarray(chunked.n_steps), np.asarray(whole.n_steps))
+    with count_compiles() as n:
+        again = solve_rop_batch(mesh, 1.25, RopParams(k2=k2 * 1.01), seeds=range(5, 10), chunk=2, threads=2)
+    assert len(n) == 0 and bool(jnp.all(again.converged))
+    with pytest.raises(ParameterError, match="'chunk'"):
+        solve_rop_batch(mesh, 1.2, RopParams(k2=k2), chunk=0)

@@ -75,3 +75,17 @@ def test_rodas4_matches_rk4_and_compiles_once(small):
     with count_compiles() as n:
         s2 = solve_rop(mesh, 1.2, RopParams(k2=0.0151, D2=0.9), solver="rodas4", rtol=2e-4, t_max=9e4, seed=2)
     assert s2.converged and n == {e: 0 for e in _EVENTS}, n
+
+
+def test_arnoldi_growth_is_the_slowest_rate_when_the_fast_rates_are_very_fast(small):
+    """D2 = 100 puts the fast diffusion rates at ~1e3/s: with the Cayley shift at 1 they crowd μ = −1 more
+    closely than the slow rates crowd μ = 1, and ARPACK's largest |μ| were fast modes (−1.6e3 returned for a
+    slowest rate of −0.013 on a 120-compartment cell). The check must still return the dense value."""
+    mesh, _ = small
+    P = RopParams(D2=100.0)
+    sol = solve_rop(mesh, 1.3, P, solver="rodas4")
+    system = rop_system(mesh, 1.3, P)
+    dense = max_growth(system, (sol.Ra, sol.Ri))
+    arnoldi = max_growth(system, (sol.Ra, sol.Ri), method="arnoldi")
+    assert dense < 0 and abs(arnoldi - dense) <= 1e-8 * abs(dense), (dense, arnoldi)
+    assert sol.polished and abs(sol.max_growth - dense) <= 1e-8 * abs(dense)

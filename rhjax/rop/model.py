@@ -248,7 +248,8 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
     `Re λ < 0` into the unit disc and `Re λ > 0` outside it, so its largest-modulus eigenvalues always
     include an unstable one if there is one (the sign is exact), and with σ between the slow (≈ 1e-3/s) and
     fast (≈ 45/s) rates they are the slowest modes, whose largest real part is returned (equal to the dense
-    value to ~1e-9 relative on Fig 2A, tests/test_rop_rosenbrock.py); ≈ 0.1 s at N = 286.
+    value to ~1e-9 relative on Fig 2A, tests/test_rop_rosenbrock.py); ≈ 0.1 s at N = 286. When the fast rates
+    are so fast that they come out on top instead (D2 = 100: ≈ 1.6e3/s), σ moves up and ARPACK runs again.
     """
     if method == "dense":
         return float(np.linalg.eigvals(np.asarray(rop_jacobian(system, y))).real.max())
@@ -257,11 +258,24 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
     # sparse throughout (the exact Jacobian values on their pattern, a sparse LU): ARPACK may need thousands
     # of products when slow modes cluster near μ = 1, and dense ones cost O(N²) each (19 s at N = 1000)
     rows, cols = rop_jacobian_pattern(system.lap)
-    n, sigma = 2 * system.lap.n, 1.0
+    n = 2 * system.lap.n
     J = scipy.sparse.csc_matrix((np.asarray(RopJacobianValues()(0.0, y, system)), (rows, cols)), shape=(n, n))
-    lu = scipy.sparse.linalg.splu((sigma * scipy.sparse.identity(n, format="csc") - J).tocsc())
-    op = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v: lu.solve(sigma * v + J @ v), dtype=float)
-    # ncv 40: 2.4x fewer products than 20 at N = 1000 (2,593 vs 6,264), the same value to 3e-10
-    mu = scipy.sparse.linalg.eigs(op, k=4, which="LM", tol=1e-10, ncv=min(40, n - 1), v0=np.ones(n),
-                                  return_eigenvectors=False)
-    return float((sigma * (mu - 1) / (mu + 1)).real.max())
+    eye = scipy.sparse.identity(n, format="csc")
+    sigma = 1.0
+    for _ in range(4):
+        lu = scipy.sparse.linalg.splu((sigma * eye - J).tocsc())
+        op = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v, lu=lu, s=sigma: lu.solve(s * v + J @ v),
+                                                dtype=float)
+        # ncv 40: 2.4x fewer products than 20 at N = 1000 (2,593 vs 6,264), the same value to 3e-10
+        mu = scipy.sparse.linalg.eigs(op, k=4, which="LM", tol=1e-10, ncv=min(40, n - 1), v0=np.ones(n),
+                                      return_eigenvectors=False)
+        lam = sigma * (mu - 1) / (mu + 1)
+        top = float(lam.real.max())
+        # A fast mode (Re λ < −σ) among the largest |μ| means the fast rates crowd μ = −1 more closely than
+        # the slow ones crowd μ = 1 (e.g. D2 = 100: λ ≈ −1.6e3 at |μ| = 0.9988 against the slowest −0.013 at
+        # 0.974): the sign is still exact, the value is not the slowest rate. Move σ to the geometric mean of
+        # σ and that rate, which puts the slow modes nearer μ = 1 than the fast ones, and look again.
+        if top >= 0 or top > -sigma:
+            break
+        sigma = float(np.sqrt(sigma * -top))
+    return top

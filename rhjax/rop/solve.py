@@ -20,7 +20,9 @@ relative, see tests/test_rop.py).
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import diffrax
 import equinox as eqx
@@ -68,7 +70,10 @@ class RopSolution(eqx.Module):
 
 
 SOLVERS = ("rk4", "etdrk4", "rodas4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno5")
-RODAS4_RTOL = 1e-4  # lands on the fine-RK4 equilibrium on fig2a-d (tests/test_rop_rosenbrock.py)
+# Lands on the fine-RK4 equilibrium on fig2a–d (‖ΔRa‖/‖Ra‖ ≤ 3e-14, tests/test_rop_fast.py, slow) and on the
+# rtol-1e-6 one on the ROP hard cases (many peaks, D2 = 0.01, D2 = 100: ≤ 4e-12), as 1e-4 and 1e-5 do, in
+# 36 % fewer steps than 1e-4 (benchmarks/README.md §1c).
+RODAS4_RTOL = 1e-3
 _ROP = "the ROP system (D2·λ_max(−Δ) + reaction)"
 
 
@@ -122,7 +127,7 @@ def solve_rop(
     - `dt`: RK4 step; default 0.8× the stability limit `2.785/λ` with λ from `rop_lambda_max` at
       `y0`; a larger step raises `StabilityError`. For adaptive solvers (`etdrk4` included): the
       initial step (default `2.785/λ`; `rodas4`: diffrax's initial-step heuristic).
-    - `rtol`, `atol`: adaptive step-size tolerances; `rtol=None`: `RODAS4_RTOL` (1e-4) for `rodas4`, else
+    - `rtol`, `atol`: adaptive step-size tolerances; `rtol=None`: `RODAS4_RTOL` (1e-3) for `rodas4`, else
       1e-6 (`etdrk4`, `rodas4`: RMS norm; for `etdrk4` 1e-6 follows the RK4
       trajectory into the same basin on every Fig 2 scene, tests/test_rop_fast.py; looser steps sit at
       the reaction's stability edge and the residual stalls).
@@ -409,6 +414,13 @@ def _rodas4_batch(base, linear, params, auxin, y0, dt, rtol, atol, steady_tol, t
         base, linear, params, auxin, y0, dt, rtol, atol, steady_tol, t_max, max_steps)
 
 
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
 def solve_rop_batch(
     mesh: CellMesh,
     auxin,
@@ -423,12 +435,18 @@ def solve_rop_batch(
     t_max: float = 2e5,
     max_steps: int = 100_000,
     stability: bool = False,
+    chunk: int | None = None,
+    threads: int | None = None,
 ) -> RopBatch:
     """Solve Eqs 2–3 to equilibrium for a batch of parameter sets, auxin fields and initial states at once.
 
-    One `jax.vmap` of the Rodas4 path (`solve_rop(solver="rodas4", polish=False)`: adaptive L-stable steps
+    A `jax.vmap` of the Rodas4 path (`solve_rop(solver="rodas4", polish=False)`: adaptive L-stable steps
     straight to `steady_tol`, which they reach as Newton-like steps); each member equals that single solve to
-    round-off (tests/test_rop_batch.py). One compile per mesh and batch size.
+    round-off (tests/test_rop_batch.py). The batch runs as chunks of `chunk` members (the last one padded with
+    copies of the first member, discarded), `threads` chunks at a time: a compiled XLA program runs on the
+    thread that calls it and releases the GIL, so chunks in threads use every core, and a vmapped chunk takes
+    as many steps as its slowest member, so smaller chunks waste fewer steps. One compile per mesh and chunk
+    size.
 
     **Main arguments:**
 
@@ -443,6 +461,9 @@ def solve_rop_batch(
       auxin) with seed `seeds[k]` (default `0` for every member) and `noise`.
     - `rtol`, `atol`, `steady_tol`, `t_max`, `max_steps`: as in `solve_rop` (all traced but `max_steps`).
     - `stability`: compute every member's `max_growth(method="arnoldi")` on the host afterwards.
+    - `chunk`: members per vmapped chunk (default `⌈B / threads⌉`, at most 4: on fig2a 16 members took 1.3 s in
+      chunks of 4, 1.9 s in chunks of 2, 2.5 s in chunks of 8, two threads); `threads`: chunks run at once
+      (default: the cores this process may use, `os.sched_getaffinity`).
 
     **Returns:** a `RopBatch`.
     """
@@ -470,8 +491,25 @@ def solve_rop_batch(
         y0 = tuple(_batched(u, b, (n,)) for u in y0)
     base = rop_system(mesh, jnp.ones(n), RopParams())
     num = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  (arrays: new values compile nothing)
-    y, t, res, steps = _rodas4_batch(base, rop_linear_solver(base.lap), P, A, y0, None, num(rtol), num(atol),
-                                     num(steady_tol), num(t_max), max_steps)
+    threads = check_int("threads", threads, 1) if threads is not None else _cores()
+    chunk = check_int("chunk", chunk, 1) if chunk is not None else min(4, -(-b // threads))
+    linear, scalars = rop_linear_solver(base.lap), (num(rtol), num(atol), num(steady_tol), num(t_max))
+    starts = list(range(0, b, chunk))
+
+    def run(k0):  # members k0 … k0 + chunk − 1, padded with member 0
+        ks = np.arange(k0, k0 + chunk)
+        idx = np.where(ks < b, ks, 0)
+        take = lambda v: v[idx]  # noqa: E731
+        return _rodas4_batch(base, linear, jax.tree_util.tree_map(take, P), A[idx], tuple(map(take, y0)), None,
+                             *scalars, max_steps)
+
+    if threads > 1 and len(starts) > 1:
+        with ThreadPoolExecutor(max_workers=threads) as pool:
+            parts = list(pool.map(run, starts))
+    else:
+        parts = [run(k0) for k0 in starts]
+    cat = lambda *xs: jnp.concatenate(xs)[:b]  # noqa: E731
+    y, t, res, steps = jax.tree_util.tree_map(cat, *parts)
     growth = jnp.full((b,), jnp.nan)
     if stability:
         growth = jnp.asarray([max_growth(RopSystem(base.lap, A[k], base.boundary,

@@ -37,7 +37,7 @@ ROP_SETTINGS: dict[str, ParamSpec] = {
     "solver": ParamSpec("rodas4", "", "ROP integrator (rodas4: L-stable Rosenbrock, no step limit; rk4: the "
                         "paper's explicit method)", choices=ROP_SOLVERS),
     "dt": ParamSpec(0.0, "s", "RK4 step (0 = automatic, a safe fraction of the stability limit)", **_NONNEG),
-    "rtol": ParamSpec(0.0, "1", "relative tolerance of adaptive solvers (0 = the solver's default: 1e-4 for "
+    "rtol": ParamSpec(0.0, "1", "relative tolerance of adaptive solvers (0 = the solver's default: 1e-3 for "
                       "rodas4, 1e-6 otherwise)", lo=0.0, hi=1e-1),
     "steady_tol": ParamSpec(1e-8, "1/s", "steady state when max|dy/dt| / max|y| falls below this", lo=1e-14, hi=1e-2),
     "t_max": ParamSpec(2.0e5, "s", "give up (and say so) if no steady state by this time", **_POS),
