@@ -38,6 +38,7 @@ from .rosenbrock import BandedLU as BandedLU
 from .rosenbrock import DenseLU as DenseLU
 from .rosenbrock import Rodas4 as Rodas4
 from .solve import RODAS4_RTOL as RODAS4_RTOL
+from .solve import RODAS4_RTOL_UNPOLISHED as RODAS4_RTOL_UNPOLISHED
 from .solve import SOLVERS as SOLVERS
 from .solve import RopBatch as RopBatch
 from .solve import RopSolution as RopSolution

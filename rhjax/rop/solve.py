@@ -40,7 +40,7 @@ from .rosenbrock import BandedLU, DenseLU, Rodas4
 from .transport import Laplacian
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
 
-__all__ = ["RODAS4_RTOL", "SOLVERS", "RopBatch", "RopSolution", "SteadyState", "newton_polish",
+__all__ = ["RODAS4_RTOL", "RODAS4_RTOL_UNPOLISHED", "SOLVERS", "RopBatch", "RopSolution", "SteadyState", "newton_polish",
            "rop_linear_solver", "rop_steady_state_newton", "solve_rop", "solve_rop_batch"]
 
 
@@ -74,6 +74,9 @@ SOLVERS = ("rk4", "etdrk4", "rodas4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno
 # rtol-1e-6 one on the ROP hard cases (many peaks, D2 = 0.01, D2 = 100: ≤ 4e-12), as 1e-4 and 1e-5 do, in
 # 36 % fewer steps than 1e-4 (benchmarks/README.md §1c).
 RODAS4_RTOL = 1e-3
+# Without the polish (`solve_rop_batch`, `polish=False`) the steps themselves must reach residual 1e-10: at
+# rtol 1e-3 26 of 64 fig2a members stalled near 6e-11 until t_max; at 1e-4 all 64 converge.
+RODAS4_RTOL_UNPOLISHED = 1e-4
 _ROP = "the ROP system (D2·λ_max(−Δ) + reaction)"
 
 
@@ -127,10 +130,10 @@ def solve_rop(
     - `dt`: RK4 step; default 0.8× the stability limit `2.785/λ` with λ from `rop_lambda_max` at
       `y0`; a larger step raises `StabilityError`. For adaptive solvers (`etdrk4` included): the
       initial step (default `2.785/λ`; `rodas4`: diffrax's initial-step heuristic).
-    - `rtol`, `atol`: adaptive step-size tolerances; `rtol=None`: `RODAS4_RTOL` (1e-3) for `rodas4`, else
-      1e-6 (`etdrk4`, `rodas4`: RMS norm; for `etdrk4` 1e-6 follows the RK4
-      trajectory into the same basin on every Fig 2 scene, tests/test_rop_fast.py; looser steps sit at
-      the reaction's stability edge and the residual stalls).
+    - `rtol`, `atol`: adaptive step-size tolerances; `rtol=None`: `RODAS4_RTOL` (1e-3) for `rodas4`
+      (`RODAS4_RTOL_UNPOLISHED`, 1e-4, with `polish=False`), else 1e-6 (`etdrk4`, `rodas4`: RMS norm; for
+      `etdrk4` 1e-6 follows the RK4 trajectory into the same basin on every Fig 2 scene,
+      tests/test_rop_fast.py; looser steps sit at the reaction's stability edge and the residual stalls).
     - `steady_tol`: equilibrium when the relative residual (module docstring) is ≤ this.
     - `t_max`: give up at this time; `max_steps`: step cap for diffrax solvers.
     - `y0`: initial `(Ra, Ri)`; default `initial_state(mesh, auxin, params, seed=seed, noise=noise)`.
@@ -170,7 +173,7 @@ def solve_rop(
     # the explicit step bound (a dense eigenvalue problem of the Laplacian): Rodas4 has no step limit
     lam = None if solver == "rodas4" else rop_lambda_max(system, y0)
     if rtol is None:
-        rtol = RODAS4_RTOL if solver == "rodas4" else 1e-6
+        rtol = (RODAS4_RTOL if polish else RODAS4_RTOL_UNPOLISHED) if solver == "rodas4" else 1e-6
     # a Partial (a pytree: static function, traced `system`) so that the jitted loops are compiled
     # once per mesh size, not once per call as a fresh closure would be
     f = jax.tree_util.Partial(_field_of_state, system)
@@ -429,7 +432,7 @@ def solve_rop_batch(
     y0=None,
     seeds=None,
     noise: float = 0.01,
-    rtol: float = RODAS4_RTOL,
+    rtol: float = RODAS4_RTOL_UNPOLISHED,
     atol: float = 1e-9,
     steady_tol: float = 1e-10,
     t_max: float = 2e5,
