@@ -17,11 +17,13 @@ install: $(BIN)/rhjax
 demo: install        ## regenerate the paper's results into out/ (figures, HDF5, report.md)
 	$(BIN)/rhjax reproduce --out out
 
+# test files spread over the cores (pytest-xdist; a file's tests stay on one worker, so module fixtures are
+# built once): 2 workers on the 2-core CI box took 10:28 against 15:13 serial
 test: install        ## the default test tier (what CI runs)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile
 
 test-slow: install   ## long verification and hard-case checks
-	$(BIN)/python -m pytest -q -m slow
+	$(BIN)/python -m pytest -q -m slow -n auto --maxprocesses 4 --dist loadfile
 
 graph:               ## the import graph of rhjax/ (levels, edges; fails on a cycle), from the code
 	$(PYTHON) tools/import_graph.py
