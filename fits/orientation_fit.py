@@ -53,9 +53,9 @@ import optax
 
 from rhjax.errors import ConvergenceError, ParameterError
 from rhjax.shell import tangent_stress
-from rhjax.wall import WallModel, wall_model
+from rhjax.wall import WallModel, WallParams, wall_model
 
-__all__ = ["FIT_NAMES", "Pixels", "error_bars", "field", "fit_adam", "fit_lm", "jacobian", "misfit", "orientation",
+__all__ = ["FIT_NAMES", "ModulusMap", "PatchFit", "Pixels", "error_bars", "field", "fit_adam", "fit_lm", "jacobian", "misfit", "orientation",
            "pixels", "residuals", "synthetic", "take", "theta_of"]
 
 FIT_NAMES = ("E_ratio", "P_ratio", "radius")
@@ -106,11 +106,45 @@ def theta_of(model: WallModel, z, base=None):
     return base.replace(E_ratio=jnp.exp(z[0]), P_ratio=jnp.exp(z[1]), radius=jnp.exp(z[2]))
 
 
-def orientation(model: WallModel, pix: Pixels, theta, u0=None):
-    """`(q (n, 2), (u*, info))`: the blurred nematic stress tensor at the pixels (pure, differentiable)."""
+class PatchFit(eqx.Module):
+    """What a fit varies: `z = log(E_ratio, P_ratio, R)` of the patch (the default of every fit here).
+    `__call__(model, z) -> (theta, log_modulus)` as `orientation` takes them."""
+
+    def __call__(self, model: WallModel, z):
+        return theta_of(model, z), None
+
+    def valid(self, model: WallModel, z) -> bool:
+        try:
+            model.validate(theta_of(model, jnp.asarray(z)))
+            return True
+        except ParameterError:
+            return False
+
+
+class ModulusMap(eqx.Module):
+    """What a fit varies: a smooth modulus map `E_e = E(theta)_e · exp(Σ_k c_k φ_k(x_e))` with the loads, the
+    patch radius and the rest of `theta` known; `basis (T, K)` the values φ_k(x_e) (`fits/modulus_map.py`)."""
+
+    theta: WallParams
+    basis: jax.Array
+
+    def __call__(self, model: WallModel, c):
+        return self.theta, self.basis @ c
+
+    def valid(self, model: WallModel, c) -> bool:
+        return bool(np.all(np.isfinite(np.asarray(c))))
+
+
+def orientation(model: WallModel, pix: Pixels, theta, u0=None, log_modulus=None):
+    """`(q (n, 2), (u*, info))`: the blurred nematic stress tensor at the pixels (pure, differentiable).
+    `log_modulus (T,)`: per-element factor `exp(log_modulus)` on the modulus field of `theta` (a modulus map,
+    `fits/modulus_map.py`)."""
     system = model.system_for(theta)
-    u, info = model.equilibrium(theta, u0, system)
-    st = tangent_stress(system, model.positions(u, theta), model.shell_params(theta).material)
+    params = model.shell_params(theta)
+    if log_modulus is not None:
+        params = eqx.tree_at(lambda q: q.E, params, params.E * jnp.exp(log_modulus))
+    u, info = model.equilibrium(theta, u0, system, params)
+    st = tangent_stress(system, model.positions(u, theta), params.material)
     c11, c12, c22 = (c[pix.src] for c in st.sigma)
     comps = jnp.stack([c11 - c22, 2 * c12, c11 + c22], axis=1)  # (m, 3)
     cen = system.centroids()[pix.src]
@@ -170,15 +204,17 @@ def take(pix: Pixels, idx) -> Pixels:
 
 
 @eqx.filter_jit
-def _field_program(model, pix, z, u0):
-    q, (u, info) = orientation(model, pix, theta_of(model, z), u0)
+def _field_program(model, param, pix, z, u0):
+    theta, log_modulus = param(model, z)
+    q, (u, info) = orientation(model, pix, theta, u0, log_modulus)
     return q, u, info
 
 
 @eqx.filter_jit
-def _jacobian_program(model, pix, z, angle, mask, u0):
+def _jacobian_program(model, param, pix, z, angle, mask, u0):
     def f(z):
-        q, (u, info) = orientation(model, pix, theta_of(model, z), u0)
+        theta, log_modulus = param(model, z)
+        q, (u, info) = orientation(model, pix, theta, u0, log_modulus)
         r, w = residuals(q, angle, mask)
         return r, (r, w, u, info)
 
@@ -187,93 +223,92 @@ def _jacobian_program(model, pix, z, angle, mask, u0):
 
 
 @eqx.filter_jit
-def _misfit_program(model, pix, z, angle, mask, u0):
+def _misfit_program(model, param, pix, z, angle, mask, u0):
     def f(z):
-        q, (u, info) = orientation(model, pix, theta_of(model, z), u0)
+        theta, log_modulus = param(model, z)
+        q, (u, info) = orientation(model, pix, theta, u0, log_modulus)
         return misfit(q, angle, mask), (u, info)
 
     return jax.value_and_grad(f, has_aux=True)(z)
 
 
-def _start(model, z, u0):
-    """A converged start for the differentiable programs: the checked host solve (continuation fallback)."""
-    u, _ = model.solve(model.validate(theta_of(model, jnp.asarray(z))), u0)
+def _start(model, z, u0, param=PatchFit()):
+    """A converged start for the differentiable programs: the checked host solve (continuation fallback) of
+    `param`'s theta (without a modulus map: its Newton starts from there)."""
+    u, _ = model.solve(model.validate(param(model, jnp.asarray(z))[0]), u0)
     return u
 
 
-def _run(program, model, *args, u0, info_of):
-    """`program(model, *args, u0)` (args[1] = z); if its Newton fails, again from the checked host solve."""
+def _run(program, model, param, *args, u0, info_of):
+    """`program(model, param, *args, u0)` (args[1] = z); if its Newton fails, again from the checked host solve."""
     args = tuple(a if isinstance(a, Pixels) else jnp.asarray(a) for a in args)
-    out = program(model, *args, u0)
+    out = program(model, param, *args, u0)
     if not bool(info_of(out).converged):
-        out = program(model, *args, _start(model, args[1], u0))
+        out = program(model, param, *args, _start(model, args[1], u0, param))
         if not bool(info_of(out).converged):
             raise ConvergenceError("shell Newton failed inside the fit program")
     return out
 
 
-def field(model, pix, z, u0=None):
+def field(model, pix, z, u0=None, param=PatchFit()):
     """Host: `(q (n, 2), u*)` at z."""
-    u0 = _start(model, z, None) if u0 is None else u0
-    q, u, _ = _run(_field_program, model, pix, z, u0=u0, info_of=lambda o: o[2])
+    u0 = _start(model, z, None, param) if u0 is None else u0
+    q, u, _ = _run(_field_program, model, param, pix, z, u0=u0, info_of=lambda o: o[2])
     return q, u
 
 
-def jacobian(model, pix, z, angle, mask, u0=None):
-    """Host: `(r, J (n, 3), w, u*)` at z (J = ∂r/∂ log(E_ratio, P_ratio, R), reverse mode through the adjoint)."""
-    u0 = _start(model, z, None) if u0 is None else u0
-    r, J, w, u, _ = _run(_jacobian_program, model, pix, z, angle, mask, u0=u0, info_of=lambda o: o[4])
+def jacobian(model, pix, z, angle, mask, u0=None, param=PatchFit()):
+    """Host: `(r, J (n, p), w, u*)` at z (J = ∂r/∂z, e.g. z = log(E_ratio, P_ratio, R); reverse mode through the
+    adjoint)."""
+    u0 = _start(model, z, None, param) if u0 is None else u0
+    r, J, w, u, _ = _run(_jacobian_program, model, param, pix, z, angle, mask, u0=u0, info_of=lambda o: o[4])
     return np.asarray(r), np.asarray(J), np.asarray(w), u
-
-
-def _valid(model, z) -> bool:
-    try:
-        model.validate(theta_of(model, jnp.asarray(z)))
-        return True
-    except ParameterError:
-        return False
 
 
 # ------------------------------------------------------------------------------------- optimisers
 
 
 def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: int = 40, se_tol: float = 0.05,
-           lam0: float = 1e-2):
+           lam0: float = 1e-2, param=PatchFit(), prior: float = 0.0):
     """Levenberg–Marquardt on the residuals, weights re-frozen at every accepted point (IRLS; host loop).
 
-    Step `(JᵀJ + λ diag JᵀJ) δ = −Jᵀr` with the exact J (`jacobian`: reverse mode through the adjoint);
-    accepted when Σr² with the weights of the current point decreases (λ / 3, new J), else λ × 4; a step
-    leaving the model's valid range (the radius morph) is rejected. Converged when the Gauss–Newton step is
-    below `se_tol` × its own standard errors (at the jitter `jitter_deg`): the re-weighting makes the
-    iteration linear (rate ~0.45 measured), so the last digits cost many Jacobians and move the fit by a
-    negligible fraction of its error bar. Only present pixels (`mask` > 0) are used.
+    Step `(H + λ diag H) δ = −(Jᵀr + α z)`, `H = JᵀJ + α I`, with the exact J (`jacobian`: reverse mode through
+    the adjoint) and the ridge prior `α = prior` (`α Σ z²` added to the misfit: 0 for the patch fit, > 0 for a
+    modulus map with more coefficients than the orientations determine); accepted when the penalised Σr² with
+    the weights of the current point decreases (λ / 3, new J), else λ × 4; a step leaving `param`'s valid
+    range (the radius morph) is rejected. Converged when the Gauss–Newton step is below `se_tol` × its own
+    standard errors (at the jitter `jitter_deg`): the re-weighting makes the iteration linear (rate ~0.45
+    measured), so the last digits cost many Jacobians and move the fit by a negligible fraction of its error
+    bar. Only present pixels (`mask` > 0) are used. `param`: what z is (`PatchFit`, `ModulusMap`).
 
-    Returns a dict with `z`, `misfit` (Σ w (1 − cos 2Δ)), `iterations` (trial points), `jacobian_evals`,
-    `history` (z, misfit per accepted step) and `r`, `J`, `w` (all pixels, zero rows where missing) at the optimum.
+    Returns a dict with `z`, `misfit` (Σ w (1 − cos 2Δ), without the prior), `iterations` (trial points),
+    `jacobian_evals`, `history` (z, misfit per accepted step) and `r`, `J`, `w` (all pixels, zero rows where
+    missing) at the optimum.
     """
     keep = np.flatnonzero(np.asarray(mask) > 0)
     pk, ak, mk = take(pix, keep), np.asarray(angle)[keep], np.ones(keep.size)
     z = np.asarray(z0, float)
-    r, J, w, u = jacobian(model, pk, z, ak, mk, _start(model, z, None))
+    eye = prior * np.eye(z.size)
+    r, J, w, u = jacobian(model, pk, z, ak, mk, _start(model, z, None, param), param)
     lam, hist, nj, it, fresh = lam0, [(*z, float(r @ r))], 1, 0, True
     while it < max_iter:
-        A, g = J.T @ J, J.T @ r
+        A, g = J.T @ J + eye, J.T @ r + prior * z
         if fresh:
-            se = error_bars(J, r, w, mk, jitter_deg)["se"]
+            se = error_bars(J, r, w, mk, jitter_deg, prior)["se"]
             if np.max(np.abs(np.linalg.solve(A, -g)) / se) < se_tol:
                 break
         fresh = False
         it += 1
         dz = np.linalg.solve(A + lam * np.diag(np.diag(A)), -g)
         zn = z + dz
-        if not _valid(model, zn):
+        if not param.valid(model, zn):
             lam *= 4
             continue
-        qn, un = field(model, pk, zn, u)
+        qn, un = field(model, pk, zn, u, param)
         rn = np.asarray(residuals(qn, ak, mk, w)[0])
-        if float(rn @ rn) < float(r @ r):
+        if float(rn @ rn + prior * zn @ zn) < float(r @ r + prior * z @ z):
             z, lam, fresh = zn, max(lam / 3, 1e-7), True
-            r, J, w, u = jacobian(model, pk, z, ak, mk, un)
+            r, J, w, u = jacobian(model, pk, z, ak, mk, un, param)
             nj += 1
             hist.append((*z, float(r @ r)))
         else:
@@ -289,47 +324,49 @@ def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: i
             "u": u, **out}
 
 
-def fit_adam(model, pix, angle, mask, z0, *, steps: int = 200, lr: float = 0.03):
+def fit_adam(model, pix, angle, mask, z0, *, steps: int = 200, lr: float = 0.03, param=PatchFit()):
     """optax Adam on `misfit` in log space (pure init/update loop, Newton warm-started from the last step).
     Returns a dict with `z`, `misfit`, `history` (z, misfit per step)."""
     keep = np.flatnonzero(np.asarray(mask) > 0)
     pk, ak, mk = take(pix, keep), np.asarray(angle)[keep], np.ones(keep.size)
     z = jnp.asarray(z0, float)
-    u = _start(model, z, None)
+    u = _start(model, z, None, param)
     opt = optax.adam(lr)
     state = opt.init(z)
     hist = []
     for _ in range(steps):
-        (L, (u, info)), g = _run(_misfit_program, model, pk, z, ak, mk, u0=u, info_of=lambda o: o[0][1][1])
+        (L, (u, info)), g = _run(_misfit_program, model, param, pk, z, ak, mk, u0=u, info_of=lambda o: o[0][1][1])
         hist.append((*np.asarray(z), float(L)))
         upd, state = opt.update(g, state)
         zn = optax.apply_updates(z, upd)
-        z = zn if _valid(model, zn) else z  # a step out of the morph range is dropped (rare: small lr)
+        z = zn if param.valid(model, zn) else z  # a step out of the morph range is dropped (rare: small lr)
     return {"z": np.asarray(z), "misfit": hist[-1][-1], "history": np.array(hist)}
 
 
 # ------------------------------------------------------------------------------------- error bars
 
 
-def error_bars(J, r, w, mask, jitter_deg: float) -> dict:
+def error_bars(J, r, w, mask, jitter_deg: float, prior: float = 0.0) -> dict:
     """Host: standard errors (log space) and correlations of the fit from the Jacobian (module docstring).
 
     Returns `cov`, `se` (known jitter), `se_hat` (jitter estimated from `r`), `jitter_hat_deg`, `corr`,
-    `crb` (Cramér–Rao SEs), `eigvals`, `eigvecs` of JᵀJ (ascending; column 0 the near-degenerate direction).
+    `crb` (Cramér–Rao SEs; NaN with a prior), `eigvals`, `eigvecs` of JᵀJ (ascending; column 0 the
+    near-degenerate direction). `prior`: the ridge α of `fit_lm` (`H = JᵀJ + α I` in the sandwich: the
+    spread of the penalised estimator over noise, not a Bayesian posterior).
     """
     J, r, w, mask = (np.asarray(a, float) for a in (J, r, w, mask))
     s = np.deg2rad(jitter_deg)
     v = (1 - np.exp(-2 * s * s)) / 2
-    A = J.T @ J
+    A = J.T @ J + prior * np.eye(J.shape[1])
     Ai = np.linalg.inv(A)
     B = J.T @ ((2 * w * mask)[:, None] * J)
     cov = v * Ai @ B @ Ai
     n, p = mask.sum(), J.shape[1]
-    v_hat = float(r @ r) / float(np.sum(2 * w * mask)) * n / (n - p)
+    v_hat = float(r @ r) / float(np.sum(2 * w * mask)) * n / max(n - p, 1)
     se = np.sqrt(np.diag(cov))
     G = J / np.sqrt(2 * np.where(mask > 0, w, 1.0))[:, None]
-    crb = np.sqrt(np.diag(np.linalg.inv(G.T @ G / (s * s))))
-    ev, V = np.linalg.eigh(A)
+    crb = np.sqrt(np.diag(np.linalg.inv(G.T @ G / (s * s)))) if prior == 0 else np.full(J.shape[1], np.nan)
+    ev, V = np.linalg.eigh(J.T @ J)
     V = V * np.sign(V[1:2, :] + 1e-300)  # sign convention: P_ratio component ≥ 0
     return {"cov": cov, "se": se, "se_hat": se * np.sqrt(v_hat / v),
             "jitter_hat_deg": float(np.rad2deg(np.sqrt(-0.5 * np.log(max(1 - 2 * v_hat, 1e-300))))),

@@ -41,3 +41,13 @@ def test_inverse_stress_quick(tmp_path):
     r = _run("inverse_stress", tmp_path)
     assert max(r["rel_error"]) < 0.05
     assert r["loss"] < 1.1 * r["noise_floor"]
+
+
+@pytest.mark.slow
+def test_modulus_map_quick(tmp_path):
+    r = _run("modulus_map", tmp_path)
+    assert r["centre_fit"] < -3 * r["centre_se"] and abs(r["centre_fit"] - r["centre_truth"]) <= 2 * r["centre_se"]
+    import h5py
+
+    with h5py.File(tmp_path / "modulus_map.h5") as f:
+        assert f.attrs["kind"] == "fit_modulus_map" and f["log_modulus"].shape == f["log_modulus_truth"].shape

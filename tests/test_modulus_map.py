@@ -1,0 +1,64 @@
+"""The modulus-map fit (fits/modulus_map.py): a smooth log-modulus field recovered from a jittered, partly missing
+microtubule-orientation field around the sharp soft patch of the orientation fit (E 0.7; P 2.0 and R 2.5 µm
+known), with pointwise error bars, on the coarse wall (`wall_model(h=4)`)."""
+
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "fits"))
+
+import modulus_map as mm  # noqa: E402
+import orientation_fit as of  # noqa: E402
+
+from rhjax.wall import wall_model  # noqa: E402
+
+TRUTH = (0.7, 2.0, 2.5)
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    model = wall_model(h=4)
+    pix = of.pixels(model)
+    theta = of.theta_of(model, jnp.log(jnp.asarray(TRUTH)))
+    Phi, _ = mm.bump_basis(model, model.R0)
+    c_star, log_true = mm.projected_truth(model, theta, Phi)
+    q = of.true_field(model, pix, TRUTH)
+    angle, mask = of.synthetic(q, pix, np.random.default_rng(1), jitter_deg=10.0, sector_start=0.25 * np.pi)
+    fit = mm.fit_map(model, pix, angle, mask, theta, Phi)
+    return model, pix, theta, Phi, angle, mask, fit, mm.summarise(model, fit, log_true, c_star, Phi, model.R0)
+
+
+def test_soft_patch_recovered_within_its_error_bars(fitted):
+    """The map is significantly soft at the patch centre and equal to the truth there within 2 SE; the ring
+    1.5R–3R is the wall's modulus within 2 SE; the residuals give back the jitter."""
+    *_, s = fitted
+    print(s)
+    assert s["coefficients"] == 29 and s["jacobian_evals"] >= 2  # the fit moved
+    assert s["centre_fit"] < -3 * s["centre_se"]  # soft, detected
+    assert abs(s["centre_fit"] - s["centre_truth"]) <= 2 * s["centre_se"]
+    assert s["patch_mean_fit"] < -0.1  # the patch as a whole is soft (smoothed by the basis and the prior)
+    assert abs(s["ring_mean_fit"]) <= 2 * s["ring_mean_se"]
+    assert 7.5 < s["jitter_hat_deg"] < 12.5
+
+
+def test_map_jacobian_equals_finite_differences(fitted):
+    """∂r/∂c through the implicit adjoint equals central differences of the residuals (weights frozen), for the
+    bump at the patch centre and one in the ring."""
+    model, pix, theta, Phi, angle, mask, fit, _ = fitted
+    param = of.ModulusMap(theta.replace(E_ratio=jnp.asarray(1.0)), jnp.asarray(Phi))
+    z = fit["z"]
+    r, J, w, u = of.jacobian(model, pix, z, angle, mask, fit["u"], param)
+    cen = np.asarray(model.mesh.patch_center)
+    _, centres = mm.bump_basis(model, model.R0)
+    d = np.hypot(*(centres - cen).T)
+    for k in (int(np.argmin(d)), int(np.argmin(np.abs(d - 2 * model.R0)))):
+        e = np.zeros_like(z)
+        e[k] = 1e-5
+        rp = np.asarray(of.residuals(of.field(model, pix, z + e, u, param)[0], angle, mask, w)[0])
+        rm = np.asarray(of.residuals(of.field(model, pix, z - e, u, param)[0], angle, mask, w)[0])
+        fd = (rp - rm) / 2e-5
+        assert np.linalg.norm(fd - J[:, k]) <= 1e-5 * np.linalg.norm(J[:, k]), (k, np.linalg.norm(fd - J[:, k]))
