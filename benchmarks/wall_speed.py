@@ -8,9 +8,15 @@ Each version runs in its own process (`--worker`, PYTHONPATH pointing at its tre
 - warm fig3b equilibrium (`solve_shell`, soft patch) and Newton steps;
 - warm `alignment_value` and `alignment_and_grad` of the differentiable wall (ratio);
 - this checkout only: one tangent assembly, one factorisation with each solver, Newton total / (steps × one
-  factorisation), and a vmapped batch of B points against B sequential solves.
+  factorisation).
+
+`--batch B` instead (this checkout only): a vmapped batch of B wall points (`rhjax.scan.batched` of
+`shell_point_fn`: E ratio 0.7, P ratio 1.2…2.4) against the same B points one at a time, in one process with one
+CPU device and in one with two (`--xla_force_host_platform_device_count=2`: the batch split over both by
+`jax.sharding`); results/wall_batch[_quick].json.
 
     python benchmarks/wall_speed.py [--quick] [--baseline /tmp/before] [--previous /tmp/prev]
+    python benchmarks/wall_speed.py --batch 8 [--quick]
 
 `--quick`: h = 4 (834 dofs); default h = 1 (the paper mesh, 7,281 dofs). Results: benchmarks/results/wall_speed[_quick].json.
 """
@@ -91,6 +97,54 @@ def worker(h: float, batch: int) -> dict:
     return out
 
 
+def batch_worker(h: float, b: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from rhjax.scan import batched
+    from rhjax.wall import shell_point_fn, wall_model
+
+    point = shell_point_fn(wall_model(h=h))
+    pts = {"E_ratio": jnp.full(b, 0.7), "P_ratio": jnp.linspace(1.2, 2.4, b)}
+    many, one = batched(point), batched(point, shard=False)
+    t = time.perf_counter()
+    jax.block_until_ready(many(pts))
+    first = time.perf_counter() - t
+    t = time.perf_counter()
+    res = jax.block_until_ready(many(pts))
+    t_batch = time.perf_counter() - t
+    jax.block_until_ready(one({k: v[:1] for k, v in pts.items()}))  # compile
+    t = time.perf_counter()
+    singles = [jax.block_until_ready(one({k: v[i:i + 1] for k, v in pts.items()})) for i in range(b)]
+    t_seq = time.perf_counter() - t
+    a_seq = np.array([float(s["alignment"][0]) for s in singles])
+    return {"devices": jax.device_count(), "points": b, "batch_s": t_batch, "batch_first_call_s": first,
+            "sequential_s": t_seq, "throughput_ratio": t_seq / t_batch,
+            "max_alignment_diff": float(np.max(np.abs(np.asarray(res["alignment"]) - a_seq))),
+            "iterations": np.asarray(res["iterations"]).astype(int).tolist(),
+            "converged": int(np.sum(np.asarray(res["converged"])))}
+
+
+def _batches(h: float, b: int, quick: bool) -> None:
+    sys.path.insert(0, str(HERE))
+    from _common import machine  # noqa: PLC0415
+
+    out = {"machine": machine(), "h": h, "runs": []}
+    for devices in (1, 2):
+        env = dict(os.environ, PYTHONPATH=str(REPO), XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--batch-worker", str(b)] + (["--quick"] if quick else [])
+        p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd="/tmp")
+        line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+        if not line:
+            raise SystemExit(f"batch worker ({devices} devices) failed:\n{p.stderr[-3000:]}")
+        out["runs"].append(json.loads(line[0][7:]))
+        print(json.dumps(out["runs"][-1]), flush=True)
+    out["machine_after"] = machine()
+    path = HERE / "results" / f"wall_batch{'_quick' if quick else ''}.json"
+    path.write_text(json.dumps(out, indent=1, default=str))
+
+
 def _linalg(mesh, sol, mat, ld, batch, model, theta):
     import equinox as eqx
     import jax
@@ -131,11 +185,18 @@ def main():
     ap.add_argument("--baseline", default="/tmp/before", help="checkout of the baseline commit (52b26ee)")
     ap.add_argument("--previous", default="", help="checkout of the previous main, measured in the same run")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--batch", type=int, default=0)
+    ap.add_argument("--batch", type=int, default=0, help="only the batch benchmark, with this many points")
+    ap.add_argument("--batch-worker", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     h = 4.0 if args.quick else 1.0
     if args.worker:
-        print("RESULT " + json.dumps(worker(h, args.batch)), flush=True)
+        print("RESULT " + json.dumps(worker(h, 0)), flush=True)
+        return
+    if args.batch_worker:
+        print("RESULT " + json.dumps(batch_worker(h, args.batch_worker)), flush=True)
+        return
+    if args.batch:
+        _batches(h, args.batch, args.quick)
         return
     sys.path.insert(0, str(HERE))
     from _common import machine  # noqa: PLC0415

@@ -1,8 +1,8 @@
 """Parameter scans: a grid of points evaluated in batches by one compiled function, streamed to HDF5.
 
 The batch function is `jax.vmap(point_fn)` under one `jax.jit` with the point function static, optionally
-with its batch placed split over every available device (`jax.sharding.NamedSharding` on a 1-D mesh), so
-the same code uses several CPU devices, GPUs or hosts (after `jax.distributed.initialize`). Batches are
+with its batch split over every local device (one slice per device, each run in its own thread), so the same
+code uses several CPU devices or GPUs. Batches are
 padded to one fixed size, so a point function compiles once whatever the grid, and a second scan of it
 compiles nothing.
 
@@ -18,6 +18,7 @@ import itertools
 import json
 import os
 from collections.abc import Callable, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -38,16 +39,29 @@ def _vmapped(point_fn: Callable, batch):
 def batched(point_fn: Callable, *, shard: bool = True) -> Callable:
     """The batch function of `point_fn` (dict of scalars -> dict of scalars): `jax.vmap(point_fn)`, jitted.
 
-    With `shard` and more than one device the batch is placed split over all devices and the compiled
-    program follows that placement; the batch size must then be a multiple of `jax.device_count()`
-    (`run_scan` pads to ensure it).
+    With `shard` and more than one device the batch is split into one slice per device, each slice placed on
+    its device and run by the same jitted vmap in its own thread (XLA releases the GIL while a program runs);
+    the batch size must then be a multiple of `jax.device_count()` (`run_scan` pads to ensure it). Not an
+    SPMD-sharded jit: there XLA puts a host callback (the wall's sparse solves) on device 0 only and the other
+    devices wait in a collective that never completes (the wall model on 2 CPU devices hung, then aborted).
+    One compile per device.
     """
     devices = jax.devices()
     if not shard or len(devices) == 1:
         return functools.partial(_vmapped, point_fn)
-    mesh = jax.sharding.Mesh(np.array(devices), ("batch",))
-    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-    return lambda batch: _vmapped(point_fn, jax.device_put(batch, sharding))
+    pool = ThreadPoolExecutor(max_workers=len(devices))
+
+    def run(batch):
+        n = len(devices)
+        size = len(next(iter(batch.values())))
+        if size % n:
+            raise ValueError(f"batch of {size} points: must be a multiple of the {n} devices")
+        k = size // n
+        parts = list(pool.map(lambda d: _vmapped(point_fn, jax.device_put(
+            {name: v[d * k:(d + 1) * k] for name, v in batch.items()}, devices[d])), range(n)))
+        return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *parts)
+
+    return run
 
 
 def grid_points(axes: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:

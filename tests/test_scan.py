@@ -133,15 +133,26 @@ _SHARDED = textwrap.dedent("""
     a = run_scan("s", f, axes, os.path.join(os.environ["OUTDIR"], "a.h5"), batch_size=8, shard=True, progress=False)
     b = run_scan("s", f, axes, os.path.join(os.environ["OUTDIR"], "b.h5"), batch_size=8, shard=False, progress=False)
     np.testing.assert_array_equal(a["f"], b["f"])
-    print("OK", a["f"].shape)
+    # a host callback in a `cond` inside a while loop (the wall Newton's shape; under an SPMD-sharded jit
+    # XLA put it on device 0 and the run hung): each device runs its own slice
+    def g(p):
+        def body(c):
+            x, k = c
+            cb = lambda v: jax.pure_callback(np.cos, jax.ShapeDtypeStruct((), v.dtype), v, vmap_method="expand_dims")
+            return jax.lax.cond(k % 2 == 0, cb, jnp.sin, x), k + 1
+        return {"f": jax.lax.while_loop(lambda c: c[1] < 20, body, (p["x"] * p["y"], 0))[0]}
+    c = run_scan("c", g, axes, os.path.join(os.environ["OUTDIR"], "c.h5"), batch_size=8, shard=True, progress=False)
+    d = run_scan("c", g, axes, os.path.join(os.environ["OUTDIR"], "d.h5"), batch_size=8, shard=False, progress=False)
+    np.testing.assert_allclose(c["f"], d["f"], rtol=0, atol=0)
+    print("OK", a["f"].shape, c["f"].shape)
 """)
 
 
 def test_sharded_scan_equals_unsharded_on_four_cpu_devices(tmp_path):
     env = dict(os.environ, OUTDIR=str(tmp_path))
-    proc = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True)
+    proc = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "OK (9, 5)" in proc.stdout
+    assert "OK (9, 5) (9, 5)" in proc.stdout
 
 
 def test_resume_with_another_fixed_parameter_is_refused_naming_it(tmp_path):
@@ -185,3 +196,30 @@ def test_batch_never_much_larger_than_the_grid(tmp_path):
     run_scan("toy", point, {"x": np.arange(3.0)}, tmp_path / "s.h5", batch_size=100_000, shard=False,
              progress=False, batch_fn=batch_fn)
     assert shapes == [(4,)]
+
+
+_SHARDED_WALL = textwrap.dedent("""
+    import os
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import numpy as np, jax, jax.numpy as jnp
+    import rhjax
+    from rhjax.scan import batched
+    from rhjax.wall import shell_point_fn, wall_model
+    assert jax.device_count() == 2
+    point = shell_point_fn(wall_model(h=4))
+    pts = {"E_ratio": jnp.full(4, 0.7), "P_ratio": jnp.linspace(1.2, 2.4, 4)}
+    a = batched(point)(pts)["alignment"]
+    b = batched(point, shard=False)(pts)["alignment"]
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
+    print("OK", np.asarray(a).round(6).tolist())
+""")
+
+
+@pytest.mark.slow
+def test_wall_scan_batch_split_over_two_cpu_devices():
+    """The wall point function (host sparse solves in the Newton) on 2 CPU devices equals one device. Under the
+    former SPMD-sharded jit XLA placed the callback on device 0 and the run hung in a collective, then aborted
+    (benchmarks/wall_speed.py --batch); the timeout turns a hang into a failure."""
+    proc = subprocess.run([sys.executable, "-c", _SHARDED_WALL], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "OK" in proc.stdout
