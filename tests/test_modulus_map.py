@@ -51,6 +51,8 @@ def test_map_jacobian_equals_finite_differences(fitted):
     model, pix, theta, Phi, angle, mask, fit, _ = fitted
     param = of.ModulusMap(theta.replace(E_ratio=jnp.asarray(1.0)), jnp.asarray(Phi))
     z = fit["z"]
+    keep = np.flatnonzero(mask > 0)  # the present pixels, as the fit used them: its compiled programs serve
+    pix, angle, mask = of.take(pix, keep), angle[keep], np.ones(keep.size)
     r, J, w, u = of.jacobian(model, pix, z, angle, mask, fit["u"], param)
     cen = np.asarray(model.mesh.patch_center)
     _, centres = mm.bump_basis(model, model.R0)

@@ -266,8 +266,10 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
         lu = scipy.sparse.linalg.splu((sigma * eye - J).tocsc())
         op = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v, lu=lu, s=sigma: lu.solve(s * v + J @ v),
                                                 dtype=float)
-        # ncv 40: 2.4x fewer products than 20 at N = 1000 (2,593 vs 6,264), the same value to 3e-10
-        mu = scipy.sparse.linalg.eigs(op, k=4, which="LM", tol=1e-10, ncv=min(40, n - 1), v0=np.ones(n),
+        # ncv 40: 2.4x fewer products than 20 at N = 1000 (2,593 vs 6,264). tol 1e-6: 1,232 products instead of
+        # 2,593 (1e-10) at N = 1000, the same value to 3e-11 relative (Ritz values converge faster than the
+        # residuals ARPACK tests); |μ| − 1 ≈ 2 Re λ/σ is resolved far below the slowest rates (≈ 1e-4/s)
+        mu = scipy.sparse.linalg.eigs(op, k=4, which="LM", tol=1e-6, ncv=min(40, n - 1), v0=np.ones(n),
                                       return_eigenvectors=False)
         lam = sigma * (mu - 1) / (mu + 1)
         top = float(lam.real.max())
