@@ -132,7 +132,9 @@ class ModulusMap(eqx.Module):
         return self.theta, self.basis @ c
 
     def valid(self, model: WallModel, c) -> bool:
-        return bool(np.all(np.isfinite(np.asarray(c))))
+        """The map stays within 0.1–10× the modulus of `theta` (a wilder LM trial step is rejected, not solved)."""
+        log_modulus = np.asarray(self.basis) @ np.asarray(c)
+        return bool(np.all(np.isfinite(log_modulus)) and np.max(np.abs(log_modulus)) <= np.log(10.0))
 
 
 def orientation(model: WallModel, pix: Pixels, theta, u0=None, log_modulus=None):

@@ -53,6 +53,7 @@ def test_map_jacobian_equals_finite_differences(fitted):
     z = fit["z"]
     keep = np.flatnonzero(mask > 0)  # the present pixels, as the fit used them: its compiled programs serve
     pix, angle, mask = of.take(pix, keep), angle[keep], np.ones(keep.size)
+    assert param.valid(model, z) and not param.valid(model, z + 3.0)  # a map beyond 10× the wall is refused
     r, J, w, u = of.jacobian(model, pix, z, angle, mask, fit["u"], param)
     cen = np.asarray(model.mesh.patch_center)
     _, centres = mm.bump_basis(model, model.R0)
