@@ -24,7 +24,6 @@ import numpy as np
 import orientation_fit as of
 
 from rhjax.errors import ConvergenceError
-from rhjax.wall import wall_model
 
 E_GRID = (0.5, 0.6, 0.7, 0.8, 0.9)
 P_GRID = (1.0, 1.5, 2.0, 2.5, 3.0)
@@ -96,15 +95,11 @@ def _plot(path, E, P, res, curves, jitter):
 def main():
     from rhjax.io import atomic_h5  # noqa: PLC0415
 
-    p = _common.parser(__doc__)
-    p.add_argument("--jitter", type=float, default=10.0, help="angle noise (degrees)")
-    args = p.parse_args()
+    args = of.study_parser(__doc__).parse_args()
     out = _common.out_dir(args)
-    h = 4.0 if args.quick else 2.5
     t0 = time.perf_counter()
-    model = wall_model(h=h)
-    pix = of.pixels(model)
-    inside = np.mod(pix.phi - 0.25 * np.pi, 2 * np.pi) < 0.3 * 2 * np.pi
+    h, model, pix = of.study_wall(args.quick)
+    inside = np.mod(pix.phi - 0.25 * np.pi, 2 * np.pi) < args.missing * 2 * np.pi
     sector = np.where((pix.r > 0) & inside, 0.0, 1.0)
     E, P = np.array(E_GRID), np.array(P_GRID)
     cases = ("full_Rfree", "full_Rknown", "missing_Rfree", "missing_Rknown")

@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import orientation_fit as of
-from rhjax.wall import WallModel, wall_model
+from rhjax.wall import WallModel
 
 __all__ = ["bump_basis", "fit_map", "projected_truth"]
 
@@ -131,19 +131,15 @@ def _plot(path, model, fit, log_true, proj, centres):
 def main():
     from rhjax.io import atomic_h5  # noqa: PLC0415
 
-    p = _common.parser(__doc__)
-    p.add_argument("--jitter", type=float, default=10.0, help="angle noise (degrees, Gaussian)")
-    p.add_argument("--missing", type=float, default=0.3, help="fraction of the annulus missing (one sector)")
+    p = of.study_parser(__doc__)
     p.add_argument("--spacing", type=float, default=None, help="bump spacing in µm (default R0)")
     p.add_argument("--prior", type=float, default=0.1, help="ridge α on the bump coefficients")
     p.add_argument("--seed", type=int, default=1)
     args = p.parse_args()
     out = _common.out_dir(args)
-    h = 4.0 if args.quick else 2.5
-    truth = (0.7, 2.0, 2.5)
+    truth = of.TRUTH
     t0 = time.perf_counter()
-    model = wall_model(h=h)
-    pix = of.pixels(model)
+    h, model, pix = of.study_wall(args.quick)
     theta = of.theta_of(model, jnp.log(jnp.asarray(truth)))
     Phi, centres = bump_basis(model, args.spacing or model.R0)
     c_star, log_true = projected_truth(model, theta, Phi)

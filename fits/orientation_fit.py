@@ -55,10 +55,11 @@ from rhjax.errors import ConvergenceError, ParameterError
 from rhjax.shell import tangent_stress
 from rhjax.wall import WallModel, WallParams, wall_model
 
-__all__ = ["FIT_NAMES", "ModulusMap", "PatchFit", "Pixels", "error_bars", "field", "fit_adam", "fit_lm", "jacobian", "misfit", "orientation",
+__all__ = ["FIT_NAMES", "TRUTH", "ModulusMap", "PatchFit", "Pixels", "error_bars", "field", "fit_adam", "fit_lm", "jacobian", "misfit", "orientation",
            "pixels", "residuals", "synthetic", "take", "theta_of"]
 
 FIT_NAMES = ("E_ratio", "P_ratio", "radius")
+TRUTH = (0.7, 2.0, 2.5)  # (E_ratio, P_ratio, radius µm) of the synthetic studies (issue 15)
 EPS = 1e-3  # smoothing of |q| (anisotropies in the window are 0.01 … 0.6)
 
 
@@ -461,21 +462,32 @@ def _plot(path, pix, rep0, reps, truth, mean_cov):
     fig.savefig(path, dpi=110)
 
 
+def study_parser(description: str):
+    """The command line of a synthetic-orientation study: `--quick`, `--out`, `--jitter`, `--missing`."""
+    p = _common.parser(description)
+    p.add_argument("--jitter", type=float, default=10.0, help="angle noise (degrees, Gaussian)")
+    p.add_argument("--missing", type=float, default=0.3, help="fraction of the annulus missing (one sector)")
+    return p
+
+
+def study_wall(quick: bool):
+    """`(h, model, pixels)` of a synthetic-orientation study: h = 4 (quick) or 2.5, the default pixel grid."""
+    h = 4.0 if quick else 2.5
+    model = wall_model(h=h)
+    return h, model, pixels(model)
+
+
 def main():
     from rhjax.io import atomic_h5  # noqa: PLC0415
 
-    p = _common.parser(__doc__)
+    p = study_parser(__doc__)
     p.add_argument("--replicates", type=int, default=10)
-    p.add_argument("--jitter", type=float, default=10.0, help="angle noise (degrees, Gaussian)")
-    p.add_argument("--missing", type=float, default=0.3, help="fraction of the annulus missing (one sector)")
     p.add_argument("--adam", type=int, default=0, help="also fit replicate 0 with optax Adam for this many steps")
     args = p.parse_args()
     out = _common.out_dir(args)
-    h = 4.0 if args.quick else 2.5
-    truth = (0.7, 2.0, 2.5)
+    truth = TRUTH
     t0 = time.perf_counter()
-    model = wall_model(h=h)
-    pix = pixels(model)
+    h, model, pix = study_wall(args.quick)
     print(f"mesh h={h}: {model.system.n_free} dofs; {pix.xy.shape[0]} pixels (1 µm grid, r ≤ 3R), "
           f"jitter {args.jitter}°, {100 * args.missing:.0f} % sector missing")
     reps = replicates(model, pix, truth, args.replicates, jitter_deg=args.jitter, missing=args.missing)

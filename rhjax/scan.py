@@ -49,16 +49,15 @@ def batched(point_fn: Callable, *, shard: bool = True) -> Callable:
     devices = jax.devices()
     if not shard or len(devices) == 1:
         return functools.partial(_vmapped, point_fn)
-    pool = ThreadPoolExecutor(max_workers=len(devices))
-
     def run(batch):
         n = len(devices)
         size = len(next(iter(batch.values())))
         if size % n:
             raise ValueError(f"batch of {size} points: must be a multiple of the {n} devices")
         k = size // n
-        parts = list(pool.map(lambda d: _vmapped(point_fn, jax.device_put(
-            {name: v[d * k:(d + 1) * k] for name, v in batch.items()}, devices[d])), range(n)))
+        with ThreadPoolExecutor(max_workers=n) as pool:
+            parts = list(pool.map(lambda d: _vmapped(point_fn, jax.device_put(
+                {name: v[d * k:(d + 1) * k] for name, v in batch.items()}, devices[d])), range(n)))
         return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *parts)
 
     return run

@@ -16,7 +16,7 @@ import orientation_fit as of  # noqa: E402
 
 from rhjax.wall import wall_model  # noqa: E402
 
-TRUTH = (0.7, 2.0, 2.5)
+TRUTH = of.TRUTH
 
 
 @pytest.fixture(scope="module")

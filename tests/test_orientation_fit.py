@@ -16,7 +16,7 @@ import orientation_fit as of  # noqa: E402
 
 from rhjax.wall import wall_model  # noqa: E402
 
-TRUTH = (0.7, 2.0, 2.5)
+TRUTH = of.TRUTH
 Z_TRUE = np.log(TRUTH)
 
 
@@ -50,9 +50,8 @@ def test_noise_free_recovery(setup):
 def test_one_jittered_replicate_within_its_error_bars(setup):
     """With jitter one replicate lies within its 2σ and the residuals give back the jitter."""
     model, pix, q = setup
-    z0 = Z0
     angle, mask = _data(q, pix, 1)
-    fit = of.fit_lm(model, pix, angle, mask, z0)
+    fit = of.fit_lm(model, pix, angle, mask, Z0)
     eb = of.error_bars(fit["J"], fit["r"], fit["w"], mask, 10.0)
     assert np.all(np.abs(fit["z"] - Z_TRUE) <= 2 * eb["se"])
     assert 7.5 < eb["jitter_hat_deg"] < 12.5

@@ -277,7 +277,7 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
         # the slow ones crowd μ = 1 (e.g. D2 = 100: λ ≈ −1.6e3 at |μ| = 0.9988 against the slowest −0.013 at
         # 0.974): the sign is still exact, the value is not the slowest rate. Move σ to the geometric mean of
         # σ and that rate, which puts the slow modes nearer μ = 1 than the fast ones, and look again.
-        if top >= 0 or top > -sigma:
+        if top > -sigma:  # (an unstable mode, top ≥ 0, stops here too)
             break
         sigma = float(np.sqrt(sigma * -top))
     return top
