@@ -5,7 +5,8 @@ Each version runs in its own process (`--worker`, PYTHONPATH pointing at its tre
 - compile seconds of the forward programs for four wall solves (uniform, soft patch, pressure patch, stiff +
   pressure: the conservative and the follower path, scalar and field E/p) and of the gradient program
   (`alignment_and_grad`), counted from JAX's backend-compile events;
-- warm fig3b equilibrium (`solve_shell`, soft patch) and Newton steps;
+- warm fig3b equilibrium (`solve_shell`, soft patch), Newton steps and factorised tangents (each repetition
+  with the load changed by 1e-7, so that no factorisation is found kept from the previous one);
 - warm `alignment_value` and `alignment_and_grad` of the differentiable wall (ratio);
 - this checkout only: one tangent assembly, one factorisation with each solver, Newton total / (steps × one
   factorisation).
@@ -70,12 +71,16 @@ def worker(h: float, batch: int) -> dict:
                                    or "residual" in k or "tangent" in k)
     out["compile_by_program_s"] = {k: round(v, 2) for k, v in comp.items() if v > 0.3}
     mat, ld = ShellMaterial.with_patch(mesh, 100.0, 70.0, 0.2, 0.5), pressure_load(mesh, 0.2)
+    # Each repetition perturbs the load by 1e-7: the same values again would find their factorisations kept
+    # by rhjax.linalg.sparse's pool (a repeated identical solve factorises nothing), which no real use sees.
     ts = []
-    for _ in range(3):
+    for i in range(3):
+        ldi = pressure_load(mesh, 0.2 * (1.0 + 1e-7 * (i + 1)))
         t = time.perf_counter()
-        sol = solve_shell(mesh, mat, ld)
+        sol = solve_shell(mesh, mat, ldi)
         ts.append(time.perf_counter() - t)
     out["fig3b_warm_s"], out["fig3b_newton_steps"] = min(ts), sol.iterations
+    out["fig3b_tangents"] = getattr(sol, "tangents", sol.iterations)
     out["solver"] = getattr(sol, "solver", "superlu")
     model = wall_model(h=h)
     theta = model.params(E_ratio=0.7, P_ratio=2.0)
@@ -86,14 +91,18 @@ def worker(h: float, batch: int) -> dict:
     out["grad_compile_s"] = sum(v - before.get(k, 0.0) for k, v in comp.items())
     model.alignment_value(theta)
     tg, ta = [], []
-    for _ in range(3):
-        t = time.perf_counter(); model.alignment_and_grad(theta); tg.append(time.perf_counter() - t)  # noqa: E702
-        t = time.perf_counter(); model.alignment_value(theta); ta.append(time.perf_counter() - t)  # noqa: E702
+    for i in range(3):  # new values each time (as above)
+        th_g = model.params(E_ratio=0.7, P_ratio=2.0 * (1.0 + 1e-7 * (2 * i + 1)))
+        th_a = model.params(E_ratio=0.7, P_ratio=2.0 * (1.0 + 1e-7 * (2 * i + 2)))
+        t = time.perf_counter(); model.alignment_and_grad(th_g); tg.append(time.perf_counter() - t)  # noqa: E702
+        t = time.perf_counter(); model.alignment_value(th_a); ta.append(time.perf_counter() - t)  # noqa: E702
     out["alignment_s"], out["alignment_and_grad_s"] = min(ta), min(tg)
     out["grad_over_value"] = min(tg) / min(ta)
     if new:
         out.update(_linalg(mesh, sol, mat, ld, batch, model, theta))
         out["newton_over_steps_x_factor"] = out["fig3b_warm_s"] / (out["fig3b_newton_steps"] * out["one_factor_s"])
+        # chord steps factorise nothing: the cost per factorised tangent is the fairer ratio
+        out["newton_over_tangents_x_factor"] = out["fig3b_warm_s"] / (out["fig3b_tangents"] * out["one_factor_s"])
     return out
 
 
@@ -160,20 +169,25 @@ def _linalg(mesh, sol, mat, ld, batch, model, theta):
     rt = eqx.filter_jit(residual_and_tangent)
     r, data = rt(system, sol.u, params)
     jax.block_until_ready(data)
-    t = time.perf_counter()
-    for _ in range(3):
-        jax.block_until_ready(rt(system, sol.u, params))
-    res = {"assembly_s": (time.perf_counter() - t) / 3}
+
+    def best(fn, k=5):  # min of k: the box's noise is one-sided
+        ts = []
+        for i in range(k):
+            t = time.perf_counter()
+            fn(i)
+            ts.append(time.perf_counter() - t)
+        return min(ts)
+
+    res = {"assembly_s": best(lambda i: jax.block_until_ready(rt(system, sol.u, params)))}
     d = np.asarray(data)
     t = time.perf_counter(); Factorization(d, system.pattern, symmetric_values=True)  # noqa: E702
     res["factor_superlu_s"] = time.perf_counter() - t
     if pardiso_available():
         f = PardisoFactorization(system.pattern)
         t = time.perf_counter(); f.refactor(d); res["analysis_and_factor_pardiso_s"] = time.perf_counter() - t  # noqa: E702
-        t = time.perf_counter(); f.refactor(d); res["factor_pardiso_s"] = time.perf_counter() - t  # noqa: E702
+        res["factor_pardiso_s"] = best(lambda i: f.refactor(d * (1.0 + 1e-9 * i)))
     one = res.get("factor_pardiso_s", res["factor_superlu_s"])
     res["assembly_over_factor"] = res["assembly_s"] / one
-    # the Newton factorises one tangent per accepted step (the converged one is not factorised)
     res["newton_over_steps_x_factor"] = None  # filled by the caller from fig3b_warm_s
     res["one_factor_s"] = one
     return res

@@ -257,13 +257,14 @@ class WallModel(eqx.Module):
         return membrane_guess(self.system, self.shell_params(theta))
 
     # -- differentiable quantities
-    def equilibrium(self, theta: WallParams, u0=None, system=None, params=None):
+    def equilibrium(self, theta: WallParams, u0=None, system=None, params=None, options=None):
         """`(u*, EquilibriumInfo)`; differentiable in `theta` (implicit adjoint of the shell Newton).
-        `system`/`params`: the morphed system and the `ShellParams` if already built (e.g. perturbed fields)."""
+        `system`/`params`: the morphed system and the `ShellParams` if already built (e.g. perturbed fields);
+        `options`: `NewtonOptions` instead of the model's (static)."""
         system = self.system_for(theta) if system is None else system
         params = self.shell_params(theta) if params is None else params
         u0 = membrane_guess(self.system, params) if u0 is None else u0
-        return equilibrium(system, params, u0, self.options)
+        return equilibrium(system, params, u0, self.options if options is None else options)
 
     def alignment_of(self, u, theta: WallParams, system=None, params=None):
         """Radial alignment (`rhjax.analysis.alignment`, hard annulus) at displacement `u` on the morphed mesh."""
@@ -272,14 +273,15 @@ class WallModel(eqx.Module):
         st = tangent_stress(system, positions(system, u), params.material)
         return alignment(st, system.centroids(), self.center, theta.radius, Annulus(*self.annulus), system.geom.area)
 
-    def alignment(self, theta: WallParams, u0=None, fields=None):
+    def alignment(self, theta: WallParams, u0=None, fields=None, options=None):
         """`(alignment, (u*, info))`: radial alignment of the equilibrium, differentiable in `theta` and in
-        `fields = (dE (T,), dp (T,))`, per-element increments added to E and p (default none)."""
+        `fields = (dE (T,), dp (T,))`, per-element increments added to E and p (default none); `options` as
+        in `equilibrium`."""
         system = self.system_for(theta)  # one geometry evaluation for the solve and the metric
         params = self.shell_params(theta)
         if fields is not None:
             params = eqx.tree_at(lambda q: (q.E, q.p), params, (params.E + fields[0], params.p + fields[1]))
-        u, info = self.equilibrium(theta, u0, system, params)
+        u, info = self.equilibrium(theta, u0, system, params, options)
         return self.alignment_of(u, theta, system, params), (u, info)
 
     # -- host helpers (module functions below)
@@ -348,7 +350,7 @@ def _retry(model: WallModel, theta, u0, program, info_of):
     """Run `program(model, theta, u0)`; if the Newton failed, again from the load continuation's solution."""
     out = program(model, theta, _guess(model, theta) if u0 is None else jnp.asarray(u0, float))
     if not bool(info_of(out).converged):
-        u_start, _, _, _ = continuation(model.system_for(theta), model.shell_params(theta), model.options)
+        u_start, *_ = continuation(model.system_for(theta), model.shell_params(theta), model.options)
         out = program(model, theta, u_start)
     _check(info_of(out))
     return out
@@ -424,13 +426,15 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None):
 
     Pure and vmappable (the Newton is a `while_loop`, the solves one batched callback); start is the membrane
     guess, so every grid point is independent. Outputs: `alignment`, `converged` (1.0/0.0), `iterations`,
-    `residual_norm`, `max_deflection` (µm).
+    `residual_norm`, `max_deflection` (µm). Plain Newton steps (`reuse_tangent=0`): under `vmap` a chord
+    step would still assemble (`NewtonOptions.reuse_tangent`).
     """
     theta = theta or model.params()
+    options = dataclasses.replace(model.options, reuse_tangent=0.0)
 
     def point(p):
         th = theta.replace(E_ratio=p["E_ratio"], P_ratio=p["P_ratio"])
-        a, (u, info) = model.alignment(th)
+        a, (u, info) = model.alignment(th, options=options)
         w = jnp.max(model.positions(u, th)[:, 2])
         return {"alignment": a, "converged": info.converged.astype(float), "iterations": info.iterations,
                 "residual_norm": info.residual_norm, "max_deflection": w}

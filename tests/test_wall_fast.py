@@ -105,3 +105,63 @@ def test_solvers_transpose_batch_and_refinement(solver):
     xn = solve_near(data, data2, b[1])
     assert POOL.counts["factorizations"] == f1 and POOL.counts["refined_solves"] == r1 + 1
     np.testing.assert_allclose(K.T @ np.asarray(xn), b[1], atol=1e-11 * np.abs(b).max())
+
+
+def test_block_pattern_ordered_and_pair_blocks_equal_a_dense_assembly():
+    """`build_block_pattern` + `assemble_blocks` against a dense numpy assembly of the same blocks: ordered
+    blocks add once, pair blocks add B at (I, J) and Bᵀ at (J, I) — also when I = J (a node repeated in a
+    stencil) — and blocks on dropped nodes (-1) vanish."""
+    from rhjax.linalg.sparse import assemble_blocks, build_block_pattern, to_scipy
+
+    rng = np.random.default_rng(3)
+    n, b = 7, 3
+    ro, co = rng.integers(-1, n, 40), rng.integers(-1, n, 40)
+    rp, cp = rng.integers(-1, n, 60), rng.integers(-1, n, 60)
+    rp[:5] = cp[:5] = rng.integers(0, n, 5)  # pair blocks on the diagonal
+    vo, vp = rng.standard_normal((40, b, b)), rng.standard_normal((60, b, b))
+    dense = np.zeros((n * b, n * b))
+    for (i, j, v, both) in [(i, j, v, False) for i, j, v in zip(ro, co, vo)] + [(i, j, v, True) for i, j, v in zip(rp, cp, vp)]:
+        if i < 0 or j < 0:
+            continue
+        dense[i * b:(i + 1) * b, j * b:(j + 1) * b] += v
+        if both:
+            dense[j * b:(j + 1) * b, i * b:(i + 1) * b] += v.T
+    pattern, block_map, gather, n_slots = build_block_pattern(ro, co, rp, cp, n, b)
+    data = assemble_blocks(jnp.asarray(np.concatenate([vo, vp])), jnp.asarray(block_map), jnp.asarray(gather), n_slots)
+    np.testing.assert_allclose(to_scipy(data, pattern).toarray(), dense, rtol=0, atol=1e-14)
+    assert pattern.nnz == np.count_nonzero(np.abs(dense) > 0)  # no entry outside the blocks' node pairs
+
+
+@pytest.mark.parametrize("patch_ratio", [None, 2.0])
+def test_chord_steps_reach_the_same_equilibrium_with_fewer_tangents(patch_ratio):
+    """`NewtonOptions.reuse_tangent` (chord steps on the kept factorisation) against plain Newton
+    (`reuse_tangent=0`) on both load paths: the same tolerance, the same solution to round-off, fewer
+    tangents, and one factorisation per tangent (none for a chord step)."""
+    from rhjax.linalg.sparse import POOL
+    from rhjax.mesh.wall import patch_mesh
+    from rhjax.shell import NewtonOptions, ShellMaterial, pressure_load, solve_shell
+
+    mesh = patch_mesh(h=4.0)
+    mat = ShellMaterial.with_patch(mesh, 100.0, 70.0)
+    sols = {}
+    for reuse in (0.0, 0.2):
+        ld = pressure_load(mesh, 0.2 * (1 + 1e-9 * reuse), patch_ratio=patch_ratio)  # new values: nothing kept
+        f0 = POOL.counts["factorizations"]
+        sols[reuse] = solve_shell(mesh, mat, ld, options=NewtonOptions(reuse_tangent=reuse))
+        assert POOL.counts["factorizations"] - f0 == sols[reuse].tangents
+    plain, chord = sols[0.0], sols[0.2]
+    print(f"plain: {plain.iterations} steps, {plain.tangents} tangents; chord: {chord.iterations} steps, "
+          f"{chord.tangents} tangents; |r| {plain.residual_norm:.2e} / {chord.residual_norm:.2e}")
+    assert plain.tangents == plain.iterations
+    assert chord.tangents < plain.tangents and chord.iterations > chord.tangents
+    # both met the same residual test (solve_shell returns converged solutions only)
+    scale = float(np.abs(np.asarray(plain.x)[:, 2]).max())
+    assert float(np.abs(np.asarray(chord.x) - np.asarray(plain.x)).max()) <= 1e-9 * scale
+
+
+def test_reuse_tangent_out_of_range_is_refused():
+    from rhjax.errors import ParameterError
+    from rhjax.shell import NewtonOptions
+
+    with pytest.raises(ParameterError, match="reuse_tangent"):
+        NewtonOptions(reuse_tangent=1.0)

@@ -89,8 +89,9 @@ class ShellSystem(eqx.Module):
     **Index maps** (int leaves: arguments of compiled programs, not constants): `free (n_free,)` flat
     indices into the `(3N,)` positions, `res_map (3S·T,)` free dof of each element residual entry (SoA
     order, `n_free` if clamped), `block_map (M,)` accumulator slot of each 3×3 element tangent block (in
-    the order of `_tangent_node_pairs`), `gather (nnz,)` the accumulator entry of each CSR entry.
-    **Static:** `pattern` (`CSRPattern`, hashed by content), `n_blocks` (distinct free node pairs).
+    the order of `_tangent_node_pairs`), `gather (3, nnz)` the accumulator entries of each CSR entry
+    (`rhjax.linalg.sparse.build_block_pattern`).
+    **Static:** `pattern` (`CSRPattern`, hashed by content), `n_blocks` (accumulator slots).
     """
 
     geom: ShellGeometry
@@ -163,8 +164,8 @@ def build_system(mesh) -> ShellSystem:
     # The tangent is scattered as 3×3 node blocks (row node, column node) in the block order of
     # `_tangent_node_pairs`; clamped nodes are dropped.
     node = np.where(freen, np.cumsum(freen) - 1, -1)  # free node index (free dofs are node-major)
-    rnode, cnode = _tangent_node_pairs(node[slots].T)
-    pattern, block_map, gather, n_blocks = build_block_pattern(rnode, cnode, int(freen.sum()), 3)
+    pattern, block_map, gather, n_blocks = build_block_pattern(*_tangent_node_pairs(node[slots].T),
+                                                               int(freen.sum()), 3)
     shape, a_eq = membrane_bump(mesh)
     bump = np.zeros((n, 3))
     bump[:, 2] = shape
@@ -175,20 +176,24 @@ def build_system(mesh) -> ShellSystem:
 
 
 def _tangent_node_pairs(slot_node):
-    """(row node, column node) of every 3×3 block `residual_and_tangent` scatters, from the node of each
-    slot `slot_node (S, T)`, flattened in its order: own columns (column slot < 3, any row slot), their
-    transposes (own row slot, far column slot), far-far."""
+    """Node pairs of the 3×3 blocks `residual_and_tangent` scatters, from the node of each slot
+    `slot_node (S, T)`: `(rows, cols)` of the ordered blocks — own-own (column slot c < 3, row slot r < 3,
+    in [c, r, T] order) and the far diagonal (s, s), s ≥ 3 — then `(rows, cols)` of the pair blocks (each
+    also adds its transpose, `build_block_pattern`) — own column, far row ([c, r ≥ 3, T]) and far-far s < s'
+    (in `_FAR_UPPER` order)."""
     o = OWN_DOFS // 3
-    own, far = slot_node[:o], slot_node[o:]
     S = slot_node.shape[0]
-    r1 = np.broadcast_to(slot_node[None, :], (o, S) + slot_node.shape[1:])  # [col slot, row slot, T]
-    c1 = np.broadcast_to(own[:, None], r1.shape)
-    r2 = np.broadcast_to(own[:, None], (o, S - o) + slot_node.shape[1:])  # [row slot, col slot, T]
-    c2 = np.broadcast_to(far[None, :], r2.shape)
-    r3 = np.broadcast_to(far[None, :], (S - o, S - o) + slot_node.shape[1:])  # [col slot, row slot, T]
-    c3 = np.broadcast_to(far[:, None], r3.shape)
+    own, far = slot_node[:o], slot_node[o:]
+    col = lambda src, nr: np.broadcast_to(src[:, None], (o, nr) + src.shape[1:])  # noqa: E731  [c, r, T]
+    row = lambda src: np.broadcast_to(src[None], (o,) + src.shape)  # noqa: E731
+    iu, ju = _FAR_UPPER(S - o)
     cat = lambda *a: np.concatenate([x.ravel() for x in a])  # noqa: E731
-    return cat(r1, r2, r3), cat(c1, c2, c3)
+    return (cat(row(own), far), cat(col(own, o), far),
+            cat(row(far), far[iu]), cat(col(own, S - o), far[ju]))
+
+
+def _FAR_UPPER(n):  # noqa: N802  (a constant of n)
+    return np.triu_indices(n, 1)
 
 
 # The host build costs a geometry (edge-patch least-squares fits) and `np.unique` over 36²·T tangent keys
@@ -240,12 +245,13 @@ def residual(system: ShellSystem, u, params: ShellParams) -> jnp.ndarray:
 OWN_DOFS = 9
 
 
-def _bending_far_block(X, geom, material):
-    """`∂²U/∂X_a∂X_b` for the dofs a, b of slots 3.. (`(3S−9, 3S−9, T)`, direction first), in closed form.
+def _bending_far_coefficients(X, geom, material):
+    """The far-far tangent block `∂²U/∂X_a∂X_b` for the slots s, s' ≥ 3, as `M (S−3, S−3, T)` and the unit
+    normal `n (3, T)`: the block of slots (s, s') is `M[s, s'] n nᵀ` (closed form, no autodiff).
 
     Only the bending energy depends on those dofs, through `b_k = Σ_s w_ks q_s·n + (clamp terms in n)` — linear
     in them (the normal n is the own triangle's) — and W is quadratic in b, so the block is exactly its
-    Gauss-Newton part: `A t³/12 · (w_s D w_s') n_c n_c'`, with `D = ∂²W/∂b²` (b = (b11, b12, b22)).
+    Gauss-Newton part: `M = A t³/12 · (w_s D w_s')`, with `D = ∂²W/∂b²` (b = (b11, b12, b22)).
     """
     q = slot_positions(X, geom)
     n = unit_normal(q[0], q[1], q[2])
@@ -257,10 +263,7 @@ def _bending_far_block(X, geom, material):
     Dw = jnp.stack([(lam + 2 * mu) * w[0] + lam * w[2], 4 * mu * w[1], lam * w[0] + (lam + 2 * mu) * w[2]])
     t = material.thickness
     scale = jnp.broadcast_to(geom.area * t * t * t / 12.0, n.shape[1:])
-    M = jnp.einsum("kst,kut->sut", w, Dw) * scale[None, None]  # (S−3, S−3, T)
-    blk = M[:, None, :, None, :] * n[None, :, None, None, :] * n[None, None, None, :, :]  # (s, c, s', c', T)
-    ns = M.shape[0]
-    return blk.reshape(3 * ns, 3 * ns, -1)
+    return jnp.einsum("kst,kut->sut", w, Dw) * scale[None, None], n
 
 
 def _tangent_blocks(system: ShellSystem, u, params: ShellParams):
@@ -274,7 +277,7 @@ def _tangent_blocks(system: ShellSystem, u, params: ShellParams):
     # `lax.map`, not `vmap`: as a loop body the jvp cannot be fused into the block transposes and the
     # scatter that consume it, which XLA otherwise does in a layout that makes the jvp ~2× dearer.
     k_own = jax.lax.map(lin, basis)  # (9, 3S, T)
-    return re, k_own, _bending_far_block(X, system.geom, params.material)
+    return (re, k_own) + _bending_far_coefficients(X, system.geom, params.material)
 
 
 def element_tangents(system: ShellSystem, u, params: ShellParams):
@@ -284,27 +287,32 @@ def element_tangents(system: ShellSystem, u, params: ShellParams):
     the membrane, the (follower) pressure and the normal, so 9 `jvp`s of the element residual give every
     column `K[k<9]` exactly, on both load paths. The rows `i<9` of the far columns are their transposes (the
     far dofs see only the strain energy, whose Hessian is symmetric, and the load has no far rows), and the
-    far-far block is `_bending_far_block`: a quarter of the 3S jvps of a dense autodiff tangent, equal to it
-    to round-off (tests/test_shell_energy.py). `residual_and_tangent` scatters the three blocks without
-    forming this dense array.
+    far-far block is `_bending_far_coefficients`: a quarter of the 3S jvps of a dense autodiff tangent, equal
+    to it to round-off (tests/test_shell_energy.py). `residual_and_tangent` scatters these blocks without
+    forming this dense array (and each symmetric pair of blocks once).
     """
-    re, k_own, far = _tangent_blocks(system, u, params)
+    re, k_own, M, n = _tangent_blocks(system, u, params)
+    ns = M.shape[0]
+    far = (M[:, None, :, None, :] * n[None, :, None, None, :] * n[None, None, None, :, :]).reshape(3 * ns, 3 * ns, -1)
     k_far = jnp.concatenate([jnp.swapaxes(k_own[:, OWN_DOFS:], 0, 1), far], axis=1)  # (3S−9, 3S, T)
     return re, jnp.concatenate([k_own, k_far], axis=0)
 
 
 def residual_and_tangent(system: ShellSystem, u, params: ShellParams):
     """Residual `(n_free,)` and tangent CSR data `(nnz,)` on `system.pattern`."""
-    re, k_own, far = _tangent_blocks(system, u, params)
+    re, k_own, M, n = _tangent_blocks(system, u, params)
     o, nt = OWN_DOFS // 3, re.shape[1]
     S = re.shape[0] // 3
-    # Blocks [row comp, col comp] per (slot pair, element), in the order of `_tangent_node_pairs`.
+    # Blocks [row comp, col comp] per (slot pair, element), T-major, in the order of `_tangent_node_pairs`.
     k = k_own.reshape(o, 3, S, 3, nt)  # [col slot, col comp, row slot, row comp, T]
-    own = jnp.transpose(k, (0, 2, 4, 3, 1))
-    tr = jnp.transpose(k[:, :, o:], (0, 2, 4, 1, 3))  # transposes: row = the direction's own slot
-    f = far.reshape(S - o, 3, S - o, 3, nt)
-    far_b = jnp.transpose(f, (0, 2, 4, 3, 1))
-    blocks = jnp.concatenate([own.reshape(-1, 3, 3), tr.reshape(-1, 3, 3), far_b.reshape(-1, 3, 3)])
+    own = jnp.transpose(k, (0, 2, 4, 3, 1))  # [c, r, T, row comp, col comp]
+    nT = n.T
+    nn = nT[:, :, None] * nT[:, None, :]  # (T, 3, 3)
+    iu, ju = _FAR_UPPER(S - o)
+    far_diag = jnp.diagonal(M).T[:, :, None, None] * nn[None]  # [s, T, 3, 3]
+    far_upper = M[iu, ju][:, :, None, None] * nn[None]  # [pair, T, 3, 3]
+    blocks = jnp.concatenate([own[:, :o].reshape(-1, 3, 3), far_diag.reshape(-1, 3, 3),
+                              own[:, o:].reshape(-1, 3, 3), far_upper.reshape(-1, 3, 3)])
     return (_scatter_residual(system, re),
             assemble_blocks(blocks, system.block_map, system.gather, system.n_blocks))
 

@@ -8,12 +8,19 @@ solver therefore starts from a smooth *membrane guess* (`membrane_guess`): the s
 `w0 ≈ 0.65 a (p a/(E t))^{1/3}` of an equivalent clamped disc (a = 2√φ_max). That state is stretched
 everywhere, so its tangent is positive definite, and Newton converges quadratically from it.
 
-**Newton** (`equilibrium`): one `lax.while_loop` whose body holds a residual, a single tangent assembly
-(`residual_and_tangent`, skipped on the confirming iteration), a single sparse solve (`rhjax.linalg.sparse.solve`, SuperLU on the host) and a
-backtracking line search on ‖r‖₂ (the Newton direction is a descent direction of ½‖r‖² for any exact
-tangent, symmetric or not), Armijo constant 1e-4, halving down to `min_step`. Converged when
-‖r‖₂ ≤ `rtol`·‖f_ext‖₂ + `atol` (f_ext: the pressure force at the reference) or a full step changes u by
-≤ `xtol`·‖u‖∞ (the round-off floor). Nothing raises inside `jit`: the status is `EquilibriumInfo`.
+**Newton** (`equilibrium`): one `lax.while_loop` whose body holds a single tangent assembly
+(`residual_and_tangent`, skipped on the confirming iteration and on chord steps), a single sparse solve
+(`rhjax.linalg.sparse.solve`: PARDISO or SuperLU on the host) and a backtracking line search on ‖r‖₂ (the
+Newton direction is a descent direction of ½‖r‖² for any exact tangent, symmetric or not; the accepted
+trial's residual is the next iteration's, so an iteration evaluates one residual per trial), Armijo
+constant 1e-4, halving down to `min_step`. Once a step has contracted ‖r‖ by the factor `reuse_tangent`
+(0.2), the next step is a *chord* step on the kept factorisation (one residual and one solve, no assembly
+and no factorisation), as long as each contracts as well; a chord step that contracts less, or needs
+damping, is followed by a new tangent (a failed line search is a failure only on a new tangent). Measured
+on the paper's wall (h = 1): 3 tangents + 5 chord steps instead of 5 tangents on the fig3b (conservative)
+path, 4 + 5 instead of 7 on the follower path, the same tolerance. Converged when ‖r‖₂ ≤ `rtol`·‖f_ext‖₂ +
+`atol` (f_ext: the pressure force at the reference) or a new tangent's full step changes u by ≤
+`xtol`·‖u‖∞ (the round-off floor). Nothing raises inside `jit`: the status is `EquilibriumInfo`.
 
 **Implicit adjoint** (`jax.custom_vjp`): at the solution u*, with the tangent K = ∂r/∂u at u* (assembled by the
 backward pass: the forward's confirming iteration assembles only the residual), one transposed solve `Kᵀ λ = ū` and `(system, params)‾ = −(∂r/∂(system, params))ᵀ λ`
@@ -71,6 +78,12 @@ class NewtonOptions:
     - `verbose`: print one line per solve (`solve_shell`, host).
     - `solver`: sparse direct solver, `"auto"` (PARDISO where importable, else SuperLU), `"pardiso"` or
       `"superlu"` (`rhjax.linalg.sparse.resolve_solver`); the one that ran is `EquilibriumInfo.solver`.
+    - `reuse_tangent`: keep the last factorised tangent for the next step while the residual contracted by
+      at least this factor in the last step (a chord step: one residual and one solve on the kept factors
+      instead of an assembly and a factorisation, ~1/10 of the cost); 0 gives plain Newton (a new tangent
+      every step). The convergence test is the same either way. Batches (`vmap`) should pass 0: there a
+      skipped assembly is still computed (a `cond` on a batched flag is a `select`), so a chord step saves
+      only the factorisation and costs an extra iteration of every member.
     """
 
     rtol: float = 1e-11
@@ -83,6 +96,7 @@ class NewtonOptions:
     initial_guess: str = "membrane"
     verbose: bool = False
     solver: str = "auto"
+    reuse_tangent: float = 0.2
 
     def __post_init__(self):
         check_real("rtol", self.rtol, 0.0, 1.0)
@@ -92,6 +106,7 @@ class NewtonOptions:
         check_real("min_step", self.min_step, 0.0, 1.0, lo_open=True)
         check_real("continuation_start", self.continuation_start, 0.0, 1.0, lo_open=True)
         check_int("max_levels", self.max_levels, 1)
+        check_real("reuse_tangent", self.reuse_tangent, 0.0, 1.0, hi_open=True)
         if self.initial_guess not in ("membrane", "flat"):
             raise ParameterError("parameter 'initial_guess' must be 'membrane' or 'flat'")
         try:
@@ -102,13 +117,15 @@ class NewtonOptions:
 
 class EquilibriumInfo(eqx.Module):
     """Status of one Newton solve (finite arrays, vmappable): `converged` (bool), `iterations` (accepted
-    steps), `residual_norm` (‖r‖₂, µN), `tolerance` (the target rtol‖f_ext‖ + atol); `solver` (static): the
-    sparse direct solver that ran (`"pardiso"` or `"superlu"`)."""
+    steps, chord steps included), `residual_norm` (‖r‖₂, µN), `tolerance` (the target rtol‖f_ext‖ + atol),
+    `tangents` (tangents assembled and factorised: `iterations` minus the chord steps, plus retried steps);
+    `solver` (static): the sparse direct solver that ran (`"pardiso"` or `"superlu"`)."""
 
     converged: jax.Array
     iterations: jax.Array
     residual_norm: jax.Array
     tolerance: jax.Array
+    tangents: jax.Array
     solver: str = eqx.field(static=True, default="superlu")
 
 
@@ -128,48 +145,60 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
     symmetric = ~params.follower  # traced: both load paths are one program
     solver = resolve_solver(opts.solver)
 
-    # state: u, last factorised tangent data, ‖r(u)‖, steps taken, done, converged, last step negligible,
-    # last LS failed
+    theta = opts.reuse_tangent
+
+    # state: u, r(u), ‖r‖ at the iterate the last step started from, last factorised tangent data, steps
+    # taken, done, converged, last step negligible, last LS failed, next step needs a new tangent, tangents
     def body(s):
-        u, data_f, _, it, _, _, small, ls_failed = s
-        r = residual(system, u, params)
+        u, r, rn_prev, data_f, it, _, _, small, ls_failed, refresh, n_tangents = s
         rn = nrm(r)
         finite = jnp.isfinite(rn)
         converged = finite & ((rn <= ftol) | small)
         stop = converged | ls_failed | ~finite | (it >= opts.max_iterations)
-        # The confirming iteration assembles only the residual (the tangent costs ~30 residuals); under
-        # `vmap` the cond is a select, and a stopped member is at least not factorised (`where`).
-        data = jax.lax.cond(stop, lambda: data_f, lambda: residual_and_tangent(system, u, params)[1])
+        # A chord step (`reuse_tangent`) while the last step contracted the residual well; otherwise a new
+        # tangent. The confirming iteration assembles only the residual (the tangent costs ~30 residuals);
+        # under `vmap` the cond is a select, and a stopped member is at least not factorised (`where`).
+        # The kept tangent's factors are found by the solver's pool (same values: no factorisation).
+        keep = (theta > 0) & ~refresh & (rn <= theta * rn_prev)
+        data = jax.lax.cond(stop | keep, lambda: data_f, lambda: residual_and_tangent(system, u, params)[1])
         du = -solve(system.pattern, data, r, symmetric=symmetric, where=~stop, solver=solver)
         du_ok = jnp.all(jnp.isfinite(du))
         du = jnp.where(du_ok, du, 0.0)
 
         def ls_cond(c):
-            step, rt = c
+            step, rt, _ = c
             ok = jnp.isfinite(rt) & (rt <= (1.0 - 1e-4 * step) * rn)
             return (~ok) & (step >= opts.min_step) & ~stop
 
         def ls_body(c):
             step = 0.5 * c[0]
-            return step, nrm(residual(system, u + step * du, params))
+            r_trial = residual(system, u + step * du, params)
+            return step, nrm(r_trial), r_trial
 
-        step, rt = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(2.0), jnp.asarray(jnp.inf)))
+        # the accepted trial's residual is the next iteration's: each iteration evaluates one residual per trial
+        step, rt, r_trial = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(2.0), jnp.asarray(jnp.inf), r))
         accepted = du_ok & jnp.isfinite(rt) & (rt <= (1.0 - 1e-4 * step) * rn) & ~stop
         umax = jnp.maximum(jnp.max(jnp.abs(u)), 1e-300)
         negligible = du_ok & (jnp.max(jnp.abs(du)) <= opts.xtol * umax)
         un = jnp.where(accepted, u + step * du, u)
-        # a rejected but negligible step is the round-off floor: converged
-        conv = converged | (~stop & ~accepted & negligible & finite)
-        failed_ls = ~stop & ~accepted & ~negligible
-        new_small = accepted & (step == 1.0) & negligible
-        return (un, data, rn, it + jnp.where(accepted, 1, 0), stop | conv, conv, new_small, failed_ls)
+        rnext = jnp.where(accepted, r_trial, r)
+        # a rejected but negligible step of an exact tangent is the round-off floor: converged; a chord step
+        # that is rejected or damped is retried with a new tangent, never a failure
+        conv = converged | (~stop & ~accepted & negligible & finite & ~keep)
+        failed_ls = ~stop & ~accepted & ~negligible & ~keep
+        new_small = accepted & (step == 1.0) & negligible & ~keep
+        new_refresh = keep & ~(accepted & (step == 1.0))
+        n_tangents = n_tangents + jnp.where(stop | keep, 0, 1)
+        return (un, rnext, rn, data, it + jnp.where(accepted, 1, 0), stop | conv, conv, new_small, failed_ls,
+                new_refresh, n_tangents)
 
     f = jnp.asarray(False)
     zeros = jnp.zeros(system.pattern.nnz, u0.dtype)
-    init = (u0, zeros, jnp.asarray(jnp.inf, u0.dtype), jnp.asarray(0), f, f, f, f)
-    u, data_f, rn, it, _, conv, _, _ = jax.lax.while_loop(lambda s: ~s[4], body, init)
+    init = (u0, residual(system, u0, params), jnp.asarray(jnp.inf, u0.dtype), zeros, jnp.asarray(0), f, f, f, f,
+            jnp.asarray(True), jnp.asarray(0))
+    u, _, rn, data_f, it, _, conv, _, _, _, n_tangents = jax.lax.while_loop(lambda s: ~s[5], body, init)
     info = EquilibriumInfo(converged=conv, iterations=it, residual_norm=jnp.where(jnp.isfinite(rn), rn, jnp.inf),
-                           tolerance=ftol, solver=solver)
+                           tolerance=ftol, tangents=n_tangents, solver=solver)
     return u, data_f, info
 
 
@@ -246,10 +275,10 @@ def _scale_p(params: ShellParams, s: float) -> ShellParams:
 def continuation(system: ShellSystem, params: ShellParams, options: NewtonOptions = NewtonOptions()):
     """Host: load continuation from the reference over `equilibrium` (module docstring).
 
-    Returns `(u, EquilibriumInfo, levels, iterations)`; raises `ConvergenceError` when it stalls.
+    Returns `(u, EquilibriumInfo, levels, iterations, tangents)`; raises `ConvergenceError` when it stalls.
     """
     u_prev, lam_prev, lam = jnp.zeros(system.n_free), 0.0, options.continuation_start
-    levels = iterations = 0
+    levels = iterations = tangents = 0
     rn = float("inf")
     while True:
         levels += 1
@@ -260,13 +289,14 @@ def continuation(system: ShellSystem, params: ShellParams, options: NewtonOption
         guess = u_prev if lam_prev > 0 else membrane_guess(system, pl)
         u, info = _equilibrium_jit(system, pl, guess, options)
         iterations += int(info.iterations)
+        tangents += int(info.tangents)
         rn = float(info.residual_norm)
         if options.verbose:
             print(f"  load level {lam:.4g}: {int(info.iterations)} Newton steps, |r| {rn:.3e}, "
                   f"converged {bool(info.converged)}")
         if bool(info.converged):
             if lam >= 1.0:
-                return u, info, levels, iterations
+                return u, info, levels, iterations, tangents
             u_prev, lam_prev = u, lam
             lam = min(1.0, lam * 2.0)
         else:
@@ -280,7 +310,8 @@ class ShellSolution(eqx.Module):
     """Result of `solve_shell`.
 
     - `x (N, 3)`: deformed node positions; `u (n_free,)`: free-dof displacements.
-    - `iterations`: accepted Newton steps (all load levels); `load_steps`: load levels used (1 = direct).
+    - `iterations`: accepted Newton steps (all load levels, chord steps included); `tangents`: tangents
+      assembled and factorised; `load_steps`: load levels used (1 = direct).
     - `residual_norm`: final ‖r‖₂ (µN); `energy`: strain energy U (µN·µm).
     - `load_path`: `"conservative"` or `"follower"`; `timings`: seconds per phase (`setup`: checks, system,
       guess; `newton`: the `equilibrium` calls, the first call's compile included; `total`); `solver`: the
@@ -296,6 +327,7 @@ class ShellSolution(eqx.Module):
     load_path: str = eqx.field(static=True)
     timings: tuple = eqx.field(static=True)
     solver: str = eqx.field(static=True, default="superlu")
+    tangents: int = eqx.field(static=True, default=0)
 
     def timing(self, key: str) -> float:
         return dict(self.timings)[key]
@@ -348,18 +380,18 @@ def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: N
         u0 = jnp.zeros(system.n_free)
     t_newton = time.perf_counter()
     u, info = _equilibrium_jit(system, params, u0, options)
-    iterations, levels = int(info.iterations), 1
+    iterations, levels, tangents = int(info.iterations), 1, int(info.tangents)
     if options.verbose:
-        print(f"  shell Newton: {iterations} steps, |r| {float(info.residual_norm):.3e}, "
+        print(f"  shell Newton: {iterations} steps ({tangents} tangents), |r| {float(info.residual_norm):.3e}, "
               f"converged {bool(info.converged)}")
     if not bool(info.converged):
-        u, info, levels, more = continuation(system, params, options)
-        iterations += more
+        u, info, levels, more, more_tangents = continuation(system, params, options)
+        iterations, tangents = iterations + more, tangents + more_tangents
     t_done = time.perf_counter()
     return ShellSolution(
         x=positions(system, u), u=u, iterations=iterations, residual_norm=float(info.residual_norm),
         energy=float(_energy_jit(system, u, params)), load_steps=levels,
         load_path="follower" if bool(params.follower) else "conservative",
         timings=(("setup", t_newton - t_start), ("newton", t_done - t_newton), ("total", time.perf_counter() - t_start)),
-        solver=info.solver,
+        solver=info.solver, tangents=tangents,
     )
