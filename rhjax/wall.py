@@ -107,9 +107,9 @@ class _GeometryOfScale:
         self.shapes = [jax.ShapeDtypeStruct(np.shape(v), np.float64) for v in leaves]
         self.fn = self._make()
 
-    def host(self, s):
+    def host(self, s, check=True):
         nodes = _morph_nodes(np, self.mesh.nodes, self.center, self.rnode, self.r_a, self.r_b, float(s))
-        g = build_geometry(dataclasses.replace(self.mesh, nodes=nodes), host=True)
+        g = build_geometry(dataclasses.replace(self.mesh, nodes=nodes), host=True, check=check)
         return [np.asarray(v, np.float64) for v in jax.tree_util.tree_leaves(eqx.filter(g, eqx.is_inexact_array))]
 
     def _batched(self, fn, s):
@@ -118,7 +118,8 @@ class _GeometryOfScale:
         return [np.stack([o[i] for o in outs]).reshape(s.shape + sh.shape) for i, sh in enumerate(self.shapes)]
 
     def host_deriv(self, s, eps=1e-5):
-        return [(a - b) / (2 * eps) for a, b in zip(self.host(s + eps), self.host(s - eps))]
+        # the meshes at s ± eps are the checked one at s moved by 1e-5: not checked again
+        return [(a - b) / (2 * eps) for a, b in zip(self.host(s + eps, False), self.host(s - eps, False))]
 
     def _make(self):
         def call(fn, s):

@@ -127,7 +127,7 @@ class ShellGeometry(eqx.Module):
 N_SLOTS = 12
 
 
-def _edge_gradient_weights(X, pts, valid, mid, ell, ridge):
+def _edge_gradient_weights(X, pts, valid, mid, ell, ridge, check=True):
     """Least-squares quadratic fit through the points `pts (E, P)` (mask `valid`) of every edge patch:
     weights `(E, 2, P)` giving the fitted gradient (∂/∂x, ∂/∂y) at the edge midpoint `mid (E, 2)`.
 
@@ -141,15 +141,17 @@ def _edge_gradient_weights(X, pts, valid, mid, ell, ridge):
     V = np.stack([one, xi[..., 0], xi[..., 1], xi[..., 0] ** 2, xi[..., 0] * xi[..., 1], xi[..., 1] ** 2], axis=2)
     V = V * valid[..., None]
     N = np.einsum("epa,epb->eab", V, V) + ridge * np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
-    lin = N[:, :3, :3]
-    if np.any(np.linalg.cond(lin) > 1e8):
+    if check and np.any(np.linalg.cond(N[:, :3, :3]) > 1e8):
         raise MeshError("a bending edge patch is degenerate (its points are collinear)")
-    sol = np.linalg.solve(N, np.transpose(V, (0, 2, 1)))  # (E, 6, P)
-    return sol[:, 1:3, :] / ell[:, None, None]
+    # rows 1-2 of N⁻¹Vᵀ (the gradient coefficients) as (N⁻¹ e₁,₂)ᵀ Vᵀ: N is symmetric, 2 right-hand sides not P
+    rows = np.linalg.solve(N, np.broadcast_to(np.eye(6)[:, 1:3], N.shape[:1] + (6, 2)))  # (E, 6, 2)
+    return np.einsum("eka,epk->eap", rows, V) / ell[:, None, None]
 
 
-def build_geometry(mesh, *, ridge: float = 1e-9, host: bool = False) -> ShellGeometry:
-    """Reference data of every element of `mesh` (numpy, host side)."""
+def build_geometry(mesh, *, ridge: float = 1e-9, host: bool = False, check: bool = True) -> ShellGeometry:
+    """Reference data of every element of `mesh` (numpy, host side). `check=False` skips the degenerate
+    edge-patch test (a condition number per patch; for the nearby meshes of a finite difference of a
+    checked one)."""
     X = mesh.nodes
     tri = mesh.triangles
     opp = mesh.opposite
@@ -201,7 +203,7 @@ def build_geometry(mesh, *, ridge: float = 1e-9, host: bool = False) -> ShellGeo
     for s in range(1, pe.shape[1]):
         valid[:, s] &= ~np.any(pe[:, :s] == pe[:, s : s + 1], axis=1)
     mid = 0.5 * (a[ee, kk] + b[ee, kk])
-    gw = _edge_gradient_weights(X, pe, valid, mid, ell_k[ee, kk], ridge)  # (Ei, 2, 9)
+    gw = _edge_gradient_weights(X, pe, valid, mid, ell_k[ee, kk], ridge, check)  # (Ei, 2, 9)
     # Map the patch weights onto the element's slots.
     match = (pe[:, :, None] == raw[ee][:, None, :]) & first[ee][:, None, :] & valid[:, :, None]  # (Ei, 9, 12)
     if not np.all(match.sum(axis=2) == valid):
@@ -275,15 +277,14 @@ def unit_normal(q0, q1, q2):
 def second_fundamental_form(q, geom: ShellGeometry):
     """(b11, b12, b22) `(T,)` of the deformed surface in reference coordinates (divergence form)."""
     n = unit_normal(q[0], q[1], q[2])
-    c = geom.curv
-    B = [[None, None], [None, None]]
-    for al in range(2):
-        for be in range(2):
-            g = c[al, be, 0][None] * q[0]
-            for s in range(1, len(q)):
-                g = g + c[al, be, s][None] * q[s]
-            B[al][be] = vec_dot(g, n) + geom.clamp[be] * n[al]
-    return B[0][0], 0.5 * (B[0][1] + B[1][0]), B[1][1]
+    # B_ab = (Σ_s c_abs q_s)·n + clamp_b n_a, as one broadcast product and reduction (not 48 scalar-weighted
+    # vector additions: the element programs' compile time grows with their op count)
+    c = jnp.moveaxis(geom.curv, 2, 0)  # (S, 2, 2, T)
+    g = [c[0] * qc[None, None] for qc in q[0]]  # 3 components, each (2, 2, T)
+    for s in range(1, len(q)):
+        g = [gc + c[s] * qc[None, None] for gc, qc in zip(g, q[s])]
+    B = g[0] * n[0][None, None] + g[1] * n[1][None, None] + g[2] * n[2][None, None] + geom.clamp[None] * n[:2, None]
+    return B[0, 0], 0.5 * (B[0, 1] + B[1, 0]), B[1, 1]
 
 
 def bending_energy(q, geom: ShellGeometry, material: ShellMaterial):
