@@ -44,8 +44,11 @@ def _enable_compile_cache() -> None:
         return
     base = _os.environ.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
     _jax.config.update("jax_compilation_cache_dir", _os.path.join(base, "rhjax", "jax"))
+    # Every program, however quick to compile: a scene's host code compiles dozens of small programs
+    # (50-300 ms each, ~5 s per wall scene), which a 0.5 s floor left out (`rhjax reproduce --quick` wrote 2
+    # entries instead of 242, 1.4 MB; warm 72 s vs 55 s in back-to-back runs, benchmarks/README.md).
     if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in _os.environ:
-        _jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+        _jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
 _enable_compile_cache()
