@@ -11,10 +11,11 @@ Each version runs in its own process (`--worker`, PYTHONPATH pointing at its tre
 - this checkout only: one tangent assembly, one factorisation with each solver, Newton total / (steps × one
   factorisation).
 
-`--batch B` instead (this checkout only): a vmapped batch of B wall points (`rhjax.scan.batched` of
-`shell_point_fn`: E ratio 0.7, P ratio 1.2…2.4) against the same B points one at a time, in one process with one
-CPU device and in one with two (`--xla_force_host_platform_device_count=2`: the batch split over both by
-`jax.sharding`); results/wall_batch[_quick].json.
+`--batch B` instead (this checkout only): a batch of B wall points (`rhjax.scan.batched` of `shell_point_fn`:
+E ratio 0.7, P ratio 1.2…2.4) against the same B points one at a time, both as the scan runs them by default
+(one after another in one program, chord steps) and as a vmap (plain Newton), in one process with one CPU
+device and in one with two (`--xla_force_host_platform_device_count=2`: one slice of the batch per device);
+results/wall_batch[_quick].json.
 
     python benchmarks/wall_speed.py [--quick] [--baseline /tmp/before] [--previous /tmp/prev]
     python benchmarks/wall_speed.py --batch 8 [--quick]
@@ -111,28 +112,41 @@ def batch_worker(h: float, b: int) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
+    from rhjax.linalg.sparse import POOL
     from rhjax.scan import batched
     from rhjax.wall import shell_point_fn, wall_model
 
-    point = shell_point_fn(wall_model(h=h))
+    model = wall_model(h=h)
     pts = {"E_ratio": jnp.full(b, 0.7), "P_ratio": jnp.linspace(1.2, 2.4, b)}
-    many, one = batched(point), batched(point, shard=False)
-    t = time.perf_counter()
-    jax.block_until_ready(many(pts))
-    first = time.perf_counter() - t
-    t = time.perf_counter()
-    res = jax.block_until_ready(many(pts))
-    t_batch = time.perf_counter() - t
-    jax.block_until_ready(one({k: v[:1] for k, v in pts.items()}))  # compile
-    t = time.perf_counter()
-    singles = [jax.block_until_ready(one({k: v[i:i + 1] for k, v in pts.items()})) for i in range(b)]
-    t_seq = time.perf_counter() - t
-    a_seq = np.array([float(s["alignment"][0]) for s in singles])
-    return {"devices": jax.device_count(), "points": b, "batch_s": t_batch, "batch_first_call_s": first,
-            "sequential_s": t_seq, "throughput_ratio": t_seq / t_batch,
-            "max_alignment_diff": float(np.max(np.abs(np.asarray(res["alignment"]) - a_seq))),
-            "iterations": np.asarray(res["iterations"]).astype(int).tolist(),
-            "converged": int(np.sum(np.asarray(res["converged"])))}
+    out = {"devices": jax.device_count(), "points": b}
+
+    def timed(fn, x):
+        POOL.clear()  # no factorisation kept from the warm-up call (same values)
+        t = time.perf_counter()
+        r = jax.block_until_ready(fn(x))
+        return r, time.perf_counter() - t
+
+    # the scan's default: the points one after another in one program (lax.map), chord steps; then a vmap
+    for mode, point in (("map", shell_point_fn(model)), ("vmap", shell_point_fn(model, vectorize=True))):
+        many, one = batched(point), batched(point, shard=False)
+        t = time.perf_counter()
+        jax.block_until_ready(many(pts))
+        out[f"{mode}_batch_first_call_s"] = time.perf_counter() - t
+        res, out[f"{mode}_batch_s"] = timed(many, pts)
+        jax.block_until_ready(one({k: v[:1] for k, v in pts.items()}))  # compile
+        POOL.clear()
+        t = time.perf_counter()
+        singles = [jax.block_until_ready(one({k: v[i:i + 1] for k, v in pts.items()})) for i in range(b)]
+        out[f"{mode}_sequential_s"] = time.perf_counter() - t
+        out[f"{mode}_throughput_ratio"] = out[f"{mode}_sequential_s"] / out[f"{mode}_batch_s"]
+        a_seq = np.array([float(s["alignment"][0]) for s in singles])
+        out[f"{mode}_max_alignment_diff"] = float(np.max(np.abs(np.asarray(res["alignment"]) - a_seq)))
+        out[f"{mode}_iterations"] = np.asarray(res["iterations"]).astype(int).tolist()
+        out[f"{mode}_converged"] = int(np.sum(np.asarray(res["converged"])))
+        out[f"{mode}_alignment"] = np.asarray(res["alignment"]).tolist()
+    out["map_over_vmap_batch"] = out["vmap_batch_s"] / out["map_batch_s"]
+    out["max_alignment_diff_map_vs_vmap"] = float(np.max(np.abs(np.array(out["map_alignment"]) - np.array(out["vmap_alignment"]))))
+    return out
 
 
 def _batches(h: float, b: int, quick: bool) -> None:

@@ -1,6 +1,7 @@
 """Parameter scans: a grid of points evaluated in batches by one compiled function, streamed to HDF5.
 
-The batch function is `jax.vmap(point_fn)` under one `jax.jit` with the point function static, optionally
+The batch function is `jax.vmap(point_fn)` (or a `jax.lax.map` of it, for points whose cost is control flow)
+under one `jax.jit` with the point function static, optionally
 with its batch split over every local device (one slice per device, each run in its own thread), so the same
 code uses several CPU devices or GPUs. Batches are
 padded to one fixed size, so a point function compiles once whatever the grid, and a second scan of it
@@ -36,8 +37,20 @@ def _vmapped(point_fn: Callable, batch):
     return jax.vmap(point_fn)(batch)
 
 
-def batched(point_fn: Callable, *, shard: bool = True) -> Callable:
+@functools.partial(jax.jit, static_argnums=0)
+def _mapped(point_fn: Callable, batch):
+    # One point after another in one compiled loop: the point's own control flow stays control flow (under
+    # `vmap` a `cond` on a batched flag computes both branches), and a converged point stops paying.
+    return jax.lax.map(point_fn, batch)
+
+
+def batched(point_fn: Callable, *, shard: bool = True, vectorize: bool | None = None) -> Callable:
     """The batch function of `point_fn` (dict of scalars -> dict of scalars): `jax.vmap(point_fn)`, jitted.
+
+    `vectorize=False` runs the points of a batch one after another (`jax.lax.map`) instead: better for a point
+    whose cost is data-dependent control flow (the wall's Newton: chord steps, converged points stop paying)
+    than a vmap, which runs every point to the slowest one and computes both sides of every branch. Default:
+    the point function's own `vectorize` attribute (`rhjax.wall.shell_point_fn` sets False), else True.
 
     With `shard` and more than one device the batch is split into one slice per device, each slice placed on
     its device and run by the same jitted vmap in its own thread (XLA releases the GIL while a program runs);
@@ -46,9 +59,12 @@ def batched(point_fn: Callable, *, shard: bool = True) -> Callable:
     devices wait in a collective that never completes (the wall model on 2 CPU devices hung, then aborted).
     One compile per device.
     """
+    if vectorize is None:
+        vectorize = bool(getattr(point_fn, "vectorize", True))
+    program = _vmapped if vectorize else _mapped
     devices = jax.devices()
     if not shard or len(devices) == 1:
-        return functools.partial(_vmapped, point_fn)
+        return functools.partial(program, point_fn)
     def run(batch):
         n = len(devices)
         size = len(next(iter(batch.values())))
@@ -56,7 +72,7 @@ def batched(point_fn: Callable, *, shard: bool = True) -> Callable:
             raise ValueError(f"batch of {size} points: must be a multiple of the {n} devices")
         k = size // n
         with ThreadPoolExecutor(max_workers=n) as pool:
-            parts = list(pool.map(lambda d: _vmapped(point_fn, jax.device_put(
+            parts = list(pool.map(lambda d: program(point_fn, jax.device_put(
                 {name: v[d * k:(d + 1) * k] for name, v in batch.items()}, devices[d])), range(n)))
         return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *parts)
 

@@ -422,16 +422,18 @@ def alignment_field_gradients(model: WallModel, theta: WallParams, u0=None, fiel
     return float(a), fg, u, info
 
 
-def shell_point_fn(model: WallModel, theta: WallParams | None = None):
+def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectorize: bool = False):
     """A `rhjax.scan.run_scan` point function: `{"E_ratio", "P_ratio"} -> alignment and solver status`.
 
-    Pure and vmappable (the Newton is a `while_loop`, the solves one batched callback); start is the membrane
-    guess, so every grid point is independent. Outputs: `alignment`, `converged` (1.0/0.0), `iterations`,
-    `residual_norm`, `max_deflection` (µm). Plain Newton steps (`reuse_tangent=0`): under `vmap` a chord
-    step would still assemble (`NewtonOptions.reuse_tangent`).
+    Pure (the Newton is a `while_loop`, the solves one callback); start is the membrane guess, so every grid
+    point is independent. Outputs: `alignment`, `converged` (1.0/0.0), `iterations`, `residual_norm`,
+    `max_deflection` (µm). By default the scan runs its points one after another in one compiled loop
+    (`point.vectorize = False`, `rhjax.scan.batched`), with the model's chord steps; `vectorize=True` for a
+    `vmap` over the points instead, with plain Newton steps (`reuse_tangent=0`: under `vmap` a chord step
+    would still assemble). Measured in benchmarks/README.md §3a′.
     """
     theta = theta or model.params()
-    options = dataclasses.replace(model.options, reuse_tangent=0.0)
+    options = model.options if not vectorize else dataclasses.replace(model.options, reuse_tangent=0.0)
 
     def point(p):
         th = theta.replace(E_ratio=p["E_ratio"], P_ratio=p["P_ratio"])
@@ -440,6 +442,7 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None):
         return {"alignment": a, "converged": info.converged.astype(float), "iterations": info.iterations,
                 "residual_norm": info.residual_norm, "max_deflection": w}
 
+    point.vectorize = vectorize
     return point
 
 

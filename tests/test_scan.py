@@ -223,3 +223,32 @@ def test_wall_scan_batch_split_over_two_cpu_devices():
     proc = subprocess.run([sys.executable, "-c", _SHARDED_WALL], capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "OK" in proc.stdout
+
+
+def test_wall_points_run_one_after_another_with_chord_steps_and_equal_the_vmap():
+    """`shell_point_fn` is run by `batched` as a `lax.map` (its points' Newton keeps its chord steps and its
+    control flow), a `vectorize=True` one as a vmap with plain Newton steps; both reach the same equilibria
+    (the Newton tolerance), the mapped points with fewer factorised tangents than the vmap's steps."""
+    import jax.numpy as jnp
+
+    from rhjax.linalg.sparse import POOL
+    from rhjax.scan import batched
+    from rhjax.wall import shell_point_fn, wall_model
+
+    model = wall_model(h=4)
+    pts = {"E_ratio": jnp.full(3, 0.7), "P_ratio": jnp.array([1.3, 1.9, 2.5])}
+    mapped, vectorized = shell_point_fn(model), shell_point_fn(model, vectorize=True)
+    assert mapped.vectorize is False and vectorized.vectorize is True
+    counts = {}
+    out = {}
+    for name, point in (("map", mapped), ("vmap", vectorized)):
+        POOL.clear()
+        f0 = POOL.counts["factorizations"]
+        out[name] = batched(point, shard=False)(pts)
+        counts[name] = POOL.counts["factorizations"] - f0
+    assert np.all(np.asarray(out["map"]["converged"]) == 1) and np.all(np.asarray(out["vmap"]["converged"]) == 1)
+    np.testing.assert_allclose(np.asarray(out["map"]["alignment"]), np.asarray(out["vmap"]["alignment"]),
+                               rtol=0, atol=1e-10)
+    # vmap: one factorisation per plain Newton step; map: chord steps factorise nothing
+    assert counts["vmap"] == int(np.sum(np.asarray(out["vmap"]["iterations"])))
+    assert counts["map"] < counts["vmap"] < int(np.sum(np.asarray(out["map"]["iterations"])))
