@@ -343,7 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser(
         "scan", help="radial alignment on an (E ratio × pressure ratio) grid, to HDF5 (resumable)", formatter_class=raw,
         description="Evaluate the radial alignment of the shell equilibrium on the grid E_ratio × P_ratio, in "
-                    "vmapped batches (split over all JAX devices, compiled once per device), streamed to an HDF5 file "
+                    "batches (each batch's points one after another in one compiled program; the batch split over all "
+                    "JAX devices, compiled once per device), streamed to an HDF5 file "
                     "after every batch; rerunning the same command resumes a killed scan.",
         epilog="example:\n  rhjax scan --e-ratio 0.5:1.0:6 --p-ratio 1:3:5 --out scan.h5 --h 2.5")
     p.add_argument("--e-ratio", required=True, metavar="a:b:n", help="E ratios: linspace(a, b, n)")
