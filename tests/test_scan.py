@@ -225,6 +225,7 @@ def test_wall_scan_batch_split_over_two_cpu_devices():
     assert "OK" in proc.stdout
 
 
+@pytest.mark.slow
 def test_wall_points_run_one_after_another_with_chord_steps_and_equal_the_vmap():
     """`shell_point_fn` is run by `batched` as a `lax.map` (its points' Newton keeps its chord steps and its
     control flow), a `vectorize=True` one as a vmap with plain Newton steps; both reach the same equilibria
