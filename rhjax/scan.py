@@ -65,6 +65,7 @@ def batched(point_fn: Callable, *, shard: bool = True, vectorize: bool | None = 
     devices = jax.devices()
     if not shard or len(devices) == 1:
         return functools.partial(program, point_fn)
+
     def run(batch):
         n = len(devices)
         size = len(next(iter(batch.values())))

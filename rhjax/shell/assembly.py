@@ -180,19 +180,20 @@ def _tangent_node_pairs(slot_node):
     `slot_node (S, T)`: `(rows, cols)` of the ordered blocks — own-own (column slot c < 3, row slot r < 3,
     in [c, r, T] order) and the far diagonal (s, s), s ≥ 3 — then `(rows, cols)` of the pair blocks (each
     also adds its transpose, `build_block_pattern`) — own column, far row ([c, r ≥ 3, T]) and far-far s < s'
-    (in `_FAR_UPPER` order)."""
+    (in `_far_upper_pairs` order)."""
     o = OWN_DOFS // 3
     S = slot_node.shape[0]
     own, far = slot_node[:o], slot_node[o:]
     col = lambda src, nr: np.broadcast_to(src[:, None], (o, nr) + src.shape[1:])  # noqa: E731  [c, r, T]
     row = lambda src: np.broadcast_to(src[None], (o,) + src.shape)  # noqa: E731
-    iu, ju = _FAR_UPPER(S - o)
+    iu, ju = _far_upper_pairs(S - o)
     cat = lambda *a: np.concatenate([x.ravel() for x in a])  # noqa: E731
     return (cat(row(own), far), cat(col(own, o), far),
             cat(row(far), far[iu]), cat(col(own, S - o), far[ju]))
 
 
-def _FAR_UPPER(n):  # noqa: N802  (a constant of n)
+def _far_upper_pairs(n):
+    """Slot pairs s < s' of the n far slots: the order of the far-far pair blocks (pattern and values)."""
     return np.triu_indices(n, 1)
 
 
@@ -308,7 +309,7 @@ def residual_and_tangent(system: ShellSystem, u, params: ShellParams):
     own = jnp.transpose(k, (0, 2, 4, 3, 1))  # [c, r, T, row comp, col comp]
     nT = n.T
     nn = nT[:, :, None] * nT[:, None, :]  # (T, 3, 3)
-    iu, ju = _FAR_UPPER(S - o)
+    iu, ju = _far_upper_pairs(S - o)
     far_diag = jnp.diagonal(M).T[:, :, None, None] * nn[None]  # [s, T, 3, 3]
     far_upper = M[iu, ju][:, :, None, None] * nn[None]  # [pair, T, 3, 3]
     blocks = jnp.concatenate([own[:, :o].reshape(-1, 3, 3), far_diag.reshape(-1, 3, 3),

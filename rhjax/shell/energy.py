@@ -277,8 +277,8 @@ def unit_normal(q0, q1, q2):
 def second_fundamental_form(q, geom: ShellGeometry):
     """(b11, b12, b22) `(T,)` of the deformed surface in reference coordinates (divergence form)."""
     n = unit_normal(q[0], q[1], q[2])
-    # B_ab = (Σ_s c_abs q_s)·n + clamp_b n_a, as one broadcast product and reduction (not 48 scalar-weighted
-    # vector additions: the element programs' compile time grows with their op count)
+    # B_ab = (Σ_s c_abs q_s)·n + clamp_b n_a, summed over the slots as 12 (2, 2, T) multiply-adds per component,
+    # not 48 (3, T) ones: the element programs' compile time grows with their op count (benchmarks/README.md)
     c = jnp.moveaxis(geom.curv, 2, 0)  # (S, 2, 2, T)
     g = [c[0] * qc[None, None] for qc in q[0]]  # 3 components, each (2, 2, T)
     for s in range(1, len(q)):

@@ -29,8 +29,9 @@ The Newton iterations are never differentiated; `jacrev` of several outputs solv
 sides with one factorisation. A caller that maps its own parameters θ to `(system, params)` (the radius
 morph of `rhjax.wall`) gets dθ by ordinary autodiff of that map. The tangent at u* is not factorised in
 the forward pass (convergence is tested before a step is solved); the adjoint solves with it by iterative
-refinement on the last Newton step's factorisation, kept by `rhjax.linalg.sparse` (it differs from K(u*)
-by the last, negligible step: one or two sweeps), and factorises K(u*) only if that is gone or fails.
+refinement on the factorisation of the last tangent the Newton factorised, kept by `rhjax.linalg.sparse`
+(it differs from K(u*) by the steps after it, each of which contracted ‖r‖ at least `reuse_tangent`-fold:
+2-4 sweeps on the paper's wall), and factorises K(u*) only if that is gone or fails.
 
 **Load continuation** (`solve_shell`, host): if the solve from the guess fails (line search stalls, non-finite
 values, too many iterations), geometric load levels from `continuation_start` to 1 follow, each level an
@@ -156,7 +157,7 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
         converged = finite & ((rn <= ftol) | small)
         stop = converged | ls_failed | ~finite | (it >= opts.max_iterations)
         # A chord step (`reuse_tangent`) while the last step contracted the residual well; otherwise a new
-        # tangent. The confirming iteration assembles only the residual (the tangent costs ~30 residuals);
+        # tangent. The confirming iteration assembles only the residual (the tangent costs ~20 residuals);
         # under `vmap` the cond is a select, and a stopped member is at least not factorised (`where`).
         # The kept tangent's factors are found by the solver's pool (same values: no factorisation).
         keep = (theta > 0) & ~refresh & (rn <= theta * rn_prev)
@@ -220,8 +221,8 @@ def _zero_cotangent(x):
 def _equilibrium_bwd(options, res, cts):
     system, params, u, data_f = res
     # K(u*) is assembled here, for the adjoint only (the forward's confirming iteration assembled only the
-    # residual), and never factorised: refine on the last Newton step's factors, which differ from K(u*) by
-    # the (negligible) last step (`solve(near=)`).
+    # residual), and never factorised: refine on the last factorised tangent's factors, which differ from
+    # K(u*) by the well-contracting steps after it (`solve(near=)`).
     data = residual_and_tangent(system, u, params)[1]
     lam = solve(system.pattern, data, cts[0], transpose=True, symmetric=~params.follower,
                 solver=resolve_solver(options.solver), near=data_f)
