@@ -16,6 +16,7 @@ Writes `results/rop_fast.json`.
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import _common  # noqa: F401  (x64, thread settings)
@@ -59,10 +60,12 @@ def batch(mesh, A, b):
     return r
 
 
-def scaling(sizes, budget):
-    """Rodas4 + banded polish against scipy BDF (sparse Jacobian) on the fig2a set-up at each compartment count:
-    warm seconds, first-call seconds, the distance between the two equilibria; exponents of t ∝ N^k."""
-    out = []
+def _rodas4_rows(sizes):
+    """Rodas4 + polish + Arnoldi check (warm, and its first call) at each compartment count, with whatever rhjax
+    is importable (the scaling run's workers import a given checkout)."""
+    import rhjax.rop.solve as rs  # noqa: PLC0415
+
+    rows = []
     for n in sizes:
         mesh = cell_mesh(n_compartments=n)
         A = auxin_equilibrium(mesh, AuxinParams())
@@ -71,30 +74,77 @@ def scaling(sizes, budget):
         tic = time.perf_counter()
         solve_rop(mesh, A, P, solver="rodas4", y0=y0)
         first = time.perf_counter() - tic
-        warm = solve_rop(mesh, A, P, solver="rodas4", y0=y0)
+        warm = min((solve_rop(mesh, A, P, solver="rodas4", y0=y0) for _ in range(2)), key=lambda s: s.wall_time)
+        linear = type(rs.rop_linear_solver(rop_system(mesh, A, P).lap)).__name__
+        rows.append(dict(n=n, rodas4_run_s=warm.wall_time, rodas4_first_call_s=first, rodas4_steps=warm.n_steps,
+                         rodas4_residual=warm.residual, polished=warm.polished, max_growth=warm.max_growth,
+                         linear_solver=linear, Ra=np.asarray(warm.Ra).tolist()))
+    return rows
+
+
+def scaling(sizes, budget, previous=""):
+    """Rodas4 + polish against scipy BDF (sparse Jacobian) on the fig2a set-up at each compartment count:
+    warm seconds, first-call seconds, the distance between the two equilibria; exponents of t ∝ N^k. With
+    `previous` (a checkout of the previous main), its Rodas4 runs in a worker process of the same run."""
+    import json  # noqa: PLC0415
+    import os  # noqa: PLC0415
+    import subprocess  # noqa: PLC0415
+    import sys  # noqa: PLC0415
+    from pathlib import Path  # noqa: PLC0415
+
+    prev = None
+    if previous:
+        env = dict(os.environ, PYTHONPATH=previous)
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--scaling-worker", ",".join(map(str, sizes))]
+        p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd="/tmp")
+        line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+        if not line:
+            raise SystemExit(f"previous-main worker failed:\n{p.stderr[-3000:]}")
+        prev = {r["n"]: r for r in json.loads(line[0][7:])}
+    out = []
+    for row in _rodas4_rows(sizes):
+        n = row["n"]
+        mesh = cell_mesh(n_compartments=n)
+        A = auxin_equilibrium(mesh, AuxinParams())
+        P = RopParams()
+        y0 = initial_state(mesh, A, P)
         o = run_scipy("BDF", 1e-6, 1e-8, 2e5, budget, numpy_model(mesh, A, P),
                       np.concatenate([np.asarray(y0[0]), np.asarray(y0[1])]))
         z = o.pop("z")
-        ra = np.asarray(warm.Ra)
-        row = dict(n=n, rodas4_run_s=warm.wall_time, rodas4_first_call_s=first, rodas4_steps=warm.n_steps,
-                   rodas4_residual=warm.residual, polished=warm.polished, max_growth=warm.max_growth,
-                   bdf_run_s=o["wall_s"], bdf_converged=o["converged"], bdf_steps=o.get("n_steps"),
+        ra = np.asarray(row.pop("Ra"))
+        row.update(bdf_run_s=o["wall_s"], bdf_converged=o["converged"], bdf_steps=o.get("n_steps"),
                    dist_rodas4_bdf=None if z is None else float(np.linalg.norm(z[:n] - ra) / np.linalg.norm(ra)))
         row["bdf_over_rodas4"] = row["bdf_run_s"] / row["rodas4_run_s"]
+        if prev is not None:
+            pr = prev[n]
+            row.update(previous_run_s=pr["rodas4_run_s"], previous_first_call_s=pr["rodas4_first_call_s"],
+                       previous_linear_solver=pr["linear_solver"], previous_over_this=pr["rodas4_run_s"] / row["rodas4_run_s"],
+                       dist_previous=float(np.linalg.norm(np.asarray(pr["Ra"]) - ra) / np.linalg.norm(ra)))
         log({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})
         out.append(row)
     ln = np.log([r["n"] for r in out])
-    exps = {k: float(np.polyfit(ln, np.log([r[k] for r in out]), 1)[0]) for k in ("rodas4_run_s", "bdf_run_s")}
-    return dict(rows=out, exponents=exps)
+    keys = ("rodas4_run_s", "bdf_run_s") + (("previous_run_s",) if prev is not None else ())
+    exps = {k: float(np.polyfit(ln, np.log([r[k] for r in out]), 1)[0]) for k in keys} if len(out) > 1 else {}
+    return dict(rows=out, exponents=exps, previous=previous or None)
 
 
 def main():
-    args = parse_args(__doc__.splitlines()[0], lambda ap: ap.add_argument(
-        "--scaling", default="", help="comma-separated compartment counts: only the Rodas4-vs-BDF scaling run "
-        "(e.g. 286,1000,4000; writes results/rop_scaling.json)"))
+    def options(ap):
+        ap.add_argument("--scaling", default="", help="comma-separated compartment counts: only the Rodas4-vs-BDF "
+                        "scaling run (e.g. 286,1000,4000; writes results/rop_scaling.json)")
+        ap.add_argument("--previous", default="", help="with --scaling: a checkout of the previous main, whose "
+                        "Rodas4 runs in a worker process of the same run")
+        ap.add_argument("--scaling-worker", default="", help=argparse.SUPPRESS)
+
+    args = parse_args(__doc__.splitlines()[0], options)
+    if args.scaling_worker:
+        import json  # noqa: PLC0415
+
+        print("RESULT " + json.dumps(_rodas4_rows([int(v) for v in args.scaling_worker.split(",")])), flush=True)
+        return
     if args.scaling:
         R = Results("rop_scaling", quick=False, out=args.out)
-        R["scaling"] = scaling([int(v) for v in args.scaling.split(",")], 600.0)
+        R["scaling"] = scaling([int(v) for v in args.scaling.split(",")], 600.0, args.previous)
         log(R["scaling"]["exponents"])
         R.write()
         return

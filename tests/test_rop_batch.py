@@ -52,3 +52,14 @@ def test_chunks_in_threads_equal_one_vmap_and_compile_once():
     assert len(n) == 0 and bool(jnp.all(again.converged))
     with pytest.raises(ParameterError, match="'chunk'"):
         solve_rop_batch(mesh, 1.2, RopParams(k2=k2), chunk=0)
+
+
+def test_batch_on_the_host_sparse_solver_equals_the_banded_one():
+    """The sparse path under `vmap` (the callback receives the chunk's matrices and factorises each distinct one)
+    gives the banded path's members, step for step."""
+    mesh = cell_mesh(n_compartments=40, aspect=2.0)
+    k2 = np.array([0.015, 0.0158])
+    banded = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), seeds=[0, 1], linear_solver="banded")
+    sparse = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), seeds=[0, 1], linear_solver="sparse")
+    assert bool(jnp.all(sparse.converged)) and np.array_equal(np.asarray(sparse.n_steps), np.asarray(banded.n_steps))
+    assert float(jnp.max(jnp.abs(sparse.Ra - banded.Ra))) <= 1e-10 * float(jnp.max(banded.Ra))

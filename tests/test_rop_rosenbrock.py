@@ -4,8 +4,12 @@ stability check, one compile per mesh (the same equilibrium as fine RK4 on every
 import diffrax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
-from rhjax.rop import (DenseLU, RopJacobian, RopJacobianValues, RopParams, Rodas4, initial_state, max_growth,
+from rhjax.errors import ParameterError
+from rhjax.linalg import sparse
+
+from rhjax.rop import (DenseLU, RopJacobian, RopJacobianValues, RopParams, Rodas4, SparseLU, initial_state, max_growth,
                        rop_jacobian, rop_jacobian_pattern, rop_linear_solver, rop_system, solve_rop)
 from test_rop_fast import _EVENTS, count_compiles, small  # noqa: F401  (the 40-compartment fixture)
 
@@ -65,6 +69,42 @@ def test_banded_lu_solves_like_dense(small):
             for factors in (lu.factor(G), lu.factor_shifted(values, 1 / (0.25 * h))):  # from G, from J's values
                 x = lu.solve(factors, b)
                 assert float(jnp.max(jnp.abs(x - dense))) <= 1e-10 * float(jnp.max(jnp.abs(x)))
+
+
+def test_sparse_lu_solves_like_dense_and_factorises_once_per_matrix(small):
+    mesh, ref = small
+    system = rop_system(mesh, 1.2, RopParams())
+    J = RopJacobian(system.lap.to_dense())(0.0, (ref.Ra, ref.Ri), system)
+    values = RopJacobianValues()(0.0, (ref.Ra, ref.Ri), system)
+    lu = rop_linear_solver(system.lap, "sparse")
+    assert isinstance(lu, SparseLU)
+    rng = np.random.default_rng(1)
+    for h in (0.1, 1e5):
+        G = jnp.eye(J.shape[0]) / (0.25 * h) - J
+        for factors in (lu.factor_shifted(values, 1 / (0.25 * h)), lu.factor_shifted(J, 1 / (0.25 * h))):
+            before = sparse.POOL.counts["factorizations"]
+            for _ in range(3):  # three right-hand sides, one factorisation (the pool keeps it by its values)
+                b = jnp.asarray(rng.standard_normal(J.shape[0]))
+                x = lu.solve(factors, b)
+                assert float(jnp.max(jnp.abs(G @ x - b))) <= 1e-11 * float(jnp.max(jnp.abs(b))), h
+            assert sparse.POOL.counts["factorizations"] - before <= 1
+
+
+def test_rodas4_lands_on_the_same_equilibrium_with_every_linear_solver(small):
+    """The factorisation is a means, not the model: banded (in the program), sparse (host PARDISO/SuperLU) and
+    dense give the same steps and the same polished equilibrium; a new parameter value compiles nothing on the
+    sparse path either; an unknown solver name is refused naming the parameter."""
+    mesh, ref = small
+    sols = {k: solve_rop(mesh, 1.2, solver="rodas4", linear_solver=k) for k in ("banded", "sparse", "dense")}
+    for k, sol in sols.items():
+        assert sol.converged and sol.polished and sol.max_growth < 0, k
+        assert sol.n_steps == sols["banded"].n_steps, k
+        assert float(jnp.max(jnp.abs(sol.Ra - sols["banded"].Ra))) <= 1e-10 * float(jnp.max(ref.Ra)), k
+    with count_compiles() as n:
+        s2 = solve_rop(mesh, 1.2, RopParams(k2=0.0151), solver="rodas4", linear_solver="sparse", seed=3)
+    assert s2.converged and n == {e: 0 for e in _EVENTS}, n
+    with pytest.raises(ParameterError, match="linear_solver"):
+        solve_rop(mesh, 1.2, solver="rodas4", linear_solver="cholesky")
 
 
 def test_rodas4_matches_rk4_and_compiles_once(small):

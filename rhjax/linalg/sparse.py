@@ -12,7 +12,7 @@ of blocks is passed once (a *pair* block) and its transpose read by the gather.
 importable, with its symbolic analysis once per pattern and a numeric factorisation per matrix; otherwise
 scipy's SuperLU (`Factorization`, symmetric ordering `MMD_AT_PLUS_A`, `SymmetricMode`; the CSR arrays of `A`
 are handed over as the CSC arrays of `Aᵀ` and solved with `trans="T"`), which always works.
-Factorisations are kept in a bounded pool keyed by pattern and the digest of the values (`_FactorPool`), so
+Factorisations are kept in a bounded pool keyed by pattern and the values themselves (`_FactorPool`), so
 a later solve with the same matrix (the adjoint after the forward) factorises nothing, and a solve `near`
 a kept matrix refines on its factors.
 
@@ -270,22 +270,26 @@ def resolve_solver(solver: str = "auto") -> str:
     return solver
 
 
-def _digest(data) -> bytes:
-    return hashlib.blake2b(np.ascontiguousarray(data).view(np.uint8), digest_size=16).digest()
+def _same(held, data) -> bool:
+    """`held` (a slot's matrix values, or None) equals `data` exactly. An exact comparison, not a digest: a
+    memory-bound compare with a cheap first look at the leading entries costs ~0.03 ms where a blake2b digest of
+    the same 0.5 MB cost 0.56 ms (8,000 unknowns), and a Rosenbrock step asks six times."""
+    return (held is not None and held.shape == data.shape and np.array_equal(held[:8], data[:8])
+            and np.array_equal(held, data))
 
 
 class _Slot:
     def __init__(self):
-        self.factor, self.digest, self.busy = None, None, False
+        self.factor, self.values, self.busy = None, None, False
 
 
 class _FactorPool:
-    """Factorisations kept between callbacks: keyed by (pattern, solver), each slot remembers the digest of
-    the matrix it holds.
+    """Factorisations kept between callbacks: keyed by (pattern, solver), each slot keeps a copy of the values
+    of the matrix it holds.
 
     Why a cache: a callback is stateless, but (1) PARDISO's symbolic analysis belongs to the pattern and is
     reused by every Newton step's numeric factorisation, and (2) the adjoint's transposed solve reuses the
-    forward's last factorisation (found by the digest of its values) instead of factorising again. Bounded:
+    forward's last factorisation (found by its values) instead of factorising again. Bounded:
     `slots` handles per pattern (one per concurrent batch member; the least recently used is refactored),
     `patterns` patterns (least recently used dropped). A slot is checked out while a thread uses it.
     """
@@ -309,12 +313,12 @@ class _FactorPool:
         self._pools.move_to_end(key)
         return pool
 
-    def checkout(self, pattern, solver, digest):
-        """`(slot, hit)`: the free slot holding `digest` (hit) or one to factorise into (LRU or new)."""
+    def checkout(self, pattern, solver, values):
+        """`(slot, hit)`: the free slot holding `values` (hit) or one to factorise into (LRU or new)."""
         with self._lock:
             pool = self._pool((pattern, solver))
             for i, sl in enumerate(pool):
-                if not sl.busy and sl.digest == digest:
+                if not sl.busy and _same(sl.values, values):
                     pool.append(pool.pop(i))  # most recently used last
                     sl.busy = True
                     return sl, True
@@ -331,9 +335,9 @@ class _FactorPool:
             sl.busy = True
             return sl, False
 
-    def has(self, pattern, solver, digest) -> bool:
+    def has(self, pattern, solver, values) -> bool:
         with self._lock:
-            return any(sl.digest == digest for sl in self._pools.get((pattern, solver), ()))
+            return any(_same(sl.values, values) for sl in self._pools.get((pattern, solver), ()))
 
     def release(self, sl):
         with self._lock:
@@ -347,7 +351,7 @@ class _FactorPool:
 POOL = _FactorPool(slots=max(4, os.cpu_count() or 1))
 
 
-def _factorize_into(sl, data, pattern, solver, symmetric, digest):
+def _factorize_into(sl, data, pattern, solver, symmetric):
     POOL.count("factorizations")
     if solver == "pardiso":
         sl.factor = (sl.factor if sl.factor is not None else PardisoFactorization(pattern)).refactor(data)
@@ -355,7 +359,7 @@ def _factorize_into(sl, data, pattern, solver, symmetric, digest):
             raise RuntimeError("singular matrix")
     else:
         sl.factor = Factorization(data, pattern, symmetric_values=symmetric)
-    sl.digest = digest
+    sl.values = np.array(data, float)  # a copy: the caller's buffer may be reused
 
 
 def _refine(pattern, data, b, factor, transpose, tol=1e-13, sweeps=12):
@@ -380,9 +384,8 @@ def _refine(pattern, data, b, factor, transpose, tol=1e-13, sweeps=12):
 def _solve_group(pattern, solver, transpose, mat, sym, rhs, near):
     """Solutions for the right-hand sides `rhs (k, n)` that share the matrix `mat` (module docstring)."""
     if near is not None and np.any(near):
-        dn = _digest(near)
-        if POOL.has(pattern, solver, dn):
-            sl, hit = POOL.checkout(pattern, solver, dn)
+        if POOL.has(pattern, solver, near):
+            sl, hit = POOL.checkout(pattern, solver, near)
             try:
                 if hit:
                     xs = [_refine(pattern, mat, r, sl.factor, transpose) for r in rhs]
@@ -391,14 +394,13 @@ def _solve_group(pattern, solver, transpose, mat, sym, rhs, near):
                         return np.stack(xs)
             finally:
                 POOL.release(sl)
-    d = _digest(mat)
-    sl, hit = POOL.checkout(pattern, solver, d)
+    sl, hit = POOL.checkout(pattern, solver, mat)
     try:
         if not hit:
             try:
-                _factorize_into(sl, mat, pattern, solver, sym, d)
+                _factorize_into(sl, mat, pattern, solver, sym)
             except Exception as err:  # a singular matrix gives NaN (the Newton's failure flag)
-                sl.digest = None
+                sl.values = None
                 if not isinstance(err, RuntimeError) and type(err).__name__ != "PyPardisoError":
                     raise
                 return np.full_like(rhs, np.nan)
@@ -412,6 +414,10 @@ def _host_solve(pattern, transpose, solver, data, b, where, symmetric, near):
     distinct matrix (in parallel threads: both solvers release the GIL), none for pairs with `where` False
     (their solution is 0). A singular matrix gives NaN."""
     data, b, where = np.asarray(data, float), np.asarray(b, float), np.asarray(where, bool)
+    if data.ndim == 1 and b.ndim == 1 and near is None:  # one system (e.g. each stage of a Rosenbrock step)
+        if not where:
+            return np.zeros_like(b)
+        return _solve_group(pattern, solver, transpose, data, bool(symmetric), b[None], None)[0]
     lead = np.broadcast_shapes(data.shape[:-1], b.shape[:-1], where.shape)
     mats = data.reshape(-1, data.shape[-1])
     which = np.broadcast_to(np.arange(mats.shape[0]).reshape(data.shape[:-1]), lead).ravel()

@@ -37,6 +37,7 @@ from .rk4 import rk4_until_steady as rk4_until_steady
 from .rosenbrock import BandedLU as BandedLU
 from .rosenbrock import DenseLU as DenseLU
 from .rosenbrock import Rodas4 as Rodas4
+from .rosenbrock import SparseLU as SparseLU
 from .solve import RODAS4_RTOL as RODAS4_RTOL
 from .solve import RODAS4_RTOL_UNPOLISHED as RODAS4_RTOL_UNPOLISHED
 from .solve import SOLVERS as SOLVERS

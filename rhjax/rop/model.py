@@ -248,7 +248,7 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
     `Re λ < 0` into the unit disc and `Re λ > 0` outside it, so its largest-modulus eigenvalues always
     include an unstable one if there is one (the sign is exact), and with σ between the slow (≈ 1e-3/s) and
     fast (≈ 45/s) rates they are the slowest modes, whose largest real part is returned (equal to the dense
-    value to ~1e-9 relative on Fig 2A, tests/test_rop_rosenbrock.py); ≈ 0.1 s at N = 286. When the fast rates
+    value to ~1e-9 relative on Fig 2A, tests/test_rop_rosenbrock.py); the two largest `|μ|`, ≈ 0.05 s at N = 2,000. When the fast rates
     are so fast that they come out on top instead (D2 = 100: ≈ 1.6e3/s), σ moves up and ARPACK runs again.
     """
     if method == "dense":
@@ -266,10 +266,11 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
         lu = scipy.sparse.linalg.splu((sigma * eye - J).tocsc())
         op = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v, lu=lu, s=sigma: lu.solve(s * v + J @ v),
                                                 dtype=float)
-        # ncv 40: 2.4x fewer products than 20 at N = 1000 (2,593 vs 6,264). tol 1e-6: 1,232 products instead of
-        # 2,593 (1e-10) at N = 1000, the same value to 3e-11 relative (Ritz values converge faster than the
-        # residuals ARPACK tests); |μ| − 1 ≈ 2 Re λ/σ is resolved far below the slowest rates (≈ 1e-4/s)
-        mu = scipy.sparse.linalg.eigs(op, k=4, which="LM", tol=1e-6, ncv=min(40, n - 1), v0=np.ones(n),
+        # k = 2: the largest |μ| (an unstable mode, or a complex pair of them, is always among the top two) is
+        # all the sign needs. Asking for 4 made ARPACK resolve the 3rd and 4th inside the cluster of fast modes
+        # near μ = −1: at N = 2,000 1,460 products at tol 1e-6 (0.94 s), against 117 at tol 1e-10 for k = 2
+        # (0.07 s; 79 at 1e-6, but 1e-10 keeps the value within 1e-8 of the dense one); ncv 40 (20: 146)
+        mu = scipy.sparse.linalg.eigs(op, k=2, which="LM", tol=1e-10, ncv=min(40, n - 1), v0=np.ones(n),
                                       return_eigenvectors=False)
         lam = sigma * (mu - 1) / (mu + 1)
         top = float(lam.real.max())

@@ -18,7 +18,8 @@ The Jacobian must be exact (a Rosenbrock method is not a W-method: a stale `J` c
 `Rodas4(jacobian=...)` takes a function `(t, y, args) -> (n, n)` of the raveled state (`jax.flatten_util`
 order); without one it is `jax.jacfwd` of the vector field. `linear_solver` factors `G` (`DenseLU`: LAPACK
 `getrf` through `jax.scipy.linalg.lu_factor`; `BandedLU`: block-tridiagonal elimination after a bandwidth-reducing
-ordering, for the sparse Jacobians of mesh problems; both vmappable).
+ordering, for the sparse Jacobians of mesh problems; `SparseLU`: a host sparse direct solver, for large
+meshes; all vmappable).
 """
 
 from __future__ import annotations
@@ -35,7 +36,9 @@ from jax.flatten_util import ravel_pytree
 
 from .rk4 import AdaptiveOneStep
 
-__all__ = ["BandedLU", "DenseLU", "Rodas4"]
+from ..linalg import sparse as _sparse
+
+__all__ = ["BandedLU", "DenseLU", "Rodas4", "SparseLU"]
 
 
 class DenseLU(eqx.Module):
@@ -156,6 +159,48 @@ class BandedLU(eqx.Module):
         return jnp.zeros_like(b).at[self.perm].set(xp)
 
 
+class SparseLU(eqx.Module):
+    """Sparse direct LU on the host (`rhjax.linalg.sparse.solve`: MKL PARDISO where installed, else SuperLU).
+
+    Build with `SparseLU.from_pattern(rows, cols, n)` (the CSR pattern, once per mesh). `factor_shifted`
+    only assembles the CSR values of `shift·I − J` inside the program; the host factorises them at the first
+    `solve` and keeps the factors (`linalg.sparse.POOL`, keyed by the values), so the six stages of a
+    Rodas4 step share one factorisation. A nested-dissection ordering has fill `O(n log n)` on a 2-D mesh,
+    against `O(n^1.5)` for the band of `BandedLU`, and the host runs it in a few LAPACK-free sparse kernels
+    instead of `⌈n/β⌉` sequential block steps: the faster choice from ~1,000 compartments up
+    (benchmarks/README.md §1d). Not differentiable (a host callback); vmappable (the host factorises the
+    batch's distinct matrices in parallel threads).
+
+    `pattern`: the `CSRPattern` (static); `slot` `(nnz_J,)`: CSR place of each entry of `J`'s pattern;
+    `diag_slot` `(n,)`: CSR place of each diagonal; `solver`: `"auto"`, `"pardiso"` or `"superlu"` (static).
+    """
+
+    slot: jax.Array
+    diag_slot: jax.Array
+    pattern: _sparse.CSRPattern = eqx.field(static=True)
+    solver: str = eqx.field(static=True, default="auto")
+
+    @classmethod
+    def from_pattern(cls, rows, cols, n: int, solver: str = "auto") -> "SparseLU":
+        """From the (row, column) positions of every possibly nonzero entry of the `(n, n)` matrix (the order of
+        the values `factor_shifted` takes; repeated entries add)."""
+        rows, cols, k = np.asarray(rows), np.asarray(cols), np.arange(n)
+        pattern = _sparse.build_pattern(np.concatenate([rows, k]), np.concatenate([cols, k]), n)
+        slot, diag = pattern.entry_map[: rows.size], pattern.entry_map[rows.size:]
+        return cls(jnp.asarray(slot), jnp.asarray(diag), pattern, _sparse.resolve_solver(solver))
+
+    def factor_shifted(self, J, shift):
+        """CSR values of `shift·I − J`: `J` the `(nnz_J,)` values of the pattern entries (or dense `(n, n)`)."""
+        if J.ndim == 2:
+            p = self.pattern
+            return (shift * jnp.eye(p.n, dtype=J.dtype) - J)[jnp.asarray(p.rows), jnp.asarray(p.indices)]
+        data = jnp.zeros(self.pattern.nnz, dtype=J.dtype).at[self.slot].add(-J)
+        return data.at[self.diag_slot].add(shift)
+
+    def solve(self, factors, b):
+        return _sparse.solve(self.pattern, factors, b, solver=self.solver)
+
+
 def _lower(rows):
     s = len(rows) + 1
     out = np.zeros((s, s))
@@ -184,10 +229,11 @@ class Rodas4(AdaptiveOneStep):
 
     - `jacobian`: `(t, y, args) -> J`, the exact Jacobian of the vector field with respect to the raveled state
       (`jax.flatten_util.ravel_pytree(y)` order): dense `(n, n)`, or with a `BandedLU` the `(nnz,)` values of its
-      pattern; pass an `eqx.Module` or a `jax.tree_util.Partial` so a new value of its data compiles nothing.
+      pattern (`BandedLU`, `SparseLU`); pass an `eqx.Module` or a `jax.tree_util.Partial` so a new value of its data compiles nothing.
       `None`: `jax.jacfwd` of the vector field (dense).
     - `linear_solver`: factors `G = I/(hγ) − J` once per step (`factor_shifted(J, 1/(hγ))`,
-      `solve(factors, b)`): `DenseLU()` (default) or `BandedLU.from_pattern(...)` for a sparse Jacobian.
+      `solve(factors, b)`): `DenseLU()` (default), or for a sparse Jacobian `BandedLU.from_pattern(...)` (in the
+      program, differentiable) or `SparseLU.from_pattern(...)` (host sparse direct: large meshes).
     """
 
     jacobian: Callable | None = None

@@ -36,12 +36,12 @@ from ..mesh.cell import CellMesh
 from .etdrk4 import ETDRK4, spectral_diffusion
 from .model import (RopJacobian, RopJacobianValues, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction,
                     rop_jacobian_pattern, rop_system, rop_vector_field)
-from .rosenbrock import BandedLU, DenseLU, Rodas4
+from .rosenbrock import BandedLU, DenseLU, Rodas4, SparseLU
 from .transport import Laplacian
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
 
-__all__ = ["RODAS4_RTOL", "RODAS4_RTOL_UNPOLISHED", "SOLVERS", "RopBatch", "RopSolution", "SteadyState", "newton_polish",
-           "rop_linear_solver", "rop_steady_state_newton", "solve_rop", "solve_rop_batch"]
+__all__ = ["LINEAR_SOLVERS", "RODAS4_RTOL", "RODAS4_RTOL_UNPOLISHED", "SOLVERS", "SPARSE_FROM", "RopBatch",
+           "RopSolution", "SteadyState", "newton_polish", "rop_linear_solver", "rop_steady_state_newton", "solve_rop", "solve_rop_batch"]
 
 
 class RopSolution(eqx.Module):
@@ -105,6 +105,7 @@ def solve_rop(
     polish_tol: float = 1e-5,
     polish_max_change: float = 0.05,
     boundary=None,
+    linear_solver: str = "auto",
 ) -> RopSolution:
     """Integrate Eqs 2–3 from `y0` until steady state.
 
@@ -144,11 +145,15 @@ def solve_rop(
 
     - `boundary`: `(N,)` weight of the outline loss `p` per compartment (`rop_system`; default
       `mesh.boundary`; `rhjax.mesh.cell.outline_sides` gives each side of the rectangle).
+    - `linear_solver`: how `rodas4` factorises its steps and its polish (`rop_linear_solver`): `"auto"`
+      (default: banded below `SPARSE_FROM` compartments, the host sparse direct solver from there on),
+      `"banded"`, `"sparse"` or `"dense"`.
 
     **Returns:** a `RopSolution`. A state that turned non-finite raises `StabilityError`.
     """
     check_call("solve_rop", mesh=(mesh, CellMesh), params=(params, RopParams))
     check_choice("solver", solver, SOLVERS)
+    check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
     params.validate()
     steady_tol = check_real("steady_tol", steady_tol, 0.0, lo_open=True)
     t_max = check_real("t_max", t_max, 0.0, lo_open=True)
@@ -181,8 +186,8 @@ def solve_rop(
     tic = time.perf_counter()
     polished, growth = False, float("nan")
     if solver in ("rk4", "etdrk4", "rodas4"):
-        # rodas4 factorises banded (its steps and its polish); rk4 and etdrk4 keep the dense polish
-        linear = rop_linear_solver(system.lap) if solver == "rodas4" else None
+        # rodas4 factorises sparse (its steps and its polish); rk4 and etdrk4 keep the dense polish
+        linear = rop_linear_solver(system.lap, linear_solver) if solver == "rodas4" else None
         if solver == "rk4":
             dt = check_rk4_step(dt, lam, _ROP)
             advance = lambda y, tol, t_left: rk4_until_steady(f, y, dt, tol, t_left, check_every)  # noqa: E731
@@ -235,13 +240,13 @@ def solve_rop(
     return RopSolution(y[0], y[1], float(t), res, int(n), solver, bool(converged), wall, polished, growth)
 
 
-def newton_polish(system: RopSystem, y, steady_tol: float, linear: BandedLU | None = None):
+def newton_polish(system: RopSystem, y, steady_tol: float, linear: BandedLU | SparseLU | None = None):
     """Newton from `y` to `residual ≤ min(1e-13, steady_tol/100)`; returns `((Ra, Ri), residual)`.
 
     At most 25 iterations: from `polish_tol = 1e-5` it takes a handful (quadratic convergence), and a
     start outside the basin should fall back to RK4 quickly rather than grind through step halvings.
-    `linear`: a `BandedLU` of the Jacobian's pattern (`rop_linear_solver`) factorises the exact Jacobian
-    values (`RopJacobianValues`) in `O(N β²)`; `None`: `jax.jacfwd` and a dense solve, `O(N³)`.
+    `linear`: a `BandedLU` or `SparseLU` of the Jacobian's pattern (`rop_linear_solver`) factorises the exact
+    Jacobian values (`RopJacobianValues`) in `O(N β²)` or less; `None`: `jax.jacfwd` and a dense solve, `O(N³)`.
     """
     n = system.auxin.shape[0]
     z, res = _newton(system, jnp.concatenate([y[0], y[1]]), jnp.asarray(min(1e-13, steady_tol / 100)), 25, linear)
@@ -297,16 +302,33 @@ def _stiff_solver(system: RopSystem, solver: str, linear=DenseLU()):
     if solver == "etdrk4":
         return diffrax.ODETerm(rop_reaction), ETDRK4(spectral_diffusion(system.lap), (system.params.D1,
                                                                                       system.params.D2))
-    jac = RopJacobianValues() if isinstance(linear, BandedLU) else RopJacobian(system.lap.to_dense())
+    jac = RopJacobianValues() if isinstance(linear, (BandedLU, SparseLU)) else RopJacobian(system.lap.to_dense())
     return diffrax.ODETerm(rop_vector_field), Rodas4(jac, linear)
 
 
-def rop_linear_solver(lap: Laplacian, kind: str = "banded", min_block: int = 0):
-    """How `Rodas4` factorises `I/(hγ) − J` for the ROP system on a mesh: `"banded"` (`BandedLU` on the pattern
-    of `J`: the Laplacian's edges within each species plus the local Ra–Ri couplings; host set-up once per mesh)
-    or `"dense"` (`DenseLU`)."""
+LINEAR_SOLVERS = ("auto", "banded", "sparse", "dense")
+# From here on the host sparse direct solver beats the in-program banded LU on fig2a-like cells (whole Rodas4
+# solve + polish, warm, one run: 1,000 compartments banded 0.75 s vs sparse 0.87 s; 2,000: 2.22 vs 1.31 s):
+# the band's factorisation costs n β² with β ∝ √N (2.8e7 flops per step at N = 1,000), a nested-dissection
+# one far less (PARDISO 1.2 ms), but each of the six stage solves is a host callback (~1 ms with its overhead).
+SPARSE_FROM = 1500
+
+
+def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0):
+    """How `Rodas4` (and the Newton polish) factorises `I/(hγ) − J` for the ROP system on a mesh.
+
+    `"banded"`: `BandedLU` on the pattern of `J` (the Laplacian's edges within each species plus the local Ra–Ri
+    couplings; host set-up once per mesh), inside the program (differentiable). `"sparse"`: `SparseLU`, the
+    host sparse direct solver (`rhjax.linalg.sparse`: PARDISO where installed, else SuperLU). `"dense"`:
+    `DenseLU`. `"auto"`: banded below `SPARSE_FROM` compartments, sparse from there on."""
+    if kind not in LINEAR_SOLVERS:
+        raise ParameterError(f"parameter 'linear_solver': must be one of {LINEAR_SOLVERS}, got {kind!r}")
+    if kind == "auto":
+        kind = "sparse" if lap.n >= SPARSE_FROM else "banded"
     if kind == "dense":
         return DenseLU()
+    if kind == "sparse":
+        return SparseLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n)
     return BandedLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n, min_block)
 
 
@@ -348,7 +370,7 @@ def _newton(system, z0, tol, max_iter, linear=None):
     n = system.auxin.shape[0]
 
     def newton_step(z, Fz):
-        if linear is None:
+        if linear is None or isinstance(linear, DenseLU):
             return jnp.linalg.solve(jax.jacfwd(F)(z), -Fz)
         J = RopJacobianValues()(0.0, (z[:n], z[n:]), system)
         return linear.solve(linear.factor_shifted(J, 0.0), Fz)  # (0·I − J) dz = F
@@ -440,6 +462,7 @@ def solve_rop_batch(
     stability: bool = False,
     chunk: int | None = None,
     threads: int | None = None,
+    linear_solver: str = "auto",
 ) -> RopBatch:
     """Solve Eqs 2–3 to equilibrium for a batch of parameter sets, auxin fields and initial states at once.
 
@@ -467,6 +490,7 @@ def solve_rop_batch(
     - `chunk`: members per vmapped chunk (default `⌈B / threads⌉`, at most 4: on fig2a 16 members took 1.3 s in
       chunks of 4, 1.9 s in chunks of 2, 2.5 s in chunks of 8, two threads); `threads`: chunks run at once
       (default: the cores this process may use, `os.sched_getaffinity`).
+    - `linear_solver`: as in `solve_rop` (`rop_linear_solver`).
 
     **Returns:** a `RopBatch`.
     """
@@ -496,7 +520,8 @@ def solve_rop_batch(
     num = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  (arrays: new values compile nothing)
     threads = check_int("threads", threads, 1) if threads is not None else _cores()
     chunk = check_int("chunk", chunk, 1) if chunk is not None else min(4, -(-b // threads))
-    linear, scalars = rop_linear_solver(base.lap), (num(rtol), num(atol), num(steady_tol), num(t_max))
+    check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
+    linear, scalars = rop_linear_solver(base.lap, linear_solver), (num(rtol), num(atol), num(steady_tol), num(t_max))
     starts = list(range(0, b, chunk))
 
     def run(k0):  # members k0 … k0 + chunk − 1, padded with member 0
