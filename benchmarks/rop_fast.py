@@ -21,14 +21,14 @@ import time
 
 import _common  # noqa: F401  (x64, thread settings)
 from _common import Results, log, parse_args
-from rop_accuracy import numpy_model, run_scipy
+from rop_accuracy import numba_model, numpy_model, run_scipy
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rhjax.mesh.cell import cell_mesh  # noqa: E402
 from rhjax.rop import (AuxinParams, RK4_STABILITY, RopParams, auxin_equilibrium, initial_state,  # noqa: E402
-                       rop_lambda_max, rop_system, solve_rop, solve_rop_batch)
+                       rk4_step, rop_lambda_max, rop_system, rop_vector_field, solve_rop, solve_rop_batch)
 
 
 def batch(mesh, A, b):
@@ -56,6 +56,59 @@ def batch(mesh, A, b):
              throughput_ratio=t_seq / t_batch, one_vmap_throughput_ratio=t_seq / t_one_vmap,
              max_member_diff=diff, converged=int(np.sum(np.asarray(out.converged))),
              steps_min_max=[int(np.min(out.n_steps)), int(np.max(out.n_steps))])
+    log(r)
+    return r
+
+
+def rk4_batch(b, steps, repeats=5):
+    """The RK4 path batched: compartment-steps per second of `solve_rop_batch(solver="rk4")` (batch last, one
+    program) and of a `jax.vmap` of single RK4 loops (batch first), against the numba loop (one core), on fig2a,
+    `b` values of k2 (±10 %), a fixed number of steps at the default step (min of `repeats`, warm)."""
+    import equinox as eqx  # noqa: PLC0415
+
+    mesh = cell_mesh(n_compartments=286)
+    A = auxin_equilibrium(mesh, AuxinParams())
+    P = RopParams()
+    y0 = initial_state(mesh, A, P)
+    system = rop_system(mesh, A, P)
+    k2 = float(P.k2) * np.linspace(0.9, 1.1, b)
+    dt = 0.8 * RK4_STABILITY / rop_lambda_max(system, y0)
+    dt = min(dt, 0.8 * RK4_STABILITY / rop_lambda_max(rop_system(mesh, A, RopParams(k2=float(k2[-1]))), y0))
+    t_max = steps * dt * (1 - 1e-9)  # exactly `steps` steps: steady_tol 0 never stops the loop early
+
+    import jax.numpy as jnp  # noqa: PLC0415
+
+    @eqx.filter_jit
+    def vmapped(system, k2s, y, dt, n):
+        def one(k):
+            s = eqx.tree_at(lambda s: s.params.k2, system, k)
+            return jax.lax.fori_loop(0, n, lambda _, u: rk4_step(lambda v: rop_vector_field(0.0, v, s), u, dt), y)
+        return jax.vmap(one)(k2s)
+
+    nb_steps, _ = numba_model(mesh, A, P)
+    runs = {
+        "batch_last": lambda: jax.block_until_ready(solve_rop_batch(
+            mesh, A, RopParams(k2=k2), y0=y0, solver="rk4", dt=dt, steady_tol=0.0, t_max=t_max, check_every=steps)),
+        "vmap": lambda: jax.block_until_ready(vmapped(system, jnp.asarray(k2), y0, jnp.asarray(dt), jnp.asarray(steps))),
+        "numba": lambda: nb_steps(y0, steps, dt),
+    }
+    # repetitions interleaved (this box's noise between consecutive seconds exceeds the effects), min of each
+    outs, times = {k: f() for k, f in runs.items()}, {k: [] for k in runs}
+    for _ in range(repeats):
+        for k, f in runs.items():
+            tic = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - tic)
+    last, first = outs["batch_last"], outs["vmap"]
+    t_last, t_vmap, t_nb = (min(times[k]) for k in ("batch_last", "vmap", "numba"))
+    cs = mesh.n * steps
+    r = dict(members=b, steps=steps, dt=dt, batch_last_s=t_last, vmap_s=t_vmap, numba_single_s=t_nb,
+             batch_last_cs_per_s=b * cs / t_last, vmap_cs_per_s=b * cs / t_vmap, numba_cs_per_s=cs / t_nb,
+             steps_taken=int(last.n_steps[0]),
+             max_diff_batch_last_vs_vmap=float(np.max(np.abs(np.asarray(last.Ra) - np.asarray(first[0])))))
+    r["batch_last_over_numba"] = r["batch_last_cs_per_s"] / r["numba_cs_per_s"]
+    r["vmap_over_numba"] = r["vmap_cs_per_s"] / r["numba_cs_per_s"]
+    r["batch_last_over_vmap"] = r["batch_last_cs_per_s"] / r["vmap_cs_per_s"]
     log(r)
     return r
 
@@ -135,12 +188,19 @@ def main():
         ap.add_argument("--previous", default="", help="with --scaling: a checkout of the previous main, whose "
                         "Rodas4 runs in a worker process of the same run")
         ap.add_argument("--scaling-worker", default="", help=argparse.SUPPRESS)
+        ap.add_argument("--rk4-batch", default="", help="comma-separated batch sizes: only the batched RK4 "
+                        "throughput against numba (e.g. 16,64; writes results/rop_rk4_batch.json)")
 
     args = parse_args(__doc__.splitlines()[0], options)
     if args.scaling_worker:
         import json  # noqa: PLC0415
 
         print("RESULT " + json.dumps(_rodas4_rows([int(v) for v in args.scaling_worker.split(",")])), flush=True)
+        return
+    if args.rk4_batch:
+        R = Results("rop_rk4_batch", quick=args.quick, out=args.out)
+        R["runs"] = [rk4_batch(int(v), 200 if args.quick else 2000) for v in args.rk4_batch.split(",")]
+        R.write()
         return
     if args.scaling:
         R = Results("rop_scaling", quick=False, out=args.out)

@@ -234,9 +234,10 @@ def rop_lambda_max(system: RopSystem, y) -> float:
     2×2 local blocks (`reaction_jacobian_blocks`). This is the λ used for the RK4 step limit.
     """
     P = system.params
-    rows = np.asarray(jnp.sum(jnp.abs(reaction_jacobian_blocks(system, y)), axis=-1))  # (N, 2): Ra row, Ri row
+    rows = np.asarray(jnp.sum(jnp.abs(reaction_jacobian_blocks(system, y)), axis=-1))  # (N, [B,] 2): Ra row, Ri row
     lam_l = system.lap.lambda_max()
-    return float(max(float(P.D1) * lam_l + rows[:, 0].max(), float(P.D2) * lam_l + rows[:, 1].max()))
+    # numpy broadcasting: also a batch-last system (fields (N, B), parameters (1, B)): the worst member
+    return float(max(np.max(np.asarray(P.D1) * lam_l + rows[..., 0]), np.max(np.asarray(P.D2) * lam_l + rows[..., 1])))
 
 
 def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:

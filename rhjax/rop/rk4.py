@@ -65,7 +65,7 @@ def rk4_step(f, y, dt):
     return add(y, sc(dt / 6, k1), sc(dt / 3, k2), sc(dt / 3, k3), sc(dt / 6, k4))
 
 
-def rk4_until_steady(f, y0, dt, tol, t_max, check_every: int):
+def rk4_until_steady(f, y0, dt, tol, t_max, check_every: int, residual=relative_residual):
     """Fixed-step RK4 from `y0` until `relative_residual ≤ tol` (tested every `check_every` steps) or `t_max`.
 
     **Main arguments:**
@@ -78,16 +78,18 @@ def rk4_until_steady(f, y0, dt, tol, t_max, check_every: int):
     **Other arguments:**
 
     - `check_every`: steps between two residual tests (static).
+    - `residual`: `(f(y), y) -> scalar` tested against `tol` (static; default `relative_residual`; a batch
+      passes its worst member's).
 
     **Returns:** `(y, t, residual, steps)`; a NaN residual also stops the loop.
     """
     # arrays before the jit boundary: equinox would make Python floats static (one compile per value)
     dt, tol, t_max = (jnp.asarray(v, dtype=float) for v in (dt, tol, t_max))
-    return _rk4_until_steady(f, y0, dt, tol, t_max, check_every)
+    return _rk4_until_steady(f, y0, dt, tol, t_max, check_every, residual)
 
 
 @eqx.filter_jit
-def _rk4_until_steady(f, y0, dt, tol, t_max, check_every):
+def _rk4_until_steady(f, y0, dt, tol, t_max, check_every, residual):
     max_chunks = jnp.ceil(t_max / (dt * check_every))
 
     def cond(c):
@@ -97,9 +99,9 @@ def _rk4_until_steady(f, y0, dt, tol, t_max, check_every):
     def body(c):
         y, k, _ = c
         y = jax.lax.fori_loop(0, check_every, lambda _, u: rk4_step(f, u, dt), y)
-        return y, k + 1, relative_residual(f(y), y)
+        return y, k + 1, residual(f(y), y)
 
-    y, k, res = jax.lax.while_loop(cond, body, (y0, jnp.asarray(0.0), relative_residual(f(y0), y0)))
+    y, k, res = jax.lax.while_loop(cond, body, (y0, jnp.asarray(0.0), residual(f(y0), y0)))
     return y, k * check_every * dt, res, k * check_every
 
 

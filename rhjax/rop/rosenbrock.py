@@ -36,8 +36,6 @@ from jax.flatten_util import ravel_pytree
 
 from .rk4 import AdaptiveOneStep
 
-from ..linalg import sparse as _sparse
-
 __all__ = ["BandedLU", "DenseLU", "Rodas4", "SparseLU"]
 
 
@@ -177,13 +175,15 @@ class SparseLU(eqx.Module):
 
     slot: jax.Array
     diag_slot: jax.Array
-    pattern: _sparse.CSRPattern = eqx.field(static=True)
+    pattern: "CSRPattern" = eqx.field(static=True)  # noqa: F821  (rhjax.linalg.sparse, imported when used)
     solver: str = eqx.field(static=True, default="auto")
 
     @classmethod
     def from_pattern(cls, rows, cols, n: int, solver: str = "auto") -> "SparseLU":
         """From the (row, column) positions of every possibly nonzero entry of the `(n, n)` matrix (the order of
         the values `factor_shifted` takes; repeated entries add)."""
+        from ..linalg import sparse as _sparse  # noqa: PLC0415  (a ROP solve below SPARSE_FROM never loads it)
+
         rows, cols, k = np.asarray(rows), np.asarray(cols), np.arange(n)
         pattern = _sparse.build_pattern(np.concatenate([rows, k]), np.concatenate([cols, k]), n)
         slot, diag = pattern.entry_map[: rows.size], pattern.entry_map[rows.size:]
@@ -198,6 +198,8 @@ class SparseLU(eqx.Module):
         return data.at[self.diag_slot].add(shift)
 
     def solve(self, factors, b):
+        from ..linalg import sparse as _sparse  # noqa: PLC0415
+
         return _sparse.solve(self.pattern, factors, b, solver=self.solver)
 
 

@@ -405,7 +405,8 @@ def _newton(system, z0, tol, max_iter, linear=None):
 class RopBatch(eqx.Module):
     """Result of `solve_rop_batch`: a leading batch axis `B` on every field.
 
-    `Ra`, `Ri` `(B, N)`; `t_equilibrium`, `residual` `(B,)`; `n_steps` `(B,)` accepted Rodas4 steps;
+    `Ra`, `Ri` `(B, N)`; `t_equilibrium`, `residual` `(B,)`; `n_steps` `(B,)` accepted Rodas4 steps (RK4: the
+    steps of the whole batch, which runs until its last member is steady);
     `converged` `(B,)` bool (`residual ≤ steady_tol`); `max_growth` `(B,)` (NaN unless `stability=True`).
     """
 
@@ -439,6 +440,31 @@ def _rodas4_batch(base, linear, params, auxin, y0, dt, rtol, atol, steady_tol, t
         base, linear, params, auxin, y0, dt, rtol, atol, steady_tol, t_max, max_steps)
 
 
+def _member_residuals(fy, y):
+    """Each member's relative residual (`relative_residual` per column) of a batch-last state `(N, B)` pair."""
+    top = lambda u: jnp.maximum(jnp.max(jnp.abs(u[0]), axis=0), jnp.max(jnp.abs(u[1]), axis=0))  # noqa: E731
+    return top(fy) / top(y)
+
+
+def _worst_member(fy, y):
+    return jnp.max(_member_residuals(fy, y))
+
+
+def _batch_last(base: RopSystem, params: RopParams, auxin) -> RopSystem:
+    """The system of a whole batch with the batch as the *last* axis: fields `(N, B)`, parameters `(1, B)`, the
+    outline weight `(N, 1)`; `rop_vector_field` broadcasts over it unchanged and each Laplacian gather moves a
+    contiguous B-vector."""
+    return RopSystem(base.lap, auxin.T, base.boundary[:, None], jax.tree_util.tree_map(lambda v: v[None, :], params))
+
+
+@eqx.filter_jit
+def _rk4_batch(base, params, auxin, y0, dt, steady_tol, t_max, check_every):
+    system = _batch_last(base, params, auxin)
+    f = jax.tree_util.Partial(_field_of_state, system)
+    y, t, _, n = rk4_until_steady(f, (y0[0].T, y0[1].T), dt, steady_tol, t_max, check_every, _worst_member)
+    return (y[0].T, y[1].T), t, _member_residuals(f(y), y), n
+
+
 def _cores() -> int:
     try:
         return len(os.sched_getaffinity(0))
@@ -463,6 +489,9 @@ def solve_rop_batch(
     chunk: int | None = None,
     threads: int | None = None,
     linear_solver: str = "auto",
+    solver: str = "rodas4",
+    dt: float | None = None,
+    check_every: int = 200,
 ) -> RopBatch:
     """Solve Eqs 2–3 to equilibrium for a batch of parameter sets, auxin fields and initial states at once.
 
@@ -491,6 +520,13 @@ def solve_rop_batch(
       chunks of 4, 1.9 s in chunks of 2, 2.5 s in chunks of 8, two threads); `threads`: chunks run at once
       (default: the cores this process may use, `os.sched_getaffinity`).
     - `linear_solver`: as in `solve_rop` (`rop_linear_solver`).
+    - `solver`: `"rodas4"` (default: the vmapped chunks above) or `"rk4"`: the paper's method for the whole
+      batch at once, with the batch as the *last* axis of every field (`(N, B)`: each wall's gather and scatter
+      in the Laplacian moves a contiguous B-vector; 2.6× the compartment-steps/s of a `vmap` of single RK4
+      solves on fig2a, benchmarks/README.md §1c), until every member's residual is `≤ steady_tol` or `t_max`
+      (no polish: for trajectories and the paper's path; `rtol`, `atol`, `max_steps`, `chunk`, `threads`,
+      `linear_solver` unused). `dt`: its step (default 0.8× the stability limit of the stiffest member;
+      beyond the limit `StabilityError`); `check_every`: steps between residual tests.
 
     **Returns:** a `RopBatch`.
     """
@@ -518,6 +554,15 @@ def solve_rop_batch(
         y0 = tuple(_batched(u, b, (n,)) for u in y0)
     base = rop_system(mesh, jnp.ones(n), RopParams())
     num = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  (arrays: new values compile nothing)
+    check_choice("solver", solver, ("rodas4", "rk4"))
+    if solver == "rk4":
+        lam = rop_lambda_max(_batch_last(base, P, A), (y0[0].T, y0[1].T))
+        dt = check_rk4_step(dt, lam, _ROP)
+        y, t, res, steps = _rk4_batch(base, P, A, y0, num(dt), num(steady_tol), num(t_max),
+                                      check_int("check_every", check_every, 1))
+        growth = _growth(base, A, P, y, b) if stability else jnp.full((b,), jnp.nan)
+        return RopBatch(y[0], y[1], jnp.full((b,), t), res, jnp.full((b,), steps, dtype=int), res <= steady_tol,
+                        growth)
     threads = check_int("threads", threads, 1) if threads is not None else _cores()
     chunk = check_int("chunk", chunk, 1) if chunk is not None else min(4, -(-b // threads))
     check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
@@ -538,9 +583,10 @@ def solve_rop_batch(
         parts = [run(k0) for k0 in starts]
     cat = lambda *xs: jnp.concatenate(xs)[:b]  # noqa: E731
     y, t, res, steps = jax.tree_util.tree_map(cat, *parts)
-    growth = jnp.full((b,), jnp.nan)
-    if stability:
-        growth = jnp.asarray([max_growth(RopSystem(base.lap, A[k], base.boundary,
-                                                   jax.tree_util.tree_map(lambda v: v[k], P)),
-                                         (y[0][k], y[1][k]), method="arnoldi") for k in range(b)])
+    growth = _growth(base, A, P, y, b) if stability else jnp.full((b,), jnp.nan)
     return RopBatch(y[0], y[1], t, res, steps, res <= steady_tol, growth)
+
+
+def _growth(base, A, P, y, b):
+    return jnp.asarray([max_growth(RopSystem(base.lap, A[k], base.boundary, jax.tree_util.tree_map(lambda v: v[k], P)),
+                                   (y[0][k], y[1][k]), method="arnoldi") for k in range(b)])

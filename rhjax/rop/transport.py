@@ -33,10 +33,13 @@ class Laplacian(eqx.Module):
     n: int = eqx.field(static=True)
 
     def apply(self, u: jax.Array) -> jax.Array:
-        """`(ΔC)` for a field `u` of shape `(N,)`."""
-        flux = self.weight * (u[self.j] - u[self.i])  # flux from j into i across each wall
+        """`(ΔC)` for a field `u` of shape `(N,)`, or `(N, B)` for B fields at once (batch last: each wall's
+        gather and scatter then moves a contiguous B-vector, where a `vmap` (batch first) moves B strided
+        values). A sorted segment sum over the directed walls was tried and is slower (benchmarks/README.md §1c)."""
+        trail = (1,) * (u.ndim - 1)
+        flux = self.weight.reshape(-1, *trail) * (u[self.j] - u[self.i])  # flux from j into i across each wall
         net = jax.ops.segment_sum(flux, self.i, self.n) - jax.ops.segment_sum(flux, self.j, self.n)
-        return net / self.area
+        return net / self.area.reshape(-1, *trail)
 
     def __call__(self, u: jax.Array) -> jax.Array:
         return self.apply(u)
