@@ -60,9 +60,15 @@ def batch(mesh, A, b):
     return r
 
 
+def _threads():
+    import os  # noqa: PLC0415
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+
+
 def rk4_batch(b, steps, repeats=5):
     """The RK4 path batched: compartment-steps per second of `solve_rop_batch(solver="rk4")` (batch last, one
-    program) and of a `jax.vmap` of single RK4 loops (batch first), against the numba loop (one core), on fig2a,
+    chunk per thread, and as one program on one thread) and of a `jax.vmap` of single RK4 loops (batch first), against the numba loop (one core), on fig2a,
     `b` values of k2 (±10 %), a fixed number of steps at the default step (min of `repeats`, warm)."""
     import equinox as eqx  # noqa: PLC0415
 
@@ -89,6 +95,9 @@ def rk4_batch(b, steps, repeats=5):
     runs = {
         "batch_last": lambda: jax.block_until_ready(solve_rop_batch(
             mesh, A, RopParams(k2=k2), y0=y0, solver="rk4", dt=dt, steady_tol=0.0, t_max=t_max, check_every=steps)),
+        "batch_last_one_thread": lambda: jax.block_until_ready(solve_rop_batch(
+            mesh, A, RopParams(k2=k2), y0=y0, solver="rk4", dt=dt, steady_tol=0.0, t_max=t_max, check_every=steps,
+            threads=1)),
         "vmap": lambda: jax.block_until_ready(vmapped(system, jnp.asarray(k2), y0, jnp.asarray(dt), jnp.asarray(steps))),
         "numba": lambda: nb_steps(y0, steps, dt),
     }
@@ -102,7 +111,9 @@ def rk4_batch(b, steps, repeats=5):
     last, first = outs["batch_last"], outs["vmap"]
     t_last, t_vmap, t_nb = (min(times[k]) for k in ("batch_last", "vmap", "numba"))
     cs = mesh.n * steps
-    r = dict(members=b, steps=steps, dt=dt, batch_last_s=t_last, vmap_s=t_vmap, numba_single_s=t_nb,
+    t_one = min(times["batch_last_one_thread"])
+    r = dict(members=b, steps=steps, dt=dt, batch_last_s=t_last, batch_last_one_thread_s=t_one, vmap_s=t_vmap,
+             numba_single_s=t_nb, batch_last_one_thread_cs_per_s=b * steps * mesh.n / t_one, threads=_threads(),
              batch_last_cs_per_s=b * cs / t_last, vmap_cs_per_s=b * cs / t_vmap, numba_cs_per_s=cs / t_nb,
              steps_taken=int(last.n_steps[0]),
              max_diff_batch_last_vs_vmap=float(np.max(np.abs(np.asarray(last.Ra) - np.asarray(first[0])))))

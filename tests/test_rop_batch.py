@@ -66,28 +66,32 @@ def test_batch_on_the_host_sparse_solver_equals_the_banded_one():
 
 
 def test_rk4_batch_last_equals_single_rk4_runs_and_compiles_once():
-    """`solver="rk4"`: the whole batch in one program with the batch as the last axis. It steps until its last
-    member is steady, so each member equals a single RK4 run of the same step over the same number of steps
-    (to round-off); the stiffest member sets the step; new values compile nothing; a too-large step is refused."""
+    """`solver="rk4"`: the batch with the batch as the last axis, one chunk per thread (or one program). A chunk
+    steps until its last member is steady, so each member equals a single RK4 run of the same step over the
+    member's `n_steps` (to round-off); the stiffest member sets the step; new values compile nothing; a too-large
+    step is refused."""
     from helpers import count_compiles
 
     from rhjax.errors import StabilityError
 
     mesh = cell_mesh(n_compartments=40, aspect=2.0)
     k2 = np.array([0.015, 0.0155])
-    batch = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), seeds=[0, 1], solver="rk4", steady_tol=1e-8)
-    assert bool(jnp.all(batch.converged)) and batch.Ra.shape == (2, mesh.n)
-    dt = float(batch.t_equilibrium[0]) / int(batch.n_steps[0])
-    for k in range(2):
-        P = RopParams(k2=float(k2[k]))
-        one = solve_rop(mesh, 1.2, P, solver="rk4", polish=False, steady_tol=1e-30, dt=dt,
-                        t_max=float(batch.t_equilibrium[0]) * (1 - 1e-9), y0=initial_state(mesh, 1.2, P, seed=k))
-        assert one.n_steps == int(batch.n_steps[0])
-        assert float(jnp.max(jnp.abs(batch.Ra[k] - one.Ra))) <= 1e-12 * float(jnp.max(one.Ra)), k
-    assert float(jnp.max(jnp.abs(batch.Ra[0] - batch.Ra[1]))) > 1e-3  # the members differ
+    whole = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), seeds=[0, 1], solver="rk4", steady_tol=1e-8, threads=1)
+    apart = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), seeds=[0, 1], solver="rk4", steady_tol=1e-8, threads=2)
+    assert int(whole.n_steps[0]) == int(whole.n_steps[1]) > int(apart.n_steps[0])  # one chunk vs one per member
+    for batch in (whole, apart):
+        assert bool(jnp.all(batch.converged)) and batch.Ra.shape == (2, mesh.n)
+        dt = float(batch.t_equilibrium[0]) / int(batch.n_steps[0])
+        for k in range(2):
+            P = RopParams(k2=float(k2[k]))
+            one = solve_rop(mesh, 1.2, P, solver="rk4", polish=False, steady_tol=1e-30, dt=dt,
+                            t_max=float(batch.t_equilibrium[k]) * (1 - 1e-9), y0=initial_state(mesh, 1.2, P, seed=k))
+            assert one.n_steps == int(batch.n_steps[k])
+            assert float(jnp.max(jnp.abs(batch.Ra[k] - one.Ra))) <= 1e-12 * float(jnp.max(one.Ra)), k
+    assert float(jnp.max(jnp.abs(whole.Ra[0] - whole.Ra[1]))) > 1e-3  # the members differ
     with count_compiles() as n:
         again = solve_rop_batch(mesh, 1.25, RopParams(k2=k2 * 1.01), seeds=[3, 4], solver="rk4", steady_tol=1e-7,
-                                t_max=5e3)
+                                t_max=5e3, threads=1)
     assert len(n) == 0 and again.Ra.shape == (2, mesh.n)
     with pytest.raises(StabilityError, match="dt"):
         solve_rop_batch(mesh, 1.2, RopParams(k2=k2), solver="rk4", dt=10.0)

@@ -406,7 +406,7 @@ class RopBatch(eqx.Module):
     """Result of `solve_rop_batch`: a leading batch axis `B` on every field.
 
     `Ra`, `Ri` `(B, N)`; `t_equilibrium`, `residual` `(B,)`; `n_steps` `(B,)` accepted Rodas4 steps (RK4: the
-    steps of the whole batch, which runs until its last member is steady);
+    steps of the member's chunk, which runs until its last member is steady);
     `converged` `(B,)` bool (`residual ≤ steady_tol`); `max_growth` `(B,)` (NaN unless `stability=True`).
     """
 
@@ -522,10 +522,11 @@ def solve_rop_batch(
     - `linear_solver`: as in `solve_rop` (`rop_linear_solver`).
     - `solver`: `"rodas4"` (default: the vmapped chunks above) or `"rk4"`: the paper's method for the whole
       batch at once, with the batch as the *last* axis of every field (`(N, B)`: each wall's gather and scatter
-      in the Laplacian moves a contiguous B-vector; 2.6× the compartment-steps/s of a `vmap` of single RK4
-      solves on fig2a, benchmarks/README.md §1c), until every member's residual is `≤ steady_tol` or `t_max`
-      (no polish: for trajectories and the paper's path; `rtol`, `atol`, `max_steps`, `chunk`, `threads`,
-      `linear_solver` unused). `dt`: its step (default 0.8× the stability limit of the stiffest member;
+      in the Laplacian moves a contiguous B-vector: 2.3× the compartment-steps/s of a `vmap` of single RK4
+      loops at 64 members on fig2a, benchmarks/README.md §1c), one chunk per thread (`chunk` default
+      `⌈B / threads⌉`), each until its every member's residual is `≤ steady_tol` or `t_max` (so `n_steps` is
+      per chunk; no polish: for trajectories and the paper's path; `rtol`, `atol`, `max_steps`,
+      `linear_solver` unused). `dt`: the step (default 0.8× the stability limit of the stiffest member;
       beyond the limit `StabilityError`); `check_every`: steps between residual tests.
 
     **Returns:** a `RopBatch`.
@@ -555,26 +556,33 @@ def solve_rop_batch(
     base = rop_system(mesh, jnp.ones(n), RopParams())
     num = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  (arrays: new values compile nothing)
     check_choice("solver", solver, ("rodas4", "rk4"))
+    threads = check_int("threads", threads, 1) if threads is not None else _cores()
     if solver == "rk4":
         lam = rop_lambda_max(_batch_last(base, P, A), (y0[0].T, y0[1].T))
         dt = check_rk4_step(dt, lam, _ROP)
-        y, t, res, steps = _rk4_batch(base, P, A, y0, num(dt), num(steady_tol), num(t_max),
-                                      check_int("check_every", check_every, 1))
-        growth = _growth(base, A, P, y, b) if stability else jnp.full((b,), jnp.nan)
-        return RopBatch(y[0], y[1], jnp.full((b,), t), res, jnp.full((b,), steps, dtype=int), res <= steady_tol,
-                        growth)
-    threads = check_int("threads", threads, 1) if threads is not None else _cores()
-    chunk = check_int("chunk", chunk, 1) if chunk is not None else min(4, -(-b // threads))
-    check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
-    linear, scalars = rop_linear_solver(base.lap, linear_solver), (num(rtol), num(atol), num(steady_tol), num(t_max))
+        every = check_int("check_every", check_every, 1)
+        # one chunk per thread: a batch-last chunk gains from width (64 members ≈ 1.5× 16 per member, §1c)
+        chunk = check_int("chunk", chunk, 1) if chunk is not None else -(-b // threads)
+
+        def core(Pk, Ak, yk):
+            y, t, res, n = _rk4_batch(base, Pk, Ak, yk, num(dt), num(steady_tol), num(t_max), every)
+            return y, jnp.full(res.shape, t), res, jnp.full(res.shape, n, dtype=int)
+    else:
+        chunk = check_int("chunk", chunk, 1) if chunk is not None else min(4, -(-b // threads))
+        check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
+        linear = rop_linear_solver(base.lap, linear_solver)
+        scalars = (num(rtol), num(atol), num(steady_tol), num(t_max))
+
+        def core(Pk, Ak, yk):
+            return _rodas4_batch(base, linear, Pk, Ak, yk, None, *scalars, max_steps)
+
     starts = list(range(0, b, chunk))
 
     def run(k0):  # members k0 … k0 + chunk − 1, padded with member 0
         ks = np.arange(k0, k0 + chunk)
         idx = np.where(ks < b, ks, 0)
         take = lambda v: v[idx]  # noqa: E731
-        return _rodas4_batch(base, linear, jax.tree_util.tree_map(take, P), A[idx], tuple(map(take, y0)), None,
-                             *scalars, max_steps)
+        return core(jax.tree_util.tree_map(take, P), A[idx], tuple(map(take, y0)))
 
     if threads > 1 and len(starts) > 1:
         with ThreadPoolExecutor(max_workers=threads) as pool:
