@@ -17,7 +17,9 @@ when the sum exceeds the available memory.
 at 286 compartments (34 200 steps in 6.9 s, §1b), scaling with `N`; the default step shrinks as `1/N` (the
 diffusion limit) and a run reaches its steady state at about `ROP_T_EQUILIBRIUM` s of simulated time (fig2a:
 1675 s, §1b); the dense stability check `ROP_EIG_SECONDS` at 286 compartments, scaling as `N³`. Rodas4 (the
-scenes' default): 0.18 s at 286 compartments, t ∝ N^1.9 up to 2000 (§1c scaling), plus `ROP_COMPILE_SECONDS`.
+scenes' default): 0.1–0.2 s at 286 compartments, t ∝ N^1.3 up to 4000 (§1c scaling: banded LU below 1,500
+compartments, the host sparse LU from there), plus `ROP_COMPILE_SECONDS`. Memory: still the dense estimate (the
+Jacobian as `(2N)²`), which the banded and sparse paths no longer need — an overestimate for large cells.
 Wall: `SHELL_SECONDS_PER_DOF_STEP` per free dof and Newton step (0.98 s for 5 steps at 7281 dofs, §2b, rounded
 up), `SHELL_NEWTON_STEPS` steps a solve, plus the compile (`COMPILE_SECONDS`: forward 6 s, gradient 16 s at
 h = 1, §2b). Warned above `WARN_SECONDS`.
@@ -47,7 +49,7 @@ ROP_REFERENCE_DT = 0.05
 ROP_T_EQUILIBRIUM = 2000.0
 ROP_EIG_SECONDS = 0.4
 ROP_RODAS4_SECONDS = 0.2
-ROP_RODAS4_EXPONENT = 1.9
+ROP_RODAS4_EXPONENT = 1.3
 ROP_COMPILE_SECONDS = 5.0
 SHELL_SECONDS_PER_DOF_STEP = 3.0e-5
 SHELL_NEWTON_STEPS = 6
