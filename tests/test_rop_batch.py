@@ -57,12 +57,18 @@ def test_chunks_in_threads_equal_one_vmap_and_compile_once():
 def test_batch_on_the_host_sparse_solver_equals_the_banded_one():
     """The sparse path under `vmap` (the callback receives the chunk's matrices and factorises each distinct one)
     gives the banded path's members, step for step."""
+    from rhjax.linalg.sparse import POOL
+
     mesh = cell_mesh(n_compartments=40, aspect=2.0)
-    k2 = np.array([0.015, 0.0158])
-    banded = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), seeds=[0, 1], linear_solver="banded")
-    sparse = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), seeds=[0, 1], linear_solver="sparse")
+    k2 = np.array([0.015, 0.0158, 0.0152, 0.0156])
+    kw = dict(seeds=[0, 1, 2, 3], chunk=2, threads=2)  # 4 matrices alive at once, each for six stages
+    banded = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), linear_solver="banded", **kw)
+    before = POOL.counts["factorizations"]
+    sparse = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), linear_solver="sparse", **kw)
     assert bool(jnp.all(sparse.converged)) and np.array_equal(np.asarray(sparse.n_steps), np.asarray(banded.n_steps))
     assert float(jnp.max(jnp.abs(sparse.Ra - banded.Ra))) <= 1e-10 * float(jnp.max(banded.Ra))
+    # one factorisation per member step (accepted or rejected), not one per stage: no member evicts another's
+    assert POOL.counts["factorizations"] - before <= 2 * int(jnp.sum(sparse.n_steps))
 
 
 def test_rk4_batch_last_equals_single_rk4_runs_and_compiles_once():
@@ -95,3 +101,5 @@ def test_rk4_batch_last_equals_single_rk4_runs_and_compiles_once():
     assert len(n) == 0 and again.Ra.shape == (2, mesh.n)
     with pytest.raises(StabilityError, match="dt"):
         solve_rop_batch(mesh, 1.2, RopParams(k2=k2), solver="rk4", dt=10.0)
+    with pytest.raises(ParameterError, match="empty"):
+        solve_rop_batch(mesh, 1.2, RopParams(k2=np.zeros(0)), solver="rk4")

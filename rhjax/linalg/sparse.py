@@ -300,6 +300,12 @@ class _FactorPool:
         self._pools: OrderedDict = OrderedDict()
         self.counts = {"factorizations": 0, "refined_solves": 0}  # for tests and benchmarks
 
+    def reserve(self, slots: int):
+        """Keep at least `slots` factorisations per pattern (e.g. one per member of every chunk of a batch that
+        runs at once, so that no stage evicts the factorisation the next stage of another member needs)."""
+        with self._lock:
+            self.slots = max(self.slots, int(slots))
+
     def count(self, key, k=1):
         with self._lock:
             self.counts[key] += k

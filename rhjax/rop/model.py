@@ -249,13 +249,16 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
     `Re λ < 0` into the unit disc and `Re λ > 0` outside it, so its largest-modulus eigenvalues always
     include an unstable one if there is one (the sign is exact), and with σ between the slow (≈ 1e-3/s) and
     fast (≈ 45/s) rates they are the slowest modes, whose largest real part is returned (equal to the dense
-    value to ~1e-9 relative on Fig 2A, tests/test_rop_rosenbrock.py); the two largest `|μ|`, ≈ 0.05 s at N = 2,000. When the fast rates
-    are so fast that they come out on top instead (D2 = 100: ≈ 1.6e3/s), σ moves up and ARPACK runs again.
+    value to ~1e-9 relative on Fig 2A, tests/test_rop_rosenbrock.py); the two largest `|μ|`, ≈ 0.07 s at
+    N = 2,000. When the fast rates are so fast that they come out on top instead (D2 = 100: ≈ 1.6e3/s), σ moves
+    up and ARPACK runs again. Up to 8 compartments: the dense method (ARPACK needs more unknowns than that).
     """
     if method == "dense":
         return float(np.linalg.eigvals(np.asarray(rop_jacobian(system, y))).real.max())
     if method != "arnoldi":
         raise ValueError(f"max_growth: method must be 'dense' or 'arnoldi', got {method!r}")
+    if system.lap.n <= 8:  # ARPACK needs k + 1 < ncv ≤ n; a 16 × 16 eigenvalue problem is free anyway
+        return max_growth(system, y)
     # sparse throughout (the exact Jacobian values on their pattern, a sparse LU): ARPACK may need thousands
     # of products when slow modes cluster near μ = 1, and dense ones cost O(N²) each (19 s at N = 1000)
     rows, cols = rop_jacobian_pattern(system.lap)
@@ -271,7 +274,7 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
         # all the sign needs. Asking for 4 made ARPACK resolve the 3rd and 4th inside the cluster of fast modes
         # near μ = −1: at N = 2,000 1,460 products at tol 1e-6 (0.94 s), against 117 at tol 1e-10 for k = 2
         # (0.07 s; 79 at 1e-6, but 1e-10 keeps the value within 1e-8 of the dense one); ncv 40 (20: 146)
-        mu = scipy.sparse.linalg.eigs(op, k=2, which="LM", tol=1e-10, ncv=min(40, n - 1), v0=np.ones(n),
+        mu = scipy.sparse.linalg.eigs(op, k=2, which="LM", tol=1e-10, ncv=min(40, n), v0=np.ones(n),
                                       return_eigenvectors=False)
         lam = sigma * (mu - 1) / (mu + 1)
         top = float(lam.real.max())

@@ -66,7 +66,8 @@ def rk4_step(f, y, dt):
 
 
 def rk4_until_steady(f, y0, dt, tol, t_max, check_every: int, residual=relative_residual):
-    """Fixed-step RK4 from `y0` until `relative_residual ≤ tol` (tested every `check_every` steps) or `t_max`.
+    """Fixed-step RK4 from `y0` until `residual ≤ tol` (default `relative_residual`; tested every `check_every`
+    steps) or `t_max`.
 
     **Main arguments:**
 

@@ -165,8 +165,8 @@ class SparseLU(eqx.Module):
     `solve` and keeps the factors (`linalg.sparse.POOL`, keyed by the values), so the six stages of a
     Rodas4 step share one factorisation. A nested-dissection ordering has fill `O(n log n)` on a 2-D mesh,
     against `O(n^1.5)` for the band of `BandedLU`, and the host runs it in a few LAPACK-free sparse kernels
-    instead of `⌈n/β⌉` sequential block steps: the faster choice from ~1,000 compartments up
-    (benchmarks/README.md §1d). Not differentiable (a host callback); vmappable (the host factorises the
+    instead of `⌈n/β⌉` sequential block steps: the faster choice between 1,000 and 2,000 compartments
+    and above (`rhjax.rop.solve.SPARSE_FROM`, benchmarks/README.md §1c). Not differentiable (a host callback); vmappable (the host factorises the
     batch's distinct matrices in parallel threads).
 
     `pattern`: the `CSRPattern` (static); `slot` `(nnz_J,)`: CSR place of each entry of `J`'s pattern;

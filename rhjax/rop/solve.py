@@ -122,7 +122,8 @@ def solve_rop(
       stiffness, ≈ 12/s at the patch, see benchmarks/README.md), `"rk4-diffrax"` (the same RK4 through
       diffrax with a steady-state `Event`), `"tsit5"`, `"dopri5"` (adaptive explicit, PID
       controller), `"kvaerno5"` (adaptive implicit, stiff), `"rodas4"` (linearly implicit Rosenbrock,
-      `rhjax.rop.rosenbrock.Rodas4`: L-stable, the exact Jacobian `RopJacobian` factorised once per step,
+      `rhjax.rop.rosenbrock.Rodas4`: L-stable, the exact Jacobian (`RopJacobianValues` on its pattern; dense
+      `RopJacobian` with `linear_solver="dense"`) factorised once per step,
       no step limit; then the same polish, its stability check by Arnoldi, `max_growth(method="arnoldi")`;
       the fastest path to an equilibrium, benchmarks/README.md).
 
@@ -186,7 +187,7 @@ def solve_rop(
     tic = time.perf_counter()
     polished, growth = False, float("nan")
     if solver in ("rk4", "etdrk4", "rodas4"):
-        # rodas4 factorises sparse (its steps and its polish); rk4 and etdrk4 keep the dense polish
+        # rodas4 factorises by `linear_solver` (its steps and its polish); rk4 and etdrk4 keep the dense polish
         linear = rop_linear_solver(system.lap, linear_solver) if solver == "rodas4" else None
         if solver == "rk4":
             dt = check_rk4_step(dt, lam, _ROP)
@@ -240,13 +241,14 @@ def solve_rop(
     return RopSolution(y[0], y[1], float(t), res, int(n), solver, bool(converged), wall, polished, growth)
 
 
-def newton_polish(system: RopSystem, y, steady_tol: float, linear: BandedLU | SparseLU | None = None):
+def newton_polish(system: RopSystem, y, steady_tol: float, linear: BandedLU | SparseLU | DenseLU | None = None):
     """Newton from `y` to `residual ≤ min(1e-13, steady_tol/100)`; returns `((Ra, Ri), residual)`.
 
     At most 25 iterations: from `polish_tol = 1e-5` it takes a handful (quadratic convergence), and a
     start outside the basin should fall back to RK4 quickly rather than grind through step halvings.
     `linear`: a `BandedLU` or `SparseLU` of the Jacobian's pattern (`rop_linear_solver`) factorises the exact
-    Jacobian values (`RopJacobianValues`) in `O(N β²)` or less; `None`: `jax.jacfwd` and a dense solve, `O(N³)`.
+    Jacobian values (`RopJacobianValues`) in `O(N β²)` or less; `None` or `DenseLU`: `jax.jacfwd` and a dense
+    solve, `O(N³)`.
     """
     n = system.auxin.shape[0]
     z, res = _newton(system, jnp.concatenate([y[0], y[1]]), jnp.asarray(min(1e-13, steady_tol / 100)), 25, linear)
@@ -321,8 +323,7 @@ def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0):
     couplings; host set-up once per mesh), inside the program (differentiable). `"sparse"`: `SparseLU`, the
     host sparse direct solver (`rhjax.linalg.sparse`: PARDISO where installed, else SuperLU). `"dense"`:
     `DenseLU`. `"auto"`: banded below `SPARSE_FROM` compartments, sparse from there on."""
-    if kind not in LINEAR_SOLVERS:
-        raise ParameterError(f"parameter 'linear_solver': must be one of {LINEAR_SOLVERS}, got {kind!r}")
+    check_choice("linear_solver", kind, LINEAR_SOLVERS)
     if kind == "auto":
         kind = "sparse" if lap.n >= SPARSE_FROM else "banded"
     if kind == "dense":
@@ -441,9 +442,8 @@ def _rodas4_batch(base, linear, params, auxin, y0, dt, rtol, atol, steady_tol, t
 
 
 def _member_residuals(fy, y):
-    """Each member's relative residual (`relative_residual` per column) of a batch-last state `(N, B)` pair."""
-    top = lambda u: jnp.maximum(jnp.max(jnp.abs(u[0]), axis=0), jnp.max(jnp.abs(u[1]), axis=0))  # noqa: E731
-    return top(fy) / top(y)
+    """Each member's `relative_residual` of a batch-last state (fields `(N, B)`): `(B,)`."""
+    return jax.vmap(relative_residual, in_axes=-1)(fy, y)
 
 
 def _worst_member(fy, y):
@@ -531,9 +531,12 @@ def solve_rop_batch(
 
     **Returns:** a `RopBatch`.
     """
-    if not isinstance(mesh, CellMesh):
-        raise ParameterError(f"parameter 'mesh': must be a rhjax.mesh.cell.CellMesh, got {type(mesh).__name__}")
+    check_call("solve_rop_batch", mesh=(mesh, CellMesh), params=(params, RopParams))
     params.validate()
+    check_choice("solver", solver, ("rodas4", "rk4"))
+    check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
+    steady_tol = check_real("steady_tol", steady_tol, 0.0)
+    t_max = check_real("t_max", t_max, 0.0, lo_open=True)
     n = mesh.n
     leaves = [jnp.asarray(v) for v in jax.tree_util.tree_leaves(params)]
     sizes = [v.shape[0] for v in leaves if v.ndim == 1] + ([jnp.shape(auxin)[0]] if jnp.ndim(auxin) == 2 else [])
@@ -544,6 +547,8 @@ def solve_rop_batch(
     b = max(sizes, default=1)
     if any(s != b for s in sizes):
         raise ParameterError(f"solve_rop_batch: batch sizes disagree: {sorted(set(sizes))}")
+    if b == 0:
+        raise ParameterError("solve_rop_batch: the batch is empty (a leading axis of length 0)")
     P = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(jnp.asarray(v, dtype=float), (b,)), params)
     A = _batched(auxin, b, (n,)) if jnp.ndim(auxin) else jnp.full((b, n), float(auxin))
     if y0 is None:
@@ -555,7 +560,6 @@ def solve_rop_batch(
         y0 = tuple(_batched(u, b, (n,)) for u in y0)
     base = rop_system(mesh, jnp.ones(n), RopParams())
     num = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  (arrays: new values compile nothing)
-    check_choice("solver", solver, ("rodas4", "rk4"))
     threads = check_int("threads", threads, 1) if threads is not None else _cores()
     if solver == "rk4":
         lam = rop_lambda_max(_batch_last(base, P, A), (y0[0].T, y0[1].T))
@@ -569,8 +573,11 @@ def solve_rop_batch(
             return y, jnp.full(res.shape, t), res, jnp.full(res.shape, n, dtype=int)
     else:
         chunk = check_int("chunk", chunk, 1) if chunk is not None else min(4, -(-b // threads))
-        check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
         linear = rop_linear_solver(base.lap, linear_solver)
+        if isinstance(linear, SparseLU):  # every member of every running chunk keeps its step's factorisation
+            from ..linalg.sparse import POOL  # noqa: PLC0415
+
+            POOL.reserve(threads * chunk)
         scalars = (num(rtol), num(atol), num(steady_tol), num(t_max))
 
         def core(Pk, Ak, yk):
@@ -578,9 +585,9 @@ def solve_rop_batch(
 
     starts = list(range(0, b, chunk))
 
-    def run(k0):  # members k0 … k0 + chunk − 1, padded with member 0
-        ks = np.arange(k0, k0 + chunk)
-        idx = np.where(ks < b, ks, 0)
+    def run(k0):  # members k0 … k0 + chunk − 1, padded with member k0 (a batch-last RK4 chunk runs to its
+        ks = np.arange(k0, k0 + chunk)  # worst member: padding with another chunk's member would couple them)
+        idx = np.where(ks < b, ks, k0)
         take = lambda v: v[idx]  # noqa: E731
         return core(jax.tree_util.tree_map(take, P), A[idx], tuple(map(take, y0)))
 
@@ -591,6 +598,11 @@ def solve_rop_batch(
         parts = [run(k0) for k0 in starts]
     cat = lambda *xs: jnp.concatenate(xs)[:b]  # noqa: E731
     y, t, res, steps = jax.tree_util.tree_map(cat, *parts)
+    bad = ~(jnp.isfinite(res) & jnp.all(jnp.isfinite(y[0]), axis=1) & jnp.all(jnp.isfinite(y[1]), axis=1))
+    if bool(jnp.any(bad)):
+        raise StabilityError(f"solve_rop_batch ({solver}): the state of member(s) {np.flatnonzero(np.asarray(bad)).tolist()} "
+                             f"became non-finite" + (f" at dt = {float(dt):.4g}: use a smaller dt" if solver == "rk4"
+                                                     else ": use a smaller rtol"))
     growth = _growth(base, A, P, y, b) if stability else jnp.full((b,), jnp.nan)
     return RopBatch(y[0], y[1], t, res, steps, res <= steady_tol, growth)
 
