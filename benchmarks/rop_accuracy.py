@@ -388,6 +388,14 @@ def main():
                  converged=ok, residual=1e-12 if ok else h["residual"])
         states[h["id"]] = (np.asarray(yh[0]), np.asarray(yh[1]))
 
+    # --- the fast path (issue 13): Rodas4 + polish + Arnoldi check (the scenes' default), and Rodas4 alone
+    log("rhjax rodas4")
+    for label, kw in [("rodas4 + polish (scenes' default)", {}),
+                      ("rodas4 + polish (scenes' default), second call", {}),
+                      ("rodas4 rtol 1e-4 to 1e-10, no polish", dict(rtol=1e-4, polish=False, steady_tol=1e-10))]:
+        r = rhjax_run(label, "rodas4", **kw)
+        r["family"] = "rhjax rodas4"
+
     # --- peers: scipy
     log("scipy solve_ivp")
     model = numpy_model(mesh, auxin, params)
