@@ -41,8 +41,8 @@ def test_rop_accuracy_quick(tmp_path):
     runs = d["runs"]
     fams = {r["family"] for r in runs}
     assert {"rhjax rk4", "rhjax rodas4", "scipy LSODA", "numba rk4"} <= fams
-    rodas4 = [r for r in runs if r["family"] == "rhjax rodas4"]
-    assert all(r.get("converged") and r["error"] < 1e-6 for r in rodas4), rodas4  # the fast path, same equilibrium
+    rodas4 = [r for r in runs if r["family"] == "rhjax rodas4" and "polish" not in r]  # the scenes' default path
+    assert rodas4 and all(r.get("converged") and r["error"] < 1e-6 for r in rodas4), rodas4  # same equilibrium
     ok = [r for r in runs if r.get("converged") and "error" in r]
     assert len(ok) >= 5 and all(_num(r["error"]) and _num(r["run_s"]) for r in ok)
     # the reference is a Newton-polished equilibrium; rhjax's default RK4 lands on the same pattern
