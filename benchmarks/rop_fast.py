@@ -17,18 +17,26 @@ Writes `results/rop_fast.json`.
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import subprocess
+import sys
 import time
+from pathlib import Path
 
 import _common  # noqa: F401  (x64, thread settings)
 from _common import Results, log, parse_args
 from rop_accuracy import numba_model, numpy_model, run_scipy
 
+import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from rhjax.mesh.cell import cell_mesh  # noqa: E402
 from rhjax.rop import (AuxinParams, RK4_STABILITY, RopParams, auxin_equilibrium, initial_state,  # noqa: E402
-                       rk4_step, rop_lambda_max, rop_system, rop_vector_field, solve_rop, solve_rop_batch)
+                       rk4_step, rop_lambda_max, rop_linear_solver, rop_system, rop_vector_field, solve_rop,
+                       solve_rop_batch)
 
 
 def batch(mesh, A, b):
@@ -60,18 +68,11 @@ def batch(mesh, A, b):
     return r
 
 
-def _threads():
-    import os  # noqa: PLC0415
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-
-
 def rk4_batch(b, steps, repeats=5):
     """The RK4 path batched: compartment-steps per second of `solve_rop_batch(solver="rk4")` (batch last, one
-    chunk per thread, and as one program on one thread) and of a `jax.vmap` of single RK4 loops (batch first), against the numba loop (one core), on fig2a,
-    `b` values of k2 (±10 %), a fixed number of steps at the default step (min of `repeats`, warm)."""
-    import equinox as eqx  # noqa: PLC0415
-
+    chunk per thread, and as one program on one thread) and of a `jax.vmap` of single RK4 loops (batch first),
+    against the numba loop (one core), on fig2a, `b` values of k2 (±10 %), a fixed number of steps at the
+    default step (min of `repeats`, warm; the threads are the machine's affinity in the results' `machine`)."""
     mesh = cell_mesh(n_compartments=286)
     A = auxin_equilibrium(mesh, AuxinParams())
     P = RopParams()
@@ -81,8 +82,6 @@ def rk4_batch(b, steps, repeats=5):
     dt = 0.8 * RK4_STABILITY / rop_lambda_max(system, y0)
     dt = min(dt, 0.8 * RK4_STABILITY / rop_lambda_max(rop_system(mesh, A, RopParams(k2=float(k2[-1]))), y0))
     t_max = steps * dt * (1 - 1e-9)  # exactly `steps` steps: steady_tol 0 never stops the loop early
-
-    import jax.numpy as jnp  # noqa: PLC0415
 
     @eqx.filter_jit
     def vmapped(system, k2s, y, dt, n):
@@ -113,7 +112,7 @@ def rk4_batch(b, steps, repeats=5):
     cs = mesh.n * steps
     t_one = min(times["batch_last_one_thread"])
     r = dict(members=b, steps=steps, dt=dt, batch_last_s=t_last, batch_last_one_thread_s=t_one, vmap_s=t_vmap,
-             numba_single_s=t_nb, batch_last_one_thread_cs_per_s=b * steps * mesh.n / t_one, threads=_threads(),
+             numba_single_s=t_nb, batch_last_one_thread_cs_per_s=b * steps * mesh.n / t_one,
              batch_last_cs_per_s=b * cs / t_last, vmap_cs_per_s=b * cs / t_vmap, numba_cs_per_s=cs / t_nb,
              steps_taken=int(last.n_steps[0]),
              max_diff_batch_last_vs_vmap=float(np.max(np.abs(np.asarray(last.Ra) - np.asarray(first[0])))))
@@ -127,8 +126,6 @@ def rk4_batch(b, steps, repeats=5):
 def _rodas4_rows(sizes):
     """Rodas4 + polish + Arnoldi check (warm, and its first call) at each compartment count, with whatever rhjax
     is importable (the scaling run's workers import a given checkout)."""
-    import rhjax.rop.solve as rs  # noqa: PLC0415
-
     rows = []
     for n in sizes:
         mesh = cell_mesh(n_compartments=n)
@@ -139,7 +136,7 @@ def _rodas4_rows(sizes):
         solve_rop(mesh, A, P, solver="rodas4", y0=y0)
         first = time.perf_counter() - tic
         warm = min((solve_rop(mesh, A, P, solver="rodas4", y0=y0) for _ in range(2)), key=lambda s: s.wall_time)
-        linear = type(rs.rop_linear_solver(rop_system(mesh, A, P).lap)).__name__
+        linear = type(rop_linear_solver(rop_system(mesh, A, P).lap)).__name__
         rows.append(dict(n=n, rodas4_run_s=warm.wall_time, rodas4_first_call_s=first, rodas4_steps=warm.n_steps,
                          rodas4_residual=warm.residual, polished=warm.polished, max_growth=warm.max_growth,
                          linear_solver=linear, Ra=np.asarray(warm.Ra).tolist()))
@@ -150,12 +147,6 @@ def scaling(sizes, budget, previous=""):
     """Rodas4 + polish against scipy BDF (sparse Jacobian) on the fig2a set-up at each compartment count:
     warm seconds, first-call seconds, the distance between the two equilibria; exponents of t ∝ N^k. With
     `previous` (a checkout of the previous main), its Rodas4 runs in a worker process of the same run."""
-    import json  # noqa: PLC0415
-    import os  # noqa: PLC0415
-    import subprocess  # noqa: PLC0415
-    import sys  # noqa: PLC0415
-    from pathlib import Path  # noqa: PLC0415
-
     prev = None
     if previous:
         env = dict(os.environ, PYTHONPATH=previous)
@@ -204,8 +195,6 @@ def main():
 
     args = parse_args(__doc__.splitlines()[0], options)
     if args.scaling_worker:
-        import json  # noqa: PLC0415
-
         print("RESULT " + json.dumps(_rodas4_rows([int(v) for v in args.scaling_worker.split(",")])), flush=True)
         return
     if args.rk4_batch:

@@ -164,10 +164,10 @@ class SparseLU(eqx.Module):
     only assembles the CSR values of `shift·I − J` inside the program; the host factorises them at the first
     `solve` and keeps the factors (`linalg.sparse.POOL`, keyed by the values), so the six stages of a
     Rodas4 step share one factorisation. A nested-dissection ordering has fill `O(n log n)` on a 2-D mesh,
-    against `O(n^1.5)` for the band of `BandedLU`, and the host runs it in a few LAPACK-free sparse kernels
-    instead of `⌈n/β⌉` sequential block steps: the faster choice between 1,000 and 2,000 compartments
-    and above (`rhjax.rop.solve.SPARSE_FROM`, benchmarks/README.md §1c). Not differentiable (a host callback); vmappable (the host factorises the
-    batch's distinct matrices in parallel threads).
+    against `O(n^1.5)` for the band of `BandedLU`, and no sequential scan of `⌈n/β⌉` block steps; each stage
+    solve is a host callback, though, so it is the faster choice only from between 1,000 and 2,000
+    compartments (`rhjax.rop.solve.SPARSE_FROM`, benchmarks/README.md §1c). Not differentiable (a host
+    callback); vmappable (the host factorises the batch's distinct matrices in parallel threads).
 
     `pattern`: the `CSRPattern` (static); `slot` `(nnz_J,)`: CSR place of each entry of `J`'s pattern;
     `diag_slot` `(n,)`: CSR place of each diagonal; `solver`: `"auto"`, `"pardiso"` or `"superlu"` (static).
@@ -230,8 +230,9 @@ class Rodas4(AdaptiveOneStep):
     **Arguments:**
 
     - `jacobian`: `(t, y, args) -> J`, the exact Jacobian of the vector field with respect to the raveled state
-      (`jax.flatten_util.ravel_pytree(y)` order): dense `(n, n)`, or with a `BandedLU` the `(nnz,)` values of its
-      pattern (`BandedLU`, `SparseLU`); pass an `eqx.Module` or a `jax.tree_util.Partial` so a new value of its data compiles nothing.
+      (`jax.flatten_util.ravel_pytree(y)` order): dense `(n, n)`, or with a `BandedLU` or `SparseLU` the
+      `(nnz,)` values of its pattern; pass an `eqx.Module` or a `jax.tree_util.Partial` so a new value of its
+      data compiles nothing.
       `None`: `jax.jacfwd` of the vector field (dense).
     - `linear_solver`: factors `G = I/(hγ) − J` once per step (`factor_shifted(J, 1/(hγ))`,
       `solve(factors, b)`): `DenseLU()` (default), or for a sparse Jacobian `BandedLU.from_pattern(...)` (in the

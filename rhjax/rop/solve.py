@@ -600,13 +600,12 @@ def solve_rop_batch(
     y, t, res, steps = jax.tree_util.tree_map(cat, *parts)
     bad = ~(jnp.isfinite(res) & jnp.all(jnp.isfinite(y[0]), axis=1) & jnp.all(jnp.isfinite(y[1]), axis=1))
     if bool(jnp.any(bad)):
-        raise StabilityError(f"solve_rop_batch ({solver}): the state of member(s) {np.flatnonzero(np.asarray(bad)).tolist()} "
-                             f"became non-finite" + (f" at dt = {float(dt):.4g}: use a smaller dt" if solver == "rk4"
-                                                     else ": use a smaller rtol"))
-    growth = _growth(base, A, P, y, b) if stability else jnp.full((b,), jnp.nan)
+        fix = f" at dt = {float(dt):.4g}: use a smaller dt" if solver == "rk4" else ": use a smaller rtol"
+        raise StabilityError(f"solve_rop_batch ({solver}): the state of member(s) "
+                             f"{np.flatnonzero(np.asarray(bad)).tolist()} became non-finite{fix}")
+    growth = jnp.full((b,), jnp.nan)
+    if stability:
+        growth = jnp.asarray([max_growth(RopSystem(base.lap, A[k], base.boundary,
+                                                   jax.tree_util.tree_map(lambda v: v[k], P)),
+                                         (y[0][k], y[1][k]), method="arnoldi") for k in range(b)])
     return RopBatch(y[0], y[1], t, res, steps, res <= steady_tol, growth)
-
-
-def _growth(base, A, P, y, b):
-    return jnp.asarray([max_growth(RopSystem(base.lap, A[k], base.boundary, jax.tree_util.tree_map(lambda v: v[k], P)),
-                                   (y[0][k], y[1][k]), method="arnoldi") for k in range(b)])
