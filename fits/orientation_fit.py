@@ -482,6 +482,7 @@ def main():
 
     p = study_parser(__doc__)
     p.add_argument("--replicates", type=int, default=10)
+    p.add_argument("--seed0", type=int, default=0, help="first noise seed (replicates use seed0, seed0 + 1, …)")
     p.add_argument("--adam", type=int, default=0, help="also fit replicate 0 with optax Adam for this many steps")
     args = p.parse_args()
     out = _common.out_dir(args)
@@ -490,7 +491,7 @@ def main():
     h, model, pix = study_wall(args.quick)
     print(f"mesh h={h}: {model.system.n_free} dofs; {pix.xy.shape[0]} pixels (1 µm grid, r ≤ 3R), "
           f"jitter {args.jitter}°, {100 * args.missing:.0f} % sector missing")
-    reps = replicates(model, pix, truth, args.replicates, jitter_deg=args.jitter, missing=args.missing)
+    reps = replicates(model, pix, truth, args.replicates, jitter_deg=args.jitter, missing=args.missing, seed0=args.seed0)
     summ = summary(reps, truth)
     adam = None
     if args.adam:
@@ -518,6 +519,7 @@ def main():
         f["se"].attrs["note"] = "standard errors of log(E_ratio, P_ratio, R), sandwich with the known jitter"
         f["jacobian_evals"] = np.array([r["jacobian_evals"] for r in reps])
         f["time_s"] = np.array([r["time"] for r in reps])
+        f["seeds"] = np.array([r["seed"] for r in reps])
         f["angle_seed0"] = reps[0]["angle"]
         f["mask"] = reps[0]["mask"]
         if adam is not None:

@@ -17,10 +17,10 @@ Per element: `E_e = E (1 + (E_ratio − 1) χ_e)`, `p_e = p_bg + (p_patch − p_
 the reference nodes radially, `X ↦ X · g(|X|)` with `g = s = R/R₀` for `|X| ≤ 1.5 R₀` (patch and alignment
 annulus scale exactly, so the material jump stays on mesh edges and the annulus stays `R ≤ r ≤ 1.5 R`),
 blended to the identity by the C¹ step `3t² − 2t³` over `1.5 R₀ ≤ |X| ≤ r_b` (`r_b` = 0.9 × the distance to the
-nearest clamped node) and the identity beyond (the outline is not moved). The reference geometry
-(`rhjax.shell.energy.build_geometry`, host code) is recomputed from the moved nodes through a callback whose
-derivative in R is a host central difference (`_GeometryOfScale`, accurate to ~1e-10), so `∂/∂R` is the
-derivative of the discrete model with the sharp jump. Valid while the map stays monotone, about `0.5 R₀ ≤ R ≤ 1.35 R₀`
+nearest clamped node) and the identity beyond (the outline is not moved). The reference geometry is
+recomputed from the moved nodes inside the program (`rhjax.shell.energy.reference_geometry`, a pure jax function of
+the nodes on the mesh's fixed `GeometryStencil`), so `∂/∂R` is the exact derivative of the discrete model with the
+sharp jump, by autodiff. Valid while the map stays monotone, about `0.5 R₀ ≤ R ≤ 1.35 R₀`
 (checked for concrete values: `ParameterError` otherwise).
 
 **The model is a map θ → (system, params).** `WallModel` (an `eqx.Module`) holds the mesh's `ShellSystem`
@@ -49,7 +49,7 @@ import numpy as np
 from .analysis.alignment import DEFAULT_ANNULUS, Annulus, alignment, annulus_mask
 from .errors import ConvergenceError, ParameterError, cached, check_call, check_choice
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
-from .shell.energy import build_geometry
+from .shell.energy import GeometryStencil, geometry_stencil, reference_geometry
 from .shell.loads import ATM, patch_fields, patch_loads
 from .shell.newton import EquilibriumInfo, NewtonOptions, continuation, equilibrium, membrane_guess
 from .shell.stress import tangent_stress
@@ -92,57 +92,6 @@ def _morph_nodes(xp, nodes, center, rnode, r_a, r_b, s):
     return center[None, :] + (nodes - center[None, :]) * g[:, None]
 
 
-class _GeometryOfScale:
-    """The float leaves of `build_geometry` of the morphed mesh as a differentiable function of s = R/R₀.
-
-    `build_geometry` is host numpy code, so it is called through a `pure_callback`; its derivative in s is a
-    central difference on the host (step 1e-5: the geometry is a smooth rational function of the nodes, so
-    the tangent is accurate to ~1e-10 relative). Hashed by identity (a static field of `WallModel`).
-    """
-
-    def __init__(self, mesh, center, rnode, r_a, r_b):
-        self.mesh, self.center, self.rnode, self.r_a, self.r_b = mesh, center, rnode, r_a, r_b
-        floats, _ = eqx.partition(build_geometry(mesh, host=True), eqx.is_inexact_array)
-        leaves = jax.tree_util.tree_leaves(floats)  # (no treedef is kept: a Module's does not survive pickling)
-        self.shapes = [jax.ShapeDtypeStruct(np.shape(v), np.float64) for v in leaves]
-        self.fn = self._make()
-
-    def host(self, s, check=True):
-        nodes = _morph_nodes(np, self.mesh.nodes, self.center, self.rnode, self.r_a, self.r_b, float(s))
-        g = build_geometry(dataclasses.replace(self.mesh, nodes=nodes), host=True, check=check)
-        return [np.asarray(v, np.float64) for v in jax.tree_util.tree_leaves(eqx.filter(g, eqx.is_inexact_array))]
-
-    def _batched(self, fn, s):
-        s = np.asarray(s)
-        outs = [fn(v) for v in s.reshape(-1)]
-        return [np.stack([o[i] for o in outs]).reshape(s.shape + sh.shape) for i, sh in enumerate(self.shapes)]
-
-    def host_deriv(self, s, eps=1e-5):
-        # the meshes at s ± eps are the checked one at s moved by 1e-5: not checked again
-        return [(a - b) / (2 * eps) for a, b in zip(self.host(s + eps, False), self.host(s - eps, False))]
-
-    def _make(self):
-        def call(fn, s):
-            return jax.pure_callback(functools.partial(self._batched, fn), self.shapes, s, vmap_method="expand_dims")
-
-        @jax.custom_jvp
-        def floats(s):
-            return call(self.host, s)
-
-        @floats.defjvp
-        def _jvp(primals, tangents):
-            (s,), (sd,) = primals, tangents
-            return floats(s), [d * sd for d in call(self.host_deriv, s)]
-
-        return floats
-
-    def __call__(self, s, like):
-        """The morphed `ShellGeometry`: float leaves from the callback, integer leaves from `like`."""
-        template, ints = eqx.partition(like, eqx.is_inexact_array)
-        floats = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(template), self.fn(s))
-        return eqx.combine(floats, ints)
-
-
 # ------------------------------------------------------------------------------------------ the model
 
 
@@ -178,7 +127,7 @@ class WallModel(eqx.Module):
     offset: float = eqx.field(static=True)
     annulus: tuple = eqx.field(static=True)
     options: NewtonOptions = eqx.field(static=True)
-    geometry: _GeometryOfScale = eqx.field(static=True)
+    stencil: GeometryStencil
 
     def __init__(self, mesh, *, ratio_of: str = "turgor", atmospheric_offset: bool = True,
                  annulus=DEFAULT_ANNULUS, options: NewtonOptions = NewtonOptions()):
@@ -202,7 +151,7 @@ class WallModel(eqx.Module):
         if self.r_b <= self.r_a * 1.05:
             raise ParameterError("patch too large for the radius morph: 1.5 R must stay well inside the clamp")
         self.center, self.rnode = jnp.asarray(center), jnp.asarray(rnode)
-        self.geometry = _GeometryOfScale(mesh, center, rnode, self.r_a, self.r_b)
+        self.stencil = geometry_stencil(mesh)
 
     # -- parameters
     def params(self, **kw) -> WallParams:
@@ -223,6 +172,11 @@ class WallModel(eqx.Module):
         if not (0.5 <= s <= 1.35):
             raise ParameterError(f"parameter 'radius' = {float(theta.radius):g}: the node morph is valid for "
                                  f"{0.5 * self.R0:g} ≤ R ≤ {1.35 * self.R0:g} on this mesh (R₀ = {self.R0:g}); build another mesh")
+        X = _morph_nodes(np, self.mesh.nodes, np.asarray(self.center), np.asarray(self.rnode), self.r_a, self.r_b, s)
+        e1, e2 = (X[self.mesh.triangles[:, i]] - X[self.mesh.triangles[:, 0]] for i in (1, 2))
+        if np.any(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] <= 0):
+            raise ParameterError(f"parameter 'radius' = {float(theta.radius):g}: the node morph inverts a triangle "
+                                 f"of this mesh (R₀ = {self.R0:g}); build a mesh with this radius")
         return theta
 
     def loads(self, theta: WallParams):
@@ -237,7 +191,7 @@ class WallModel(eqx.Module):
 
     def nodes(self, theta: WallParams):
         """Reference nodes `(N, 2)` after the radius morph (module docstring)."""
-        return _morph_nodes(jnp, jnp.asarray(self.mesh.nodes), self.center, self.rnode, self.r_a, self.r_b,
+        return _morph_nodes(jnp, self.system.x_ref[:, :2], self.center, self.rnode, self.r_a, self.r_b,
                             theta.radius / self.R0)
 
     def _x_ref(self, theta):
@@ -246,7 +200,7 @@ class WallModel(eqx.Module):
 
     def system_for(self, theta: WallParams) -> ShellSystem:
         """The `ShellSystem` with the morphed reference geometry (traced leaves; topology unchanged)."""
-        geom = self.geometry(theta.radius / self.R0, self.system.geom)
+        geom = reference_geometry(self.stencil, self.nodes(theta))
         return eqx.tree_at(lambda s: (s.geom, s.x_ref), self.system, (geom, self._x_ref(theta)))
 
     def positions(self, u, theta: WallParams):

@@ -178,12 +178,12 @@ def test_cli_scan_on_a_bad_scheduler_exits_2_naming_it(capsys):
 
 def test_the_wall_model_survives_the_trip_to_a_worker():
     """What a worker receives: a pickled wall model whose geometry morph still builds the reference geometry
-    (a kept PyTreeDef of an equinox Module unpickled as '_Missing' and failed every batch on the workers)."""
+    (a kept PyTreeDef of an equinox Module once unpickled as '_Missing' and failed every batch on the workers)."""
     from rhjax.wall import wall_model
 
     model = wall_model(h=4.0)
     back = cloudpickle.loads(cloudpickle.dumps(model))
-    geom = back.geometry(jnp.asarray(1.0), back.system.geom)
+    geom = back.system_for(back.params()).geom
     for a, b in zip(jax.tree_util.tree_leaves(geom), jax.tree_util.tree_leaves(model.system.geom)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
 

@@ -44,14 +44,17 @@ import numpy as np
 from ..errors import MeshError, check_array
 
 __all__ = [
+    "GeometryStencil",
     "ShellGeometry",
     "ShellMaterial",
     "bending_energy",
     "build_geometry",
     "element_energy",
+    "geometry_stencil",
     "lame_plane_stress",
     "membrane_energy",
     "membrane_strain",
+    "reference_geometry",
     "unit_normal",
 ]
 
@@ -127,44 +130,32 @@ class ShellGeometry(eqx.Module):
 N_SLOTS = 12
 
 
-def _edge_gradient_weights(X, pts, valid, mid, ell, ridge, check=True):
-    """Least-squares quadratic fit through the points `pts (E, P)` (mask `valid`) of every edge patch:
-    weights `(E, 2, P)` giving the fitted gradient (∂/∂x, ∂/∂y) at the edge midpoint `mid (E, 2)`.
+class GeometryStencil(eqx.Module):
+    """The connectivity half of the reference geometry (integer leaves, built once per mesh by
+    `geometry_stencil`): with it the float half is a pure, differentiable function of the node positions
+    (`reference_geometry`), so a moved reference mesh (the wall's patch-radius morph, a shape derivative)
+    needs no host code.
 
-    Coordinates are scaled by the edge length; a tiny ridge `ridge` on the three quadratic coefficients
-    keeps the fit defined where a patch does not determine a quadratic (fewer than 6 points, or points on
-    a conic: corners and criss-cross grids); it never affects linear fields, so the gradient stays exact
-    for linear and (up to O(ridge)) for quadratic surfaces wherever the patch determines them.
+    - `triangles (T, 3)`; `slots (T, 12)` (as in `ShellGeometry`);
+    - `patch (T, 3, 9)`: the nodes of the least-squares patch of edge k of element e — e's 3 vertices, e's 3
+      apexes, the neighbour's 3 apexes (0 where absent);
+    - `point_slot (T, 3, 9)`: the stencil slot that carries each patch point's weight, −1 for a point that is
+      absent, repeated, or on a clamped (outline) edge's patch;
+    - `interior (T, 3)`: 1.0 for an interior edge, 0.0 for a clamped one.
     """
-    xi = (X[np.maximum(pts, 0)] - mid[:, None]) / ell[:, None, None]
-    one = np.ones(pts.shape)
-    V = np.stack([one, xi[..., 0], xi[..., 1], xi[..., 0] ** 2, xi[..., 0] * xi[..., 1], xi[..., 1] ** 2], axis=2)
-    V = V * valid[..., None]
-    N = np.einsum("epa,epb->eab", V, V) + ridge * np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0])
-    if check and np.any(np.linalg.cond(N[:, :3, :3]) > 1e8):
-        raise MeshError("a bending edge patch is degenerate (its points are collinear)")
-    # rows 1-2 of N⁻¹Vᵀ (the gradient coefficients) as (N⁻¹ e₁,₂)ᵀ Vᵀ: N is symmetric, 2 right-hand sides not P
-    rows = np.linalg.solve(N, np.broadcast_to(np.eye(6)[:, 1:3], N.shape[:1] + (6, 2)))  # (E, 6, 2)
-    return np.einsum("eka,epk->eap", rows, V) / ell[:, None, None]
+
+    triangles: jnp.ndarray
+    slots: jnp.ndarray
+    patch: jnp.ndarray
+    point_slot: jnp.ndarray
+    interior: jnp.ndarray
+    ridge: float = eqx.field(static=True, default=1e-9)
 
 
-def build_geometry(mesh, *, ridge: float = 1e-9, host: bool = False, check: bool = True) -> ShellGeometry:
-    """Reference data of every element of `mesh` (numpy, host side). `check=False` skips the degenerate
-    edge-patch test (a condition number per patch; for the nearby meshes of a finite difference of a
-    checked one)."""
-    X = mesh.nodes
-    tri = mesh.triangles
-    opp = mesh.opposite
+def geometry_stencil(mesh, *, ridge: float = 1e-9) -> GeometryStencil:
+    """`GeometryStencil` of `mesh` (host numpy, once per mesh); `ridge` as in `build_geometry`."""
+    X, tri, opp = mesh.nodes, mesh.triangles, mesh.opposite
     T = tri.shape[0]
-    P = X[tri]  # (T, 3, 2)
-    dm = np.stack([P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]], axis=2)  # (T, 2, 2) columns = edges
-    det = dm[:, 0, 0] * dm[:, 1, 1] - dm[:, 0, 1] * dm[:, 1, 0]
-    if np.any(det <= 0):
-        raise MeshError("inverted or degenerate triangle in shell geometry")
-    dm_inv = np.stack(
-        [np.stack([dm[:, 1, 1], -dm[:, 0, 1]], -1), np.stack([-dm[:, 1, 0], dm[:, 0, 0]], -1)], axis=1
-    ) / det[:, None, None]
-    area = 0.5 * det
     # Edges: edge k of triangle e joins vertices k+1, k+2; find the neighbour f and its local edge j.
     ea, eb = tri[:, [1, 2, 0]], tri[:, [2, 0, 1]]
     key = np.minimum(ea, eb) * (X.shape[0] + 1) + np.maximum(ea, eb)  # (T, 3)
@@ -190,35 +181,96 @@ def build_geometry(mesh, *, ridge: float = 1e-9, host: bool = False, check: bool
     for s in range(1, N_SLOTS):
         first[:, s] &= ~np.any(raw[:, :s] == raw[:, s : s + 1], axis=1)
     slots = np.where(raw >= 0, raw, np.concatenate([tri, own, np.repeat(own, 2, axis=1)], axis=1))
-    # Edge patches (the same point set seen from either side): both triangles and all their apexes.
+    # Edge patches (the same point set seen from either side): both triangles and all their apexes:
+    # e's 3 vertices, e's apexes, f's apexes (includes e's vertex k) -> 9 with one repeat.
+    pe = np.concatenate([np.broadcast_to(tri[:, None], (T, 3, 3)), np.broadcast_to(apex[:, None], (T, 3, 3)),
+                         np.where(interior[..., None], opp[f], -1)], axis=2)  # (T, 3, 9)
+    valid = (pe >= 0) & interior[..., None]
+    for s in range(1, pe.shape[2]):
+        valid[..., s] &= ~np.any(pe[..., :s] == pe[..., s : s + 1], axis=2)
+    # The slot of each patch point: its node's first slot in the element's stencil.
+    match = (pe[..., :, None] == raw[:, None, None, :]) & first[:, None, None, :] & valid[..., None]  # (T,3,9,12)
+    if not np.all(match.sum(axis=3) == valid):
+        raise MeshError("internal error: an edge-patch node is missing from its element stencil")
+    point_slot = np.where(valid, np.argmax(match, axis=3), -1)
+    i32 = lambda a: jnp.asarray(a, jnp.int32)  # noqa: E731
+    return GeometryStencil(triangles=i32(tri), slots=i32(slots), patch=i32(np.maximum(pe, 0)),
+                           point_slot=i32(point_slot), interior=jnp.asarray(interior, float), ridge=ridge)
+
+
+def _edge_matrices(xp, P):
+    """Edge matrices `(T, 2, 2)` (columns = the edges from vertex 0) and their determinants (2 × area) of the
+    triangles with vertex positions `P (T, 3, 2)`."""
+    dm = xp.stack([P[:, 1] - P[:, 0], P[:, 2] - P[:, 0]], axis=2)
+    return dm, dm[:, 0, 0] * dm[:, 1, 1] - dm[:, 0, 1] * dm[:, 1, 0]
+
+
+def _geometry_values(xp, stencil, X):
+    """The float data of `ShellGeometry` from node positions `X (N, 2)`, in the array namespace `xp`
+    (numpy on the host, jax.numpy when traced), plus the linear-part normal matrices of the edge fits (for
+    the host check). Element axis first here; transposed by the caller."""
+    tri, patch, point_slot = (xp.asarray(a) for a in (stencil.triangles, stencil.patch, stencil.point_slot))
+    interior = xp.asarray(stencil.interior)
+    P = X[tri]  # (T, 3, 2)
+    dm, det = _edge_matrices(xp, P)
+    dm_inv = xp.stack(
+        [xp.stack([dm[:, 1, 1], -dm[:, 0, 1]], -1), xp.stack([-dm[:, 1, 0], dm[:, 0, 0]], -1)], axis=1
+    ) / det[:, None, None]
+    area = 0.5 * det
     a, b = P[:, [1, 2, 0]], P[:, [2, 0, 1]]  # (T, 3, 2) edge end points
     t_edge = b - a
-    ell_k = np.linalg.norm(t_edge, axis=2)  # (T, 3)
-    t_edge = t_edge / ell_k[..., None]
-    nu_k = np.stack([t_edge[..., 1], -t_edge[..., 0]], axis=2)  # outward unit normal (CCW triangles)
-    ee, kk = np.nonzero(interior)
-    # patch points of edge (e, k): e's 3 vertices, e's apexes, f's apexes (includes e's vertex k) -> 9 with one repeat
-    pe = np.concatenate([tri[ee], apex[ee], opp[f[ee, kk]]], axis=1)  # (Ei, 9)
-    valid = pe >= 0
-    for s in range(1, pe.shape[1]):
-        valid[:, s] &= ~np.any(pe[:, :s] == pe[:, s : s + 1], axis=1)
-    mid = 0.5 * (a[ee, kk] + b[ee, kk])
-    gw = _edge_gradient_weights(X, pe, valid, mid, ell_k[ee, kk], ridge, check)  # (Ei, 2, 9)
-    # Map the patch weights onto the element's slots.
-    match = (pe[:, :, None] == raw[ee][:, None, :]) & first[ee][:, None, :] & valid[:, :, None]  # (Ei, 9, 12)
-    if not np.all(match.sum(axis=2) == valid):
-        raise MeshError("internal error: an edge-patch node is missing from its element stencil")
-    w_slot = np.einsum("eap,eps->eas", gw, match.astype(float))  # (Ei, 2, 12)
-    fac = (ell_k[ee, kk] / area[ee])[:, None] * nu_k[ee, kk]  # (Ei, 2) = ℓ ν_β / A
-    curv = np.zeros((T, 2, 2, N_SLOTS))
-    np.add.at(curv, ee, w_slot[:, :, None, :] * fac[:, None, :, None])
-    bnd = ~interior
-    clamp = np.sum(np.where(bnd[..., None], (ell_k / area[:, None])[..., None] * nu_k, 0.0), axis=1)  # (T, 2)
-    # `host=True` keeps numpy arrays: callers inside a `pure_callback` must not dispatch to JAX
-    # (a JAX call from a host callback deadlocks the CPU runtime).
+    ell = xp.sqrt(xp.sum(t_edge * t_edge, axis=2))  # (T, 3)
+    t_edge = t_edge / ell[..., None]
+    nu_k = xp.stack([t_edge[..., 1], -t_edge[..., 0]], axis=2)  # outward unit normal (CCW triangles)
+    # Edge gradient at each edge midpoint: least-squares quadratic through the edge's patch. Coordinates are
+    # scaled by the edge length; a tiny ridge on the three quadratic coefficients keeps the fit defined where a
+    # patch does not determine a quadratic (fewer than 6 points, or points on a conic: corners and criss-cross
+    # grids); it never affects linear fields, so the gradient stays exact for linear and (up to O(ridge)) for
+    # quadratic surfaces wherever the patch determines them. A clamped edge's patch holds only e's vertices
+    # (well posed, weight zero).
+    valid = xp.where(point_slot >= 0, 1.0, 0.0)
+    valid = xp.where(xp.arange(9)[None, None] < 3, 1.0, valid)  # e's own vertices keep every fit well posed
+    xi = (X[patch] - 0.5 * (a + b)[:, :, None]) / ell[..., None, None]  # (T, 3, 9, 2)
+    x, y = xi[..., 0], xi[..., 1]
+    V = xp.stack([xp.ones_like(x), x, y, x * x, x * y, y * y], axis=-1) * valid[..., None]  # (T, 3, 9, 6)
+    N = xp.einsum("ekpa,ekpb->ekab", V, V) + stencil.ridge * xp.asarray(np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0]))[None, None]
+    # rows 1-2 of N⁻¹Vᵀ (the gradient coefficients) as (N⁻¹ e₁,₂)ᵀ Vᵀ: N is symmetric, 2 right-hand sides not P
+    rows = xp.linalg.solve(N, xp.broadcast_to(xp.asarray(np.eye(6)[:, 1:3]), N.shape[:2] + (6, 2)))  # (T,3,6,2)
+    gw = xp.einsum("ekca,ekpc->ekap", rows, V) / ell[..., None, None]  # (T, 3, 2, 9)
+    onehot = xp.where(point_slot[..., None] == xp.arange(N_SLOTS)[None, None, None], 1.0, 0.0)  # (T, 3, 9, 12)
+    w_slot = xp.einsum("ekap,ekps->ekas", gw, onehot)  # (T, 3, 2, 12)
+    # Divergence form: B_αβ = (1/A) Σ_k ℓ_k ν_kβ r_,α(m_k) over interior edges; clamped edges add ν_kβ e_α.
+    fac = (ell / area[:, None])[..., None] * nu_k  # (T, 3, 2) = ℓ ν_β / A
+    curv = xp.sum((interior[..., None, None, None] * w_slot[:, :, :, None, :]) * fac[:, :, None, :, None], axis=1)
+    clamp = xp.sum(((1.0 - interior) * ell / area[:, None])[..., None] * nu_k, axis=1)  # (T, 2)
+    return area, dm_inv, curv, clamp, N[..., :3, :3]
+
+
+def reference_geometry(stencil: GeometryStencil, nodes) -> ShellGeometry:
+    """`ShellGeometry` of the mesh of `stencil` with its nodes at `nodes (N, 2)`: a pure jax function,
+    differentiable in `nodes` (used for the wall's patch-radius morph, `rhjax.wall`). The same numbers as
+    `build_geometry` (one implementation, `_geometry_values`); no validity checks (`build_geometry` has them)."""
+    area, dm_inv, curv, clamp, _ = _geometry_values(jnp, stencil, jnp.asarray(nodes))
+    return ShellGeometry(slots=stencil.slots, area=area, dm_inv=jnp.transpose(dm_inv, (1, 2, 0)),
+                         curv=jnp.transpose(curv, (1, 2, 3, 0)), clamp=clamp.T)
+
+
+def build_geometry(mesh, *, ridge: float = 1e-9, host: bool = False, check: bool = True) -> ShellGeometry:
+    """Reference data of every element of `mesh`, computed on the host (numpy) with validity checks:
+    triangles not inverted, no degenerate (collinear) bending edge patch; `check=False` skips the second
+    (a condition number per patch). `host=True` returns numpy arrays (for code inside a host callback, which
+    must not dispatch to JAX: a JAX call from a callback deadlocks the CPU runtime)."""
+    X = np.asarray(mesh.nodes, float)
+    if np.any(_edge_matrices(np, X[mesh.triangles])[1] <= 0):
+        raise MeshError("inverted or degenerate triangle in shell geometry")
+    stencil = geometry_stencil(mesh, ridge=ridge)
+    area, dm_inv, curv, clamp, N3 = _geometry_values(np, stencil, X)
+    interior = np.asarray(stencil.interior) > 0
+    if check and np.any(np.linalg.cond(N3[interior]) > 1e8):
+        raise MeshError("a bending edge patch is degenerate (its points are collinear)")
     asarray = np.asarray if host else jnp.asarray
     return ShellGeometry(
-        slots=asarray(slots),
+        slots=asarray(stencil.slots),
         area=asarray(area),
         dm_inv=asarray(np.transpose(dm_inv, (1, 2, 0))),
         curv=asarray(np.transpose(curv, (1, 2, 3, 0))),
