@@ -1,7 +1,8 @@
 """The microtubule-orientation fit (fits/orientation_fit.py) recovers (E ratio, P ratio, R) with honest error bars.
 
-Synthetic data: truth E 0.7, P 2.0, R 2.5 µm on the coarse wall (`wall_model(h=4)`), 1 µm pixel grid within
-3R, 10° Gaussian angle jitter, a 108° sector (30 % of the annulus) missing. Fits start at (1.0, 1.5, 2.25).
+Synthetic data: truth E 0.7, P 2.0, R 2.5 µm on the coarse wall (`wall_model(h=4)`; the ten replicates on the
+study mesh, h = 2.5), 1 µm pixel grid within 3R, 10° Gaussian angle jitter, a 108° sector (30 % of the annulus)
+missing. Fits start at (1.0, 1.5, 2.25).
 """
 
 import sys
@@ -60,23 +61,20 @@ def test_one_jittered_replicate_within_its_error_bars(setup):
 
 
 @pytest.fixture(scope="module")
-def ten(setup):
-    model, pix, _ = setup
+def ten():
+    """10 noise replicates (seeds 0–9) on the study mesh (`study_wall(quick=False)`: h = 2.5, edges 0.625 µm on
+    the patch circle), ~2.5 min. On the coarse h = 4 mesh (1 µm edges, the size of the pixel blur) the
+    radius's sensitivity is lumpy at the triangle scale and its error bars cover the truth in only 7 of 10
+    (fits/README.md)."""
+    _, model, pix = of.study_wall(quick=False)
     return of.summary(of.replicates(model, pix, TRUTH, 10, log=lambda *a: None), TRUTH)
 
 
 @pytest.mark.slow
 def test_ten_replicates_coverage_and_spread(ten):
-    """10 noise replicates (seeds 0–9): the truth is within each fit's own 2σ in ≥ 9 of 10 for E and P, and
+    """The truth is within each fit's own 2σ in ≥ 9 of 10 replicates for each of E ratio, P ratio and R, and
     the mean reported standard error of every parameter is within a factor 1.5 of the replicate spread
-    (measured on h = 4: coverage E 10, P 9; SE / spread 1.25, 1.24, 0.82)."""
-    assert min(ten["within_2se"][:2]) >= 9, ten
+    (measured: coverage 9, 9, 9; SE / spread 1.22, 1.15, 0.82)."""
+    assert min(ten["within_2se"]) >= 9, ten
     ratio = np.asarray(ten["se_over_spread"])
     assert np.all((ratio > 1 / 1.5) & (ratio < 1.5)), ten
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="radius error bars are unreliable on the coarse mesh: its sensitivity is "
-                   "lumpy at the triangle scale (per-fit SE of log R 0.01 … 0.18), coverage 7/10 (fits/README.md)")
-def test_ten_replicates_radius_coverage(ten):
-    assert ten["within_2se"][2] >= 9, ten

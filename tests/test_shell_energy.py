@@ -154,3 +154,28 @@ def test_conservative_and_follower_residuals_agree(small):
         u = 0.4 * rng.standard_normal(system.n_free) if not out else out[0][0]
         out.append((u, np.asarray(_residual(system, jnp.asarray(u), params))))
     np.testing.assert_allclose(out[1][1], out[0][1], rtol=1e-11, atol=1e-11)
+
+
+def test_reference_geometry_is_build_geometry_and_differentiable_in_the_nodes(small):
+    """`reference_geometry` (jax, traced) gives the numbers of `build_geometry` (numpy, host-checked), and its
+    derivative in the node positions equals a central difference of the host build (the wall's radius morph
+    differentiates through it)."""
+    import dataclasses
+
+    from rhjax.shell.energy import geometry_stencil, reference_geometry
+
+    mesh, geom = small
+    stencil = geometry_stencil(mesh)
+    leaves = lambda g: [np.asarray(v) for v in (g.area, g.dm_inv, g.curv, g.clamp)]  # noqa: E731
+    for a, b in zip(leaves(reference_geometry(stencil, mesh.nodes)), leaves(geom)):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * np.abs(b).max())
+    # a smooth, non-affine node motion (an affine one would only scale the data)
+    direction = np.stack([np.sin(0.4 * mesh.nodes[:, 1]), np.cos(0.3 * mesh.nodes[:, 0])], 1) * 0.1
+    _, tangent = jax.jvp(lambda s: reference_geometry(stencil, jnp.asarray(mesh.nodes) + s * direction),
+                         (jnp.asarray(0.0),), (jnp.asarray(1.0),))
+    eps = 1e-5
+    host = lambda s: leaves(build_geometry(dataclasses.replace(mesh, nodes=mesh.nodes + s * direction)))  # noqa: E731
+    for t, p, m in zip(leaves(tangent), host(eps), host(-eps)):
+        fd = (p - m) / (2 * eps)
+        assert np.abs(fd).max() > 0
+        np.testing.assert_allclose(t, fd, rtol=0, atol=1e-7 * np.abs(fd).max())
