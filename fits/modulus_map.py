@@ -18,13 +18,15 @@ default (a bump amplitude of ~1 costs as much as ~0.1 of misfit, whose noise flo
 
 **Error bars.** The sandwich of `orientation_fit.error_bars` with `H = JᵀJ + αI`: the spread of this
 (penalised, hence smoothed and slightly shrunk) estimator over jitter; pointwise `se(x) = √(φ(x)ᵀ C φ(x))`.
+`--replicates N` checks them: the pointwise spread of N fits (seeds seed…) against their mean SE, and how often
+a replicate's 2 SE holds the fit to the jitter-free field (the estimator's own aim; `replicate_spread`).
 
 **What the map is compared with.** A smooth basis cannot make a sharp edge, so the fit is judged against the
 truth *projected* onto the basis (area-weighted least squares of log(E_true/E_wall) over the triangles within
 the window): the best map this basis holds. Reported: its value and the fit's at the patch centre, the fit's
 mean in the patch (r < R) and in the ring 1.5R < r < 3R, and the RMS difference fit − projection.
 
-    python fits/modulus_map.py [--quick] [--jitter 10] [--spacing 2.5] [--prior 0.1] [--out DIR]
+    python fits/modulus_map.py [--quick] [--jitter 10] [--spacing 2.5] [--prior 0.1] [--replicates N] [--out DIR]
 
 writes `modulus_map.h5` / `.png` and a `RESULT {json}` line.
 """
@@ -100,6 +102,32 @@ def summarise(model, fit, log_true, c_star, Phi, R):
     }
 
 
+def replicate_spread(model, fits, target, R):
+    """Host: are the map's error bars honest? Over noise replicates `fits` (`fit_map` results), the pointwise
+    spread (SD over replicates) of the fitted log E against the mean reported SE, as area-weighted RMS over
+    the patch (r < R), the ring (1.5R < r < 3R) and the window (r ≤ 3R), and at the patch centre; and how
+    often the noise-free fit `target` (the penalised estimator's own aim: shrunk by the prior, smoothed by the
+    basis) lies within a replicate's 2 SE at the centre and, on average, over the window."""
+    r = np.hypot(*(np.asarray(model.mesh.centroids) - np.asarray(model.mesh.patch_center)).T)
+    regions = {"patch": r < R, "ring": (r > 1.5 * R) & (r < 3 * R), "window": r <= 3 * R}
+    centre = int(np.argmin(r))
+    area = np.asarray(model.system.geom.area)
+    L = np.array([f["log_modulus"] for f in fits])
+    SE = np.array([f["se_map"] for f in fits])
+    spread, se = L.std(axis=0, ddof=1), SE.mean(axis=0)
+    rms = lambda v, m: float(np.sqrt(np.sum(area[m] * v[m] ** 2) / np.sum(area[m])))  # noqa: E731
+    inside = np.abs(L - target["log_modulus"]) <= 2 * SE
+    out = {"replicates": len(fits), "centre_spread": float(spread[centre]), "centre_mean_se": float(se[centre]),
+           "centre_se_over_spread": float(se[centre] / spread[centre]),
+           "centre_target_within_2se": int(inside[:, centre].sum()),
+           "window_target_within_2se_fraction": float(np.sum(area[regions["window"]] * inside[:, regions["window"]])
+                                                      / (len(fits) * np.sum(area[regions["window"]])))}
+    for name, m in regions.items():
+        out[f"{name}_rms_spread"], out[f"{name}_rms_se"] = rms(spread, m), rms(se, m)
+        out[f"{name}_se_over_spread"] = out[f"{name}_rms_se"] / out[f"{name}_rms_spread"]
+    return out
+
+
 def _plot(path, model, fit, log_true, proj, centres):
     import matplotlib  # noqa: PLC0415
 
@@ -135,6 +163,9 @@ def main():
     p.add_argument("--spacing", type=float, default=None, help="bump spacing in µm (default R0)")
     p.add_argument("--prior", type=float, default=0.1, help="ridge α on the bump coefficients")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--replicates", type=int, default=1,
+                   help="noise replicates (seeds seed, seed + 1, …): >1 also checks the map's error bars against "
+                        "their spread (a noise-free fit is the reference)")
     args = p.parse_args()
     out = _common.out_dir(args)
     truth = of.TRUTH
@@ -144,13 +175,28 @@ def main():
     Phi, centres = bump_basis(model, args.spacing or model.R0)
     c_star, log_true = projected_truth(model, theta, Phi)
     q = of.true_field(model, pix, truth)
-    angle, mask = of.synthetic(q, pix, np.random.default_rng(args.seed), jitter_deg=args.jitter,
-                               missing=args.missing, sector_start=0.25 * np.pi)
+    data = lambda seed, jitter: of.synthetic(q, pix, np.random.default_rng(seed), jitter_deg=jitter,  # noqa: E731
+                                             missing=args.missing, sector_start=0.25 * np.pi)
+    angle, mask = data(args.seed, args.jitter)
     print(f"mesh h={h}: {model.system.n_free} dofs; {int(mask.sum())} of {mask.size} pixels present; "
           f"{Phi.shape[1]} bumps (spacing {args.spacing or model.R0:g} µm); jitter {args.jitter}°, prior {args.prior}")
-    fit = fit_map(model, pix, angle, mask, theta, Phi, prior=args.prior, jitter_deg=args.jitter)
-    wall = time.perf_counter() - t0
+    fits = []
+    for k in range(args.replicates):
+        seed = args.seed + k
+        t1 = time.perf_counter()
+        a_k, m_k = (angle, mask) if k == 0 else data(seed, args.jitter)
+        fits.append(fit_map(model, pix, a_k, m_k, theta, Phi, prior=args.prior, jitter_deg=args.jitter))
+        s_k = summarise(model, fits[-1], log_true, c_star, Phi, model.R0)
+        print(f"  seed {seed}: centre {s_k['centre_fit']:+.3f} ± {s_k['centre_se']:.3f}, patch mean "
+              f"{s_k['patch_mean_fit']:+.3f}, ring mean {s_k['ring_mean_fit']:+.3f} ± {s_k['ring_mean_se']:.3f}, "
+              f"{s_k['jacobian_evals']} J, {time.perf_counter() - t1:.1f} s", flush=True)
+    fit = fits[0]
     res = summarise(model, fit, log_true, c_star, Phi, model.R0)
+    if args.replicates > 1:
+        target = fit_map(model, pix, *data(args.seed, 0.0), theta, Phi, prior=args.prior, jitter_deg=args.jitter)
+        res["replicate_spread"] = replicate_spread(model, fits, target, model.R0)
+        res["replicate_spread"]["target_centre"] = summarise(model, target, log_true, c_star, Phi, model.R0)["centre_fit"]
+    wall = time.perf_counter() - t0
     print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()})
     with atomic_h5(out / "modulus_map.h5") as f:
         f.attrs["kind"] = "fit_modulus_map"
@@ -170,6 +216,13 @@ def main():
         f["log_modulus_truth"] = log_true
         f["log_modulus_projected_truth"] = Phi @ c_star
         f["angle"], f["mask"] = angle, mask
+        if args.replicates > 1:
+            f["replicates/seeds"] = np.arange(args.seed, args.seed + args.replicates)
+            f["replicates/log_modulus"] = np.array([r["log_modulus"] for r in fits])
+            f["replicates/log_modulus_se"] = np.array([r["se_map"] for r in fits])
+            f["replicates/log_modulus_noise_free"] = target["log_modulus"]
+            f["replicates"].attrs["note"] = ("per replicate and triangle: the fitted log(E / E_wall) and its SE; "
+                                             "noise_free: the same fit to the jitter-free field")
     _plot(out / "modulus_map.png", model, fit, log_true, Phi @ c_star, centres)
     _common.report({**res, "truth": truth, "h": h, "wall_time": wall})
 

@@ -20,7 +20,7 @@ blended to the identity by the C¹ step `3t² − 2t³` over `1.5 R₀ ≤ |X| �
 nearest clamped node) and the identity beyond (the outline is not moved). The reference geometry is
 recomputed from the moved nodes inside the program (`rhjax.shell.energy.reference_geometry`, a pure jax function of
 the nodes on the mesh's fixed `GeometryStencil`), so `∂/∂R` is the exact derivative of the discrete model with the
-sharp jump, by autodiff. Valid while the map stays monotone, about `0.5 R₀ ≤ R ≤ 1.35 R₀`
+sharp jump, by autodiff (in forward mode, `_forward_mode`: one scalar in, data on every element out). Valid while the map stays monotone, about `0.5 R₀ ≤ R ≤ 1.35 R₀`
 (checked for concrete values: `ParameterError` otherwise).
 
 **The model is a map θ → (system, params).** `WallModel` (an `eqx.Module`) holds the mesh's `ShellSystem`
@@ -90,6 +90,26 @@ def _morph_nodes(xp, nodes, center, rnode, r_a, r_b, s):
     t = xp.clip((rnode - r_a) / (r_b - r_a), 0.0, 1.0)
     g = s + (1.0 - s) * t * t * (3.0 - 2.0 * t)
     return center[None, :] + (nodes - center[None, :]) * g[:, None]
+
+
+def _forward_mode(fn, x):
+    """`fn(x)` for a scalar `x`, differentiated in forward mode under every transformation: one `jvp` when the
+    program is linearised, so reverse mode (`grad`, and each of the rows of a `jacrev`) only takes a dot product
+    with the kept tangent `dfn/dx`. For the morphed geometry, a function of one scalar with outputs on every
+    element: its plain reverse pass cost as much as the forward per cotangent (123 rows in an orientation fit).
+    `fn` may close over traced values that are not differentiated (JAX refuses the derivative in them)."""
+
+    @jax.custom_jvp
+    def f(x):
+        return fn(x)
+
+    @f.defjvp
+    def _jvp(primals, tangents):
+        (x,), (dx,) = primals, tangents
+        y, dy = jax.jvp(fn, (x,), (jnp.ones_like(x),))
+        return y, jax.tree_util.tree_map(lambda d: d if d.dtype == jax.dtypes.float0 else d * dx, dy)  # int leaves
+
+    return f(x)
 
 
 # ------------------------------------------------------------------------------------------ the model
@@ -191,8 +211,11 @@ class WallModel(eqx.Module):
 
     def nodes(self, theta: WallParams):
         """Reference nodes `(N, 2)` after the radius morph (module docstring)."""
+        return self._nodes(theta.radius)
+
+    def _nodes(self, radius):
         return _morph_nodes(jnp, self.system.x_ref[:, :2], self.center, self.rnode, self.r_a, self.r_b,
-                            theta.radius / self.R0)
+                            radius / self.R0)
 
     def _x_ref(self, theta):
         X = self.nodes(theta)
@@ -200,7 +223,7 @@ class WallModel(eqx.Module):
 
     def system_for(self, theta: WallParams) -> ShellSystem:
         """The `ShellSystem` with the morphed reference geometry (traced leaves; topology unchanged)."""
-        geom = reference_geometry(self.stencil, self.nodes(theta))
+        geom = _forward_mode(lambda r: reference_geometry(self.stencil, self._nodes(r)), theta.radius)
         return eqx.tree_at(lambda s: (s.geom, s.x_ref), self.system, (geom, self._x_ref(theta)))
 
     def positions(self, u, theta: WallParams):
