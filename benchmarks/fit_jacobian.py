@@ -1,0 +1,88 @@
+"""Orientation-fit Jacobian cost: this checkout against the previous main, interleaved processes, same run.
+
+One `fits/orientation_fit.jacobian` (reverse mode through the wall's implicit adjoint: the 123 present
+pixels of the default study data as rows, log(E ratio, P ratio, R) as columns) per call: the first call
+(compile included) and four warm calls at nearby points. Each version runs in its own process (PYTHONPATH
+at its tree), `--repeats` times, alternating, so that the box's drift hits both alike.
+
+    python benchmarks/fit_jacobian.py --previous /tmp/prevmain [--h 2.5] [--repeats 2]
+
+Results: benchmarks/results/fit_jacobian.json (with the machine described).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+
+
+def worker(root: str, h: float) -> dict:
+    sys.path.insert(0, str(Path(root) / "fits"))
+    import numpy as np  # noqa: PLC0415
+
+    import orientation_fit as of  # noqa: PLC0415
+    from rhjax.wall import wall_model  # noqa: PLC0415
+
+    model = wall_model(h=h)
+    pix = of.pixels(model)
+    q = of.true_field(model, pix, of.TRUTH)
+    angle, mask = of.synthetic(q, pix, np.random.default_rng(1), jitter_deg=10.0, sector_start=0.25 * np.pi)
+    keep = np.flatnonzero(mask > 0)
+    pix, angle, mask = of.take(pix, keep), angle[keep], np.ones(keep.size)
+    z = np.log([0.72, 1.9, 2.4])
+    t = time.perf_counter()
+    _, J, _, u = of.jacobian(model, pix, z, angle, mask)
+    first = time.perf_counter() - t
+    warm = []
+    for k in range(4):
+        t = time.perf_counter()
+        of.jacobian(model, pix, z + 1e-4 * (k + 1), angle, mask, u)
+        warm.append(time.perf_counter() - t)
+    return {"rows": int(J.shape[0]), "first_s": first, "warm_s": warm, "warm_min_s": min(warm),
+            "dofs": model.system.n_free, "J_row0": J[0].tolist()}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--previous", default="", help="checkout of the previous main (required)")
+    ap.add_argument("--h", type=float, default=2.5, help="wall mesh size (default: the study mesh, 2.5)")
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--worker", default="", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        print("RESULT " + json.dumps(worker(args.worker, args.h)), flush=True)
+        return
+    if not args.previous:
+        ap.error("--previous DIR (a checkout of the previous main) is required")
+    sys.path.insert(0, str(HERE))
+    from _common import machine  # noqa: PLC0415
+
+    out = {"machine": machine(), "h": args.h, "runs": []}
+    for _ in range(args.repeats):
+        for name, root in (("previous", args.previous), ("this", str(REPO))):
+            env = dict(os.environ, PYTHONPATH=root, RHJAX_NO_CACHE="1")
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", root, "--h", str(args.h)]
+            p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd="/tmp")
+            line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+            if not line:
+                raise SystemExit(f"{name} worker failed:\n{p.stderr[-3000:]}")
+            rec = {"version": name, **json.loads(line[0][7:])}
+            out["runs"].append(rec)
+            print(name, f"first {rec['first_s']:.1f} s, warm min {rec['warm_min_s']:.2f} s", flush=True)
+    out["machine_after"] = machine()
+    path = HERE / "results" / "fit_jacobian.json"
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(out, indent=1))
+    os.replace(tmp, path)
+
+
+if __name__ == "__main__":
+    main()
