@@ -24,7 +24,8 @@ from .assembly import (
 )
 from .energy import ShellMaterial
 from .loads import ATM, PressureLoad, pressure_load
-from .newton import EquilibriumInfo, NewtonOptions, ShellSolution, equilibrium, membrane_guess, solve_shell
+from .newton import (EquilibriumInfo, NewtonOptions, ShellSolution, equilibrium, implicit_equilibrium, membrane_guess,
+                     newton, solve_shell)
 from .stress import membrane_stresses, tangent_stress
 
 __all__ = [
@@ -38,8 +39,10 @@ __all__ = [
     "ShellSystem",
     "energy",
     "equilibrium",
+    "implicit_equilibrium",
     "membrane_guess",
     "membrane_stresses",
+    "newton",
     "pressure_load",
     "positions",
     "potential",

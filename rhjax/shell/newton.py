@@ -31,7 +31,9 @@ morph of `rhjax.wall`) gets dθ by ordinary autodiff of that map. The tangent at
 the forward pass (convergence is tested before a step is solved); the adjoint solves with it by iterative
 refinement on the factorisation of the last tangent the Newton factorised, kept by `rhjax.linalg.sparse`
 (it differs from K(u*) by the steps after it, each of which contracted ‖r‖ at least `reuse_tangent`-fold:
-2-4 sweeps on the paper's wall), and factorises K(u*) only if that is gone or fails.
+2-4 sweeps on the paper's wall), and factorises K(u*) only if that is gone or fails. `equilibrium` is the
+two halves in one: `newton` (the root, not differentiated) and `implicit_equilibrium` (the adjoint at a root),
+which a host helper may also call in two programs — then its gradient program holds no Newton loop.
 
 **Load continuation** (`solve_shell`, host): if the solve from the guess fails (line search stalls, non-finite
 values, too many iterations), geometric load levels from `continuation_start` to 1 follow, each level an
@@ -57,8 +59,8 @@ from .assembly import shell_params, shell_system
 from .energy import ShellMaterial, validate_material
 from .loads import PressureLoad
 
-__all__ = ["EquilibriumInfo", "NewtonOptions", "ShellSolution", "continuation", "equilibrium", "membrane_guess",
-           "solve_shell"]
+__all__ = ["EquilibriumInfo", "NewtonOptions", "ShellSolution", "continuation", "equilibrium",
+           "implicit_equilibrium", "membrane_guess", "newton", "solve_shell"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -203,29 +205,37 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
     return u, data_f, info
 
 
+def newton(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions()):
+    """The shell Newton itself, not differentiable: `(u*, EquilibriumInfo, tangent)`, where `tangent` holds
+    the CSR values of the last factorised tangent (what `implicit_equilibrium` refines the adjoint solve on).
+
+    For a program that finds the equilibrium and a second one that differentiates at it (the host helpers
+    of `rhjax.wall`: the gradient program then holds no Newton loop). Arguments as `equilibrium`."""
+    u, tangent, info = _newton(system, params, jnp.asarray(u0, float), options)
+    return u, info, tangent
+
+
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _equilibrium(options, system, params, u0):
-    u, _, info = _newton(system, params, u0, options)
-    return u, info
+def _at_root(options, system, params, u, tangent):
+    return u
 
 
-def _equilibrium_fwd(options, system, params, u0):
-    u, data_f, info = _newton(system, params, u0, options)
-    return (u, info), (system, params, u, data_f)
+def _at_root_fwd(options, system, params, u, tangent):
+    return u, (system, params, u, tangent)
 
 
 def _zero_cotangent(x):
     return jnp.zeros_like(x) if jnp.issubdtype(x.dtype, jnp.inexact) else np.zeros(x.shape, jax.dtypes.float0)
 
 
-def _equilibrium_bwd(options, res, cts):
-    system, params, u, data_f = res
+def _at_root_bwd(options, res, u_bar):
+    system, params, u, tangent = res
     # K(u*) is assembled here, for the adjoint only (the forward's confirming iteration assembled only the
-    # residual), and never factorised: refine on the last factorised tangent's factors, which differ from
-    # K(u*) by the well-contracting steps after it (`solve(near=)`).
+    # residual), and never factorised when the forward's last factorised tangent is given: refine on its
+    # factors, which differ from K(u*) by the well-contracting steps after it (`solve(near=)`).
     data = residual_and_tangent(system, u, params)[1]
-    lam = solve(system.pattern, data, cts[0], transpose=True, symmetric=~params.follower,
-                solver=resolve_solver(options.solver), near=data_f)
+    lam = solve(system.pattern, data, u_bar, transpose=True, symmetric=~params.follower,
+                solver=resolve_solver(options.solver), near=tangent)
     diff, rest = eqx.partition((system, params), eqx.is_inexact_array)
 
     def r_of(d):
@@ -236,16 +246,32 @@ def _equilibrium_bwd(options, res, cts):
     (g,) = vjp(-lam)
     g = jax.tree.map(lambda gi, x: _zero_cotangent(x) if gi is None else gi, g, (system, params),
                      is_leaf=lambda v: v is None)
-    return g[0], g[1], jnp.zeros_like(u)
+    # the root does not depend on where the Newton started, nor on the tangent its solves refined on
+    return g[0], g[1], jnp.zeros_like(u), jax.tree.map(jnp.zeros_like, tangent)
 
 
-_equilibrium.defvjp(_equilibrium_fwd, _equilibrium_bwd)
+_at_root.defvjp(_at_root_fwd, _at_root_bwd)
+
+
+def implicit_equilibrium(system: ShellSystem, params: ShellParams, u, options: NewtonOptions = NewtonOptions(),
+                         tangent=None):
+    """`u`, an equilibrium of `system` under `params` found already (by `newton`, possibly in another compiled
+    program), as a differentiable function of `(system, params)`: the implicit adjoint of `equilibrium`.
+
+    **Main arguments:** `system`, `params` (as `equilibrium`); `u`: the converged free dofs (check
+    `EquilibriumInfo.converged` first: the adjoint is the derivative of the root only at a root).
+
+    **Other arguments:** `options` (`NewtonOptions`, static: the solver); `tangent`: `newton`'s last factorised
+    tangent values, so that the adjoint solve refines on factors that are kept (default: it factorises K(u*)).
+    """
+    return _at_root(options, system, params, jax.lax.stop_gradient(u), tangent)
 
 
 def equilibrium(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions()):
     """Static equilibrium `u*` of the wall `system` under `params`, as a differentiable function.
 
-    The shape of optimistix's `root_find(residual, Newton, u0, args=(system, params), adjoint=ImplicitAdjoint())`.
+    The shape of optimistix's `root_find(residual, Newton, u0, args=(system, params), adjoint=ImplicitAdjoint())`:
+    `newton` finds the root (not differentiated), `implicit_equilibrium` differentiates it.
 
     **Main arguments:**
 
@@ -261,8 +287,9 @@ def equilibrium(system: ShellSystem, params: ShellParams, u0, options: NewtonOpt
     **Returns:** `(u*, EquilibriumInfo)`; inside `jit` check `info.converged` (nothing raises there). The
     gradient is `−(∂r/∂(system, params))ᵀ K⁻ᵀ ū` with K the tangent at u* (module docstring).
     """
-    u, info = _equilibrium(options, system, params, jax.lax.stop_gradient(jnp.asarray(u0, float)))
-    return u, jax.tree_util.tree_map(jax.lax.stop_gradient, info)
+    found = jax.lax.stop_gradient((system, params, jnp.asarray(u0, float)))
+    u, info, tangent = newton(*found, options)
+    return implicit_equilibrium(system, params, u, options, tangent), jax.tree_util.tree_map(jax.lax.stop_gradient, info)
 
 
 _equilibrium_jit = eqx.filter_jit(equilibrium)
