@@ -2,7 +2,8 @@
 
 One `fits/orientation_fit.jacobian` (reverse mode through the wall's implicit adjoint: the 123 present
 pixels of the default study data as rows, log(E ratio, P ratio, R) as columns) per call: the first call
-(compile included) and four warm calls at nearby points. Each version runs in its own process (PYTHONPATH
+(compile included; after a first `field`, the host solve and the forward program every fit compiles first)
+and four warm calls at nearby points. Each version runs in its own process (PYTHONPATH
 at its tree), `--repeats` times, alternating, so that the box's drift hits both alike.
 
     python benchmarks/fit_jacobian.py --previous /tmp/prevmain [--h 2.5] [--repeats 2]
@@ -39,14 +40,18 @@ def worker(root: str, h: float) -> dict:
     pix, angle, mask = of.take(pix, keep), angle[keep], np.ones(keep.size)
     z = np.log([0.72, 1.9, 2.4])
     t = time.perf_counter()
-    _, J, _, u = of.jacobian(model, pix, z, angle, mask)
+    _, u0 = of.field(model, pix, z)  # what a fit compiles first: the host solve and the field program
+    field_first = time.perf_counter() - t
+    t = time.perf_counter()
+    _, J, _, u = of.jacobian(model, pix, z, angle, mask, u0)
     first = time.perf_counter() - t
     warm = []
     for k in range(4):
         t = time.perf_counter()
         of.jacobian(model, pix, z + 1e-4 * (k + 1), angle, mask, u)
         warm.append(time.perf_counter() - t)
-    return {"rows": int(J.shape[0]), "first_s": first, "warm_s": warm, "warm_min_s": min(warm),
+    return {"rows": int(J.shape[0]), "field_first_s": field_first, "first_s": first,
+            "startup_s": field_first + first, "warm_s": warm, "warm_min_s": min(warm),
             "dofs": model.system.n_free, "J_row0": J[0].tolist()}
 
 
@@ -76,7 +81,8 @@ def main():
                 raise SystemExit(f"{name} worker failed:\n{p.stderr[-3000:]}")
             rec = {"version": name, **json.loads(line[0][7:])}
             out["runs"].append(rec)
-            print(name, f"first {rec['first_s']:.1f} s, warm min {rec['warm_min_s']:.2f} s", flush=True)
+            print(name, f"field first {rec['field_first_s']:.1f} s, Jacobian first {rec['first_s']:.1f} s, "
+                  f"warm min {rec['warm_min_s']:.2f} s", flush=True)
     out["machine_after"] = machine()
     path = HERE / "results" / "fit_jacobian.json"
     tmp = path.with_suffix(".json.tmp")

@@ -52,7 +52,7 @@ import numpy as np
 import optax
 
 from rhjax.errors import ConvergenceError, ParameterError
-from rhjax.shell import tangent_stress
+from rhjax.shell import implicit_equilibrium, newton, tangent_stress
 from rhjax.wall import WallModel, WallParams, wall_model
 
 __all__ = ["FIT_NAMES", "TRUTH", "ModulusMap", "PatchFit", "Pixels", "error_bars", "field", "fit_adam", "fit_lm", "jacobian", "misfit", "orientation",
@@ -142,11 +142,19 @@ def orientation(model: WallModel, pix: Pixels, theta, u0=None, log_modulus=None)
     """`(q (n, 2), (u*, info))`: the blurred nematic stress tensor at the pixels (pure, differentiable).
     `log_modulus (T,)`: per-element factor `exp(log_modulus)` on the modulus field of `theta` (a modulus map,
     `fits/modulus_map.py`)."""
-    system = model.system_for(theta)
-    params = model.shell_params(theta)
+    system, params = _system_and_params(model, theta, log_modulus)
+    u, info = model.equilibrium(theta, u0, system, params)
+    return _blurred_stress(model, pix, theta, system, params, u), (u, info)
+
+
+def _system_and_params(model, theta, log_modulus):
+    system, params = model.system_and_params(theta)
     if log_modulus is not None:
         params = eqx.tree_at(lambda q: q.E, params, params.E * jnp.exp(log_modulus))
-    u, info = model.equilibrium(theta, u0, system, params)
+    return system, params
+
+
+def _blurred_stress(model, pix, theta, system, params, u):
     st = tangent_stress(system, model.positions(u, theta), params.material)
     c11, c12, c22 = (c[pix.src] for c in st.sigma)
     comps = jnp.stack([c11 - c22, 2 * c12, c11 + c22], axis=1)  # (m, 3)
@@ -156,7 +164,7 @@ def orientation(model: WallModel, pix: Pixels, theta, u0=None, log_modulus=None)
     logk = jnp.log(area)[None] - d2 / (2 * pix.ell[:, None] ** 2)
     K = jax.nn.softmax(logk, axis=1)  # normalised weights, stable for far triangles
     d, s, t = (K @ comps).T
-    return jnp.stack([d / t, s / t], axis=1), (u, info)
+    return jnp.stack([d / t, s / t], axis=1)
 
 
 def _dirs(angle):
@@ -208,21 +216,27 @@ def take(pix: Pixels, idx) -> Pixels:
 
 @eqx.filter_jit
 def _field_program(model, param, pix, z, u0):
+    """`(q, u*, info, tangent)` at z: the forward half (`newton`, not differentiated; `tangent` for the adjoint
+    of `_jacobian_program`)."""
     theta, log_modulus = param(model, z)
-    q, (u, info) = orientation(model, pix, theta, u0, log_modulus)
-    return q, u, info
+    system, params = _system_and_params(model, theta, log_modulus)
+    u, info, tangent = newton(system, params, u0, model.options)
+    return _blurred_stress(model, pix, theta, system, params, u), u, info, tangent
 
 
 @eqx.filter_jit
-def _jacobian_program(model, param, pix, z, angle, mask, u0):
+def _jacobian_program(model, param, pix, z, angle, mask, u, tangent):
+    """`(r, J, w)` at z from the equilibrium `u` found by `_field_program` (no Newton loop in this program:
+    the implicit adjoint differentiates the root, one factorisation for all rows)."""
     def f(z):
         theta, log_modulus = param(model, z)
-        q, (u, info) = orientation(model, pix, theta, u0, log_modulus)
-        r, w = residuals(q, angle, mask)
-        return r, (r, w, u, info)
+        system, params = _system_and_params(model, theta, log_modulus)
+        u_z = implicit_equilibrium(system, params, u, model.options, tangent)
+        r, w = residuals(_blurred_stress(model, pix, theta, system, params, u_z), angle, mask)
+        return r, (r, w)
 
-    J, (r, w, u, info) = jax.jacrev(f, has_aux=True)(z)
-    return r, J, w, u, info
+    J, (r, w) = jax.jacrev(f, has_aux=True)(z)
+    return r, J, w
 
 
 @eqx.filter_jit
@@ -256,7 +270,7 @@ def _run(program, model, param, *args, u0, info_of):
 def field(model, pix, z, u0=None, param=PatchFit()):
     """Host: `(q (n, 2), u*)` at z."""
     u0 = _start(model, z, None, param) if u0 is None else u0
-    q, u, _ = _run(_field_program, model, param, pix, z, u0=u0, info_of=lambda o: o[2])
+    q, u, _, _ = _run(_field_program, model, param, pix, z, u0=u0, info_of=lambda o: o[2])
     return q, u
 
 
@@ -264,7 +278,8 @@ def jacobian(model, pix, z, angle, mask, u0=None, param=PatchFit()):
     """Host: `(r, J (n, p), w, u*)` at z (J = ∂r/∂z, e.g. z = log(E_ratio, P_ratio, R); reverse mode through the
     adjoint)."""
     u0 = _start(model, z, None, param) if u0 is None else u0
-    r, J, w, u, _ = _run(_jacobian_program, model, param, pix, z, angle, mask, u0=u0, info_of=lambda o: o[4])
+    _, u, _, tangent = _run(_field_program, model, param, pix, z, u0=u0, info_of=lambda o: o[2])
+    r, J, w = _jacobian_program(model, param, pix, jnp.asarray(z), jnp.asarray(angle), jnp.asarray(mask), u, tangent)
     return np.asarray(r), np.asarray(J), np.asarray(w), u
 
 

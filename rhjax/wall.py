@@ -51,8 +51,7 @@ from .errors import ConvergenceError, ParameterError, cached, check_call, check_
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.energy import GeometryStencil, geometry_stencil, reference_geometry
 from .shell.loads import ATM, patch_fields, patch_loads
-from .shell.newton import (EquilibriumInfo, NewtonOptions, continuation, equilibrium, implicit_equilibrium,
-                           membrane_guess, newton)
+from .shell.newton import EquilibriumInfo, NewtonOptions, continuation, equilibrium, membrane_guess
 from .shell.stress import tangent_stress
 from .spec import check_params, param, specs
 
@@ -131,8 +130,7 @@ class WallModel(eqx.Module):
     - `options`: `NewtonOptions`.
 
     Pure methods (jittable, differentiable in `theta`): `shell_params`, `system_for`, `system_and_params`,
-    `initial_guess`, `equilibrium`, `alignment_of`, `alignment`, `alignment_at` (at an equilibrium found
-    already), `positions`. Host helpers (checked, raising):
+    `initial_guess`, `equilibrium`, `alignment_of`, `alignment`, `positions`. Host helpers (checked, raising):
     `solve`, `alignment_value`, `alignment_and_grad`, `alignment_field_gradients` (the module functions of
     the same names).
     """
@@ -269,15 +267,6 @@ class WallModel(eqx.Module):
         u, info = self.equilibrium(theta, u0, system, params, options)
         return self.alignment_of(u, theta, system, params), (u, info)
 
-    def alignment_at(self, theta: WallParams, u, tangent=None, fields=None):
-        """The radial alignment of `u`, an equilibrium at `theta` found already (`rhjax.shell.newton.newton`),
-        differentiable in `theta` and `fields` through the implicit adjoint (`implicit_equilibrium`; `tangent`:
-        the Newton's last factorised tangent, for the adjoint solve). A gradient program built on this holds
-        no Newton loop."""
-        system, params = self.system_and_params(theta, fields)
-        u = implicit_equilibrium(system, params, u, self.options, tangent)
-        return self.alignment_of(u, theta, system, params)
-
     # -- host helpers (module functions below)
     def solve(self, theta: WallParams, u0=None, *, fallback: bool = True):
         return solve(self, theta, u0, fallback=fallback)
@@ -321,21 +310,18 @@ def _equilibrium_program(model: WallModel, theta, u0):
 
 
 @eqx.filter_jit
-def _alignment_program(model: WallModel, theta, u0, fields):
-    """`(alignment, (u*, info), tangent)`: the forward half of the host helpers (`newton`, not differentiated;
-    `tangent` for the adjoint), one program for the value and for the gradients."""
-    system, params = model.system_and_params(theta, fields)
-    u, info, tangent = newton(system, params, u0, model.options)
-    return model.alignment_of(u, theta, system, params), (u, info), tangent
+def _alignment_program(model: WallModel, theta, u0):
+    return model.alignment(theta, u0)
 
 
 @eqx.filter_jit
-def _gradient_program(model: WallModel, theta, u, tangent, fields):
-    """`WallParams` gradient and per-element (E, p) gradients at the equilibrium `u` from one adjoint: the
-    fields enter as increments (zero unless asked), so `alignment_and_grad` and `alignment_field_gradients`
-    share this one program; no Newton loop in it."""
-    g, (gE, gp) = jax.grad(lambda th, d: model.alignment_at(th, u, tangent, fields=d), argnums=(0, 1))(theta, fields)
-    return g, FieldGradients(E=gE, p=gp)
+def _alignment_and_grad_program(model: WallModel, theta, u0, fields):
+    """Value, `WallParams` gradient and per-element (E, p) gradients from one adjoint: the fields enter as
+    increments (zero unless asked), so `alignment_and_grad` and `alignment_field_gradients` share this one
+    program."""
+    f = lambda th, d: model.alignment(th, u0, fields=d)  # noqa: E731
+    (a, aux), (g, (gE, gp)) = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(theta, fields)
+    return (a, aux), g, FieldGradients(E=gE, p=gp)
 
 
 def _no_fields(model: WallModel):
@@ -375,28 +361,20 @@ def solve(model: WallModel, theta: WallParams, u0=None, *, fallback: bool = True
 def alignment_value(model: WallModel, theta: WallParams, u0=None):
     """Host: `(alignment (float), u*, info)`; raises `ConvergenceError` on failure."""
     model.validate(theta)
-    program = functools.partial(_alignment_with, _no_fields(model))
-    a, (u, info), _ = _retry(model, theta, u0, program, lambda o: o[1][1])
+    a, (u, info) = _retry(model, theta, u0, _alignment_program, lambda o: o[1][1])
     return float(a), u, info
 
 
 def alignment_and_grad(model: WallModel, theta: WallParams, u0=None):
     """Host: `(alignment, grad (WallParams), u*, info)`: one forward Newton + one adjoint solve."""
-    a, g, _, u, info = _value_and_gradients(model, theta, u0, _no_fields(model))
-    return a, g, u, info
-
-
-def _alignment_with(fields, model, theta, u0):
-    return _alignment_program(model, theta, u0, fields)
-
-
-def _value_and_gradients(model, theta, u0, fields):
-    """Host: the forward program (checked, with the continuation fallback), then the gradient program at its
-    equilibrium: `(alignment, grad, FieldGradients, u*, info)`."""
     model.validate(theta)
-    a, (u, info), tangent = _retry(model, theta, u0, functools.partial(_alignment_with, fields), lambda o: o[1][1])
-    g, fg = _gradient_program(model, theta, u, tangent, fields)
-    return float(a), g, fg, u, info
+    program = functools.partial(_grad_program_with, _no_fields(model))
+    (a, (u, info)), g, _ = _retry(model, theta, u0, program, lambda o: o[0][1][1])
+    return float(a), g, u, info
+
+
+def _grad_program_with(fields, model, theta, u0):
+    return _alignment_and_grad_program(model, theta, u0, fields)
 
 
 class FieldGradients(eqx.Module):
@@ -419,9 +397,11 @@ def alignment_field_gradients(model: WallModel, theta: WallParams, u0=None, fiel
     **Other arguments:** `u0`: start of the Newton; `fields`: `(dE (T,), dp (T,))` increments (MPa) added to
     the modulus and load fields of `theta` (default zero), e.g. to check the map by finite differences.
     """
+    model.validate(theta)
     fields = _no_fields(model) if fields is None else tuple(jnp.asarray(f, float) for f in fields)
-    a, _, fg, u, info = _value_and_gradients(model, theta, u0, fields)
-    return a, fg, u, info
+    program = functools.partial(_grad_program_with, fields)
+    (a, (u, info)), _, fg = _retry(model, theta, u0, program, lambda o: o[0][1][1])
+    return float(a), fg, u, info
 
 
 def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectorize: bool = False):
