@@ -3,7 +3,8 @@
 One `fits/orientation_fit.jacobian` (reverse mode through the wall's implicit adjoint: the 123 present
 pixels of the default study data as rows, log(E ratio, P ratio, R) as columns) per call: the first call
 (compile included; after a first `field`, the host solve and the forward program every fit compiles first)
-and four warm calls at nearby points. Each version runs in its own process (PYTHONPATH
+and four warm calls at nearby points, each also (where the version has it) as an LM fit runs it after an accepted
+trial: `jacobian(..., at=(u*, tangent))` with the equilibrium that trial's `field` found. Each version runs in its own process (PYTHONPATH
 at its tree), `--repeats` times, alternating, so that the box's drift hits both alike.
 
     python benchmarks/fit_jacobian.py --previous /tmp/prevmain [--h 2.5] [--repeats 2]
@@ -45,13 +46,22 @@ def worker(root: str, h: float) -> dict:
     t = time.perf_counter()
     _, J, _, u = of.jacobian(model, pix, z, angle, mask, u0)
     first = time.perf_counter() - t
-    warm = []
+    warm, warm_at = [], []
     for k in range(4):
+        zk = z + 1e-4 * (k + 1)
         t = time.perf_counter()
-        of.jacobian(model, pix, z + 1e-4 * (k + 1), angle, mask, u)
+        of.jacobian(model, pix, zk, angle, mask, u)
         warm.append(time.perf_counter() - t)
+        try:  # as an LM fit runs it: at the equilibrium its accepted trial found (versions with `at=`)
+            _, uk, tk = of.field(model, pix, zk + 1e-4, u, tangent=True)
+            t = time.perf_counter()
+            of.jacobian(model, pix, zk + 1e-4, angle, mask, at=(uk, tk))
+            warm_at.append(time.perf_counter() - t)
+        except TypeError:
+            pass
     return {"rows": int(J.shape[0]), "field_first_s": field_first, "first_s": first,
             "startup_s": field_first + first, "warm_s": warm, "warm_min_s": min(warm),
+            "warm_at_s": warm_at, "warm_at_min_s": min(warm_at) if warm_at else None,
             "dofs": model.system.n_free, "J_row0": J[0].tolist()}
 
 
@@ -82,7 +92,7 @@ def main():
             rec = {"version": name, **json.loads(line[0][7:])}
             out["runs"].append(rec)
             print(name, f"field first {rec['field_first_s']:.1f} s, Jacobian first {rec['first_s']:.1f} s, "
-                  f"warm min {rec['warm_min_s']:.2f} s", flush=True)
+                  f"warm min {rec['warm_min_s']:.2f} s, after a trial (at=) {rec['warm_at_min_s']} s", flush=True)
     out["machine_after"] = machine()
     path = HERE / "results" / "fit_jacobian.json"
     tmp = path.with_suffix(".json.tmp")

@@ -267,18 +267,24 @@ def _run(program, model, param, *args, u0, info_of):
     return out
 
 
-def field(model, pix, z, u0=None, param=PatchFit()):
-    """Host: `(q (n, 2), u*)` at z."""
+def field(model, pix, z, u0=None, param=PatchFit(), *, tangent: bool = False):
+    """Host: `(q (n, 2), u*)` at z; with `tangent=True` `(q, u*, tangent)`, the Newton's last factorised tangent
+    too, so that `jacobian(..., at=(u*, tangent))` at the same z runs no Newton and refines its adjoint solve on
+    factors that are kept."""
     u0 = _start(model, z, None, param) if u0 is None else u0
-    q, u, _, _ = _run(_field_program, model, param, pix, z, u0=u0, info_of=lambda o: o[2])
-    return q, u
+    q, u, _, t = _run(_field_program, model, param, pix, z, u0=u0, info_of=lambda o: o[2])
+    return (q, u, t) if tangent else (q, u)
 
 
-def jacobian(model, pix, z, angle, mask, u0=None, param=PatchFit()):
+def jacobian(model, pix, z, angle, mask, u0=None, param=PatchFit(), *, at=None):
     """Host: `(r, J (n, p), w, u*)` at z (J = ∂r/∂z, e.g. z = log(E_ratio, P_ratio, R); reverse mode through the
-    adjoint)."""
-    u0 = _start(model, z, None, param) if u0 is None else u0
-    _, u, _, tangent = _run(_field_program, model, param, pix, z, u0=u0, info_of=lambda o: o[2])
+    adjoint). `at = (u*, tangent)`: the equilibrium at z found already by `field(..., tangent=True)` (no Newton
+    is run then); otherwise the field program finds it, starting from `u0`."""
+    if at is not None:
+        u, tangent = at
+    else:
+        u0 = _start(model, z, None, param) if u0 is None else u0
+        _, u, _, tangent = _run(_field_program, model, param, pix, z, u0=u0, info_of=lambda o: o[2])
     r, J, w = _jacobian_program(model, param, pix, jnp.asarray(z), jnp.asarray(angle), jnp.asarray(mask), u, tangent)
     return np.asarray(r), np.asarray(J), np.asarray(w), u
 
@@ -322,11 +328,11 @@ def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: i
         if not param.valid(model, zn):
             lam *= 4
             continue
-        qn, un = field(model, pk, zn, u, param)
+        qn, un, tn = field(model, pk, zn, u, param, tangent=True)
         rn = np.asarray(residuals(qn, ak, mk, w)[0])
         if float(rn @ rn + prior * zn @ zn) < float(r @ r + prior * z @ z):
             z, lam, fresh = zn, max(lam / 3, 1e-7), True
-            r, J, w, u = jacobian(model, pk, z, ak, mk, un, param)
+            r, J, w, u = jacobian(model, pk, z, ak, mk, param=param, at=(un, tn))
             nj += 1
             hist.append((*z, float(r @ r)))
         else:

@@ -18,10 +18,11 @@ the reference nodes radially, `X ↦ X · g(|X|)` with `g = s = R/R₀` for `|X|
 annulus scale exactly, so the material jump stays on mesh edges and the annulus stays `R ≤ r ≤ 1.5 R`),
 blended to the identity by the C¹ step `3t² − 2t³` over `1.5 R₀ ≤ |X| ≤ r_b` (`r_b` = 0.9 × the distance to the
 nearest clamped node) and the identity beyond (the outline is not moved). The reference geometry is
-recomputed from the moved nodes inside the program (`rhjax.shell.energy.reference_geometry`, a pure jax function of
-the nodes on the mesh's fixed `GeometryStencil`), so `∂/∂R` is the exact derivative of the discrete model with the
-sharp jump, by autodiff (in forward mode, `_forward_mode`: one scalar in, data on every element out). Valid while the map stays monotone, about `0.5 R₀ ≤ R ≤ 1.35 R₀`
-(checked for concrete values: `ParameterError` otherwise).
+recomputed from the moved nodes inside the program (`rhjax.shell.energy.reference_geometry`, a pure jax
+function of the nodes on the mesh's fixed `GeometryStencil`), so `∂/∂R` is the exact derivative of the discrete
+model with the sharp jump, by autodiff (in forward mode, `_forward_mode`: one scalar in, data on every element
+out). Valid while the map stays monotone, about `0.5 R₀ ≤ R ≤ 1.35 R₀` (checked for concrete values, and that
+no triangle inverts: `ParameterError` otherwise).
 
 **The model is a map θ → (system, params).** `WallModel` (an `eqx.Module`) holds the mesh's `ShellSystem`
 and maps `WallParams` to the morphed system (`system_for`) and the per-element `ShellParams`

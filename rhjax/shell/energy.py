@@ -141,7 +141,8 @@ class GeometryStencil(eqx.Module):
       apexes, the neighbour's 3 apexes (0 where absent);
     - `point_slot (T, 3, 9)`: the stencil slot that carries each patch point's weight, −1 for a point that is
       absent, repeated, or on a clamped (outline) edge's patch;
-    - `interior (T, 3)`: 1.0 for an interior edge, 0.0 for a clamped one.
+    - `interior (T, 3)`: 1.0 for an interior edge, 0.0 for a clamped one;
+    - `ridge` (static): the tiny ridge on the quadratic coefficients of the edge fits (`_geometry_values`).
     """
 
     triangles: jnp.ndarray
@@ -153,7 +154,7 @@ class GeometryStencil(eqx.Module):
 
 
 def geometry_stencil(mesh, *, ridge: float = 1e-9) -> GeometryStencil:
-    """`GeometryStencil` of `mesh` (host numpy, once per mesh); `ridge` as in `build_geometry`."""
+    """`GeometryStencil` of `mesh` (host numpy, once per mesh)."""
     X, tri, opp = mesh.nodes, mesh.triangles, mesh.opposite
     T = tri.shape[0]
     # Edges: edge k of triangle e joins vertices k+1, k+2; find the neighbour f and its local edge j.
@@ -233,8 +234,9 @@ def _geometry_values(xp, stencil, X):
     xi = (X[patch] - 0.5 * (a + b)[:, :, None]) / ell[..., None, None]  # (T, 3, 9, 2)
     x, y = xi[..., 0], xi[..., 1]
     V = xp.stack([xp.ones_like(x), x, y, x * x, x * y, y * y], axis=-1) * valid[..., None]  # (T, 3, 9, 6)
-    N = xp.einsum("ekpa,ekpb->ekab", V, V) + stencil.ridge * xp.asarray(np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0]))[None, None]
-    # rows 1-2 of N⁻¹Vᵀ (the gradient coefficients) as (N⁻¹ e₁,₂)ᵀ Vᵀ: N is symmetric, 2 right-hand sides not P
+    ridge = stencil.ridge * xp.asarray(np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0]))[None, None]
+    N = xp.einsum("ekpa,ekpb->ekab", V, V) + ridge
+    # rows 1-2 of N⁻¹Vᵀ (the gradient coefficients) as (N⁻¹ e₁,₂)ᵀ Vᵀ: N symmetric, 2 right-hand sides, not P
     rows = xp.linalg.solve(N, xp.broadcast_to(xp.asarray(np.eye(6)[:, 1:3]), N.shape[:2] + (6, 2)))  # (T,3,6,2)
     gw = xp.einsum("ekca,ekpc->ekap", rows, V) / ell[..., None, None]  # (T, 3, 2, 9)
     onehot = xp.where(point_slot[..., None] == xp.arange(N_SLOTS)[None, None, None], 1.0, 0.0)  # (T, 3, 9, 12)
