@@ -63,6 +63,17 @@ def test_field_gradients_match_central_differences(model):
             assert float(grad[e]) == pytest.approx(fd, rel=1e-6, abs=1e-6 * float(jnp.max(jnp.abs(grad))))
 
 
+def test_new_radius_and_parameter_values_compile_nothing(model):
+    """The radius morph's geometry is traced in the program: another radius (and other moduli/pressures) on
+    the same mesh reuses the value and gradient programs."""
+    model.alignment_and_grad(model.params(E_ratio=0.7, P_ratio=2.0))
+    model.alignment_value(model.params(E_ratio=0.7, P_ratio=2.0))
+    with count_compiles() as compiles:
+        model.alignment_and_grad(model.params(E_ratio=0.8, P_ratio=1.5, radius=1.1 * model.R0))
+        model.alignment_value(model.params(radius=0.9 * model.R0))
+    assert compiles == [], compiles
+
+
 @pytest.mark.parametrize("solver", ["superlu", "pardiso"])
 def test_solvers_transpose_batch_and_refinement(solver):
     """Both direct solvers solve A x = b and Aᵀ x = b on a shell tangent; a batch factorises each distinct

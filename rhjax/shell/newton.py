@@ -209,8 +209,8 @@ def newton(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions 
     """The shell Newton itself, not differentiable: `(u*, EquilibriumInfo, tangent)`, where `tangent` holds
     the CSR values of the last factorised tangent (what `implicit_equilibrium` refines the adjoint solve on).
 
-    For a program that finds the equilibrium and a second one that differentiates at it (the host helpers
-    of `rhjax.wall`: the gradient program then holds no Newton loop). Arguments as `equilibrium`."""
+    For a program that finds the equilibrium and a second one that differentiates at it (the orientation
+    fits' field and Jacobian programs: the latter then holds no Newton loop). Arguments as `equilibrium`."""
     u, tangent, info = _newton(system, params, jnp.asarray(u0, float), options)
     return u, info, tangent
 
