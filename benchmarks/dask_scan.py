@@ -6,10 +6,17 @@ cache), so each mode scans two grids, each with a fresh point function as a new 
 (one batch per worker) and a large one; the steady throughput is (N_large − N_small) / (t_large − t_small),
 compile cancelled, and the totals are reported beside it. The large scans must agree point for point.
 
-    python benchmarks/dask_scan.py [--quick] [--out DIR]
+Modes, in one run: one process (all cores); `cluster_client(workers=2)` (each worker its share of the cores,
+`rhjax.distributed.core_shares`); the same 2 workers without the share (the behaviour before it: each worker's
+XLA and MKL sized for the whole machine); one worker with one core's share — twice its throughput is what
+2 workers on 2 cores can at best reach, so `one process / (2 × one core)` is how much of that one process
+already takes with its own threads.
 
-`--quick`: h = 4, 8 and 40 points; default h = 2.5 (the `rhjax scan` default mesh), 16 and 112 points.
-Writes `results/dask_scan[_quick].json`.
+    python benchmarks/dask_scan.py [--quick] [--h H] [--more N] [--out DIR]
+
+`--quick`: h = 4, 8 and 40 points; default h = 2.5 (the `rhjax scan` default mesh), 16 and 112 points; `--h`,
+`--more` (points beyond the small grid, a multiple of 4) override. Writes `results/dask_scan[_quick][_hH].json`
+(the mesh in the name when `--h` is given).
 """
 
 from __future__ import annotations
@@ -24,7 +31,7 @@ from _common import Results, log, parse_args
 
 import numpy as np  # noqa: E402
 
-from rhjax.distributed import cluster_client  # noqa: E402
+from rhjax.distributed import cluster_client, core_shares, worker_environment  # noqa: E402
 from rhjax.scan import run_scan  # noqa: E402
 from rhjax.wall import shell_point_fn, wall_model  # noqa: E402
 
@@ -36,30 +43,61 @@ def scan(model, axes, path, client, batch):
     return time.perf_counter() - tic, out
 
 
+@contextlib.contextmanager
+def local_cluster(workers, env):
+    """A plain `LocalCluster` client (single-threaded workers, `env` for their processes): the two reference
+    modes that `cluster_client` does not make."""
+    import distributed
+
+    with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                                  env=env) as cluster, distributed.Client(cluster) as client:
+        yield client
+
+
 def main():
-    args = parse_args(__doc__.splitlines()[0])
-    R = Results("dask_scan", quick=args.quick, out=args.out)
+    def extra(ap):
+        ap.add_argument("--h", type=float, default=None, help="mesh size (default 2.5; --quick: 4)")
+        ap.add_argument("--more", type=int, default=None, help="points of the large grid beyond the small one")
+
+    args = parse_args(__doc__.splitlines()[0], extra)
+    name = "dask_scan" if args.h is None else f"dask_scan_h{args.h:g}"
+    R = Results(name, quick=args.quick, out=args.out)
     h, n_more, batch, workers = (4.0, 32, 4, 2) if args.quick else (2.5, 96, 8, 2)
+    h, n_more = args.h or h, args.more or n_more
     model = wall_model(h=h)
     small = {"E_ratio": np.linspace(0.55, 0.95, workers * batch), "P_ratio": np.array([1.5])}
     large = {"E_ratio": np.linspace(0.5, 1.0, (workers * batch + n_more) // 4), "P_ratio": np.linspace(1.0, 2.5, 4)}
     n1, n2 = small["E_ratio"].size, large["E_ratio"].size * 4
+    share = len(core_shares(workers)[0])
+    modes = [
+        ("one process", contextlib.nullcontext),
+        (f"{workers} Dask workers", lambda: cluster_client(workers=workers)),
+        # Before the core share: distributed's defaults (MKL/OpenMP 1 thread, XLA sized for the whole machine).
+        (f"{workers} Dask workers, unshared", lambda: local_cluster(workers, None)),
+        (f"1 Dask worker, {share} core(s)", lambda: local_cluster(1, worker_environment(share))),
+    ]
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for label, kw in [("one process", {}), (f"{workers} Dask workers", {"workers": workers})]:
-            with cluster_client(**kw) if kw else contextlib.nullcontext() as client:
+        for label, make_client in modes:
+            with make_client() as client:
                 t1, _ = scan(model, small, Path(tmp) / f"{label}-small.h5", client, batch)
                 t2, out = scan(model, large, Path(tmp) / f"{label}-large.h5", client, batch)
             rows[label] = dict(small_points=n1, small_s=t1, large_points=n2, large_s=t2,
                                steady_points_per_s=(n2 - n1) / (t2 - t1), alignment=np.asarray(out["alignment"]))
             log(label, {k: v for k, v in rows[label].items() if k != "alignment"})
     one, many = rows["one process"], rows[f"{workers} Dask workers"]
+    unshared, single = rows[f"{workers} Dask workers, unshared"], rows[f"1 Dask worker, {share} core(s)"]
     R["h"], R["batch_size"], R["workers"], R["n_free"] = h, batch, workers, int(model.system.n_free)
+    R["cores_per_worker"] = share
     R["rows"] = {k: {kk: vv for kk, vv in v.items() if kk != "alignment"} for k, v in rows.items()}
     R["steady_throughput_ratio"] = many["steady_points_per_s"] / one["steady_points_per_s"]
+    R["unshared_steady_throughput_ratio"] = unshared["steady_points_per_s"] / one["steady_points_per_s"]
+    R["ceiling_ratio"] = workers * single["steady_points_per_s"] / one["steady_points_per_s"]
+    R["worker_efficiency"] = many["steady_points_per_s"] / (workers * single["steady_points_per_s"])
     R["large_scan_time_ratio"] = one["large_s"] / many["large_s"]
-    R["max_abs_alignment_diff"] = float(np.nanmax(np.abs(many["alignment"] - one["alignment"])))
-    log({k: R[k] for k in ("steady_throughput_ratio", "large_scan_time_ratio", "max_abs_alignment_diff")})
+    R["max_abs_alignment_diff"] = float(max(np.nanmax(np.abs(r["alignment"] - one["alignment"])) for r in rows.values()))
+    log({k: R[k] for k in ("steady_throughput_ratio", "unshared_steady_throughput_ratio", "ceiling_ratio",
+                           "worker_efficiency", "large_scan_time_ratio", "max_abs_alignment_diff")})
     R.write()
 
 

@@ -17,11 +17,17 @@ Needs the optional extra: `pip install 'rhjax[cluster]'`.
 from __future__ import annotations
 
 import contextlib
+import os
 from collections.abc import Callable, Iterable, Iterator
 
 import numpy as np
 
 from .errors import ParameterError, RhjaxError
+
+try:  # the optional extra; without it `cluster_client` raises ClusterError before a plugin is made
+    from distributed.diagnostics.plugin import WorkerPlugin as _WorkerPlugin
+except ImportError:  # pragma: no cover
+    _WorkerPlugin = object
 
 
 class ClusterError(RhjaxError, ConnectionError):
@@ -55,10 +61,16 @@ def cluster_client(*, workers: int | None = None, scheduler: str | None = None, 
     if workers is not None:
         if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
             raise ParameterError(f"parameter 'workers' must be a positive integer, got {workers!r}")
-        # One thread per worker process: the batch program is the unit of parallelism, and JAX's own
-        # threads per process are what a core is for.
+        share = core_shares(workers)
+        # One task thread per worker process: the batch program is the unit of parallelism. Each worker gets
+        # its own share of the cores for XLA's and MKL's threads (`worker_environment`, `_PinCores`): left to
+        # themselves, N workers on C cores run N × C compute threads, and the oversubscribed cores lose to the
+        # contention what the extra processes gain (2 workers on 2 cores: 1.05× one process).
         with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                      dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+                                      dashboard_address=None, env=worker_environment(len(share[0]))) as cluster, \
+                distributed.Client(cluster) as client:
+            if len(share[0]) > 1:
+                client.register_plugin(_PinCores(share), name="rhjax-pin-cores")
             yield client
         return
     try:
@@ -68,6 +80,42 @@ def cluster_client(*, workers: int | None = None, scheduler: str | None = None, 
                            "'dask scheduler' and give its tcp://HOST:PORT address") from exc
     with client:
         yield client
+
+
+def core_shares(workers: int, cores: list[int] | None = None) -> list[list[int]]:
+    """The cores (this process's CPU affinity, else `os.cpu_count()`) dealt out to `workers` local worker processes:
+    disjoint, equal shares of `⌊C / workers⌋` cores (at least one; with more workers than cores, shared in turn)."""
+    if cores is None:
+        cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+    per = max(1, len(cores) // workers)
+    return [[cores[(k * per + j) % len(cores)] for j in range(per)] for k in range(workers)]
+
+
+def worker_environment(threads: int) -> dict[str, str]:
+    """Environment of a local worker process that may use `threads` compute threads: the BLAS/MKL/OpenMP thread
+    counts, and for one thread XLA's CPU client without its multi-threaded Eigen pool (XLA sizes that pool by
+    the process's CPU affinity, which `_PinCores` narrows when a worker has several cores)."""
+    n = str(int(threads))
+    env = {"OMP_NUM_THREADS": n, "MKL_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n}
+    if threads == 1:
+        env["XLA_FLAGS"] = " ".join([os.environ.get("XLA_FLAGS", ""), "--xla_cpu_multi_thread_eigen=false"]).strip()
+    return env
+
+
+class _PinCores(_WorkerPlugin):
+    """Worker plugin: restricts worker `k` of a `LocalCluster` (named 0 … N−1) to its share of the cores, before
+    its first task creates XLA's thread pool (every thread of the process, so whichever one starts JAX)."""
+
+    def __init__(self, shares: list[list[int]]):
+        self.shares = shares
+
+    def setup(self, worker):
+        name = worker.name
+        if not hasattr(os, "sched_setaffinity") or not isinstance(name, int) or not 0 <= name < len(self.shares):
+            return
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(OSError):
+                os.sched_setaffinity(int(tid), self.shares[name])
 
 
 def _run_batch(make_batch_fn: Callable, batch: dict) -> dict:

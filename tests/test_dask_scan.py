@@ -161,6 +161,58 @@ def test_a_batch_that_raised_is_retried_and_one_that_keeps_raising_stops_the_sca
         run_scan("toy", fn, AXES, tmp_path / "t.h5", batch_size=8, progress=False, client=client, retries=0)
 
 
+def _threads_seen():
+    return {"mkl": os.environ.get("MKL_NUM_THREADS"), "xla": os.environ.get("XLA_FLAGS", ""),
+            "cores": sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else None}
+
+
+def test_each_local_worker_gets_its_own_share_of_the_cores(client):
+    """N workers on C cores: each may use ⌊C/N⌋ compute threads (MKL, and XLA: single-threaded Eigen for one,
+    else pinned to its cores), so the workers do not oversubscribe the machine."""
+    from rhjax.distributed import core_shares
+
+    share = len(core_shares(2)[0])
+    seen = client.run(_threads_seen)
+    assert len(seen) == 2
+    for s in seen.values():
+        assert s["mkl"] == str(share)
+        assert ("--xla_cpu_multi_thread_eigen=false" in s["xla"]) == (share == 1)
+        if share > 1 and s["cores"] is not None:
+            assert len(s["cores"]) == share
+    if share > 1 and all(s["cores"] is not None for s in seen.values()):
+        a, b = (set(s["cores"]) for s in seen.values())
+        assert not a & b
+
+
+def test_core_shares_are_disjoint_and_equal():
+    from rhjax.distributed import core_shares, worker_environment
+
+    assert core_shares(2, list(range(8))) == [[0, 1, 2, 3], [4, 5, 6, 7]]
+    assert core_shares(3, [2, 3, 5, 7, 11, 13, 17]) == [[2, 3], [5, 7], [11, 13]]
+    assert core_shares(3, [0, 1]) == [[0], [1], [0]]  # more workers than cores: one each, in turn
+    assert worker_environment(4) == {"OMP_NUM_THREADS": "4", "MKL_NUM_THREADS": "4", "OPENBLAS_NUM_THREADS": "4"}
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="CPU affinity is Linux-only")
+def test_the_pinning_plugin_narrows_every_thread_of_its_worker():
+    code = textwrap.dedent("""
+        import os, threading, types
+        from rhjax.distributed import _PinCores
+        first = sorted(os.sched_getaffinity(0))[0]
+        seen = []
+        started, stop = threading.Event(), threading.Event()
+        def other():  # a thread that exists before the plugin runs, as the worker's event loop does
+            started.set(); stop.wait(); seen.append(sorted(os.sched_getaffinity(0)))
+        t = threading.Thread(target=other); t.start(); started.wait()
+        _PinCores([[first]]).setup(types.SimpleNamespace(name=0))
+        _PinCores([[first]]).setup(types.SimpleNamespace(name="remote-worker"))  # not a local worker: no-op
+        stop.set(); t.join()
+        print(sorted(os.sched_getaffinity(0)) == [first] and seen == [[first]])
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == "True", out.stderr
+
+
 def test_a_bad_scheduler_address_is_a_named_error():
     with pytest.raises(ClusterError, match="no Dask scheduler at 'tcp://127.0.0.1:9'"):
         with cluster_client(scheduler="tcp://127.0.0.1:9", timeout=2):
