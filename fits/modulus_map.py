@@ -11,12 +11,33 @@ beyond the window every bump has decayed and E = E_wall. The start c = 0 is a un
 those of `orientation_fit.py` (1 µm pixels within 3R₀, Gaussian angle jitter, a missing sector), made from
 the *sharp* truth patch (E ratio 0.7, P ratio 2.0, R 2.5 µm).
 
-**Fit.** The same nematic residuals r (`orientation_fit.residuals`) plus a ridge prior: minimise
-`Σ r² + α Σ c²` by `orientation_fit.fit_lm(param=ModulusMap(...), prior=α)`, with the exact Jacobian ∂r/∂c
-through the implicit adjoint of the shell Newton (reverse mode: one factorisation for all rows); α = 0.1 by
-default (a bump amplitude of ~1 costs as much as ~0.1 of misfit, whose noise floor is ≈ v · Σ 2w).
+**Fit.** The same nematic residuals r (`orientation_fit.residuals`) plus a quadratic prior: minimise
+`Σ r² + cᵀ P c`, `P = α I + β G`, by `orientation_fit.fit_lm(param=ModulusMap(...), prior=P)`, with the exact
+Jacobian ∂r/∂c through the implicit adjoint of the shell Newton (reverse mode: one factorisation for all rows).
+The ridge α = 0.1 (default; a bump amplitude of ~1 costs as much as ~0.1 of misfit, whose noise floor is
+≈ v · Σ 2w) keeps the coefficients that the orientations barely see near the wall's modulus.
 
-**Error bars.** The sandwich of `orientation_fit.error_bars` with `H = JᵀJ + αI`: the spread of this
+**Smoothness prior (`--smooth β`).** The roughness penalised is that of the map a biologist reads, its
+Dirichlet energy `∫ |∇ log E|² dx = cᵀ G c` (`roughness_matrix`), which this basis gives in closed form on
+the plane: `G_kl = ∫ ∇φ_k · ∇φ_l = π (1 − d_kl²/4ℓ²) exp(−d_kl²/4ℓ²)` (d_kl the distance of the two bump
+centres). Chosen over a graph Laplacian of the bump grid, `Σ_{k~l} (c_k − c_l)²`, because the bumps overlap
+(ℓ = 0.75 × spacing): differences of neighbouring coefficients are not the slopes of the map, and which
+bumps are "neighbours" (4 or 8, at the window's edge) is a choice the energy does not need. G is a Gram
+matrix, hence positive semi-definite, and dimensionless (a 2-D Dirichlet energy does not change with the
+length unit), so β is in units of misfit per unit of ∫|∇ log E|²: an isolated bump of amplitude a costs
+β π a², an alternating pattern between neighbours ~(1 − 1.12/π)⁻¹ ≈ 1.6× more per unit c² than a
+uniform one. The integral runs over the plane; the outer bumps reach past the wall (±4R), where their
+slopes are then penalised too (slopes that the pixels within 3R barely see). β = 0 is the ridge alone
+(exactly the numbers of the ridge fit).
+
+**Map and pressure together (`--fit-pressure`).** Otherwise the patch's pressure ratio is known; with it,
+`z = (c, log P_ratio)` (`orientation_fit.ModulusMapAndPressure`, whose column ∂r/∂log P comes from the same
+implicit adjoint as ∂r/∂c) and `P` gains an unpenalised row and column: the pressure is set by the data
+alone, from `--pressure-start` (1.5). Reported: P ratio ± SE and its correlation with the centre bump's
+coefficient and with the map at the patch centre (a softer patch and a larger pressure both turn the
+stress towards the patch: the trade-off shows up there).
+
+**Error bars.** The sandwich of `orientation_fit.error_bars` with `H = JᵀJ + P`: the spread of this
 (penalised, hence smoothed and slightly shrunk) estimator over jitter; pointwise `se(x) = √(φ(x)ᵀ C φ(x))`.
 `--replicates N` checks them: the pointwise spread of N fits (seeds seed…) against their mean SE, and how often
 a replicate's 2 SE holds the fit to the jitter-free field (the estimator's own aim; `replicate_spread`).
@@ -26,7 +47,8 @@ truth *projected* onto the basis (area-weighted least squares of log(E_true/E_wa
 the window): the best map this basis holds. Reported: its value and the fit's at the patch centre, the fit's
 mean in the patch (r < R) and in the ring 1.5R < r < 3R, and the RMS difference fit − projection.
 
-    python fits/modulus_map.py [--quick] [--jitter 10] [--spacing 2.5] [--prior 0.1] [--replicates N] [--out DIR]
+    python fits/modulus_map.py [--quick] [--jitter 10] [--spacing 2.5] [--prior 0.1] [--smooth β]
+                               [--fit-pressure] [--replicates N] [--out DIR]
 
 writes `modulus_map.h5` / `.png` and a `RESULT {json}` line.
 """
@@ -40,9 +62,12 @@ import jax.numpy as jnp
 import numpy as np
 
 import orientation_fit as of
+from rhjax.errors import ParameterError, check_array, check_real
 from rhjax.wall import WallModel
 
-__all__ = ["bump_basis", "fit_map", "projected_truth"]
+__all__ = ["bump_basis", "fit_map", "precision", "projected_truth", "roughness_matrix"]
+
+SMOOTH = 0.0  # the default β of `--smooth` (fits/README.md: measured against β = 0.01 … 0.3)
 
 
 def bump_basis(model: WallModel, spacing: float, window: float = 3.0, width: float = 0.75):
@@ -55,6 +80,31 @@ def bump_basis(model: WallModel, spacing: float, window: float = 3.0, width: flo
     cen = np.asarray(model.mesh.centroids)
     d2 = ((cen[:, None, :] - centres[None]) ** 2).sum(-1)
     return np.exp(-d2 / (2 * (width * spacing) ** 2)), centres
+
+
+def roughness_matrix(centres, ell: float) -> np.ndarray:
+    """Host: `G (K, K)` with `cᵀ G c = ∫_{R²} |∇ Σ_k c_k φ_k|² dx` for Gaussian bumps of width `ell` at `centres`
+    (module docstring: `G_kl = π (1 − d²/4ℓ²) exp(−d²/4ℓ²)`)."""
+    centres = np.asarray(centres, float)
+    ell = check_real("ell", ell, 0.0, lo_open=True)
+    x = ((centres[:, None, :] - centres[None]) ** 2).sum(-1) / (4 * ell**2)
+    return np.pi * (1 - x) * np.exp(-x)
+
+
+def precision(prior: float, smooth: float = 0.0, roughness=None, *, fit_pressure: bool = False) -> np.ndarray:
+    """Host: the precision `P = α I + β G` of the map's prior (`fit_lm(prior=P)`), `α = prior`, `β = smooth`,
+    `G = roughness` (`roughness_matrix`, needed when β > 0); with `fit_pressure` one more row and column of
+    zeros: log P_ratio is not penalised. Raises `ParameterError` for α or β < 0 or a G of the wrong shape."""
+    alpha, beta = check_real("prior", prior, 0.0), check_real("smooth", smooth, 0.0)
+    if roughness is None:
+        if beta > 0:
+            raise ParameterError("parameter 'roughness': needed when 'smooth' > 0 (roughness_matrix(centres, ell))")
+        raise ParameterError("parameter 'roughness': the (K, K) roughness matrix sets the map's size K")
+    G = check_array("roughness", roughness, (None, None))
+    if G.shape[0] != G.shape[1]:
+        raise ParameterError(f"parameter 'roughness' has shape {G.shape}: must be square (K, K)")
+    P = alpha * np.eye(G.shape[0]) + beta * G  # β = 0: exactly α I (the ridge fit's numbers)
+    return np.pad(P, ((0, 1), (0, 1))) if fit_pressure else P
 
 
 def projected_truth(model: WallModel, truth_theta, Phi, window: float = 3.0):
@@ -70,16 +120,49 @@ def projected_truth(model: WallModel, truth_theta, Phi, window: float = 3.0):
     return c, log_true
 
 
-def fit_map(model, pix, angle, mask, theta, Phi, *, prior: float = 0.1, jitter_deg: float = 10.0,
+def fit_map(model, pix, angle, mask, theta, Phi, *, prior: float = 0.1, smooth: float = 0.0, roughness=None,
+            fit_pressure: bool = False, pressure_start: float = 1.5, jitter_deg: float = 10.0,
             se_tol: float = 0.05, max_iter: int = 30):
-    """The modulus-map fit (module docstring): `fit_lm` result dict plus `se_coef`, `cov` and the pointwise map
-    `log_modulus (T,)` and its `se_map (T,)`."""
-    param = of.ModulusMap(theta.replace(E_ratio=jnp.asarray(1.0)), jnp.asarray(Phi))
-    fit = of.fit_lm(model, pix, angle, mask, np.zeros(Phi.shape[1]), jitter_deg=jitter_deg, se_tol=se_tol,
-                    max_iter=max_iter, param=param, prior=prior)
-    eb = of.error_bars(fit["J"], fit["r"], fit["w"], mask, jitter_deg, prior)
-    fit.update(se_coef=eb["se"], cov=eb["cov"], jitter_hat_deg=eb["jitter_hat_deg"], log_modulus=Phi @ fit["z"],
-               se_map=np.sqrt(np.einsum("ek,kl,el->e", Phi, eb["cov"], Phi)))
+    """The modulus-map fit (module docstring).
+
+    **Main arguments.** `theta`: the known loads, radius and wall (its E_ratio is replaced by 1: the map is
+    the patch); `Phi (T, K)`: the basis (`bump_basis`); `prior` α, `smooth` β and `roughness` G: the prior
+    `P = α I + β G` (`precision`; G defaults to none, which only β = 0 allows); `fit_pressure`: fit log P_ratio
+    too, unpenalised, from `pressure_start` (theta's P_ratio is then not used).
+
+    **Other arguments.** `jitter_deg`, `se_tol`, `max_iter`: those of `orientation_fit.fit_lm`.
+
+    Returns the `fit_lm` result dict (`z`: all fitted parameters) plus the map's coefficients `coef (K,)`, their
+    `se_coef` and covariance `cov (K, K)`, the pointwise map `log_modulus (T,)` and its `se_map (T,)`,
+    `precision` (the P used), `cov_full`, `corr_full` (all parameters) and with `fit_pressure` `P_ratio`,
+    `P_ratio_se` (P × the SE of log P), `log_P_se`, `corr_log_P_coef (K,)` and `corr_log_P_map (T,)`: the
+    correlation of log P with each coefficient and with the map at each triangle.
+    """
+    K = Phi.shape[1]
+    log_P0 = np.log(check_real("pressure_start", pressure_start, 0.0, lo_open=True))
+    if roughness is None and check_real("smooth", smooth, 0.0) == 0:
+        roughness = np.zeros((K, K))  # the ridge alone: the matrix only gives P its size
+    P = precision(prior, smooth, roughness, fit_pressure=fit_pressure)
+    if P.shape[0] != K + fit_pressure:
+        raise ParameterError(f"parameter 'roughness' has shape {np.shape(roughness)}: must be ({K}, {K}) for {K} bumps")
+    base = theta.replace(E_ratio=jnp.asarray(1.0))
+    if fit_pressure:
+        param = of.ModulusMapAndPressure(base, jnp.asarray(Phi))
+        z0 = np.append(np.zeros(K), log_P0)
+    else:
+        param, z0 = of.ModulusMap(base, jnp.asarray(Phi)), np.zeros(K)
+    fit = of.fit_lm(model, pix, angle, mask, z0, jitter_deg=jitter_deg, se_tol=se_tol, max_iter=max_iter,
+                    param=param, prior=P)
+    eb = of.error_bars(fit["J"], fit["r"], fit["w"], mask, jitter_deg, P)
+    coef, cov = fit["z"][:K], eb["cov"][:K, :K]
+    se_map = np.sqrt(np.einsum("ek,kl,el->e", Phi, cov, Phi))
+    fit.update(coef=coef, se_coef=eb["se"][:K], cov=cov, cov_full=eb["cov"], corr_full=eb["corr"], precision=P,
+               jitter_hat_deg=eb["jitter_hat_deg"], log_modulus=Phi @ coef, se_map=se_map)
+    if fit_pressure:
+        log_P_se = float(eb["se"][K])
+        fit.update(P_ratio=float(np.exp(fit["z"][K])), log_P_se=log_P_se,
+                   P_ratio_se=float(np.exp(fit["z"][K])) * log_P_se, corr_log_P_coef=eb["corr"][K, :K],
+                   corr_log_P_map=(Phi @ eb["cov"][:K, K]) / (se_map * log_P_se))
     return fit
 
 
@@ -99,7 +182,23 @@ def summarise(model, fit, log_true, c_star, Phi, R):
         "rms_projection": float(np.sqrt(mean(proj**2, win))),
         "misfit": fit["misfit"], "iterations": fit["iterations"], "jacobian_evals": fit["jacobian_evals"],
         "coefficients": int(Phi.shape[1]), "jitter_hat_deg": fit["jitter_hat_deg"],
+        "rms_fit_minus_truth": float(np.sqrt(mean((lm - log_true) ** 2, win))),
+        **({"P_ratio_fit": fit["P_ratio"], "P_ratio_se": fit["P_ratio_se"], "log_P_se": fit["log_P_se"],
+            "corr_log_P_centre_coefficient": float(fit["corr_log_P_coef"][int(np.argmax(Phi[centre]))]),
+            "corr_log_P_centre_map": float(fit["corr_log_P_map"][centre])} if "P_ratio" in fit else {}),
     }
+
+
+def replicate_means(summaries) -> dict:
+    """Host: mean and SD over replicates of the `summarise` numbers a biologist reads (centre, patch and ring
+    means, RMS fit − projected truth and fit − truth, and the fitted P ratio when it was fitted)."""
+    keys = ["centre_fit", "patch_mean_fit", "ring_mean_fit", "rms_fit_minus_projection", "rms_fit_minus_truth",
+            "P_ratio_fit", "corr_log_P_centre_coefficient", "corr_log_P_centre_map"]
+    out = {}
+    for k in (k for k in keys if k in summaries[0]):
+        v = np.array([s[k] for s in summaries])
+        out[f"{k}_mean"], out[f"{k}_sd"] = float(v.mean()), float(v.std(ddof=1))
+    return out
 
 
 def replicate_spread(model, fits, target, R):
@@ -122,6 +221,13 @@ def replicate_spread(model, fits, target, R):
            "centre_target_within_2se": int(inside[:, centre].sum()),
            "window_target_within_2se_fraction": float(np.sum(area[regions["window"]] * inside[:, regions["window"]])
                                                       / (len(fits) * np.sum(area[regions["window"]])))}
+    if "P_ratio" in target:  # the pressure's error bar, checked the same way (log P)
+        log_P = np.log([f["P_ratio"] for f in fits])
+        se_P = np.array([f["log_P_se"] for f in fits])
+        out.update(log_P_spread=float(log_P.std(ddof=1)), log_P_mean_se=float(se_P.mean()),
+                   log_P_se_over_spread=float(se_P.mean() / log_P.std(ddof=1)),
+                   P_target_within_2se=int(np.sum(np.abs(log_P - np.log(target["P_ratio"])) <= 2 * se_P)),
+                   P_target=target["P_ratio"])
     for name, m in regions.items():
         out[f"{name}_rms_spread"], out[f"{name}_rms_se"] = rms(spread, m), rms(se, m)
         out[f"{name}_se_over_spread"] = out[f"{name}_rms_se"] / out[f"{name}_rms_spread"]
@@ -148,6 +254,8 @@ def _plot(path, model, fit, log_true, proj, centres):
         ax.add_patch(plt.Circle(c0, R, fill=False, ls="--", color="k", lw=0.8))
         if title == "fitted map":
             ax.plot(*centres.T, "k.", ms=2)
+            if "P_ratio" in fit:
+                title += f" (P ratio {fit['P_ratio']:.2f} ± {fit['P_ratio_se']:.2f})"
         ax.set(xlim=(c0[0] - 3.2 * R, c0[0] + 3.2 * R), ylim=(c0[1] - 3.2 * R, c0[1] + 3.2 * R), aspect="equal",
                title=title, xlabel="x (µm)")
         fig.colorbar(pc, ax=ax, shrink=0.8, label="SE of log E" if se else "E / E_wall")
@@ -162,54 +270,109 @@ def main():
     p = of.study_parser(__doc__)
     p.add_argument("--spacing", type=float, default=None, help="bump spacing in µm (default R0)")
     p.add_argument("--prior", type=float, default=0.1, help="ridge α on the bump coefficients")
+    p.add_argument("--smooth", type=float, default=SMOOTH,
+                   help=f"smoothness β on ∫|∇ log E|² of the map (default {SMOOTH:g}; 0: the ridge alone)")
+    p.add_argument("--fit-pressure", action="store_true",
+                   help="fit the patch's pressure ratio with the map (unpenalised; otherwise it is known)")
+    p.add_argument("--pressure-start", type=float, default=1.5, help="start of the fitted pressure ratio")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--replicates", type=int, default=1,
                    help="noise replicates (seeds seed, seed + 1, …): >1 also checks the map's error bars against "
                         "their spread (a noise-free fit is the reference)")
+    p.add_argument("--scan-smooth", type=float, nargs="+", default=[], metavar="β",
+                   help="after the study, the same replicates again at each of these β (the table of fits/README.md; "
+                        "one process, so the programs are compiled once)")
     args = p.parse_args()
+    # bad options fail here, before a mesh is built or anything traced
+    check_real("prior", args.prior, 0.0)
+    for beta in (args.smooth, *args.scan_smooth):
+        check_real("smooth", beta, 0.0)
+    check_real("pressure_start", args.pressure_start, 0.0, lo_open=True)
     out = _common.out_dir(args)
     truth = of.TRUTH
     t0 = time.perf_counter()
     h, model, pix = of.study_wall(args.quick)
     theta = of.theta_of(model, jnp.log(jnp.asarray(truth)))
-    Phi, centres = bump_basis(model, args.spacing or model.R0)
+    spacing = args.spacing or model.R0
+    Phi, centres = bump_basis(model, spacing)
+    G = roughness_matrix(centres, 0.75 * spacing)  # the width of bump_basis
+    options = dict(prior=args.prior, smooth=args.smooth, roughness=G, fit_pressure=args.fit_pressure,
+                   pressure_start=args.pressure_start, jitter_deg=args.jitter)
     c_star, log_true = projected_truth(model, theta, Phi)
     q = of.true_field(model, pix, truth)
     data = lambda seed, jitter: of.synthetic(q, pix, np.random.default_rng(seed), jitter_deg=jitter,  # noqa: E731
                                              missing=args.missing, sector_start=0.25 * np.pi)
     angle, mask = data(args.seed, args.jitter)
     print(f"mesh h={h}: {model.system.n_free} dofs; {int(mask.sum())} of {mask.size} pixels present; "
-          f"{Phi.shape[1]} bumps (spacing {args.spacing or model.R0:g} µm); jitter {args.jitter}°, prior {args.prior}")
-    fits = []
-    for k in range(args.replicates):
-        seed = args.seed + k
-        t1 = time.perf_counter()
-        a_k, m_k = (angle, mask) if k == 0 else data(seed, args.jitter)
-        fits.append(fit_map(model, pix, a_k, m_k, theta, Phi, prior=args.prior, jitter_deg=args.jitter))
-        s_k = summarise(model, fits[-1], log_true, c_star, Phi, model.R0)
-        print(f"  seed {seed}: centre {s_k['centre_fit']:+.3f} ± {s_k['centre_se']:.3f}, patch mean "
-              f"{s_k['patch_mean_fit']:+.3f}, ring mean {s_k['ring_mean_fit']:+.3f} ± {s_k['ring_mean_se']:.3f}, "
-              f"{s_k['jacobian_evals']} J, {time.perf_counter() - t1:.1f} s", flush=True)
+          f"{Phi.shape[1]} bumps (spacing {spacing:g} µm); jitter {args.jitter}°, prior {args.prior}, "
+          f"smooth {args.smooth}" + (f", P ratio fitted from {args.pressure_start}" if args.fit_pressure else ""))
+
+    def study(smooth):
+        """The replicates at β = smooth: `(fits, summary of the first, replicate spread or None, target)`."""
+        fits, summaries = [], []
+        for k in range(args.replicates):
+            seed = args.seed + k
+            t1 = time.perf_counter()
+            a_k, m_k = (angle, mask) if k == 0 else data(seed, args.jitter)
+            fits.append(fit_map(model, pix, a_k, m_k, theta, Phi, **{**options, "smooth": smooth}))
+            summaries.append(s_k := summarise(model, fits[-1], log_true, c_star, Phi, model.R0))
+            pressure = (f"P ratio {s_k['P_ratio_fit']:.3f} ± {s_k['P_ratio_se']:.3f} (corr. with the centre bump "
+                        f"{s_k['corr_log_P_centre_coefficient']:+.2f}), " if args.fit_pressure else "")
+            print(f"  β {smooth:g} seed {seed}: centre {s_k['centre_fit']:+.3f} ± {s_k['centre_se']:.3f}, patch mean "
+                  f"{s_k['patch_mean_fit']:+.3f}, ring mean {s_k['ring_mean_fit']:+.3f} ± {s_k['ring_mean_se']:.3f}, "
+                  f"{pressure}{s_k['jacobian_evals']} J, {time.perf_counter() - t1:.1f} s", flush=True)
+        if args.replicates == 1:
+            return fits, summaries[0], None, None
+        target = fit_map(model, pix, *data(args.seed, 0.0), theta, Phi, **{**options, "smooth": smooth})
+        spread = replicate_spread(model, fits, target, model.R0)
+        spread["target_centre"] = summarise(model, target, log_true, c_star, Phi, model.R0)["centre_fit"]
+        spread.update(replicate_means(summaries))
+        return fits, summaries[0], spread, target
+
+    fits, res, spread, target = study(args.smooth)
     fit = fits[0]
-    res = summarise(model, fit, log_true, c_star, Phi, model.R0)
-    if args.replicates > 1:
-        target = fit_map(model, pix, *data(args.seed, 0.0), theta, Phi, prior=args.prior, jitter_deg=args.jitter)
-        res["replicate_spread"] = replicate_spread(model, fits, target, model.R0)
-        res["replicate_spread"]["target_centre"] = summarise(model, target, log_true, c_star, Phi, model.R0)["centre_fit"]
+    if spread is not None:
+        res["replicate_spread"] = spread
+    scan = []
+    for beta in args.scan_smooth:  # the same seeds again: one row of the β table each
+        _, s_b, spread_b, _ = study(beta)
+        scan.append({"smooth": beta, **{k: v for k, v in s_b.items() if isinstance(v, float)}, **(spread_b or {})})
+    if scan:
+        res["smooth_scan"] = scan
+    res.update(smooth=args.smooth, fit_pressure=bool(args.fit_pressure))
     wall = time.perf_counter() - t0
     print({k: (round(v, 4) if isinstance(v, float) else v) for k, v in res.items()})
     with atomic_h5(out / "modulus_map.h5") as f:
         f.attrs["kind"] = "fit_modulus_map"
         f.attrs["truth"] = np.asarray(truth)
-        f.attrs["truth_columns"] = "E_ratio, P_ratio, radius (P_ratio and radius known to the fit)"
+        f.attrs["truth_columns"] = ("E_ratio, P_ratio, radius (" + ("radius known to the fit, P_ratio fitted)"
+                                    if args.fit_pressure else "P_ratio and radius known to the fit)"))
         f.attrs["h"] = h
         f.attrs["jitter_deg"] = args.jitter
         f.attrs["prior"] = args.prior
+        f.attrs["prior_note"] = "ridge α: the prior is c' P c with P = α I + β G (dataset prior_precision)"
+        f.attrs["smooth"] = args.smooth
+        f.attrs["smooth_note"] = ("β on the Dirichlet energy ∫|∇ log E|² dx = c' G c of the map, "
+                                  "G_kl = π (1 − d²/4ℓ²) exp(−d²/4ℓ²) (dataset roughness)")
+        f.attrs["fit_pressure"] = bool(args.fit_pressure)
+        if args.fit_pressure:
+            f.attrs["pressure_start"] = args.pressure_start
+            f.attrs["P_ratio_fit"], f.attrs["P_ratio_se"] = fit["P_ratio"], fit["P_ratio_se"]
+            f.attrs["log_P_ratio_se"] = fit["log_P_se"]
+            f.attrs["corr_log_P_centre_coefficient"] = res["corr_log_P_centre_coefficient"]
+            f.attrs["corr_log_P_centre_map"] = res["corr_log_P_centre_map"]
+            f["corr_log_P_map"] = fit["corr_log_P_map"]
+            f["corr_log_P_map"].attrs["note"] = "per triangle: correlation of the fitted log P_ratio and log E"
         f.attrs["wall_time_s"] = wall
         f["bump_centres"] = centres
         f["bump_centres"].attrs["units"] = "µm"
-        f["coefficients"] = fit["z"]
+        f["coefficients"] = fit["coef"]
         f["coefficients_se"] = fit["se_coef"]
+        f["roughness"] = G
+        f["prior_precision"] = fit["precision"]
+        f["prior_precision"].attrs["note"] = ("P of the prior z' P z, z = the coefficients"
+                                              + (" and log P_ratio (unpenalised: last row zero)"
+                                                 if args.fit_pressure else ""))
         f["log_modulus"] = fit["log_modulus"]
         f["log_modulus"].attrs["note"] = "per triangle: log(E / E_wall) of the fit"
         f["log_modulus_se"] = fit["se_map"]
@@ -221,8 +384,18 @@ def main():
             f["replicates/log_modulus"] = np.array([r["log_modulus"] for r in fits])
             f["replicates/log_modulus_se"] = np.array([r["se_map"] for r in fits])
             f["replicates/log_modulus_noise_free"] = target["log_modulus"]
+            if args.fit_pressure:
+                f["replicates/P_ratio"] = np.array([r["P_ratio"] for r in fits])
+                f["replicates/log_P_ratio_se"] = np.array([r["log_P_se"] for r in fits])
+                f["replicates"].attrs["P_ratio_noise_free"] = target["P_ratio"]
             f["replicates"].attrs["note"] = ("per replicate and triangle: the fitted log(E / E_wall) and its SE; "
                                              "noise_free: the same fit to the jitter-free field")
+        if scan:
+            keys = sorted({k for row in scan for k, v in row.items() if isinstance(v, (int, float))})
+            f["smooth_scan"] = np.array([[row.get(k, np.nan) for k in keys] for row in scan], float)
+            f["smooth_scan"].attrs["columns"] = ", ".join(keys)
+            f["smooth_scan"].attrs["note"] = ("one row per β of --scan-smooth: the first replicate's numbers and, "
+                                              "with --replicates > 1, the replicate spread and means")
     _plot(out / "modulus_map.png", model, fit, log_true, Phi @ c_star, centres)
     _common.report({**res, "truth": truth, "h": h, "wall_time": wall})
 

@@ -51,12 +51,13 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rhjax.errors import ConvergenceError, ParameterError
+from rhjax.errors import ConvergenceError, ParameterError, check_array, check_real
 from rhjax.shell import implicit_equilibrium, newton, tangent_stress
 from rhjax.wall import WallModel, WallParams, wall_model
 
-__all__ = ["FIT_NAMES", "TRUTH", "ModulusMap", "PatchFit", "Pixels", "error_bars", "field", "fit_adam", "fit_lm", "jacobian", "misfit", "orientation",
-           "pixels", "residuals", "synthetic", "take", "theta_of"]
+__all__ = ["FIT_NAMES", "TRUTH", "ModulusMap", "ModulusMapAndPressure", "PatchFit", "Pixels", "error_bars", "field",
+           "fit_adam", "fit_lm", "jacobian", "misfit", "orientation", "pixels", "prior_precision", "residuals",
+           "synthetic", "take", "theta_of"]
 
 FIT_NAMES = ("E_ratio", "P_ratio", "radius")
 TRUTH = (0.7, 2.0, 2.5)  # (E_ratio, P_ratio, radius µm) of the synthetic studies (issue 15)
@@ -136,6 +137,30 @@ class ModulusMap(eqx.Module):
         """The map stays within 0.1–10× the modulus of `theta` (a wilder LM trial step is rejected, not solved)."""
         log_modulus = np.asarray(self.basis) @ np.asarray(c)
         return bool(np.all(np.isfinite(log_modulus)) and np.max(np.abs(log_modulus)) <= np.log(10.0))
+
+
+class ModulusMapAndPressure(eqx.Module):
+    """What a fit varies: the modulus map of `ModulusMap` and the patch's pressure ratio together,
+    `z = (c_1 … c_K, log P_ratio)`; the radius and the rest of `theta` known. The pressure reaches the shell
+    through `theta` as in `PatchFit`, so its Jacobian column comes from the same implicit adjoint as the
+    map's (`_jacobian_program`)."""
+
+    theta: WallParams
+    basis: jax.Array
+
+    def __call__(self, model: WallModel, z):
+        return self.theta.replace(P_ratio=jnp.exp(z[-1])), self.basis @ z[:-1]
+
+    def valid(self, model: WallModel, z) -> bool:
+        """The map's range of `ModulusMap` and loads that `model.validate` accepts."""
+        z = np.asarray(z)
+        if not ModulusMap(self.theta, self.basis).valid(model, z[:-1]):
+            return False
+        try:
+            model.validate(self(model, jnp.asarray(z))[0])
+            return True
+        except ParameterError:
+            return False
 
 
 def orientation(model: WallModel, pix: Pixels, theta, u0=None, log_modulus=None):
@@ -292,14 +317,35 @@ def jacobian(model, pix, z, angle, mask, u0=None, param=PatchFit(), *, at=None):
 # ------------------------------------------------------------------------------------- optimisers
 
 
+def prior_precision(prior, p: int) -> np.ndarray:
+    """Host: the `(p, p)` precision matrix `P` of the quadratic prior `zᵀ P z` of `fit_lm` and `error_bars`.
+
+    `prior`: a scalar α ≥ 0 (`P = α I`, the ridge) or a symmetric positive semi-definite `(p, p)` matrix
+    (e.g. `α I + β G` with a roughness matrix G, `fits/modulus_map.py`; a zero row leaves that parameter
+    unpenalised). Raises `ParameterError` otherwise (checked on the host, before anything is traced).
+    """
+    if np.ndim(prior) == 0:
+        return check_real("prior", prior, 0.0) * np.eye(p)
+    P = check_array("prior", prior, (p, p))
+    if not np.allclose(P, P.T, rtol=1e-12, atol=0.0):
+        raise ParameterError(f"parameter 'prior': a ({p}, {p}) precision matrix must be symmetric")
+    lowest = float(np.linalg.eigvalsh(P)[0]) if p else 0.0
+    if lowest < -1e-10 * max(float(np.max(np.abs(P))), 1e-300):
+        raise ParameterError(f"parameter 'prior': a precision matrix must be positive semi-definite "
+                             f"(smallest eigenvalue {lowest:.3g})")
+    return P
+
+
 def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: int = 40, se_tol: float = 0.05,
-           lam0: float = 1e-2, param=PatchFit(), prior: float = 0.0):
+           lam0: float = 1e-2, param=PatchFit(), prior=0.0):
     """Levenberg–Marquardt on the residuals, weights re-frozen at every accepted point (IRLS; host loop).
 
-    Step `(H + λ diag H) δ = −(Jᵀr + α z)`, `H = JᵀJ + α I`, with the exact J (`jacobian`: reverse mode through
-    the adjoint) and the ridge prior `α = prior` (`α Σ z²` added to the misfit: 0 for the patch fit, > 0 for a
-    modulus map with more coefficients than the orientations determine); accepted when the penalised Σr² with
-    the weights of the current point decreases (λ / 3, new J), else λ × 4; a step leaving `param`'s valid
+    Step `(H + λ diag H) δ = −(Jᵀr + P z)`, `H = JᵀJ + P`, with the exact J (`jacobian`: reverse mode through
+    the adjoint) and the quadratic prior `zᵀ P z` added to the misfit, `P = prior_precision(prior)`: a scalar
+    α is the ridge `P = α I` (0 for the patch fit, > 0 for a modulus map with more coefficients than the
+    orientations determine), a matrix is used as it is (ridge plus roughness, an unpenalised pressure:
+    `fits/modulus_map.py`). The prior lives on the host only, so a new one compiles nothing. Accepted when
+    the penalised Σr² with the weights of the current point decreases (λ / 3, new J), else λ × 4; a step leaving `param`'s valid
     range (the radius morph) is rejected. Converged when the Gauss–Newton step is below `se_tol` × its own
     standard errors (at the jitter `jitter_deg`): the re-weighting makes the iteration linear (rate ~0.45
     measured), so the last digits cost many Jacobians and move the fit by a negligible fraction of its error
@@ -312,13 +358,13 @@ def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: i
     keep = np.flatnonzero(np.asarray(mask) > 0)
     pk, ak, mk = take(pix, keep), np.asarray(angle)[keep], np.ones(keep.size)
     z = np.asarray(z0, float)
-    eye = prior * np.eye(z.size)
+    P = prior_precision(prior, z.size)
     r, J, w, u = jacobian(model, pk, z, ak, mk, _start(model, z, None, param), param)
     lam, hist, nj, it, fresh = lam0, [(*z, float(r @ r))], 1, 0, True
     while it < max_iter:
-        A, g = J.T @ J + eye, J.T @ r + prior * z
+        A, g = J.T @ J + P, J.T @ r + P @ z
         if fresh:
-            se = error_bars(J, r, w, mk, jitter_deg, prior)["se"]
+            se = error_bars(J, r, w, mk, jitter_deg, P)["se"]
             if np.max(np.abs(np.linalg.solve(A, -g)) / se) < se_tol:
                 break
         fresh = False
@@ -330,7 +376,7 @@ def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: i
             continue
         qn, un, tn = field(model, pk, zn, u, param, tangent=True)
         rn = np.asarray(residuals(qn, ak, mk, w)[0])
-        if float(rn @ rn + prior * zn @ zn) < float(r @ r + prior * z @ z):
+        if float(rn @ rn + zn @ P @ zn) < float(r @ r + z @ P @ z):
             z, lam, fresh = zn, max(lam / 3, 1e-7), True
             r, J, w, u = jacobian(model, pk, z, ak, mk, param=param, at=(un, tn))
             nj += 1
@@ -370,18 +416,20 @@ def fit_adam(model, pix, angle, mask, z0, *, steps: int = 200, lr: float = 0.03,
 # ------------------------------------------------------------------------------------- error bars
 
 
-def error_bars(J, r, w, mask, jitter_deg: float, prior: float = 0.0) -> dict:
+def error_bars(J, r, w, mask, jitter_deg: float, prior=0.0) -> dict:
     """Host: standard errors (log space) and correlations of the fit from the Jacobian (module docstring).
 
     Returns `cov`, `se` (known jitter), `se_hat` (jitter estimated from `r`), `jitter_hat_deg`, `corr`,
     `crb` (Cramér–Rao SEs; NaN with a prior), `eigvals`, `eigvecs` of JᵀJ (ascending; column 0 the
-    near-degenerate direction). `prior`: the ridge α of `fit_lm` (`H = JᵀJ + α I` in the sandwich: the
-    spread of the penalised estimator over noise, not a Bayesian posterior).
+    near-degenerate direction). `prior`: that of `fit_lm`, a ridge α or a precision matrix P
+    (`prior_precision`; `H = JᵀJ + P` in the sandwich: the spread of the penalised estimator over noise, not
+    a Bayesian posterior).
     """
     J, r, w, mask = (np.asarray(a, float) for a in (J, r, w, mask))
     s = np.deg2rad(jitter_deg)
     v = (1 - np.exp(-2 * s * s)) / 2
-    A = J.T @ J + prior * np.eye(J.shape[1])
+    P = prior_precision(prior, J.shape[1])
+    A = J.T @ J + P
     Ai = np.linalg.inv(A)
     B = J.T @ ((2 * w * mask)[:, None] * J)
     cov = v * Ai @ B @ Ai
@@ -389,7 +437,7 @@ def error_bars(J, r, w, mask, jitter_deg: float, prior: float = 0.0) -> dict:
     v_hat = float(r @ r) / float(np.sum(2 * w * mask)) * n / max(n - p, 1)
     se = np.sqrt(np.diag(cov))
     G = J / np.sqrt(2 * np.where(mask > 0, w, 1.0))[:, None]
-    crb = np.sqrt(np.diag(np.linalg.inv(G.T @ G / (s * s)))) if prior == 0 else np.full(J.shape[1], np.nan)
+    crb = np.sqrt(np.diag(np.linalg.inv(G.T @ G / (s * s)))) if not P.any() else np.full(J.shape[1], np.nan)
     ev, V = np.linalg.eigh(J.T @ J)
     V = V * np.sign(V[1:2, :] + 1e-300)  # sign convention: P_ratio component ≥ 0
     return {"cov": cov, "se": se, "se_hat": se * np.sqrt(v_hat / v),
