@@ -1,28 +1,52 @@
 """Cost known before it is paid: memory and time of a scene or a scan estimated from its size, checked against
 the machine before anything is built.
 
-**Memory.** ROP (and the ROP half of a coupled scene): the dense operators of `N` compartments — the auxin
-matrix, the densified Laplacian and its LU (`3 N²` float64) — and the dense `2N × 2N` Jacobian of the
-stability check with `numpy.linalg.eigvals`' copy and workspace (`3 (2N)²`). Wall: free dofs from the mesh
-size (below), the tangent in CSR with `CSR_NNZ_PER_ROW` entries per row (measured: 774k entries at 7281 dofs,
-benchmarks/README.md §2), its sparse LU with `LU_FILL` × that many entries (value + index: 12 bytes each), and
-`ELEMENT_COPIES` arrays of one `36 × 36` float64 element tangent per triangle (12-node stencil, 3 dofs each;
-the copies are autodiff intermediates and element data), plus `BASE_MEMORY` for the runtime. `ELEMENT_COPIES`
-and `BASE_MEMORY` are calibrated to the peak resident memory measured here (`/usr/bin/time -v rhjax run uniform
---set h=H --no-figure`: 942 MB at h = 2, 2343 dofs; 1345 MB at h = 1, 7281 dofs: 82 kB per dof). The ROP
-memory model is not calibrated (at the default 286 compartments it is a few MB). Refused (`ResourceError`)
-when the sum exceeds the available memory.
+**Memory.** ROP with RK4 (and the other dense paths; the ROP half of a coupled scene, whose Newton is dense):
+the dense operators of `N` compartments — the auxin matrix, the densified Laplacian and its LU (`3 N²` float64)
+— and the dense `2N × 2N` Jacobian of the stability check with `numpy.linalg.eigvals`' copy and workspace
+(`3 (2N)²`). ROP with Rodas4 (the scenes' default) builds no `2N × 2N` matrix: its steps factorise on the
+Jacobian's pattern (`BandedLU` below `rhjax.rop.solve.SPARSE_FROM` compartments, `⌈2N/β⌉` blocks of `β × β`,
+`3·2N·β` values; the host sparse LU from there on, whose fill is below that band: SuperLU 0.90 M entries at
+N = 4000 against 2.7 M) and its stability check is Arnoldi on a sparse LU. `rop_rodas4_storage` counts
+`ROP_BAND_COPIES` copies of the band with `β = ROP_BANDWIDTH √N` (reverse Cuthill–McKee on the cell meshes:
+β = 23, 54, 73, 111 at N = 286, 1000, 2000, 4000, i.e. 1.36–1.76 √N). What stays dense is the auxin:
+`auxin_equilibrium` densifies the Laplacian and solves by a dense LU, `ROP_AUXIN_MATRICES["direct"]` = 4 `N × N`
+float64 alive at once (measured +434 MB, 3.4 N², at N = 4000); `auxin_method="time"` 6 (the same plus
+`eigvals`' copy and workspace; counted, not measured); none for constant auxin (fig2b–d). Peak resident memory
+of `run_scene` in a fresh process, compiled cold (`python benchmarks/rop_memory.py`, 2-core machine, PARDISO),
+against the dense estimate this replaced and this one (MB):
 
-**Time.** Measured on the project's 2-core machine (benchmarks/README.md): RK4 `ROP_SECONDS_PER_STEP` per step
-at 286 compartments (34 200 steps in 6.9 s, §1b), scaling with `N`; the default step shrinks as `1/N` (the
-diffusion limit) and a run reaches its steady state at about `ROP_T_EQUILIBRIUM` s of simulated time (fig2a:
-1675 s, §1b); the dense stability check `ROP_EIG_SECONDS` at 286 compartments, scaling as `N³`. Rodas4 (the
-scenes' default): 0.1–0.2 s at 286 compartments, t ∝ N^1.3 up to 4000 (§1c scaling: banded LU below 1,500
-compartments, the host sparse LU from there), plus `ROP_COMPILE_SECONDS`. Memory: still the dense estimate (the
-Jacobian as `(2N)²`), which the banded and sparse paths no longer need — an overestimate for large cells.
-Wall: `SHELL_SECONDS_PER_DOF_STEP` per free dof and Newton step (0.98 s for 5 steps at 7281 dofs, §2b, rounded
-up), `SHELL_NEWTON_STEPS` steps a solve, plus the compile (`COMPILE_SECONDS`: forward 6 s, gradient 16 s at
-h = 1, §2b). Warned above `WARN_SECONDS`.
+    scene   N      measured   dense (old)   Rodas4 (new)
+    fig2a   286      548         760           754
+    fig2a   1000     569         870           793
+    fig2a   2000     760        1230           909
+    fig2a   4000     767        2670          1349
+    fig2c   286      531         760           752
+    fig2c   1000     533         870           761
+    fig2c   2000     531        1230           781
+    fig2c   4000     566        2670           837
+
+The runtime and its compiles (`BASE_MEMORY`) dominate up to a few thousand compartments; at the largest cell
+the scenes allow (20,000) fig2a needs about 14.5 GB (12.8 GB of it the dense auxin), fig2c 1.7 GB, against
+48.8 GB densely, so on a 16 or 24 GiB machine no Rodas4 ROP scene in range is refused any more unless
+`auxin_method="time"` (20.9 GB at 20,000).
+
+Wall: free dofs from the mesh size (below), the tangent in CSR with `CSR_NNZ_PER_ROW` entries per row (measured:
+774k entries at 7281 dofs, benchmarks/README.md §2), its sparse LU with `LU_FILL` × that many entries (value +
+index: 12 bytes each), and `ELEMENT_COPIES` arrays of one `36 × 36` float64 element tangent per triangle (12-node
+stencil, 3 dofs each; the copies are autodiff intermediates and element data), plus `BASE_MEMORY` for the runtime.
+`ELEMENT_COPIES` and `BASE_MEMORY` are calibrated to the peak resident memory measured here (`/usr/bin/time -v rhjax
+run uniform --set h=H --no-figure`: 942 MB at h = 2, 2343 dofs; 1345 MB at h = 1, 7281 dofs: 82 kB per dof). Refused
+(`ResourceError`) when the sum exceeds the available memory.
+
+**Time.** Measured on the project's 2-core machine (benchmarks/README.md): RK4 `ROP_SECONDS_PER_STEP` per step at
+286 compartments (34 200 steps in 6.9 s, §1b), scaling with `N`; the default step shrinks as `1/N` (the diffusion
+limit) and a run reaches its steady state at about `ROP_T_EQUILIBRIUM` s of simulated time (fig2a: 1675 s, §1b); the
+dense stability check `ROP_EIG_SECONDS` at 286 compartments, scaling as `N³`. Rodas4 (the scenes' default): 0.1–0.2
+s at 286 compartments, t ∝ N^1.3 up to 4000 (§1c scaling: banded LU below 1,500 compartments, the host sparse LU
+from there), plus `ROP_COMPILE_SECONDS`. Wall: `SHELL_SECONDS_PER_DOF_STEP` per free dof and Newton step (0.98 s for
+5 steps at 7281 dofs, §2b, rounded up), `SHELL_NEWTON_STEPS` steps a solve, plus the compile (`COMPILE_SECONDS`:
+forward 6 s, gradient 16 s at h = 1, §2b). Warned above `WARN_SECONDS`.
 
 Free dofs of `patch_mesh(size, h, grading)` ≈ `4161 (size/20)² / h² + 3120 (size/20)(grading/4) / h`, fitted to the
 measured 7281 (h = 1) and 22 884 (h = 0.5) dofs of benchmarks/README.md §2 (it overestimates coarse meshes:
@@ -51,6 +75,9 @@ ROP_EIG_SECONDS = 0.4
 ROP_RODAS4_SECONDS = 0.2
 ROP_RODAS4_EXPONENT = 1.3
 ROP_COMPILE_SECONDS = 5.0
+ROP_BANDWIDTH = 1.8
+ROP_BAND_COPIES = 4
+ROP_AUXIN_MATRICES = {"direct": 4, "time": 6, "constant": 0}
 SHELL_SECONDS_PER_DOF_STEP = 3.0e-5
 SHELL_NEWTON_STEPS = 6
 COMPILE_SECONDS = 20.0
@@ -94,17 +121,29 @@ def wall_dofs(size: float | None = None, h: float = 1.0, grading: float = 4.0, *
     return int(4161 * area / 400 / h**2 + 3120 * (side / 20) * (grading / 4) / h)
 
 
-def rop_cost(n: int, dt: float = 0.0, t_max: float = 2e5, solver: str = "rk4") -> Cost:
+def rop_cost(n: int, dt: float = 0.0, t_max: float = 2e5, solver: str = "rk4", auxin: str = "direct") -> Cost:
     """Cost of one ROP solve on `n` compartments: RK4 with step `dt` (0: automatic), or `solver="rodas4"`
-    (adaptive steps: `ROP_RODAS4_SECONDS (n/286)^ROP_RODAS4_EXPONENT` plus its compile)."""
-    memory = BASE_MEMORY + 8.0 * (3 * n**2 + 3 * (2 * n) ** 2)
+    (adaptive steps: `ROP_RODAS4_SECONDS (n/286)^ROP_RODAS4_EXPONENT` plus its compile). `auxin`: how the
+    auxin field is found (`"direct"`: one dense solve, `"time"`: dense RK4 with a dense eigenvalue bound,
+    `"constant"`: none); it counts only for Rodas4, whose own storage is sparse (module docstring)."""
     if solver == "rodas4":
+        memory = BASE_MEMORY + rop_rodas4_storage(n) + 8.0 * ROP_AUXIN_MATRICES[auxin] * n**2
         seconds = ROP_COMPILE_SECONDS + ROP_RODAS4_SECONDS * (n / ROP_REFERENCE_N) ** ROP_RODAS4_EXPONENT
-        return Cost(memory, seconds, f"{n} compartments, Rodas4")
+        dense = f", dense auxin ({auxin})" if ROP_AUXIN_MATRICES[auxin] else ""
+        return Cost(memory, seconds, f"{n} compartments, Rodas4{dense}")
+    memory = BASE_MEMORY + 8.0 * (3 * n**2 + 3 * (2 * n) ** 2)
     dt_auto = ROP_REFERENCE_DT * ROP_REFERENCE_N / n
     steps = min(t_max, ROP_T_EQUILIBRIUM) / (dt if dt > 0 else dt_auto)
     seconds = steps * ROP_SECONDS_PER_STEP * max(1.0, n / ROP_REFERENCE_N) + ROP_EIG_SECONDS * (n / ROP_REFERENCE_N) ** 3
     return Cost(memory, seconds, f"{n} compartments, ~{steps:.3g} RK4 steps of dt = {dt if dt > 0 else dt_auto:.3g} s")
+
+
+def rop_rodas4_storage(n: int) -> float:
+    """Bytes of the Rodas4 path's own storage on `n` compartments beyond `BASE_MEMORY`: `ROP_BAND_COPIES` float64
+    copies of the block-tridiagonal band `3 (2n) β` with half-bandwidth `β = ROP_BANDWIDTH √n` (module
+    docstring; it also bounds the sparse LU's fill and the Arnoldi check's sparse LU)."""
+    beta = ROP_BANDWIDTH * math.sqrt(n)
+    return 8.0 * ROP_BAND_COPIES * 3 * (2 * n) * beta
 
 
 def shell_cost(dofs: int, solves: int = 1, batch: int = 1) -> Cost:
@@ -120,7 +159,8 @@ def shell_cost(dofs: int, solves: int = 1, batch: int = 1) -> Cost:
 def scene_cost(scene, p) -> Cost:
     """Estimated cost of the scene `scene` with resolved parameters `p` (`Scene.resolve`)."""
     if scene.kind == "rop":
-        return rop_cost(int(p["n_compartments"]), float(p["dt"]), float(p["t_max"]), str(p["solver"]))
+        auxin = str(p["auxin_method"]) if "auxin_transport" in scene.effects else "constant"
+        return rop_cost(int(p["n_compartments"]), float(p["dt"]), float(p["t_max"]), str(p["solver"]), auxin)
     if scene.kind == "shell":
         solves = 1 + (1 if scene.effects - {"shell"} else 0) + (int(p["sweep_points"]) if "pressure_sweep" in
                                                                scene.effects else 0)

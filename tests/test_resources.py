@@ -38,8 +38,14 @@ def no_solve(monkeypatch):
     (["run", "uniform", "--set", "h=0.05"],
      r"rhjax run uniform needs about 134 GB of memory \(1,726,799 free wall dofs, 1.83e\+08 tangent entries, 1 "
      r"solve\(s\)\), more than the 16 GB available: use a coarser mesh or fewer compartments"),
-    (["run", "fig2a", "--set", "n_compartments=20000"],
-     r"rhjax run fig2a needs about 48.8 GB of memory \(20000 compartments, .*\), more than the 16 GB available"),
+    # RK4 keeps the dense 2N x 2N stability check: 48.8 GB; Rodas4 (the default) needs no dense Jacobian, only
+    # its auxin is dense, and the time-stepped auxin (6 N x N matrices) is what no longer fits 16 GB
+    (["run", "fig2a", "--set", "n_compartments=20000", "--set", "solver=rk4"],
+     r"rhjax run fig2a needs about 48.8 GB of memory \(20000 compartments, .*RK4 steps.*\), more than the 16 GB "
+     r"available"),
+    (["run", "fig2a", "--set", "n_compartments=20000", "--set", "auxin_method=time"],
+     r"rhjax run fig2a needs about 20.9 GB of memory \(20000 compartments, Rodas4, dense auxin \(time\)\), more "
+     r"than the 16 GB available: use a coarser mesh or fewer compartments"),
     (["scan", "--e-ratio", "0.5:1:100", "--p-ratio", "1:3:100", "--h", "0.5", "--batch-size", "64"],
      r"rhjax scan of 10000 points needs about 114 GB of memory \(22,884 free wall dofs, .*, 64 at once\).*use a smaller "
      r"--batch-size or a coarser --h"),
@@ -58,6 +64,11 @@ def test_what_cannot_fit_in_memory_is_refused_with_the_estimate(args, message, m
 
 def test_run_scene_and_reproduce_refuse_before_building_anything(memory_16gb, tmp_path, monkeypatch):
     with pytest.raises(ResourceError, match=r"scene fig2a needs about 48.8 GB of memory \(20000 compartments"):
+        rhjax.run_scene("fig2a", {"n_compartments": 20000, "solver": "rk4"})
+    # the default Rodas4 fig2a at the largest cell allowed fits 16 GB (14.5 GB, 12.8 GB of it the dense auxin), not 8
+    monkeypatch.setattr(resources, "available_memory", lambda: 8e9)
+    with pytest.raises(ResourceError, match=r"scene fig2a needs about 14.5 GB of memory \(20000 compartments, Rodas4, "
+                                            r"dense auxin \(direct\)\), more than the 8 GB available"):
         rhjax.run_scene("fig2a", {"n_compartments": 20000})
     monkeypatch.setattr(resources, "available_memory", lambda: 0.1e9)
     from rhjax.reproduce import reproduce
@@ -65,6 +76,42 @@ def test_run_scene_and_reproduce_refuse_before_building_anything(memory_16gb, tm
     with pytest.raises(ResourceError, match=r"reproduce --quick needs about .* GB of memory \(13 scenes, the largest"):
         reproduce(tmp_path / "out", quick=True, progress=False)
     assert not (tmp_path / "out" / "report.md").exists()
+
+
+# Peak resident memory (MB) of `rhjax.run_scene(scene, {"n_compartments": N})` in a fresh process, compiled cold
+# (`python benchmarks/rop_memory.py --sizes 286,1000,2000,4000 --scenes fig2a,fig2c`, this 2-core machine, PARDISO)
+RODAS4_PEAK_MB = {("fig2a", 286): 548, ("fig2a", 1000): 569, ("fig2a", 2000): 760, ("fig2a", 4000): 767,
+                  ("fig2c", 286): 531, ("fig2c", 1000): 533, ("fig2c", 2000): 531, ("fig2c", 4000): 566}
+
+
+def test_the_rodas4_estimate_covers_the_measured_peak_and_is_below_the_dense_one():
+    from rhjax.scenes.registry import get_scene
+
+    for (name, n), measured in RODAS4_PEAK_MB.items():
+        scene = get_scene(name)
+        cost = resources.scene_cost(scene, scene.resolve({"n_compartments": n}))
+        dense = resources.scene_cost(scene, scene.resolve({"n_compartments": n, "solver": "rk4"}))
+        assert "Rodas4" in cost.basis and "RK4" in dense.basis
+        assert measured * 1e6 <= cost.memory <= 3 * measured * 1e6, (name, n, cost.memory / 1e6, measured)
+        assert cost.memory < dense.memory, (name, n, cost.memory / 1e6, dense.memory / 1e6)
+    # beyond the measurements: the Rodas4 path's own storage grows as N^1.5, the dense auxin as N²
+    fig2a, fig2c = (resources.rop_cost(20000, solver="rodas4", auxin=a).memory for a in ("direct", "constant"))
+    assert fig2c < 2e9 < 14e9 < fig2a < 15e9 < resources.rop_cost(20000).memory / 3
+
+
+@pytest.mark.slow
+def test_the_rodas4_estimate_covers_a_fresh_measurement():
+    """A fig2a run of 2,000 compartments (the host sparse LU and the dense auxin) in a fresh process, compiled
+    cold: its peak resident memory is below the estimate, and the estimate within 3x of it (~2 min here)."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import rop_memory  # noqa: E402  (benchmarks/rop_memory.py)
+
+    row = rop_memory.measure("fig2a", 2000)
+    assert row["converged"] == 1.0 and row["basis"].startswith("2000 compartments, Rodas4"), row
+    assert row["peak_MB"] <= row["estimate_MB"] <= 3 * row["peak_MB"], row
 
 
 def test_a_long_run_is_announced_with_its_estimate(memory_16gb, no_solve, tmp_path, capsys):
