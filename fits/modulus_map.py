@@ -28,7 +28,9 @@ length unit), so β is in units of misfit per unit of ∫|∇ log E|²: an isola
 β π a², an alternating pattern between neighbours ~(1 − 1.12/π)⁻¹ ≈ 1.6× more per unit c² than a
 uniform one. The integral runs over the plane; the outer bumps reach past the wall (±4R), where their
 slopes are then penalised too (slopes that the pixels within 3R barely see). β = 0 is the ridge alone
-(exactly the numbers of the ridge fit).
+(exactly the numbers of the ridge fit); the script's default β = 0.03 (`SMOOTH`, measured: fits/README.md)
+cuts the map's RMS error by a fifth and keeps the patch centre within half an SE of the truth on average;
+`fit_map`'s own default is β = 0 (it needs the roughness matrix otherwise).
 
 **Map and pressure together (`--fit-pressure`).** Otherwise the patch's pressure ratio is known; with it,
 `z = (c, log P_ratio)` (`orientation_fit.ModulusMapAndPressure`, whose column ∂r/∂log P comes from the same
@@ -67,7 +69,10 @@ from rhjax.wall import WallModel
 
 __all__ = ["bump_basis", "fit_map", "precision", "projected_truth", "roughness_matrix"]
 
-SMOOTH = 0.0  # the default β of `--smooth` (fits/README.md: measured against β = 0.01 … 0.3)
+# The default β of `--smooth`, chosen by measurement (fits/README.md, 10 replicates at β = 0, 0.01, 0.03, 0.1,
+# 0.3): the RMS error of the map falls to β = 0.1, but beyond 0.03 the patch centre's mean shrinks towards the
+# wall by more than half its SE (β = 0.1: 1.6 SE from the truth), a bias the error bar does not show.
+SMOOTH = 0.03
 
 
 def bump_basis(model: WallModel, spacing: float, window: float = 3.0, width: float = 0.75):

@@ -17,7 +17,7 @@ import orientation_fit as of  # noqa: E402
 from rhjax.wall import wall_model  # noqa: E402
 
 TRUTH = of.TRUTH
-BETA = mm.SMOOTH or 0.1  # the smoothness β the slow tests use: the script's default (0.1 while that is 0)
+BETA = mm.SMOOTH  # the smoothness β the slow tests use: the script's default
 
 
 @pytest.fixture(scope="module")
@@ -140,18 +140,21 @@ def test_pressure_jacobian_column_equals_finite_differences(fitted, pressure_fit
         assert np.linalg.norm(fd - J[:, k]) <= 1e-5 * np.linalg.norm(J[:, k]), (k, np.linalg.norm(fd - J[:, k]))
 
 
-@pytest.mark.slow  # ~2 min: 10 map fits and a noise-free one
-def test_map_error_bars_match_the_replicate_spread(fitted):
+@pytest.mark.slow  # ~2 min each: 10 map fits and a noise-free one
+@pytest.mark.parametrize("smooth", [0.0, BETA], ids=["ridge", "smooth"])
+def test_map_error_bars_match_the_replicate_spread(fitted, smooth):
     """Over 10 noise replicates (seeds 1–10) the map's reported pointwise SE is within a factor 1.5 of the
     spread of the fitted maps (centre, patch, ring, window), and the noise-free fit (the penalised estimator's
-    aim) lies within 2 SE at the patch centre in ≥ 9 of 10 (measured: SE / spread 1.07, 1.25, 1.16, 1.17;
-    10 / 10)."""
+    aim) lies within 2 SE at the patch centre in ≥ 9 of 10 — for the ridge alone and with the smoothness
+    prior (measured: SE / spread 1.07, 1.25, 1.16, 1.17 and, β = 0.03, 0.94, 1.09, 1.17, 1.16; 10 / 10 both)."""
     model, pix, theta, Phi, angle, mask, fit, _ = fitted
     q = of.true_field(model, pix, TRUTH)
     data = lambda seed, jitter: of.synthetic(q, pix, np.random.default_rng(seed), jitter_deg=jitter,  # noqa: E731
                                              sector_start=0.25 * np.pi)
-    fits = [fit] + [mm.fit_map(model, pix, *data(seed, 10.0), theta, Phi) for seed in range(2, 11)]
-    target = mm.fit_map(model, pix, *data(1, 0.0), theta, Phi)
+    prior = dict(smooth=smooth, roughness=_roughness(model))
+    first = fit if smooth == 0 else mm.fit_map(model, pix, angle, mask, theta, Phi, **prior)
+    fits = [first] + [mm.fit_map(model, pix, *data(seed, 10.0), theta, Phi, **prior) for seed in range(2, 11)]
+    target = mm.fit_map(model, pix, *data(1, 0.0), theta, Phi, **prior)
     s = mm.replicate_spread(model, fits, target, model.R0)
     print(s)
     for region in ("centre", "patch", "ring", "window"):
