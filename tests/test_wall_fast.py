@@ -176,3 +176,92 @@ def test_reuse_tangent_out_of_range_is_refused():
 
     with pytest.raises(ParameterError, match="reuse_tangent"):
         NewtonOptions(reuse_tangent=1.0)
+
+
+def test_dense_solver_solves_in_the_program_without_a_callback():
+    """`solver="dense"` (the in-program LU: accelerators, the persistent cache) solves A x = b and Aᵀ x = b on
+    a shell tangent, factorises a shared matrix once for a block of right-hand sides, batches under vmap,
+    zeroes the systems `where` switches off, and its program holds no host callback."""
+    import equinox as eqx
+    import jax
+
+    from rhjax.linalg.sparse import solve, to_scipy
+    from rhjax.mesh.wall import patch_mesh
+    from rhjax.shell import ShellMaterial, pressure_load, shell_params, shell_system
+    from rhjax.shell.assembly import residual_and_tangent
+
+    mesh = patch_mesh(h=4.0)
+    system = shell_system(mesh)
+    params = shell_params(ShellMaterial.with_patch(mesh, 100.0, 70.0), pressure_load(mesh, 0.2, patch_ratio=2.0))
+    rng = np.random.default_rng(1)
+    u = 0.05 * rng.standard_normal(system.n_free)
+    _, data = eqx.filter_jit(residual_and_tangent)(system, jnp.asarray(u), params)
+    K = to_scipy(data, system.pattern)
+    b = rng.standard_normal((3, system.n_free))
+    tol = 1e-9 * np.abs(b).max()
+    dense = jax.jit(lambda d, b, t: solve(system.pattern, d, b, solver="dense", transpose=t), static_argnums=2)
+    np.testing.assert_allclose(K @ np.asarray(dense(data, b, False)).T, b.T, atol=tol)
+    np.testing.assert_allclose(K.T @ np.asarray(dense(data, b[0], True)), b[0], atol=tol)
+    assert "callback" not in dense.lower(data, b, False).as_text()
+    batched = jax.vmap(lambda d, r, w: solve(system.pattern, d, r, solver="dense", where=w))
+    xb = np.asarray(batched(jnp.stack([data, 2.0 * data]), jnp.asarray(b[:2]), jnp.array([True, False])))
+    np.testing.assert_allclose(K @ xb[0], b[0], atol=tol)
+    assert not xb[1].any()
+
+
+_CACHE_PROBE = """
+import io, logging, re, sys
+import jax
+log = io.StringIO()
+logging.getLogger("jax._src.compiler").addHandler(logging.StreamHandler(log))
+jax.config.update("jax_log_compiles", True)  # persistent-cache hits are then logged as warnings
+import rhjax
+from rhjax.mesh.wall import patch_mesh
+from rhjax.shell.newton import NewtonOptions
+from rhjax.wall import WallModel
+m = WallModel(patch_mesh(h=4.0), options=NewtonOptions(solver=sys.argv[1]))
+a, u, info = m.alignment_value(m.params(E_ratio=0.7, P_ratio=2.0))
+print("RESULT", repr(a), sorted(set(re.findall(r"cache hit for '([^']+)'", log.getvalue()))))
+"""
+
+
+@pytest.mark.slow
+def test_a_dense_solver_wall_equals_the_sparse_one_and_loads_from_the_persistent_cache(model, tmp_path):
+    """The wall with the in-program dense LU: the same alignment and gradient as the host sparse solver, and —
+    holding no host callback — its Newton program is written to JAX's persistent cache, so a second process
+    loads it instead of compiling it (the sparse solver's program is compiled again by every process)."""
+    import dataclasses
+    import os
+    import subprocess
+    import sys
+
+    import jax
+
+    from rhjax.wall import WallModel
+
+    dense = WallModel(model.mesh, options=dataclasses.replace(model.options, solver="dense"))
+    theta = model.params(E_ratio=0.7, P_ratio=2.0)
+    a_s, g_s, u_s, _ = model.alignment_and_grad(theta)
+    a_d, g_d, u_d, info = dense.alignment_and_grad(theta)
+    assert info.solver == "dense" and bool(info.converged)
+    assert a_d == pytest.approx(a_s, abs=1e-12)
+    np.testing.assert_allclose(np.asarray(u_d), np.asarray(u_s), atol=1e-10 * float(np.abs(u_s).max()))
+    for x, y in zip(jax.tree_util.tree_leaves(g_d), jax.tree_util.tree_leaves(g_s)):
+        assert float(x) == pytest.approx(float(y), rel=1e-8, abs=1e-12)
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path))
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env.pop("RHJAX_NO_CACHE", None)
+
+    def probe(solver):
+        out = subprocess.run([sys.executable, "-c", _CACHE_PROBE, solver], env=env, capture_output=True, text=True,
+                             timeout=900)
+        line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
+        assert line, out.stderr[-3000:]
+        value, hits = line[0].split(" ", 2)[1:]
+        return float(value), hits
+
+    for solver, cached in (("dense", True), ("auto", False)):
+        first, _ = probe(solver)
+        second, hits = probe(solver)
+        assert first == second == pytest.approx(a_s, abs=1e-12)
+        assert ("jit__alignment_program" in hits) == cached, (solver, hits)

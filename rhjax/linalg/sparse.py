@@ -12,6 +12,8 @@ of blocks is passed once (a *pair* block) and its transpose read by the gather.
 importable, with its symbolic analysis once per pattern and a numeric factorisation per matrix; otherwise
 scipy's SuperLU (`Factorization`, symmetric ordering `MMD_AT_PLUS_A`, `SymmetricMode`; the CSR arrays of `A`
 are handed over as the CSC arrays of `Aᵀ` and solved with `trans="T"`), which always works.
+`solver="dense"` (asked for, never `"auto"`) is the seam for accelerators and the persistent cache: the
+matrix densified and LU-factorised inside the program (`_dense_solve`), no callback, `n³` per matrix.
 Factorisations are kept in a bounded pool keyed by pattern and the values themselves (`_FactorPool`), so
 a later solve with the same matrix (the adjoint after the forward) factorises nothing, and a solve `near`
 a kept matrix refines on its factors.
@@ -36,11 +38,12 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-__all__ = ["POOL", "SOLVERS", "CSRPattern", "Factorization", "PardisoFactorization", "assemble_blocks",
+__all__ = ["DENSE_MAX_N", "POOL", "SOLVERS", "CSRPattern", "Factorization", "PardisoFactorization", "assemble_blocks",
            "build_block_pattern", "build_pattern",
            "factorize", "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
 
@@ -256,11 +259,14 @@ def pardiso_available() -> bool:
     return True
 
 
-SOLVERS = ("pardiso", "superlu")
+SOLVERS = ("pardiso", "superlu", "dense")
+#: Largest system `solver="dense"` takes: its matrix is `n²` float64 (1.2 GB at this size) and its LU `n³`.
+DENSE_MAX_N = 12_000
 
 
 def resolve_solver(solver: str = "auto") -> str:
-    """The direct solver that will run: `"auto"` is PARDISO where importable, else SuperLU (always works)."""
+    """The direct solver that will run: `"auto"` is PARDISO where importable, else SuperLU (always works);
+    `"dense"` (only when asked for) is the in-program LU of `_dense_solve`."""
     if solver == "auto":
         return "pardiso" if pardiso_available() else "superlu"
     if solver not in SOLVERS:
@@ -462,18 +468,53 @@ def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric=Fa
     - `transpose`: solve with `Aᵀ` (static).
     - `symmetric`: bool, may be traced: the values are symmetric (SuperLU pivots on the diagonal only).
     - `where`: bool (broadcast against the leading axes): systems with False are skipped and return 0.
-    - `solver`: `"auto"` (PARDISO where importable, else SuperLU), `"pardiso"` or `"superlu"` (static;
-      `resolve_solver`).
+    - `solver`: `"auto"` (PARDISO where importable, else SuperLU), `"pardiso"` or `"superlu"` — the host
+      sparse solvers, through the one callback — or `"dense"`: the matrix scattered into a dense `(n, n)` array
+      and LU-factorised *in the program* (static; `resolve_solver`). The dense solve costs `n³` per matrix and
+      is meant for small systems (≲ 2,000 unknowns on a CPU, more on an accelerator): its program holds no
+      host callback, so it runs wherever JAX runs (a GPU), and JAX's persistent cache keeps it (it never
+      keeps a program with a callback). It factorises every matrix it is given (no pool; `where` only zeroes
+      the result) and takes `n ≤ DENSE_MAX_N`.
     - `near`: values `(..., nnz)` of a nearby matrix on the same pattern (e.g. the last factorised Newton
       tangent): if its factorisation is still kept, `A` is solved by iterative refinement on it instead of
-      being factorised (falling back to a factorisation when the refinement does not contract).
+      being factorised (falling back to a factorisation when the refinement does not contract). Ignored by
+      `"dense"`.
     """
+    solver = resolve_solver(solver)
+    if solver == "dense":
+        return _dense_solve(pattern, data, b, bool(transpose), jnp.asarray(where, bool))
     shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
-    fn = partial(_host_solve, pattern, bool(transpose), resolve_solver(solver))
+    fn = partial(_host_solve, pattern, bool(transpose), solver)
     args = (data, b, jnp.asarray(where, bool), jnp.asarray(symmetric, bool))
     if near is None:
         return jax.pure_callback(lambda *a: fn(*a, None), shape, *args, vmap_method="expand_dims")
     return jax.pure_callback(fn, shape, *args, near, vmap_method="expand_dims")
+
+
+def _dense_solve(pattern: CSRPattern, data, b, transpose: bool, where):
+    """`solve(solver="dense")`: LU with partial pivoting of the densified matrix, in the program. One
+    factorisation per distinct matrix: an unbatched matrix under a batched right-hand side (the rows of a
+    `jacrev`, an explicit `(k, n)` block) is factorised once."""
+    n = pattern.n
+    if n > DENSE_MAX_N:
+        raise ValueError(f"solver 'dense' takes systems of at most {DENSE_MAX_N} unknowns (an n² matrix), got "
+                         f"{n}; use 'auto' (the host sparse solver)")
+    rows, cols = jnp.asarray(pattern.rows), jnp.asarray(pattern.indices)
+
+    def one(d, rhs):  # d (nnz,), rhs (k, n)
+        A = jnp.zeros((n, n), d.dtype).at[rows, cols].set(d)
+        return jsl.lu_solve(jsl.lu_factor(A), rhs.T, trans=1 if transpose else 0).T
+
+    lead = jnp.broadcast_shapes(data.shape[:-1], b.shape[:-1])
+    if data.ndim == 1:
+        x = one(data, b.reshape(-1, n)).reshape(b.shape)
+    else:
+        k = int(np.prod(lead, dtype=int))
+        x = jax.vmap(lambda d, r: one(d, r[None])[0])(
+            jnp.broadcast_to(data, lead + data.shape[-1:]).reshape(k, -1),
+            jnp.broadcast_to(b, lead + (n,)).reshape(k, n)).reshape(lead + (n,))
+    x = jnp.broadcast_to(x, lead + (n,))
+    return jnp.where(jnp.broadcast_to(where, lead)[..., None], x, 0.0)
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))

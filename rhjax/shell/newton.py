@@ -79,8 +79,9 @@ class NewtonOptions:
     - `max_levels`: most load levels the fallback may use.
     - `initial_guess`: `"membrane"` (scaled Poisson bump, default) or `"flat"` (`solve_shell` only).
     - `verbose`: print one line per solve (`solve_shell`, host).
-    - `solver`: sparse direct solver, `"auto"` (PARDISO where importable, else SuperLU), `"pardiso"` or
-      `"superlu"` (`rhjax.linalg.sparse.resolve_solver`); the one that ran is `EquilibriumInfo.solver`.
+    - `solver`: direct solver, `"auto"` (PARDISO where importable, else SuperLU), `"pardiso"`, `"superlu"`
+      (host, sparse), or `"dense"`: an LU in the program (`rhjax.linalg.sparse.solve`) — for small walls, an
+      accelerator, or a program JAX's persistent cache can keep; the one that ran is `EquilibriumInfo.solver`.
     - `reuse_tangent`: keep the last factorised tangent for the next step while the residual contracted by
       at least this factor in the last step (a chord step: one residual and one solve on the kept factors
       instead of an assembly and a factorisation, ~1/10 of the cost); 0 gives plain Newton (a new tangent
@@ -122,7 +123,7 @@ class EquilibriumInfo(eqx.Module):
     """Status of one Newton solve (finite arrays, vmappable): `converged` (bool), `iterations` (accepted
     steps, chord steps included), `residual_norm` (‖r‖₂, µN), `tolerance` (the target rtol‖f_ext‖ + atol),
     `tangents` (tangents assembled and factorised: `iterations` minus the chord steps, plus retried steps);
-    `solver` (static): the sparse direct solver that ran (`"pardiso"` or `"superlu"`)."""
+    `solver` (static): the direct solver that ran (`"pardiso"`, `"superlu"` or `"dense"`)."""
 
     converged: jax.Array
     iterations: jax.Array
