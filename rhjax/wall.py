@@ -287,14 +287,16 @@ class WallModel(eqx.Module):
 # and the tests ask for the same few models again and again.
 @cached(maxsize=8)
 def wall_model(size: float = 20.0, radius: float = 2.5, h: float = 1.0, grading: float = 4.0,
-               ratio_of: str = "turgor", atmospheric_offset: bool = True) -> WallModel:
-    """Cached `WallModel` on `patch_mesh(size, radius, h, grading)`."""
+               ratio_of: str = "turgor", atmospheric_offset: bool = True, solver: str = "auto") -> WallModel:
+    """Cached `WallModel` on `patch_mesh(size, radius, h, grading)`; `solver`: the Newton's direct solver
+    (`NewtonOptions.solver`: `"dense"` for a small wall whose programs the persistent cache should keep)."""
     from .mesh.wall import patch_mesh  # noqa: PLC0415
 
     check_call("wall_model")  # float64 on
+    options = NewtonOptions(solver=solver)  # checks the name before the mesh is built
 
     return WallModel(patch_mesh(size=size, radius=radius, h=h, grading=grading), ratio_of=ratio_of,
-                     atmospheric_offset=atmospheric_offset)
+                     atmospheric_offset=atmospheric_offset, options=options)
 
 
 # ------------------------------------------------------------------------- host helpers (compiled)

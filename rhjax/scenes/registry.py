@@ -127,6 +127,11 @@ SHELL_SETTINGS: dict[str, ParamSpec] = {
                           choices=("turgor", "load")),
     "atm_offset": ParamSpec(True, "", "applied load = turgor - 1 atm (paper §2.3)"),
     "newton_rtol": ParamSpec(1e-9, "1", "Newton tolerance on the residual relative to the load", lo=1e-14, hi=1e-2),
+    # `rhjax.linalg.sparse.SOLVERS` plus "auto", spelled out so that the registry does not import it
+    "wall_solver": ParamSpec("auto", "", "direct solver of the shell Newton: auto (PARDISO, else SuperLU: host, "
+                             "sparse), pardiso, superlu, or dense (an LU in the compiled program: small walls, a "
+                             "GPU; its programs are kept by the persistent compile cache)",
+                             choices=("auto", "pardiso", "superlu", "dense")),
     "sweep_points": ParamSpec(7, "1", "pressure ratios in the fig4d sweep", lo=2, hi=200),
     "sweep_max": ParamSpec(2.5, "1", "largest pressure ratio of the fig4d sweep (past the paper's 2, to show "
                                      "where a softened patch turns radial)", lo=1.0, hi=20.0),

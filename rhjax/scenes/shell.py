@@ -95,7 +95,7 @@ def _scenes():
 def _options(p):
     from ..shell import NewtonOptions
 
-    return NewtonOptions(rtol=p["newton_rtol"])
+    return NewtonOptions(rtol=p["newton_rtol"], solver=p["wall_solver"])
 
 
 def _solve(mesh, material, load, p, x0=None):
