@@ -75,3 +75,14 @@ def test_gradients_scans_quick(tmp_path):
     assert _num(g["forward_s"]) and _num(g["value_and_grad_s"]) and _num(g["gradient_over_forward"])
     assert g["same_value"] < 1e-12
     assert all(_num(r["points_per_s"]) for r in d["scan_batch"])
+
+
+@pytest.mark.slow  # four fresh processes that compile the wall's programs: ~3-5 min
+def test_first_result_quick(tmp_path):
+    d = _run("first_result.py", tmp_path, 1800)
+    rows = {(r["solver"], r["cache"]): r for r in d["rows"]}
+    assert set(rows) == {(s, c) for s in ("auto", "dense") for c in ("cold", "warm")}
+    assert all(_num(r[k]) for r in rows.values() for k in ("first_alignment_s", "first_gradient_s", "warm_alignment_s"))
+    assert rows["dense", "warm"]["solver_ran"] == "dense" and rows["auto", "warm"]["solver_ran"] in ("pardiso", "superlu")
+    r = d["ratios"]["h=4"]
+    assert r["alignment_difference"] < 1e-12 and r["gradient_relative_difference"] < 1e-8

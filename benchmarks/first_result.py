@@ -1,0 +1,95 @@
+"""Time to the first wall number in a fresh process (issue 12): the host sparse solver against the in-program
+dense LU (`solver="dense"`), with JAX's persistent compile cache cold and warm.
+
+What a notebook user or a new `rhjax` command waits for: build the model, the first `alignment_value` (its
+Newton program compiled, or loaded from the persistent cache), the first `alignment_and_grad`, then one more
+of each (warm, new parameter values: no compile). JAX never writes a program that holds a host callback to
+its persistent cache, so with the sparse solver (PARDISO or SuperLU through `rhjax.linalg.sparse`'s one
+callback) every process compiles the wall's programs again; with `solver="dense"` they hold no callback and a
+second process loads them. Each row is its own subprocess; "cold" starts from an empty cache folder, "warm"
+is the next process on the same folder. The `auto` rows are the previous main's path (the code is unchanged
+for it), so they are the same-run baseline.
+
+    python benchmarks/first_result.py [--quick] [--h 4,2.5] [--out DIR]
+
+`--quick`: h = 4 only. Writes `results/first_result[_quick].json`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+import _common  # noqa: F401  (x64, thread settings)
+from _common import Results, log, parse_args
+
+_WORKER = r"""
+import json, sys, time
+t0 = time.perf_counter()
+import rhjax
+from rhjax.wall import WallModel
+from rhjax.mesh.wall import patch_mesh
+from rhjax.shell.newton import NewtonOptions
+h, solver = float(sys.argv[1]), sys.argv[2]
+out = {}
+tic = time.perf_counter(); m = WallModel(patch_mesh(h=h), options=NewtonOptions(solver=solver))
+out["import_s"], out["model_s"] = tic - t0, time.perf_counter() - tic
+def timed(key, f):
+    tic = time.perf_counter(); r = f(); out[key] = time.perf_counter() - tic; return r
+a = timed("first_alignment_s", lambda: m.alignment_value(m.params(E_ratio=0.7, P_ratio=2.0)))[0]
+g = timed("first_gradient_s", lambda: m.alignment_and_grad(m.params(E_ratio=0.7, P_ratio=2.0)))
+timed("warm_alignment_s", lambda: m.alignment_value(m.params(E_ratio=0.75, P_ratio=1.8)))
+timed("warm_gradient_s", lambda: m.alignment_and_grad(m.params(E_ratio=0.75, P_ratio=1.8)))
+out.update(total_s=time.perf_counter() - t0, alignment=a, dE=float(g[1].E_ratio), n_free=int(m.system.n_free),
+           solver_ran=g[3].solver)
+print("RESULT " + json.dumps(out), flush=True)
+"""
+
+
+def run_worker(h, solver, cache):
+    env = dict(os.environ, XDG_CACHE_HOME=cache)
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env.pop("RHJAX_NO_CACHE", None)
+    p = subprocess.run([sys.executable, "-c", _WORKER, str(h), solver], env=env, capture_output=True, text=True)
+    line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+    if not line:
+        raise SystemExit(f"worker h={h} solver={solver} failed:\n{p.stderr[-3000:]}")
+    return json.loads(line[0][7:])
+
+
+def main():
+    def extra(ap):
+        ap.add_argument("--h", default=None, help="comma-separated mesh sizes (default 4,2.5; --quick: 4)")
+
+    args = parse_args(__doc__.splitlines()[0], extra)
+    R = Results("first_result", quick=args.quick, out=args.out)
+    sizes = [float(v) for v in (args.h or ("4" if args.quick else "4,2.5")).split(",")]
+    rows = []
+    for h in sizes:
+        for solver in ("auto", "dense"):
+            with tempfile.TemporaryDirectory() as cache:
+                for state in ("cold", "warm"):
+                    r = dict(h=h, solver=solver, cache=state, **run_worker(h, solver, cache))
+                    log({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()})
+                    rows.append(r)
+    R["rows"] = rows
+    by = {(r["h"], r["solver"], r["cache"]): r for r in rows}
+    R["ratios"] = {
+        f"h={h:g}": dict(
+            # the first alignment + first gradient in a fresh process with a warm cache: sparse / dense
+            first_numbers_warm_cache=(by[h, "auto", "warm"]["first_alignment_s"] + by[h, "auto", "warm"]["first_gradient_s"])
+            / (by[h, "dense", "warm"]["first_alignment_s"] + by[h, "dense", "warm"]["first_gradient_s"]),
+            warm_alignment_dense_over_sparse=by[h, "dense", "warm"]["warm_alignment_s"] / by[h, "auto", "warm"]["warm_alignment_s"],
+            warm_gradient_dense_over_sparse=by[h, "dense", "warm"]["warm_gradient_s"] / by[h, "auto", "warm"]["warm_gradient_s"],
+            alignment_difference=abs(by[h, "dense", "warm"]["alignment"] - by[h, "auto", "warm"]["alignment"]),
+            gradient_relative_difference=abs(by[h, "dense", "warm"]["dE"] / by[h, "auto", "warm"]["dE"] - 1.0))
+        for h in sizes}
+    log(R["ratios"])
+    R.write()
+
+
+if __name__ == "__main__":
+    main()
