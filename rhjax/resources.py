@@ -79,6 +79,11 @@ ROP_BANDWIDTH = 1.8
 ROP_BAND_COPIES = 4
 ROP_AUXIN_MATRICES = {"direct": 4, "time": 6, "constant": 0}
 SHELL_SECONDS_PER_DOF_STEP = 3.0e-5
+# solver="dense": the matrix, its LU and a scatter buffer; one LU per Newton step, chord steps included (no pool);
+# 834 dofs, 8 steps: 0.58-0.66 s a solve on the 2-core box (benchmarks/results/first_result_quick.json) ≈ 5 GFLOP/s
+DENSE_COPIES = 3
+DENSE_FACTORISATIONS = 8
+DENSE_FLOPS = 5.0e9
 SHELL_NEWTON_STEPS = 6
 COMPILE_SECONDS = 20.0
 WARN_SECONDS = 180.0
@@ -146,14 +151,21 @@ def rop_rodas4_storage(n: int) -> float:
     return 8.0 * ROP_BAND_COPIES * 3 * (2 * n) * beta
 
 
-def shell_cost(dofs: int, solves: int = 1, batch: int = 1) -> Cost:
-    """Cost of `solves` wall solves of `dofs` free dofs, `batch` of them held in memory at once (a scan batch)."""
+def shell_cost(dofs: int, solves: int = 1, batch: int = 1, solver: str = "auto") -> Cost:
+    """Cost of `solves` wall solves of `dofs` free dofs, `batch` of them held in memory at once (a scan batch).
+    `solver="dense"` (the in-program LU) adds `DENSE_COPIES` `n × n` float64 arrays per member and
+    `DENSE_FACTORISATIONS` LUs of `2n³/3` flops at `DENSE_FLOPS` per solve."""
     nnz = CSR_NNZ_PER_ROW * dofs
     triangles = 2 * dofs / 3
     memory = BASE_MEMORY + batch * (12.0 * nnz * (1 + LU_FILL) + ELEMENT_COPIES * 8.0 * 36**2 * triangles)
     seconds = COMPILE_SECONDS + solves * SHELL_NEWTON_STEPS * dofs * SHELL_SECONDS_PER_DOF_STEP
+    dense = ""
+    if solver == "dense":
+        memory += batch * DENSE_COPIES * 8.0 * dofs**2
+        seconds += solves * DENSE_FACTORISATIONS * (2.0 / 3.0) * dofs**3 / DENSE_FLOPS
+        dense = ", dense LU"
     at_once = f", {batch} at once" if batch > 1 else ""
-    return Cost(memory, seconds, f"{dofs:,} free wall dofs, {nnz:.3g} tangent entries, {solves} solve(s){at_once}")
+    return Cost(memory, seconds, f"{dofs:,} free wall dofs, {nnz:.3g} tangent entries, {solves} solve(s){at_once}{dense}")
 
 
 def scene_cost(scene, p) -> Cost:
@@ -164,9 +176,11 @@ def scene_cost(scene, p) -> Cost:
     if scene.kind == "shell":
         solves = 1 + (1 if scene.effects - {"shell"} else 0) + (int(p["sweep_points"]) if "pressure_sweep" in
                                                                scene.effects else 0)
+        solver = str(p.get("wall_solver", "auto"))
         if p["geometry"] == "rect":
-            return shell_cost(wall_dofs(h=p["h"], grading=p["grading"], length=p["length"], width=p["width"]), solves)
-        return shell_cost(wall_dofs(p["size"], p["h"], p["grading"]), solves)
+            return shell_cost(wall_dofs(h=p["h"], grading=p["grading"], length=p["length"], width=p["width"]), solves,
+                              solver=solver)
+        return shell_cost(wall_dofs(p["size"], p["h"], p["grading"]), solves, solver=solver)
     return rop_cost(int(p["n_compartments"]), solver=str(p.get("solver", "rk4"))) + shell_cost(wall_dofs(h=p["h"], grading=p["grading"], length=80.0,
                                                                      width=20.0), 2)
 

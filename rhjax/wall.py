@@ -52,7 +52,8 @@ from .errors import ConvergenceError, ParameterError, cached, check_call, check_
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.energy import GeometryStencil, geometry_stencil, reference_geometry
 from .shell.loads import ATM, patch_fields, patch_loads
-from .shell.newton import EquilibriumInfo, NewtonOptions, continuation, equilibrium, membrane_guess
+from .shell.newton import (EquilibriumInfo, NewtonOptions, check_solver_size, continuation, equilibrium,
+                           membrane_guess)
 from .shell.stress import tangent_stress
 from .spec import check_params, param, specs
 
@@ -161,6 +162,7 @@ class WallModel(eqx.Module):
         self.annulus = tuple(float(a) for a in annulus)
         annulus_mask(mesh, self.annulus)  # validates the annulus (non-empty on this mesh)
         self.system = shell_system(mesh)
+        check_solver_size(options, self.system.n_free)
         self.R0 = float(mesh.patch_radius)
         center = np.asarray(mesh.patch_center, float)
         self.chi = jnp.asarray((np.asarray(mesh.region) == 1).astype(float))

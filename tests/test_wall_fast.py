@@ -265,3 +265,19 @@ def test_a_dense_solver_wall_equals_the_sparse_one_and_loads_from_the_persistent
         second, hits = probe(solver)
         assert first == second == pytest.approx(a_s, abs=1e-12)
         assert ("jit__alignment_program" in hits) == cached, (solver, hits)
+
+
+def test_dense_solver_size_is_checked_before_tracing_and_costed():
+    from rhjax.errors import ParameterError
+    from rhjax.linalg.sparse import DENSE_MAX_N
+    from rhjax.resources import shell_cost
+    from rhjax.shell.newton import NewtonOptions, check_solver_size
+
+    check_solver_size(NewtonOptions(solver="dense"), DENSE_MAX_N)
+    check_solver_size(NewtonOptions(), 10 * DENSE_MAX_N)  # the sparse solvers take any size
+    with pytest.raises(ParameterError, match=r"parameter 'solver' = 'dense' takes walls of at most 12000 free dofs"):
+        check_solver_size(NewtonOptions(solver="dense"), DENSE_MAX_N + 1)
+    with pytest.raises(ParameterError, match="cholmod"):
+        NewtonOptions(solver="cholmod")
+    sparse, dense = shell_cost(7281), shell_cost(7281, solver="dense")
+    assert dense.memory > sparse.memory + 1e9 and dense.seconds > 10 * sparse.seconds and "dense LU" in dense.basis

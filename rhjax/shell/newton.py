@@ -53,13 +53,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ConvergenceError, ParameterError, check_call, check_int, check_real
-from ..linalg.sparse import resolve_solver, solve
+from ..linalg.sparse import DENSE_MAX_N, resolve_solver, solve
 from .assembly import ShellParams, ShellSystem, energy, external_force_norm, positions, residual, residual_and_tangent
 from .assembly import shell_params, shell_system
 from .energy import ShellMaterial, validate_material
 from .loads import PressureLoad
 
-__all__ = ["EquilibriumInfo", "NewtonOptions", "ShellSolution", "continuation", "equilibrium",
+__all__ = ["EquilibriumInfo", "NewtonOptions", "ShellSolution", "check_solver_size", "continuation", "equilibrium",
            "implicit_equilibrium", "membrane_guess", "newton", "solve_shell"]
 
 
@@ -117,6 +117,13 @@ class NewtonOptions:
             resolve_solver(self.solver)
         except ValueError as err:
             raise ParameterError(str(err)) from None
+
+
+def check_solver_size(options: NewtonOptions, n_free: int) -> None:
+    """Host, before tracing: `solver="dense"` holds an `n × n` matrix; refuse one beyond `DENSE_MAX_N` unknowns."""
+    if options.solver == "dense" and n_free > DENSE_MAX_N:
+        raise ParameterError(f"parameter 'solver' = 'dense' takes walls of at most {DENSE_MAX_N} free dofs (an n² "
+                             f"matrix and an n³ factorisation), this one has {n_free}: use 'auto' or a coarser mesh")
 
 
 class EquilibriumInfo(eqx.Module):
@@ -396,6 +403,7 @@ def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: N
     if jnp.ndim(load.p) == 1 and not load.follower:
         raise ParameterError("a per-element pressure needs the follower path (PressureLoad.follower=True)")
     system = shell_system(mesh)
+    check_solver_size(options, system.n_free)
     # Per-element E and p on both load paths: every wall scene on this mesh runs one compiled program.
     params = shell_params(material, load).as_fields(T)
     if x0 is not None:
