@@ -36,8 +36,10 @@ cuts the map's RMS error by a fifth and keeps the patch centre within half an SE
 `z = (c, log P_ratio)` (`orientation_fit.ModulusMapAndPressure`, whose column ∂r/∂log P comes from the same
 implicit adjoint as ∂r/∂c) and `P` gains an unpenalised row and column: the pressure is set by the data
 alone, from `--pressure-start` (1.5). Reported: P ratio ± SE and its correlation with the centre bump's
-coefficient and with the map at the patch centre (a softer patch and a larger pressure both turn the
-stress towards the patch: the trade-off shows up there).
+coefficient and with the map at the patch centre (a softer patch and a larger pressure turn the
+orientations alike: the trade-off shows up there, ρ ≈ −0.8 … −0.9). Measured (fits/README.md): along that
+trade-off the priors place the fit (P ≈ 1.4 for a truth of 2.0, the patch's softening shrunk away), so with
+the pressure fitted P ± SE describes the penalised estimator, not the true pressure.
 
 **Error bars.** The sandwich of `orientation_fit.error_bars` with `H = JᵀJ + P`: the spread of this
 (penalised, hence smoothed and slightly shrunk) estimator over jitter; pointwise `se(x) = √(φ(x)ᵀ C φ(x))`.
