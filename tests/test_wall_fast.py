@@ -74,29 +74,37 @@ def test_new_radius_and_parameter_values_compile_nothing(model):
     assert compiles == [], compiles
 
 
+def _shell_tangents(seed):
+    """A follower-path shell tangent at a random state on the h = 4 patch wall, a second one 1e-7 away, the
+    first as scipy CSR, and three right-hand sides."""
+    import equinox as eqx
+
+    from rhjax.linalg.sparse import to_scipy
+    from rhjax.mesh.wall import patch_mesh
+    from rhjax.shell import ShellMaterial, pressure_load, shell_params, shell_system
+    from rhjax.shell.assembly import residual_and_tangent
+
+    mesh = patch_mesh(h=4.0)
+    system = shell_system(mesh)
+    params = shell_params(ShellMaterial.with_patch(mesh, 100.0, 70.0), pressure_load(mesh, 0.2, patch_ratio=2.0))
+    rng = np.random.default_rng(seed)
+    u = 0.05 * rng.standard_normal(system.n_free)
+    tangent = eqx.filter_jit(residual_and_tangent)
+    data, data2 = (tangent(system, jnp.asarray(v), params)[1] for v in (u, u * (1 + 1e-7)))
+    return system, data, data2, to_scipy(data, system.pattern), rng.standard_normal((3, system.n_free))
+
+
 @pytest.mark.parametrize("solver", ["superlu", "pardiso"])
 def test_solvers_transpose_batch_and_refinement(solver):
     """Both direct solvers solve A x = b and Aᵀ x = b on a shell tangent; a batch factorises each distinct
     matrix once (in threads); a solve `near` a kept factorisation refines on it and factorises nothing."""
     import jax
-    import equinox as eqx
 
-    from rhjax.linalg.sparse import POOL, pardiso_available, solve, to_scipy
-    from rhjax.mesh.wall import patch_mesh
-    from rhjax.shell import pressure_load, shell_params, shell_system, ShellMaterial
-    from rhjax.shell.assembly import residual_and_tangent
+    from rhjax.linalg.sparse import POOL, pardiso_available, solve
 
     if solver == "pardiso" and not pardiso_available():
         pytest.skip("pypardiso not installed")
-    mesh = patch_mesh(h=4.0)
-    system = shell_system(mesh)
-    params = shell_params(ShellMaterial.with_patch(mesh, 100.0, 70.0), pressure_load(mesh, 0.2, patch_ratio=2.0))
-    rng = np.random.default_rng(0)
-    u = 0.05 * rng.standard_normal(system.n_free)
-    _, data = eqx.filter_jit(residual_and_tangent)(system, jnp.asarray(u), params)
-    _, data2 = eqx.filter_jit(residual_and_tangent)(system, jnp.asarray(u * (1 + 1e-7)), params)
-    K = to_scipy(data, system.pattern)
-    b = rng.standard_normal((3, system.n_free))
+    system, data, data2, K, b = _shell_tangents(seed=0)
     POOL.clear()
     f0 = POOL.counts["factorizations"]
     x = jax.jit(lambda d, b: solve(system.pattern, d, b, solver=solver))(data, b)  # 3 rhs, one matrix
@@ -182,22 +190,11 @@ def test_dense_solver_solves_in_the_program_without_a_callback():
     """`solver="dense"` (the in-program LU: accelerators, the persistent cache) solves A x = b and Aᵀ x = b on
     a shell tangent, factorises a shared matrix once for a block of right-hand sides, batches under vmap,
     zeroes the systems `where` switches off, and its program holds no host callback."""
-    import equinox as eqx
     import jax
 
-    from rhjax.linalg.sparse import solve, to_scipy
-    from rhjax.mesh.wall import patch_mesh
-    from rhjax.shell import ShellMaterial, pressure_load, shell_params, shell_system
-    from rhjax.shell.assembly import residual_and_tangent
+    from rhjax.linalg.sparse import solve
 
-    mesh = patch_mesh(h=4.0)
-    system = shell_system(mesh)
-    params = shell_params(ShellMaterial.with_patch(mesh, 100.0, 70.0), pressure_load(mesh, 0.2, patch_ratio=2.0))
-    rng = np.random.default_rng(1)
-    u = 0.05 * rng.standard_normal(system.n_free)
-    _, data = eqx.filter_jit(residual_and_tangent)(system, jnp.asarray(u), params)
-    K = to_scipy(data, system.pattern)
-    b = rng.standard_normal((3, system.n_free))
+    system, data, _, K, b = _shell_tangents(seed=1)
     tol = 1e-9 * np.abs(b).max()
     dense = jax.jit(lambda d, b, t: solve(system.pattern, d, b, solver="dense", transpose=t), static_argnums=2)
     np.testing.assert_allclose(K @ np.asarray(dense(data, b, False)).T, b.T, atol=tol)
