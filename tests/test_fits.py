@@ -51,3 +51,33 @@ def test_modulus_map_quick(tmp_path):
 
     with h5py.File(tmp_path / "modulus_map.h5") as f:
         assert f.attrs["kind"] == "fit_modulus_map" and f["log_modulus"].shape == f["log_modulus_truth"].shape
+        assert f.attrs["smooth"] == r["smooth"] > 0 and not f.attrs["fit_pressure"]  # the default β, described
+        assert f["prior_precision"].shape == f["roughness"].shape == (29, 29)
+
+
+@pytest.mark.slow
+def test_modulus_map_quick_fit_pressure(tmp_path):
+    """`--fit-pressure`: the fitted P ratio ± SE and its correlation with the map at the centre reach the RESULT
+    line and the HDF5 attrs (the trade-off: strongly negative, fits/README.md)."""
+    r = _run("modulus_map", tmp_path, "--fit-pressure")
+    assert r["fit_pressure"] and 1.0 < r["P_ratio_fit"] < 2.5 and r["P_ratio_se"] > 0
+    assert r["corr_log_P_centre_map"] < -0.7
+    import h5py
+
+    with h5py.File(tmp_path / "modulus_map.h5") as f:
+        assert f.attrs["fit_pressure"] and f.attrs["P_ratio_fit"] == r["P_ratio_fit"]
+        assert f.attrs["P_ratio_se"] == r["P_ratio_se"] and "P_ratio fitted" in f.attrs["truth_columns"]
+        assert f["prior_precision"].shape == (30, 30) and not f["prior_precision"][29].any()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("option", [("--smooth", "-0.1"), ("--scan-smooth", "0.1", "-1"), ("--prior", "-1")])
+def test_modulus_map_refuses_a_negative_prior_before_building_anything(tmp_path, option):
+    """A negative β (also one in the scan list) or α stops the script with a ParameterError naming it, before
+    the wall is built."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, str(ROOT / "fits" / "modulus_map.py"), "--quick", "--out", str(tmp_path),
+                        *option], capture_output=True, text=True, env=env, timeout=300)
+    name = option[0].lstrip("-").replace("scan-", "")
+    assert p.returncode != 0 and "ParameterError" in p.stderr and f"'{name}'" in p.stderr, p.stderr[-2000:]
+    assert "mesh h=" not in p.stdout  # refused before the wall was built
