@@ -27,8 +27,8 @@ matrix, hence positive semi-definite, and dimensionless (a 2-D Dirichlet energy 
 length unit), so β is in units of misfit per unit of ∫|∇ log E|²: an isolated bump of amplitude a costs
 β π a². Per unit Σc² on the 29-bump grid, equal coefficients cost 2.93 β and a checkerboard of ±1 only
 0.63 β (computed from G): overlapping bumps of alternating sign nearly cancel, so that map is nearly flat,
-where a grid Laplacian would penalise it most. The integral runs over the plane; the outer bumps reach past the wall (±4R), where their
-slopes are then penalised too (slopes that the pixels within 3R barely see). β = 0 is the ridge alone
+where a grid Laplacian would penalise it most. The integral runs over the plane; the outer bumps reach past
+the wall (±4R), where their slopes are then penalised too (slopes that the pixels within 3R barely see). β = 0 is the ridge alone
 (exactly the numbers of the ridge fit); the script's default β = 0.03 (`SMOOTH`, measured: fits/README.md)
 cuts the map's RMS error by a fifth and keeps the patch centre within half an SE of the truth on average;
 `fit_map`'s own default is β = 0 (it needs the roughness matrix otherwise).
