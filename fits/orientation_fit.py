@@ -346,11 +346,11 @@ def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: i
     orientations determine), a matrix is used as it is (ridge plus roughness, an unpenalised pressure:
     `fits/modulus_map.py`). The prior lives on the host only, so a new one compiles nothing. Accepted when
     the penalised Σr² with the weights of the current point decreases (λ / 3, new J), else λ × 4; a step
-    leaving `param`'s valid range (the radius morph) is rejected. Converged when the Gauss–Newton step is below `se_tol` × its own
-    standard errors (at the jitter `jitter_deg`): the re-weighting makes the iteration linear (rate ~0.45
-    measured), so the last digits cost many Jacobians and move the fit by a negligible fraction of its error
-    bar. Only present pixels (`mask` > 0) are used. `param`: what z is (`PatchFit`, `ModulusMap`,
-    `ModulusMapAndPressure`).
+    leaving `param`'s valid range (the radius morph) is rejected. Converged when the Gauss–Newton step is
+    below `se_tol` × its own standard errors (at the jitter `jitter_deg`): the re-weighting makes the
+    iteration linear (rate ~0.45 measured), so the last digits cost many Jacobians and move the fit by a
+    negligible fraction of its error bar. Only present pixels (`mask` > 0) are used. `param`: what z is
+    (`PatchFit`, `ModulusMap`, `ModulusMapAndPressure`).
 
     Returns a dict with `z`, `misfit` (Σ w (1 − cos 2Δ), without the prior), `iterations` (trial points),
     `jacobian_evals`, `history` (z, misfit per accepted step) and `r`, `J`, `w` (all pixels, zero rows where
