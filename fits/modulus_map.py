@@ -28,15 +28,15 @@ length unit), so β is in units of misfit per unit of ∫|∇ log E|²: an isola
 β π a². Per unit Σc² on the 29-bump grid, equal coefficients cost 2.93 β and a checkerboard of ±1 only
 0.63 β (computed from G): overlapping bumps of alternating sign nearly cancel, so that map is nearly flat,
 where a grid Laplacian would penalise it most. The integral runs over the plane; the outer bumps reach past
-the wall (±4R), where their slopes are then penalised too (slopes that the pixels within 3R barely see). β = 0 is the ridge alone
-(exactly the numbers of the ridge fit); the script's default β = 0.03 (`SMOOTH`, measured: fits/README.md)
-cuts the map's RMS error by a fifth and keeps the patch centre within half an SE of the truth on average;
-`fit_map`'s own default is β = 0 (it needs the roughness matrix otherwise).
+the wall (±4R), where their slopes are then penalised too (slopes that the pixels within 3R barely see).
+β = 0 is the ridge alone (exactly the numbers of the ridge fit); the script's default β = 0.03 (`SMOOTH`,
+measured: fits/README.md) cuts the map's RMS error by a fifth and keeps the patch centre within half an SE of
+the truth on average; `fit_map`'s own default is β = 0 (it needs the roughness matrix otherwise).
 
 **Map and pressure together (`--fit-pressure`).** Otherwise the patch's pressure ratio is known; with it,
 `z = (c, log P_ratio)` (`orientation_fit.ModulusMapAndPressure`, whose column ∂r/∂log P comes from the same
-implicit adjoint as ∂r/∂c) and `P` gains an unpenalised row and column: the pressure is set by the data
-alone, from `--pressure-start` (1.5). Reported: P ratio ± SE and its correlation with the centre bump's
+implicit adjoint as ∂r/∂c) and `P` gains a zero row and column: no prior on the pressure, started at
+`--pressure-start` (1.5). Reported: P ratio ± SE and its correlation with the centre bump's
 coefficient and with the map at the patch centre (a softer patch and a larger pressure turn the
 orientations alike: the trade-off shows up there, ρ ≈ −0.8 … −0.9). Measured (fits/README.md): along that
 trade-off the priors place the fit (P ≈ 1.4 for a truth of 2.0, the patch's softening shrunk away), so with
