@@ -73,7 +73,7 @@ def _roughness(model):
     return mm.roughness_matrix(centres, 0.75 * model.R0)
 
 
-@pytest.mark.slow  # ~20 s: two map fits on the fixture's compiled programs
+@pytest.mark.slow  # ~10 s: two map fits on the fixture's compiled programs
 def test_smoothness_prior_compiles_nothing_and_smooths_the_map(fitted):
     """β = 0 with the roughness matrix given is the ridge fit (to 1e-9; the last bits of a second fit in one
     process may differ from the first's — across processes the RESULT line is bit-identical, fits/README.md);
@@ -104,7 +104,7 @@ def pressure_fitted(fitted):
     return fit, mm.summarise(model, fit, log_true, c_star, Phi, model.R0)
 
 
-@pytest.mark.slow  # ~2 min: the map-and-pressure parameterisation compiles its own programs
+@pytest.mark.slow  # ~45 s: the map-and-pressure parameterisation compiles its own programs
 def test_map_and_pressure_fit_recovers_the_pressure(fitted, pressure_fitted):
     """Fitting log P_ratio with the map (from 1.5, unpenalised) lands within 2 SE of its own aim, the same fit
     to the jitter-free field, and reports the softening/pressure trade-off: log P strongly anti-correlated with
@@ -149,7 +149,7 @@ def test_pressure_jacobian_column_equals_finite_differences(fitted, pressure_fit
         assert np.linalg.norm(fd - J[:, k]) <= 1e-5 * np.linalg.norm(J[:, k]), (k, np.linalg.norm(fd - J[:, k]))
 
 
-@pytest.mark.slow  # ~2 min each: 10 map fits and a noise-free one
+@pytest.mark.slow  # ~1 min each: 10 map fits and a noise-free one
 @pytest.mark.parametrize("smooth", [0.0, BETA], ids=["ridge", "smooth"])
 def test_map_error_bars_match_the_replicate_spread(fitted, smooth):
     """Over 10 noise replicates (seeds 1–10) the map's reported pointwise SE is within a factor 1.5 of the
