@@ -76,6 +76,10 @@ __all__ = ["bump_basis", "fit_map", "precision", "projected_truth", "roughness_m
 # 0.3): the RMS error of the map falls to β = 0.1, but beyond 0.03 the patch centre's mean shrinks towards the
 # wall by more than half its SE (β = 0.1: 1.6 SE from the truth), a bias the error bar does not show.
 SMOOTH = 0.03
+# With the pressure fitted too the default is the ridge alone: the smoothness prior narrows the error bars of
+# log P without removing the bias the priors put along the softening/pressure trade-off, so the true P ratio lay
+# within 2 SE in 1 of 10 replicates at β = 0.03 against 8 of 10 at β = 0 (fits/README.md).
+SMOOTH_WITH_PRESSURE = 0.0
 
 
 def bump_basis(model: WallModel, spacing: float, window: float = 3.0, width: float = 0.75):
@@ -278,8 +282,9 @@ def main():
     p = of.study_parser(__doc__)
     p.add_argument("--spacing", type=float, default=None, help="bump spacing in µm (default R0)")
     p.add_argument("--prior", type=float, default=0.1, help="ridge α on the bump coefficients")
-    p.add_argument("--smooth", type=float, default=SMOOTH,
-                   help=f"smoothness β on ∫|∇ log E|² of the map (default {SMOOTH:g}; 0: the ridge alone)")
+    p.add_argument("--smooth", type=float, default=None,
+                   help=f"smoothness β on ∫|∇ log E|² of the map (default {SMOOTH:g}, with --fit-pressure "
+                        f"{SMOOTH_WITH_PRESSURE:g}; 0: the ridge alone)")
     p.add_argument("--fit-pressure", action="store_true",
                    help="fit the patch's pressure ratio with the map (unpenalised; otherwise it is known)")
     p.add_argument("--pressure-start", type=float, default=1.5, help="start of the fitted pressure ratio")
@@ -291,6 +296,8 @@ def main():
                    help="after the study, the same replicates again at each of these β (the table of fits/README.md; "
                         "one process, so the programs are compiled once)")
     args = p.parse_args()
+    if args.smooth is None:
+        args.smooth = SMOOTH_WITH_PRESSURE if args.fit_pressure else SMOOTH
     # bad options fail here, before a mesh is built or anything traced
     check_real("prior", args.prior, 0.0)
     for beta in (args.smooth, *args.scan_smooth):
