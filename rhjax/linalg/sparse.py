@@ -471,7 +471,7 @@ def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric=Fa
     - `solver`: `"auto"` (PARDISO where importable, else SuperLU), `"pardiso"` or `"superlu"` — the host
       sparse solvers, through the one callback — or `"dense"`: the matrix scattered into a dense `(n, n)` array
       and LU-factorised *in the program* (static; `resolve_solver`). The dense solve costs `n³` per matrix and
-      is meant for small systems (≲ 2,000 unknowns on a CPU, more on an accelerator): its program holds no
+      is meant for small systems (≲ 1,000 unknowns on a CPU, more on an accelerator): its program holds no
       host callback, so it runs wherever JAX runs (a GPU), and JAX's persistent cache keeps it (it never
       keeps a program with a callback). It factorises every matrix it is given (no pool; `where` only zeroes
       the result) and takes `n ≤ DENSE_MAX_N`.
