@@ -44,7 +44,8 @@ run uniform --set h=H --no-figure`: 942 MB at h = 2, 2343 dofs; 1345 MB at h = 1
 limit) and a run reaches its steady state at about `ROP_T_EQUILIBRIUM` s of simulated time (fig2a: 1675 s, §1b); the
 dense stability check `ROP_EIG_SECONDS` at 286 compartments, scaling as `N³`. Rodas4 (the scenes' default): 0.1–0.2
 s at 286 compartments, t ∝ N^1.3 up to 4000 (§1c scaling: banded LU below 1,500 compartments, the host sparse LU
-from there), plus `ROP_COMPILE_SECONDS`. Wall: `SHELL_SECONDS_PER_DOF_STEP` per free dof and Newton step (0.98 s for
+from there), plus `ROP_COMPILE_SECONDS`. Both add the cell mesh (`rop_mesh_seconds`: 200 Lloyd sweeps, N^1.15,
+3.2 s at 286 compartments and 46 s at 3000 — at large N more than the solve; once per mesh in `scenes_cost`). Wall: `SHELL_SECONDS_PER_DOF_STEP` per free dof and Newton step (0.98 s for
 5 steps at 7281 dofs, §2b, rounded up), `SHELL_NEWTON_STEPS` steps a solve, plus the compile (`COMPILE_SECONDS`:
 forward 6 s, gradient 16 s at h = 1, §2b). Warned above `WARN_SECONDS`.
 
@@ -76,6 +77,10 @@ ROP_RODAS4_SECONDS = 0.2
 ROP_RODAS4_EXPONENT = 1.3
 ROP_COMPILE_SECONDS = 5.0
 ROP_BANDWIDTH = 1.8
+# Building the cell mesh (`cell_mesh`: 200 Lloyd sweeps of a centroidal Voronoi tessellation), measured on the
+# 2-core box (2026-12-18, idle): 3.2 / 12.7 / 29.5 / 45.9 s at 286 / 1000 / 2000 / 3000 compartments, N^1.13.
+ROP_MESH_SECONDS = 3.3
+ROP_MESH_EXPONENT = 1.15
 ROP_BAND_COPIES = 4
 ROP_AUXIN_MATRICES = {"direct": 4, "time": 6, "constant": 0}
 SHELL_SECONDS_PER_DOF_STEP = 3.0e-5
@@ -133,14 +138,22 @@ def rop_cost(n: int, dt: float = 0.0, t_max: float = 2e5, solver: str = "rk4", a
     `"constant"`: none); it counts only for Rodas4, whose own storage is sparse (module docstring)."""
     if solver == "rodas4":
         memory = BASE_MEMORY + rop_rodas4_storage(n) + 8.0 * ROP_AUXIN_MATRICES[auxin] * n**2
-        seconds = ROP_COMPILE_SECONDS + ROP_RODAS4_SECONDS * (n / ROP_REFERENCE_N) ** ROP_RODAS4_EXPONENT
+        seconds = (rop_mesh_seconds(n) + ROP_COMPILE_SECONDS
+                   + ROP_RODAS4_SECONDS * (n / ROP_REFERENCE_N) ** ROP_RODAS4_EXPONENT)
         dense = f", dense auxin ({auxin})" if ROP_AUXIN_MATRICES[auxin] else ""
         return Cost(memory, seconds, f"{n} compartments, Rodas4{dense}")
     memory = BASE_MEMORY + 8.0 * (3 * n**2 + 3 * (2 * n) ** 2)
     dt_auto = ROP_REFERENCE_DT * ROP_REFERENCE_N / n
     steps = min(t_max, ROP_T_EQUILIBRIUM) / (dt if dt > 0 else dt_auto)
-    seconds = steps * ROP_SECONDS_PER_STEP * max(1.0, n / ROP_REFERENCE_N) + ROP_EIG_SECONDS * (n / ROP_REFERENCE_N) ** 3
+    seconds = (rop_mesh_seconds(n) + steps * ROP_SECONDS_PER_STEP * max(1.0, n / ROP_REFERENCE_N)
+               + ROP_EIG_SECONDS * (n / ROP_REFERENCE_N) ** 3)
     return Cost(memory, seconds, f"{n} compartments, ~{steps:.3g} RK4 steps of dt = {dt if dt > 0 else dt_auto:.3g} s")
+
+
+def rop_mesh_seconds(n: int) -> float:
+    """Seconds to build the cell mesh of `n` compartments (`ROP_MESH_SECONDS (n/286)^ROP_MESH_EXPONENT`): at
+    4,000 compartments about a minute, more than the Rodas4 solve; built once per process and mesh."""
+    return ROP_MESH_SECONDS * (n / ROP_REFERENCE_N) ** ROP_MESH_EXPONENT
 
 
 def rop_rodas4_storage(n: int) -> float:
@@ -187,7 +200,8 @@ def scene_cost(scene, p) -> Cost:
 
 def scenes_cost(scenes_and_params) -> Cost:
     """Cost of running several scenes in one process (`rhjax reproduce`): the sum of `scene_cost`, except that
-    a wall mesh seen before is not compiled again (every wall scene on one mesh runs the same programs)."""
+    a wall mesh seen before is not compiled again (every wall scene on one mesh runs the same programs) and a
+    cell mesh seen before is not built again (`cell_mesh` is cached)."""
     total, seen = None, set()
     for scene, p in scenes_and_params:
         c = scene_cost(scene, p)
@@ -195,6 +209,11 @@ def scenes_cost(scenes_and_params) -> Cost:
             mesh = tuple(p.get(k) for k in ("geometry", "size", "h", "grading", "length", "width", "radius"))
             if mesh in seen:
                 c = dataclasses.replace(c, seconds=c.seconds - COMPILE_SECONDS)
+            seen.add(mesh)
+        elif scene.kind == "rop":
+            mesh = ("cell", p["n_compartments"], p["aspect"], p["mesh_seed"])
+            if mesh in seen:
+                c = dataclasses.replace(c, seconds=c.seconds - rop_mesh_seconds(int(p["n_compartments"])))
             seen.add(mesh)
         total = c if total is None else Cost(max(total.memory, c.memory), total.seconds + c.seconds, total.basis)
     return total

@@ -144,3 +144,17 @@ def test_progress_over_the_estimate_on_stderr_and_silent_when_disabled(capsys):
     with resources.progress(5.0, "fig3b", enabled=True, minimum=10.0):  # short runs: no bar
         pass
     assert capsys.readouterr().err == ""
+
+
+def test_the_cell_mesh_is_costed_once_per_mesh():
+    """Building a large cell mesh takes longer than its Rodas4 solve (46 s at 3,000 compartments, measured):
+    the estimate holds it, so a 20,000-compartment run is announced, and several scenes on one mesh pay it once."""
+    from rhjax.scenes.registry import get_scene
+
+    assert resources.rop_mesh_seconds(3000) >= 45.9  # measured 2026-12-18 (resources.ROP_MESH_SECONDS)
+    big = resources.rop_cost(20000, solver="rodas4", auxin="constant")
+    assert big.seconds > resources.WARN_SECONDS > resources.rop_cost(286, solver="rodas4").seconds
+    scenes = [(get_scene(n), get_scene(n).resolve()) for n in ("fig2b", "fig2c")]
+    both = resources.scenes_cost(scenes).seconds
+    alone = sum(resources.scene_cost(s, p).seconds for s, p in scenes)
+    assert both == pytest.approx(alone - resources.rop_mesh_seconds(286))
