@@ -63,9 +63,10 @@ def cluster_client(*, workers: int | None = None, scheduler: str | None = None, 
             raise ParameterError(f"parameter 'workers' must be a positive integer, got {workers!r}")
         share = core_shares(workers)
         # One task thread per worker process: the batch program is the unit of parallelism. Each worker gets
-        # its own share of the cores for XLA's and MKL's threads (`worker_environment`, `_PinCores`): left to
-        # themselves, N workers on C cores run N × C compute threads, and the oversubscribed cores lose to the
-        # contention what the extra processes gain (2 workers on 2 cores: 1.05× one process).
+        # its own share of the cores for XLA's and MKL's threads (`worker_environment`, `_PinCores`), so N
+        # workers on C cores run C compute threads, not XLA's N × C (distributed itself only sets MKL/OpenMP
+        # to one thread). Measured neutral with one core per worker (benchmarks/README.md §3b); the share is
+        # for workers that own several cores.
         with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                       dashboard_address=None, env=worker_environment(len(share[0]))) as cluster, \
                 distributed.Client(cluster) as client:

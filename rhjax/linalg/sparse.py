@@ -43,8 +43,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ..errors import ParameterError
+
 __all__ = ["DENSE_MAX_N", "POOL", "SOLVERS", "CSRPattern", "Factorization", "PardisoFactorization", "assemble_blocks",
-           "build_block_pattern", "build_pattern",
+           "build_block_pattern", "build_pattern", "check_dense_size",
            "factorize", "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
 
 
@@ -491,21 +493,27 @@ def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric=Fa
     return jax.pure_callback(fn, shape, *args, near, vmap_method="expand_dims")
 
 
+def check_dense_size(n: int, *, what: str = "systems", unit: str = "unknowns") -> None:
+    """`solver="dense"` holds an `n × n` matrix: refuse `n > DENSE_MAX_N` (`ParameterError`; callers check it on
+    the host before tracing, `_dense_solve` again while tracing)."""
+    if n > DENSE_MAX_N:
+        raise ParameterError(f"parameter 'solver' = 'dense' takes {what} of at most {DENSE_MAX_N} {unit} (an n² "
+                             f"matrix and an n³ factorisation), this one has {n}: use 'auto' or a coarser mesh")
+
+
 def _dense_solve(pattern: CSRPattern, data, b, transpose: bool, where):
     """`solve(solver="dense")`: LU with partial pivoting of the densified matrix, in the program. One
     factorisation per distinct matrix: an unbatched matrix under a batched right-hand side (the rows of a
     `jacrev`, an explicit `(k, n)` block) is factorised once."""
     n = pattern.n
-    if n > DENSE_MAX_N:
-        raise ValueError(f"solver 'dense' takes systems of at most {DENSE_MAX_N} unknowns (an n² matrix), got "
-                         f"{n}; use 'auto' (the host sparse solver)")
+    check_dense_size(n)
     rows, cols = jnp.asarray(pattern.rows), jnp.asarray(pattern.indices)
 
     def one(d, rhs):  # d (nnz,), rhs (k, n)
         A = jnp.zeros((n, n), d.dtype).at[rows, cols].set(d)
         return jsl.lu_solve(jsl.lu_factor(A), rhs.T, trans=1 if transpose else 0).T
 
-    lead = jnp.broadcast_shapes(data.shape[:-1], b.shape[:-1])
+    lead = jnp.broadcast_shapes(data.shape[:-1], b.shape[:-1], where.shape)  # as the host solve's
     if data.ndim == 1:
         x = one(data, b.reshape(-1, n)).reshape(b.shape)
     else:

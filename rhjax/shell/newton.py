@@ -53,7 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ConvergenceError, ParameterError, check_call, check_int, check_real
-from ..linalg.sparse import DENSE_MAX_N, resolve_solver, solve
+from ..linalg.sparse import check_dense_size, resolve_solver, solve
 from .assembly import ShellParams, ShellSystem, energy, external_force_norm, positions, residual, residual_and_tangent
 from .assembly import shell_params, shell_system
 from .energy import ShellMaterial, validate_material
@@ -120,10 +120,9 @@ class NewtonOptions:
 
 
 def check_solver_size(options: NewtonOptions, n_free: int) -> None:
-    """Host, before tracing: `solver="dense"` holds an `n × n` matrix; refuse one beyond `DENSE_MAX_N` unknowns."""
-    if options.solver == "dense" and n_free > DENSE_MAX_N:
-        raise ParameterError(f"parameter 'solver' = 'dense' takes walls of at most {DENSE_MAX_N} free dofs (an n² "
-                             f"matrix and an n³ factorisation), this one has {n_free}: use 'auto' or a coarser mesh")
+    """Host, before tracing: a wall of `n_free` dofs fits `options.solver` (`check_dense_size` for `"dense"`)."""
+    if options.solver == "dense":
+        check_dense_size(n_free, what="walls", unit="free dofs")
 
 
 class EquilibriumInfo(eqx.Module):
