@@ -1,16 +1,18 @@
 """Time to the first wall number in a fresh process (issue 12): the host sparse solver against the in-program
-dense LU (`solver="dense"`), with JAX's persistent compile cache cold and warm.
+dense LU (`solver="dense"`), with JAX's persistent compile cache cold and warm, and the previous main's sparse
+path in the same run (`--previous DIR`).
 
 What a notebook user or a new `rhjax` command waits for: build the model, the first `alignment_value` (its
 Newton program compiled, or loaded from the persistent cache), the first `alignment_and_grad`, then one more
-of each (warm, new parameter values: no compile). JAX never writes a program that holds a host callback to
-its persistent cache, so with the sparse solver (PARDISO or SuperLU through `rhjax.linalg.sparse`'s one
-callback) every process compiles the wall's programs again; with `solver="dense"` they hold no callback and a
-second process loads them. Each row is its own subprocess; "cold" starts from an empty cache folder, "warm"
-is the next process on the same folder. The `auto` rows are the previous main's path (the code is unchanged
-for it), so they are the same-run baseline.
+of each (warm, new parameter values: no compile). JAX never writes a program that holds a host callback
+(`jax.pure_callback`) to its persistent cache: until 2026-12-18 the sparse solver (PARDISO or SuperLU through
+`rhjax.linalg.sparse`'s one callback) was one, so every process compiled the wall's programs again; now on a CPU
+it is an XLA custom call, which the cache keeps, as it keeps `solver="dense"`'s programs (no callback at all).
+Each row is its own subprocess; "cold" starts from an empty cache folder, "warm" is the next process on the
+same folder. `--previous DIR` adds the rows of a checkout of the previous main (its `auto` path through the
+`pure_callback`), run with `PYTHONPATH=DIR`: the same-run baseline.
 
-    python benchmarks/first_result.py [--quick] [--h 4,2.5] [--out DIR]
+    python benchmarks/first_result.py [--quick] [--h 4,2.5] [--previous DIR] [--out DIR]
 
 `--quick`: h = 4 only. Writes `results/first_result[_quick].json`.
 """
@@ -45,15 +47,20 @@ timed("warm_alignment_s", lambda: m.alignment_value(m.params(E_ratio=0.75, P_rat
 timed("warm_gradient_s", lambda: m.alignment_and_grad(m.params(E_ratio=0.75, P_ratio=1.8)))
 out.update(total_s=time.perf_counter() - t0, alignment=a, dE=float(g[1].E_ratio), n_free=int(m.system.n_free),
            solver_ran=g[3].solver)
+out["rhjax_from"] = rhjax.__file__
 print("RESULT " + json.dumps(out), flush=True)
 """
 
 
-def run_worker(h, solver, cache):
+def run_worker(h, solver, cache, checkout=None):
     env = dict(os.environ, XDG_CACHE_HOME=cache)
+    if checkout:
+        env["PYTHONPATH"] = checkout
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env.pop("RHJAX_NO_CACHE", None)
-    p = subprocess.run([sys.executable, "-c", _WORKER, str(h), solver], env=env, capture_output=True, text=True)
+    # `-c` puts the working folder first on sys.path: run in the checkout whose code is measured
+    p = subprocess.run([sys.executable, "-c", _WORKER, str(h), solver], env=env, capture_output=True, text=True,
+                       cwd=checkout or None)
     line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
     if not line:
         raise SystemExit(f"worker h={h} solver={solver} failed:\n{p.stderr[-3000:]}")
@@ -63,22 +70,36 @@ def run_worker(h, solver, cache):
 def main():
     def extra(ap):
         ap.add_argument("--h", default=None, help="comma-separated mesh sizes (default 4,2.5; --quick: 4)")
+        ap.add_argument("--previous", default="", help="checkout of the previous main: its sparse path, same run")
 
     args = parse_args(__doc__.splitlines()[0], extra)
     R = Results("first_result", quick=args.quick, out=args.out)
     sizes = [float(v) for v in (args.h or ("4" if args.quick else "4,2.5")).split(",")]
     rows = []
+    versions = [("this", "auto", None), ("this", "dense", None)]
+    if args.previous:
+        versions.insert(0, ("previous", "auto", args.previous))
     for h in sizes:
-        for solver in ("auto", "dense"):
+        for code, solver, checkout in versions:
             with tempfile.TemporaryDirectory() as cache:
                 for state in ("cold", "warm"):
-                    r = dict(h=h, solver=solver, cache=state, **run_worker(h, solver, cache))
+                    r = dict(h=h, code=code, solver=solver, cache=state, **run_worker(h, solver, cache, checkout))
                     log({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()})
                     rows.append(r)
     R["rows"] = rows
-    by = {(r["h"], r["solver"], r["cache"]): r for r in rows}
+    by = {(r["h"], r["solver"], r["cache"]): r for r in rows if r["code"] == "this"}
+    prev = {(r["h"], r["cache"]): r for r in rows if r["code"] == "previous"}
+
+    def first(r):
+        return r["first_alignment_s"] + r["first_gradient_s"]
+
     R["ratios"] = {
         f"h={h:g}": dict(
+            **({} if not prev else dict(
+                # the previous main's sparse path against this one's, each with a warm cache
+                first_numbers_warm_cache_previous_over_this=first(prev[h, "warm"]) / first(by[h, "auto", "warm"]),
+                warm_alignment_previous_over_this=prev[h, "warm"]["warm_alignment_s"] / by[h, "auto", "warm"]["warm_alignment_s"],
+                alignment_difference_previous=abs(prev[h, "warm"]["alignment"] - by[h, "auto", "warm"]["alignment"]))),
             # the first alignment + first gradient in a fresh process with a warm cache: sparse / dense
             first_numbers_warm_cache=(by[h, "auto", "warm"]["first_alignment_s"] + by[h, "auto", "warm"]["first_gradient_s"])
             / (by[h, "dense", "warm"]["first_alignment_s"] + by[h, "dense", "warm"]["first_gradient_s"]),

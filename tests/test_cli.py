@@ -140,8 +140,33 @@ sys.exit(cli.main(["scenes"]))
 """
 
 
-def test_ctrl_c_inside_a_jax_callback_exits_130_interrupted_without_traceback():
-    proc = subprocess.run([sys.executable, "-c", _CTRL_C_IN_A_CALLBACK], capture_output=True, text=True)
+_CTRL_C_IN_THE_SPARSE_SOLVE = """
+import os, signal, sys, time
+import jax, jax.numpy as jnp, numpy as np
+import rhjax.cli as cli
+from rhjax.linalg import sparse
+
+def host(*args):  # the sparse solve's host routine, reached through its custom call: Ctrl-C lands inside it
+    os.kill(os.getpid(), signal.SIGINT)
+    time.sleep(0.2)
+    return np.zeros(4)
+
+sparse._host_solve = host
+pattern = sparse.build_pattern(np.arange(4), np.arange(4), 4)
+
+def command(args):
+    jax.jit(lambda d, b: sparse.solve(pattern, d, b, solver="superlu"))(jnp.ones(4), jnp.ones(4)).block_until_ready()
+    time.sleep(1.0)  # the interruption is raised as soon as Python runs again
+    return 0
+
+cli._cmd_scenes = command
+sys.exit(cli.main(["scenes"]))
+"""
+
+
+@pytest.mark.parametrize("script", [_CTRL_C_IN_A_CALLBACK, _CTRL_C_IN_THE_SPARSE_SOLVE], ids=["callback", "custom-call"])
+def test_ctrl_c_inside_a_jax_callback_exits_130_interrupted_without_traceback(script):
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert proc.returncode == 130, proc.stderr[-2000:]
     assert "rhjax: interrupted" in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
 

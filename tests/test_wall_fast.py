@@ -206,6 +206,79 @@ def test_dense_solver_solves_in_the_program_without_a_callback():
     assert not xb[1].any()
 
 
+_SPARSE_CACHE_PROBE = """
+import io, logging, re, sys
+import jax, jax.numpy as jnp, numpy as np
+log = io.StringIO()
+logging.getLogger("jax._src.compiler").addHandler(logging.StreamHandler(log))
+jax.config.update("jax_log_compiles", True)  # persistent-cache hits are then logged as warnings
+import rhjax
+from rhjax.linalg.sparse import build_pattern, solve
+n = 40  # a 1-D Laplacian: a fresh process builds the same pattern, which the cached program names by digest
+i = np.arange(n)
+rows, cols = np.r_[i, i[1:], i[:-1]], np.r_[i, i[:-1], i[1:]]
+pattern = build_pattern(rows, cols, n)
+data = np.where(pattern.rows == pattern.indices, 2.0 + 0.1 * pattern.rows, -1.0)
+x = jax.jit(lambda d, b: 3.0 * solve(pattern, d, b, solver="superlu"))(jnp.asarray(data), jnp.ones(n))
+print("RESULT", repr(float(x.sum())), sorted(set(re.findall(r"cache hit for '([^']+)'", log.getvalue()))))
+"""
+
+
+def test_sparse_solve_is_a_custom_call_that_batches_and_the_persistent_cache_keeps(tmp_path, caplog):
+    """On a CPU the host sparse solve is an XLA custom call, not a `pure_callback`: its program holds no host
+    callback, so JAX's persistent cache writes it and a second process loads it (and finds the pattern by its
+    digest); under nested `vmap` it solves every (matrix, right-hand side, where) of the batch; a program whose
+    pattern is gone returns NaN and logs why instead of crashing."""
+    import logging
+    import os
+    import subprocess
+    import sys
+
+    import jax
+
+    from rhjax.linalg import sparse
+    from rhjax.linalg.sparse import solve
+
+    system, data, data2, K, b = _shell_tangents(seed=2)
+    K2 = sparse.to_scipy(data2, system.pattern).toarray()
+    f = jax.jit(lambda d, b: solve(system.pattern, d, b, solver="superlu"))
+    text = f.lower(data, b[0]).as_text()
+    assert "rhjax_sparse_solve" in text and "callback" not in text
+    # nested vmap: matrices (2,) × right-hand sides (3,), the second matrix switched off for the last one
+    nested = jax.vmap(jax.vmap(lambda d, r, w: solve(system.pattern, d, r, solver="superlu", where=w),
+                               in_axes=(None, 0, 0)), in_axes=(0, None, 0))
+    where = jnp.array([[True, True, True], [True, True, False]])
+    x = np.asarray(nested(jnp.stack([data, data2]), jnp.asarray(b), where))
+    assert x.shape == (2, 3, system.n_free)
+    tol = 1e-9 * np.abs(b).max()
+    np.testing.assert_allclose(K @ x[0].T, b.T, atol=tol)
+    np.testing.assert_allclose(K2 @ x[1, :2].T, b[:2].T, atol=tol)
+    assert not x[1, 2].any()
+    # the pattern gone from this process: NaN and a logged error, not a crash
+    compiled = f.lower(data, b[0]).compile()
+    key = system.pattern.digest.hex()
+    held = sparse._PATTERNS.pop(key)
+    try:
+        with caplog.at_level(logging.ERROR, logger="rhjax.linalg.sparse"):
+            assert np.isnan(np.asarray(compiled(data, b[0]))).all()
+        assert "is not alive in this process" in caplog.text
+    finally:
+        sparse._PATTERNS[key] = held
+    env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0")
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env.pop("RHJAX_NO_CACHE", None)
+    runs = []
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", _SPARSE_CACHE_PROBE], env=env, capture_output=True, text=True,
+                             timeout=300)
+        line = [ln for ln in out.stdout.splitlines() if ln.startswith("RESULT ")]
+        assert line, out.stderr[-3000:]
+        runs.append(line[0].split(" ", 2)[1:])
+    (first, hits_first), (second, hits_second) = runs
+    assert float(first) == float(second) and np.isfinite(float(first))
+    assert "jit__lambda" not in hits_first and "jit__lambda" in hits_second, (hits_first, hits_second)
+
+
 _CACHE_PROBE = """
 import io, logging, re, sys
 import jax
@@ -226,7 +299,8 @@ print("RESULT", repr(a), sorted(set(re.findall(r"cache hit for '([^']+)'", log.g
 def test_a_dense_solver_wall_equals_the_sparse_one_and_loads_from_the_persistent_cache(model, tmp_path):
     """The wall with the in-program dense LU: the same alignment and gradient as the host sparse solver, and —
     holding no host callback — its Newton program is written to JAX's persistent cache, so a second process
-    loads it instead of compiling it (the sparse solver's program is compiled again by every process)."""
+    loads it instead of compiling it; so is the sparse solver's (a custom call, not a callback, since
+    2026-12-18: before, every process compiled it again)."""
     import dataclasses
     import os
     import subprocess
@@ -257,7 +331,7 @@ def test_a_dense_solver_wall_equals_the_sparse_one_and_loads_from_the_persistent
         value, hits = line[0].split(" ", 2)[1:]
         return float(value), hits
 
-    for solver, cached in (("dense", True), ("auto", False)):
+    for solver, cached in (("dense", True), ("auto", True)):
         first, _ = probe(solver)
         second, hits = probe(solver)
         assert first == second == pytest.approx(a_s, abs=1e-12)

@@ -18,8 +18,13 @@ Factorisations are kept in a bounded pool keyed by pattern and the values themse
 a later solve with the same matrix (the adjoint after the forward) factorises nothing, and a solve `near`
 a kept matrix refines on its factors.
 
-**The one callback.** `solve` is the only way from JAX to the solvers: a `pure_callback` with
-`vmap_method="expand_dims"`, so both the matrix and the right-hand side may carry batch axes. The host
+**The one callback.** `solve` is the only way from JAX to the solvers: one host routine (`_host_solve`), reached
+on a CPU as an XLA *custom call* (`_custom_call_solve`: a C entry point made by `ctypes` and registered with
+`jax.ffi`, the pattern found by its digest) and elsewhere as a `pure_callback`. Why not always the
+`pure_callback`: JAX's persistent compile cache never keeps a program that holds one (the Python function is
+baked into the executable), so every process compiled every wall program again; a custom call is named by a
+string, so its program is cached and a second process loads it. Both batch as `vmap_method="expand_dims"`
+(the custom call by a `custom_vmap` rule), so the matrix and the right-hand side may carry batch axes. The host
 routine factorises every *distinct* matrix once and solves all right-hand sides that share it with that one
 factorisation (an unbatched matrix under a batched right-hand side, e.g. every row of a `jacrev`, costs one
 factorisation); systems switched off by `where` are not factorised at all (a Newton batch whose member has
@@ -28,10 +33,15 @@ converged stops paying). `sparse_solve` is the same solve with a `custom_vjp` (o
 
 from __future__ import annotations
 
+import _thread
+import ctypes
 import dataclasses
 import hashlib
+import json
+import logging
 import os
 import threading
+import weakref
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from functools import partial
@@ -48,6 +58,10 @@ from ..errors import ParameterError
 __all__ = ["DENSE_MAX_N", "POOL", "SOLVERS", "CSRPattern", "Factorization", "PardisoFactorization", "assemble_blocks",
            "build_block_pattern", "build_pattern", "check_dense_size",
            "factorize", "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
+
+
+#: Every live pattern by its digest: a compiled (possibly cached) program names its pattern by digest only.
+_PATTERNS: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -77,6 +91,7 @@ class CSRPattern:
             h.update(np.ascontiguousarray(self.indptr, np.int64).tobytes())
             h.update(np.ascontiguousarray(self.indices, np.int64).tobytes())
             object.__setattr__(self, "digest", h.digest())
+        _PATTERNS[self.digest.hex()] = self  # how a custom call (a cached program) finds its pattern
 
     def __hash__(self):
         return hash(self.digest)
@@ -485,12 +500,107 @@ def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric=Fa
     solver = resolve_solver(solver)
     if solver == "dense":
         return _dense_solve(pattern, data, b, bool(transpose), jnp.asarray(where, bool))
-    shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
-    fn = partial(_host_solve, pattern, bool(transpose), solver)
-    args = (data, b, jnp.asarray(where, bool), jnp.asarray(symmetric, bool))
+    args = (jnp.asarray(data, jnp.float64), jnp.asarray(b, jnp.float64), jnp.asarray(where, jnp.int8),
+            jnp.asarray(symmetric, jnp.int8)) + (() if near is None else (jnp.asarray(near, jnp.float64),))
+    call = partial(_custom_call_solve, pattern, bool(transpose), solver)
+    if _CUSTOM_CALL is None:  # ctypes could not make the entry point: the plain callback everywhere
+        return _callback_solve(pattern, bool(transpose), solver, *args).astype(b.dtype)
+    x = jax.lax.platform_dependent(*args, cpu=call, default=partial(_callback_solve, pattern, bool(transpose), solver))
+    return x.astype(b.dtype)
+
+
+def _lead(data, b, where):
+    return tuple(np.broadcast_shapes(tuple(data.shape[:-1]), tuple(b.shape[:-1]), tuple(where.shape)))
+
+
+def _callback_solve(pattern, transpose, solver, data, b, where, symmetric, near=None):
+    """`_host_solve` through `jax.pure_callback` (any platform; its program is never in the persistent cache)."""
+    shape = jax.ShapeDtypeStruct(_lead(data, b, where) + (pattern.n,), jnp.float64)
+    fn = partial(_host_solve, pattern, transpose, solver)
     if near is None:
-        return jax.pure_callback(lambda *a: fn(*a, None), shape, *args, vmap_method="expand_dims")
-    return jax.pure_callback(fn, shape, *args, near, vmap_method="expand_dims")
+        return jax.pure_callback(lambda *a: fn(*a, None), shape, data, b, where, symmetric, vmap_method="expand_dims")
+    return jax.pure_callback(fn, shape, data, b, where, symmetric, near, vmap_method="expand_dims")
+
+
+_CUSTOM_CALL_TARGET = "rhjax_sparse_solve"
+_log = logging.getLogger(__name__)
+_DTYPES = {"f8": (ctypes.c_double, np.float64), "i1": (ctypes.c_int8, np.int8)}
+
+
+def _buffer(ptr, shape, code):
+    """A numpy view of an XLA buffer (valid during the call only: the host routine copies what it keeps)."""
+    ctype, dtype = _DTYPES[code]
+    size = int(np.prod(shape, dtype=np.int64))
+    if size == 0:
+        return np.zeros(shape, dtype)
+    return np.ctypeslib.as_array(ctypes.cast(ptr, ctypes.POINTER(ctype)), shape=(size,)).reshape(shape)
+
+
+def _custom_call_entry(out, ins, opaque, opaque_len, status):
+    """The C entry point XLA calls (custom-call API "status returning, unified": out, inputs, opaque, status).
+    The opaque string is the call's JSON: the pattern's digest, transpose, solver and every buffer's shape.
+    No Python exception may leave a ctypes callback: a failure gives NaN (the Newton's failure flag) and is
+    logged; a Ctrl-C is passed on to the main thread, which raises it when it next runs Python."""
+    x = None
+    try:
+        cfg = json.loads(ctypes.string_at(opaque, opaque_len))
+        x = _buffer(out, tuple(cfg["out"]), "f8")
+        pattern = _PATTERNS.get(cfg["pattern"])
+        if pattern is None:
+            raise RuntimeError(f"sparse pattern {cfg['pattern'][:12]}… is not alive in this process: build the mesh "
+                               "(the model) before calling a program compiled for it")
+        arrays = [_buffer(ins[i], tuple(shape), code) for i, (shape, code) in enumerate(cfg["inputs"])]
+        data, b, where, sym = arrays[:4]
+        x[...] = _host_solve(pattern, cfg["transpose"], cfg["solver"], data, b, where.astype(bool),
+                             sym.astype(bool), arrays[4] if len(arrays) > 4 else None)
+    except BaseException as err:  # noqa: BLE001  (see the docstring)
+        if x is not None:
+            x[...] = np.nan
+        if isinstance(err, KeyboardInterrupt):
+            _thread.interrupt_main()
+        else:
+            _log.error("rhjax sparse solve failed inside the compiled program", exc_info=True)
+
+
+def _register_custom_call():
+    """The ctypes entry point registered as an XLA CPU custom-call target; None where that is not possible."""
+    try:
+        proto = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.POINTER(ctypes.c_void_p), ctypes.c_char_p,
+                                 ctypes.c_size_t, ctypes.c_void_p)
+        entry = proto(_custom_call_entry)
+        new_capsule = ctypes.pythonapi.PyCapsule_New
+        new_capsule.restype = ctypes.py_object
+        new_capsule.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
+        capsule = new_capsule(ctypes.cast(entry, ctypes.c_void_p).value, b"xla._CUSTOM_CALL_TARGET", None)
+        jax.ffi.register_ffi_target(_CUSTOM_CALL_TARGET, capsule, platform="cpu", api_version=0)
+    except Exception:  # noqa: BLE001  (an unusual Python or jaxlib: the pure_callback still works)
+        _log.warning("rhjax: the sparse solve's custom call could not be registered; using jax.pure_callback",
+                     exc_info=True)
+        return None
+    return entry  # kept alive for as long as the module: XLA holds only its address
+
+
+_CUSTOM_CALL = _register_custom_call()
+
+
+def _custom_call_solve(pattern, transpose, solver, *args):
+    """`_host_solve` as the custom call (CPU): the shapes go into the call's opaque string, so batching is a
+    `custom_vmap` rule that makes the batch axes explicit (the same `expand_dims` semantics as the callback)."""
+
+    @jax.custom_batching.custom_vmap
+    def call(*args):
+        out = jax.ShapeDtypeStruct(_lead(args[0], args[1], args[2]) + (pattern.n,), jnp.float64)
+        cfg = json.dumps({"pattern": pattern.digest.hex(), "transpose": transpose, "solver": solver,
+                          "out": list(out.shape),
+                          "inputs": [[list(a.shape), "i1" if a.dtype == jnp.int8 else "f8"] for a in args]})
+        return jax.ffi.ffi_call(_CUSTOM_CALL_TARGET, out, custom_call_api_version=3, legacy_backend_config=cfg,
+                                has_side_effect=False)(*args)
+
+    @call.def_vmap
+    def _batched(axis_size, in_batched, *args):
+        return call(*(a if batched else a[None] for a, batched in zip(args, in_batched))), True
+
+    return call(*args)
 
 
 def check_dense_size(n: int, *, what: str = "systems", unit: str = "unknowns") -> None:
