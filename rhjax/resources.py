@@ -43,7 +43,7 @@ run uniform --set h=H --no-figure`: 942 MB at h = 2, 2343 dofs; 1345 MB at h = 1
 286 compartments (34 200 steps in 6.9 s, §1b), scaling with `N`; the default step shrinks as `1/N` (the diffusion
 limit) and a run reaches its steady state at about `ROP_T_EQUILIBRIUM` s of simulated time (fig2a: 1675 s, §1b); the
 dense stability check `ROP_EIG_SECONDS` at 286 compartments, scaling as `N³`. Rodas4 (the scenes' default): 0.1–0.2
-s at 286 compartments, t ∝ N^1.3 up to 4000 (§1c scaling: banded LU below 1,500 compartments, the host sparse LU
+s at 286 compartments, t ∝ N^1.3 up to 4000 (§1c scaling: banded LU below 1,000 compartments, the host sparse LU
 from there), plus `ROP_COMPILE_SECONDS`. Both add the cell mesh (`rop_mesh_seconds`: 200 Lloyd sweeps, N^1.15,
 3.2 s at 286 compartments and 46 s at 3000 — at large N more than the solve; once per mesh in `scenes_cost`). Wall: `SHELL_SECONDS_PER_DOF_STEP` per free dof and Newton step (0.98 s for
 5 steps at 7281 dofs, §2b, rounded up), `SHELL_NEWTON_STEPS` steps a solve, plus the compile (`COMPILE_SECONDS`:

@@ -55,7 +55,7 @@ def batched(point_fn: Callable, *, shard: bool = True, vectorize: bool | None = 
     With `shard` and more than one device the batch is split into one slice per device, each slice placed on
     its device and run by the same jitted vmap in its own thread (XLA releases the GIL while a program runs);
     the batch size must then be a multiple of `jax.device_count()` (`run_scan` pads to ensure it). Not an
-    SPMD-sharded jit: there XLA puts a host callback (the wall's sparse solves) on device 0 only and the other
+    SPMD-sharded jit: there XLA put the wall's host solve (then a `pure_callback`) on device 0 only and the other
     devices wait in a collective that never completes (the wall model on 2 CPU devices hung, then aborted).
     One compile per device.
     """

@@ -32,9 +32,9 @@ included). No load continuation inside `jit`: the status is returned as `Equilib
 (`solve`, `alignment_value`, `alignment_and_grad`, also as methods) raise `ConvergenceError` and fall back to
 the load continuation of `rhjax.shell.newton.continuation` for a starting point.
 
-**Batching** (`vmap`, scans): the sparse solve is one callback vmappable in matrix and right-hand side
-(`rhjax.linalg.sparse.solve`); a batch member that has converged is no longer factorised, but the members
-are factorised one after the other on the host (a callback does not parallelise across devices; jax-notes §5).
+**Batching** (`vmap`, scans): the sparse solve is one host solve vmappable in matrix and right-hand side
+(`rhjax.linalg.sparse.solve`); a batch member that has converged is no longer factorised, and the distinct
+matrices of a batch are factorised in parallel host threads.
 """
 
 from __future__ import annotations
@@ -412,7 +412,7 @@ def alignment_field_gradients(model: WallModel, theta: WallParams, u0=None, fiel
 def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectorize: bool = False):
     """A `rhjax.scan.run_scan` point function: `{"E_ratio", "P_ratio"} -> alignment and solver status`.
 
-    Pure (the Newton is a `while_loop`, the solves one callback); start is the membrane guess, so every grid
+    Pure (the Newton is a `while_loop`, the solves one host solve); start is the membrane guess, so every grid
     point is independent. Outputs: `alignment`, `converged` (1.0/0.0), `iterations`, `residual_norm`,
     `max_deflection` (µm). By default the scan runs its points one after another in one compiled loop
     (`point.vectorize = False`, `rhjax.scan.batched`), with the model's chord steps; `vectorize=True` for a

@@ -12,8 +12,8 @@ of blocks is passed once (a *pair* block) and its transpose read by the gather.
 importable, with its symbolic analysis once per pattern and a numeric factorisation per matrix; otherwise
 scipy's SuperLU (`Factorization`, symmetric ordering `MMD_AT_PLUS_A`, `SymmetricMode`; the CSR arrays of `A`
 are handed over as the CSC arrays of `Aᵀ` and solved with `trans="T"`), which always works.
-`solver="dense"` (asked for, never `"auto"`) is the seam for accelerators and the persistent cache: the
-matrix densified and LU-factorised inside the program (`_dense_solve`), no callback, `n³` per matrix.
+`solver="dense"` (asked for, never `"auto"`) is the seam for accelerators: the matrix densified and
+LU-factorised inside the program (`_dense_solve`), nothing on the host, `n³` per matrix.
 Factorisations are kept in a bounded pool keyed by pattern and the values themselves (`_FactorPool`), so
 a later solve with the same matrix (the adjoint after the forward) factorises nothing, and a solve `near`
 a kept matrix refines on its factors.
@@ -44,7 +44,7 @@ import threading
 import weakref
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
-from functools import partial
+from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -486,12 +486,12 @@ def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric=Fa
     - `symmetric`: bool, may be traced: the values are symmetric (SuperLU pivots on the diagonal only).
     - `where`: bool (broadcast against the leading axes): systems with False are skipped and return 0.
     - `solver`: `"auto"` (PARDISO where importable, else SuperLU), `"pardiso"` or `"superlu"` — the host
-      sparse solvers, through the one callback — or `"dense"`: the matrix scattered into a dense `(n, n)` array
-      and LU-factorised *in the program* (static; `resolve_solver`). The dense solve costs `n³` per matrix and
-      is meant for small systems (≲ 1,000 unknowns on a CPU, more on an accelerator): its program holds no
-      host callback, so it runs wherever JAX runs (a GPU), and JAX's persistent cache keeps it (it never
-      keeps a program with a callback). It factorises every matrix it is given (no pool; `where` only zeroes
-      the result) and takes `n ≤ DENSE_MAX_N`.
+      sparse solvers, through the one custom call (or callback) — or `"dense"`: the matrix scattered into a
+      dense `(n, n)` array and LU-factorised *in the program* (static; `resolve_solver`). The dense solve costs
+      `n³` per matrix and is meant for small systems (≲ 1,000 unknowns on a CPU, more on an accelerator): it
+      leaves nothing to the host, so it runs wherever JAX runs (a GPU, where the host solve would be a
+      `pure_callback` with its copies and a program the persistent cache does not keep). It factorises every
+      matrix it is given (no pool; `where` only zeroes the result) and takes `n ≤ DENSE_MAX_N`.
     - `near`: values `(..., nnz)` of a nearby matrix on the same pattern (e.g. the last factorised Newton
       tangent): if its factorisation is still kept, `A` is solved by iterative refinement on it instead of
       being factorised (falling back to a factorisation when the refinement does not contract). Ignored by
@@ -524,16 +524,22 @@ def _callback_solve(pattern, transpose, solver, data, b, where, symmetric, near=
 
 _CUSTOM_CALL_TARGET = "rhjax_sparse_solve"
 _log = logging.getLogger(__name__)
-_DTYPES = {"f8": (ctypes.c_double, np.float64), "i1": (ctypes.c_int8, np.int8)}
 
 
-def _buffer(ptr, shape, code):
-    """A numpy view of an XLA buffer (valid during the call only: the host routine copies what it keeps)."""
-    ctype, dtype = _DTYPES[code]
-    size = int(np.prod(shape, dtype=np.int64))
-    if size == 0:
-        return np.zeros(shape, dtype)
-    return np.ctypeslib.as_array(ctypes.cast(ptr, ctypes.POINTER(ctype)), shape=(size,)).reshape(shape)
+class _XlaBuffer:
+    """A numpy view of an XLA buffer through the array interface (valid during the call only: the host routine
+    copies what it keeps); 4× cheaper than `np.ctypeslib.as_array`."""
+
+    def __init__(self, ptr, shape, typestr):
+        self.__array_interface__ = {"data": (ptr or 0, False), "shape": shape, "typestr": typestr, "version": 3}
+
+
+@lru_cache(maxsize=256)
+def _call_config(opaque: bytes):
+    """The custom call's JSON (its pattern, transpose, solver and buffer shapes), parsed once per program."""
+    cfg = json.loads(opaque)
+    return (cfg["pattern"], bool(cfg["transpose"]), cfg["solver"], tuple(cfg["out"]),
+            tuple((tuple(shape), "<f8" if code == "f8" else "|i1") for shape, code in cfg["inputs"]))
 
 
 def _custom_call_entry(out, ins, opaque, opaque_len, status):
@@ -543,16 +549,16 @@ def _custom_call_entry(out, ins, opaque, opaque_len, status):
     logged; a Ctrl-C is passed on to the main thread, which raises it when it next runs Python."""
     x = None
     try:
-        cfg = json.loads(ctypes.string_at(opaque, opaque_len))
-        x = _buffer(out, tuple(cfg["out"]), "f8")
-        pattern = _PATTERNS.get(cfg["pattern"])
+        key, transpose, solver, out_shape, inputs = _call_config(ctypes.string_at(opaque, opaque_len))
+        x = np.asarray(_XlaBuffer(out, out_shape, "<f8"))
+        pattern = _PATTERNS.get(key)
         if pattern is None:
-            raise RuntimeError(f"sparse pattern {cfg['pattern'][:12]}… is not alive in this process: build the mesh "
+            raise RuntimeError(f"sparse pattern {key[:12]}… is not alive in this process: build the mesh "
                                "(the model) before calling a program compiled for it")
-        arrays = [_buffer(ins[i], tuple(shape), code) for i, (shape, code) in enumerate(cfg["inputs"])]
+        arrays = [np.asarray(_XlaBuffer(ins[i], shape, typestr)) for i, (shape, typestr) in enumerate(inputs)]
         data, b, where, sym = arrays[:4]
-        x[...] = _host_solve(pattern, cfg["transpose"], cfg["solver"], data, b, where.astype(bool),
-                             sym.astype(bool), arrays[4] if len(arrays) > 4 else None)
+        x[...] = _host_solve(pattern, transpose, solver, data, b, where.astype(bool), sym.astype(bool),
+                             arrays[4] if len(arrays) > 4 else None)
     except BaseException as err:  # noqa: BLE001  (see the docstring)
         if x is not None:
             x[...] = np.nan

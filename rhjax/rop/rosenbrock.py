@@ -165,9 +165,9 @@ class SparseLU(eqx.Module):
     `solve` and keeps the factors (`linalg.sparse.POOL`, keyed by the values), so the six stages of a
     Rodas4 step share one factorisation. A nested-dissection ordering has fill `O(n log n)` on a 2-D mesh,
     against `O(n^1.5)` for the band of `BandedLU`, and no sequential scan of `⌈n/β⌉` block steps; each stage
-    solve is a host callback, though, so it is the faster choice only from between 1,000 and 2,000
+    solve leaves the program for the host, though, so it is the faster choice only from about 1,000
     compartments (`rhjax.rop.solve.SPARSE_FROM`, benchmarks/README.md §1c). Not differentiable (a host
-    callback); vmappable (the host factorises the batch's distinct matrices in parallel threads).
+    solve); vmappable (the host factorises the batch's distinct matrices in parallel threads).
 
     `pattern`: the `CSRPattern` (static); `slot` `(nnz_J,)`: CSR place of each entry of `J`'s pattern;
     `diag_slot` `(n,)`: CSR place of each diagonal; `solver`: `"auto"`, `"pardiso"` or `"superlu"` (static).

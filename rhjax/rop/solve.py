@@ -310,10 +310,11 @@ def _stiff_solver(system: RopSystem, solver: str, linear=DenseLU()):
 
 LINEAR_SOLVERS = ("auto", "banded", "sparse", "dense")
 # From here on the host sparse direct solver beats the in-program banded LU on fig2a-like cells (whole Rodas4
-# solve + polish, warm, one run: 1,000 compartments banded 0.75 s vs sparse 0.87 s; 2,000: 2.22 vs 1.31 s):
-# the band's factorisation costs n β² with β ∝ √N (2.8e7 flops per step at N = 1,000), a nested-dissection
-# one far less (PARDISO 1.2 ms), but each of the six stage solves is a host callback (~1 ms with its overhead).
-SPARSE_FROM = 1500
+# solve + polish, warm, 2026-12-18 with the solve as a custom call, ~0.05 ms of overhead a solve where the
+# pure_callback cost ~0.6 ms: 750 compartments banded 0.64 s vs sparse 0.70 s; 1,000: 1.06 vs 0.84 s; 1,500:
+# 2.22 vs 1.12 s): the band's factorisation costs n β² with β ∝ √N (2.8e7 flops per step at N = 1,000), a
+# nested-dissection one far less (PARDISO 2.5–4 ms there).
+SPARSE_FROM = 1000
 
 
 def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0):
