@@ -218,24 +218,17 @@ def _stencil(system: ShellSystem, u):
     return Xe.reshape(Xe.shape[0], -1).T  # (3·S, T)
 
 
-@jax.jit
-def _element_residual(X, geom, params: ShellParams):
-    """Element residuals `(3S, T)` of the stencil positions `X (3S, T)`: ∇U − (pressure load).
-
-    A `jit` of its own although it is only ever called inside other programs: a Newton program calls it four
-    times (the loop's residual, the line search, the tangent's linearisation, the adjoint), and with the same
-    argument shapes JAX traces it once and reuses the jaxpr (Python tracing of the element energy is most of
-    what a warm-cache process spends before its first wall solve); XLA inlines it, so the compiled program is
-    the same."""
-    g = jax.grad(lambda Y: jnp.sum(element_energy(Y, geom, params.material)))(X)
-    q = slot_positions(X, geom)
-    f = pressure_forces(q[0], q[1], q[2], params.p, params.follower)
-    return g - jnp.concatenate([f, jnp.zeros((X.shape[0] - f.shape[0], f.shape[1]), f.dtype)])
-
-
 def _element_residual_fn(system: ShellSystem, params: ShellParams):
     geom = system.geom
-    return lambda X: _element_residual(X, geom, params)
+    mat = params.material
+
+    def r(X):
+        g = jax.grad(lambda Y: jnp.sum(element_energy(Y, geom, mat)))(X)
+        q = slot_positions(X, geom)
+        f = pressure_forces(q[0], q[1], q[2], params.p, params.follower)
+        return g - jnp.concatenate([f, jnp.zeros((X.shape[0] - f.shape[0], f.shape[1]), f.dtype)])
+
+    return r
 
 
 def _scatter_residual(system: ShellSystem, re):
