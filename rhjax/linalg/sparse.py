@@ -41,6 +41,7 @@ import json
 import logging
 import os
 import threading
+import time
 import weakref
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
@@ -546,7 +547,7 @@ def _custom_call_entry(out, ins, opaque, opaque_len, status):
     """The C entry point XLA calls (custom-call API "status returning, unified": out, inputs, opaque, status).
     The opaque string is the call's JSON: the pattern's digest, transpose, solver and every buffer's shape.
     No Python exception may leave a ctypes callback: a failure gives NaN (the Newton's failure flag) and is
-    logged; a Ctrl-C is passed on to the main thread, which raises it when it next runs Python."""
+    logged; a Ctrl-C is passed on to the main thread (`_interrupt_main_later`)."""
     x = None
     try:
         key, transpose, solver, out_shape, inputs = _call_config(ctypes.string_at(opaque, opaque_len))
@@ -563,9 +564,18 @@ def _custom_call_entry(out, ins, opaque, opaque_len, status):
         if x is not None:
             x[...] = np.nan
         if isinstance(err, KeyboardInterrupt):
-            _thread.interrupt_main()
+            threading.Thread(target=_interrupt_main_later, daemon=True).start()
         else:
             _log.error("rhjax sparse solve failed inside the compiled program", exc_info=True)
+
+
+def _interrupt_main_later(delay: float = 0.01):
+    """Raise the Ctrl-C caught inside a custom call again in the main thread, once the call has returned: a
+    signal handler runs at the main thread's next Python instruction, which (when XLA ran the call on the main
+    thread) would still be inside the call, where ctypes would swallow it. If it lands in a later call of the
+    same program, that call returns NaN (the solve fails fast) and passes it on again."""
+    time.sleep(delay)
+    _thread.interrupt_main()
 
 
 def _register_custom_call():
