@@ -279,6 +279,25 @@ def test_sparse_solve_is_a_custom_call_that_batches_and_the_persistent_cache_kee
     assert "jit__lambda" not in hits_first and "jit__lambda" in hits_second, (hits_first, hits_second)
 
 
+def test_sparse_solve_falls_back_to_the_pure_callback_with_the_same_numbers(monkeypatch):
+    """Where the custom call cannot be registered (and on platforms other than the CPU) the same host routine
+    runs through `jax.pure_callback`: the same solutions, batched the same way."""
+    import jax
+
+    from rhjax.linalg import sparse
+
+    system, data, data2, K, b = _shell_tangents(seed=3)
+    batch = lambda d, r, w: sparse.solve(system.pattern, d, r, solver="superlu", where=w)  # noqa: E731
+    args = (jnp.stack([data, data2]), jnp.asarray(b[:2]), jnp.array([True, False]))
+    custom = np.asarray(jax.jit(jax.vmap(batch))(*args))
+    monkeypatch.setattr(sparse, "_CUSTOM_CALL", None)
+    fallback = jax.jit(jax.vmap(lambda d, r, w: batch(d, r, w)))  # a new function: traced again
+    assert "callback" in fallback.lower(*args).as_text()
+    np.testing.assert_array_equal(np.asarray(fallback(*args)), custom)
+    np.testing.assert_allclose(K @ custom[0], b[0], atol=1e-9 * np.abs(b).max())
+    assert not custom[1].any()
+
+
 _CACHE_PROBE = """
 import io, logging, re, sys
 import jax
