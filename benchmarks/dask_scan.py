@@ -1,10 +1,12 @@
 """Scan throughput on a Dask `LocalCluster` (issue 15): 2 worker processes against one process, same grid.
 
 The wall alignment (`rhjax.wall.shell_point_fn`, the `rhjax scan` point) on an E_ratio × P_ratio grid. A scan
-compiles its batch program once per process (programs with host callbacks are not kept in JAX's persistent
-cache), so each mode scans two grids, each with a fresh point function as a new `rhjax scan` would: a small one
-(one batch per worker) and a large one; the steady throughput is (N_large − N_small) / (t_large − t_small),
-compile cancelled, and the totals are reported beside it. The large scans must agree point for point.
+compiles its batch program once per process, or loads it from JAX's persistent cache (since 2026-12-18 the
+wall programs are cached: the sparse solve is a custom call, not a host callback), so each mode first scans the
+small grid once (`first_scan_s`: what a new `rhjax scan` pays, compile or cache load included), then scans two
+grids, each with a fresh point function as a new `rhjax scan` would: a small one (one batch per worker) and a
+large one; the steady throughput is (N_large − N_small) / (t_large − t_small), the per-scan fixed costs
+cancelled, and the totals are reported beside it. The large scans must agree point for point.
 
 Modes, in one run: one process (all cores); `cluster_client(workers=2)` (each worker its share of the cores,
 `rhjax.distributed.core_shares`); the same 2 workers without the share (the behaviour before it: each worker's
@@ -80,9 +82,10 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         for label, make_client in modes:
             with make_client() as client:
+                t0, _ = scan(model, small, Path(tmp) / f"{label}-first.h5", client, batch)
                 t1, _ = scan(model, small, Path(tmp) / f"{label}-small.h5", client, batch)
                 t2, out = scan(model, large, Path(tmp) / f"{label}-large.h5", client, batch)
-            rows[label] = dict(small_points=n1, small_s=t1, large_points=n2, large_s=t2,
+            rows[label] = dict(first_scan_s=t0, small_points=n1, small_s=t1, large_points=n2, large_s=t2,
                                steady_points_per_s=(n2 - n1) / (t2 - t1), alignment=np.asarray(out["alignment"]))
             log(label, {k: v for k, v in rows[label].items() if k != "alignment"})
     one, many = rows["one process"], rows[f"{workers} Dask workers"]

@@ -254,6 +254,16 @@ def test_sparse_solve_is_a_custom_call_that_batches_and_the_persistent_cache_kee
     np.testing.assert_allclose(K @ x[0].T, b.T, atol=tol)
     np.testing.assert_allclose(K2 @ x[1, :2].T, b[:2].T, atol=tol)
     assert not x[1, 2].any()
+    # a pickled copy of the pattern (as a Dask worker gets it; unpickling registers nothing) in a new program
+    import pickle
+
+    copy = pickle.loads(pickle.dumps(system.pattern))
+    held = sparse._PATTERNS.pop(system.pattern.digest.hex())
+    try:
+        xc = jax.jit(lambda d, b: solve(copy, d, b, solver="superlu"))(data, b[0])
+    finally:
+        sparse._PATTERNS[system.pattern.digest.hex()] = held + sparse._PATTERNS.get(system.pattern.digest.hex(), [])
+    np.testing.assert_allclose(np.asarray(xc), x[0, 0], rtol=1e-12, atol=1e-12 * np.abs(x[0, 0]).max())
     # the pattern gone from this process: NaN and a logged error, not a crash
     compiled = f.lower(data, b[0]).compile()
     key = system.pattern.digest.hex()

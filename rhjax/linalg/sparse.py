@@ -61,8 +61,29 @@ __all__ = ["DENSE_MAX_N", "POOL", "SOLVERS", "CSRPattern", "Factorization", "Par
            "factorize", "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
 
 
-#: Every live pattern by its digest: a compiled (possibly cached) program names its pattern by digest only.
-_PATTERNS: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+#: Every live pattern by its digest (weak references: a registry must not keep meshes alive), registered when
+#: built and again whenever a program that solves with it is traced — an unpickled pattern (a Dask worker's
+#: copy of a model) skips `__post_init__`, and a cached program is traced in every process before it runs. A
+#: compiled program names its pattern by digest only; equal patterns share a digest, so any live one serves.
+_PATTERNS: dict[str, list] = {}
+_PATTERNS_LOCK = threading.Lock()
+
+
+def _register_pattern(pattern) -> None:
+    key = pattern.digest.hex()
+    with _PATTERNS_LOCK:
+        refs = [r for r in _PATTERNS.get(key, ()) if r() is not None]
+        if not any(r() is pattern for r in refs):
+            refs.append(weakref.ref(pattern))
+        _PATTERNS[key] = refs
+
+
+def _find_pattern(key: str):
+    for ref in _PATTERNS.get(key, ()):
+        pattern = ref()
+        if pattern is not None:
+            return pattern
+    return None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -92,7 +113,7 @@ class CSRPattern:
             h.update(np.ascontiguousarray(self.indptr, np.int64).tobytes())
             h.update(np.ascontiguousarray(self.indices, np.int64).tobytes())
             object.__setattr__(self, "digest", h.digest())
-        _PATTERNS[self.digest.hex()] = self  # how a custom call (a cached program) finds its pattern
+        _register_pattern(self)  # how a custom call (a cached program) finds its pattern
 
     def __hash__(self):
         return hash(self.digest)
@@ -552,7 +573,7 @@ def _custom_call_entry(out, ins, opaque, opaque_len, status):
     try:
         key, transpose, solver, out_shape, inputs = _call_config(ctypes.string_at(opaque, opaque_len))
         x = np.asarray(_XlaBuffer(out, out_shape, "<f8"))
-        pattern = _PATTERNS.get(key)
+        pattern = _find_pattern(key)
         if pattern is None:
             raise RuntimeError(f"sparse pattern {key[:12]}… is not alive in this process: build the mesh "
                                "(the model) before calling a program compiled for it")
@@ -602,6 +623,8 @@ _CUSTOM_CALL = _register_custom_call()
 def _custom_call_solve(pattern, transpose, solver, *args):
     """`_host_solve` as the custom call (CPU): the shapes go into the call's opaque string, so batching is a
     `custom_vmap` rule that makes the batch axes explicit (the same `expand_dims` semantics as the callback)."""
+
+    _register_pattern(pattern)
 
     @jax.custom_batching.custom_vmap
     def call(*args):
