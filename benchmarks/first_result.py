@@ -101,8 +101,7 @@ def main():
                 warm_alignment_previous_over_this=prev[h, "warm"]["warm_alignment_s"] / by[h, "auto", "warm"]["warm_alignment_s"],
                 alignment_difference_previous=abs(prev[h, "warm"]["alignment"] - by[h, "auto", "warm"]["alignment"]))),
             # the first alignment + first gradient in a fresh process with a warm cache: sparse / dense
-            first_numbers_warm_cache=(by[h, "auto", "warm"]["first_alignment_s"] + by[h, "auto", "warm"]["first_gradient_s"])
-            / (by[h, "dense", "warm"]["first_alignment_s"] + by[h, "dense", "warm"]["first_gradient_s"]),
+            first_numbers_warm_cache=first(by[h, "auto", "warm"]) / first(by[h, "dense", "warm"]),
             warm_alignment_dense_over_sparse=by[h, "dense", "warm"]["warm_alignment_s"] / by[h, "auto", "warm"]["warm_alignment_s"],
             warm_gradient_dense_over_sparse=by[h, "dense", "warm"]["warm_gradient_s"] / by[h, "auto", "warm"]["warm_gradient_s"],
             alignment_difference=abs(by[h, "dense", "warm"]["alignment"] - by[h, "auto", "warm"]["alignment"]),

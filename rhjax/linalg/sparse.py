@@ -61,10 +61,10 @@ __all__ = ["DENSE_MAX_N", "POOL", "SOLVERS", "CSRPattern", "Factorization", "Par
            "factorize", "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
 
 
-#: Every live pattern by its digest (weak references: a registry must not keep meshes alive), registered when
-#: built and again whenever a program that solves with it is traced — an unpickled pattern (a Dask worker's
-#: copy of a model) skips `__post_init__`, and a cached program is traced in every process before it runs. A
-#: compiled program names its pattern by digest only; equal patterns share a digest, so any live one serves.
+#: Every live pattern by its digest (weak references: a registry must not keep meshes alive), registered whenever
+#: a program that solves with it is traced — a program loaded from the persistent cache is traced in its process
+#: too, and an unpickled pattern (a Dask worker's copy of a model) is then registered like any other. A compiled
+#: program names its pattern by digest only; equal patterns share a digest, so any live one serves.
 _PATTERNS: dict[str, list] = {}
 _PATTERNS_LOCK = threading.Lock()
 
@@ -113,7 +113,6 @@ class CSRPattern:
             h.update(np.ascontiguousarray(self.indptr, np.int64).tobytes())
             h.update(np.ascontiguousarray(self.indices, np.int64).tobytes())
             object.__setattr__(self, "digest", h.digest())
-        _register_pattern(self)  # how a custom call (a cached program) finds its pattern
 
     def __hash__(self):
         return hash(self.digest)
@@ -524,10 +523,12 @@ def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric=Fa
         return _dense_solve(pattern, data, b, bool(transpose), jnp.asarray(where, bool))
     args = (jnp.asarray(data, jnp.float64), jnp.asarray(b, jnp.float64), jnp.asarray(where, jnp.int8),
             jnp.asarray(symmetric, jnp.int8)) + (() if near is None else (jnp.asarray(near, jnp.float64),))
-    call = partial(_custom_call_solve, pattern, bool(transpose), solver)
+    callback = partial(_callback_solve, pattern, bool(transpose), solver)
     if _CUSTOM_CALL is None:  # ctypes could not make the entry point: the plain callback everywhere
-        return _callback_solve(pattern, bool(transpose), solver, *args).astype(b.dtype)
-    x = jax.lax.platform_dependent(*args, cpu=call, default=partial(_callback_solve, pattern, bool(transpose), solver))
+        x = callback(*args)
+    else:
+        x = jax.lax.platform_dependent(*args, cpu=partial(_custom_call_solve, pattern, bool(transpose), solver),
+                                       default=callback)
     return x.astype(b.dtype)
 
 
@@ -623,8 +624,7 @@ _CUSTOM_CALL = _register_custom_call()
 def _custom_call_solve(pattern, transpose, solver, *args):
     """`_host_solve` as the custom call (CPU): the shapes go into the call's opaque string, so batching is a
     `custom_vmap` rule that makes the batch axes explicit (the same `expand_dims` semantics as the callback)."""
-
-    _register_pattern(pattern)
+    _register_pattern(pattern)  # how the call finds it when it runs (`_PATTERNS`)
 
     @jax.custom_batching.custom_vmap
     def call(*args):
