@@ -17,7 +17,8 @@ no model (and never matplotlib), and a ROP run never imports the shell.
 Importing rhjax switches JAX to float64 (every verification in this package is made in double
 precision; an entry point called after x64 was switched off again raises `PrecisionError`) and turns on JAX's persistent compile cache in `~/.cache/rhjax/jax` (`$XDG_CACHE_HOME`;
 `RHJAX_NO_CACHE=1` turns it off, `JAX_COMPILATION_CACHE_DIR` chooses another folder), so a second run
-of the same program skips its compile time.
+of the same program skips its compile time; `cell_mesh` keeps its relaxed generators next to it
+(`~/.cache/rhjax/cell_mesh`, also off with `RHJAX_NO_CACHE=1`).
 """
 
 from __future__ import annotations
@@ -34,16 +35,25 @@ import jax as _jax  # noqa: E402
 _jax.config.update("jax_enable_x64", True)
 
 
+def _cache_root() -> str | None:
+    """rhjax's cache folder (`$XDG_CACHE_HOME/rhjax`, else `~/.cache/rhjax`): compiled programs (`jax/`) and
+    relaxed cell meshes (`cell_mesh/`); None when `RHJAX_NO_CACHE=1` turns every cache off."""
+    if _os.environ.get("RHJAX_NO_CACHE") == "1":
+        return None
+    base = _os.environ.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
+    return _os.path.join(base, "rhjax")
+
+
 def _enable_compile_cache() -> None:
     """Persistent compile cache on, unless turned off or already chosen (e.g. `JAX_COMPILATION_CACHE_DIR`).
 
     Set through `jax.config` rather than the environment: JAX reads its environment when it is imported,
     which may have happened before `import rhjax`; the config holds until the first compile.
     """
-    if _os.environ.get("RHJAX_NO_CACHE") == "1" or _jax.config.jax_compilation_cache_dir:
+    root = _cache_root()
+    if root is None or _jax.config.jax_compilation_cache_dir:
         return
-    base = _os.environ.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
-    _jax.config.update("jax_compilation_cache_dir", _os.path.join(base, "rhjax", "jax"))
+    _jax.config.update("jax_compilation_cache_dir", _os.path.join(root, "jax"))
     # Every program, however quick to compile: a scene's host code compiles dozens of small programs
     # (50-300 ms each, ~5 s per wall scene), which a 0.5 s floor left out (`rhjax reproduce --quick` wrote 2
     # entries instead of 242, 1.4 MB; warm 72 s vs 55 s in back-to-back runs, benchmarks/README.md).

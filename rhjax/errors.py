@@ -34,6 +34,10 @@ class StabilityError(RhjaxError, ValueError):
     """An explicit time step lies beyond the stability limit of the scheme."""
 
 
+class FigureError(RhjaxError, RuntimeError):
+    """A figure could not be drawn (its message names each figure and why); the results it shows are saved."""
+
+
 class FileError(RhjaxError, OSError):
     """A file cannot be read or written: it names the file and what is wrong (missing, a folder, not
     writable, not an rhjax file, truncated or corrupt, being written by another process)."""

@@ -4,12 +4,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.collections import PolyCollection  # noqa: E402
+
+def _pyplot():
+    """matplotlib's pyplot on the file backend, imported on first draw: a scene's figure is a picklable
+    partial of the functions here, so that making one must not cost matplotlib's import."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def _polygons(mesh):
@@ -18,6 +24,8 @@ def _polygons(mesh):
 
 def field_on_cells(ax, mesh, values, *, cmap="viridis", label="", vmin=None, vmax=None):
     """Colour each compartment polygon by `values`; returns the collection (for a colour bar)."""
+    from matplotlib.collections import PolyCollection
+
     coll = PolyCollection(_polygons(mesh), array=np.asarray(values), cmap=cmap, edgecolors="0.4", linewidths=0.2)
     coll.set_clim(vmin, vmax)
     ax.add_collection(coll)
@@ -31,6 +39,7 @@ def field_on_cells(ax, mesh, values, *, cmap="viridis", label="", vmin=None, vma
 
 def plot_rop(mesh, auxin, Ra, path, *, title="", peaks_metric=None):
     """Two stacked panels as the paper's Fig 2: auxin and active ROP on the compartments."""
+    plt = _pyplot()
     fig, axes = plt.subplots(2, 1, figsize=(9, 5.2), constrained_layout=True)
     field_on_cells(axes[0], mesh, auxin, cmap="Greens", label="auxin A (conc)")
     axes[0].set_title("auxin")
@@ -157,6 +166,7 @@ def close_up(ax, mesh, shell, metrics, n=19, title=None):
 def plot_wall(mesh, shell, path, *, scene, metrics, groups):
     """Principal-stress line fields (whole wall and close-up, as the paper's Figs 3-4), plus the
     deflection profiles (Fig 3D) or the alignment-vs-pressure curve (Fig 4D) when the scene has them."""
+    plt = _pyplot()
     lo, hi = mesh.nodes.min(0), mesh.nodes.max(0)
     extra = "profiles" in groups or "sweep" in groups
     ncols = 1 + (mesh.patch_radius is not None) + extra
@@ -185,6 +195,7 @@ def scene_param(scene, name):
 
 def paper_figure(fig: str, results, path):
     """One figure per paper figure (`fig2`, `fig3`, `fig4`), panels in the paper's order."""
+    plt = _pyplot()
     letters = "ABCDE"
     if fig == "fig2":
         f, axes = plt.subplots(len(results) + 1, 1, figsize=(8, 2.3 * (len(results) + 1)), constrained_layout=True)
@@ -226,3 +237,144 @@ def paper_figure(fig: str, results, path):
     f.savefig(path, dpi=120)
     plt.close(f)
     return Path(path)
+
+
+def draw_atomically(draw, path) -> Path:
+    """Call `draw(tmp)` on a temporary path next to `path` and move it over `path` on success (`atomic_path`)."""
+    from .io import atomic_path
+
+    with atomic_path(path) as tmp:
+        draw(tmp)
+    return Path(path)
+
+
+class FigureWorker:
+    """Draws figures in a second Python process while this one computes (`rhjax reproduce` uses it).
+
+    Drawing a scene's PNG costs 0.7-2 s of matplotlib layout and rendering in Python, under the GIL, so a
+    thread would not overlap it with the next scene's tracing; a process does, on a second core. The worker is
+    a plain `python` subprocess (not `multiprocessing`, which re-imports the caller's main module — a user's
+    script without a `__main__` guard would run again), fed pickled `(draw, path)` jobs on its stdin; it exits
+    when its stdin closes, so it never outlives its parent, even one killed with SIGKILL. Every figure is
+    written atomically, as inline. A job that cannot be pickled is drawn inline.
+
+    Use as a context manager: `submit(draw, path)` queues `draw(tmp_path)`; leaving the block waits for every
+    figure and raises `FigureError` naming each figure that failed (after the block: the paths are in
+    `drawn`). Leaving it with an exception stops the worker after its current figure.
+    """
+
+    def __init__(self):
+        import subprocess
+        import sys
+
+        root = str(Path(__file__).resolve().parent.parent)
+        # -P: the worker's sys.path does not start with the current folder; rhjax's own root comes first
+        code = f"import sys; sys.path.insert(0, {root!r}); from rhjax.plot import _serve_figures; _serve_figures()"
+        self._proc = subprocess.Popen([sys.executable, "-P", "-c", code], stdin=subprocess.PIPE,
+                                      stdout=subprocess.PIPE)
+        self._pending: dict[int, Path] = {}
+        self._next = 0
+        self.drawn: list[Path] = []
+
+    def submit(self, draw, path) -> None:
+        """Queue `draw(tmp)` for `path` (drawn inline when `draw` cannot be pickled or the worker is gone)."""
+        import pickle
+
+        path = Path(path)
+        try:
+            job = pickle.dumps((self._next, draw, path), protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception:  # a closure or a live model: draw it here
+            self.drawn.append(draw_atomically(draw, path))
+            return
+        try:
+            self._proc.stdin.write(len(job).to_bytes(8, "little") + job)
+            self._proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            self.drawn.append(draw_atomically(draw, path))
+            return
+        self._pending[self._next] = path
+        self._next += 1
+
+    def wait(self) -> list[Path]:
+        """Wait for every queued figure; `FigureError` names those that failed or were never drawn."""
+        import pickle
+
+        from .errors import FigureError
+
+        self._close_input()
+        failures = []
+        while self._pending:
+            try:
+                job_id, error = pickle.load(self._proc.stdout)
+            except (EOFError, pickle.UnpicklingError, OSError):
+                failures += [f"{p}: the figure worker stopped (exit status {self._proc.wait()})"
+                             for p in self._pending.values()]
+                self._pending.clear()
+                break
+            path = self._pending.pop(job_id)
+            if error:
+                failures.append(f"{path}: {error}")
+            else:
+                self.drawn.append(path)
+        self._proc.wait()
+        if failures:
+            raise FigureError("could not draw " + "; ".join(failures))
+        return self.drawn
+
+    def _close_input(self):
+        if self._proc.stdin and not self._proc.stdin.closed:
+            try:
+                self._proc.stdin.close()
+            except OSError:
+                pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.wait()
+            return
+        # the caller failed or was interrupted: no more figures; the one being drawn finishes atomically
+        self._close_input()
+        try:
+            self._proc.wait(timeout=30)
+        except Exception:
+            self._proc.kill()
+            self._proc.wait()
+
+
+def _serve_figures() -> None:
+    """The `FigureWorker` process: draw each job from stdin, answer `(job id, error or "")` on stdout."""
+    import pickle
+    import queue
+    import signal
+    import sys
+    import threading
+    import traceback
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # a Ctrl-C is the parent's to handle; it closes our stdin
+    jobs_in, answers = sys.stdin.buffer, sys.stdout.buffer
+    sys.stdout = sys.stderr  # nothing a figure prints may corrupt the answers
+    jobs: queue.Queue = queue.Queue()
+
+    def read():
+        # read every job as it comes, so that the parent never blocks on a full pipe while we draw
+        while True:
+            head = jobs_in.read(8)
+            if len(head) < 8:
+                jobs.put(None)
+                return
+            jobs.put(jobs_in.read(int.from_bytes(head, "little")))
+
+    threading.Thread(target=read, daemon=True).start()
+    while (job := jobs.get()) is not None:
+        job_id, error = None, ""
+        try:
+            job_id, draw, path = pickle.loads(job)
+            draw_atomically(draw, path)
+        except Exception as exc:
+            error = "".join(traceback.format_exception_only(exc)).strip()
+        _pyplot().close("all")
+        pickle.dump((job_id, error), answers)
+        answers.flush()

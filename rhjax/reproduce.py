@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import functools
 import math
 import time
 from collections.abc import Callable
@@ -162,29 +163,33 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
     total = scenes_cost(pairs)
     check_cost(f"reproduce{' --quick' if quick else ''}", Cost(total.memory, total.seconds,
                                                                f"{len(names)} scenes, the largest {largest.basis}"))
+    from .plot import FigureWorker, paper_figure
+
     results, times = {}, {}
     bar = None
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(names, desc="reproduce", unit="scene")
-    for name in names:
+    figures = {fig: out / f"{fig}.png" for fig in PAPER_FIGURES}
+    # the figures are drawn in a second process while the next scenes compute (matplotlib is ~1/3 of a
+    # --quick run when drawn inline); leaving the block waits for them
+    with FigureWorker() as worker:
+        for name in names:
+            if bar is not None:
+                bar.set_postfix_str(name)
+            tic = time.perf_counter()
+            results[name] = run_scene(name, quick=quick)
+            results[name].save(out / "scenes" / f"{name}.h5", figures=worker)
+            times[name] = time.perf_counter() - tic
+            if bar is not None:
+                bar.update()
+            for fig, group in PAPER_FIGURES.items():  # a paper figure as soon as its scenes are done
+                if name == group[-1]:
+                    worker.submit(functools.partial(paper_figure, fig, [results[n] for n in group]), figures[fig])
         if bar is not None:
-            bar.set_postfix_str(name)
-        tic = time.perf_counter()
-        results[name] = run_scene(name, quick=quick)
-        results[name].save(out / "scenes" / f"{name}.h5")
-        times[name] = time.perf_counter() - tic
-        if bar is not None:
-            bar.update()
+            bar.set_postfix_str("figures")
     if bar is not None:
         bar.close()
-    from .plot import paper_figure
-
-    figures = {}
-    for fig, group in PAPER_FIGURES.items():
-        figures[fig] = out / f"{fig}.png"
-        with atomic_path(figures[fig]) as tmp:
-            paper_figure(fig, [results[n] for n in group], tmp)
     return _write_report(out, results, times, figures, quick)
 
 

@@ -10,6 +10,8 @@ import tempfile
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "rhjax-test-jax-cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+# rhjax's own caches (relaxed cell meshes) likewise in the temporary folder, not the user's home
+os.environ.setdefault("XDG_CACHE_HOME", os.path.join(tempfile.gettempdir(), "rhjax-test-cache"))
 
 import jax  # noqa: E402
 

@@ -75,3 +75,37 @@ def test_bad_arguments(kw, msg):
 def test_too_thin():
     with pytest.raises(MeshError, match="aspect"):
         cell_mesh(n_compartments=40, aspect=100.0)
+
+
+def test_relaxation_is_kept_on_disk_and_gives_the_same_mesh(tmp_path, monkeypatch):
+    """The Lloyd relaxation is written to rhjax's cache folder and read back by the next build (proved by a
+    planted file changing the mesh); a corrupt or implausible file is recomputed; `RHJAX_NO_CACHE=1` writes
+    nothing. The mesh from the cache is bit-identical to the one computed."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.delenv("RHJAX_NO_CACHE", raising=False)
+    build = cell_mesh.__wrapped__  # the in-process cache would answer before the disk is asked
+    kw = dict(n_compartments=40, lloyd_iterations=30, seed=7)
+    computed = build(**kw)
+    (file,) = (tmp_path / "rhjax" / "cell_mesh").glob("lloyd-*.npy")
+    loaded = build(**kw)
+    for field in ("vertices", "poly_vertices", "centroids", "area", "edges", "edge_length", "source", "sink"):
+        assert np.array_equal(getattr(computed, field), getattr(loaded, field)), field
+
+    relaxed = np.load(file)
+    np.save(file, relaxed[::-1].copy())  # the same generators in another order: a plausible, different answer
+    assert not np.array_equal(build(**kw).centroids, computed.centroids)
+
+    for bad in (b"not an npy file", None):
+        if bad is None:
+            np.save(file, relaxed[:10])  # wrong shape
+        else:
+            file.write_bytes(bad)
+        again = build(**kw)
+        assert np.array_equal(again.centroids, computed.centroids)
+        assert np.array_equal(np.load(file), relaxed)  # rewritten
+
+    other = tmp_path / "off"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(other))
+    monkeypatch.setenv("RHJAX_NO_CACHE", "1")
+    assert np.array_equal(build(**kw).centroids, computed.centroids)
+    assert not other.exists()

@@ -17,6 +17,7 @@ central peak.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import scipy.spatial
@@ -131,6 +132,48 @@ def _lloyd(points, length, width, iterations):
     return points
 
 
+def _relaxed_generators(n, length, width, seed, iterations):
+    """The Lloyd-relaxed generators of `cell_mesh`, from rhjax's disk cache when a previous process made them.
+
+    The relaxation is most of a mesh's cost (200 sweeps: 3.2 s at 286 compartments, 13 s at 1,000, 46 s at
+    3,000) and deterministic, so it is kept as a `.npy` of the generators in `~/.cache/rhjax/cell_mesh`, named by
+    a digest of the arguments, the numpy and scipy versions (Qhull's rounding) and the code of `_lloyd` and
+    `_voronoi` (a change to either is a new name). A file that is unreadable or not a plausible answer (shape,
+    finite, inside the cell) is ignored and recomputed; no cache with `RHJAX_NO_CACHE=1`.
+    """
+    import hashlib
+    import inspect
+
+    from .. import _cache_root
+
+    rng = np.random.default_rng(seed)
+    start = rng.uniform(size=(n, 2)) * np.array([length, width])
+    root = _cache_root()
+    if root is None or iterations == 0:
+        return _lloyd(start, length, width, iterations)
+    code = "".join(inspect.getsource(f) for f in (_lloyd, _voronoi)).encode()
+    key = hashlib.sha256(repr((n, float(length), float(width), seed, iterations, np.__version__,
+                               scipy.__version__)).encode() + code + start.tobytes()).hexdigest()[:32]
+    path = Path(root) / "cell_mesh" / f"lloyd-{key}.npy"
+    try:
+        points = np.load(path, allow_pickle=False)
+        if (points.shape == (n, 2) and np.all(np.isfinite(points)) and np.all(points >= 0)
+                and np.all(points <= np.array([length, width]))):
+            return points
+    except (OSError, ValueError):
+        pass
+    points = _lloyd(start, length, width, iterations)
+    try:
+        from ..io import atomic_path
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+            np.save(fh, points, allow_pickle=False)
+    except Exception:  # a read-only or full cache folder costs the next process the relaxation, nothing else
+        pass
+    return points
+
+
 def _rows(mesh_adj: list[set[int]], seed_mask: np.ndarray, rows: int) -> np.ndarray:
     """Compartments within `rows - 1` neighbour steps of `seed_mask` (row 1 = the seed itself)."""
     mask = seed_mask.copy()
@@ -153,7 +196,9 @@ def cell_mesh(
 ) -> CellMesh:
     """Centroidal Voronoi mesh of the rectangle `[0, aspect·width] × [0, width]`.
 
-    Deterministic: the same arguments give the same mesh (results are cached; arrays are read-only).
+    Deterministic: the same arguments give the same mesh (results are cached in the process; arrays are
+    read-only), and the Lloyd relaxation, most of its cost, is kept on disk for the next process
+    (`~/.cache/rhjax/cell_mesh`; `RHJAX_NO_CACHE=1` turns it off).
 
     **Main arguments:**
 
@@ -186,9 +231,7 @@ def cell_mesh(
             "narrow side; use a smaller aspect ratio or more compartments"
         )
 
-    rng = np.random.default_rng(seed)
-    points = rng.uniform(size=(n, 2)) * np.array([length, width])
-    points = _lloyd(points, length, width, iters)
+    points = _relaxed_generators(n, length, width, seed, iters)
     vor = _voronoi(points, length, width)
     polys = _cells(vor, n)
 

@@ -6,6 +6,7 @@ imports the wall mechanics.
 
 from __future__ import annotations
 
+import functools
 import time
 import warnings
 
@@ -82,10 +83,10 @@ def run_rop_scene(scene, p) -> SceneResult:
         "rop": {"Ra": np.asarray(sol.Ra), "Ri": np.asarray(sol.Ri), "auxin": np.asarray(auxin)},
     }
 
-    def plot(path):
-        from ..plot import plot_rop
+    from ..plot import plot_rop
 
-        plot_rop(mesh, np.asarray(auxin), np.asarray(sol.Ra), path, title=f"{scene.name}: {scene.summary}",
-                 peaks_metric=metrics)
+    # a partial, not a closure: it pickles, so `rhjax reproduce` draws it in its figure process
+    plot = functools.partial(plot_rop, mesh, np.asarray(auxin), np.asarray(sol.Ra),
+                             title=f"{scene.name}: {scene.summary}", peaks_metric=metrics)
 
     return SceneResult.of_scene(scene, p, metrics, groups, UNITS, DESCRIPTIONS, plot, mesh, warning)

@@ -250,10 +250,10 @@ def run_wall_scene(scene, p) -> SceneResult:
         "load": load.describe(),
         "solver": f"sparse direct solver of the shell Newton: {sol.solver} (rhjax.linalg.sparse)"}
 
-    def plot(path):
-        from ..plot import plot_wall
-        plot_wall(mesh, shell_group, path, scene=scene, metrics=metrics, groups=groups)
+    from ..plot import plot_wall
 
+    # a partial, not a closure: it pickles, so `rhjax reproduce` draws it in its figure process
+    plot = functools.partial(plot_wall, mesh, shell_group, scene=scene, metrics=metrics, groups=groups)
     return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot, mesh, warning)
 
 
