@@ -96,7 +96,7 @@ def _cmd_run(args) -> int:
 def _cmd_reproduce(args) -> int:
     from .reproduce import reproduce
 
-    report = reproduce(args.out, quick=args.quick, progress=not args.no_progress)
+    report = reproduce(args.out, quick=args.quick, progress=not args.no_progress, helpers=args.helpers)
     print(report.read_text())
     print(f"wrote {report} and the figures next to it")
     return 0
@@ -315,8 +315,13 @@ def build_parser() -> argparse.ArgumentParser:
                                    "scene under OUT/scenes/, one figure per paper figure (OUT/fig2.png ...) and "
                                    "OUT/report.md comparing each paper statement with the measured metric.")
     p.add_argument("--out", default="out", metavar="DIR", help="output folder (default: out)")
-    p.add_argument("--quick", action="store_true", help="coarse wall meshes: the whole run in about a minute")
+    p.add_argument("--quick", action="store_true",
+                   help="coarse wall meshes: the whole run in about half a minute once compiled programs are cached")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--helpers", type=int, default=None, metavar="N",
+                   help="helper processes (0-8) drawing the figures while this one computes and, from 2 on, running "
+                        "the ROP scenes while it solves the walls (default: 2 on a machine of 2 cores or more; "
+                        "0: everything in this process)")
     p.set_defaults(func=_cmd_reproduce)
 
     p = sub.add_parser("export", help="export a result file's meshes and fields for ParaView (.vtu/.xdmf)",

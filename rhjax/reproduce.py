@@ -7,6 +7,7 @@ Each check compares a measured metric with what the paper states; the report's "
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime as _dt
 import functools
@@ -138,7 +139,8 @@ CHECKS = (
 )
 
 
-def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = True) -> Path:
+def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = True,
+              helpers: int | None = None) -> Path:
     """Run every paper scene, write HDF5 + PNG per scene, one figure per paper figure, `report.md`.
 
     **Main arguments:**
@@ -147,14 +149,26 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
     - `quick`: the scenes' quick settings (coarser wall meshes), for a look in well under a minute
       of simulation.
 
+    **Other arguments:**
+
+    - `progress`: a progress bar over the scenes.
+    - `helpers`: helper processes (`rhjax.workers.Helpers`, 0-8) that draw the figures while this process
+      computes and, from two helpers on, run the ROP scenes while this one solves the walls; 0 runs
+      everything here, one step after the other. Default 2 where two cores or more are available, else 0
+      (on 2 cores, `--quick` warm: 0 helpers 44-46 s, 1 34-40 s, 2 31-37 s; benchmarks/README.md). The HDF5
+      files and the report are written by this process, the figures by the helpers, each atomically.
+
     Returns the path of `report.md`. The whole run's memory and time are estimated first (`rhjax.resources`):
     `ResourceError` when a scene cannot fit in memory, a `CostWarning` when it all should take more than a few
-    minutes.
+    minutes. A figure that cannot be drawn raises `FigureError` naming it, once every scene is saved.
     """
+    from .errors import FigureError, check_int
+    from .plot import draw_atomically, paper_figure
     from .resources import Cost, check_cost, scene_cost, scenes_cost
     from .scenes.registry import get_scene
-    from .scenes.run import run_scene
+    from .workers import Helpers
 
+    helpers = default_helpers() if helpers is None else check_int("helpers", helpers, 0, 8)
     out = check_writable(Path(out) / "report.md").parent
     check_writable(out / "scenes" / "fig2a.h5")
     names = [n for group in PAPER_FIGURES.values() for n in group]
@@ -163,34 +177,82 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
     total = scenes_cost(pairs)
     check_cost(f"reproduce{' --quick' if quick else ''}", Cost(total.memory, total.seconds,
                                                                f"{len(names)} scenes, the largest {largest.basis}"))
-    from .plot import FigureWorker, paper_figure
-
-    results, times = {}, {}
+    results, times, drawing, failures = {}, {}, [], []
+    figures = {fig: out / f"{fig}.png" for fig in PAPER_FIGURES}
     bar = None
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(names, desc="reproduce", unit="scene")
-    figures = {fig: out / f"{fig}.png" for fig in PAPER_FIGURES}
-    # the figures are drawn in a second process while the next scenes compute (matplotlib is ~1/3 of a
-    # --quick run when drawn inline); leaving the block waits for them
-    with FigureWorker() as worker:
+
+    def draw(plot, path):
+        if pool is None:
+            draw_atomically(plot, path)
+        else:
+            drawing.append((path, pool.submit(draw_atomically, plot, path)))
+
+    def finished(name, result, seconds):
+        results[name], times[name] = result, seconds
+        h5 = out / "scenes" / f"{name}.h5"
+        result.save(h5, figure=False)
+        if result.plot is not None:
+            draw(result.plot, result.figure_path(h5))
+        if bar is not None:
+            bar.update()
+        for fig, group in PAPER_FIGURES.items():  # a paper figure as soon as its scenes are done
+            if name in group and all(n in results for n in group):
+                draw(functools.partial(paper_figure, fig, [results[n] for n in group]), figures[fig])
+
+    with Helpers(helpers) if helpers else contextlib.nullcontext() as pool:
+        # with two helpers or more, the ROP scenes run in the first, in order (one process traces and loads
+        # their programs once); the figures go to the least busy helper. With one helper, it only draws.
+        remote = {} if pool is None or helpers < 2 else {
+            n: pool.submit(_timed_scene, n, quick, helper=0) for n, (scene, _) in zip(names, pairs)
+            if scene.kind == "rop"}
+
+        def collect(block):
+            for n, future in list(remote.items()):
+                if block or future.done():
+                    finished(n, *pool.result(future))
+                    del remote[n]
+
         for name in names:
+            if name in remote:
+                continue
             if bar is not None:
                 bar.set_postfix_str(name)
-            tic = time.perf_counter()
-            results[name] = run_scene(name, quick=quick)
-            results[name].save(out / "scenes" / f"{name}.h5", figures=worker)
-            times[name] = time.perf_counter() - tic
-            if bar is not None:
-                bar.update()
-            for fig, group in PAPER_FIGURES.items():  # a paper figure as soon as its scenes are done
-                if name == group[-1]:
-                    worker.submit(functools.partial(paper_figure, fig, [results[n] for n in group]), figures[fig])
+            finished(name, *_timed_scene(name, quick))
+            collect(block=False)
         if bar is not None:
             bar.set_postfix_str("figures")
+        collect(block=True)
+        for path, future in drawing:
+            try:
+                pool.result(future)
+            except Exception as exc:
+                failures.append(f"{path}: {exc}")
     if bar is not None:
         bar.close()
-    return _write_report(out, results, times, figures, quick)
+    if failures:
+        raise FigureError("could not draw " + "; ".join(failures) + " (every scene's HDF5 file is written)")
+    times = {n: times[n] for n in names}
+    return _write_report(out, {n: results[n] for n in names}, times, figures, quick)
+
+
+def default_helpers() -> int:
+    """Helper processes `reproduce` starts by default: 2 where this process may use two cores or more, else 0."""
+    import os
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return 2 if cores >= 2 else 0
+
+
+def _timed_scene(name, quick):
+    """`(run_scene(name, quick=quick), seconds)`: a module-level function, so that a helper process can run it."""
+    from .scenes.run import run_scene
+
+    tic = time.perf_counter()
+    result = run_scene(name, quick=quick)
+    return result, time.perf_counter() - tic
 
 
 def _write_report(out, results, times, figures, quick) -> Path:

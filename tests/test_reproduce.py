@@ -72,7 +72,7 @@ def test_sigkill_during_reproduce_keeps_every_earlier_output(tmp_path):
             return SceneResult(name, "rop", {{}}, {{"rop_peaks": 2.0}}, {{"rop": {{"Ra": DiesWhenWritten()}}}}, {{}}, {{}})
 
         rhjax.scenes.run.run_scene = run_scene
-        main(["reproduce", "--quick", "--no-progress", "--out", {str(out)!r}])
+        main(["reproduce", "--quick", "--no-progress", "--helpers", "0", "--out", {str(out)!r}])
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
@@ -81,64 +81,10 @@ def test_sigkill_during_reproduce_keeps_every_earlier_output(tmp_path):
     assert read_result(h5)["metrics"]["rop_peaks"] == 1.0
 
 
-def _draw_a_cell_figure(tmp_path):
-    import functools
+def test_helpers_out_of_range_is_refused_before_any_scene(tmp_path, capsys):
+    from rhjax.cli import main
 
-    from rhjax.mesh.cell import cell_mesh
-    from rhjax.plot import plot_rop
-
-    mesh = cell_mesh(n_compartments=40, lloyd_iterations=5)
-    return functools.partial(plot_rop, mesh, np.linspace(1.0, 1.2, mesh.n), np.linspace(0.0, 1.0, mesh.n), title="t")
-
-
-def test_figure_worker_draws_queued_figures_and_names_each_failure(tmp_path):
-    """`FigureWorker` (reproduce's second process) draws every queued figure atomically; a failing one is named
-    in a `FigureError` raised when the block ends, after the others are drawn; a draw function that cannot be
-    pickled (a lambda) is drawn in this process instead."""
-    import functools
-
-    from rhjax.errors import FigureError
-    from rhjax.plot import FigureWorker, plot_rop
-
-    good = _draw_a_cell_figure(tmp_path)
-    bad = functools.partial(plot_rop, None, np.ones(3), np.ones(3))  # no mesh: fails inside the worker
-    with pytest.raises(FigureError, match=r"bad\.png.*AttributeError") as info:
-        with FigureWorker() as worker:
-            worker.submit(good, tmp_path / "good.png")
-            worker.submit(bad, tmp_path / "bad.png")
-            worker.submit(lambda tmp: good(tmp), tmp_path / "inline.png")
-            worker.submit(good, tmp_path / "after.png")
-    assert "good.png" not in str(info.value)
-    for name in ("good.png", "inline.png", "after.png"):
-        assert (tmp_path / name).read_bytes()[:8] == PNG, name
-    assert not (tmp_path / "bad.png").exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["after.png", "good.png", "inline.png"]  # no temporaries
-    assert worker._proc.returncode == 0
-
-
-@pytest.mark.skipif(not __import__("os").path.exists("/proc/self/status"), reason="reads /proc (Linux)")
-def test_figure_worker_never_outlives_its_parent(tmp_path):
-    """A parent killed with SIGKILL (no clean-up runs) closes the worker's stdin: the worker exits."""
-    import os
-    import time
-
-    script = ("import time; from rhjax.plot import FigureWorker; w = FigureWorker(); print(w._proc.pid, flush=True); "
-              "time.sleep(120)")
-    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
-    worker = int(parent.stdout.readline())
-    parent.kill()
-    parent.wait()
-
-    def running(pid):
-        try:
-            with open(f"/proc/{pid}/status") as fh:
-                return "\tZ" not in next(line for line in fh if line.startswith("State:"))
-        except FileNotFoundError:
-            return False
-
-    deadline = time.monotonic() + 60
-    while running(worker) and time.monotonic() < deadline:
-        time.sleep(0.2)
-    if running(worker):
-        os.kill(worker, 9)
-        pytest.fail("the figure worker outlived its killed parent by 60 s")
+    assert main(["reproduce", "--quick", "--helpers", "9", "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "helpers" in err and "8" in err, err
+    assert not (tmp_path / "out").exists()

@@ -23,7 +23,7 @@ class SceneResult:
     groups: dict[str, dict[str, np.ndarray]]
     units: dict[str, str]
     descriptions: dict[str, str]
-    plot: Callable[[Path], None] | None = None  # draws the figure to a path; picklable (a partial) where it can
+    plot: Callable[[Path], None] | None = None  # draws the figure to a path; a partial, so that it pickles
     mesh: object = None
     warning: str = ""  # why the run is not to be trusted (e.g. no steady state by t_max); "" when it is
 
@@ -46,17 +46,13 @@ class SceneResult:
                             "name the result FILE.h5")
         return png
 
-    def save(self, path: str | Path, *, figure: bool = True, figures=None) -> Path:
-        """Write the HDF5 file and, with `figure`, a PNG next to it (`figure_path`), each atomically; with
-        `figures` (a `rhjax.plot.FigureWorker`) the PNG is queued to it instead of drawn here."""
+    def save(self, path: str | Path, *, figure: bool = True) -> Path:
+        """Write the HDF5 file and, with `figure`, a PNG next to it (`figure_path`), each atomically."""
         path = Path(path)
         png = self.figure_path(path) if figure and self.plot is not None else None
         write_result(path, scene=self.scene, kind=self.kind, params=self.params, metrics=self.metrics,
                      groups=self.groups, units=self.units, descriptions=self.descriptions)
         if png is not None:
-            if figures is not None:
-                figures.submit(self.plot, png)
-            else:
-                with atomic_path(png) as tmp:
-                    self.plot(tmp)
+            with atomic_path(png) as tmp:
+                self.plot(tmp)
         return path
