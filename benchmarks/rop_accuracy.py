@@ -102,6 +102,39 @@ def numpy_model(mesh, auxin, params):
     return rhs, jac, residual, L
 
 
+def banded_model(mesh, model):
+    """`model` (from `numpy_model`) in a banded ordering, for LSODA's banded Jacobian: compartments in reverse
+    Cuthill–McKee order, Ra and Ri of each compartment side by side, so the Jacobian's half-bandwidth is
+    2β + 1 (β the RCM bandwidth of the Laplacian). Returns `(rhs, jac_packed, residual, band)` with
+    `band = (lband, uband, order)`: state `w = z[order]`, `jac_packed[uband + i − j, j] = J[i, j]`."""
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    rhs, jac, residual, L = model
+    n = mesh.n
+    rcm = np.asarray(reverse_cuthill_mckee(scipy.sparse.csr_matrix(L), symmetric_mode=True))
+    order = np.empty(2 * n, dtype=int)
+    order[0::2], order[1::2] = rcm, rcm + n
+    inverse = np.empty_like(order)
+    inverse[order] = np.arange(2 * n)
+    J0 = jac(0.0, np.ones(2 * n)).tocoo()
+    half = int(np.abs(inverse[J0.row] - inverse[J0.col]).max())
+
+    def rhs_b(t, w):
+        return rhs(t, _unpermute(w, order))[order]
+
+    def jac_b(t, w):
+        J = jac(t, _unpermute(w, order)).tocoo()
+        i, j = inverse[J.row], inverse[J.col]
+        packed = np.zeros((2 * half + 1, 2 * n))
+        np.add.at(packed, (half + i - j, j), J.data)
+        return packed
+
+    def residual_b(w):
+        return residual(_unpermute(w, order))
+
+    return rhs_b, jac_b, residual_b, (half, half, order)
+
+
 def _lap(mesh):
     from rhjax.rop.transport import laplacian
 
@@ -156,8 +189,12 @@ def run_scipy(method, rtol, steady_tol, t_max, budget, model, z0):
         return residual(z) - steady_tol
 
     event.terminal, event.direction = True, -1
-    kw = {}
-    if method == "LSODA":
+    kw, order = {}, None
+    if method == "LSODA-banded":  # `model` from `banded_model`: its last entry is (lband, uband, order)
+        lband, uband, order = model[3]
+        kw = dict(jac=jac, lband=lband, uband=uband)
+        method, z0 = "LSODA", np.asarray(z0)[order]
+    elif method == "LSODA":
         kw["jac"] = lambda t, z: jac(t, z).toarray()
     elif method in ("BDF", "Radau"):
         kw["jac"] = jac
@@ -170,10 +207,18 @@ def run_scipy(method, rtol, steady_tol, t_max, budget, model, z0):
     wall = time.perf_counter() - tic
     z = sol.y[:, -1]
     res = float(residual(z))
+    if order is not None:  # back to the (Ra, Ri) order of `numpy_model`
+        z = _unpermute(z, order)
     # a terminal event is root-found to residual == steady_tol (up to the root tolerance)
     return dict(wall_s=wall, converged=bool(sol.status == 1 or res <= steady_tol), status=int(sol.status), nfev=nfev[0],
                 n_steps=int(sol.t.size - 1), t_equilibrium=float(sol.t[-1]), residual=res,
                 njev=int(getattr(sol, "njev", 0) or 0), nlu=int(getattr(sol, "nlu", 0) or 0), z=z)
+
+
+def _unpermute(w, order):
+    z = np.empty_like(w)
+    z[order] = w
+    return z
 
 
 def numba_model(mesh, auxin, params):

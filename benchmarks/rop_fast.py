@@ -26,7 +26,7 @@ from pathlib import Path
 
 import _common  # noqa: F401  (x64, thread settings)
 from _common import Results, log, parse_args
-from rop_accuracy import numba_model, numpy_model, run_scipy
+from rop_accuracy import banded_model, numba_model, numpy_model, run_scipy
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
@@ -163,13 +163,28 @@ def scaling(sizes, budget, previous=""):
         A = auxin_equilibrium(mesh, AuxinParams())
         P = RopParams()
         y0 = initial_state(mesh, A, P)
-        o = run_scipy("BDF", 1e-6, 1e-8, 2e5, budget, numpy_model(mesh, A, P),
-                      np.concatenate([np.asarray(y0[0]), np.asarray(y0[1])]))
-        z = o.pop("z")
+        model = numpy_model(mesh, A, P)
+        z0 = np.concatenate([np.asarray(y0[0]), np.asarray(y0[1])])
         ra = np.asarray(row.pop("Ra"))
-        row.update(bdf_run_s=o["wall_s"], bdf_converged=o["converged"], bdf_steps=o.get("n_steps"),
-                   dist_rodas4_bdf=None if z is None else float(np.linalg.norm(z[:n] - ra) / np.linalg.norm(ra)))
+        # scipy's peers at two tolerances each: BDF with the sparse Jacobian, LSODA with the banded one
+        # (RCM order); "scipy's best" is the fastest that converged to the same equilibrium (distance ≤ 1e-3)
+        peers = {}
+        for method, rtol in (("BDF", 1e-6), ("BDF", 1e-4), ("LSODA-banded", 1e-6), ("LSODA-banded", 1e-4)):
+            m = banded_model(mesh, model) if method == "LSODA-banded" else model
+            o = run_scipy(method, rtol, 1e-8, 2e5, budget, m, z0)
+            z = o.pop("z")
+            dist = None if z is None else float(np.linalg.norm(z[:n] - ra) / np.linalg.norm(ra))
+            peers[f"{method} rtol {rtol:g}"] = dict(run_s=o["wall_s"], converged=o["converged"],
+                                                   steps=o.get("n_steps"), dist_to_rodas4=dist)
+        bdf = peers["BDF rtol 1e-06"]
+        row.update(bdf_run_s=bdf["run_s"], bdf_converged=bdf["converged"], bdf_steps=bdf["steps"],
+                   dist_rodas4_bdf=bdf["dist_to_rodas4"], scipy=peers)
         row["bdf_over_rodas4"] = row["bdf_run_s"] / row["rodas4_run_s"]
+        same = {k: v for k, v in peers.items() if v["converged"] and v["dist_to_rodas4"] is not None
+                and v["dist_to_rodas4"] <= 1e-3}
+        best = min(same, key=lambda k: same[k]["run_s"]) if same else None
+        row.update(scipy_best=best, scipy_best_s=same[best]["run_s"] if best else None,
+                   scipy_best_over_rodas4=same[best]["run_s"] / row["rodas4_run_s"] if best else None)
         if prev is not None:
             pr = prev[n]
             row.update(previous_run_s=pr["rodas4_run_s"], previous_first_call_s=pr["rodas4_first_call_s"],
@@ -178,7 +193,7 @@ def scaling(sizes, budget, previous=""):
         log({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})
         out.append(row)
     ln = np.log([r["n"] for r in out])
-    keys = ("rodas4_run_s", "bdf_run_s") + (("previous_run_s",) if prev is not None else ())
+    keys = ("rodas4_run_s", "bdf_run_s", "scipy_best_s") + (("previous_run_s",) if prev is not None else ())
     exps = {k: float(np.polyfit(ln, np.log([r[k] for r in out]), 1)[0]) for k in keys} if len(out) > 1 else {}
     return dict(rows=out, exponents=exps, previous=previous or None)
 

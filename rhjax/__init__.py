@@ -34,14 +34,7 @@ import jax as _jax  # noqa: E402
 
 _jax.config.update("jax_enable_x64", True)
 
-
-def _cache_root() -> str | None:
-    """rhjax's cache folder (`$XDG_CACHE_HOME/rhjax`, else `~/.cache/rhjax`): compiled programs (`jax/`) and
-    relaxed cell meshes (`cell_mesh/`); None when `RHJAX_NO_CACHE=1` turns every cache off."""
-    if _os.environ.get("RHJAX_NO_CACHE") == "1":
-        return None
-    base = _os.environ.get("XDG_CACHE_HOME") or _os.path.join(_os.path.expanduser("~"), ".cache")
-    return _os.path.join(base, "rhjax")
+from .cache import cache_root as _cache_root  # noqa: E402
 
 
 def _enable_compile_cache() -> None:

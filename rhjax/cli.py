@@ -320,8 +320,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--helpers", type=int, default=None, metavar="N",
                    help="helper processes (0-8) drawing the figures while this one computes and, from 2 on, running "
-                        "the ROP scenes while it solves the walls (default: 2 on a machine of 2 cores or more; "
-                        "0: everything in this process)")
+                        "the ROP scenes and Fig 3A's wall while it solves the patch walls (default: 2 on a machine "
+                        "of 2 cores or more; 0: everything in this process)")
     p.set_defaults(func=_cmd_reproduce)
 
     p = sub.add_parser("export", help="export a result file's meshes and fields for ParaView (.vtu/.xdmf)",

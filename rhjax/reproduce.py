@@ -153,7 +153,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
 
     - `progress`: a progress bar over the scenes.
     - `helpers`: helper processes (`rhjax.workers.Helpers`, 0-8) that draw the figures while this process
-      computes and, from two helpers on, run the ROP scenes while this one solves the walls; 0 runs
+      computes and, from two helpers on, run the scenes that share no program with the largest group (the
+      ROP scenes, Fig 3A's rectangular wall) while this one solves the patch walls; 0 runs
       everything here, one step after the other. Default 2 where two cores or more are available, else 0
       (on 2 cores, `--quick` warm: 0 helpers 44-46 s, 1 34-40 s, 2 31-37 s; benchmarks/README.md). The HDF5
       files and the report are written by this process, the figures by the helpers, each atomically.
@@ -203,11 +204,17 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
                 draw(functools.partial(paper_figure, fig, [results[n] for n in group]), figures[fig])
 
     with Helpers(helpers) if helpers else contextlib.nullcontext() as pool:
-        # with two helpers or more, the ROP scenes run in the first, in order (one process traces and loads
-        # their programs once); the figures go to the least busy helper. With one helper, it only draws.
-        remote = {} if pool is None or helpers < 2 else {
-            n: pool.submit(_timed_scene, n, quick, helper=0) for n, (scene, _) in zip(names, pairs)
-            if scene.kind == "rop"}
+        # With two helpers or more, the scenes are split by the programs they share: scenes of one kind and
+        # mesh (`_program_group`) run in one process, in order, so each program is traced and loaded once; the
+        # largest group runs here, the others in the first helper; the figures go to the least busy helper.
+        # With one helper, it only draws.
+        remote = {}
+        if pool is not None and helpers >= 2:
+            groups: dict = {}
+            for n, (scene, params) in zip(names, pairs):
+                groups.setdefault(_program_group(scene, params), []).append(n)
+            here = max(groups.values(), key=len)
+            remote = {n: pool.submit(_timed_scene, n, quick, helper=0) for n in names if n not in here}
 
         def collect(block):
             for n, future in list(remote.items()):
@@ -244,6 +251,12 @@ def default_helpers() -> int:
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return 2 if cores >= 2 else 0
+
+
+def _program_group(scene, params) -> tuple:
+    """Scenes with the same group share their compiled programs (the model kind and what sets the mesh)."""
+    keys = ("geometry", "size", "h", "grading", "n_compartments", "aspect", "width")
+    return (scene.kind,) + tuple((k, params[k]) for k in keys if k in params)
 
 
 def _timed_scene(name, quick):

@@ -88,7 +88,7 @@ def test_public_api_is_lazy_complete_and_what_the_readme_uses():
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
     loaded, resolved = proc.stdout.strip().splitlines()
-    assert loaded == "['rhjax._version', 'rhjax.errors']", loaded
+    assert loaded == "['rhjax._version', 'rhjax.cache', 'rhjax.errors']", loaded
     import rhjax
 
     assert resolved == f"resolved {len(rhjax.__all__)}"

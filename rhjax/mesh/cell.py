@@ -144,11 +144,11 @@ def _relaxed_generators(n, length, width, seed, iterations):
     import hashlib
     import inspect
 
-    from .. import _cache_root
+    from ..cache import cache_root
 
     rng = np.random.default_rng(seed)
     start = rng.uniform(size=(n, 2)) * np.array([length, width])
-    root = _cache_root()
+    root = cache_root()
     if root is None or iterations == 0:
         return _lloyd(start, length, width, iterations)
     code = "".join(inspect.getsource(f) for f in (_lloyd, _voronoi)).encode()
