@@ -215,6 +215,22 @@ def run_scipy(method, rtol, steady_tol, t_max, budget, model, z0):
                 njev=int(getattr(sol, "njev", 0) or 0), nlu=int(getattr(sol, "nlu", 0) or 0), z=z)
 
 
+def newton_finish(model, z, tol=1e-13, max_iter=25):
+    """What a modeller adds to a scipy run that stopped near the equilibrium: Newton with the sparse Jacobian
+    (`scipy.sparse.linalg.spsolve`, SuperLU) until `residual ≤ tol`. `model` from `numpy_model`. Returns
+    `(z, iterations, converged)`."""
+    import scipy.sparse.linalg
+
+    rhs, jac, residual = model[:3]
+    for k in range(max_iter):
+        if residual(z) <= tol:
+            return z, k, True
+        z = z - scipy.sparse.linalg.spsolve(jac(0.0, z).tocsc(), rhs(0.0, z))
+        if not np.all(np.isfinite(z)):
+            return z, k + 1, False
+    return z, max_iter, bool(residual(z) <= tol)
+
+
 def _unpermute(w, order):
     z = np.empty_like(w)
     z[order] = w

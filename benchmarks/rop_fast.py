@@ -3,7 +3,9 @@
 One process, one mesh (286 compartments), the same initial state. rhjax runs are timed warm (second call;
 the first call's compile is reported beside it); each rhjax equilibrium is Newton-polished to residual
 ≤ 1e-13. scipy `solve_ivp` BDF with the sparse analytic Jacobian (`rop_accuracy.numpy_model`) runs to
-residual 1e-8 (the issue's peer). Distances are ‖ΔRa‖₂/‖Ra‖₂ to the RK4 equilibrium at half the default
+residual 1e-8 (the issue's peer). `--scaling` adds LSODA with the banded Jacobian (`rop_accuracy.banded_model`,
+RCM order) and, for both, runs to residual 1e-5 finished by Newton with scipy's sparse LU to 1e-13 (the same
+recipe as rhjax's; the only peers that reach the issue's residual ≤ 1e-10). Distances are ‖ΔRa‖₂/‖Ra‖₂ to the RK4 equilibrium at half the default
 step (the "fine RK4" of tests/test_rop_fast.py).
 
 Batches: 64 parameter sets (k2 spread ±5 %, seeds 0..63) by `solve_rop_batch` (default: vmapped chunks of 4
@@ -26,7 +28,7 @@ from pathlib import Path
 
 import _common  # noqa: F401  (x64, thread settings)
 from _common import Results, log, parse_args
-from rop_accuracy import banded_model, numba_model, numpy_model, run_scipy
+from rop_accuracy import banded_model, newton_finish, numba_model, numpy_model, run_scipy
 
 import equinox as eqx  # noqa: E402
 import jax  # noqa: E402
@@ -169,13 +171,23 @@ def scaling(sizes, budget, previous=""):
         # scipy's peers at two tolerances each: BDF with the sparse Jacobian, LSODA with the banded one
         # (RCM order); "scipy's best" is the fastest that converged to the same equilibrium (distance ≤ 1e-3)
         peers = {}
-        for method, rtol in (("BDF", 1e-6), ("BDF", 1e-4), ("LSODA-banded", 1e-6), ("LSODA-banded", 1e-4)):
+        # Each to residual 1e-8 (no finish), and, as rhjax does, to 1e-5 and then a Newton finish to 1e-13
+        # (`newton_finish`, scipy's sparse LU): only these reach the residual ≤ 1e-10.
+        for method, rtol, finish in (("BDF", 1e-6, False), ("BDF", 1e-4, False), ("LSODA-banded", 1e-6, False),
+                                     ("LSODA-banded", 1e-4, False), ("BDF", 1e-4, True), ("LSODA-banded", 1e-4, True)):
             m = banded_model(mesh, model) if method == "LSODA-banded" else model
-            o = run_scipy(method, rtol, 1e-8, 2e5, budget, m, z0)
+            o = run_scipy(method, rtol, 1e-5 if finish else 1e-8, 2e5, budget, m, z0)
             z = o.pop("z")
+            its = None
+            if finish and z is not None:
+                tic = time.perf_counter()
+                z, its, ok = newton_finish(model, z)
+                o["wall_s"] += time.perf_counter() - tic
+                o["converged"] = o["converged"] and ok
             dist = None if z is None else float(np.linalg.norm(z[:n] - ra) / np.linalg.norm(ra))
-            peers[f"{method} rtol {rtol:g}"] = dict(run_s=o["wall_s"], converged=o["converged"],
-                                                   steps=o.get("n_steps"), dist_to_rodas4=dist)
+            peers[f"{method} rtol {rtol:g}" + (" to 1e-5 + Newton" if finish else "")] = dict(
+                run_s=o["wall_s"], converged=o["converged"], steps=o.get("n_steps"), newton_iterations=its,
+                dist_to_rodas4=dist, residual_1e_10=bool(finish and o["converged"]))
         bdf = peers["BDF rtol 1e-06"]
         row.update(bdf_run_s=bdf["run_s"], bdf_converged=bdf["converged"], bdf_steps=bdf["steps"],
                    dist_rodas4_bdf=bdf["dist_to_rodas4"], scipy=peers)
@@ -185,6 +197,10 @@ def scaling(sizes, budget, previous=""):
         best = min(same, key=lambda k: same[k]["run_s"]) if same else None
         row.update(scipy_best=best, scipy_best_s=same[best]["run_s"] if best else None,
                    scipy_best_over_rodas4=same[best]["run_s"] / row["rodas4_run_s"] if best else None)
+        tight = {k: v for k, v in same.items() if v["residual_1e_10"]}  # the "residual ≤ 1e-10"
+        best10 = min(tight, key=lambda k: tight[k]["run_s"]) if tight else None
+        row.update(scipy_best_1e10=best10, scipy_best_1e10_s=tight[best10]["run_s"] if best10 else None,
+                   scipy_best_1e10_over_rodas4=tight[best10]["run_s"] / row["rodas4_run_s"] if best10 else None)
         if prev is not None:
             pr = prev[n]
             row.update(previous_run_s=pr["rodas4_run_s"], previous_first_call_s=pr["rodas4_first_call_s"],
@@ -193,7 +209,7 @@ def scaling(sizes, budget, previous=""):
         log({k: (f"{v:.4g}" if isinstance(v, float) else v) for k, v in row.items()})
         out.append(row)
     ln = np.log([r["n"] for r in out])
-    keys = ("rodas4_run_s", "bdf_run_s", "scipy_best_s") + (("previous_run_s",) if prev is not None else ())
+    keys = ("rodas4_run_s", "bdf_run_s", "scipy_best_s", "scipy_best_1e10_s") + (("previous_run_s",) if prev is not None else ())
     exps = {k: float(np.polyfit(ln, np.log([r[k] for r in out]), 1)[0]) for k in keys} if len(out) > 1 else {}
     return dict(rows=out, exponents=exps, previous=previous or None)
 
