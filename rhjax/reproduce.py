@@ -165,7 +165,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
     """
     from .errors import FigureError, check_int
     from .plot import draw_atomically, paper_figure
-    from .resources import Cost, check_cost, scene_cost, scenes_cost
+    from .resources import Cost, check_cost, program_group, scene_cost, scenes_cost
     from .scenes.registry import get_scene
     from .workers import Helpers
 
@@ -173,11 +173,24 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
     out = check_writable(Path(out) / "report.md").parent
     check_writable(out / "scenes" / "fig2a.h5")
     names = [n for group in PAPER_FIGURES.values() for n in group]
-    pairs = [(get_scene(n), get_scene(n).resolve(quick=quick)) for n in names]
-    largest = max((scene_cost(s, p) for s, p in pairs), key=lambda c: c.memory)
-    total = scenes_cost(pairs)
+    pairs = dict((n, (get_scene(n), get_scene(n).resolve(quick=quick))) for n in names)
+    # With two helpers or more, the scenes are split by the programs they share (`program_group`: the same
+    # kind and mesh run in one process, in order, so each program is traced and loaded once): the largest
+    # group runs here, the others in the first helper; the figures go to the least busy helper. With one
+    # helper, it only draws. The two processes' memory adds up; their times overlap.
+    groups: dict = {}
+    for n in names:
+        groups.setdefault(program_group(*pairs[n]), []).append(n)
+    here = max(groups.values(), key=len) if helpers >= 2 else names
+    elsewhere = [n for n in names if n not in here]
+    largest = max((scene_cost(*pairs[n]) for n in names), key=lambda c: c.memory)
+    total = scenes_cost([pairs[n] for n in here])
+    if elsewhere:
+        other = scenes_cost([pairs[n] for n in elsewhere])
+        total = Cost(total.memory + other.memory, max(total.seconds, other.seconds), "")
     check_cost(f"reproduce{' --quick' if quick else ''}", Cost(total.memory, total.seconds,
-                                                               f"{len(names)} scenes, the largest {largest.basis}"))
+                                                               f"{len(names)} scenes, the largest {largest.basis}"
+                                                               + (" (two processes)" if elsewhere else "")))
     results, times, drawing, failures = {}, {}, [], []
     figures = {fig: out / f"{fig}.png" for fig in PAPER_FIGURES}
     bar = None
@@ -204,17 +217,7 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
                 draw(functools.partial(paper_figure, fig, [results[n] for n in group]), figures[fig])
 
     with Helpers(helpers) if helpers else contextlib.nullcontext() as pool:
-        # With two helpers or more, the scenes are split by the programs they share: scenes of one kind and
-        # mesh (`_program_group`) run in one process, in order, so each program is traced and loaded once; the
-        # largest group runs here, the others in the first helper; the figures go to the least busy helper.
-        # With one helper, it only draws.
-        remote = {}
-        if pool is not None and helpers >= 2:
-            groups: dict = {}
-            for n, (scene, params) in zip(names, pairs):
-                groups.setdefault(_program_group(scene, params), []).append(n)
-            here = max(groups.values(), key=len)
-            remote = {n: pool.submit(_timed_scene, n, quick, helper=0) for n in names if n not in here}
+        remote = {n: pool.submit(_timed_scene, n, quick, helper=0) for n in elsewhere}
 
         def collect(block):
             for n, future in list(remote.items()):
@@ -251,12 +254,6 @@ def default_helpers() -> int:
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return 2 if cores >= 2 else 0
-
-
-def _program_group(scene, params) -> tuple:
-    """Scenes with the same group share their compiled programs (the model kind and what sets the mesh)."""
-    keys = ("geometry", "size", "h", "grading", "n_compartments", "aspect", "width")
-    return (scene.kind,) + tuple((k, params[k]) for k in keys if k in params)
 
 
 def _timed_scene(name, quick):

@@ -198,23 +198,30 @@ def scene_cost(scene, p) -> Cost:
                                                                      width=20.0), 2)
 
 
+def program_group(scene, p) -> tuple:
+    """What a scene shares with the scenes of the same group: its mesh, hence its compiled programs (every wall
+    scene on one mesh runs the same programs) or its cell mesh (`cell_mesh` is cached). A coupled scene is its
+    own group."""
+    if scene.kind == "shell":
+        return ("wall",) + tuple(p.get(k) for k in ("geometry", "size", "h", "grading", "length", "width", "radius"))
+    if scene.kind == "rop":
+        return ("cell", p["n_compartments"], p["aspect"], p["mesh_seed"])
+    return (scene.kind, scene.name)
+
+
 def scenes_cost(scenes_and_params) -> Cost:
-    """Cost of running several scenes in one process (`rhjax reproduce`): the sum of `scene_cost`, except that
-    a wall mesh seen before is not compiled again (every wall scene on one mesh runs the same programs) and a
-    cell mesh seen before is not built again (`cell_mesh` is cached)."""
+    """Cost of running several scenes in one process, one after the other (`rhjax reproduce`): the sum of
+    `scene_cost`, except that a scene of a `program_group` seen before compiles nothing (wall) or builds no
+    mesh (ROP)."""
     total, seen = None, set()
     for scene, p in scenes_and_params:
         c = scene_cost(scene, p)
-        if scene.kind == "shell":
-            mesh = tuple(p.get(k) for k in ("geometry", "size", "h", "grading", "length", "width", "radius"))
-            if mesh in seen:
-                c = dataclasses.replace(c, seconds=c.seconds - COMPILE_SECONDS)
-            seen.add(mesh)
-        elif scene.kind == "rop":
-            mesh = ("cell", p["n_compartments"], p["aspect"], p["mesh_seed"])
-            if mesh in seen:
-                c = dataclasses.replace(c, seconds=c.seconds - rop_mesh_seconds(int(p["n_compartments"])))
-            seen.add(mesh)
+        group = program_group(scene, p)
+        if group in seen and scene.kind == "shell":
+            c = dataclasses.replace(c, seconds=c.seconds - COMPILE_SECONDS)
+        elif group in seen and scene.kind == "rop":
+            c = dataclasses.replace(c, seconds=c.seconds - rop_mesh_seconds(int(p["n_compartments"])))
+        seen.add(group)
         total = c if total is None else Cost(max(total.memory, c.memory), total.seconds + c.seconds, total.basis)
     return total
 

@@ -158,3 +158,22 @@ def test_the_cell_mesh_is_costed_once_per_mesh():
     both = resources.scenes_cost(scenes).seconds
     alone = sum(resources.scene_cost(s, p).seconds for s, p in scenes)
     assert both == pytest.approx(alone - resources.rop_mesh_seconds(286))
+
+
+def test_reproduce_with_helpers_counts_both_processes_memory(tmp_path, monkeypatch):
+    """With 2 helpers reproduce runs two scene processes at once: their memory adds up in the estimate; with
+    none it is the largest scene's. Both refusals come before anything is written."""
+    from rhjax.reproduce import reproduce
+    from rhjax.scenes.registry import get_scene
+
+    names = ["fig2a", "fig2b", "fig2c", "fig2d", "fig3a", "fig3b", "fig3c", "fig3d", "fig3e",
+             "fig4a", "fig4b", "fig4c", "fig4d"]
+    one = max(resources.scene_cost(get_scene(n), get_scene(n).resolve(quick=True)).memory for n in names)
+    monkeypatch.setattr(resources, "available_memory", lambda: 1.2 * one)  # one process fits, two do not
+    with pytest.raises(ResourceError, match=r"reproduce --quick needs about .*\(two processes\)"):
+        reproduce(tmp_path / "out", quick=True, progress=False, helpers=2)
+    assert not (tmp_path / "out" / "report.md").exists()
+    monkeypatch.setattr(resources, "available_memory", lambda: 0.5 * one)
+    with pytest.raises(ResourceError, match=r"reproduce --quick needs about") as info:
+        reproduce(tmp_path / "out", quick=True, progress=False, helpers=0)
+    assert "two processes" not in str(info.value)
