@@ -166,13 +166,18 @@ def _portable(exc: BaseException) -> BaseException:
 
 def _serve() -> None:
     """A helper process: run each job from stdin, answer `(job id, ok, value or exception, warnings)`."""
+    import os
     import queue
     import signal
     import warnings
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    jobs_in, answers = sys.stdin.buffer, sys.stdout.buffer
-    sys.stdout = sys.stderr  # nothing a job prints may corrupt the answers
+    # the answers get their own copy of the stdout pipe, and file descriptor 1 becomes stderr: nothing a job
+    # prints, from Python or from a library's C code, can corrupt the answers
+    answers = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
+    jobs_in = sys.stdin.buffer
     jobs: queue.Queue = queue.Queue()
 
     def read():

@@ -27,13 +27,16 @@ def test_jobs_answer_values_exceptions_and_warnings_in_order():
         warned = pool.submit(warnings.warn, "a warning from the helper", RuntimeWarning)
         here = pool.submit(lambda: os.getpid())
         pids = [pool.submit(os.getpid, helper=k) for k in (0, 1)]
-        assert [pool.result(f) for f in roots] == [math.sqrt(k) for k in range(5)]
+        printed = pool.submit(os.write, 1, b"printed by C-level stdout\n", helper=0)  # must not corrupt answers
+        after = pool.submit(math.sqrt, 16.0, helper=0)
+        assert [pool.result(f, timeout=60) for f in roots] == [math.sqrt(k) for k in range(5)]
         with pytest.raises(ParameterError, match="n_steps"):
             pool.result(failing)
         with pytest.warns(RuntimeWarning, match="a warning from the helper"):
             assert pool.result(warned) is None
         assert pool.result(here) == os.getpid()
         helper_pids = [pool.result(f) for f in pids]
+        assert pool.result(printed, timeout=60) > 0 and pool.result(after, timeout=60) == 4.0
     assert len(set(helper_pids)) == 2 and os.getpid() not in helper_pids
 
 
