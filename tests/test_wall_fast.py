@@ -24,6 +24,9 @@ def test_wall_scenes_on_one_mesh_share_one_forward_program():
             metrics[name] = run_scene(name, {"h": H, "grading": 2.0, **({"sweep_points": 3} if name == "fig4d" else {})}).metrics
     newton = [c for c in compiles if "equilibrium" in c]
     assert newton == ["jit(equilibrium)"], compiles
+    # so are the stress and alignment read-outs, uniform and patch material alike
+    readouts = sorted(c for c in compiles if "membrane_stresses" in c or "alignment_at" in c)
+    assert readouts == ["jit(_alignment_at)", "jit(_membrane_stresses)"], compiles
     # the load paths really differ (uniform: conservative; fig4a: follower) and both converged
     assert metrics["uniform"]["load_steps"] == 1 and metrics["fig4a"]["load_steps"] == 1
     assert metrics["fig3b"]["radial_alignment"] < metrics["uniform"]["radial_alignment"] < metrics["fig3c"]["radial_alignment"]

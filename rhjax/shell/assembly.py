@@ -73,8 +73,8 @@ class ShellParams(eqx.Module):
     def as_fields(self, n_triangles: int) -> "ShellParams":
         """The same parameters with `E` and `p` per element `(T,)` (scalars broadcast): the canonical shapes
         of the compiled wall programs (a uniform wall is a uniform field, not another program)."""
-        full = lambda v: jnp.broadcast_to(v, (n_triangles,))  # noqa: E731
-        return eqx.tree_at(lambda q: (q.E, q.p), self, (full(self.E), full(self.p)))
+        E = self.material.as_fields(n_triangles).E
+        return eqx.tree_at(lambda q: (q.E, q.p), self, (E, jnp.broadcast_to(self.p, (n_triangles,))))
 
 
 def shell_params(material: ShellMaterial, load: PressureLoad) -> ShellParams:

@@ -76,6 +76,11 @@ class ShellMaterial(eqx.Module):
         self.nu = jnp.asarray(nu, dtype=float)
         self.thickness = jnp.asarray(thickness, dtype=float)
 
+    def as_fields(self, n_triangles: int) -> "ShellMaterial":
+        """The same material with `E` per element `(T,)` (a scalar broadcast): the canonical shape of the
+        compiled wall programs, so a uniform and a patch wall run one program (`ShellParams.as_fields`)."""
+        return eqx.tree_at(lambda m: m.E, self, jnp.broadcast_to(self.E, (n_triangles,)))
+
     @property
     def is_uniform(self) -> bool:
         return all(jnp.ndim(v) == 0 for v in (self.E, self.nu, self.thickness))

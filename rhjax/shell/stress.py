@@ -93,11 +93,15 @@ def tangent_stress(system: ShellSystem, x, material: ShellMaterial) -> TangentSt
     return TangentStress((s11, s12, s22), (c11, c12, c22), t1, t2, n)
 
 
-@eqx.filter_jit  # one program per mesh: op by op, the ~600 small operations cost 0.1-0.3 s a call
 def membrane_stresses(system: ShellSystem, x, material: ShellMaterial) -> MembraneStress:
-    """`tangent_stress` as tensors, principal values and directions, element axis first (jitted; differentiable
-    in x and the material)."""
-    ts = tangent_stress(system, jnp.asarray(x), material)
+    """`tangent_stress` as tensors, principal values and directions, element axis first (jitted: one program per
+    mesh, a uniform or patch material alike; differentiable in x and the material)."""
+    return _membrane_stresses(system, jnp.asarray(x), material.as_fields(system.n_triangles))
+
+
+@eqx.filter_jit  # op by op, the ~600 small operations cost 0.1-0.3 s a call
+def _membrane_stresses(system: ShellSystem, x, material: ShellMaterial) -> MembraneStress:
+    ts = tangent_stress(system, x, material)
     (s11, s12, s22), (c11, c12, c22), t1, t2, n = ts.S, ts.sigma, ts.t1, ts.t2, ts.n
     T = s11.shape[0]
     S = jnp.stack([jnp.stack([s11, s12], -1), jnp.stack([s12, s22], -1)], -2)
@@ -123,8 +127,10 @@ def radial_alignment(mesh, sol, material: ShellMaterial, *, annulus=DEFAULT_ANNU
     `(N, 3)`) with `material`; the geometry is the mesh's (cached) `ShellSystem`."""
     annulus_mask(mesh, annulus)  # validates the mesh and the annulus
     x = jnp.asarray(getattr(sol, "x", sol))
-    return float(_alignment_at(shell_system(mesh), x, material, jnp.asarray(mesh.patch_center, float),
-                               jnp.asarray(float(mesh.patch_radius)), Annulus(*annulus)))
+    system = shell_system(mesh)
+    return float(_alignment_at(system, x, material.as_fields(system.n_triangles),
+                               jnp.asarray(mesh.patch_center, float), jnp.asarray(float(mesh.patch_radius)),
+                               Annulus(*annulus)))
 
 
 @eqx.filter_jit  # one program per mesh (and annulus, whose multiples are static), every material and radius traced
