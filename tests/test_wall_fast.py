@@ -129,6 +129,29 @@ def test_solvers_transpose_batch_and_refinement(solver):
     np.testing.assert_allclose(K.T @ np.asarray(xn), b[1], atol=1e-11 * np.abs(b).max())
 
 
+@pytest.mark.parametrize("solver", ["superlu", "pardiso"])
+def test_a_singular_matrix_gives_nan_and_its_factors_are_not_kept(solver):
+    """A singular matrix solves to NaN (the Newton's failure flag) and is not kept in the factor pool: solving
+    with it again refactorises (and gives NaN again); a regular matrix on the same pattern then solves."""
+    import jax
+
+    from rhjax.linalg.sparse import POOL, build_pattern, pardiso_available, solve
+
+    if solver == "pardiso" and not pardiso_available():
+        pytest.skip("pypardiso not installed")
+    pattern = build_pattern(np.array([0, 1, 1, 2]), np.array([0, 1, 2, 2]), 3)
+    values = lambda v: np.bincount(pattern.entry_map, weights=v, minlength=pattern.nnz)  # noqa: E731
+    run = jax.jit(lambda d, b: solve(pattern, d, b, solver=solver))
+    POOL.clear()
+    f0 = POOL.counts["factorizations"]
+    singular = values(np.array([1.0, 0.0, 1.0, 0.0]))  # the last row is zero
+    assert np.all(np.isnan(np.asarray(run(singular, np.ones(3)))))
+    assert np.all(np.isnan(np.asarray(run(singular, np.ones(3)))))
+    assert POOL.counts["factorizations"] - f0 == 2  # not served from a kept (singular) factorisation
+    regular = values(np.array([1.0, 2.0, 1.0, 3.0]))
+    np.testing.assert_allclose(np.asarray(run(regular, np.ones(3))), [1.0, 1 / 3, 1 / 3], rtol=1e-14)
+
+
 def test_block_pattern_ordered_and_pair_blocks_equal_a_dense_assembly():
     """`build_block_pattern` + `assemble_blocks` against a dense numpy assembly of the same blocks: ordered
     blocks add once, pair blocks add B at (I, J) and Bᵀ at (J, I) — also when I = J (a node repeated in a

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import FileError
-from ..io import atomic_path, write_result
+from ..io import write_result
 
 
 @dataclasses.dataclass
@@ -53,6 +53,7 @@ class SceneResult:
         write_result(path, scene=self.scene, kind=self.kind, params=self.params, metrics=self.metrics,
                      groups=self.groups, units=self.units, descriptions=self.descriptions)
         if png is not None:
-            with atomic_path(png) as tmp:
-                self.plot(tmp)
+            from ..plot import draw_atomically
+
+            draw_atomically(self.plot, png)
         return path

@@ -85,7 +85,7 @@ def run_rop_scene(scene, p) -> SceneResult:
 
     from ..plot import plot_rop
 
-    # a partial, not a closure: it pickles, so `rhjax reproduce` draws it in its figure process
+    # a partial, not a closure: it pickles, so `rhjax reproduce` can draw it in a helper process
     plot = functools.partial(plot_rop, mesh, np.asarray(auxin), np.asarray(sol.Ra),
                              title=f"{scene.name}: {scene.summary}", peaks_metric=metrics)
 

@@ -252,7 +252,7 @@ def run_wall_scene(scene, p) -> SceneResult:
 
     from ..plot import plot_wall
 
-    # a partial, not a closure: it pickles, so `rhjax reproduce` draws it in its figure process
+    # a partial, not a closure: it pickles, so `rhjax reproduce` can draw it in a helper process
     plot = functools.partial(plot_wall, mesh, shell_group, scene=scene, metrics=metrics, groups=groups)
     return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot, mesh, warning)
 
