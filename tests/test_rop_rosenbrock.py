@@ -60,7 +60,7 @@ def test_banded_lu_solves_like_dense(small):
     J = RopJacobian(system.lap.to_dense())(0.0, (ref.Ra, ref.Ri), system)
     b = jnp.asarray(np.random.default_rng(0).standard_normal(J.shape[0]))
     for min_block in (0, 30):
-        lu = rop_linear_solver(system.lap, min_block=min_block)
+        lu = rop_linear_solver(system.lap, "banded", min_block=min_block)
         assert lu.block * lu.blocks >= J.shape[0] and (min_block == 0 or lu.block >= min_block)
         for h in (0.1, 1e5):  # the first steps and the Newton-like last ones
             G = jnp.eye(J.shape[0]) / (0.25 * h) - J
@@ -71,13 +71,14 @@ def test_banded_lu_solves_like_dense(small):
                 assert float(jnp.max(jnp.abs(x - dense))) <= 1e-10 * float(jnp.max(jnp.abs(x)))
 
 
-def test_sparse_lu_solves_like_dense_and_factorises_once_per_matrix(small):
+@pytest.mark.parametrize("kind", ["sparse", "host-banded"])
+def test_host_lu_solves_like_dense_and_factorises_once_per_matrix(small, kind):
     mesh, ref = small
     system = rop_system(mesh, 1.2, RopParams())
     J = RopJacobian(system.lap.to_dense())(0.0, (ref.Ra, ref.Ri), system)
     values = RopJacobianValues()(0.0, (ref.Ra, ref.Ri), system)
-    lu = rop_linear_solver(system.lap, "sparse")
-    assert isinstance(lu, SparseLU)
+    lu = rop_linear_solver(system.lap, kind)
+    assert isinstance(lu, SparseLU) and (lu.solver == "banded") == (kind == "host-banded")
     rng = np.random.default_rng(1)
     for h in (0.1, 1e5):
         G = jnp.eye(J.shape[0]) / (0.25 * h) - J
@@ -91,11 +92,12 @@ def test_sparse_lu_solves_like_dense_and_factorises_once_per_matrix(small):
 
 
 def test_rodas4_lands_on_the_same_equilibrium_with_every_linear_solver(small):
-    """The factorisation is a means, not the model: banded (in the program), sparse (host PARDISO/SuperLU) and
-    dense give the same steps and the same polished equilibrium; a new parameter value compiles nothing on the
+    """The factorisation is a means, not the model: banded (in the program), host-banded (LAPACK), sparse (host
+    PARDISO/SuperLU) and dense give the same steps and the same polished equilibrium; a new parameter value compiles nothing on the
     sparse path either; an unknown solver name is refused naming the parameter."""
     mesh, ref = small
-    sols = {k: solve_rop(mesh, 1.2, solver="rodas4", linear_solver=k) for k in ("banded", "sparse", "dense")}
+    sols = {k: solve_rop(mesh, 1.2, solver="rodas4", linear_solver=k)
+            for k in ("banded", "host-banded", "sparse", "dense")}
     for k, sol in sols.items():
         assert sol.converged and sol.polished and sol.max_growth < 0, k
         assert sol.n_steps == sols["banded"].n_steps, k

@@ -129,7 +129,33 @@ def test_solvers_transpose_batch_and_refinement(solver):
     np.testing.assert_allclose(K.T @ np.asarray(xn), b[1], atol=1e-11 * np.abs(b).max())
 
 
-@pytest.mark.parametrize("solver", ["superlu", "pardiso"])
+def test_band_lu_solves_an_unsymmetric_matrix_and_its_transpose_like_dense():
+    """`solver="banded"` (LAPACK's band LU after an RCM ordering) on a scrambled banded matrix with an
+    unsymmetric pattern and unsymmetric values, which needs partial pivoting (a zero diagonal entry), equals a
+    dense solve, transposed too; the ordering really narrows the band."""
+    import jax
+
+    from rhjax.linalg.sparse import BandFactorization, build_pattern, solve, to_scipy
+
+    rng = np.random.default_rng(5)
+    n = 40
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    keep = ((j - i >= -2) & (j - i <= 3) & (rng.random((n, n)) < 0.8)) | (i == j)
+    scramble = rng.permutation(n)
+    rows, cols = scramble[i[keep]], scramble[j[keep]]
+    vals = rng.standard_normal(rows.size)
+    vals[(rows == cols) & (rows == scramble[7])] = 0.0  # a zero pivot without row exchanges
+    pattern = build_pattern(rows, cols, n)
+    data = np.bincount(pattern.entry_map, weights=vals, minlength=pattern.nnz)
+    A = to_scipy(data, pattern).toarray()
+    assert BandFactorization(pattern).ku <= 5 < n // 2
+    b = rng.standard_normal(n)
+    for transpose in (False, True):
+        x = np.asarray(jax.jit(lambda d, r: solve(pattern, d, r, solver="banded", transpose=transpose))(data, b))
+        np.testing.assert_allclose(x, np.linalg.solve(A.T if transpose else A, b), rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("solver", ["superlu", "pardiso", "banded"])
 def test_a_singular_matrix_gives_nan_and_its_factors_are_not_kept(solver):
     """A singular matrix solves to NaN (the Newton's failure flag) and is not kept in the factor pool: solving
     with it again refactorises (and gives NaN again); a regular matrix on the same pattern then solves."""

@@ -12,6 +12,9 @@ of blocks is passed once (a *pair* block) and its transpose read by the gather.
 importable, with its symbolic analysis once per pattern and a numeric factorisation per matrix; otherwise
 scipy's SuperLU (`Factorization`, symmetric ordering `MMD_AT_PLUS_A`, `SymmetricMode`; the CSR arrays of `A`
 are handed over as the CSC arrays of `Aᵀ` and solved with `trans="T"`), which always works.
+`solver="banded"` (asked for, never `"auto"`): LAPACK's band LU after a bandwidth-reducing ordering
+(`BandFactorization`), the fastest of the three for the narrow-band systems of small cells (the ROP's
+Rosenbrock steps), not for a shell tangent.
 `solver="dense"` (asked for, never `"auto"`) is the seam for accelerators: the matrix densified and
 LU-factorised inside the program (`_dense_solve`), nothing on the host, `n³` per matrix.
 Factorisations are kept in a bounded pool keyed by pattern and the values themselves (`_FactorPool`), so
@@ -56,7 +59,8 @@ import scipy.sparse.linalg as spla
 
 from ..errors import ParameterError
 
-__all__ = ["DENSE_MAX_N", "POOL", "SOLVERS", "CSRPattern", "Factorization", "PardisoFactorization", "assemble_blocks",
+__all__ = ["DENSE_MAX_N", "POOL", "SOLVERS", "BandFactorization", "CSRPattern", "Factorization", "PardisoFactorization",
+           "assemble_blocks",
            "build_block_pattern", "build_pattern", "check_dense_size",
            "factorize", "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
 
@@ -288,6 +292,57 @@ class PardisoFactorization:
         return x.reshape(np.shape(b))
 
 
+class BandFactorization:
+    """LAPACK's banded LU (`gbtrf` / `gbtrs` with partial pivoting, through `scipy.linalg.lapack`) after a
+    reverse Cuthill–McKee ordering of the pattern, on one pattern.
+
+    For matrices whose pattern has a small bandwidth once reordered (the `I/(hγ) − J` of the ROP system on a
+    cell: half-bandwidth 23 of 572 unknowns at 286 compartments, 54 of 2,000 at 1,000), a band LU has no
+    symbolic phase and no indirection: measured on those two matrices (2-vCPU EPYC, one thread) it factorises in
+    0.19 / 2.4 ms and solves in 0.027 / 0.16 ms, against PARDISO's 2.3 / 9.2 ms and 0.39 / 0.46 ms and SuperLU's
+    2.5 / 8.0 ms and 0.05 / 0.19 ms. Its cost grows as `n β²` (β ∝ √n on a 2-D mesh), so a large mesh is
+    PARDISO's (`rhjax.rop.solve.SPARSE_FROM`). The layout (ordering, bandwidths, where each CSR value goes in
+    LAPACK's packed array) is made once per pattern, when the handle is made.
+    """
+
+    name = "banded"
+
+    def __init__(self, pattern: CSRPattern):
+        from scipy.sparse.csgraph import reverse_cuthill_mckee  # noqa: PLC0415
+
+        n = pattern.n
+        A = sp.csr_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr), shape=(n, n))
+        self.perm = np.asarray(reverse_cuthill_mckee((A + A.T).tocsr(), symmetric_mode=True), np.int64)
+        rank = np.empty(n, np.int64)
+        rank[self.perm] = np.arange(n)
+        i, j = rank[pattern.rows], rank[pattern.indices]  # every CSR entry's place in the reordered matrix
+        self.kl, self.ku = max(int(np.max(i - j, initial=0)), 0), max(int(np.max(j - i, initial=0)), 0)
+        self.ldab = 2 * self.kl + self.ku + 1  # gbtrf's packed storage: A[i, j] at ab[kl + ku + i − j, j]
+        self._flat = (self.kl + self.ku + i - j) + j * self.ldab  # ... as a place in the Fortran-ordered array
+        self.n = n
+        self._lu = self._piv = None
+
+    def refactor(self, data):
+        from scipy.linalg.lapack import dgbtrf  # noqa: PLC0415
+
+        buf = np.zeros(self.ldab * self.n)
+        buf[self._flat] = np.asarray(data, float)
+        lu, piv, info = dgbtrf(buf.reshape((self.ldab, self.n), order="F"), self.kl, self.ku, overwrite_ab=1)
+        if info > 0:  # an exactly zero pivot: singular (the caller turns this into NaN)
+            raise RuntimeError(f"banded LU: the matrix is singular (zero pivot at row {info})")
+        self._lu, self._piv = lu, piv
+        return self
+
+    def solve(self, b, transpose: bool = False):
+        from scipy.linalg.lapack import dgbtrs  # noqa: PLC0415
+
+        b = np.asarray(b, float)
+        y, info = dgbtrs(self._lu, self.kl, self.ku, b[self.perm], self._piv, trans=1 if transpose else 0)
+        x = np.empty_like(y)
+        x[self.perm] = y
+        return x
+
+
 def pardiso_available() -> bool:
     """MKL PARDISO importable (`pip install pypardiso`; x86-64)."""
     try:
@@ -297,14 +352,15 @@ def pardiso_available() -> bool:
     return True
 
 
-SOLVERS = ("pardiso", "superlu", "dense")
+SOLVERS = ("pardiso", "superlu", "banded", "dense")
 #: Largest system `solver="dense"` takes: its matrix is `n²` float64 (1.2 GB at this size) and its LU `n³`.
 DENSE_MAX_N = 12_000
 
 
 def resolve_solver(solver: str = "auto") -> str:
     """The direct solver that will run: `"auto"` is PARDISO where importable, else SuperLU (always works);
-    `"dense"` (only when asked for) is the in-program LU of `_dense_solve`."""
+    `"banded"` (LAPACK's band LU, `BandFactorization`) and `"dense"` (the in-program LU of `_dense_solve`) only
+    when asked for."""
     if solver == "auto":
         return "pardiso" if pardiso_available() else "superlu"
     if solver not in SOLVERS:
@@ -318,8 +374,9 @@ def _same(held, data) -> bool:
     """`held` (a slot's matrix values, or None) equals `data` exactly. An exact comparison, not a digest: a
     memory-bound compare with a cheap first look at the leading entries costs ~0.03 ms where a blake2b digest of
     the same 0.5 MB cost 0.56 ms (8,000 unknowns), and a Rosenbrock step asks six times."""
-    return (held is not None and held.shape == data.shape and np.array_equal(held[:8], data[:8])
-            and np.array_equal(held, data))
+    # (`np.array_equal` costs ~4 µs of Python checks a call: twice that per look was 1/3 of a stage solve's overhead)
+    return (held is not None and held.shape == data.shape
+            and (held.size == 0 or (held[0] == data[0] and held[-1] == data[-1] and bool((held == data).all()))))
 
 
 class _Slot:
@@ -367,7 +424,8 @@ class _FactorPool:
         """`(slot, hit)`: the free slot holding `values` (hit) or one to factorise into (LRU or new)."""
         with self._lock:
             pool = self._pool((pattern, solver))
-            for i, sl in enumerate(pool):
+            for i in range(len(pool) - 1, -1, -1):  # most recently used first: a step's later stages find it at once
+                sl = pool[i]
                 if not sl.busy and _same(sl.values, values):
                     pool.append(pool.pop(i))  # most recently used last
                     sl.busy = True
@@ -407,6 +465,8 @@ def _factorize_into(sl, data, pattern, solver, symmetric):
         # a singular matrix shows as a non-finite solution (`_solve_group`), not by a test solve here: that
         # cost one more solve per factorisation (105 of 585 host solves of a 1,000-compartment ROP run)
         sl.factor = (sl.factor if sl.factor is not None else PardisoFactorization(pattern)).refactor(data)
+    elif solver == "banded":  # the layout is the pattern's: made once per slot, like PARDISO's analysis
+        sl.factor = (sl.factor if sl.factor is not None else BandFactorization(pattern)).refactor(data)
     else:
         sl.factor = Factorization(data, pattern, symmetric_values=symmetric)
     sl.values = np.array(data, float)  # a copy: the caller's buffer may be reused
@@ -446,19 +506,37 @@ def _solve_group(pattern, solver, transpose, mat, sym, rhs, near):
                 POOL.release(sl)
     sl, hit = POOL.checkout(pattern, solver, mat)
     try:
-        if not hit:
-            try:
-                _factorize_into(sl, mat, pattern, solver, sym)
-            except Exception as err:  # a singular matrix gives NaN (the Newton's failure flag)
-                sl.values = None
-                if not isinstance(err, RuntimeError) and type(err).__name__ != "PyPardisoError":
-                    raise
-                return np.full_like(rhs, np.nan)
-        x = np.stack([sl.factor.solve(r, transpose=transpose) for r in rhs])
-        if not hit and not np.all(np.isfinite(x)):  # singular: NaN out, and these factors are not kept
-            sl.values = None
-            return np.full_like(rhs, np.nan)
-        return x
+        if hit:
+            return np.stack([sl.factor.solve(r, transpose=transpose) for r in rhs])
+        return _solve_in(sl, pattern, solver, transpose, mat, sym, rhs)
+    finally:
+        POOL.release(sl)
+
+
+def _solve_in(sl, pattern, solver, transpose, mat, sym, rhs):
+    """Factorise `mat` into the checked-out slot `sl` and solve `rhs (k, n)`; a singular matrix gives NaN (the
+    Newton's failure flag) and leaves nothing kept."""
+    try:
+        _factorize_into(sl, mat, pattern, solver, sym)
+    except Exception as err:
+        sl.values = None
+        if not isinstance(err, RuntimeError) and type(err).__name__ != "PyPardisoError":
+            raise
+        return np.full_like(rhs, np.nan)
+    x = np.stack([sl.factor.solve(r, transpose=transpose) for r in rhs])
+    if not np.all(np.isfinite(x)):  # singular: NaN out, and these factors are not kept
+        sl.values = None
+        return np.full_like(rhs, np.nan)
+    return x
+
+
+def _solve_one(pattern, solver, transpose, mat, sym, b):
+    """`_solve_group` for one system without a `near` matrix: the hot path of a Rosenbrock stage (six a step,
+    five of them finding the step's factorisation kept)."""
+    sl, hit = POOL.checkout(pattern, solver, mat)
+    try:
+        return sl.factor.solve(b, transpose=transpose) if hit else _solve_in(sl, pattern, solver, transpose, mat,
+                                                                              sym, b[None])[0]
     finally:
         POOL.release(sl)
 
@@ -471,7 +549,7 @@ def _host_solve(pattern, transpose, solver, data, b, where, symmetric, near):
     if data.ndim == 1 and b.ndim == 1 and near is None:  # one system (e.g. each stage of a Rosenbrock step)
         if not where:
             return np.zeros_like(b)
-        return _solve_group(pattern, solver, transpose, data, bool(symmetric), b[None], None)[0]
+        return _solve_one(pattern, solver, transpose, data, bool(symmetric), b)
     lead = np.broadcast_shapes(data.shape[:-1], b.shape[:-1], where.shape)
     mats = data.reshape(-1, data.shape[-1])
     which = np.broadcast_to(np.arange(mats.shape[0]).reshape(data.shape[:-1]), lead).ravel()
@@ -510,8 +588,9 @@ def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric=Fa
     - `transpose`: solve with `Aᵀ` (static).
     - `symmetric`: bool, may be traced: the values are symmetric (SuperLU pivots on the diagonal only).
     - `where`: bool (broadcast against the leading axes): systems with False are skipped and return 0.
-    - `solver`: `"auto"` (PARDISO where importable, else SuperLU), `"pardiso"` or `"superlu"` — the host
-      sparse solvers, through the one custom call (or callback) — or `"dense"`: the matrix scattered into a
+    - `solver`: `"auto"` (PARDISO where importable, else SuperLU), `"pardiso"`, `"superlu"` or `"banded"`
+      (LAPACK's band LU after an RCM ordering: narrow-band systems) — the host solvers, through the one custom
+      call (or callback) — or `"dense"`: the matrix scattered into a
       dense `(n, n)` array and LU-factorised *in the program* (static; `resolve_solver`). The dense solve costs
       `n³` per matrix and is meant for small systems (≲ 1,000 unknowns on a CPU, more on an accelerator): it
       leaves nothing to the host, so it runs wherever JAX runs (a GPU, where the host solve would be a

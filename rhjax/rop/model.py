@@ -227,6 +227,12 @@ class RopJacobianValues(eqx.Module):
                                 P.D1 * lap_kk + B[:, 0, 0], P.D2 * lap_kk + B[:, 1, 1]])
 
 
+@eqx.filter_jit
+def _jacobian_values(system: RopSystem, y) -> jax.Array:
+    """`RopJacobianValues` as one program (op by op it cost 6 ms at N = 286, a quarter of the stability check)."""
+    return RopJacobianValues()(0.0, y, system)
+
+
 def rop_lambda_max(system: RopSystem, y) -> float:
     """Gershgorin bound on the spectral radius of the Jacobian of Eqs 2–3 at state `y`.
 
@@ -263,7 +269,7 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
     # of products when slow modes cluster near μ = 1, and dense ones cost O(N²) each (19 s at N = 1000)
     rows, cols = rop_jacobian_pattern(system.lap)
     n = 2 * system.lap.n
-    J = scipy.sparse.csc_matrix((np.asarray(RopJacobianValues()(0.0, y, system)), (rows, cols)), shape=(n, n))
+    J = scipy.sparse.csc_matrix((np.asarray(_jacobian_values(system, tuple(y))), (rows, cols)), shape=(n, n))
     eye = scipy.sparse.identity(n, format="csc")
     sigma = 1.0
     for _ in range(4):

@@ -158,19 +158,22 @@ class BandedLU(eqx.Module):
 
 
 class SparseLU(eqx.Module):
-    """Sparse direct LU on the host (`rhjax.linalg.sparse.solve`: MKL PARDISO where installed, else SuperLU).
+    """A direct LU on the host (`rhjax.linalg.sparse.solve`: MKL PARDISO where installed, else SuperLU; or
+    LAPACK's band LU after an RCM ordering, `solver="banded"`).
 
     Build with `SparseLU.from_pattern(rows, cols, n)` (the CSR pattern, once per mesh). `factor_shifted`
     only assembles the CSR values of `shift·I − J` inside the program; the host factorises them at the first
     `solve` and keeps the factors (`linalg.sparse.POOL`, keyed by the values), so the six stages of a
     Rodas4 step share one factorisation. A nested-dissection ordering has fill `O(n log n)` on a 2-D mesh,
-    against `O(n^1.5)` for the band of `BandedLU`, and no sequential scan of `⌈n/β⌉` block steps; each stage
-    solve leaves the program for the host, though, so it is the faster choice only from about 1,000
-    compartments (`rhjax.rop.solve.SPARSE_FROM`, benchmarks/README.md §1c). Not differentiable (a host
+    against `O(n^1.5)` for the band of `BandedLU`, and no sequential scan of `⌈n/β⌉` block steps: PARDISO from
+    about 1,000 compartments (`rhjax.rop.solve.SPARSE_FROM`, benchmarks/README.md §1c); below that LAPACK's
+    band LU, which does the band's `n β²` flops in one Fortran call (at N = 286 a factorisation of 0.17 ms and
+    a solve of 0.03 ms against the in-program `BandedLU`'s ≈ 0.4 and 0.1 ms). Not differentiable (a host
     solve); vmappable (the host factorises the batch's distinct matrices in parallel threads).
 
     `pattern`: the `CSRPattern` (static); `slot` `(nnz_J,)`: CSR place of each entry of `J`'s pattern;
-    `diag_slot` `(n,)`: CSR place of each diagonal; `solver`: `"auto"`, `"pardiso"` or `"superlu"` (static).
+    `diag_slot` `(n,)`: CSR place of each diagonal; `solver`: `"auto"`, `"pardiso"`, `"superlu"` or `"banded"`
+    (static).
     """
 
     slot: jax.Array

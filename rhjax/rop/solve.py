@@ -147,8 +147,8 @@ def solve_rop(
     - `boundary`: `(N,)` weight of the outline loss `p` per compartment (`rop_system`; default
       `mesh.boundary`; `rhjax.mesh.cell.outline_sides` gives each side of the rectangle).
     - `linear_solver`: how `rodas4` factorises its steps and its polish (`rop_linear_solver`): `"auto"`
-      (default: banded below `SPARSE_FROM` compartments, the host sparse direct solver from there on),
-      `"banded"`, `"sparse"` or `"dense"`.
+      (default: LAPACK's band LU on the host below `SPARSE_FROM` compartments, the host sparse direct solver
+      from there on), `"host-banded"`, `"banded"` (in the program), `"sparse"` or `"dense"`.
 
     **Returns:** a `RopSolution`. A state that turned non-finite raises `StabilityError`.
     """
@@ -308,29 +308,36 @@ def _stiff_solver(system: RopSystem, solver: str, linear=DenseLU()):
     return diffrax.ODETerm(rop_vector_field), Rodas4(jac, linear)
 
 
-LINEAR_SOLVERS = ("auto", "banded", "sparse", "dense")
-# From here on the host sparse direct solver beats the in-program banded LU on fig2a-like cells (whole Rodas4
-# solve + polish, warm, 2026-12-18 with the solve as a custom call, ~0.05 ms of overhead a solve where the
-# pure_callback cost ~0.6 ms: 750 compartments banded 0.64 s vs sparse 0.70 s; 1,000: 1.06 vs 0.84 s; 1,500:
-# 2.22 vs 1.12 s): the band's factorisation costs n β² with β ∝ √N (2.8e7 flops per step at N = 1,000), a
-# nested-dissection one far less (PARDISO 2.5–4 ms there).
+LINEAR_SOLVERS = ("auto", "host-banded", "banded", "sparse", "dense")
+# From here on the host sparse direct solver (PARDISO) is as fast as LAPACK's band LU on fig2a-like cells and
+# pulls ahead as the band widens (n β² flops with β ∝ √N); below it the band LU on the host is the fastest
+# single solve (benchmarks/README.md §1c, "LAPACK's band LU on the host").
 SPARSE_FROM = 1000
 
 
-def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0):
+def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0, *, batch: bool = False):
     """How `Rodas4` (and the Newton polish) factorises `I/(hγ) − J` for the ROP system on a mesh.
 
-    `"banded"`: `BandedLU` on the pattern of `J` (the Laplacian's edges within each species plus the local Ra–Ri
-    couplings; host set-up once per mesh), inside the program (differentiable). `"sparse"`: `SparseLU`, the
-    host sparse direct solver (`rhjax.linalg.sparse`: PARDISO where installed, else SuperLU). `"dense"`:
-    `DenseLU`. `"auto"`: banded below `SPARSE_FROM` compartments, sparse from there on."""
+    `"host-banded"`: LAPACK's band LU (`gbtrf`/`gbtrs`) after a reverse Cuthill–McKee ordering, on the host
+    (`SparseLU` with `rhjax.linalg.sparse.BandFactorization`): one factorisation per step found again by the
+    later stages. `"banded"`: `BandedLU`, block-tridiagonal elimination on the same ordering *inside* the
+    program (differentiable, vmappable without host round trips, any device). `"sparse"`: `SparseLU`, the host
+    sparse direct solver (`rhjax.linalg.sparse`: PARDISO where installed, else SuperLU). `"dense"`: `DenseLU`.
+    `"auto"`: `"sparse"` from `SPARSE_FROM` compartments; below it `"host-banded"` for a single solve on a CPU,
+    and `"banded"` for a batch (`batch=True`: a vmapped chunk factorises its members in one program, where the
+    host path would factorise them one call at a time) or on another device (where a host solve is a
+    `pure_callback` round trip)."""
     check_choice("linear_solver", kind, LINEAR_SOLVERS)
     if kind == "auto":
-        kind = "sparse" if lap.n >= SPARSE_FROM else "banded"
+        if lap.n >= SPARSE_FROM:
+            kind = "sparse"
+        else:
+            kind = "banded" if batch or jax.default_backend() != "cpu" else "host-banded"
     if kind == "dense":
         return DenseLU()
-    if kind == "sparse":
-        return SparseLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n)
+    if kind in ("sparse", "host-banded"):
+        return SparseLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n,
+                                     solver="banded" if kind == "host-banded" else "auto")
     return BandedLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n, min_block)
 
 
@@ -574,7 +581,7 @@ def solve_rop_batch(
             return y, jnp.full(res.shape, t), res, jnp.full(res.shape, n, dtype=int)
     else:
         chunk = check_int("chunk", chunk, 1) if chunk is not None else min(4, -(-b // threads))
-        linear = rop_linear_solver(base.lap, linear_solver)
+        linear = rop_linear_solver(base.lap, linear_solver, batch=True)
         if isinstance(linear, SparseLU):  # every member of every running chunk keeps its step's factorisation
             from ..linalg.sparse import POOL  # noqa: PLC0415
 
