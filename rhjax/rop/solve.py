@@ -283,18 +283,20 @@ def _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps):
     """`diffeqsolve` from `y0` until the steady-state criterion `≤ steady_tol` (an `Event`) or `t_max`;
     `(y, t, residual, accepted steps)`. Every number goes in as an array: new values compile nothing."""
     event = diffrax.Event(SteadyState(jnp.asarray(steady_tol, dtype=float)))
-    sol = _diffeqsolve(term, slv, ctrl, event, tuple(y0), system, None if dt is None else jnp.asarray(dt, dtype=float),
-                       jnp.asarray(t_max, dtype=float), max_steps)
-    y = tuple(u[-1] for u in sol.ys)
-    return y, sol.ts[-1], relative_residual(rop_vector_field(0.0, y, system), y), sol.stats["num_accepted_steps"]
+    return _diffeqsolve(term, slv, ctrl, event, tuple(y0), system, None if dt is None else jnp.asarray(dt, dtype=float),
+                        jnp.asarray(t_max, dtype=float), max_steps)
 
 
 @eqx.filter_jit
 def _diffeqsolve(term, slv, ctrl, event, y0, system, dt, t_max, max_steps):
-    return diffrax.diffeqsolve(
+    """`(y, t, residual, accepted steps)` of the end state, all in one program (the residual op by op cost 12 ms,
+    an eighth of a 286-compartment Rodas4 solve)."""
+    sol = diffrax.diffeqsolve(
         term, slv, t0=0.0, t1=t_max, dt0=dt, y0=y0, args=system, saveat=diffrax.SaveAt(t1=True),
         stepsize_controller=ctrl, event=event, max_steps=max_steps, throw=False,
     )
+    y = tuple(u[-1] for u in sol.ys)
+    return y, sol.ts[-1], relative_residual(rop_vector_field(0.0, y, system), y), sol.stats["num_accepted_steps"]
 
 
 def _stiff_solver(system: RopSystem, solver: str, linear=DenseLU()):
