@@ -137,7 +137,8 @@ def _rodas4_rows(sizes):
         tic = time.perf_counter()
         solve_rop(mesh, A, P, solver="rodas4", y0=y0)
         first = time.perf_counter() - tic
-        warm = min((solve_rop(mesh, A, P, solver="rodas4", y0=y0) for _ in range(2)), key=lambda s: s.wall_time)
+        # min of 5 warm calls: on a shared 2-vCPU box single calls of the same solve vary by ±30 %
+        warm = min((solve_rop(mesh, A, P, solver="rodas4", y0=y0) for _ in range(5)), key=lambda s: s.wall_time)
         linear = type(rop_linear_solver(rop_system(mesh, A, P).lap)).__name__
         rows.append(dict(n=n, rodas4_run_s=warm.wall_time, rodas4_first_call_s=first, rodas4_steps=warm.n_steps,
                          rodas4_residual=warm.residual, polished=warm.polished, max_growth=warm.max_growth,
@@ -149,17 +150,25 @@ def scaling(sizes, budget, previous=""):
     """Rodas4 + polish against scipy BDF (sparse Jacobian) on the fig2a set-up at each compartment count:
     warm seconds, first-call seconds, the distance between the two equilibria; exponents of t ∝ N^k. With
     `previous` (a checkout of the previous main), its Rodas4 runs in a worker process of the same run."""
-    prev = None
-    if previous:
+    def previous_rows():  # the previous main's Rodas4 rows, from a worker process that imports its checkout
         env = dict(os.environ, PYTHONPATH=previous)
         cmd = [sys.executable, str(Path(__file__).resolve()), "--scaling-worker", ",".join(map(str, sizes))]
         p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd="/tmp")
         line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
         if not line:
             raise SystemExit(f"previous-main worker failed:\n{p.stderr[-3000:]}")
-        prev = {r["n"]: r for r in json.loads(line[0][7:])}
+        return {r["n"]: r for r in json.loads(line[0][7:])}
+
+    # the previous main runs before and after this checkout's rows and keeps its faster run of each size, so a
+    # slow spell of the shared box during one of the two does not decide the ratio
+    before = previous_rows() if previous else None
+    mine = _rodas4_rows(sizes)
+    prev = None
+    if previous:
+        after = previous_rows()
+        prev = {n: min(before[n], after[n], key=lambda r: r["rodas4_run_s"]) for n in before}
     out = []
-    for row in _rodas4_rows(sizes):
+    for row in mine:
         n = row["n"]
         mesh = cell_mesh(n_compartments=n)
         A = auxin_equilibrium(mesh, AuxinParams())
@@ -176,14 +185,22 @@ def scaling(sizes, budget, previous=""):
         for method, rtol, finish in (("BDF", 1e-6, False), ("BDF", 1e-4, False), ("LSODA-banded", 1e-6, False),
                                      ("LSODA-banded", 1e-4, False), ("BDF", 1e-4, True), ("LSODA-banded", 1e-4, True)):
             m = banded_model(mesh, model) if method == "LSODA-banded" else model
-            o = run_scipy(method, rtol, 1e-5 if finish else 1e-8, 2e5, budget, m, z0)
-            z = o.pop("z")
-            its = None
-            if finish and z is not None:
-                tic = time.perf_counter()
-                z, its, ok = newton_finish(model, z)
-                o["wall_s"] += time.perf_counter() - tic
-                o["converged"] = o["converged"] and ok
+
+            def peer():
+                o = run_scipy(method, rtol, 1e-5 if finish else 1e-8, 2e5, budget, m, z0)
+                o["its"] = None
+                if finish and o["z"] is not None:
+                    tic = time.perf_counter()
+                    o["z"], o["its"], ok = newton_finish(model, o["z"])
+                    o["wall_s"] += time.perf_counter() - tic
+                    o["converged"] = o["converged"] and ok
+                return o
+
+            # the faster of 3 runs, as Rodas4 gets the fastest of 5 warm calls (a peer that timed out runs once)
+            runs = [peer()]
+            runs += [peer() for _ in range(2)] if runs[0]["converged"] else []
+            o = min(runs, key=lambda r: r["wall_s"])
+            z, its = o.pop("z"), o.pop("its")
             dist = None if z is None else float(np.linalg.norm(z[:n] - ra) / np.linalg.norm(ra))
             peers[f"{method} rtol {rtol:g}" + (" to 1e-5 + Newton" if finish else "")] = dict(
                 run_s=o["wall_s"], converged=o["converged"], steps=o.get("n_steps"), newton_iterations=its,
