@@ -71,6 +71,26 @@ def test_banded_lu_solves_like_dense(small):
                 assert float(jnp.max(jnp.abs(x - dense))) <= 1e-10 * float(jnp.max(jnp.abs(x)))
 
 
+def test_auto_linear_solver_is_the_host_band_lu_for_a_single_solve_and_in_program_for_a_batch(small, monkeypatch):
+    """`rop_linear_solver("auto")` below `SPARSE_FROM`: LAPACK's band LU on the host for one solve on a CPU
+    (benchmarks/README.md §1c), the in-program `BandedLU` for a vmapped batch; PARDISO/SuperLU from there on."""
+    import jax
+
+    from rhjax.rop import BandedLU
+    from rhjax.rop import solve as rop_solve
+
+    mesh, _ = small
+    lap = rop_system(mesh, 1.2, RopParams()).lap
+    assert mesh.n < rop_solve.SPARSE_FROM and jax.default_backend() == "cpu"
+    single = rop_linear_solver(lap)
+    assert isinstance(single, SparseLU) and single.solver == "banded"
+    assert isinstance(rop_linear_solver(lap, batch=True), BandedLU)
+    monkeypatch.setattr(rop_solve, "SPARSE_FROM", mesh.n)  # this mesh counted as large
+    for batch in (False, True):
+        large = rop_linear_solver(lap, batch=batch)
+        assert isinstance(large, SparseLU) and large.solver in ("pardiso", "superlu")
+
+
 @pytest.mark.parametrize("kind", ["sparse", "host-banded"])
 def test_host_lu_solves_like_dense_and_factorises_once_per_matrix(small, kind):
     mesh, ref = small

@@ -18,8 +18,8 @@ The Jacobian must be exact (a Rosenbrock method is not a W-method: a stale `J` c
 `Rodas4(jacobian=...)` takes a function `(t, y, args) -> (n, n)` of the raveled state (`jax.flatten_util`
 order); without one it is `jax.jacfwd` of the vector field. `linear_solver` factors `G` (`DenseLU`: LAPACK
 `getrf` through `jax.scipy.linalg.lu_factor`; `BandedLU`: block-tridiagonal elimination after a bandwidth-reducing
-ordering, for the sparse Jacobians of mesh problems; `SparseLU`: a host sparse direct solver, for large
-meshes; all vmappable).
+ordering, for the sparse Jacobians of mesh problems; `SparseLU`: a direct solver on the host, LAPACK's band LU
+for small meshes and a sparse LU for large ones; all vmappable).
 """
 
 from __future__ import annotations
