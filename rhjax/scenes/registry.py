@@ -127,7 +127,8 @@ SHELL_SETTINGS: dict[str, ParamSpec] = {
                           choices=("turgor", "load")),
     "atm_offset": ParamSpec(True, "", "applied load = turgor - 1 atm (paper §2.3)"),
     "newton_rtol": ParamSpec(1e-9, "1", "Newton tolerance on the residual relative to the load", lo=1e-14, hi=1e-2),
-    # `rhjax.linalg.sparse.SOLVERS` plus "auto", spelled out so that the registry does not import it
+    # `rhjax.linalg.sparse.SOLVERS` but "banded" (LAPACK's band LU: narrow-band systems, not a wall's tangent),
+    # plus "auto", spelled out so that the registry does not import it
     "wall_solver": ParamSpec("auto", "", "direct solver of the shell Newton: auto (PARDISO, else SuperLU: host, "
                              "sparse), pardiso, superlu, or dense (an LU in the compiled program: small walls, a "
                              "GPU; its programs are kept by the persistent compile cache)",
