@@ -38,11 +38,13 @@ def test_gradient_scene_does_solve_auxin(monkeypatch):
 
 
 def test_rop_scene_imports_no_mechanics():
+    # (`rhjax.linalg.sparse` is no longer on the list: it is the host linear algebra both models share, and
+    # the ROP's Rosenbrock steps factorise through it — LAPACK's band LU — since 2026-12-21)
     script = textwrap.dedent("""
         import sys
         from rhjax.scenes.run import run_scene
         run_scene("fig2b", {"t_max": 5.0})
-        loaded = [m for m in sys.modules if m.startswith(("rhjax.mesh.wall", "rhjax.shell", "rhjax.linalg.sparse"))]
+        loaded = [m for m in sys.modules if m.startswith(("rhjax.mesh.wall", "rhjax.shell", "rhjax.wall"))]
         assert not loaded, loaded
         print("clean")
     """)
