@@ -316,7 +316,7 @@ class BandFactorization:
         rank = np.empty(n, np.int64)
         rank[self.perm] = np.arange(n)
         i, j = rank[pattern.rows], rank[pattern.indices]  # every CSR entry's place in the reordered matrix
-        self.kl, self.ku = max(int(np.max(i - j, initial=0)), 0), max(int(np.max(j - i, initial=0)), 0)
+        self.kl, self.ku = int(np.max(i - j, initial=0)), int(np.max(j - i, initial=0))
         self.ldab = 2 * self.kl + self.ku + 1  # gbtrf's packed storage: A[i, j] at ab[kl + ku + i − j, j]
         self._flat = (self.kl + self.ku + i - j) + j * self.ldab  # ... as a place in the Fortran-ordered array
         self.n = n
@@ -506,37 +506,19 @@ def _solve_group(pattern, solver, transpose, mat, sym, rhs, near):
                 POOL.release(sl)
     sl, hit = POOL.checkout(pattern, solver, mat)
     try:
-        if hit:
-            return np.stack([sl.factor.solve(r, transpose=transpose) for r in rhs])
-        return _solve_in(sl, pattern, solver, transpose, mat, sym, rhs)
-    finally:
-        POOL.release(sl)
-
-
-def _solve_in(sl, pattern, solver, transpose, mat, sym, rhs):
-    """Factorise `mat` into the checked-out slot `sl` and solve `rhs (k, n)`; a singular matrix gives NaN (the
-    Newton's failure flag) and leaves nothing kept."""
-    try:
-        _factorize_into(sl, mat, pattern, solver, sym)
-    except Exception as err:
-        sl.values = None
-        if not isinstance(err, RuntimeError) and type(err).__name__ != "PyPardisoError":
-            raise
-        return np.full_like(rhs, np.nan)
-    x = np.stack([sl.factor.solve(r, transpose=transpose) for r in rhs])
-    if not np.all(np.isfinite(x)):  # singular: NaN out, and these factors are not kept
-        sl.values = None
-        return np.full_like(rhs, np.nan)
-    return x
-
-
-def _solve_one(pattern, solver, transpose, mat, sym, b):
-    """`_solve_group` for one system without a `near` matrix: the hot path of a Rosenbrock stage (six a step,
-    five of them finding the step's factorisation kept)."""
-    sl, hit = POOL.checkout(pattern, solver, mat)
-    try:
-        return sl.factor.solve(b, transpose=transpose) if hit else _solve_in(sl, pattern, solver, transpose, mat,
-                                                                              sym, b[None])[0]
+        if not hit:
+            try:
+                _factorize_into(sl, mat, pattern, solver, sym)
+            except Exception as err:  # a singular matrix gives NaN (the Newton's failure flag)
+                sl.values = None
+                if not isinstance(err, RuntimeError) and type(err).__name__ != "PyPardisoError":
+                    raise
+                return np.full_like(rhs, np.nan)
+        x = np.stack([sl.factor.solve(r, transpose=transpose) for r in rhs])
+        if not hit and not np.all(np.isfinite(x)):  # singular: NaN out, and these factors are not kept
+            sl.values = None
+            return np.full_like(rhs, np.nan)
+        return x
     finally:
         POOL.release(sl)
 
@@ -549,7 +531,7 @@ def _host_solve(pattern, transpose, solver, data, b, where, symmetric, near):
     if data.ndim == 1 and b.ndim == 1 and near is None:  # one system (e.g. each stage of a Rosenbrock step)
         if not where:
             return np.zeros_like(b)
-        return _solve_one(pattern, solver, transpose, data, bool(symmetric), b)
+        return _solve_group(pattern, solver, transpose, data, bool(symmetric), b[None], None)[0]
     lead = np.broadcast_shapes(data.shape[:-1], b.shape[:-1], where.shape)
     mats = data.reshape(-1, data.shape[-1])
     which = np.broadcast_to(np.arange(mats.shape[0]).reshape(data.shape[:-1]), lead).ravel()
