@@ -245,7 +245,7 @@ def _field_program(model, param, pix, z, u0):
     of `_jacobian_program`)."""
     theta, log_modulus = param(model, z)
     system, params = _system_and_params(model, theta, log_modulus)
-    u, info, tangent = newton(system, params, u0, model.options)
+    u, info, tangent, _ = newton(system, params, u0, model.options)
     return _blurred_stress(model, pix, theta, system, params, u), u, info, tangent
 
 

@@ -30,7 +30,10 @@ and maps `WallParams` to the morphed system (`system_for`) and the per-element `
 implicit adjoint), and autodiff composes its VJP with this map (the geometry derivative of the morph
 included). No load continuation inside `jit`: the status is returned as `EquilibriumInfo`; the host helpers
 (`solve`, `alignment_value`, `alignment_and_grad`, also as methods) raise `ConvergenceError` and fall back to
-the load continuation of `rhjax.shell.newton.continuation` for a starting point.
+the load continuation of `rhjax.shell.newton.continuation` for a starting point. They run the Newton as
+`rhjax.shell.newton.find_equilibrium` — the program every wall scene's `solve_shell` runs on the same mesh — and
+a gradient as a second, small program at the root it found (`implicit_equilibrium` with the tangent the
+Newton assembled there): no Newton loop and no tangent assembly compiled twice.
 
 **Batching** (`vmap`, scans): the sparse solve is one host solve vmappable in matrix and right-hand side
 (`rhjax.linalg.sparse.solve`); a batch member that has converged is no longer factorised, and the distinct
@@ -40,7 +43,6 @@ matrices of a batch are factorised in parallel host threads.
 from __future__ import annotations
 
 import dataclasses
-import functools
 
 import equinox as eqx
 import jax
@@ -53,7 +55,7 @@ from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.energy import GeometryStencil, geometry_stencil, reference_geometry
 from .shell.loads import ATM, patch_fields, patch_loads
 from .shell.newton import (EquilibriumInfo, NewtonOptions, check_solver_size, continuation, equilibrium,
-                           membrane_guess)
+                           find_equilibrium, implicit_equilibrium, membrane_guess)
 from .shell.stress import tangent_stress
 from .spec import check_params, param, specs
 
@@ -304,29 +306,36 @@ def wall_model(size: float = 20.0, radius: float = 2.5, h: float = 1.0, grading:
 # ------------------------------------------------------------------------- host helpers (compiled)
 
 
-@eqx.filter_jit
-def _guess(model: WallModel, theta):
-    return model.initial_guess(theta)
+# The host helpers run three programs per mesh: the set-up of θ (the radius morph's geometry, the fields, the
+# membrane guess), the one shell Newton (`find_equilibrium`: the very program `solve_shell` runs for every
+# wall scene on this mesh), and for gradients the adjoint at the root the Newton found. The last holds no
+# Newton loop and no tangent assembly — the Newton's confirming iteration assembles K(u*) for it — so a
+# value and a gradient cost one Newton program and one small adjoint program to compile, not two Newtons.
 
 
 @eqx.filter_jit
-def _equilibrium_program(model: WallModel, theta, u0):
-    return model.equilibrium(theta, u0)
+def _setup_program(model: WallModel, theta, fields):
+    system, params = model.system_and_params(theta, fields)
+    return system, params, membrane_guess(model.system, params)
 
 
 @eqx.filter_jit
-def _alignment_program(model: WallModel, theta, u0):
-    return model.alignment(theta, u0)
+def _alignment_program(model: WallModel, theta, system, params, u):
+    return model.alignment_of(u, theta, system, params)
 
 
 @eqx.filter_jit
-def _alignment_and_grad_program(model: WallModel, theta, u0, fields):
-    """Value, `WallParams` gradient and per-element (E, p) gradients from one adjoint: the fields enter as
-    increments (zero unless asked), so `alignment_and_grad` and `alignment_field_gradients` share this one
-    program."""
-    f = lambda th, d: model.alignment(th, u0, fields=d)  # noqa: E731
-    (a, aux), (g, (gE, gp)) = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(theta, fields)
-    return (a, aux), g, FieldGradients(E=gE, p=gp)
+def _gradient_program(model: WallModel, theta, fields, u, tangent, root_tangent):
+    """Value, `WallParams` gradient and per-element (E, p) gradients at the root `u` (found by the Newton with
+    `tangent_at_root`): one implicit adjoint. The fields enter as increments (zero unless asked), so
+    `alignment_and_grad` and `alignment_field_gradients` share this one program."""
+    def f(th, d):
+        system, params = model.system_and_params(th, d)
+        u_star = implicit_equilibrium(system, params, u, model.options, tangent, root_tangent)
+        return model.alignment_of(u_star, th, system, params)
+
+    a, (g, (gE, gp)) = jax.value_and_grad(f, argnums=(0, 1))(theta, fields)
+    return a, g, FieldGradients(E=gE, p=gp)
 
 
 def _no_fields(model: WallModel):
@@ -334,14 +343,18 @@ def _no_fields(model: WallModel):
     return zero, zero
 
 
-def _retry(model: WallModel, theta, u0, program, info_of):
-    """Run `program(model, theta, u0)`; if the Newton failed, again from the load continuation's solution."""
-    out = program(model, theta, _guess(model, theta) if u0 is None else jnp.asarray(u0, float))
-    if not bool(info_of(out).converged):
-        u_start, *_ = continuation(model.system_for(theta), model.shell_params(theta), model.options)
-        out = program(model, theta, u_start)
-    _check(info_of(out))
-    return out
+def _forward(model: WallModel, theta, u0, fields=None, *, tangent_at_root=False):
+    """Host: `(system, params, (u*, info, tangent, root_tangent))` at `theta` (+ `fields`); if the Newton
+    failed, again from the load continuation's solution; `ConvergenceError` if that fails too."""
+    model.validate(theta)
+    system, params, guess = _setup_program(model, theta, _no_fields(model) if fields is None else fields)
+    start = guess if u0 is None else jnp.asarray(u0, float)
+    out = find_equilibrium(system, params, start, model.options, tangent_at_root=tangent_at_root)
+    if not bool(out[1].converged):
+        u_start, *_ = continuation(system, params, model.options)
+        out = find_equilibrium(system, params, u_start, model.options, tangent_at_root=tangent_at_root)
+    _check(out[1])
+    return system, params, out
 
 
 def _check(info: EquilibriumInfo) -> EquilibriumInfo:
@@ -356,30 +369,31 @@ def _check(info: EquilibriumInfo) -> EquilibriumInfo:
 def solve(model: WallModel, theta: WallParams, u0=None, *, fallback: bool = True):
     """Host: `(u*, info)`, checked; on failure (and with `fallback`) retried from the load continuation,
     then `ConvergenceError`."""
-    model.validate(theta)
     if fallback:
-        return _retry(model, theta, u0, _equilibrium_program, lambda o: o[1])
-    u, info = _equilibrium_program(model, theta, _guess(model, theta) if u0 is None else jnp.asarray(u0, float))
+        _, _, (u, info, _, _) = _forward(model, theta, u0)
+        return u, info
+    model.validate(theta)
+    system, params, guess = _setup_program(model, theta, _no_fields(model))
+    u, info, _, _ = find_equilibrium(system, params, guess if u0 is None else u0, model.options)
     return u, _check(info)
 
 
 def alignment_value(model: WallModel, theta: WallParams, u0=None):
     """Host: `(alignment (float), u*, info)`; raises `ConvergenceError` on failure."""
-    model.validate(theta)
-    a, (u, info) = _retry(model, theta, u0, _alignment_program, lambda o: o[1][1])
-    return float(a), u, info
+    system, params, (u, info, _, _) = _forward(model, theta, u0)
+    return float(_alignment_program(model, theta, system, params, u)), u, info
+
+
+def _value_and_gradients(model: WallModel, theta, u0, fields):
+    _, _, (u, info, tangent, root_tangent) = _forward(model, theta, u0, fields, tangent_at_root=True)
+    a, g, fg = _gradient_program(model, theta, fields, u, tangent, root_tangent)
+    return float(a), g, fg, u, info
 
 
 def alignment_and_grad(model: WallModel, theta: WallParams, u0=None):
     """Host: `(alignment, grad (WallParams), u*, info)`: one forward Newton + one adjoint solve."""
-    model.validate(theta)
-    program = functools.partial(_grad_program_with, _no_fields(model))
-    (a, (u, info)), g, _ = _retry(model, theta, u0, program, lambda o: o[0][1][1])
-    return float(a), g, u, info
-
-
-def _grad_program_with(fields, model, theta, u0):
-    return _alignment_and_grad_program(model, theta, u0, fields)
+    a, g, _, u, info = _value_and_gradients(model, theta, u0, _no_fields(model))
+    return a, g, u, info
 
 
 class FieldGradients(eqx.Module):
@@ -402,11 +416,9 @@ def alignment_field_gradients(model: WallModel, theta: WallParams, u0=None, fiel
     **Other arguments:** `u0`: start of the Newton; `fields`: `(dE (T,), dp (T,))` increments (MPa) added to
     the modulus and load fields of `theta` (default zero), e.g. to check the map by finite differences.
     """
-    model.validate(theta)
     fields = _no_fields(model) if fields is None else tuple(jnp.asarray(f, float) for f in fields)
-    program = functools.partial(_grad_program_with, fields)
-    (a, (u, info)), _, fg = _retry(model, theta, u0, program, lambda o: o[0][1][1])
-    return float(a), fg, u, info
+    a, _, fg, u, info = _value_and_gradients(model, theta, u0, fields)
+    return a, fg, u, info
 
 
 def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectorize: bool = False):

@@ -1,4 +1,5 @@
-"""Test helpers written once: a finite-difference derivative check, a pytree comparison, a compile counter.
+"""Test helpers written once: a finite-difference derivative check, a pytree comparison, a compile counter,
+the primitives a program holds.
 
 `fd_check` compares a derivative (from `jax.grad`, `jax.jvp`, or one the caller already computed, e.g. by an
 implicit adjoint) with a central difference, component by component or along one direction, asserts the
@@ -15,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["count_compiles", "fd_check", "tree_allclose"]
+__all__ = ["count_compiles", "fd_check", "primitive_counts", "tree_allclose"]
 
 # Central-difference stencils: offsets (in units of the step) and weights; order 2 and order 4.
 _STENCILS = {2: ((1.0, -1.0), (0.5, -0.5)), 4: ((1.0, -1.0, 2.0, -2.0), (8 / 12, -8 / 12, -1 / 12, 1 / 12))}
@@ -116,3 +117,23 @@ def count_compiles():
         yield seen
     finally:
         jax.monitoring.unregister_event_duration_listener(listener)
+
+
+def primitive_counts(fn, *args) -> dict[str, int]:
+    """`{primitive name: count}` over the jaxpr of `fn(*args)` (`eqx.filter_make_jaxpr`), sub-jaxprs included
+    (loop bodies, branches, custom-derivative rules): what a compiled program holds, e.g. no `while`."""
+    import collections
+
+    counts: collections.Counter = collections.Counter()
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            counts[eqn.primitive.name] += 1
+            for value in eqn.params.values():
+                for sub in value if isinstance(value, (tuple, list)) else (value,):
+                    inner = getattr(sub, "jaxpr", sub)  # a ClosedJaxpr or a Jaxpr
+                    if hasattr(inner, "eqns"):
+                        walk(inner)
+
+    walk(eqx.filter_make_jaxpr(fn)(*args)[0].jaxpr)
+    return dict(counts)

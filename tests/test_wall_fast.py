@@ -4,7 +4,7 @@ program, and the per-element field gradients come from the same adjoint as the p
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import count_compiles
+from helpers import count_compiles, primitive_counts
 
 from rhjax.scenes.registry import SCENES
 from rhjax.scenes.run import run_scene
@@ -22,8 +22,8 @@ def test_wall_scenes_on_one_mesh_share_one_forward_program():
     with count_compiles() as compiles:
         for name in names:
             metrics[name] = run_scene(name, {"h": H, "grading": 2.0, **({"sweep_points": 3} if name == "fig4d" else {})}).metrics
-    newton = [c for c in compiles if "equilibrium" in c]
-    assert newton == ["jit(equilibrium)"], compiles
+    newton = [c for c in compiles if "newton" in c]
+    assert newton == ["jit(_newton_program)"], compiles
     # so are the stress and alignment read-outs, uniform and patch material alike
     readouts = sorted(c for c in compiles if "membrane_stresses" in c or "alignment_at" in c)
     assert readouts == ["jit(_alignment_at)", "jit(_membrane_stresses)"], compiles
@@ -75,6 +75,40 @@ def test_new_radius_and_parameter_values_compile_nothing(model):
         model.alignment_and_grad(model.params(E_ratio=0.8, P_ratio=1.5, radius=1.1 * model.R0))
         model.alignment_value(model.params(radius=0.9 * model.R0))
     assert compiles == [], compiles
+
+
+def test_value_gradient_and_scenes_share_one_newton_program():
+    """`solve_shell` (every wall scene), the wall's `solve`, `alignment_value` and `alignment_and_grad` on one
+    mesh run one compiled Newton; the gradient program differentiates the root it found and holds no Newton
+    loop, and the tangent the Newton assembled at the root is K(u*) exactly."""
+    import equinox as eqx
+
+    from rhjax.shell import ShellMaterial, pressure_load, solve_shell
+    from rhjax.shell.assembly import residual_and_tangent
+    from rhjax.shell.newton import find_equilibrium
+    from rhjax.wall import _gradient_program, _no_fields, _setup_program
+
+    model = wall_model(h=4.5, grading=2.0)  # a mesh no other test builds: every program here is new
+    theta = model.params(E_ratio=0.7, P_ratio=2.0)
+    with count_compiles() as compiles:
+        solve_shell(model.mesh, ShellMaterial.with_patch(model.mesh, 100.0, 70.0), pressure_load(model.mesh, 0.2))
+        model.solve(theta)
+        a, _, _ = model.alignment_value(theta)
+        a2, g, u, info = model.alignment_and_grad(theta)
+    assert [c for c in compiles if "newton" in c] == ["jit(_newton_program)"], compiles
+    assert [c for c in compiles if "gradient" in c] == ["jit(_gradient_program)"], compiles
+    assert a2 == pytest.approx(a, rel=1e-12)
+    system, params, guess = _setup_program(model, theta, _no_fields(model))
+    u_star, info, tangent, root = find_equilibrium(system, params, guess, model.options, tangent_at_root=True)
+    exact = eqx.filter_jit(residual_and_tangent)(system, u_star, params)[1]
+    assert np.array_equal(np.asarray(root), np.asarray(exact))
+    assert not np.any(find_equilibrium(system, params, guess, model.options)[3])  # not asked: zeros
+    # no Newton loop (`while`) and no tangent assembly (its element jvps run as a `lax.map`: `scan`) in the
+    # gradient program; the Newton program has both
+    held = primitive_counts(_gradient_program, model, theta, _no_fields(model), u_star, tangent, root)
+    assert "while" not in held and "scan" not in held and held.get("ffi_call") == 1, held
+    newton = primitive_counts(find_equilibrium, system, params, guess, model.options)
+    assert newton.get("while", 0) >= 1 and newton.get("scan", 0) >= 1, newton
 
 
 def _shell_tangents(seed):

@@ -33,11 +33,16 @@ refinement on the factorisation of the last tangent the Newton factorised, kept 
 (it differs from K(u*) by the steps after it, each of which contracted ‖r‖ at least `reuse_tangent`-fold:
 2-4 sweeps on the paper's wall), and factorises K(u*) only if that is gone or fails. `equilibrium` is the
 two halves in one: `newton` (the root, not differentiated) and `implicit_equilibrium` (the adjoint at a root),
-which a host helper may also call in two programs — then its gradient program holds no Newton loop.
+which a host helper may also call in two programs. With `newton(..., tangent_at_root=True)` the confirming
+iteration assembles K(u*) as well (the same `cond` as every other assembly: no second copy of the element
+tangent in the program) and hands it to `implicit_equilibrium(..., root_tangent=)`: then the gradient program
+holds neither a Newton loop nor a tangent assembly, the two parts that dominate its compile.
+`find_equilibrium` is `newton` compiled, the one Newton program per mesh for every host caller
+(`solve_shell`, its continuation, the wall's host helpers).
 
 **Load continuation** (`solve_shell`, host): if the solve from the guess fails (line search stalls, non-finite
-values, too many iterations), geometric load levels from `continuation_start` to 1 follow, each level an
-`equilibrium` call started from the previous solution, the step halved on failure; then
+values, too many iterations), geometric load levels from `continuation_start` to 1 follow, each level a
+`find_equilibrium` call started from the previous solution, the step halved on failure; then
 `ConvergenceError(iterations, residual)`.
 """
 
@@ -60,7 +65,7 @@ from .energy import ShellMaterial, validate_material
 from .loads import PressureLoad
 
 __all__ = ["EquilibriumInfo", "NewtonOptions", "ShellSolution", "check_solver_size", "continuation", "equilibrium",
-           "implicit_equilibrium", "membrane_guess", "newton", "solve_shell"]
+           "find_equilibrium", "implicit_equilibrium", "membrane_guess", "newton", "solve_shell"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,8 +153,9 @@ def membrane_guess(system: ShellSystem, params: ShellParams) -> jax.Array:
     return w0 * system.bump
 
 
-def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
-    """`(u, data of the last factorised tangent, EquilibriumInfo)` (module docstring)."""
+def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, tangent_at_root):
+    """`(u, data of the last factorised tangent, data of K(u) if `tangent_at_root` else zeros, EquilibriumInfo)`
+    (module docstring)."""
     nrm = lambda v: jnp.sqrt(jnp.sum(v * v))  # noqa: E731
     ftol = opts.rtol * external_force_norm(system, params) + opts.atol
     symmetric = ~params.follower  # traced: both load paths are one program
@@ -157,10 +163,11 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
 
     theta = opts.reuse_tangent
 
-    # state: u, r(u), ‖r‖ at the iterate the last step started from, last factorised tangent data, steps
-    # taken, done, converged, last step negligible, last LS failed, next step needs a new tangent, tangents
+    # state: u, r(u), ‖r‖ at the iterate the last step started from, last factorised tangent data, the
+    # tangent assembled in the last iteration, steps taken, done, converged, last step negligible, last LS
+    # failed, next step needs a new tangent, tangents
     def body(s):
-        u, r, rn_prev, data_f, it, _, _, small, ls_failed, refresh, n_tangents = s
+        u, r, rn_prev, data_f, _, it, _, _, small, ls_failed, refresh, n_tangents = s
         rn = nrm(r)
         finite = jnp.isfinite(rn)
         converged = finite & ((rn <= ftol) | small)
@@ -169,8 +176,11 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
         # tangent. The confirming iteration assembles only the residual (the tangent costs ~20 residuals);
         # under `vmap` the cond is a select, and a stopped member is at least not factorised (`where`).
         # The kept tangent's factors are found by the solver's pool (same values: no factorisation).
+        # `tangent_at_root`: the confirming iteration assembles K(u*) too (not factorised), for an adjoint in
+        # another program, which then holds no tangent assembly of its own (the same cond: no second copy).
         keep = (theta > 0) & ~refresh & (rn <= theta * rn_prev)
-        data = jax.lax.cond(stop | keep, lambda: data_f, lambda: residual_and_tangent(system, u, params)[1])
+        assemble = jnp.where(stop, tangent_at_root, ~keep)
+        data = jax.lax.cond(assemble, lambda: residual_and_tangent(system, u, params)[1], lambda: data_f)
         du = -solve(system.pattern, data, r, symmetric=symmetric, where=~stop, solver=solver)
         du_ok = jnp.all(jnp.isfinite(du))
         du = jnp.where(du_ok, du, 0.0)
@@ -199,36 +209,43 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions):
         new_small = accepted & (step == 1.0) & negligible & ~keep
         new_refresh = keep & ~(accepted & (step == 1.0))
         n_tangents = n_tangents + jnp.where(stop | keep, 0, 1)
-        return (un, rnext, rn, data, it + jnp.where(accepted, 1, 0), stop | conv, conv, new_small, failed_ls,
-                new_refresh, n_tangents)
+        data_f = jnp.where(stop, data_f, data)  # what the stopping iteration assembled was not factorised
+        return (un, rnext, rn, data_f, data, it + jnp.where(accepted, 1, 0), stop | conv, conv, new_small,
+                failed_ls, new_refresh, n_tangents)
 
     f = jnp.asarray(False)
     zeros = jnp.zeros(system.pattern.nnz, u0.dtype)
-    init = (u0, residual(system, u0, params), jnp.asarray(jnp.inf, u0.dtype), zeros, jnp.asarray(0), f, f, f, f,
-            jnp.asarray(True), jnp.asarray(0))
-    u, _, rn, data_f, it, _, conv, _, _, _, n_tangents = jax.lax.while_loop(lambda s: ~s[5], body, init)
+    init = (u0, residual(system, u0, params), jnp.asarray(jnp.inf, u0.dtype), zeros, zeros, jnp.asarray(0), f, f,
+            f, f, jnp.asarray(True), jnp.asarray(0))
+    u, _, rn, data_f, data_last, it, _, conv, _, _, _, n_tangents = jax.lax.while_loop(lambda s: ~s[6], body, init)
     info = EquilibriumInfo(converged=conv, iterations=it, residual_norm=jnp.where(jnp.isfinite(rn), rn, jnp.inf),
                            tolerance=ftol, tangents=n_tangents, solver=solver)
-    return u, data_f, info
+    return u, data_f, jnp.where(tangent_at_root, data_last, 0.0), info
 
 
-def newton(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions()):
-    """The shell Newton itself, not differentiable: `(u*, EquilibriumInfo, tangent)`, where `tangent` holds
-    the CSR values of the last factorised tangent (what `implicit_equilibrium` refines the adjoint solve on).
+def newton(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions(), *,
+           tangent_at_root=False):
+    """The shell Newton itself, not differentiable: `(u*, EquilibriumInfo, tangent, root_tangent)`.
 
-    For a program that finds the equilibrium and a second one that differentiates at it (the orientation
-    fits' field and Jacobian programs: the latter then holds no Newton loop). Arguments as `equilibrium`."""
-    u, tangent, info = _newton(system, params, jnp.asarray(u0, float), options)
-    return u, info, tangent
+    `tangent` holds the CSR values of the last factorised tangent (what `implicit_equilibrium` refines the
+    adjoint solve on); `root_tangent` the tangent K(u*) at the root, assembled by the confirming iteration
+    when `tangent_at_root` (a traced bool: one program either way; costs one assembly), zeros otherwise.
+
+    For a program that finds the equilibrium and a second one that differentiates at it (the wall's
+    `alignment_and_grad`, the orientation fits' Jacobian): given both, the second holds neither a Newton loop
+    nor a tangent assembly. Other arguments as `equilibrium`."""
+    u, tangent, root_tangent, info = _newton(system, params, jnp.asarray(u0, float), options,
+                                             jnp.asarray(tangent_at_root, bool))
+    return u, info, tangent, root_tangent
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(0,))
-def _at_root(options, system, params, u, tangent):
+def _at_root(options, system, params, u, tangent, root_tangent):
     return u
 
 
-def _at_root_fwd(options, system, params, u, tangent):
-    return u, (system, params, u, tangent)
+def _at_root_fwd(options, system, params, u, tangent, root_tangent):
+    return u, (system, params, u, tangent, root_tangent)
 
 
 def _zero_cotangent(x):
@@ -236,11 +253,11 @@ def _zero_cotangent(x):
 
 
 def _at_root_bwd(options, res, u_bar):
-    system, params, u, tangent = res
-    # K(u*) is assembled here, for the adjoint only (the forward's confirming iteration assembled only the
-    # residual), and never factorised when the forward's last factorised tangent is given: refine on its
-    # factors, which differ from K(u*) by the well-contracting steps after it (`solve(near=)`).
-    data = residual_and_tangent(system, u, params)[1]
+    system, params, u, tangent, root_tangent = res
+    # K(u*) is assembled here, for the adjoint only, unless the forward's confirming iteration assembled it
+    # (`root_tangent`); it is never factorised when the forward's last factorised tangent is given: refine on
+    # its factors, which differ from K(u*) by the well-contracting steps after it (`solve(near=)`).
+    data = residual_and_tangent(system, u, params)[1] if root_tangent is None else root_tangent
     lam = solve(system.pattern, data, u_bar, transpose=True, symmetric=~params.follower,
                 solver=resolve_solver(options.solver), near=tangent)
     diff, rest = eqx.partition((system, params), eqx.is_inexact_array)
@@ -253,15 +270,16 @@ def _at_root_bwd(options, res, u_bar):
     (g,) = vjp(-lam)
     g = jax.tree.map(lambda gi, x: _zero_cotangent(x) if gi is None else gi, g, (system, params),
                      is_leaf=lambda v: v is None)
-    # the root does not depend on where the Newton started, nor on the tangent its solves refined on
-    return g[0], g[1], jnp.zeros_like(u), jax.tree.map(jnp.zeros_like, tangent)
+    # the root does not depend on where the Newton started, nor on the tangents its solves used
+    return g[0], g[1], jnp.zeros_like(u), jax.tree.map(jnp.zeros_like, tangent), jax.tree.map(jnp.zeros_like,
+                                                                                               root_tangent)
 
 
 _at_root.defvjp(_at_root_fwd, _at_root_bwd)
 
 
 def implicit_equilibrium(system: ShellSystem, params: ShellParams, u, options: NewtonOptions = NewtonOptions(),
-                         tangent=None):
+                         tangent=None, root_tangent=None):
     """`u`, an equilibrium of `system` under `params` found already (by `newton`, possibly in another compiled
     program), as a differentiable function of `(system, params)`: the implicit adjoint of `equilibrium`.
 
@@ -269,9 +287,12 @@ def implicit_equilibrium(system: ShellSystem, params: ShellParams, u, options: N
     `EquilibriumInfo.converged` first: the adjoint is the derivative of the root only at a root).
 
     **Other arguments:** `options` (`NewtonOptions`, static: the solver); `tangent`: `newton`'s last factorised
-    tangent values, so that the adjoint solve refines on factors that are kept (default: it factorises K(u*)).
+    tangent values, so that the adjoint solve refines on factors that are kept (default: it factorises K(u*));
+    `root_tangent`: K(u*) from `newton(..., tangent_at_root=True)`, so that the adjoint assembles no tangent
+    (default: it assembles K(u*); pass only the values `newton` returned for this very `u`).
     """
-    return _at_root(options, system, params, jax.lax.stop_gradient(u), tangent)
+    return _at_root(options, system, params, jax.lax.stop_gradient(u), tangent,
+                    None if root_tangent is None else jax.lax.stop_gradient(root_tangent))
 
 
 def equilibrium(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions()):
@@ -295,11 +316,23 @@ def equilibrium(system: ShellSystem, params: ShellParams, u0, options: NewtonOpt
     gradient is `−(∂r/∂(system, params))ᵀ K⁻ᵀ ū` with K the tangent at u* (module docstring).
     """
     found = jax.lax.stop_gradient((system, params, jnp.asarray(u0, float)))
-    u, info, tangent = newton(*found, options)
+    u, info, tangent, _ = newton(*found, options)
     return implicit_equilibrium(system, params, u, options, tangent), jax.tree_util.tree_map(jax.lax.stop_gradient, info)
 
 
-_equilibrium_jit = eqx.filter_jit(equilibrium)
+@eqx.filter_jit
+def _newton_program(system, params, u0, options, tangent_at_root):
+    return newton(system, params, u0, options, tangent_at_root=tangent_at_root)
+
+
+def find_equilibrium(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions(), *,
+                     tangent_at_root=False):
+    """`newton` compiled, for host callers: one program per mesh serves every caller and every value —
+    `solve_shell` and its load continuation, the wall's `solve`, `alignment_value` and the forward half of
+    `alignment_and_grad` (`tangent_at_root=True`: a traced flag, the same program). Returns as `newton`."""
+    return _newton_program(system, params, jnp.asarray(u0, float), options, jnp.asarray(tangent_at_root, bool))
+
+
 _energy_jit = eqx.filter_jit(energy)
 
 
@@ -322,7 +355,7 @@ def continuation(system: ShellSystem, params: ShellParams, options: NewtonOption
                                    f"after {iterations} iterations (|r| = {rn:.3e})", iterations=iterations, residual=rn)
         pl = _scale_p(params, lam)
         guess = u_prev if lam_prev > 0 else membrane_guess(system, pl)
-        u, info = _equilibrium_jit(system, pl, guess, options)
+        u, info, *_ = find_equilibrium(system, pl, guess, options)
         iterations += int(info.iterations)
         tangents += int(info.tangents)
         rn = float(info.residual_norm)
@@ -415,7 +448,7 @@ def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: N
     else:
         u0 = jnp.zeros(system.n_free)
     t_newton = time.perf_counter()
-    u, info = _equilibrium_jit(system, params, u0, options)
+    u, info, *_ = find_equilibrium(system, params, u0, options)
     iterations, levels, tangents = int(info.iterations), 1, int(info.tangents)
     if options.verbose:
         print(f"  shell Newton: {iterations} steps ({tangents} tangents), |r| {float(info.residual_norm):.3e}, "
