@@ -240,23 +240,24 @@ def take(pix: Pixels, idx) -> Pixels:
 
 
 @eqx.filter_jit
-def _field_program(model, param, pix, z, u0):
-    """`(q, u*, info, tangent)` at z: the forward half (`newton`, not differentiated; `tangent` for the adjoint
-    of `_jacobian_program`)."""
+def _field_program(model, param, pix, z, tangent_at_root, u0):
+    """`(q, u*, info, (tangent, root_tangent))` at z: the forward half (`newton`, not differentiated; the
+    tangents for the adjoint of `_jacobian_program`, K(u*) assembled when `tangent_at_root`, a traced flag)."""
     theta, log_modulus = param(model, z)
     system, params = _system_and_params(model, theta, log_modulus)
-    u, info, tangent, _ = newton(system, params, u0, model.options)
-    return _blurred_stress(model, pix, theta, system, params, u), u, info, tangent
+    u, info, tangent, root = newton(system, params, u0, model.options, tangent_at_root=tangent_at_root)
+    return _blurred_stress(model, pix, theta, system, params, u), u, info, (tangent, root)
 
 
 @eqx.filter_jit
-def _jacobian_program(model, param, pix, z, angle, mask, u, tangent):
-    """`(r, J, w)` at z from the equilibrium `u` found by `_field_program` (no Newton loop in this program:
-    the implicit adjoint differentiates the root, one factorisation for all rows)."""
+def _jacobian_program(model, param, pix, z, angle, mask, u, tangents):
+    """`(r, J, w)` at z from the equilibrium `u` and the `tangents` found by `_field_program` (no Newton loop
+    and no tangent assembly in this program: the implicit adjoint differentiates the root, one factorisation
+    for all rows)."""
     def f(z):
         theta, log_modulus = param(model, z)
         system, params = _system_and_params(model, theta, log_modulus)
-        u_z = implicit_equilibrium(system, params, u, model.options, tangent)
+        u_z = implicit_equilibrium(system, params, u, model.options, *tangents)
         r, w = residuals(_blurred_stress(model, pix, theta, system, params, u_z), angle, mask)
         return r, (r, w)
 
@@ -293,24 +294,24 @@ def _run(program, model, param, *args, u0, info_of):
 
 
 def field(model, pix, z, u0=None, param=PatchFit(), *, tangent: bool = False):
-    """Host: `(q (n, 2), u*)` at z; with `tangent=True` `(q, u*, tangent)`, the Newton's last factorised tangent
-    too, so that `jacobian(..., at=(u*, tangent))` at the same z runs no Newton and refines its adjoint solve on
-    factors that are kept."""
+    """Host: `(q (n, 2), u*)` at z; with `tangent=True` `(q, u*, tangents)`, the Newton's last factorised
+    tangent and K(u*) too (one assembly more), so that `jacobian(..., at=(u*, tangents))` at the same z runs
+    no Newton, assembles nothing and refines its adjoint solve on factors that are kept."""
     u0 = _start(model, z, None, param) if u0 is None else u0
-    q, u, _, t = _run(_field_program, model, param, pix, z, u0=u0, info_of=lambda o: o[2])
+    q, u, _, t = _run(_field_program, model, param, pix, z, tangent, u0=u0, info_of=lambda o: o[2])
     return (q, u, t) if tangent else (q, u)
 
 
 def jacobian(model, pix, z, angle, mask, u0=None, param=PatchFit(), *, at=None):
     """Host: `(r, J (n, p), w, u*)` at z (J = ∂r/∂z, e.g. z = log(E_ratio, P_ratio, R); reverse mode through the
-    adjoint). `at = (u*, tangent)`: the equilibrium at z found already by `field(..., tangent=True)` (no Newton
+    adjoint). `at = (u*, tangents)`: the equilibrium at z found already by `field(..., tangent=True)` (no Newton
     is run then); otherwise the field program finds it, starting from `u0`."""
     if at is not None:
-        u, tangent = at
+        u, tangents = at
     else:
         u0 = _start(model, z, None, param) if u0 is None else u0
-        _, u, _, tangent = _run(_field_program, model, param, pix, z, u0=u0, info_of=lambda o: o[2])
-    r, J, w = _jacobian_program(model, param, pix, jnp.asarray(z), jnp.asarray(angle), jnp.asarray(mask), u, tangent)
+        _, u, _, tangents = _run(_field_program, model, param, pix, z, True, u0=u0, info_of=lambda o: o[2])
+    r, J, w = _jacobian_program(model, param, pix, jnp.asarray(z), jnp.asarray(angle), jnp.asarray(mask), u, tangents)
     return np.asarray(r), np.asarray(J), np.asarray(w), u
 
 
