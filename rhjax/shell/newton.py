@@ -270,9 +270,9 @@ def _at_root_bwd(options, res, u_bar):
     (g,) = vjp(-lam)
     g = jax.tree.map(lambda gi, x: _zero_cotangent(x) if gi is None else gi, g, (system, params),
                      is_leaf=lambda v: v is None)
-    # the root does not depend on where the Newton started, nor on the tangents its solves used
-    return g[0], g[1], jnp.zeros_like(u), jax.tree.map(jnp.zeros_like, tangent), jax.tree.map(jnp.zeros_like,
-                                                                                               root_tangent)
+    # the root does not depend on where the Newton started, nor on the tangents its solves used: None (a
+    # symbolic zero), not zeros — under a `jacrev` an array of zeros would be written for every row
+    return g[0], g[1], None, None, None
 
 
 _at_root.defvjp(_at_root_fwd, _at_root_bwd)
