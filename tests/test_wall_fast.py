@@ -163,6 +163,40 @@ def test_solvers_transpose_batch_and_refinement(solver):
     np.testing.assert_allclose(K.T @ np.asarray(xn), b[1], atol=1e-11 * np.abs(b).max())
 
 
+def test_symmetric_pardiso_reads_the_upper_triangle_and_solves_like_the_unsymmetric_one():
+    """`symmetric=True` (the conservative path's tangent) takes PARDISO's symmetric indefinite factorisation of
+    the upper triangle: on an indefinite symmetric shell-tangent-like matrix it solves like the unsymmetric
+    factorisation and like scipy, and it never reads the lower triangle (scrambling it changes nothing)."""
+    import jax
+
+    from rhjax.linalg.sparse import POOL, PardisoFactorization, pardiso_available, solve, to_scipy
+
+    if not pardiso_available():
+        pytest.skip("pypardiso not installed")
+    import scipy.sparse as sps
+    import scipy.sparse.linalg as spsl
+
+    system, data, _, K, b = _shell_tangents(seed=1)
+    S = 0.5 * (K + K.T)  # symmetric, on the same (symmetric) pattern
+    ev = np.linalg.eigvalsh(S.toarray())
+    k = ev.size // 2
+    S = (S - 0.5 * (ev[k] + ev[k + 1]) * sps.eye(S.shape[0])).tocsr()  # indefinite: half its spectrum < 0
+    sym = np.asarray(S[system.pattern.rows, system.pattern.indices]).ravel()  # in CSR order
+    assert np.allclose(to_scipy(sym, system.pattern).toarray(), S.toarray())
+    lower = np.asarray(system.pattern.indices) < np.asarray(system.pattern.rows)
+    scrambled = np.where(lower, 1e3 * np.random.default_rng(0).standard_normal(sym.size), sym)
+    POOL.clear()
+    run = jax.jit(lambda d, r, s: solve(system.pattern, d, r, symmetric=s, solver="pardiso"))
+    x_sym = np.asarray(run(sym, b[0], True))
+    x_unsym = np.asarray(run(sym * (1 + 1e-15), b[0], False))  # other values: not the kept factorisation
+    exact = spsl.spsolve(S.tocsc(), b[0])
+    np.testing.assert_allclose(x_sym, exact, rtol=1e-9, atol=1e-9 * np.abs(exact).max())
+    np.testing.assert_allclose(x_unsym, exact, rtol=1e-9, atol=1e-9 * np.abs(exact).max())
+    f = PardisoFactorization(system.pattern, symmetric=True).refactor(scrambled)
+    np.testing.assert_allclose(f.solve(b[0]), x_sym, rtol=1e-12, atol=1e-12 * np.abs(x_sym).max())
+    np.testing.assert_allclose(f.solve(b[0], transpose=True), x_sym, rtol=1e-12, atol=1e-12 * np.abs(x_sym).max())
+
+
 def test_band_lu_solves_an_unsymmetric_matrix_and_its_transpose_like_dense():
     """`solver="banded"` (LAPACK's band LU after an RCM ordering) on a scrambled banded matrix with an
     unsymmetric pattern and unsymmetric values, which needs partial pivoting (a zero diagonal entry), equals a

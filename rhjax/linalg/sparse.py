@@ -248,41 +248,52 @@ def factorize(data, pattern: CSRPattern, *, symmetric_values: bool = True) -> Fa
 
 
 class PardisoFactorization:
-    """MKL PARDISO (through `pypardiso`'s ctypes binding, real unsymmetric, `mtype=11`) on one pattern.
+    """MKL PARDISO (through `pypardiso`'s ctypes binding) on one pattern: real unsymmetric (`mtype=11`), or
+    real symmetric indefinite (`mtype=-2`, Bunch–Kaufman pivoting) on the upper triangle with `symmetric=True`.
 
     The symbolic analysis (phase 11: METIS ordering, symbolic factorisation) is done once, when the handle
     is made; `refactor(data)` is the numeric factorisation only (phase 22), `solve(b, transpose)` phase 33
     (`iparm[11] = 2`: `Aᵀ x = b` with the same factors). Measured on the default h = 1 follower tangent
     (7,281 dofs, one thread): analysis 0.10–0.19 s, numeric factorisation 0.14–0.17 s, SuperLU 0.26–0.43 s.
-    The unsymmetric factorisation is used on both load paths: a symmetric (SPD) factor of the follower
-    tangent's symmetric part is 2× cheaper, but refining it against the unsymmetric tangent gains only ~20×
-    per sweep (benchmarks/README.md), which costs more solves than it saves.
+    The follower tangent takes the unsymmetric factorisation: a symmetric factor of its symmetric part is 2×
+    cheaper, but refining it against the unsymmetric tangent gains only ~20× per sweep (benchmarks/README.md),
+    which costs more solves than it saves. The conservative path's tangent *is* symmetric (to 2e-16, the
+    round-off of its assembly): there the symmetric factorisation reads the upper triangle only, at 0.55× the
+    unsymmetric numeric factorisation's time on the h = 1 fig3b tangent (0.065 against 0.117 s) and with the
+    same residual (3e-14).
     """
 
     name = "pardiso"
 
-    def __init__(self, pattern: CSRPattern, *, matching: bool = True):
+    def __init__(self, pattern: CSRPattern, *, symmetric: bool = False, matching: bool = True):
         from pypardiso import PyPardisoSolver  # noqa: PLC0415  (optional: x86-64 wheels only)
 
-        self.pattern = pattern
-        self._s = PyPardisoSolver(mtype=11)
+        self.pattern, self.symmetric = pattern, bool(symmetric)
+        self._s = PyPardisoSolver(mtype=-2 if self.symmetric else 11)
         it = self._s.iparm
         it[0] = 1  # explicit iparm (iparm[0] = 0 would reset them all to defaults, transpose included)
         it[1] = 2  # METIS nested dissection
         it[9] = 13  # pivot perturbation 1e-13
-        # scaling and weighted matching (the unsymmetric defaults) are computed from the values in the
-        # analysis, hence the analysis runs with the first matrix (phase 12) and later ones reuse it (22)
+        # scaling and weighted matching (the unsymmetric defaults; for the symmetric indefinite matrix its
+        # symmetric variant) are computed from the values in the analysis, hence the analysis runs with the
+        # first matrix (phase 12) and later ones reuse it (22)
         it[10] = it[12] = int(matching)
-        self._a = sp.csr_matrix((np.zeros(pattern.nnz), pattern.indices, pattern.indptr), shape=(pattern.n,) * 2)
+        if self.symmetric:  # the upper triangle, diagonal included (every diagonal entry is in the pattern)
+            self._take = np.flatnonzero(np.asarray(pattern.indices) >= np.asarray(pattern.rows))
+            counts = np.bincount(np.asarray(pattern.rows)[self._take], minlength=pattern.n)
+            indptr, indices = np.concatenate([[0], np.cumsum(counts)]), np.asarray(pattern.indices)[self._take]
+        else:
+            self._take, indptr, indices = slice(None), pattern.indptr, pattern.indices
+        self._a = sp.csr_matrix((np.zeros(len(indices)), indices, indptr), shape=(pattern.n,) * 2)
         self._analysed = False
 
     def _call(self, phase, b, transpose=False):
-        self._s.iparm[11] = 2 if transpose else 0
+        self._s.iparm[11] = 2 if transpose and not self.symmetric else 0
         self._s.set_phase(phase)
         return self._s._call_pardiso(self._a, b)
 
     def refactor(self, data):
-        self._a.data[:] = np.asarray(data, float)
+        self._a.data[:] = np.asarray(data, float)[self._take]
         self._call(22 if self._analysed else 12, np.zeros((self.pattern.n, 1)))
         self._analysed = True
         return self
@@ -382,6 +393,7 @@ def _same(held, data) -> bool:
 class _Slot:
     def __init__(self):
         self.factor, self.values, self.busy = None, None, False
+        self.handles = {}  # per-pattern solver handles (PARDISO's analysis, the band layout), made once
 
 
 class _FactorPool:
@@ -463,10 +475,15 @@ def _factorize_into(sl, data, pattern, solver, symmetric):
     POOL.count("factorizations")
     if solver == "pardiso":
         # a singular matrix shows as a non-finite solution (`_solve_group`), not by a test solve here: that
-        # cost one more solve per factorisation (105 of 585 host solves of a 1,000-compartment ROP run)
-        sl.factor = (sl.factor if sl.factor is not None else PardisoFactorization(pattern)).refactor(data)
+        # cost one more solve per factorisation (105 of 585 host solves of a 1,000-compartment ROP run);
+        # symmetric values (the conservative shell tangent) take the symmetric factorisation
+        if ("pardiso", symmetric) not in sl.handles:
+            sl.handles["pardiso", symmetric] = PardisoFactorization(pattern, symmetric=symmetric)
+        sl.factor = sl.handles["pardiso", symmetric].refactor(data)
     elif solver == "banded":  # the layout is the pattern's: made once per slot, like PARDISO's analysis
-        sl.factor = (sl.factor if sl.factor is not None else BandFactorization(pattern)).refactor(data)
+        if "banded" not in sl.handles:
+            sl.handles["banded"] = BandFactorization(pattern)
+        sl.factor = sl.handles["banded"].refactor(data)
     else:
         sl.factor = Factorization(data, pattern, symmetric_values=symmetric)
     sl.values = np.array(data, float)  # a copy: the caller's buffer may be reused
@@ -568,7 +585,8 @@ def solve(pattern: CSRPattern, data, b, *, transpose: bool = False, symmetric=Fa
     **Other arguments:**
 
     - `transpose`: solve with `Aᵀ` (static).
-    - `symmetric`: bool, may be traced: the values are symmetric (SuperLU pivots on the diagonal only).
+    - `symmetric`: bool, may be traced: the values are symmetric — PARDISO then factorises the upper triangle
+      only (symmetric indefinite), SuperLU pivots on the diagonal only. Pass it only for a matrix that is.
     - `where`: bool (broadcast against the leading axes): systems with False are skipped and return 0.
     - `solver`: `"auto"` (PARDISO where importable, else SuperLU), `"pardiso"`, `"superlu"` or `"banded"`
       (LAPACK's band LU after an RCM ordering: narrow-band systems) — the host solvers, through the one custom
