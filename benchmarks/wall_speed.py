@@ -9,7 +9,7 @@ Each version runs in its own process (`--worker`, PYTHONPATH pointing at its tre
   with the load changed by 1e-7, so that no factorisation is found kept from the previous one);
 - warm `alignment_value` and `alignment_and_grad` of the differentiable wall (ratio);
 - this checkout only: one tangent assembly, one factorisation with each solver, Newton total / (steps × one
-  factorisation).
+  factorisation), "one factorisation" being the one fig3b's (conservative, symmetric) tangent takes.
 
 `--batch B` instead (this checkout only): a batch of B wall points (`rhjax.scan.batched` of `shell_point_fn`:
 E ratio 0.7, P ratio 1.2…2.4) against the same B points one at a time, both as the scan runs them by default
@@ -200,7 +200,13 @@ def _linalg(mesh, sol, mat, ld, batch, model, theta):
         f = PardisoFactorization(system.pattern)
         t = time.perf_counter(); f.refactor(d); res["analysis_and_factor_pardiso_s"] = time.perf_counter() - t  # noqa: E702
         res["factor_pardiso_s"] = best(lambda i: f.refactor(d * (1.0 + 1e-9 * i)))
-    one = res.get("factor_pardiso_s", res["factor_superlu_s"])
+        try:  # the factorisation fig3b's conservative path runs (versions with the symmetric one)
+            fs = PardisoFactorization(system.pattern, symmetric=True)
+            fs.refactor(d)
+            res["factor_pardiso_symmetric_s"] = best(lambda i: fs.refactor(d * (1.0 + 1e-9 * i)))
+        except TypeError:
+            pass
+    one = res.get("factor_pardiso_symmetric_s", res.get("factor_pardiso_s", res["factor_superlu_s"]))
     res["assembly_over_factor"] = res["assembly_s"] / one
     res["newton_over_steps_x_factor"] = None  # filled by the caller from fig3b_warm_s
     res["one_factor_s"] = one
