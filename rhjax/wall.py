@@ -343,14 +343,15 @@ def _no_fields(model: WallModel):
     return zero, zero
 
 
-def _forward(model: WallModel, theta, u0, fields=None, *, tangent_at_root=False):
+def _forward(model: WallModel, theta, u0, fields=None, *, tangent_at_root=False, fallback=True):
     """Host: `(system, params, (u*, info, tangent, root_tangent))` at `theta` (+ `fields`); if the Newton
-    failed, again from the load continuation's solution; `ConvergenceError` if that fails too."""
+    failed (and with `fallback`), again from the load continuation's solution; `ConvergenceError` if that
+    fails too."""
     model.validate(theta)
     system, params, guess = _setup_program(model, theta, _no_fields(model) if fields is None else fields)
     start = guess if u0 is None else jnp.asarray(u0, float)
     out = find_equilibrium(system, params, start, model.options, tangent_at_root=tangent_at_root)
-    if not bool(out[1].converged):
+    if fallback and not bool(out[1].converged):
         u_start, *_ = continuation(system, params, model.options)
         out = find_equilibrium(system, params, u_start, model.options, tangent_at_root=tangent_at_root)
     _check(out[1])
@@ -369,13 +370,8 @@ def _check(info: EquilibriumInfo) -> EquilibriumInfo:
 def solve(model: WallModel, theta: WallParams, u0=None, *, fallback: bool = True):
     """Host: `(u*, info)`, checked; on failure (and with `fallback`) retried from the load continuation,
     then `ConvergenceError`."""
-    if fallback:
-        _, _, (u, info, _, _) = _forward(model, theta, u0)
-        return u, info
-    model.validate(theta)
-    system, params, guess = _setup_program(model, theta, _no_fields(model))
-    u, info, _, _ = find_equilibrium(system, params, guess if u0 is None else u0, model.options)
-    return u, _check(info)
+    _, _, (u, info, _, _) = _forward(model, theta, u0, fallback=fallback)
+    return u, info
 
 
 def alignment_value(model: WallModel, theta: WallParams, u0=None):
