@@ -7,7 +7,9 @@ Public API:
 - the pure pieces (`eqx.filter_jit` them): `shell_system(mesh) -> ShellSystem`, `ShellParams`,
   `shell_params(material, load)`, `residual`, `residual_and_tangent`, `energy`, `potential`, `positions`
   (assembly.py); `equilibrium(system, params, u0, options) -> (u, EquilibriumInfo)`, the one Newton with its
-  implicit adjoint, and `membrane_guess` (newton.py);
+  implicit adjoint, its halves `newton` (the root, with the tangents it kept) and `implicit_equilibrium` (the
+  adjoint at a root), `find_equilibrium` (`newton` compiled once per mesh for host callers) and
+  `membrane_guess` (newton.py);
 - stresses: `tangent_stress`, `membrane_stresses` (stress.py).
 """
 
@@ -24,8 +26,8 @@ from .assembly import (
 )
 from .energy import ShellMaterial
 from .loads import ATM, PressureLoad, pressure_load
-from .newton import (EquilibriumInfo, NewtonOptions, ShellSolution, equilibrium, implicit_equilibrium, membrane_guess,
-                     newton, solve_shell)
+from .newton import (EquilibriumInfo, NewtonOptions, ShellSolution, equilibrium, find_equilibrium, implicit_equilibrium,
+                     membrane_guess, newton, solve_shell)
 from .stress import membrane_stresses, tangent_stress
 
 __all__ = [
@@ -39,6 +41,7 @@ __all__ = [
     "ShellSystem",
     "energy",
     "equilibrium",
+    "find_equilibrium",
     "implicit_equilibrium",
     "membrane_guess",
     "membrane_stresses",
