@@ -245,8 +245,8 @@ def test_wall_points_run_one_after_another_with_chord_steps_and_equal_the_vmap()
     for name, point in (("map", mapped), ("vmap", vectorized)):
         POOL.clear()
         f0 = POOL.counts["factorizations"]
-        out[name] = batched(point, shard=False)(pts)
-        counts[name] = POOL.counts["factorizations"] - f0
+        out[name] = jax.block_until_ready(batched(point, shard=False)(pts))  # dispatch is asynchronous: the
+        counts[name] = POOL.counts["factorizations"] - f0  # host solves have all run only once the result is ready
     assert np.all(np.asarray(out["map"]["converged"]) == 1) and np.all(np.asarray(out["vmap"]["converged"]) == 1)
     np.testing.assert_allclose(np.asarray(out["map"]["alignment"]), np.asarray(out["vmap"]["alignment"]),
                                rtol=0, atol=1e-10)

@@ -146,19 +146,20 @@ def test_solvers_transpose_batch_and_refinement(solver):
     f0 = POOL.counts["factorizations"]
     x = jax.jit(lambda d, b: solve(system.pattern, d, b, solver=solver))(data, b)  # 3 rhs, one matrix
     xt = jax.jit(lambda d, b: solve(system.pattern, d, b, transpose=True, solver=solver))(data, b[0])
+    jax.block_until_ready((x, xt))  # dispatch is asynchronous: count the host's factorisations once they ran
     assert POOL.counts["factorizations"] - f0 == 1  # the transposed solve reused the factors
     np.testing.assert_allclose(K @ np.asarray(x).T, b.T, atol=1e-9 * np.abs(b).max())
     np.testing.assert_allclose(K.T @ np.asarray(xt), b[0], atol=1e-9 * np.abs(b).max())
     # a batch of two distinct matrices: two factorisations, solved in threads
-    xb = jax.vmap(lambda d: solve(system.pattern, d, b[0], solver=solver))(jnp.stack([data, data2]))
+    xb = jax.block_until_ready(jax.vmap(lambda d: solve(system.pattern, d, b[0], solver=solver))(jnp.stack([data, data2])))
     assert POOL.counts["factorizations"] - f0 == 2  # data was kept, data2 is new
     np.testing.assert_allclose(K @ np.asarray(xb[0]), b[0], atol=1e-9 * np.abs(b).max())
     # near: data2's factors are kept; a solve with data refines on them
     POOL.clear()
     solve_near = jax.jit(lambda d, n, b: solve(system.pattern, d, b, transpose=True, solver=solver, near=n))
-    jax.jit(lambda d, b: solve(system.pattern, d, b, solver=solver))(data2, b[0])
+    jax.block_until_ready(jax.jit(lambda d, b: solve(system.pattern, d, b, solver=solver))(data2, b[0]))
     f1, r1 = POOL.counts["factorizations"], POOL.counts["refined_solves"]
-    xn = solve_near(data, data2, b[1])
+    xn = jax.block_until_ready(solve_near(data, data2, b[1]))
     assert POOL.counts["factorizations"] == f1 and POOL.counts["refined_solves"] == r1 + 1
     np.testing.assert_allclose(K.T @ np.asarray(xn), b[1], atol=1e-11 * np.abs(b).max())
 
