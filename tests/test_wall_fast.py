@@ -151,7 +151,8 @@ def test_solvers_transpose_batch_and_refinement(solver):
     np.testing.assert_allclose(K @ np.asarray(x).T, b.T, atol=1e-9 * np.abs(b).max())
     np.testing.assert_allclose(K.T @ np.asarray(xt), b[0], atol=1e-9 * np.abs(b).max())
     # a batch of two distinct matrices: two factorisations, solved in threads
-    xb = jax.block_until_ready(jax.vmap(lambda d: solve(system.pattern, d, b[0], solver=solver))(jnp.stack([data, data2])))
+    batch = jax.vmap(lambda d: solve(system.pattern, d, b[0], solver=solver))
+    xb = jax.block_until_ready(batch(jnp.stack([data, data2])))
     assert POOL.counts["factorizations"] - f0 == 2  # data was kept, data2 is new
     np.testing.assert_allclose(K @ np.asarray(xb[0]), b[0], atol=1e-9 * np.abs(b).max())
     # near: data2's factors are kept; a solve with data refines on them
