@@ -60,9 +60,8 @@ import scipy.sparse.linalg as spla
 from ..errors import ParameterError
 
 __all__ = ["DENSE_MAX_N", "POOL", "SOLVERS", "BandFactorization", "CSRPattern", "Factorization", "PardisoFactorization",
-           "assemble_blocks",
-           "build_block_pattern", "build_pattern", "check_dense_size",
-           "factorize", "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
+           "assemble_blocks", "build_block_pattern", "build_pattern", "check_dense_size", "factorize",
+           "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
 
 
 #: Every live pattern by its digest (weak references: a registry must not keep meshes alive), registered whenever

@@ -23,7 +23,7 @@ path, 4 + 5 instead of 7 on the follower path, the same tolerance. Converged whe
 `xtol`·‖u‖∞ (the round-off floor). Nothing raises inside `jit`: the status is `EquilibriumInfo`.
 
 **Implicit adjoint** (`jax.custom_vjp`): at the solution u*, with the tangent K = ∂r/∂u at u* (assembled by the
-backward pass: the forward's confirming iteration assembles only the residual), one transposed solve `Kᵀ λ = ū` and `(system, params)‾ = −(∂r/∂(system, params))ᵀ λ`
+backward pass, unless the forward handed it over: `tangent_at_root` below), one transposed solve `Kᵀ λ = ū` and `(system, params)‾ = −(∂r/∂(system, params))ᵀ λ`
 (one `jax.vjp` of the residual in the system's float leaves — the reference geometry — and the parameters).
 The Newton iterations are never differentiated; `jacrev` of several outputs solves all adjoint right-hand
 sides with one factorisation. A caller that maps its own parameters θ to `(system, params)` (the radius
@@ -291,8 +291,7 @@ def implicit_equilibrium(system: ShellSystem, params: ShellParams, u, options: N
     `root_tangent`: K(u*) from `newton(..., tangent_at_root=True)`, so that the adjoint assembles no tangent
     (default: it assembles K(u*); pass only the values `newton` returned for this very `u`).
     """
-    return _at_root(options, system, params, jax.lax.stop_gradient(u), tangent,
-                    None if root_tangent is None else jax.lax.stop_gradient(root_tangent))
+    return _at_root(options, system, params, jax.lax.stop_gradient(u), tangent, root_tangent)
 
 
 def equilibrium(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions()):
