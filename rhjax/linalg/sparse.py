@@ -52,12 +52,12 @@ from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from ..errors import ParameterError
+from .dense import lu_factor, lu_solve
 
 __all__ = ["DENSE_MAX_N", "POOL", "SOLVERS", "BandFactorization", "CSRPattern", "Factorization", "PardisoFactorization",
            "assemble_blocks", "build_block_pattern", "build_pattern", "check_dense_size", "factorize",
@@ -742,7 +742,7 @@ def _dense_solve(pattern: CSRPattern, data, b, transpose: bool, where):
 
     def one(d, rhs):  # d (nnz,), rhs (k, n)
         A = jnp.zeros((n, n), d.dtype).at[rows, cols].set(d)
-        return jsl.lu_solve(jsl.lu_factor(A), rhs.T, trans=1 if transpose else 0).T
+        return lu_solve(lu_factor(A), rhs.T, trans=1 if transpose else 0).T
 
     lead = jnp.broadcast_shapes(data.shape[:-1], b.shape[:-1], where.shape)  # as the host solve's
     if data.ndim == 1:

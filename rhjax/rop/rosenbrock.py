@@ -17,7 +17,7 @@ instead of oscillating, and near an equilibrium the step grows without bound (`h
 The Jacobian must be exact (a Rosenbrock method is not a W-method: a stale `J` costs order and stability).
 `Rodas4(jacobian=...)` takes a function `(t, y, args) -> (n, n)` of the raveled state (`jax.flatten_util`
 order); without one it is `jax.jacfwd` of the vector field. `linear_solver` factors `G` (`DenseLU`: LAPACK
-`getrf` through `jax.scipy.linalg.lu_factor`; `BandedLU`: block-tridiagonal elimination after a bandwidth-reducing
+`getrf` through `rhjax.linalg.dense.lu_factor`; `BandedLU`: block-tridiagonal elimination after a bandwidth-reducing
 ordering, for the sparse Jacobians of mesh problems; `SparseLU`: a direct solver on the host, LAPACK's band LU
 for small meshes and a sparse LU for large ones; all vmappable).
 """
@@ -30,27 +30,28 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
+from ..linalg.dense import lu_factor, lu_solve
 from .rk4 import AdaptiveOneStep
 
 __all__ = ["BandedLU", "DenseLU", "Rodas4", "SparseLU"]
 
 
 class DenseLU(eqx.Module):
-    """Dense LU with partial pivoting (`jax.scipy.linalg.lu_factor` / `lu_solve`)."""
+    """Dense LU with partial pivoting (`rhjax.linalg.dense.lu_factor` / `lu_solve`: JAX's, one matrix at a time
+    under `vmap`, so batches in threads cannot hang in jaxlib's LAPACK)."""
 
     def factor(self, G):
-        return jsl.lu_factor(G)
+        return lu_factor(G)
 
     def factor_shifted(self, J, shift):
         """Factors of `shift·I − J` for a dense `J`."""
-        return jsl.lu_factor(shift * jnp.eye(J.shape[0], dtype=J.dtype) - J)
+        return lu_factor(shift * jnp.eye(J.shape[0], dtype=J.dtype) - J)
 
     def solve(self, factors, b):
-        return jsl.lu_solve(factors, b)
+        return lu_solve(factors, b)
 
 
 class BandedLU(eqx.Module):
@@ -124,12 +125,12 @@ class BandedLU(eqx.Module):
 
         def eliminate(S_prev, lu):  # S_k = D_k − L_k S_{k−1}⁻¹ U_{k−1}
             d, low, up = lu
-            fac = jsl.lu_factor(S_prev)
-            X = jsl.lu_solve(fac, up)
+            fac = lu_factor(S_prev)
+            X = lu_solve(fac, up)
             return d - low @ X, (fac, X)
 
         S_last, (facs, X) = jax.lax.scan(eliminate, D[0], (D[1:], L, U))
-        last = jsl.lu_factor(S_last)
+        last = lu_factor(S_last)
         facs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), facs, last)
         return facs, X, L
 
@@ -140,10 +141,10 @@ class BandedLU(eqx.Module):
 
         def forward(z_prev, inp):  # z_k = S_k⁻¹ (b_k − L_k z_{k−1})
             lu, piv, low, bk = inp
-            z = jsl.lu_solve((lu, piv), bk - low @ z_prev)
+            z = lu_solve((lu, piv), bk - low @ z_prev)
             return z, z
 
-        z0 = jsl.lu_solve((lus[0], pivs[0]), bp[0])
+        z0 = lu_solve((lus[0], pivs[0]), bp[0])
         _, z = jax.lax.scan(forward, z0, (lus[1:], pivs[1:], L, bp[1:]))
         z = jnp.concatenate([z0[None], z])
 

@@ -211,6 +211,37 @@ def _edge_matrices(xp, P):
     return dm, dm[:, 0, 0] * dm[:, 1, 1] - dm[:, 0, 1] * dm[:, 1, 0]
 
 
+def _spd_inverse_columns(xp, A, cols):
+    """Columns `cols` of `A⁻¹` for a stack of small symmetric positive definite matrices `A (..., n, n)`, as
+    `(..., n, len(cols))`: an unrolled Cholesky factorisation and two triangular sweeps in elementwise array
+    operations (numpy on the host, jax.numpy when traced; the same numbers either way).
+
+    Not `linalg.solve`: jaxlib (0.10) runs a large batch of LAPACK solves as tasks on XLA's intra-op thread
+    pool and waits for them on a pool thread, so two such programs running at once on a 2-core CPU (a scan's
+    slices on two CPU devices, a thread per slice) each held a pool thread waiting for the other's tasks: the
+    scan hung (tests/test_scan.py).
+    """
+    n = A.shape[-1]
+    L = [[None] * n for _ in range(n)]
+    for j in range(n):
+        d = A[..., j, j] - sum(L[j][k] * L[j][k] for k in range(j)) if j else A[..., j, j]
+        L[j][j] = xp.sqrt(d)
+        for i in range(j + 1, n):
+            off = A[..., i, j] - sum(L[i][k] * L[j][k] for k in range(j)) if j else A[..., i, j]
+            L[i][j] = off / L[j][j]
+    out = []
+    for c in cols:
+        y = [None] * n  # L y = e_c: zero above row c
+        for i in range(n):
+            rhs = (1.0 if i == c else 0.0) - sum(L[i][k] * y[k] for k in range(c, i))
+            y[i] = rhs / L[i][i] if i >= c else xp.zeros_like(L[i][i])
+        x = [None] * n  # Lᵀ x = y
+        for i in reversed(range(n)):
+            x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+        out.append(xp.stack(x, axis=-1))
+    return xp.stack(out, axis=-1)
+
+
 def _geometry_values(xp, stencil, X):
     """The float data of `ShellGeometry` from node positions `X (N, 2)`, in the array namespace `xp`
     (numpy on the host, jax.numpy when traced), plus the linear-part normal matrices of the edge fits (for
@@ -242,7 +273,7 @@ def _geometry_values(xp, stencil, X):
     ridge = stencil.ridge * xp.asarray(np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0]))[None, None]
     N = xp.einsum("ekpa,ekpb->ekab", V, V) + ridge
     # rows 1-2 of N⁻¹Vᵀ (the gradient coefficients) as (N⁻¹ e₁,₂)ᵀ Vᵀ: N symmetric, 2 right-hand sides, not P
-    rows = xp.linalg.solve(N, xp.broadcast_to(xp.asarray(np.eye(6)[:, 1:3]), N.shape[:2] + (6, 2)))  # (T,3,6,2)
+    rows = _spd_inverse_columns(xp, N, (1, 2))  # (T, 3, 6, 2)
     gw = xp.einsum("ekca,ekpc->ekap", rows, V) / ell[..., None, None]  # (T, 3, 2, 9)
     onehot = xp.where(point_slot[..., None] == xp.arange(N_SLOTS)[None, None, None], 1.0, 0.0)  # (T, 3, 9, 12)
     w_slot = xp.einsum("ekap,ekps->ekas", gw, onehot)  # (T, 3, 2, 12)
