@@ -37,7 +37,10 @@ gradient of the *sum* and the 36 Hessian columns are 36 `jvp`s of it.
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -214,32 +217,61 @@ def _edge_matrices(xp, P):
 def _spd_inverse_columns(xp, A, cols):
     """Columns `cols` of `A⁻¹` for a stack of small symmetric positive definite matrices `A (..., n, n)`, as
     `(..., n, len(cols))`: an unrolled Cholesky factorisation and two triangular sweeps in elementwise array
-    operations (numpy on the host, jax.numpy when traced; the same numbers either way).
+    operations (numpy on the host, jax.numpy when traced; the same numbers either way). Its jax derivative is
+    `d(A⁻¹e) = −A⁻¹ dA A⁻¹e` with the primal's factor (two sweeps per column instead of differentiating the
+    factorisation: a smaller program to compile).
 
     Not `linalg.solve`: jaxlib (0.10) runs a large batch of LAPACK solves as tasks on XLA's intra-op thread
     pool and waits for them on a pool thread, so two such programs running at once on a 2-core CPU (a scan's
     slices on two CPU devices, a thread per slice) each held a pool thread waiting for the other's tasks: the
-    scan hung (tests/test_scan.py).
+    scan hung (`rhjax.linalg.dense`; tests/test_concurrent_programs.py).
     """
+    if xp is np:
+        return _spd_columns(np, A, cols)[0]
+    return _spd_inverse_columns_jax(A, tuple(cols))
+
+
+def _cholesky(xp, A):
     n = A.shape[-1]
     L = [[None] * n for _ in range(n)]
     for j in range(n):
-        d = A[..., j, j] - sum(L[j][k] * L[j][k] for k in range(j)) if j else A[..., j, j]
-        L[j][j] = xp.sqrt(d)
+        L[j][j] = xp.sqrt(A[..., j, j] - sum(L[j][k] * L[j][k] for k in range(j)))
         for i in range(j + 1, n):
-            off = A[..., i, j] - sum(L[i][k] * L[j][k] for k in range(j)) if j else A[..., i, j]
-            L[i][j] = off / L[j][j]
-    out = []
-    for c in cols:
-        y = [None] * n  # L y = e_c: zero above row c
-        for i in range(n):
-            rhs = (1.0 if i == c else 0.0) - sum(L[i][k] * y[k] for k in range(c, i))
-            y[i] = rhs / L[i][i] if i >= c else xp.zeros_like(L[i][i])
-        x = [None] * n  # Lᵀ x = y
-        for i in reversed(range(n)):
-            x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
-        out.append(xp.stack(x, axis=-1))
-    return xp.stack(out, axis=-1)
+            L[i][j] = (A[..., i, j] - sum(L[i][k] * L[j][k] for k in range(j))) / L[j][j]
+    return L
+
+
+def _cholesky_solve(L, b):
+    """`x` with `L Lᵀ x = b` (lists of n components; a component of `b` may be a Python number)."""
+    n = len(L)
+    y = [None] * n
+    for i in range(n):
+        y[i] = (b[i] - sum(L[i][k] * y[k] for k in range(i))) / L[i][i]
+    x = [None] * n
+    for i in reversed(range(n)):
+        x[i] = (y[i] - sum(L[k][i] * x[k] for k in range(i + 1, n))) / L[i][i]
+    return x
+
+
+def _spd_columns(xp, A, cols):
+    n = A.shape[-1]
+    L = _cholesky(xp, A)
+    X = [_cholesky_solve(L, [1.0 if i == c else 0.0 for i in range(n)]) for c in cols]
+    return xp.stack([xp.stack(x, axis=-1) for x in X], axis=-1), (L, X)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1,))
+def _spd_inverse_columns_jax(A, cols):
+    return _spd_columns(jnp, A, cols)[0]
+
+
+@_spd_inverse_columns_jax.defjvp
+def _spd_inverse_columns_jvp(cols, primals, tangents):
+    (A,), (dA,) = primals, tangents
+    out, (L, X) = _spd_columns(jnp, A, cols)
+    n = A.shape[-1]
+    dX = [_cholesky_solve(L, [-sum(dA[..., i, j] * x[j] for j in range(n)) for i in range(n)]) for x in X]
+    return out, jnp.stack([jnp.stack(d, axis=-1) for d in dX], axis=-1)
 
 
 def _geometry_values(xp, stencil, X):
