@@ -1,6 +1,7 @@
 """Dense LU inside programs that may run at the same time in several threads.
 
-`lu_factor(A)` and `lu_solve(factors, b, trans=0)` are `jax.scipy.linalg`'s, except under `jax.vmap`: there
+`lu_factor(A)`, `lu_solve(factors, b, trans=0)` and `solve(A, b)` are `jax.scipy.linalg`'s (and
+`jnp.linalg.solve`'s), except under `jax.vmap`: there
 the batch runs in chunks small enough that jaxlib never splits a batched LAPACK call into thread-pool tasks
 (`LAPACK_SPLIT_WORK`; one matrix at a time for large matrices), instead of as one batched call.
 
@@ -19,9 +20,11 @@ saved only with an idle core.
 A vmap of a vmap is chunked at the inner level only (the outer one batches the chunk again): keep such
 nestings out of programs that run beside each other.
 
-Both are differentiable in forward and reverse mode; their derivatives are JAX's (computed with the batched
+All three are differentiable in forward and reverse mode; their derivatives are JAX's (computed with the batched
 LAPACK calls under `vmap`: only a differentiated, batched program running beside another can still meet the
-hang above).
+hang above). They are not transposable as linear maps of `b` by themselves (`jax.custom_batching` has no
+transpose rule): where a solve is *itself* transposed — `jax.lax.custom_root`'s `tangent_solve`,
+`jax.linear_transpose` — use `jnp.linalg.solve`.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from __future__ import annotations
 import jax
 import jax.scipy.linalg as jsl
 
-__all__ = ["LAPACK_SPLIT_WORK", "lu_factor", "lu_solve"]
+__all__ = ["LAPACK_SPLIT_WORK", "lu_factor", "lu_solve", "solve"]
 
 
 #: jaxlib's threshold (`GetLapackBatchChunkSize` in jaxlib/cpu/lapack_kernels.cc, 0.10): a batched LAPACK call
@@ -102,3 +105,9 @@ def lu_solve(factors, b, trans: int = 0):
         raise ValueError(f"lu_solve: trans must be 0 or 1, got {trans!r}")
     lu, piv = factors
     return _lu_solve[trans](lu, piv, b)
+
+
+def solve(a, b):
+    """`x` with `a x = b` by LU with partial pivoting (as `jnp.linalg.solve`, for one matrix and a vector or a
+    matrix of right-hand sides); one system at a time under `vmap`, as `lu_factor`."""
+    return lu_solve(lu_factor(a), b)

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..linalg import dense
 from ..mesh.cell import CellMesh
 from ..errors import ConvergenceError, ParameterError, check_call, check_real, check_solution
 from ..spec import check_params, param
@@ -87,7 +88,8 @@ def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> ja
 
     Constant-auxin parameters (`is_constant`) return `t/q` without building or solving anything.
     Otherwise this solves `(D_a Δ − diag(s_out·sink + q)) A = −(t + s_in·source)` densely with
-    `jnp.linalg.solve`: at N ≈ 300 a dense LU costs about a millisecond, and it is jittable,
+    `rhjax.linalg.dense.solve` (an LU as `jnp.linalg.solve`'s, one system at a time under `vmap`): at N ≈ 300 a
+    dense LU costs about a millisecond, and it is jittable,
     differentiable w.r.t. `params` (plain autodiff through the solve) and vmappable, which no
     sparse option available here offers all at once (design.md §6). Above a few thousand
     compartments swap in a sparse solve.
@@ -104,7 +106,7 @@ def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> ja
     if is_constant(params):
         return jnp.full((mesh.n,), params.t / params.q)
     J, f = auxin_operator(mesh, params)
-    return check_solution("auxin_equilibrium", "A", jnp.linalg.solve(J, -f), nonnegative=True,
+    return check_solution("auxin_equilibrium", "A", dense.solve(J, -f), nonnegative=True,
                           hint="the linear system is singular or too ill-conditioned (degradation q, s_out ≈ 0?)")
 
 

@@ -32,6 +32,7 @@ import numpy as np
 
 from ..errors import (ConvergenceError, ParameterError, StabilityError, check_array, check_call, check_choice, check_int,
                       check_real)
+from ..linalg import dense
 from ..mesh.cell import CellMesh
 from .etdrk4 import ETDRK4, spectral_diffusion
 from .model import (RopJacobian, RopJacobianValues, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction,
@@ -382,7 +383,7 @@ def _newton(system, z0, tol, max_iter, linear=None):
 
     def newton_step(z, Fz):
         if linear is None or isinstance(linear, DenseLU):
-            return jnp.linalg.solve(jax.jacfwd(F)(z), -Fz)
+            return dense.solve(jax.jacfwd(F)(z), -Fz)
         J = RopJacobianValues()(0.0, (z[:n], z[n:]), system)
         return linear.solve(linear.factor_shifted(J, 0.0), Fz)  # (0·I − J) dz = F
 
@@ -407,7 +408,7 @@ def _newton(system, z0, tol, max_iter, linear=None):
         return jax.lax.while_loop(cond, step, (z0, 0, jnp.max(jnp.abs(F(z0))) / jnp.max(jnp.abs(z0))))[0]
 
     def tangent_solve(g, y):
-        return jnp.linalg.solve(jax.jacfwd(g)(y), y)
+        return jnp.linalg.solve(jax.jacfwd(g)(y), y)  # transposed by custom_root: jnp.linalg.solve has the rule
 
     z = jax.lax.custom_root(F, z0, solve, tangent_solve)
     return z, jnp.max(jnp.abs(F(z))) / jnp.max(jnp.abs(z))
