@@ -117,3 +117,18 @@ def test_rop_batch_with_dense_lu_in_two_threads_finishes():
     except subprocess.TimeoutExpired:
         pytest.fail("solve_rop_batch with a dense LU in two threads hung (jaxlib's LAPACK thread-pool split)")
     assert proc.returncode == 0 and "done" in proc.stdout, proc.stderr[-3000:]
+
+
+def test_vmapped_auxin_equilibrium_solves_one_system_at_a_time():
+    """`auxin_equilibrium` (a dense N × N solve) vmapped over parameter sets, as a scan or a batch would: one LU per
+    member (286³ flops each, far above jaxlib's split), the same values as a loop of single solves."""
+    from rhjax.mesh.cell import cell_mesh
+    from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
+
+    mesh = cell_mesh(n_compartments=60, aspect=2.0)
+    D = jnp.asarray([0.5, 1.0, 2.0])
+    batch = jax.vmap(lambda d: auxin_equilibrium(mesh, AuxinParams(D_a=d)))(D)
+    for k in range(3):
+        np.testing.assert_allclose(batch[k], auxin_equilibrium(mesh, AuxinParams(D_a=float(D[k]))), rtol=1e-12)
+    calls = _lapack_calls(jax.vmap(lambda d: auxin_equilibrium(mesh, AuxinParams(D_a=d))), D)
+    assert calls and all(c[1][0] == 1 or len(c[1]) == 2 for c in calls if c[0] == "lu"), calls
