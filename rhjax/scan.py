@@ -57,7 +57,9 @@ def batched(point_fn: Callable, *, shard: bool = True, vectorize: bool | None = 
     the batch size must then be a multiple of `jax.device_count()` (`run_scan` pads to ensure it). Not an
     SPMD-sharded jit: there XLA put the wall's host solve (then a `pure_callback`) on device 0 only and the other
     devices wait in a collective that never completes (the wall model on 2 CPU devices hung, then aborted).
-    One compile per device.
+    One compile per device. The slices' programs run at the same time, so a point function must not make
+    batched LAPACK calls that jaxlib splits over its thread pool (on a 2-core CPU two such calls wait for each
+    other for ever): solve with `rhjax.linalg.dense` instead of `jnp.linalg.solve` / `jax.scipy.linalg`.
     """
     if vectorize is None:
         vectorize = bool(getattr(point_fn, "vectorize", True))
