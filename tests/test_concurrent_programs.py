@@ -79,7 +79,8 @@ def test_wall_point_program_calls_no_lapack():
     normal equations are an unrolled Cholesky, and the tangent goes to the host solver."""
     from rhjax.wall import shell_point_fn, wall_model
 
-    counts = primitive_counts(shell_point_fn(wall_model(h=4.0)), {"E_ratio": jnp.asarray(0.7), "P_ratio": jnp.asarray(1.5)})
+    point = {"E_ratio": jnp.asarray(0.7), "P_ratio": jnp.asarray(1.5)}
+    counts = primitive_counts(shell_point_fn(wall_model(h=4.0)), point)
     assert not {k for k in counts if k in LAPACK}, counts
     assert counts.get("ffi_call", 0) >= 1  # the host sparse solve is there (the check sees the whole program)
 
