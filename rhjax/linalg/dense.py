@@ -41,7 +41,7 @@ __all__ = ["LAPACK_SPLIT_WORK", "lu_factor", "lu_solve", "solve"]
 LAPACK_SPLIT_WORK = 200_000
 
 
-def _one_matrix_at_a_time(fn, cost):
+def _below_the_lapack_split(fn, cost):
     """`fn(*arrays)`, under `vmap` in chunks of at most `LAPACK_SPLIT_WORK / cost(*args)` members (`cost`: jaxlib's
     flop estimate of one member's call), so that no batched LAPACK call is ever split into pool tasks."""
 
@@ -54,7 +54,9 @@ def _one_matrix_at_a_time(fn, cost):
         leaves, tree = jax.tree_util.tree_flatten(args)
         batched = jax.tree_util.tree_leaves(in_batched)
         moving = [i for i, b in enumerate(batched) if b]  # batched leaves carry the batch as axis 0
-        unbatched = [leaf[0] if b else leaf for leaf, b in zip(leaves, batched)]
+        # one member's shapes (no trace of a slice: the cost needs shapes only)
+        unbatched = [jax.ShapeDtypeStruct(leaf.shape[1:], leaf.dtype) if b else leaf
+                     for leaf, b in zip(leaves, batched)]
         per_call = max(1, (LAPACK_SPLIT_WORK - 1) // max(1, cost(*jax.tree_util.tree_unflatten(tree, unbatched))))
 
         def one(parts):  # one member: `fn` itself, no LAPACK batch at all
@@ -86,21 +88,21 @@ def _solve_cost(lu, piv, b):
     return n * n * (b.shape[-1] if b.ndim > 1 else 1)  # jaxlib's trsm estimate: rows · cols · rows
 
 
-_lu_factor = _one_matrix_at_a_time(jsl.lu_factor, lambda a: a.shape[-1] ** 3)  # jaxlib's getrf estimate
-_lu_solve = {trans: _one_matrix_at_a_time(lambda lu, piv, b, trans=trans: jsl.lu_solve((lu, piv), b, trans=trans),
+_lu_factor = _below_the_lapack_split(jsl.lu_factor, lambda a: a.shape[-1] ** 3)  # jaxlib's getrf estimate
+_lu_solve = {trans: _below_the_lapack_split(lambda lu, piv, b, trans=trans: jsl.lu_solve((lu, piv), b, trans=trans),
                                           _solve_cost)
              for trans in (0, 1)}
 
 
 def lu_factor(a):
     """LU factors `(lu, piv)` of a square matrix `a` with partial pivoting (`jax.scipy.linalg.lu_factor`);
-    one matrix at a time under `vmap`."""
+    under `vmap` in chunks below jaxlib's split (module docstring)."""
     return _lu_factor(a)
 
 
 def lu_solve(factors, b, trans: int = 0):
-    """`A x = b` (`trans=0`) or `Aᵀ x = b` (`trans=1`) from `lu_factor(A)` (`jax.scipy.linalg.lu_solve`); one
-    system at a time under `vmap`."""
+    """`A x = b` (`trans=0`) or `Aᵀ x = b` (`trans=1`) from `lu_factor(A)` (`jax.scipy.linalg.lu_solve`); under
+    `vmap` in chunks below jaxlib's split."""
     if trans not in _lu_solve:
         raise ValueError(f"lu_solve: trans must be 0 or 1, got {trans!r}")
     lu, piv = factors
@@ -109,5 +111,5 @@ def lu_solve(factors, b, trans: int = 0):
 
 def solve(a, b):
     """`x` with `a x = b` by LU with partial pivoting (as `jnp.linalg.solve`, for one matrix and a vector or a
-    matrix of right-hand sides); one system at a time under `vmap`, as `lu_factor`."""
+    matrix of right-hand sides); under `vmap` in chunks below jaxlib's split, as `lu_factor`."""
     return lu_solve(lu_factor(a), b)

@@ -88,7 +88,7 @@ def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> ja
 
     Constant-auxin parameters (`is_constant`) return `t/q` without building or solving anything.
     Otherwise this solves `(D_a Δ − diag(s_out·sink + q)) A = −(t + s_in·source)` densely with
-    `rhjax.linalg.dense.solve` (an LU as `jnp.linalg.solve`'s, one system at a time under `vmap`): at N ≈ 300 a
+    `rhjax.linalg.dense.solve` (an LU as `jnp.linalg.solve`'s; under `vmap` in chunks jaxlib never splits): at N ≈ 300 a
     dense LU costs about a millisecond, and it is jittable,
     differentiable w.r.t. `params` (plain autodiff through the solve) and vmappable, which no
     sparse option available here offers all at once (design.md §6). Above a few thousand

@@ -40,8 +40,8 @@ __all__ = ["BandedLU", "DenseLU", "Rodas4", "SparseLU"]
 
 
 class DenseLU(eqx.Module):
-    """Dense LU with partial pivoting (`rhjax.linalg.dense.lu_factor` / `lu_solve`: JAX's, one matrix at a time
-    under `vmap`, so batches in threads cannot hang in jaxlib's LAPACK)."""
+    """Dense LU with partial pivoting (`rhjax.linalg.dense.lu_factor` / `lu_solve`: JAX's, under `vmap` in
+    chunks that jaxlib never splits over its thread pool, so batches in threads cannot hang in its LAPACK)."""
 
     def factor(self, G):
         return lu_factor(G)

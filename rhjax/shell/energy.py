@@ -218,8 +218,8 @@ def _spd_inverse_columns(xp, A, cols):
     """Columns `cols` of `A⁻¹` for a stack of small symmetric positive definite matrices `A (..., n, n)`, as
     `(..., n, len(cols))`: an unrolled Cholesky factorisation and two triangular sweeps in elementwise array
     operations (numpy on the host, jax.numpy when traced; the same numbers either way). Its jax derivative is
-    `d(A⁻¹e) = −A⁻¹ dA A⁻¹e` with the primal's factor (two sweeps per column instead of differentiating the
-    factorisation: a smaller program to compile).
+    `d(A⁻¹e) = −A⁻¹ dA A⁻¹e` with the primal's factor (two sweeps per column: fewer operations than
+    differentiating the factorisation; measured, no clear compile-time gain).
 
     Not `linalg.solve`: jaxlib (0.10) runs a large batch of LAPACK solves as tasks on XLA's intra-op thread
     pool and waits for them on a pool thread, so two such programs running at once on a 2-core CPU (a scan's
