@@ -11,14 +11,14 @@ Each version runs in its own process (`--worker`, PYTHONPATH pointing at its tre
 - this checkout only: one tangent assembly, one factorisation with each solver, Newton total / (steps × one
   factorisation), "one factorisation" being the one fig3b's (conservative, symmetric) tangent takes.
 
-`--batch B` instead (this checkout only): a batch of B wall points (`rhjax.scan.batched` of `shell_point_fn`:
+`--batch B` instead (with `--previous`, that checkout's workers interleaved with this one's): a batch of B wall points (`rhjax.scan.batched` of `shell_point_fn`:
 E ratio 0.7, P ratio 1.2…2.4) against the same B points one at a time, both as the scan runs them by default
 (one after another in one program, chord steps) and as a vmap (plain Newton), in one process with one CPU
 device and in one with two (`--xla_force_host_platform_device_count=2`: one slice of the batch per device);
 results/wall_batch[_quick].json.
 
     python benchmarks/wall_speed.py [--quick] [--baseline /tmp/before] [--previous /tmp/prev]
-    python benchmarks/wall_speed.py --batch 8 [--quick]
+    python benchmarks/wall_speed.py --batch 8 [--quick] [--previous /tmp/prev]
 
 `--quick`: h = 4 (834 dofs); default h = 1 (the paper mesh, 7,281 dofs). Results: benchmarks/results/wall_speed[_quick].json.
 """
@@ -142,6 +142,9 @@ def batch_worker(h: float, b: int) -> dict:
         a_seq = np.array([float(s["alignment"][0]) for s in singles])
         out[f"{mode}_max_alignment_diff"] = float(np.max(np.abs(np.asarray(res["alignment"]) - a_seq)))
         out[f"{mode}_iterations"] = np.asarray(res["iterations"]).astype(int).tolist()
+        if "tangents" in res:  # assembled and factorised tangents per point (batch; singles)
+            out[f"{mode}_tangents"] = np.asarray(res["tangents"]).astype(int).tolist()
+            out[f"{mode}_sequential_tangents"] = [int(s["tangents"][0]) for s in singles]
         out[f"{mode}_converged"] = int(np.sum(np.asarray(res["converged"])))
         out[f"{mode}_alignment"] = np.asarray(res["alignment"]).tolist()
     out["map_over_vmap_batch"] = out["vmap_batch_s"] / out["map_batch_s"]
@@ -149,20 +152,22 @@ def batch_worker(h: float, b: int) -> dict:
     return out
 
 
-def _batches(h: float, b: int, quick: bool) -> None:
+def _batches(h: float, b: int, quick: bool, previous: str = "") -> None:
     sys.path.insert(0, str(HERE))
     from _common import machine  # noqa: PLC0415
 
     out = {"machine": machine(), "h": h, "runs": []}
+    trees = [("this", str(REPO))] + ([("previous", previous)] if previous else [])
     for devices in (1, 2):
-        env = dict(os.environ, PYTHONPATH=str(REPO), XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
-        cmd = [sys.executable, str(Path(__file__).resolve()), "--batch-worker", str(b)] + (["--quick"] if quick else [])
-        p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd="/tmp")
-        line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-        if not line:
-            raise SystemExit(f"batch worker ({devices} devices) failed:\n{p.stderr[-3000:]}")
-        out["runs"].append(json.loads(line[0][7:]))
-        print(json.dumps(out["runs"][-1]), flush=True)
+        for tree, root in trees:  # interleaved: the box's speed drifts
+            env = dict(os.environ, PYTHONPATH=root, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--batch-worker", str(b)] + (["--quick"] if quick else [])
+            p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd="/tmp")
+            line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
+            if not line:
+                raise SystemExit(f"batch worker ({tree}, {devices} devices) failed:\n{p.stderr[-3000:]}")
+            out["runs"].append(dict(json.loads(line[0][7:]), tree=tree))
+            print(json.dumps(out["runs"][-1]), flush=True)
     out["machine_after"] = machine()
     path = HERE / "results" / f"wall_batch{'_quick' if quick else ''}.json"
     path.write_text(json.dumps(out, indent=1, default=str))
@@ -230,7 +235,7 @@ def main():
         print("RESULT " + json.dumps(batch_worker(h, args.batch_worker)), flush=True)
         return
     if args.batch:
-        _batches(h, args.batch, args.quick)
+        _batches(h, args.batch, args.quick, args.previous)
         return
     sys.path.insert(0, str(HERE))
     from _common import machine  # noqa: PLC0415

@@ -41,7 +41,13 @@ def _vmapped(point_fn: Callable, batch):
 def _mapped(point_fn: Callable, batch):
     # One point after another in one compiled loop: the point's own control flow stays control flow (under
     # `vmap` a `cond` on a batched flag computes both branches), and a converged point stops paying.
-    return jax.lax.map(point_fn, batch)
+    continued = getattr(point_fn, "continued", None)
+    if continued is None:
+        return jax.lax.map(point_fn, batch)
+    # A point that can start from its predecessor's state (`continued(p, state) -> (outputs, state)`, the
+    # first from `initial_state()`): the batch is a continuation along the scan's order (`grid_order`).
+    _, outputs = jax.lax.scan(lambda state, p: continued(p, state)[::-1], point_fn.initial_state(), batch)
+    return outputs
 
 
 def batched(point_fn: Callable, *, shard: bool = True, vectorize: bool | None = None) -> Callable:
@@ -51,6 +57,13 @@ def batched(point_fn: Callable, *, shard: bool = True, vectorize: bool | None = 
     whose cost is data-dependent control flow (the wall's Newton: chord steps, converged points stop paying)
     than a vmap, which runs every point to the slowest one and computes both sides of every branch. Default:
     the point function's own `vectorize` attribute (`rhjax.wall.shell_point_fn` sets False), else True.
+
+    A point function run one after another may also carry a state from each point to the next (a
+    continuation: the wall's point starts its Newton from the previous point's equilibrium and tangent): it
+    then has the attributes `continued(point, state) -> (outputs, state)` and `initial_state()` (the state
+    before a batch's first point). Its outputs may depend on the previous point only within its own tolerance
+    (the same root from another start), since how the points fall into batches is not fixed (a resumed scan, a
+    cluster, the device count).
 
     With `shard` and more than one device the batch is split into one slice per device, each slice placed on
     its device and run by the same jitted vmap in its own thread (XLA releases the GIL while a program runs);
@@ -87,6 +100,20 @@ def grid_points(axes: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     names = list(axes)
     pts = np.array(list(itertools.product(*(np.asarray(axes[n], float) for n in names))), float)
     return {n: pts[:, i] for i, n in enumerate(names)}
+
+
+def grid_order(shape: tuple[int, ...]) -> np.ndarray:
+    """The flat (row-major) indices of a grid in boustrophedon order: the last axis runs forward, then
+    backward, ..., and so on for every axis, so that consecutive points are always neighbours on the grid
+    (a continuation along the scan — `batched`'s carried state — then never jumps across it)."""
+    shape = tuple(int(k) for k in shape)
+    walk = np.indices(shape).reshape(len(shape), -1)  # row-major traversal coordinates
+    coords = walk.copy()
+    for k in range(1, len(shape)):
+        # axis k runs backward on every other sweep: the parity of how many sweeps of it came before
+        sweeps = np.ravel_multi_index(tuple(walk[:k]), shape[:k])
+        coords[k] = np.where(sweeps % 2 == 1, shape[k] - 1 - walk[k], walk[k])
+    return np.ravel_multi_index(tuple(coords), shape)
 
 
 def _jsonable(v):
@@ -205,7 +232,8 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
     if out.exists():
         done, results = _load_for_resume(out, signature)
 
-    todo = np.flatnonzero(~done)
+    order = grid_order(shape)  # neighbours follow each other (`batched`'s continuation)
+    todo = order[~done[order]]
     bar = None
     if progress:
         from tqdm.auto import tqdm

@@ -253,3 +253,41 @@ def test_wall_points_run_one_after_another_with_chord_steps_and_equal_the_vmap()
     # vmap: one factorisation per plain Newton step; map: chord steps factorise nothing
     assert counts["vmap"] == int(np.sum(np.asarray(out["vmap"]["iterations"])))
     assert counts["map"] < counts["vmap"] < int(np.sum(np.asarray(out["map"]["iterations"])))
+
+
+def test_grid_order_visits_every_point_once_stepping_to_a_neighbour():
+    """`grid_order` (the order `run_scan` hands points out in): a permutation of the row-major indices in which
+    consecutive points differ by one step along one axis, so a continuation never jumps across the grid."""
+    from rhjax.scan import grid_order
+
+    for shape in ((5,), (3, 4), (2, 3, 4), (1, 3), (4, 1, 2)):
+        order = grid_order(shape)
+        assert sorted(order.tolist()) == list(range(int(np.prod(shape))))
+        steps = np.abs(np.diff(np.array(np.unravel_index(order, shape)), axis=1)).sum(axis=0)
+        assert np.all(steps == 1), (shape, steps)
+    np.testing.assert_array_equal(grid_order((3, 4)), [0, 1, 2, 3, 7, 6, 5, 4, 8, 9, 10, 11])
+
+
+def test_wall_scan_continues_from_the_previous_point_to_the_same_roots():
+    """The wall's scan point runs as a continuation (`point.continued`): each point starts from the previous
+    one's equilibrium and last tangent. Same alignments as each point alone (the Newton's tolerance), every
+    point converged, fewer tangents assembled; a start that fails (here a NaN state) is retried from the
+    membrane guess."""
+    from rhjax.wall import shell_point_fn, wall_model
+
+    point = shell_point_fn(wall_model(h=4))
+    pts = {"E_ratio": jnp.full(5, 0.7), "P_ratio": jnp.linspace(1.2, 2.4, 5)}
+    chain = jax.block_until_ready(batched(point, shard=False)(pts))
+    step = jax.jit(point.continued)  # one program for the points alone and for the failing start
+    alone = [step({k: v[i] for k, v in pts.items()}, point.initial_state())[0] for i in range(5)]
+    assert np.all(np.asarray(chain["converged"]) == 1)
+    np.testing.assert_allclose(np.asarray(chain["alignment"]), [float(o["alignment"]) for o in alone], rtol=0,
+                               atol=1e-10)
+    assert int(np.sum(chain["tangents"])) < sum(int(o["tangents"]) for o in alone)
+    assert int(chain["tangents"][0]) == int(alone[0]["tangents"])  # the first point has no predecessor
+    n_free, nnz = point.initial_state()[0].shape[0], point.initial_state()[1].shape[0]
+    bad = (jnp.full(n_free, jnp.nan), jnp.zeros(nnz), jnp.asarray(True))
+    p = {k: v[2] for k, v in pts.items()}
+    out, (u, _, ok) = step(p, bad)
+    assert bool(ok) and float(out["converged"]) == 1 and np.all(np.isfinite(np.asarray(u)))
+    assert float(out["alignment"]) == pytest.approx(float(alone[2]["alignment"]), abs=1e-10)

@@ -153,9 +153,9 @@ def membrane_guess(system: ShellSystem, params: ShellParams) -> jax.Array:
     return w0 * system.bump
 
 
-def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, tangent_at_root):
+def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, tangent_at_root, tangent0=None):
     """`(u, data of the last factorised tangent, data of K(u) if `tangent_at_root` else zeros, EquilibriumInfo)`
-    (module docstring)."""
+    (module docstring); `tangent0` as in `newton`."""
     nrm = lambda v: jnp.sqrt(jnp.sum(v * v))  # noqa: E731
     ftol = opts.rtol * external_force_norm(system, params) + opts.atol
     symmetric = ~params.follower  # traced: both load paths are one program
@@ -215,8 +215,11 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, t
 
     f = jnp.asarray(False)
     zeros = jnp.zeros(system.pattern.nnz, u0.dtype)
-    init = (u0, residual(system, u0, params), jnp.asarray(jnp.inf, u0.dtype), zeros, zeros, jnp.asarray(0), f, f,
-            f, f, jnp.asarray(True), jnp.asarray(0))
+    # a tangent factorised near u0 makes the first step a chord step on it (`rn_prev = inf`: `keep` holds);
+    # all zeros (no tangent) makes it a Newton step
+    kept = zeros if tangent0 is None else jnp.asarray(tangent0, u0.dtype)
+    init = (u0, residual(system, u0, params), jnp.asarray(jnp.inf, u0.dtype), kept, zeros, jnp.asarray(0), f, f,
+            f, f, ~jnp.any(kept != 0), jnp.asarray(0))
     u, _, rn, data_f, data_last, it, _, conv, _, _, _, n_tangents = jax.lax.while_loop(lambda s: ~s[6], body, init)
     info = EquilibriumInfo(converged=conv, iterations=it, residual_norm=jnp.where(jnp.isfinite(rn), rn, jnp.inf),
                            tolerance=ftol, tangents=n_tangents, solver=solver)
@@ -224,7 +227,7 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, t
 
 
 def newton(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions(), *,
-           tangent_at_root=False):
+           tangent_at_root=False, tangent0=None):
     """The shell Newton itself, not differentiable: `(u*, EquilibriumInfo, tangent, root_tangent)`.
 
     `tangent` holds the CSR values of the last factorised tangent (what `implicit_equilibrium` refines the
@@ -233,9 +236,15 @@ def newton(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions 
 
     For a program that finds the equilibrium and a second one that differentiates at it (the wall's
     `alignment_and_grad`, the orientation fits' Jacobian): given both, the second holds neither a Newton loop
-    nor a tangent assembly. Other arguments as `equilibrium`."""
+    nor a tangent assembly.
+
+    `tangent0`: CSR values of a tangent factorised near `u0` — e.g. the `tangent` of the previous point of a
+    scan, whose equilibrium is `u0` — so that the first step is a chord step on its kept factors (no assembly,
+    no factorisation; a step that does not contract well takes a new tangent, as any chord step). All zeros
+    or None (the default): the first step assembles. It changes the path, not the root (the same convergence
+    test). Other arguments as `equilibrium`."""
     u, tangent, root_tangent, info = _newton(system, params, jnp.asarray(u0, float), options,
-                                             jnp.asarray(tangent_at_root, bool))
+                                             jnp.asarray(tangent_at_root, bool), tangent0)
     return u, info, tangent, root_tangent
 
 
