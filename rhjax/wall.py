@@ -431,7 +431,7 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
     from the membrane guess, so a point converges whenever it would alone. The root is the same from either
     start (the Newton's tolerance: alignments equal to ~1e-12). `vectorize=True` for a `vmap` over the points
     instead, each from the membrane guess, with plain Newton steps (`reuse_tangent=0`: under `vmap` a chord
-    step would still assemble). Measured in benchmarks/README.md §3a′.
+    step would still assemble). Measured in benchmarks/README.md §3a′ and §3a‴.
     """
     theta = theta or model.params()
     options = model.options if not vectorize else dataclasses.replace(model.options, reuse_tangent=0.0)
