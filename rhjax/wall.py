@@ -423,7 +423,7 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
 
     Pure (the Newton is a `while_loop`, the solves one host solve). Outputs: `alignment`, `converged`
     (1.0/0.0), `iterations`, `residual_norm`, `max_deflection` (µm), `tangents` (tangents assembled and
-    factorised). Called on one point it starts from the membrane guess. By default the scan runs its points one
+    factorised by the Newton that gave the result). Called on one point it starts from the membrane guess. By default the scan runs its points one
     after another in one compiled loop (`point.vectorize = False`, `rhjax.scan.batched`) as a continuation
     (`point.continued`): each point's Newton starts from the previous point's equilibrium, its first step a
     chord step on the previous point's last tangent — a neighbour on the grid (`rhjax.scan.grid_order`), so most
@@ -442,11 +442,12 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
         th = theta.replace(E_ratio=p["E_ratio"], P_ratio=p["P_ratio"])
         system, params = model.system_and_params(th)
         guess = membrane_guess(model.system, params)
+        found = jax.lax.stop_gradient((system, params, guess))  # the root is differentiated, not its search
 
         def attempt(c):  # the first from the previous point (if any), a second from the membrane guess
             k, _, info, _ = c
             warm = have & (k == 0)
-            u, info, tangent, _ = newton(system, params, jnp.where(warm, u_prev, guess), options,
+            u, info, tangent, _ = newton(*found[:2], jnp.where(warm, u_prev, found[2]), options,
                                          tangent0=jnp.where(warm, tangent_prev, 0.0))
             return k + 1, u, info, tangent
 
@@ -456,7 +457,8 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
 
         none = EquilibriumInfo(*(jnp.zeros((), t) for t in (bool, int, float, float, int)), solver=solver)
         _, u, info, tangent = jax.lax.while_loop(again, attempt, (0, guess, none, jnp.zeros(nnz)))
-        a = model.alignment_of(u, th, system, params)
+        u_root = implicit_equilibrium(system, params, u, options, tangent)  # differentiable in theta, as before
+        a = model.alignment_of(u_root, th, system, params)
         w = jnp.max(model.positions(u, th)[:, 2])
         out = {"alignment": a, "converged": info.converged.astype(float), "iterations": info.iterations,
                "residual_norm": info.residual_norm, "max_deflection": w, "tangents": info.tangents}

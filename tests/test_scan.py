@@ -291,3 +291,18 @@ def test_wall_scan_continues_from_the_previous_point_to_the_same_roots():
     out, (u, _, ok) = step(p, bad)
     assert bool(ok) and float(out["converged"]) == 1 and np.all(np.isfinite(np.asarray(u)))
     assert float(out["alignment"]) == pytest.approx(float(alone[2]["alignment"]), abs=1e-10)
+
+
+def test_wall_scan_point_is_differentiable_like_the_model():
+    """The scan point's Newton runs under `stop_gradient` and its root carries the implicit adjoint, so
+    `jax.grad` of a point equals `alignment_and_grad` (and a central difference)."""
+    from rhjax.wall import shell_point_fn, wall_model
+
+    model = wall_model(h=4)
+    point = shell_point_fn(model)
+    value = jax.jit(lambda e: point({"E_ratio": e, "P_ratio": jnp.asarray(1.8)})["alignment"])
+    grad = jax.jit(jax.grad(lambda e: point({"E_ratio": e, "P_ratio": jnp.asarray(1.8)})["alignment"]))
+    _, g, _, _ = model.alignment_and_grad(model.params(E_ratio=0.7, P_ratio=1.8))
+    assert float(grad(0.7)) == pytest.approx(float(g.E_ratio), rel=1e-9)
+    fd = (float(value(0.7 + 1e-5)) - float(value(0.7 - 1e-5))) / 2e-5
+    assert float(grad(0.7)) == pytest.approx(fd, rel=1e-6)
