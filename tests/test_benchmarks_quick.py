@@ -72,9 +72,10 @@ def test_shell_accuracy_quick(tmp_path):
 def test_gradients_scans_quick(tmp_path):
     d = _run("gradients_scans.py", tmp_path, 1800)
     g = d["gradient"]
-    assert _num(g["forward_s"]) and _num(g["value_and_grad_s"]) and _num(g["gradient_over_forward"])
-    assert g["same_value"] < 1e-12
-    assert all(_num(r["points_per_s"]) for r in d["scan_batch"])
+    assert _num(g["forward_s"]) and _num(g["value_and_grad_s"]) and _num(g["value_and_grad_over_forward"])
+    assert all(_num(r["points_per_s"]) and r["converged"] == r["batch"] for r in d["scan_batch"])
+    t = d["threshold"]
+    assert t["newton"]["converged"] and t["bisection"]["converged"] and t["agreement"] < 1e-5
 
 
 @pytest.mark.slow  # four fresh processes that compile the wall's programs: ~3-5 min

@@ -199,6 +199,38 @@ def test_symmetric_pardiso_reads_the_upper_triangle_and_solves_like_the_unsymmet
     np.testing.assert_allclose(f.solve(b[0], transpose=True), x_sym, rtol=1e-12, atol=1e-12 * np.abs(x_sym).max())
 
 
+def test_pardiso_handles_after_the_first_do_not_search_for_mkl_again(monkeypatch, tmp_path):
+    """pypardiso searches the Python environment for MKL's library (a recursive glob, 0.16 s) for every solver
+    it makes; after the first handle rhjax points it at the loaded library (`PYPARDISO_MKL_RT`), so a new pool
+    slot, pattern or load path makes no search — and a value the user set is kept."""
+    import os
+
+    from rhjax.linalg.sparse import PardisoFactorization, build_pattern, pardiso_available
+
+    if not pardiso_available():
+        pytest.skip("pypardiso not installed")
+    import pypardiso.pardiso_wrapper as wrapper
+
+    pattern = build_pattern(np.arange(4), np.arange(4), 4)
+    monkeypatch.delenv("PYPARDISO_MKL_RT", raising=False)
+    first = PardisoFactorization(pattern)
+    assert os.path.isfile(os.environ["PYPARDISO_MKL_RT"])
+    assert os.environ["PYPARDISO_MKL_RT"] == first._s.libmkl._name
+
+    def no_search(*args, **kwargs):
+        raise AssertionError("pypardiso searched for MKL again")
+
+    monkeypatch.setattr(wrapper, "glob", type("G", (), {"glob": staticmethod(no_search)}))
+    monkeypatch.setattr(wrapper, "find_library", no_search)
+    x = PardisoFactorization(pattern, symmetric=True).refactor(np.array([2.0, 4.0, 5.0, 8.0])).solve(np.ones(4))
+    np.testing.assert_allclose(x, [0.5, 0.25, 0.2, 0.125])
+    mine = tmp_path / "libmkl_rt.so"  # the user's own choice (here the same library by another name) stays
+    mine.symlink_to(first._s.libmkl._name)
+    monkeypatch.setenv("PYPARDISO_MKL_RT", str(mine))
+    assert PardisoFactorization(pattern)._s.libmkl._name == str(mine)
+    assert os.environ["PYPARDISO_MKL_RT"] == str(mine)
+
+
 def test_band_lu_solves_an_unsymmetric_matrix_and_its_transpose_like_dense():
     """`solver="banded"` (LAPACK's band LU after an RCM ordering) on a scrambled banded matrix with an
     unsymmetric pattern and unsymmetric values, which needs partial pivoting (a zero diagonal entry), equals a

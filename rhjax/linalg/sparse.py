@@ -246,6 +246,18 @@ def factorize(data, pattern: CSRPattern, *, symmetric_values: bool = True) -> Fa
     return Factorization(data, pattern, symmetric_values=symmetric_values)
 
 
+def _pardiso_solver(mtype: int):
+    """A `pypardiso.PyPardisoSolver`. pypardiso looks for MKL's library afresh for every solver it makes (a
+    recursive glob of the Python environment: 0.16 s here, against 0.05 ms for the rest), and a pool slot, a
+    pattern or each load path makes its own; after the first, it is pointed at the library that one loaded
+    through its documented override `PYPARDISO_MKL_RT` (unless the user set it), which worker processes inherit."""
+    from pypardiso import PyPardisoSolver  # noqa: PLC0415  (optional: x86-64 wheels only)
+
+    solver = PyPardisoSolver(mtype=mtype)
+    os.environ.setdefault("PYPARDISO_MKL_RT", solver.libmkl._name)
+    return solver
+
+
 class PardisoFactorization:
     """MKL PARDISO (through `pypardiso`'s ctypes binding) on one pattern: real unsymmetric (`mtype=11`), or
     real symmetric indefinite (`mtype=-2`, Bunch–Kaufman pivoting) on the upper triangle with `symmetric=True`.
@@ -265,10 +277,8 @@ class PardisoFactorization:
     name = "pardiso"
 
     def __init__(self, pattern: CSRPattern, *, symmetric: bool = False, matching: bool = True):
-        from pypardiso import PyPardisoSolver  # noqa: PLC0415  (optional: x86-64 wheels only)
-
         self.pattern, self.symmetric = pattern, bool(symmetric)
-        self._s = PyPardisoSolver(mtype=-2 if self.symmetric else 11)
+        self._s = _pardiso_solver(mtype=-2 if self.symmetric else 11)
         it = self._s.iparm
         it[0] = 1  # explicit iparm (iparm[0] = 0 would reset them all to defaults, transpose included)
         it[1] = 2  # METIS nested dissection
