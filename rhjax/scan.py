@@ -1,6 +1,7 @@
 """Parameter scans: a grid of points evaluated in batches by one compiled function, streamed to HDF5.
 
-The batch function is `jax.vmap(point_fn)` (or a `jax.lax.map` of it, for points whose cost is control flow)
+The batch function is `jax.vmap(point_fn)` (or the points one after another, for points whose cost is control
+flow, optionally carrying a state from each point to the next: `batched`)
 under one `jax.jit` with the point function static, optionally
 with its batch split over every local device (one slice per device, each run in its own thread), so the same
 code uses several CPU devices or GPUs. Batches are
@@ -53,7 +54,8 @@ def _mapped(point_fn: Callable, batch):
 def batched(point_fn: Callable, *, shard: bool = True, vectorize: bool | None = None) -> Callable:
     """The batch function of `point_fn` (dict of scalars -> dict of scalars): `jax.vmap(point_fn)`, jitted.
 
-    `vectorize=False` runs the points of a batch one after another (`jax.lax.map`) instead: better for a point
+    `vectorize=False` runs the points of a batch one after another (`jax.lax.map`, or `jax.lax.scan` with a
+    carried state, below) instead: better for a point
     whose cost is data-dependent control flow (the wall's Newton: chord steps, converged points stop paying)
     than a vmap, which runs every point to the slowest one and computes both sides of every branch. Default:
     the point function's own `vectorize` attribute (`rhjax.wall.shell_point_fn` sets False), else True.
@@ -61,9 +63,9 @@ def batched(point_fn: Callable, *, shard: bool = True, vectorize: bool | None = 
     A point function run one after another may also carry a state from each point to the next (a
     continuation: the wall's point starts its Newton from the previous point's equilibrium and tangent): it
     then has the attributes `continued(point, state) -> (outputs, state)` and `initial_state()` (the state
-    before a batch's first point). Its outputs may depend on the previous point only within its own tolerance
-    (the same root from another start), since how the points fall into batches is not fixed (a resumed scan, a
-    cluster, the device count).
+    before a batch's first point). How points fall into batches is not fixed (a resumed scan, a cluster, the
+    device count), so its results should not depend on the previous point beyond its solver's tolerance (the
+    wall's: the same root from another start); diagnostics of the path (iterations) may.
 
     With `shard` and more than one device the batch is split into one slice per device, each slice placed on
     its device and run by the same jitted vmap in its own thread (XLA releases the GIL while a program runs);

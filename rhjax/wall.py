@@ -56,7 +56,6 @@ from .shell.energy import GeometryStencil, geometry_stencil, reference_geometry
 from .shell.loads import ATM, patch_fields, patch_loads
 from .shell.newton import (EquilibriumInfo, NewtonOptions, check_solver_size, continuation, equilibrium,
                            find_equilibrium, implicit_equilibrium, membrane_guess, newton)
-from .linalg.sparse import resolve_solver
 from .shell.stress import tangent_stress
 from .spec import check_params, param, specs
 
@@ -421,48 +420,38 @@ def alignment_field_gradients(model: WallModel, theta: WallParams, u0=None, fiel
 def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectorize: bool = False):
     """A `rhjax.scan.run_scan` point function: `{"E_ratio", "P_ratio"} -> alignment and solver status`.
 
-    Pure (the Newton is a `while_loop`, the solves one host solve). Outputs: `alignment`, `converged`
-    (1.0/0.0), `iterations`, `residual_norm`, `max_deflection` (µm), `tangents` (tangents assembled and
-    factorised by the Newton that gave the result). Called on one point it starts from the membrane guess. By default the scan runs its points one
-    after another in one compiled loop (`point.vectorize = False`, `rhjax.scan.batched`) as a continuation
-    (`point.continued`): each point's Newton starts from the previous point's equilibrium, its first step a
-    chord step on the previous point's last tangent — a neighbour on the grid (`rhjax.scan.grid_order`), so most
-    points assemble and factorise one tangent or none instead of three or four; a start that fails is retried
-    from the membrane guess, so a point converges whenever it would alone. The root is the same from either
-    start (the Newton's tolerance: alignments equal to ~1e-12). `vectorize=True` for a `vmap` over the points
-    instead, each from the membrane guess, with plain Newton steps (`reuse_tangent=0`: under `vmap` a chord
-    step would still assemble). Measured in benchmarks/README.md §3a′ and §3a‴.
+    Pure (the Newton is a `while_loop`, the solves one host solve) and differentiable (the root's implicit
+    adjoint). Outputs: `alignment`, `converged` (1.0/0.0), `iterations`, `residual_norm`, `max_deflection` (µm),
+    `tangents` (tangents assembled and factorised). Called on one point it starts from the membrane guess.
+
+    By default the scan runs its points one after another in one compiled loop (`point.vectorize = False`,
+    `rhjax.scan.batched`) as a continuation (`point.continued`): each point's Newton starts from the previous
+    point's equilibrium, its first step a chord step on the previous point's last tangent — a neighbour on the
+    grid (`rhjax.scan.grid_order`), so most points factorise one tangent or none instead of three or four. A
+    start that fails is retried from the membrane guess (`newton(..., restart=)`), so a point converges whenever
+    it would alone. The equilibrium is unique on the paper's range, so the root does not depend on the start
+    (alignments equal to ~1e-12); `iterations`, `tangents` and `residual_norm` do (they describe the path).
+    `vectorize=True` for a `vmap` over the points instead, each from the membrane guess, with plain Newton
+    steps (`reuse_tangent=0`: under `vmap` a chord step would still assemble). Measured in benchmarks/README.md
+    §3a′ and §3a‴.
     """
     theta = theta or model.params()
     options = model.options if not vectorize else dataclasses.replace(model.options, reuse_tangent=0.0)
-    n_free, nnz, solver = model.system.bump.shape[0], model.system.pattern.nnz, resolve_solver(options.solver)
+    n_free, nnz = model.system.n_free, model.system.pattern.nnz
 
     def continued(p, state):
         u_prev, tangent_prev, have = state  # the previous point's equilibrium and last tangent, if it converged
         th = theta.replace(E_ratio=p["E_ratio"], P_ratio=p["P_ratio"])
         system, params = model.system_and_params(th)
-        guess = membrane_guess(model.system, params)
-        found = jax.lax.stop_gradient((system, params, guess))  # the root is differentiated, not its search
-
-        def attempt(c):  # the first from the previous point (if any), a second from the membrane guess
-            k, _, info, _ = c
-            warm = have & (k == 0)
-            u, info, tangent, _ = newton(*found[:2], jnp.where(warm, u_prev, found[2]), options,
-                                         tangent0=jnp.where(warm, tangent_prev, 0.0))
-            return k + 1, u, info, tangent
-
-        def again(c):
-            k, _, info, _ = c
-            return (k == 0) | ((k == 1) & have & ~info.converged)
-
-        none = EquilibriumInfo(*(jnp.zeros((), t) for t in (bool, int, float, float, int)), solver=solver)
-        _, u, info, tangent = jax.lax.while_loop(again, attempt, (0, guess, none, jnp.zeros(nnz)))
-        u_root = implicit_equilibrium(system, params, u, options, tangent)  # differentiable in theta, as before
-        a = model.alignment_of(u_root, th, system, params)
-        w = jnp.max(model.positions(u, th)[:, 2])
-        out = {"alignment": a, "converged": info.converged.astype(float), "iterations": info.iterations,
-               "residual_norm": info.residual_norm, "max_deflection": w, "tangents": info.tangents}
-        return out, (u, tangent, info.converged)
+        # the root is differentiated (its implicit adjoint), not its search: the Newton sees no tracer
+        found = jax.lax.stop_gradient((system, params, membrane_guess(model.system, params)))
+        u, info, tangent, _ = newton(found[0], found[1], jnp.where(have, u_prev, found[2]), options,
+                                     tangent0=jnp.where(have, tangent_prev, 0.0), restart=found[2], retry=have)
+        u = implicit_equilibrium(system, params, u, options, tangent)
+        out = {"alignment": model.alignment_of(u, th, system, params), "converged": info.converged.astype(float),
+               "iterations": info.iterations, "residual_norm": info.residual_norm,
+               "max_deflection": jnp.max(model.positions(u, th)[:, 2]), "tangents": info.tangents}
+        return out, jax.lax.stop_gradient((u, tangent, info.converged))
 
     def initial_state():
         return jnp.zeros(n_free), jnp.zeros(nnz), jnp.asarray(False)

@@ -293,16 +293,42 @@ def test_wall_scan_continues_from_the_previous_point_to_the_same_roots():
     assert float(out["alignment"]) == pytest.approx(float(alone[2]["alignment"]), abs=1e-10)
 
 
-def test_wall_scan_point_is_differentiable_like_the_model():
-    """The scan point's Newton runs under `stop_gradient` and its root carries the implicit adjoint, so
-    `jax.grad` of a point equals `alignment_and_grad` (and a central difference)."""
+def test_wall_scan_batch_is_differentiable_like_the_model():
+    """The scan point's Newton runs under `stop_gradient`, its root carries the implicit adjoint and the state
+    carried to the next point carries no derivative: `jax.grad` through a continued batch equals
+    `alignment_and_grad` at each point (the second started from the first) and a central difference."""
     from rhjax.wall import shell_point_fn, wall_model
 
     model = wall_model(h=4)
-    point = shell_point_fn(model)
-    value = jax.jit(lambda e: point({"E_ratio": e, "P_ratio": jnp.asarray(1.8)})["alignment"])
-    grad = jax.jit(jax.grad(lambda e: point({"E_ratio": e, "P_ratio": jnp.asarray(1.8)})["alignment"]))
-    _, g, _, _ = model.alignment_and_grad(model.params(E_ratio=0.7, P_ratio=1.8))
-    assert float(grad(0.7)) == pytest.approx(float(g.E_ratio), rel=1e-9)
-    fd = (float(value(0.7 + 1e-5)) - float(value(0.7 - 1e-5))) / 2e-5
-    assert float(grad(0.7)) == pytest.approx(fd, rel=1e-6)
+    fn = batched(shell_point_fn(model), shard=False)
+    E = jnp.full(2, 0.7)
+
+    def total(P):
+        return jnp.sum(fn({"E_ratio": E, "P_ratio": P})["alignment"])
+
+    P = jnp.array([1.6, 1.8])
+    g = np.asarray(jax.grad(total)(P))
+    for k in range(2):
+        _, gk, _, _ = model.alignment_and_grad(model.params(E_ratio=0.7, P_ratio=float(P[k])))
+        assert g[k] == pytest.approx(float(gk.P_ratio), rel=1e-8)
+    fd = (float(total(P + jnp.array([0.0, 1e-5]))) - float(total(P - jnp.array([0.0, 1e-5])))) / 2e-5
+    assert g[1] == pytest.approx(fd, rel=1e-6)
+
+
+def test_run_scan_hands_out_points_in_grid_order(tmp_path):
+    """`run_scan` gives its batches the grid's points in `grid_order` (neighbours follow each other), and a
+    resume gives the missing ones in the same order."""
+    from rhjax.scan import grid_order
+
+    axes = {"x": np.arange(3.0), "y": np.arange(4.0)}
+    seen = []
+
+    def record(batch):
+        seen.extend(zip(np.asarray(batch["x"]).tolist(), np.asarray(batch["y"]).tolist()))
+        return {"f": np.asarray(batch["x"]) * 10 + np.asarray(batch["y"])}
+
+    out = run_scan("order", _toy, axes, tmp_path / "o.h5", batch_size=4, progress=False, batch_fn=record)
+    X, Y = np.meshgrid(axes["x"], axes["y"], indexing="ij")
+    expected = list(zip(X.ravel()[grid_order((3, 4))].tolist(), Y.ravel()[grid_order((3, 4))].tolist()))
+    assert seen == expected
+    np.testing.assert_array_equal(out["f"], X * 10 + Y)

@@ -227,7 +227,7 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, t
 
 
 def newton(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions(), *,
-           tangent_at_root=False, tangent0=None):
+           tangent_at_root=False, tangent0=None, restart=None, retry=True):
     """The shell Newton itself, not differentiable: `(u*, EquilibriumInfo, tangent, root_tangent)`.
 
     `tangent` holds the CSR values of the last factorised tangent (what `implicit_equilibrium` refines the
@@ -241,10 +241,35 @@ def newton(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions 
     `tangent0`: CSR values of a tangent factorised near `u0` — e.g. the `tangent` of the previous point of a
     scan, whose equilibrium is `u0` — so that the first step is a chord step on its kept factors (no assembly,
     no factorisation; a step that does not contract well takes a new tangent, as any chord step). All zeros
-    or None (the default): the first step assembles. It changes the path, not the root (the same convergence
-    test). Other arguments as `equilibrium`."""
-    u, tangent, root_tangent, info = _newton(system, params, jnp.asarray(u0, float), options,
-                                             jnp.asarray(tangent_at_root, bool), tangent0)
+    or None (the default): the first step assembles. It changes the path and the counts in `EquilibriumInfo`,
+    not the convergence test: where the equilibrium is unique (as on the wall's paper range) not the root either.
+
+    `restart`: a second start (e.g. the membrane guess) for when the Newton from `u0` fails (and `retry`, a
+    traced bool, holds): then it runs again from `restart`, without `tangent0`, in the same program (the Newton
+    traced once), and the result and `EquilibriumInfo` are that run's. Other arguments as `equilibrium`."""
+    u0 = jnp.asarray(u0, float)
+    if tangent0 is not None and jnp.shape(tangent0) != (system.pattern.nnz,):
+        raise ParameterError(f"parameter 'tangent0': CSR values of the tangent, shape ({system.pattern.nnz},), "
+                             f"got {jnp.shape(tangent0)}")
+    at_root = jnp.asarray(tangent_at_root, bool)
+    if restart is None:
+        u, tangent, root_tangent, info = _newton(system, params, u0, options, at_root, tangent0)
+        return u, info, tangent, root_tangent
+    restart = jnp.asarray(restart, float)
+    zeros = jnp.zeros(system.pattern.nnz, u0.dtype)
+    kept = zeros if tangent0 is None else jnp.asarray(tangent0, u0.dtype)
+
+    def attempt(c):  # the first from u0 with tangent0, a second from `restart` with none
+        first = c[0] == 0
+        out = _newton(system, params, jnp.where(first, u0, restart), options, at_root, jnp.where(first, kept, 0.0))
+        return (c[0] + 1,) + out
+
+    def again(c):
+        return (c[0] == 0) | ((c[0] == 1) & retry & ~c[4].converged)
+
+    none = EquilibriumInfo(*(jnp.zeros((), t) for t in (bool, int, float, float, int)),
+                           solver=resolve_solver(options.solver))
+    _, u, tangent, root_tangent, info = jax.lax.while_loop(again, attempt, (0, u0, zeros, zeros, none))
     return u, info, tangent, root_tangent
 
 
