@@ -513,6 +513,9 @@ def test_a_dense_solver_wall_equals_the_sparse_one_and_loads_from_the_persistent
     env = dict(os.environ, XDG_CACHE_HOME=str(tmp_path))
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env.pop("RHJAX_NO_CACHE", None)
+    # rhjax's own floor (0 s: every program), not the test session's 0.5 s: on a fast box the alignment
+    # program compiles in less than that and was not written, so the second process could not find it
+    env.pop("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", None)
 
     def probe(solver):
         out = subprocess.run([sys.executable, "-c", _CACHE_PROBE, solver], env=env, capture_output=True, text=True,
