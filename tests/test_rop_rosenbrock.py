@@ -151,3 +151,38 @@ def test_arnoldi_growth_is_the_slowest_rate_when_the_fast_rates_are_very_fast(sm
     arnoldi = max_growth(system, (sol.Ra, sol.Ri), method="arnoldi")
     assert dense < 0 and abs(arnoldi - dense) <= 1e-8 * abs(dense), (dense, arnoldi)
     assert sol.polished and abs(sol.max_growth - dense) <= 1e-8 * abs(dense)
+
+
+def test_arnoldi_started_along_the_polish_correction_needs_fewer_products(small, monkeypatch):
+    """`max_growth(..., start=)` starts ARPACK along a vector near the slowest modes (`solve_rop` passes the
+    polish's correction): the same rate as the dense check to 1e-8, in fewer shifted solves than from all ones;
+    a zero start falls back to all ones."""
+    import scipy.sparse.linalg as spsl
+
+    mesh, _ = small
+    P = RopParams()
+    rough = solve_rop(mesh, 1.2, P, solver="rodas4", polish=False, steady_tol=1e-5)
+    sol = solve_rop(mesh, 1.2, P, solver="rodas4")
+    system = rop_system(mesh, 1.2, P)
+    y = (sol.Ra, sol.Ri)
+    start = np.concatenate([np.asarray(sol.Ra - rough.Ra), np.asarray(sol.Ri - rough.Ri)])
+    products = []
+    eigs = spsl.eigs
+
+    def counted(op, **kw):
+        n = [0]
+        inner = op.matvec
+        wrapped = spsl.LinearOperator(op.shape, matvec=lambda v: (n.__setitem__(0, n[0] + 1), inner(v))[1],
+                                      dtype=op.dtype)
+        out = eigs(wrapped, **kw)
+        products.append(n[0])
+        return out
+
+    monkeypatch.setattr(spsl, "eigs", counted)
+    dense = max_growth(system, y)
+    plain = max_growth(system, y, method="arnoldi")
+    started = max_growth(system, y, method="arnoldi", start=start)
+    zero = max_growth(system, y, method="arnoldi", start=np.zeros_like(start))
+    for value in (plain, started, zero, sol.max_growth):
+        assert dense < 0 and abs(value - dense) <= 1e-8 * abs(dense), (dense, value)
+    assert products[1] < products[0] and products[2] == products[0], products

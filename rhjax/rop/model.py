@@ -246,7 +246,7 @@ def rop_lambda_max(system: RopSystem, y) -> float:
     return float(max(np.max(np.asarray(P.D1) * lam_l + rows[..., 0]), np.max(np.asarray(P.D2) * lam_l + rows[..., 1])))
 
 
-def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
+def max_growth(system: RopSystem, y, *, method: str = "dense", start=None) -> float:
     """Largest real part of the eigenvalues of the Jacobian of Eqs 2–3 at `y` (1/s; < 0: linearly stable).
 
     `method="dense"`: every eigenvalue of `rop_jacobian` on the host (`numpy.linalg.eigvals`; ≈ 0.4 s at
@@ -258,6 +258,12 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
     value to ~1e-9 relative on Fig 2A, tests/test_rop_rosenbrock.py); the two largest `|μ|`, ≈ 0.07 s at
     N = 2,000. When the fast rates are so fast that they come out on top instead (D2 = 100: ≈ 1.6e3/s), σ moves
     up and ARPACK runs again. Up to 8 compartments: the dense method (ARPACK needs more unknowns than that).
+
+    `start` (`"arnoldi"`): a vector `(2N,)` (Ra then Ri) near the slowest modes, ARPACK's first Krylov vector —
+    e.g. the Newton polish's correction of an integrated state, along which the integration was still
+    converging, i.e. the slowest modes: on Fig 2A at 286 / 1,000 / 2,000 compartments 61 shifted solves instead
+    of 115–117 (one pass of a 60-vector basis), the same rate to 3e-10 relative. Default (or a zero or
+    non-finite one): all ones.
     """
     if method == "dense":
         return float(np.linalg.eigvals(np.asarray(rop_jacobian(system, y))).real.max())
@@ -271,6 +277,12 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
     n = 2 * system.lap.n
     J = scipy.sparse.csc_matrix((np.asarray(_jacobian_values(system, tuple(y))), (rows, cols)), shape=(n, n))
     eye = scipy.sparse.identity(n, format="csc")
+    v0 = None if start is None else np.asarray(start, float).ravel()
+    started = v0 is not None and v0.shape == (n,) and bool(np.all(np.isfinite(v0)) and np.any(v0))
+    v0 = v0 if started else np.ones(n)
+    # a start near the slowest modes converges in the first basis if it is large enough (60 vectors: one pass);
+    # from all ones 40 restarts less often than 60 (115 against 117 solves on Fig 2A)
+    ncv = min(60 if started else 40, n)
     sigma = 1.0
     for _ in range(4):
         lu = scipy.sparse.linalg.splu((sigma * eye - J).tocsc())
@@ -280,8 +292,7 @@ def max_growth(system: RopSystem, y, *, method: str = "dense") -> float:
         # all the sign needs. Asking for 4 made ARPACK resolve the 3rd and 4th inside the cluster of fast modes
         # near μ = −1: at N = 2,000 1,460 products at tol 1e-6 (0.94 s), against 117 at tol 1e-10 for k = 2
         # (0.07 s; 79 at 1e-6, but 1e-10 keeps the value within 1e-8 of the dense one); ncv 40 (20: 146)
-        mu = scipy.sparse.linalg.eigs(op, k=2, which="LM", tol=1e-10, ncv=min(40, n), v0=np.ones(n),
-                                      return_eigenvectors=False)
+        mu = scipy.sparse.linalg.eigs(op, k=2, which="LM", tol=1e-10, ncv=ncv, v0=v0, return_eigenvectors=False)
         lam = sigma * (mu - 1) / (mu + 1)
         top = float(lam.real.max())
         # A fast mode (Re λ < −σ) among the largest |μ| means the fast rates crowd μ = −1 more closely than
