@@ -64,10 +64,12 @@ class ThresholdResult:
     history: list
     wall_time: float
     u: object = dataclasses.field(default=None, repr=False)
+    tangent: object = dataclasses.field(default=None, repr=False)  # its last solve's `info.tangent`
 
     def as_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d.pop("u")
+        d.pop("tangent")
         d["history"] = [list(map(float, h)) for h in self.history]
         return d
 
@@ -131,7 +133,7 @@ def _safeguarded_newton(fg, x0, lo, hi, *, xtol, ftol, max_solves):
     return x, f, df, aux, n, False, hist
 
 
-def threshold_pressure(E_ratio, *, model, level=0.0, P0: float = 2.0, theta=None, u0=None,
+def threshold_pressure(E_ratio, *, model, level=0.0, P0: float = 2.0, theta=None, u0=None, tangent0=None,
                        xtol: float = 1e-9, ftol: float = 1e-11, max_solves: int = 30,
                        bounds=(0.6, 20.0), throw: bool = True) -> ThresholdResult:
     """Pressure ratio P* with `alignment(E_ratio, P*) = level`, by safeguarded Newton with implicit gradients.
@@ -144,7 +146,9 @@ def threshold_pressure(E_ratio, *, model, level=0.0, P0: float = 2.0, theta=None
 
     **Other arguments:**
 
-    - `P0`: starting pressure ratio; `u0`: starting displacement (warm start).
+    - `P0`: starting pressure ratio; `u0`: starting displacement (warm start), `tangent0` its tangent
+      (`ThresholdResult.tangent` of a nearby search: `rhjax.wall.solve`). Each solve of the search starts from
+      the previous one's solution and tangent.
     - `theta`: `WallParams` for the other parameters (default `model.params()`).
     - `xtol`, `ftol`: stop on a step/bracket ≤ xtol or |a − level| ≤ ftol; `max_solves`: budget.
     - `bounds`: search interval of the pressure ratio; `throw`: raise `ConvergenceError` if not found.
@@ -154,32 +158,33 @@ def threshold_pressure(E_ratio, *, model, level=0.0, P0: float = 2.0, theta=None
     check_call("threshold_pressure", model=(model, WallModel), theta=(theta, (WallParams, type(None))))
     theta = theta or model.params()
     E_ratio = float(_spec(theta, "E_ratio").check("E_ratio", E_ratio))
-    return _threshold(model, theta, level, "P_ratio", "E_ratio", E_ratio, P0, bounds, u0, xtol, ftol, max_solves,
-                      throw, lambda n, f: f"no threshold pressure ratio found for E_ratio={E_ratio:g} in {bounds} "
+    return _threshold(model, theta, level, "P_ratio", "E_ratio", E_ratio, P0, bounds, (u0, tangent0), xtol, ftol,
+                      max_solves, throw, lambda n, f: f"no threshold pressure ratio found for E_ratio={E_ratio:g} in {bounds} "
                                           f"after {n} solves (best |a − level| = {abs(f):.3g})")
 
 
 def threshold_stiffness(*, model, level=0.0, E0: float = 1.5, P_ratio: float = 1.0, theta=None, xtol: float = 1e-9,
                         ftol: float = 1e-11, max_solves: int = 30, bounds=(1.0, 20.0), throw: bool = True):
     """E ratio at which a patch of pressure ratio `P_ratio` (default 1: stiffened patch alone) reaches `level`."""
-    return _threshold(model, theta, level, "E_ratio", "P_ratio", P_ratio, E0, bounds, None, xtol, ftol, max_solves,
-                      throw, lambda n, f: f"no E ratio in {bounds} turns the stress radial at P_ratio={P_ratio:g} "
+    return _threshold(model, theta, level, "E_ratio", "P_ratio", P_ratio, E0, bounds, (None, None), xtol, ftol,
+                      max_solves, throw, lambda n, f: f"no E ratio in {bounds} turns the stress radial at P_ratio={P_ratio:g} "
                                           f"(best |a − level| = {abs(f):.3g} after {n} solves)")
 
 
-def _threshold(model, theta, level, variable, fixed_name, fixed_value, start, bounds, u0, xtol, ftol, max_solves,
+def _threshold(model, theta, level, variable, fixed_name, fixed_value, start, bounds, warm, xtol, ftol, max_solves,
                throw, failure):
-    """Safeguarded Newton on `alignment(variable; fixed) = level` with implicit gradients, warm-started."""
+    """Safeguarded Newton on `alignment(variable; fixed) = level` with implicit gradients, each solve started
+    from the previous one's solution and tangent (`warm = (u0, tangent0)` for the first)."""
     t0 = time.perf_counter()
     theta = theta or model.params()
     lev, nlev = alignment_level(model, level, theta)
-    state = {"u": u0}
+    state = dict(zip(("u", "tangent"), warm))
 
     def fg(v):
         th = theta.replace(**{variable: v, fixed_name: fixed_value})
-        a, g, u, _ = model.alignment_and_grad(th, state["u"])
-        state["u"] = u
-        return a - lev, float(getattr(g, variable)), (float(getattr(g, fixed_name)), u)
+        a, g, u, info = model.alignment_and_grad(th, state["u"], tangent0=state["tangent"])
+        state["u"], state["tangent"] = u, info.tangent
+        return a - lev, float(getattr(g, variable)), (float(getattr(g, fixed_name)), u, info.tangent)
 
     x, f, df, aux, n, ok, hist = _safeguarded_newton(fg, start, bounds[0], bounds[1], xtol=xtol, ftol=ftol,
                                                      max_solves=max_solves)
@@ -188,7 +193,8 @@ def _threshold(model, theta, level, variable, fixed_name, fixed_value, start, bo
     return ThresholdResult(value=x, variable=variable, fixed=fixed_value, level=lev,
                            level_kind="uniform" if isinstance(level, str) else "value", residual=f, slope=df,
                            dvalue_dfixed=-aux[0] / df if df else float("nan"), forward_solves=n, level_solves=nlev,
-                           method="newton", converged=ok, history=hist, wall_time=time.perf_counter() - t0, u=aux[1])
+                           method="newton", converged=ok, history=hist, wall_time=time.perf_counter() - t0, u=aux[1],
+                           tangent=aux[2])
 
 
 def bisection(E_ratio, *, model, level=0.0, bracket=(1.0, 4.0), theta=None, xtol: float = 1e-9,
@@ -249,14 +255,14 @@ def threshold_curve(E_ratios, *, model, level=0.0, P0: float = 2.0, theta=None, 
     out = {k: np.full(E.size, np.nan) for k in ("P_star", "residual", "slope", "dP_dE")}
     solves = np.zeros(E.size, int)
     conv = np.zeros(E.size, bool)
-    P, u, prev = P0, None, None
+    P, u, tangent, prev = P0, None, None, None
     for i, e in enumerate(E):
         if prev is not None and np.isfinite(prev.dvalue_dfixed):
             P = prev.value + prev.dvalue_dfixed * (e - prev.fixed)
             P = min(max(P, 0.5 * prev.value), 2.0 * prev.value)
         try:
-            r = threshold_pressure(e, model=model, level=lev, P0=P, theta=theta, u0=u, xtol=xtol, ftol=ftol,
-                                   throw=throw)
+            r = threshold_pressure(e, model=model, level=lev, P0=P, theta=theta, u0=u, tangent0=tangent, xtol=xtol,
+                                   ftol=ftol, throw=throw)
         except ConvergenceError:
             if throw:
                 raise
@@ -265,7 +271,7 @@ def threshold_curve(E_ratios, *, model, level=0.0, P0: float = 2.0, theta=None, 
         if r.converged:  # unconverged points (no root in the bounds) stay NaN
             out["P_star"][i], out["residual"][i], out["slope"][i], out["dP_dE"][i] = (
                 r.value, r.residual, r.slope, r.dvalue_dfixed)
-            prev, u = r, r.u
+            prev, u, tangent = r, r.u, r.tangent
         if progress:
             print(f"  E_ratio {e:.4g}: P* = {r.value:.8g}  ({r.forward_solves} solves, |res| {abs(r.residual):.1e})")
     return dict(E_ratio=E, **out, forward_solves=solves, converged=conv, level=lev, level_solves=nlev,

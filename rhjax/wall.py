@@ -273,17 +273,17 @@ class WallModel(eqx.Module):
         return self.alignment_of(u, theta, system, params), (u, info)
 
     # -- host helpers (module functions below)
-    def solve(self, theta: WallParams, u0=None, *, fallback: bool = True):
-        return solve(self, theta, u0, fallback=fallback)
+    def solve(self, theta: WallParams, u0=None, *, fallback: bool = True, tangent0=None):
+        return solve(self, theta, u0, fallback=fallback, tangent0=tangent0)
 
-    def alignment_value(self, theta: WallParams, u0=None):
-        return alignment_value(self, theta, u0)
+    def alignment_value(self, theta: WallParams, u0=None, *, tangent0=None):
+        return alignment_value(self, theta, u0, tangent0=tangent0)
 
-    def alignment_and_grad(self, theta: WallParams, u0=None):
-        return alignment_and_grad(self, theta, u0)
+    def alignment_and_grad(self, theta: WallParams, u0=None, *, tangent0=None):
+        return alignment_and_grad(self, theta, u0, tangent0=tangent0)
 
-    def alignment_field_gradients(self, theta: WallParams, u0=None):
-        return alignment_field_gradients(self, theta, u0)
+    def alignment_field_gradients(self, theta: WallParams, u0=None, *, tangent0=None):
+        return alignment_field_gradients(self, theta, u0, tangent0=tangent0)
 
 
 # The lru_cache keeps one model (hence one mesh, one ShellSystem, one set of compiled programs) per argument
@@ -343,19 +343,20 @@ def _no_fields(model: WallModel):
     return zero, zero
 
 
-def _forward(model: WallModel, theta, u0, fields=None, *, tangent_at_root=False, fallback=True):
-    """Host: `(system, params, (u*, info, tangent, root_tangent))` at `theta` (+ `fields`); if the Newton
-    failed (and with `fallback`), again from the load continuation's solution; `ConvergenceError` if that
-    fails too."""
+def _forward(model: WallModel, theta, u0, fields=None, *, tangent_at_root=False, fallback=True, tangent0=None):
+    """Host: `(system, params, (u*, info, tangent, root_tangent))` at `theta` (+ `fields`), from `u0` (and
+    its `tangent0`, if given); if the Newton failed (and with `fallback`), again from the load continuation's
+    solution; `ConvergenceError` if that fails too. `info.tangent` holds `tangent`."""
     model.validate(theta)
     system, params, guess = _setup_program(model, theta, _no_fields(model) if fields is None else fields)
     start = guess if u0 is None else jnp.asarray(u0, float)
-    out = find_equilibrium(system, params, start, model.options, tangent_at_root=tangent_at_root)
+    out = find_equilibrium(system, params, start, model.options, tangent_at_root=tangent_at_root,
+                           tangent0=None if u0 is None else tangent0)
     if fallback and not bool(out[1].converged):
         u_start, *_ = continuation(system, params, model.options)
         out = find_equilibrium(system, params, u_start, model.options, tangent_at_root=tangent_at_root)
-    _check(out[1])
-    return system, params, out
+    u, info, tangent, root_tangent = out
+    return system, params, (u, dataclasses.replace(_check(info), tangent=tangent), tangent, root_tangent)
 
 
 def _check(info: EquilibriumInfo) -> EquilibriumInfo:
@@ -367,28 +368,35 @@ def _check(info: EquilibriumInfo) -> EquilibriumInfo:
     return info
 
 
-def solve(model: WallModel, theta: WallParams, u0=None, *, fallback: bool = True):
+def solve(model: WallModel, theta: WallParams, u0=None, *, fallback: bool = True, tangent0=None):
     """Host: `(u*, info)`, checked; on failure (and with `fallback`) retried from the load continuation,
-    then `ConvergenceError`."""
-    _, _, (u, info, _, _) = _forward(model, theta, u0, fallback=fallback)
+    then `ConvergenceError`.
+
+    `u0`: start of the Newton (default the membrane guess), e.g. a nearby solution; `tangent0`: with it, that
+    solution's `info.tangent`, so that the first step is a chord step on its factors (`rhjax.shell.newton.newton`:
+    a nearby solve then assembles one tangent or none). The same for `alignment_value`, `alignment_and_grad` and
+    `alignment_field_gradients`."""
+    _, _, (u, info, _, _) = _forward(model, theta, u0, fallback=fallback, tangent0=tangent0)
     return u, info
 
 
-def alignment_value(model: WallModel, theta: WallParams, u0=None):
-    """Host: `(alignment (float), u*, info)`; raises `ConvergenceError` on failure."""
-    system, params, (u, info, _, _) = _forward(model, theta, u0)
+def alignment_value(model: WallModel, theta: WallParams, u0=None, *, tangent0=None):
+    """Host: `(alignment (float), u*, info)`; raises `ConvergenceError` on failure (`u0`, `tangent0`: `solve`)."""
+    system, params, (u, info, _, _) = _forward(model, theta, u0, tangent0=tangent0)
     return float(_alignment_program(model, theta, system, params, u)), u, info
 
 
-def _value_and_gradients(model: WallModel, theta, u0, fields):
-    _, _, (u, info, tangent, root_tangent) = _forward(model, theta, u0, fields, tangent_at_root=True)
+def _value_and_gradients(model: WallModel, theta, u0, fields, tangent0=None):
+    _, _, (u, info, tangent, root_tangent) = _forward(model, theta, u0, fields, tangent_at_root=True,
+                                                      tangent0=tangent0)
     a, g, fg = _gradient_program(model, theta, fields, u, tangent, root_tangent)
     return float(a), g, fg, u, info
 
 
-def alignment_and_grad(model: WallModel, theta: WallParams, u0=None):
-    """Host: `(alignment, grad (WallParams), u*, info)`: one forward Newton + one adjoint solve."""
-    a, g, _, u, info = _value_and_gradients(model, theta, u0, _no_fields(model))
+def alignment_and_grad(model: WallModel, theta: WallParams, u0=None, *, tangent0=None):
+    """Host: `(alignment, grad (WallParams), u*, info)`: one forward Newton + one adjoint solve (`u0`,
+    `tangent0`: `solve`)."""
+    a, g, _, u, info = _value_and_gradients(model, theta, u0, _no_fields(model), tangent0)
     return a, g, u, info
 
 
@@ -402,18 +410,19 @@ class FieldGradients(eqx.Module):
     p: jax.Array
 
 
-def alignment_field_gradients(model: WallModel, theta: WallParams, u0=None, fields=None):
+def alignment_field_gradients(model: WallModel, theta: WallParams, u0=None, fields=None, *, tangent0=None):
     """Host: `(alignment, FieldGradients, u*, info)`: the alignment's gradient with respect to the per-element
     modulus and load fields, from the same adjoint (and compiled program) as `alignment_and_grad`: one
     forward Newton + one transposed solve.
 
     **Main arguments:** `model`, `theta` (`WallParams`).
 
-    **Other arguments:** `u0`: start of the Newton; `fields`: `(dE (T,), dp (T,))` increments (MPa) added to
-    the modulus and load fields of `theta` (default zero), e.g. to check the map by finite differences.
+    **Other arguments:** `u0`, `tangent0`: start of the Newton (`solve`); `fields`: `(dE (T,), dp (T,))`
+    increments (MPa) added to the modulus and load fields of `theta` (default zero), e.g. to check the map by
+    finite differences.
     """
     fields = _no_fields(model) if fields is None else tuple(jnp.asarray(f, float) for f in fields)
-    a, _, fg, u, info = _value_and_gradients(model, theta, u0, fields)
+    a, _, fg, u, info = _value_and_gradients(model, theta, u0, fields, tangent0)
     return a, fg, u, info
 
 

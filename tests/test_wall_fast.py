@@ -340,6 +340,24 @@ def test_a_tangent0_of_the_wrong_size_is_refused_naming_it(model):
         newton(model.system, params, model.initial_guess(model.params()), tangent0=np.zeros(3))
 
 
+def test_a_nearby_solve_started_with_the_previous_tangent_assembles_less_and_agrees(model):
+    """The host helpers return the last factorised tangent in `info.tangent`; passed back as `tangent0` with
+    `u0` (what the threshold search does between its solves), the next solve starts with a chord step on it:
+    the same alignment and gradient as a cold solve, fewer tangents assembled."""
+    from rhjax.errors import ParameterError
+
+    a1, g1, u1, info1 = model.alignment_and_grad(model.params(E_ratio=0.7, P_ratio=1.8))
+    assert info1.tangent.shape == (model.system.pattern.nnz,)
+    theta = model.params(E_ratio=0.7, P_ratio=1.85)
+    a_cold, g_cold, _, cold = model.alignment_and_grad(theta)
+    a_warm, g_warm, _, warm = model.alignment_and_grad(theta, u1, tangent0=info1.tangent)
+    assert a_warm == pytest.approx(a_cold, abs=1e-10)
+    assert float(g_warm.P_ratio) == pytest.approx(float(g_cold.P_ratio), rel=1e-8)
+    assert int(warm.tangents) < int(cold.tangents)
+    with pytest.raises(ParameterError, match="tangent0"):
+        model.solve(theta, u1, tangent0=info1.tangent[:-1])
+
+
 def test_reuse_tangent_out_of_range_is_refused():
     from rhjax.errors import ParameterError
     from rhjax.shell import NewtonOptions

@@ -134,7 +134,10 @@ class EquilibriumInfo(eqx.Module):
     """Status of one Newton solve (finite arrays, vmappable): `converged` (bool), `iterations` (accepted
     steps, chord steps included), `residual_norm` (‖r‖₂, µN), `tolerance` (the target rtol‖f_ext‖ + atol),
     `tangents` (tangents assembled and factorised: `iterations` minus the chord steps, plus retried steps);
-    `solver` (static): the direct solver that ran (`"pardiso"`, `"superlu"` or `"dense"`)."""
+    `solver` (static): the direct solver that ran (`"pardiso"`, `"superlu"` or `"dense"`); `tangent`: the CSR
+    values of the last factorised tangent, set by the wall's host helpers (`rhjax.wall.solve`,
+    `alignment_value`, `alignment_and_grad`, `alignment_field_gradients`) so that a nearby solve started from
+    this solution can pass it as `tangent0` (its first step a chord step: `newton`); None elsewhere."""
 
     converged: jax.Array
     iterations: jax.Array
@@ -142,6 +145,7 @@ class EquilibriumInfo(eqx.Module):
     tolerance: jax.Array
     tangents: jax.Array
     solver: str = eqx.field(static=True, default="superlu")
+    tangent: jax.Array | None = None
 
 
 def membrane_guess(system: ShellSystem, params: ShellParams) -> jax.Array:
@@ -354,16 +358,22 @@ def equilibrium(system: ShellSystem, params: ShellParams, u0, options: NewtonOpt
 
 
 @eqx.filter_jit
-def _newton_program(system, params, u0, options, tangent_at_root):
-    return newton(system, params, u0, options, tangent_at_root=tangent_at_root)
+def _newton_program(system, params, u0, options, tangent_at_root, tangent0):
+    return newton(system, params, u0, options, tangent_at_root=tangent_at_root, tangent0=tangent0)
 
 
 def find_equilibrium(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions(), *,
-                     tangent_at_root=False):
+                     tangent_at_root=False, tangent0=None):
     """`newton` compiled, for host callers: one program per mesh serves every caller and every value —
     `solve_shell` and its load continuation, the wall's `solve`, `alignment_value` and the forward half of
-    `alignment_and_grad` (`tangent_at_root=True`: a traced flag, the same program). Returns as `newton`."""
-    return _newton_program(system, params, jnp.asarray(u0, float), options, jnp.asarray(tangent_at_root, bool))
+    `alignment_and_grad` (`tangent_at_root=True`: a traced flag, the same program; `tangent0` as in `newton`,
+    always an array in the program, zeros when None: the same program again). Returns as `newton`."""
+    tangent0 = jnp.zeros(system.pattern.nnz) if tangent0 is None else jnp.asarray(tangent0, float)
+    if tangent0.shape != (system.pattern.nnz,):  # before tracing: a clear error, not a shape error inside it
+        raise ParameterError(f"parameter 'tangent0': CSR values of the tangent, shape ({system.pattern.nnz},), "
+                             f"got {tangent0.shape}")
+    return _newton_program(system, params, jnp.asarray(u0, float), options, jnp.asarray(tangent_at_root, bool),
+                           tangent0)
 
 
 _energy_jit = eqx.filter_jit(energy)
