@@ -8,6 +8,7 @@ import pytest
 
 from rhjax.errors import ParameterError
 from rhjax.linalg import sparse
+from rhjax.mesh.cell import cell_mesh
 
 from rhjax.rop import (DenseLU, RopJacobian, RopJacobianValues, RopParams, Rodas4, SparseLU, initial_state, max_growth,
                        rop_jacobian, rop_jacobian_pattern, rop_linear_solver, rop_system, solve_rop)
@@ -186,3 +187,18 @@ def test_arnoldi_started_along_the_polish_correction_needs_fewer_products(small,
     for value in (plain, started, zero, sol.max_growth):
         assert dense < 0 and abs(value - dense) <= 1e-8 * abs(dense), (dense, value)
     assert products[1] < products[0] and products[2] == products[0], products
+
+
+def test_the_stability_check_on_the_band_lu_equals_superlu_and_dense():
+    """`max_growth(method="arnoldi", factor="banded")` (the shift-invert on LAPACK's band LU, what `solve_rop`
+    uses with its host band LU) gives the dense slowest rate as the SuperLU one does; a wrong `factor` is refused."""
+    mesh = cell_mesh(n_compartments=60)
+    system = rop_system(mesh, 1.3, RopParams())
+    sol = solve_rop(mesh, 1.3, RopParams(), solver="rodas4")
+    y = (sol.Ra, sol.Ri)
+    dense = max_growth(system, y)
+    for factor in ("superlu", "banded"):
+        assert abs(max_growth(system, y, method="arnoldi", factor=factor) - dense) <= 1e-8 * abs(dense), factor
+    assert abs(sol.max_growth - dense) <= 1e-8 * abs(dense)
+    with pytest.raises(ValueError, match="factor"):
+        max_growth(system, y, method="arnoldi", factor="cholesky")

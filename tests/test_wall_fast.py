@@ -257,6 +257,47 @@ def test_band_lu_solves_an_unsymmetric_matrix_and_its_transpose_like_dense():
 
 
 @pytest.mark.parametrize("solver", ["superlu", "pardiso", "banded"])
+def test_host_solves_in_a_loop_and_in_a_block_equal_dense(solver):
+    """Every right-hand side that shares a matrix is solved in one block call (`(n, k)`), and inside a compiled
+    loop the custom call's buffer views are kept by address (`_buffer_views`): each iteration's solve, a block of
+    k right-hand sides (both orientations) and a later program with other shapes all equal dense solves."""
+    import jax
+    import jax.numpy as jnp
+
+    from rhjax.linalg import sparse
+    from rhjax.linalg.sparse import build_pattern, solve, to_scipy
+
+    if solver == "pardiso" and not sparse.pardiso_available():
+        pytest.skip("pypardiso not installed")
+    rng = np.random.default_rng(11)
+    n = 30
+    i, j = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    keep = (np.abs(i - j) <= 2) & (rng.random((n, n)) < 0.9) | (i == j)
+    pattern = build_pattern(i[keep], j[keep], n)
+    vals = rng.standard_normal(int(keep.sum())) + 6.0 * (i[keep] == j[keep])
+    data = np.bincount(pattern.entry_map, weights=vals, minlength=pattern.nnz)
+    A = to_scipy(data, pattern).toarray()
+    b = rng.standard_normal(n)
+
+    @jax.jit
+    def iterate(d, r):  # x_{k+1} = A⁻¹ (x_k + r) / 2, ten solves with one matrix on buffers that XLA reuses
+        return jax.lax.fori_loop(0, 10, lambda _, x: 0.5 * solve(pattern, d, x + r, solver=solver), r)
+
+    x, want = np.asarray(iterate(data, b)), b
+    for _ in range(10):
+        want = 0.5 * np.linalg.solve(A, want + b)
+    np.testing.assert_allclose(x, want, rtol=1e-10, atol=1e-12)
+    B = rng.standard_normal((5, n))
+    for transpose in (False, True):
+        X = jax.jit(jax.vmap(lambda r: solve(pattern, data, r, solver=solver, transpose=transpose)))(B)
+        np.testing.assert_allclose(np.asarray(X), np.linalg.solve(A.T if transpose else A, B.T).T, rtol=1e-10,
+                                   atol=1e-12)
+    np.testing.assert_allclose(np.asarray(jax.jit(lambda d, r: solve(pattern, d, r, solver=solver))(2 * data, b)),
+                               np.linalg.solve(2 * A, b), rtol=1e-10, atol=1e-12)
+    assert 0 < len(sparse._VIEWS) <= sparse._VIEWS_MAX
+
+
+@pytest.mark.parametrize("solver", ["superlu", "pardiso", "banded"])
 def test_a_singular_matrix_gives_nan_and_its_factors_are_not_kept(solver):
     """A singular matrix solves to NaN (the Newton's failure flag) and is not kept in the factor pool: solving
     with it again refactorises (and gives NaN again); a regular matrix on the same pattern then solves."""

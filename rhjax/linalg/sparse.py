@@ -357,7 +357,8 @@ class BandFactorization:
         from scipy.linalg.lapack import dgbtrs  # noqa: PLC0415
 
         b = np.asarray(b, float)
-        y, info = dgbtrs(self._lu, self.kl, self.ku, b[self.perm], self._piv, trans=1 if transpose else 0)
+        y, info = dgbtrs(self._lu, self.kl, self.ku, b[self.perm], self._piv, trans=1 if transpose else 0,
+                         overwrite_b=1)  # `b[perm]` is a copy already
         x = np.empty_like(y)
         x[self.perm] = y
         return x
@@ -444,7 +445,7 @@ class _FactorPool:
     def checkout(self, pattern, solver, values):
         """`(slot, hit)`: the free slot holding `values` (hit) or one to factorise into (LRU or new)."""
         with self._lock:
-            pool = self._pool((pattern, solver))
+            pool = self._pool((pattern.digest, solver))  # the digest: a bytes hash, not the pattern's Python __hash__
             for i in range(len(pool) - 1, -1, -1):  # most recently used first: a step's later stages find it at once
                 sl = pool[i]
                 if not sl.busy and _same(sl.values, values):
@@ -466,7 +467,7 @@ class _FactorPool:
 
     def has(self, pattern, solver, values) -> bool:
         with self._lock:
-            return any(_same(sl.values, values) for sl in self._pools.get((pattern, solver), ()))
+            return any(_same(sl.values, values) for sl in self._pools.get((pattern.digest, solver), ()))
 
     def release(self, sl):
         with self._lock:
@@ -540,7 +541,9 @@ def _solve_group(pattern, solver, transpose, mat, sym, rhs, near):
                 if not isinstance(err, RuntimeError) and type(err).__name__ != "PyPardisoError":
                     raise
                 return np.full_like(rhs, np.nan)
-        x = np.stack([sl.factor.solve(r, transpose=transpose) for r in rhs])
+        # one call for every right-hand side (LAPACK, PARDISO and SuperLU all take a block `(n, k)`): a Python
+        # loop and `np.stack` cost ~3 µs more per call than the 0.015 ms band solve of a ROP stage
+        x = sl.factor.solve(rhs[0] if len(rhs) == 1 else rhs.T, transpose=transpose).T.reshape(rhs.shape)
         if not hit and not np.all(np.isfinite(x)):  # singular: NaN out, and these factors are not kept
             sl.values = None
             return np.full_like(rhs, np.nan)
@@ -657,6 +660,26 @@ def _call_config(opaque: bytes):
             tuple((tuple(shape), "<f8" if code == "f8" else "|i1") for shape, code in cfg["inputs"]))
 
 
+_VIEWS: dict = {}
+_VIEWS_MAX = 4096
+
+
+def _buffer_views(out, ins, out_shape, inputs):
+    """numpy views of a call's output and input buffers, kept by their addresses and shapes: inside a compiled loop
+    XLA hands a call the same buffers at every iteration, and making five views cost ~4 µs of a 0.04 ms ROP stage
+    solve. A view owns nothing (an address, a shape, a dtype), so a kept one is the same as a new one."""
+    addresses = (out,) + tuple(ins[i] for i in range(len(inputs)))
+    key = (addresses, out_shape, inputs)
+    views = _VIEWS.get(key)
+    if views is None:
+        if len(_VIEWS) >= _VIEWS_MAX:  # bounded: programs come and go
+            _VIEWS.clear()
+        views = _VIEWS[key] = (np.asarray(_XlaBuffer(out, out_shape, "<f8")),
+                               *(np.asarray(_XlaBuffer(a, shape, typestr))
+                                 for a, (shape, typestr) in zip(addresses[1:], inputs)))
+    return views
+
+
 def _custom_call_entry(out, ins, opaque, opaque_len, status):
     """The C entry point XLA calls (custom-call API "status returning, unified": out, inputs, opaque, status).
     The opaque string is the call's JSON: the pattern's digest, transpose, solver and every buffer's shape.
@@ -665,12 +688,11 @@ def _custom_call_entry(out, ins, opaque, opaque_len, status):
     x = None
     try:
         key, transpose, solver, out_shape, inputs = _call_config(ctypes.string_at(opaque, opaque_len))
-        x = np.asarray(_XlaBuffer(out, out_shape, "<f8"))
+        x, *arrays = _buffer_views(out, ins, out_shape, inputs)
         pattern = _find_pattern(key)
         if pattern is None:
             raise RuntimeError(f"sparse pattern {key[:12]}… is not alive in this process: build the mesh "
                                "(the model) before calling a program compiled for it")
-        arrays = [np.asarray(_XlaBuffer(ins[i], shape, typestr)) for i, (shape, typestr) in enumerate(inputs)]
         data, b, where, sym = arrays[:4]
         x[...] = _host_solve(pattern, transpose, solver, data, b, where.astype(bool), sym.astype(bool),
                              arrays[4] if len(arrays) > 4 else None)

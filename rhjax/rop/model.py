@@ -246,7 +246,7 @@ def rop_lambda_max(system: RopSystem, y) -> float:
     return float(max(np.max(np.asarray(P.D1) * lam_l + rows[..., 0]), np.max(np.asarray(P.D2) * lam_l + rows[..., 1])))
 
 
-def max_growth(system: RopSystem, y, *, method: str = "dense", start=None) -> float:
+def max_growth(system: RopSystem, y, *, method: str = "dense", start=None, factor: str = "superlu") -> float:
     """Largest real part of the eigenvalues of the Jacobian of Eqs 2–3 at `y` (1/s; < 0: linearly stable).
 
     `method="dense"`: every eigenvalue of `rop_jacobian` on the host (`numpy.linalg.eigvals`; ≈ 0.4 s at
@@ -264,19 +264,32 @@ def max_growth(system: RopSystem, y, *, method: str = "dense", start=None) -> fl
     converging, i.e. the slowest modes: on Fig 2A at 286 / 1,000 / 2,000 compartments 61 shifted solves instead
     of 115–117 (one pass of a 60-vector basis), the same rate to 3e-10 relative. Default (or a zero or
     non-finite one): all ones.
+
+    `factor` (`"arnoldi"`): how `σI − J` is factorised, `"superlu"` (scipy's sparse LU) or `"banded"` (LAPACK's band
+    LU after a reverse Cuthill–McKee ordering, `rhjax.linalg.sparse.BandFactorization`: on Fig 2A's 286
+    compartments a factorisation of 0.09 against 1.2 ms and solves of 0.021 against 0.025 ms, the narrow band of a
+    small cell). `solve_rop` passes the choice its steps made (`rop_linear_solver`).
     """
     if method == "dense":
         return float(np.linalg.eigvals(np.asarray(rop_jacobian(system, y))).real.max())
     if method != "arnoldi":
         raise ValueError(f"max_growth: method must be 'dense' or 'arnoldi', got {method!r}")
+    if factor not in ("superlu", "banded"):
+        raise ValueError(f"max_growth: factor must be 'superlu' or 'banded', got {factor!r}")
     if system.lap.n <= 8:  # ARPACK needs k + 1 < ncv ≤ n; a 16 × 16 eigenvalue problem is free anyway
         return max_growth(system, y)
     # sparse throughout (the exact Jacobian values on their pattern, a sparse LU): ARPACK may need thousands
     # of products when slow modes cluster near μ = 1, and dense ones cost O(N²) each (19 s at N = 1000)
+    from ..linalg.sparse import BandFactorization, build_pattern, to_scipy  # noqa: PLC0415
+
     rows, cols = rop_jacobian_pattern(system.lap)
     n = 2 * system.lap.n
-    J = scipy.sparse.csc_matrix((np.asarray(_jacobian_values(system, tuple(y))), (rows, cols)), shape=(n, n))
-    eye = scipy.sparse.identity(n, format="csc")
+    pattern = build_pattern(rows, cols, n)  # CSR; the pattern's last 2N entries are the diagonals
+    J_data = np.bincount(pattern.entry_map, weights=np.asarray(_jacobian_values(system, tuple(y))),
+                         minlength=pattern.nnz)
+    J = to_scipy(J_data, pattern)
+    diagonal = pattern.entry_map[-n:]
+    band = BandFactorization(pattern) if factor == "banded" else None
     v0 = None if start is None else np.asarray(start, float).ravel()
     started = v0 is not None and v0.shape == (n,) and bool(np.all(np.isfinite(v0)) and np.any(v0))
     v0 = v0 if started else np.ones(n)
@@ -285,7 +298,9 @@ def max_growth(system: RopSystem, y, *, method: str = "dense", start=None) -> fl
     ncv = min(60 if started else 40, n)
     sigma = 1.0
     for _ in range(4):
-        lu = scipy.sparse.linalg.splu((sigma * eye - J).tocsc())
+        shifted = -J_data
+        shifted[diagonal] += sigma
+        lu = band.refactor(shifted) if band is not None else scipy.sparse.linalg.splu(to_scipy(shifted, pattern).tocsc())
         op = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v, lu=lu, s=sigma: lu.solve(s * v + J @ v),
                                                 dtype=float)
         # k = 2: the largest |μ| (an unstable mode, or a complex pair of them, is always among the top two) is

@@ -216,7 +216,9 @@ def solve_rop(
             if float(res_new) <= steady_tol and change <= polish_max_change:
                 # Rodas4's whole path is ~0.1 s: a dense eigenvalue problem (0.4 s at N = 286) would dominate it
                 growth = (max_growth(system, y_new, method="arnoldi",  # started along the polish's correction
-                                     start=jnp.concatenate([y_new[0] - y[0], y_new[1] - y[1]]))
+                                     start=jnp.concatenate([y_new[0] - y[0], y_new[1] - y[1]]),
+                                     factor="banded" if isinstance(linear, SparseLU) and linear.solver == "banded"
+                                     else "superlu")
                           if solver == "rodas4" else max_growth(system, y_new))
                 polished = growth < 0
             if polished:
