@@ -202,3 +202,36 @@ def test_the_stability_check_on_the_band_lu_equals_superlu_and_dense():
     assert abs(sol.max_growth - dense) <= 1e-8 * abs(dense)
     with pytest.raises(ValueError, match="factor"):
         max_growth(system, y, method="arnoldi", factor="cholesky")
+
+
+def test_the_first_rodas4_step_is_a_quarter_of_the_fastest_local_reaction_time():
+    """`reaction_time_step` = `RODAS4_FIRST_STEP / ρ`, ρ the largest modulus of an eigenvalue of the local 2×2
+    reaction Jacobians (numpy's `eigvals` here), and `solve_rop` without `dt` starts there: a first step twice as
+    long takes the same path only if it was accepted, so the number of steps shows the start is used."""
+    from rhjax.rop import RODAS4_FIRST_STEP, reaction_time_step
+    from rhjax.rop.model import reaction_jacobian_blocks
+
+    mesh = cell_mesh(n_compartments=60)
+    system = rop_system(mesh, 1.3, RopParams())
+    y0 = initial_state(mesh, 1.3, RopParams())
+    rho = np.abs(np.linalg.eigvals(np.asarray(reaction_jacobian_blocks(system, y0)))).max()
+    assert float(reaction_time_step(system, y0)) == pytest.approx(RODAS4_FIRST_STEP / rho, rel=1e-12)
+    default = solve_rop(mesh, 1.3, RopParams(), solver="rodas4", y0=y0)
+    given = solve_rop(mesh, 1.3, RopParams(), solver="rodas4", y0=y0, dt=float(reaction_time_step(system, y0)))
+    assert default.n_steps == given.n_steps and float(jnp.max(jnp.abs(default.Ra - given.Ra))) == 0.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case", ["D2=0.01", "D2=100", "Table 1", "many peaks"])
+def test_rodas4_defaults_land_on_the_tight_equilibrium_on_the_hard_cases(case):
+    """The default controller and first step (`rodas4_controller`, `reaction_time_step`) against rtol 1e-6 from
+    a first step of 0.01 s, on the ROP hard cases: the same equilibrium to 1e-10, linearly stable (measured
+    ≤ 1.4e-12, benchmarks/rop_controller_check.py)."""
+    mesh = cell_mesh(n_compartments=286, aspect=8.0) if case == "many peaks" else cell_mesh(n_compartments=120,
+                                                                                           aspect=4.0)
+    P = {"D2=0.01": RopParams(D2=0.01), "D2=100": RopParams(D2=100.0)}.get(case, RopParams())
+    sol = solve_rop(mesh, 1.3, P, solver="rodas4")
+    ref = solve_rop(mesh, 1.3, P, solver="rodas4", rtol=1e-6, dt=0.01)
+    dist = float(jnp.linalg.norm(sol.Ra - ref.Ra) / jnp.linalg.norm(ref.Ra))
+    assert sol.converged and sol.polished and sol.max_growth < 0 and dist <= 1e-10, (dist, sol.max_growth)
+    assert sol.n_steps < ref.n_steps

@@ -40,6 +40,10 @@ from .rosenbrock import Rodas4 as Rodas4
 from .rosenbrock import SparseLU as SparseLU
 from .solve import RODAS4_RTOL as RODAS4_RTOL
 from .solve import RODAS4_RTOL_UNPOLISHED as RODAS4_RTOL_UNPOLISHED
+from .solve import RODAS4_FIRST_STEP as RODAS4_FIRST_STEP
+from .solve import RODAS4_I_GAIN as RODAS4_I_GAIN
+from .solve import reaction_time_step as reaction_time_step
+from .solve import rodas4_controller as rodas4_controller
 from .solve import SOLVERS as SOLVERS
 from .solve import RopBatch as RopBatch
 from .solve import RopSolution as RopSolution

@@ -36,12 +36,13 @@ from ..linalg import dense
 from ..mesh.cell import CellMesh
 from .etdrk4 import ETDRK4, spectral_diffusion
 from .model import (RopJacobian, RopJacobianValues, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction,
-                    rop_jacobian_pattern, rop_system, rop_vector_field)
+                    reaction_jacobian_blocks, rop_jacobian_pattern, rop_system, rop_vector_field)
 from .rosenbrock import BandedLU, DenseLU, Rodas4, SparseLU
 from .transport import Laplacian
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
 
-__all__ = ["LINEAR_SOLVERS", "RODAS4_RTOL", "RODAS4_RTOL_UNPOLISHED", "SOLVERS", "SPARSE_FROM", "RopBatch",
+__all__ = ["LINEAR_SOLVERS", "RODAS4_FIRST_STEP", "RODAS4_I_GAIN", "RODAS4_RTOL", "RODAS4_RTOL_UNPOLISHED", "SOLVERS",
+           "SPARSE_FROM", "RopBatch", "reaction_time_step", "rodas4_controller",
            "RopSolution", "SteadyState", "newton_polish", "rop_linear_solver", "rop_steady_state_newton", "solve_rop", "solve_rop_batch"]
 
 
@@ -78,6 +79,33 @@ RODAS4_RTOL = 1e-3
 # Without the polish (`solve_rop_batch`, `polish=False`) the steps themselves must reach residual 1e-10: at
 # rtol 1e-3 26 of 64 fig2a members stalled near 6e-11 until t_max; at 1e-4 all 64 converge.
 RODAS4_RTOL_UNPOLISHED = 1e-4
+# Rodas4's step-size control (benchmarks/README.md §1c, "Fewer rejected steps"): an I controller of gain 0.7
+# (diffrax's plain I controller has 1: on fig2a–d it rejected 14–26 of 60–97 step attempts in the pattern's fast
+# transient, at 0.7 8–16), and a first step of `RODAS4_FIRST_STEP` times the fastest local reaction time at the
+# start (`reaction_time_step`) instead of diffrax's heuristic, which reads the fast diffusion of the initial noise
+# (≈ 45/s) as the time scale and starts at 0.01 s, five steps below what the L-stable method takes at once.
+# Together 49 / 75 / 76 / 75 attempts instead of 60 / 97 / 93 / 89 on fig2a–d, the same equilibria.
+RODAS4_I_GAIN = 0.7
+RODAS4_FIRST_STEP = 0.25
+
+
+def rodas4_controller(rtol, atol) -> diffrax.PIDController:
+    """Rodas4's step-size controller (`RODAS4_I_GAIN`), RMS norm; `rtol`, `atol` go in as arrays."""
+    return diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
+                                 pcoeff=0.0, icoeff=RODAS4_I_GAIN)
+
+
+def reaction_time_step(system: RopSystem, y) -> jax.Array:
+    """`RODAS4_FIRST_STEP / ρ`, with ρ the largest spectral radius (1/s) of the local reaction blocks
+    (`reaction_jacobian_blocks`) at `y`: the first step of an L-stable method, which treats diffusion implicitly,
+    is limited by the reaction's own time scale (fig2a: ρ = 0.024/s, a first step of 10.6 s). Traced; a reaction
+    without rates (ρ = 0) gives infinity, which the caller clips."""
+    B = reaction_jacobian_blocks(system, y)
+    tr, det = B[:, 0, 0] + B[:, 1, 1], B[:, 0, 0] * B[:, 1, 1] - B[:, 0, 1] * B[:, 1, 0]
+    disc = 0.25 * tr**2 - det  # eigenvalues tr/2 ± √disc: real for disc ≥ 0, a complex pair of modulus √det otherwise
+    rho = jnp.max(jnp.where(disc >= 0, 0.5 * jnp.abs(tr) + jnp.sqrt(jnp.maximum(disc, 0.0)),
+                            jnp.sqrt(jnp.maximum(det, 0.0))))
+    return jnp.where(rho > 0, RODAS4_FIRST_STEP / jnp.where(rho > 0, rho, 1.0), jnp.inf)
 _ROP = "the ROP system (D2·λ_max(−Δ) + reaction)"
 
 
@@ -132,7 +160,7 @@ def solve_rop(
 
     - `dt`: RK4 step; default 0.8× the stability limit `2.785/λ` with λ from `rop_lambda_max` at
       `y0`; a larger step raises `StabilityError`. For adaptive solvers (`etdrk4` included): the
-      initial step (default `2.785/λ`; `rodas4`: diffrax's initial-step heuristic).
+      initial step (default `2.785/λ`; `rodas4`: `reaction_time_step`, a quarter of the fastest local reaction time).
     - `rtol`, `atol`: adaptive step-size tolerances; `rtol=None`: `RODAS4_RTOL` (1e-3) for `rodas4`
       (`RODAS4_RTOL_UNPOLISHED`, 1e-4, with `polish=False`), else 1e-6 (`etdrk4`, `rodas4`: RMS norm; for
       `etdrk4` 1e-6 follows the RK4 trajectory into the same basin on every Fig 2 scene,
@@ -200,10 +228,10 @@ def solve_rop(
             elif solver == "etdrk4":
                 dt = RK4_STABILITY / lam
             # RMS error norm (diffrax's default): the error is weighed over the whole field, not at its worst
-            # compartment. Rodas4: an I controller (20 % fewer steps than the PID on fig2a)
-            gains = dict(pcoeff=0.3, icoeff=0.4) if solver == "etdrk4" else {}
-            ctrl = diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
-                                         **gains)
+            # compartment. Rodas4: an I controller (20 % fewer steps than the PID on fig2a; `rodas4_controller`)
+            ctrl = (rodas4_controller(rtol, atol) if solver == "rodas4" else
+                    diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
+                                          pcoeff=0.3, icoeff=0.4))
             advance = lambda y, tol, t_left: _integrate(term, slv, ctrl, system, y, dt, tol, t_left,  # noqa: E731
                                                         max_steps)
         polish_tol = check_real("polish_tol", polish_tol, 0.0, lo_open=True)
@@ -295,7 +323,9 @@ def _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps):
 @eqx.filter_jit
 def _diffeqsolve(term, slv, ctrl, event, y0, system, dt, t_max, max_steps):
     """`(y, t, residual, accepted steps)` of the end state, all in one program (the residual op by op cost 12 ms,
-    an eighth of a 286-compartment Rodas4 solve)."""
+    an eighth of a 286-compartment Rodas4 solve). Rodas4 without `dt` starts at `reaction_time_step`."""
+    if dt is None and isinstance(slv, Rodas4):
+        dt = jnp.minimum(reaction_time_step(system, y0), t_max)
     sol = diffrax.diffeqsolve(
         term, slv, t0=0.0, t1=t_max, dt0=dt, y0=y0, args=system, saveat=diffrax.SaveAt(t1=True),
         stepsize_controller=ctrl, event=event, max_steps=max_steps, throw=False,
@@ -446,8 +476,7 @@ def _rodas4_core(base: RopSystem, linear, params: RopParams, auxin, y0, dt, rtol
     """The pure, vmappable Rodas4 solve: one member `(params, auxin (N,), y0)` to `residual ≤ steady_tol`."""
     system = RopSystem(base.lap, auxin, base.boundary, params)
     term, slv = _stiff_solver(system, "rodas4", linear)
-    ctrl = diffrax.PIDController(rtol=rtol, atol=atol)
-    return _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps)
+    return _integrate(term, slv, rodas4_controller(rtol, atol), system, y0, dt, steady_tol, t_max, max_steps)
 
 
 @eqx.filter_jit
