@@ -200,25 +200,55 @@ def test_the_stability_check_on_the_band_lu_equals_superlu_and_dense():
     for factor in ("superlu", "banded"):
         assert abs(max_growth(system, y, method="arnoldi", factor=factor) - dense) <= 1e-8 * abs(dense), factor
     assert abs(sol.max_growth - dense) <= 1e-8 * abs(dense)
-    with pytest.raises(ValueError, match="factor"):
-        max_growth(system, y, method="arnoldi", factor="cholesky")
+    for method in ("dense", "arnoldi"):  # refused before anything runs, on either method
+        with pytest.raises(ParameterError, match="factor"):
+            max_growth(system, y, method=method, factor="cholesky")
+    # `solve_rop`'s check runs on the band LU on a small cell (one band factorisation per shift)
+    from rhjax.linalg.sparse import BandFactorization
+
+    calls, refactor = [], BandFactorization.refactor
+    try:
+        BandFactorization.refactor = lambda self, data: calls.append(self.n) or refactor(self, data)
+        solve_rop(mesh, 1.3, RopParams(), solver="rodas4", linear_solver="sparse")  # steps on PARDISO/SuperLU
+    finally:
+        BandFactorization.refactor = refactor
+    assert calls and set(calls) == {2 * mesh.n}
 
 
 def test_the_first_rodas4_step_is_a_quarter_of_the_fastest_local_reaction_time():
     """`reaction_time_step` = `RODAS4_FIRST_STEP / ρ`, ρ the largest modulus of an eigenvalue of the local 2×2
-    reaction Jacobians (numpy's `eigvals` here), and `solve_rop` without `dt` starts there: a first step twice as
-    long takes the same path only if it was accepted, so the number of steps shows the start is used."""
-    from rhjax.rop import RODAS4_FIRST_STEP, reaction_time_step
+    reaction Jacobians (numpy's `eigvals` here), and `solve_rop` without `dt` starts there: the same path as with
+    that step given, another path from diffrax's old start of 0.01 s (more steps); its derivative is zero, not NaN
+    (the square roots are outside any derivative)."""
+    import equinox as eqx
+    import jax
+
+    from rhjax.rop import RODAS4_FIRST_STEP, SteadyState, reaction_time_step, rodas4_controller
     from rhjax.rop.model import reaction_jacobian_blocks
+    from rhjax.rop.solve import _diffeqsolve, _stiff_solver
 
     mesh = cell_mesh(n_compartments=60)
     system = rop_system(mesh, 1.3, RopParams())
     y0 = initial_state(mesh, 1.3, RopParams())
     rho = np.abs(np.linalg.eigvals(np.asarray(reaction_jacobian_blocks(system, y0)))).max()
-    assert float(reaction_time_step(system, y0)) == pytest.approx(RODAS4_FIRST_STEP / rho, rel=1e-12)
+    first = float(reaction_time_step(system, y0))
+    assert first == pytest.approx(RODAS4_FIRST_STEP / rho, rel=1e-12)
     default = solve_rop(mesh, 1.3, RopParams(), solver="rodas4", y0=y0)
-    given = solve_rop(mesh, 1.3, RopParams(), solver="rodas4", y0=y0, dt=float(reaction_time_step(system, y0)))
-    assert default.n_steps == given.n_steps and float(jnp.max(jnp.abs(default.Ra - given.Ra))) == 0.0
+    given = solve_rop(mesh, 1.3, RopParams(), solver="rodas4", y0=y0, dt=first)
+    small = solve_rop(mesh, 1.3, RopParams(), solver="rodas4", y0=y0, dt=0.01)
+    assert default.n_steps == given.n_steps < small.n_steps
+    np.testing.assert_allclose(default.Ra, given.Ra, rtol=1e-12)
+    # through the in-program band LU the whole integration is differentiable: the first step adds no NaN
+    term, slv = _stiff_solver(system, "rodas4", rop_linear_solver(system.lap, "banded"))
+    event = diffrax.Event(SteadyState(jnp.asarray(1e-5)))
+
+    def total_ra(k2):
+        s = eqx.tree_at(lambda q: q.params.k2, system, k2)
+        y, *_ = _diffeqsolve(term, slv, rodas4_controller(1e-3, 1e-9), event, tuple(y0), s, None,
+                             jnp.asarray(50.0), 64)
+        return jnp.sum(y[0])
+
+    assert np.isfinite(float(jax.grad(total_ra)(jnp.asarray(0.015))))
 
 
 @pytest.mark.slow
@@ -234,4 +264,5 @@ def test_rodas4_defaults_land_on_the_tight_equilibrium_on_the_hard_cases(case):
     ref = solve_rop(mesh, 1.3, P, solver="rodas4", rtol=1e-6, dt=0.01)
     dist = float(jnp.linalg.norm(sol.Ra - ref.Ra) / jnp.linalg.norm(ref.Ra))
     assert sol.converged and sol.polished and sol.max_growth < 0 and dist <= 1e-10, (dist, sol.max_growth)
-    assert sol.n_steps < ref.n_steps
+    # the gain-1 controller from diffrax's first step took 14 / 70 / 62 / 80 steps (908e61d): no more now
+    assert sol.n_steps <= {"D2=0.01": 14, "D2=100": 70, "Table 1": 62, "many peaks": 80}[case]

@@ -283,7 +283,12 @@ def test_host_solves_in_a_loop_and_in_a_block_equal_dense(solver):
     def iterate(d, r):  # x_{k+1} = A⁻¹ (x_k + r) / 2, ten solves with one matrix on buffers that XLA reuses
         return jax.lax.fori_loop(0, 10, lambda _, x: 0.5 * solve(pattern, d, x + r, solver=solver), r)
 
+    iterate(data, b).block_until_ready()  # compiled and run once: its views are kept
+    on_cpu_custom_call = sparse._CUSTOM_CALL is not None and jax.default_backend() == "cpu"
+    sparse._VIEWS.clear()
     x, want = np.asarray(iterate(data, b)), b
+    if on_cpu_custom_call:  # ten solves in the loop, a handful of distinct buffers: views made once, not per solve
+        assert 0 < len(sparse._VIEWS) < 10
     for _ in range(10):
         want = 0.5 * np.linalg.solve(A, want + b)
     np.testing.assert_allclose(x, want, rtol=1e-10, atol=1e-12)
@@ -294,7 +299,7 @@ def test_host_solves_in_a_loop_and_in_a_block_equal_dense(solver):
                                    atol=1e-12)
     np.testing.assert_allclose(np.asarray(jax.jit(lambda d, r: solve(pattern, d, r, solver=solver))(2 * data, b)),
                                np.linalg.solve(2 * A, b), rtol=1e-10, atol=1e-12)
-    assert 0 < len(sparse._VIEWS) <= sparse._VIEWS_MAX
+    assert len(sparse._VIEWS) <= sparse._VIEWS_MAX
 
 
 @pytest.mark.parametrize("solver", ["superlu", "pardiso", "banded"])

@@ -357,8 +357,9 @@ class BandFactorization:
         from scipy.linalg.lapack import dgbtrs  # noqa: PLC0415
 
         b = np.asarray(b, float)
-        y, info = dgbtrs(self._lu, self.kl, self.ku, b[self.perm], self._piv, trans=1 if transpose else 0,
-                         overwrite_b=1)  # `b[perm]` is a copy already
+        # a reordered copy, Fortran-ordered for a block `(n, k)` too, which LAPACK then overwrites in place
+        bp = b[self.perm] if b.ndim == 1 else np.asfortranarray(b.T[:, self.perm].T)
+        y, info = dgbtrs(self._lu, self.kl, self.ku, bp, self._piv, trans=1 if transpose else 0, overwrite_b=1)
         x = np.empty_like(y)
         x[self.perm] = y
         return x
@@ -445,7 +446,7 @@ class _FactorPool:
     def checkout(self, pattern, solver, values):
         """`(slot, hit)`: the free slot holding `values` (hit) or one to factorise into (LRU or new)."""
         with self._lock:
-            pool = self._pool((pattern.digest, solver))  # the digest: a bytes hash, not the pattern's Python __hash__
+            pool = self._pool((pattern.digest, solver))  # by digest: bytes compare, no Python __hash__/__eq__ calls
             for i in range(len(pool) - 1, -1, -1):  # most recently used first: a step's later stages find it at once
                 sl = pool[i]
                 if not sl.busy and _same(sl.values, values):
@@ -542,7 +543,7 @@ def _solve_group(pattern, solver, transpose, mat, sym, rhs, near):
                     raise
                 return np.full_like(rhs, np.nan)
         # one call for every right-hand side (LAPACK, PARDISO and SuperLU all take a block `(n, k)`): a Python
-        # loop and `np.stack` cost ~3 µs more per call than the 0.015 ms band solve of a ROP stage
+        # loop and `np.stack` cost ~3 µs more per call than LAPACK's own 0.015 ms band solve of a fig2a ROP stage
         x = sl.factor.solve(rhs[0] if len(rhs) == 1 else rhs.T, transpose=transpose).T.reshape(rhs.shape)
         if not hit and not np.all(np.isfinite(x)):  # singular: NaN out, and these factors are not kept
             sl.values = None

@@ -26,6 +26,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse.linalg
 
+from ..errors import check_choice
 from ..mesh.cell import CellMesh
 from ..spec import check_params, param
 from .transport import Laplacian, laplacian
@@ -267,15 +268,14 @@ def max_growth(system: RopSystem, y, *, method: str = "dense", start=None, facto
 
     `factor` (`"arnoldi"`): how `σI − J` is factorised, `"superlu"` (scipy's sparse LU) or `"banded"` (LAPACK's band
     LU after a reverse Cuthill–McKee ordering, `rhjax.linalg.sparse.BandFactorization`: on Fig 2A's 286
-    compartments a factorisation of 0.09 against 1.2 ms and solves of 0.021 against 0.025 ms, the narrow band of a
-    small cell). `solve_rop` passes the choice its steps made (`rop_linear_solver`).
+    compartments, as called from here (2-vCPU EPYC), a factorisation of 0.09 against 1.2 ms and a solve with its
+    matrix product 0.021 against 0.025 ms, the narrow band of a small cell). `solve_rop` and `solve_rop_batch` pass
+    the band LU below `rhjax.rop.solve.SPARSE_FROM` compartments.
     """
+    check_choice("method", method, ("dense", "arnoldi"))
+    check_choice("factor", factor, ("superlu", "banded"))
     if method == "dense":
         return float(np.linalg.eigvals(np.asarray(rop_jacobian(system, y))).real.max())
-    if method != "arnoldi":
-        raise ValueError(f"max_growth: method must be 'dense' or 'arnoldi', got {method!r}")
-    if factor not in ("superlu", "banded"):
-        raise ValueError(f"max_growth: factor must be 'superlu' or 'banded', got {factor!r}")
     if system.lap.n <= 8:  # ARPACK needs k + 1 < ncv ≤ n; a 16 × 16 eigenvalue problem is free anyway
         return max_growth(system, y)
     # sparse throughout (the exact Jacobian values on their pattern, a sparse LU): ARPACK may need thousands

@@ -81,10 +81,10 @@ RODAS4_RTOL = 1e-3
 RODAS4_RTOL_UNPOLISHED = 1e-4
 # Rodas4's step-size control (benchmarks/README.md §1c, "Fewer rejected steps"): an I controller of gain 0.7
 # (diffrax's plain I controller has 1: on fig2a–d it rejected 14–26 of 60–97 step attempts in the pattern's fast
-# transient, at 0.7 8–16), and a first step of `RODAS4_FIRST_STEP` times the fastest local reaction time at the
-# start (`reaction_time_step`) instead of diffrax's heuristic, which reads the fast diffusion of the initial noise
+# transient), and a first step of `RODAS4_FIRST_STEP` times the fastest local reaction time at the start
+# (`reaction_time_step`) instead of diffrax's heuristic, which reads the fast diffusion of the initial noise
 # (≈ 45/s) as the time scale and starts at 0.01 s, five steps below what the L-stable method takes at once.
-# Together 49 / 75 / 76 / 75 attempts instead of 60 / 97 / 93 / 89 on fig2a–d, the same equilibria.
+# Together 49 / 75 / 76 / 75 attempts (8–16 rejected) instead of 60 / 97 / 93 / 89 on fig2a–d, the same equilibria.
 RODAS4_I_GAIN = 0.7
 RODAS4_FIRST_STEP = 0.25
 
@@ -106,6 +106,14 @@ def reaction_time_step(system: RopSystem, y) -> jax.Array:
     rho = jnp.max(jnp.where(disc >= 0, 0.5 * jnp.abs(tr) + jnp.sqrt(jnp.maximum(disc, 0.0)),
                             jnp.sqrt(jnp.maximum(det, 0.0))))
     return jnp.where(rho > 0, RODAS4_FIRST_STEP / jnp.where(rho > 0, rho, 1.0), jnp.inf)
+
+
+def _stability_factor(lap: Laplacian) -> str:
+    """How `max_growth(method="arnoldi")` factorises for this mesh: the band LU where the steps' host solver is
+    (below `SPARSE_FROM` compartments, a narrow band), SuperLU above."""
+    return "banded" if lap.n < SPARSE_FROM else "superlu"
+
+
 _ROP = "the ROP system (D2·λ_max(−Δ) + reaction)"
 
 
@@ -228,7 +236,8 @@ def solve_rop(
             elif solver == "etdrk4":
                 dt = RK4_STABILITY / lam
             # RMS error norm (diffrax's default): the error is weighed over the whole field, not at its worst
-            # compartment. Rodas4: an I controller (20 % fewer steps than the PID on fig2a; `rodas4_controller`)
+            # compartment. Rodas4: an I controller (`rodas4_controller`; with diffrax's first step it took 20 % fewer
+            # steps than the PID on fig2a)
             ctrl = (rodas4_controller(rtol, atol) if solver == "rodas4" else
                     diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
                                           pcoeff=0.3, icoeff=0.4))
@@ -245,8 +254,7 @@ def solve_rop(
                 # Rodas4's whole path is ~0.1 s: a dense eigenvalue problem (0.4 s at N = 286) would dominate it
                 growth = (max_growth(system, y_new, method="arnoldi",  # started along the polish's correction
                                      start=jnp.concatenate([y_new[0] - y[0], y_new[1] - y[1]]),
-                                     factor="banded" if isinstance(linear, SparseLU) and linear.solver == "banded"
-                                     else "superlu")
+                                     factor=_stability_factor(system.lap))
                           if solver == "rodas4" else max_growth(system, y_new))
                 polished = growth < 0
             if polished:
@@ -324,8 +332,8 @@ def _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps):
 def _diffeqsolve(term, slv, ctrl, event, y0, system, dt, t_max, max_steps):
     """`(y, t, residual, accepted steps)` of the end state, all in one program (the residual op by op cost 12 ms,
     an eighth of a 286-compartment Rodas4 solve). Rodas4 without `dt` starts at `reaction_time_step`."""
-    if dt is None and isinstance(slv, Rodas4):
-        dt = jnp.minimum(reaction_time_step(system, y0), t_max)
+    if dt is None and isinstance(slv, Rodas4):  # not differentiated (its square roots have no derivative at 0)
+        dt = jax.lax.stop_gradient(jnp.minimum(reaction_time_step(system, y0), t_max))
     sol = diffrax.diffeqsolve(
         term, slv, t0=0.0, t1=t_max, dt0=dt, y0=y0, args=system, saveat=diffrax.SaveAt(t1=True),
         stepsize_controller=ctrl, event=event, max_steps=max_steps, throw=False,
@@ -651,5 +659,6 @@ def solve_rop_batch(
     if stability:
         growth = jnp.asarray([max_growth(RopSystem(base.lap, A[k], base.boundary,
                                                    jax.tree_util.tree_map(lambda v: v[k], P)),
-                                         (y[0][k], y[1][k]), method="arnoldi") for k in range(b)])
+                                         (y[0][k], y[1][k]), method="arnoldi", factor=_stability_factor(base.lap))
+                              for k in range(b)])
     return RopBatch(y[0], y[1], t, res, steps, res <= steady_tol, growth)
