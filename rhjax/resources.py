@@ -5,7 +5,7 @@ the machine before anything is built.
 the dense operators of `N` compartments — the auxin matrix, the densified Laplacian and its LU (`3 N²` float64)
 — and the dense `2N × 2N` Jacobian of the stability check with `numpy.linalg.eigvals`' copy and workspace
 (`3 (2N)²`). ROP with Rodas4 (the scenes' default) builds no `2N × 2N` matrix: its steps factorise on the
-Jacobian's pattern (a band LU below `rhjax.rop.solve.SPARSE_FROM` compartments — LAPACK's on the host,
+Jacobian's pattern (a band LU while the band is narrow, `rhjax.rop.solve.BAND_FLOPS_MAX` — LAPACK's on the host,
 `(3β + 1)·2N` values, or `BandedLU` in the program, `⌈2N/β⌉` blocks of `β × β`, `3·2N·β` values; the host
 sparse LU from there on, whose fill is below that band: SuperLU 0.90 M entries at
 N = 4000 against 2.7 M) and its stability check is Arnoldi on a sparse LU. `rop_rodas4_storage` counts

@@ -103,3 +103,13 @@ def test_rk4_batch_last_equals_single_rk4_runs_and_compiles_once():
         solve_rop_batch(mesh, 1.2, RopParams(k2=k2), solver="rk4", dt=10.0)
     with pytest.raises(ParameterError, match="empty"):
         solve_rop_batch(mesh, 1.2, RopParams(k2=np.zeros(0)), solver="rk4")
+
+
+def test_the_batch_stability_check_after_rk4_and_after_rodas4():
+    """`stability=True` after the RK4 batch (no linear solver: SuperLU) and after the Rodas4 batch (its in-program
+    band LU: the band LU): every member stable, the same rate from both paths (the same equilibria)."""
+    mesh = cell_mesh(n_compartments=40, aspect=2.0)
+    P = RopParams(k2=np.array([0.015, 0.0152]))
+    rates = [np.asarray(solve_rop_batch(mesh, 1.2, P, solver=s, stability=True, seeds=[0, 1], t_max=2e4).max_growth)
+             for s in ("rk4", "rodas4")]
+    assert np.all(rates[0] < 0) and np.allclose(rates[0], rates[1], rtol=1e-4)

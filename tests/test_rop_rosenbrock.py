@@ -73,8 +73,9 @@ def test_banded_lu_solves_like_dense(small):
 
 
 def test_auto_linear_solver_is_the_host_band_lu_for_a_single_solve_and_in_program_for_a_batch(small, monkeypatch):
-    """`rop_linear_solver("auto")` below `SPARSE_FROM`: LAPACK's band LU on the host for one solve on a CPU
-    (benchmarks/README.md §1c), the in-program `BandedLU` for a vmapped batch; PARDISO/SuperLU from there on."""
+    """`rop_linear_solver("auto")` while the band is narrow (`band_flops` ≤ `BAND_FLOPS_MAX`): LAPACK's band LU on
+    the host for one solve on a CPU (benchmarks/README.md §1c), the in-program `BandedLU` for a vmapped batch;
+    PARDISO/SuperLU beyond. `band_flops` is the band LU's `n·kl·(kl + ku)` of `BandFactorization`'s ordering."""
     import jax
 
     from rhjax.rop import BandedLU
@@ -82,11 +83,15 @@ def test_auto_linear_solver_is_the_host_band_lu_for_a_single_solve_and_in_progra
 
     mesh, _ = small
     lap = rop_system(mesh, 1.2, RopParams()).lap
-    assert mesh.n < rop_solve.SPARSE_FROM and jax.default_backend() == "cpu"
+    from rhjax.linalg.sparse import BandFactorization
+
+    band = BandFactorization(rop_linear_solver(lap, "host-banded").pattern)
+    assert rop_solve.band_flops(lap) == band.n * band.kl * (band.kl + band.ku)
+    assert rop_solve.band_flops(lap) <= rop_solve.BAND_FLOPS_MAX and jax.default_backend() == "cpu"
     single = rop_linear_solver(lap)
     assert isinstance(single, SparseLU) and single.solver == "banded"
     assert isinstance(rop_linear_solver(lap, batch=True), BandedLU)
-    monkeypatch.setattr(rop_solve, "SPARSE_FROM", mesh.n)  # this mesh counted as large
+    monkeypatch.setattr(rop_solve, "BAND_FLOPS_MAX", 0.5 * rop_solve.band_flops(lap))  # this band counted as wide
     for batch in (False, True):
         large = rop_linear_solver(lap, batch=batch)
         assert isinstance(large, SparseLU) and large.solver in ("pardiso", "superlu")
@@ -203,16 +208,22 @@ def test_the_stability_check_on_the_band_lu_equals_superlu_and_dense():
     for method in ("dense", "arnoldi"):  # refused before anything runs, on either method
         with pytest.raises(ParameterError, match="factor"):
             max_growth(system, y, method=method, factor="cholesky")
-    # `solve_rop`'s check runs on the band LU on a small cell (one band factorisation per shift)
+    # after band-LU steps `solve_rop`'s check runs on the band LU too (one band factorisation per shift; the steps
+    # here factorise in the program, so every host band factorisation counted is the check's), after PARDISO or
+    # SuperLU steps on SuperLU
     from rhjax.linalg.sparse import BandFactorization
 
     calls, refactor = [], BandFactorization.refactor
     try:
         BandFactorization.refactor = lambda self, data: calls.append(self.n) or refactor(self, data)
-        solve_rop(mesh, 1.3, RopParams(), solver="rodas4", linear_solver="sparse")  # steps on PARDISO/SuperLU
+        banded = solve_rop(mesh, 1.3, RopParams(), solver="rodas4", linear_solver="banded")
+        assert calls and set(calls) == {2 * mesh.n} and banded.polished
+        calls.clear()
+        sparse_steps = solve_rop(mesh, 1.3, RopParams(), solver="rodas4", linear_solver="sparse")
+        assert not calls and sparse_steps.polished
     finally:
         BandFactorization.refactor = refactor
-    assert calls and set(calls) == {2 * mesh.n}
+    assert abs(banded.max_growth - sparse_steps.max_growth) <= 1e-8 * abs(dense)
 
 
 def test_the_first_rodas4_step_is_a_quarter_of_the_fastest_local_reaction_time():

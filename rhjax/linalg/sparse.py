@@ -320,8 +320,8 @@ class BandFactorization:
     cell: half-bandwidth 23 of 572 unknowns at 286 compartments, 54 of 2,000 at 1,000), a band LU has no
     symbolic phase and no indirection: measured on those two matrices (2-vCPU EPYC, one thread) it factorises in
     0.19 / 2.4 ms and solves in 0.027 / 0.16 ms, against PARDISO's 2.3 / 9.2 ms and 0.39 / 0.46 ms and SuperLU's
-    2.5 / 8.0 ms and 0.05 / 0.19 ms. Its cost grows as `n β²` (β ∝ √n on a 2-D mesh), so a large mesh is
-    PARDISO's (`rhjax.rop.solve.SPARSE_FROM`). The layout (ordering, bandwidths, where each CSR value goes in
+    2.5 / 8.0 ms and 0.05 / 0.19 ms. Its cost grows as `n β²` (β ∝ √n on a 2-D mesh), so a wide band is
+    PARDISO's (`rhjax.rop.solve.BAND_FLOPS_MAX`). The layout (ordering, bandwidths, where each CSR value goes in
     LAPACK's packed array) is made once per pattern, when the handle is made.
     """
 

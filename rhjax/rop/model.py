@@ -270,7 +270,7 @@ def max_growth(system: RopSystem, y, *, method: str = "dense", start=None, facto
     LU after a reverse Cuthill–McKee ordering, `rhjax.linalg.sparse.BandFactorization`: on Fig 2A's 286
     compartments, as called from here (2-vCPU EPYC), a factorisation of 0.09 against 1.2 ms and a solve with its
     matrix product 0.021 against 0.025 ms, the narrow band of a small cell). `solve_rop` and `solve_rop_batch` pass
-    the band LU below `rhjax.rop.solve.SPARSE_FROM` compartments.
+    the band LU while the band is narrow (`rhjax.rop.solve.BAND_FLOPS_MAX`).
     """
     check_choice("method", method, ("dense", "arnoldi"))
     check_choice("factor", factor, ("superlu", "banded"))

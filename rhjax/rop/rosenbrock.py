@@ -166,9 +166,9 @@ class SparseLU(eqx.Module):
     only assembles the CSR values of `shift·I − J` inside the program; the host factorises them at the first
     `solve` and keeps the factors (`linalg.sparse.POOL`, keyed by the values), so the six stages of a
     Rodas4 step share one factorisation. A nested-dissection ordering has fill `O(n log n)` on a 2-D mesh,
-    against `O(n^1.5)` for the band of `BandedLU`, and no sequential scan of `⌈n/β⌉` block steps: PARDISO from
-    about 1,000 compartments (`rhjax.rop.solve.SPARSE_FROM`, benchmarks/README.md §1c); below that LAPACK's
-    band LU, which does the band's `n β²` flops in one Fortran call (at N = 286 a factorisation of 0.17 ms and
+    against `O(n^1.5)` for the band of `BandedLU`, and no sequential scan of `⌈n/β⌉` block steps: PARDISO once
+    the band is wide (`rhjax.rop.solve.BAND_FLOPS_MAX`: about 1,100 compartments on a fig2a-like cell,
+    benchmarks/README.md §1c); below that LAPACK's band LU, which does the band's `n β²` flops in one Fortran call (at N = 286 a factorisation of 0.17 ms and
     a solve of 0.03 ms against the in-program `BandedLU`'s ≈ 0.4 and 0.1 ms). Not differentiable (a host
     solve); vmappable (the host factorises the batch's distinct matrices in parallel threads).
 
@@ -186,7 +186,7 @@ class SparseLU(eqx.Module):
     def from_pattern(cls, rows, cols, n: int, solver: str = "auto") -> "SparseLU":
         """From the (row, column) positions of every possibly nonzero entry of the `(n, n)` matrix (the order of
         the values `factor_shifted` takes; repeated entries add)."""
-        from ..linalg import sparse as _sparse  # noqa: PLC0415  (a ROP solve below SPARSE_FROM never loads it)
+        from ..linalg import sparse as _sparse  # noqa: PLC0415  (loaded when a host LU is asked for)
 
         rows, cols, k = np.asarray(rows), np.asarray(cols), np.arange(n)
         pattern = _sparse.build_pattern(np.concatenate([rows, k]), np.concatenate([cols, k]), n)

@@ -42,7 +42,7 @@ from .transport import Laplacian
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
 
 __all__ = ["LINEAR_SOLVERS", "RODAS4_FIRST_STEP", "RODAS4_I_GAIN", "RODAS4_RTOL", "RODAS4_RTOL_UNPOLISHED", "SOLVERS",
-           "SPARSE_FROM", "RopBatch", "reaction_time_step", "rodas4_controller",
+           "BAND_FLOPS_MAX", "RopBatch", "band_flops", "reaction_time_step", "rodas4_controller",
            "RopSolution", "SteadyState", "newton_polish", "rop_linear_solver", "rop_steady_state_newton", "solve_rop", "solve_rop_batch"]
 
 
@@ -108,10 +108,12 @@ def reaction_time_step(system: RopSystem, y) -> jax.Array:
     return jnp.where(rho > 0, RODAS4_FIRST_STEP / jnp.where(rho > 0, rho, 1.0), jnp.inf)
 
 
-def _stability_factor(lap: Laplacian) -> str:
-    """How `max_growth(method="arnoldi")` factorises for this mesh: the band LU where the steps' host solver is
-    (below `SPARSE_FROM` compartments, a narrow band), SuperLU above."""
-    return "banded" if lap.n < SPARSE_FROM else "superlu"
+def _stability_factor(linear) -> str:
+    """How `max_growth(method="arnoldi")` factorises after steps that factorised with `linear`
+    (`rop_linear_solver`): on the band LU where they did (a narrow band, on the host or in the program), SuperLU
+    otherwise."""
+    band = isinstance(linear, BandedLU) or (isinstance(linear, SparseLU) and linear.solver == "banded")
+    return "banded" if band else "superlu"
 
 
 _ROP = "the ROP system (D2·λ_max(−Δ) + reaction)"
@@ -184,8 +186,8 @@ def solve_rop(
     - `boundary`: `(N,)` weight of the outline loss `p` per compartment (`rop_system`; default
       `mesh.boundary`; `rhjax.mesh.cell.outline_sides` gives each side of the rectangle).
     - `linear_solver`: how `rodas4` factorises its steps and its polish (`rop_linear_solver`): `"auto"`
-      (default: LAPACK's band LU on the host below `SPARSE_FROM` compartments, the host sparse direct solver
-      from there on), `"host-banded"`, `"banded"` (in the program), `"sparse"` or `"dense"`.
+      (default: LAPACK's band LU on the host while its band is narrow, `BAND_FLOPS_MAX`, the host sparse direct
+      solver beyond), `"host-banded"`, `"banded"` (in the program), `"sparse"` or `"dense"`.
 
     **Returns:** a `RopSolution`. A state that turned non-finite raises `StabilityError`.
     """
@@ -254,7 +256,7 @@ def solve_rop(
                 # Rodas4's whole path is ~0.1 s: a dense eigenvalue problem (0.4 s at N = 286) would dominate it
                 growth = (max_growth(system, y_new, method="arnoldi",  # started along the polish's correction
                                      start=jnp.concatenate([y_new[0] - y[0], y_new[1] - y[1]]),
-                                     factor=_stability_factor(system.lap))
+                                     factor=_stability_factor(linear))
                           if solver == "rodas4" else max_growth(system, y_new))
                 polished = growth < 0
             if polished:
@@ -354,10 +356,34 @@ def _stiff_solver(system: RopSystem, solver: str, linear=DenseLU()):
 
 
 LINEAR_SOLVERS = ("auto", "host-banded", "banded", "sparse", "dense")
-# From here on the host sparse direct solver (PARDISO) is as fast as LAPACK's band LU on fig2a-like cells and
-# pulls ahead as the band widens (n β² flops with β ∝ √N); below it the band LU on the host is the fastest
-# single solve (benchmarks/README.md §1c, "LAPACK's band LU on the host").
-SPARSE_FROM = 1000
+# LAPACK's band LU factorises in `n·kl·(kl + ku)` flops after the RCM ordering (`band_flops`; β ∝ √N on a cell, so
+# ∝ N²), the host sparse direct solver (PARDISO's nested dissection) in less as the band widens. Warm Rodas4 solves
+# of fig2a-like cells, the two interleaved twice (2026-12-24, benchmarks/README.md §1c): the band LU 1.18× faster at
+# 1,000 compartments (1.17e7 flops), PARDISO 1.17× faster at 1,250 (1.92e7), equal at 1,500 (2.54e7), PARDISO 1.26×
+# at 2,000 (4.26e7). The rule reads the band, not the compartment count: a long thin cell keeps a narrow band.
+BAND_FLOPS_MAX = 1.5e7
+
+
+def band_flops(lap: Laplacian) -> float:
+    """`n·kl·(kl + ku)`: the flops of one band LU of the ROP Jacobian's pattern (`n = 2N` unknowns) after a
+    reverse Cuthill–McKee ordering (host, from the mesh's walls; `rop_linear_solver` compares it with
+    `BAND_FLOPS_MAX`)."""
+    import scipy.sparse  # noqa: PLC0415
+    from scipy.sparse.csgraph import reverse_cuthill_mckee  # noqa: PLC0415
+
+    rows, cols = rop_jacobian_pattern(lap)
+    n = 2 * lap.n
+    graph = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n)).tocsr()
+    perm = reverse_cuthill_mckee((graph + graph.T).tocsr(), symmetric_mode=True)
+    rank = np.empty(n, np.int64)
+    rank[perm] = np.arange(n)
+    lower = int(np.max(rank[rows] - rank[cols], initial=0))
+    upper = int(np.max(rank[cols] - rank[rows], initial=0))
+    return float(n) * lower * (lower + upper)
+
+
+def _narrow_band(lap: Laplacian) -> bool:
+    return band_flops(lap) <= BAND_FLOPS_MAX
 
 
 def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0, *, batch: bool = False):
@@ -368,13 +394,14 @@ def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0, *,
     later stages. `"banded"`: `BandedLU`, block-tridiagonal elimination on the same ordering *inside* the
     program (differentiable, vmappable without host round trips, any device). `"sparse"`: `SparseLU`, the host
     sparse direct solver (`rhjax.linalg.sparse`: PARDISO where installed, else SuperLU). `"dense"`: `DenseLU`.
-    `"auto"`: `"sparse"` from `SPARSE_FROM` compartments; below it `"host-banded"` for a single solve on a CPU,
-    and `"banded"` for a batch (`batch=True`: a vmapped chunk factorises its members in one program, where the
-    host path would factorise them one call at a time) or on another device (where a host solve is a
-    `pure_callback` round trip)."""
+    `"auto"`: `"sparse"` when a band LU would cost more than `BAND_FLOPS_MAX` flops (`band_flops`: from about
+    1,100 compartments on a fig2a-like cell); otherwise `"host-banded"` for a single solve on a CPU, and
+    `"banded"` for a batch (`batch=True`: a vmapped chunk factorises its members in one program, where the host
+    path would factorise them one call at a time) or on another device (where a host solve is a `pure_callback`
+    round trip)."""
     check_choice("linear_solver", kind, LINEAR_SOLVERS)
     if kind == "auto":
-        if lap.n >= SPARSE_FROM:
+        if not _narrow_band(lap):
             kind = "sparse"
         else:
             kind = "banded" if batch or jax.default_backend() != "cpu" else "host-banded"
@@ -613,6 +640,7 @@ def solve_rop_batch(
     base = rop_system(mesh, jnp.ones(n), RopParams())
     num = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  (arrays: new values compile nothing)
     threads = check_int("threads", threads, 1) if threads is not None else _cores()
+    linear = None  # RK4: no linear solver (the stability check then factorises with SuperLU)
     if solver == "rk4":
         lam = rop_lambda_max(_batch_last(base, P, A), (y0[0].T, y0[1].T))
         dt = check_rk4_step(dt, lam, _ROP)
@@ -659,6 +687,6 @@ def solve_rop_batch(
     if stability:
         growth = jnp.asarray([max_growth(RopSystem(base.lap, A[k], base.boundary,
                                                    jax.tree_util.tree_map(lambda v: v[k], P)),
-                                         (y[0][k], y[1][k]), method="arnoldi", factor=_stability_factor(base.lap))
+                                         (y[0][k], y[1][k]), method="arnoldi", factor=_stability_factor(linear))
                               for k in range(b)])
     return RopBatch(y[0], y[1], t, res, steps, res <= steady_tol, growth)
