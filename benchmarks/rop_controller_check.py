@@ -28,7 +28,7 @@ def cases(quick: bool):
     out = {"fig2a": (cell, auxin_equilibrium(cell, AuxinParams()), RopParams())}
     if quick:
         return out
-    out.update({"fig2b": (cell, 1.1, RopParams()), "fig2c": (cell, 1.2, RopParams()), "fig2d": (cell, 1.3, RopParams())})
+    out.update({name: (cell, level, RopParams()) for name, level in (("fig2b", 1.1), ("fig2c", 1.2), ("fig2d", 1.3))})
     long_cell, small = cell_mesh(n_compartments=286, aspect=8.0), cell_mesh(n_compartments=120, aspect=4.0)
     out.update({"many peaks (aspect 8, auxin 1.3)": (long_cell, 1.3, RopParams()),
                 "D2 = 0.01 (120, aspect 4)": (small, 1.3, RopParams(D2=0.01)),

@@ -38,6 +38,7 @@ from .rosenbrock import BandedLU as BandedLU
 from .rosenbrock import DenseLU as DenseLU
 from .rosenbrock import Rodas4 as Rodas4
 from .rosenbrock import SparseLU as SparseLU
+from .solve import BAND_FLOPS_MAX as BAND_FLOPS_MAX
 from .solve import RODAS4_FIRST_STEP as RODAS4_FIRST_STEP
 from .solve import RODAS4_I_GAIN as RODAS4_I_GAIN
 from .solve import RODAS4_RTOL as RODAS4_RTOL
@@ -46,6 +47,7 @@ from .solve import SOLVERS as SOLVERS
 from .solve import RopBatch as RopBatch
 from .solve import RopSolution as RopSolution
 from .solve import SteadyState as SteadyState
+from .solve import band_flops as band_flops
 from .solve import newton_polish as newton_polish
 from .solve import reaction_time_step as reaction_time_step
 from .solve import rodas4_controller as rodas4_controller

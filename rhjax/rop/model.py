@@ -300,7 +300,8 @@ def max_growth(system: RopSystem, y, *, method: str = "dense", start=None, facto
     for _ in range(4):
         shifted = -J_data
         shifted[diagonal] += sigma
-        lu = band.refactor(shifted) if band is not None else scipy.sparse.linalg.splu(to_scipy(shifted, pattern).tocsc())
+        lu = (band.refactor(shifted) if band is not None
+              else scipy.sparse.linalg.splu(to_scipy(shifted, pattern).tocsc()))
         op = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v, lu=lu, s=sigma: lu.solve(s * v + J @ v),
                                                 dtype=float)
         # k = 2: the largest |μ| (an unstable mode, or a complex pair of them, is always among the top two) is

@@ -41,9 +41,10 @@ from .rosenbrock import BandedLU, DenseLU, Rodas4, SparseLU
 from .transport import Laplacian
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
 
-__all__ = ["LINEAR_SOLVERS", "RODAS4_FIRST_STEP", "RODAS4_I_GAIN", "RODAS4_RTOL", "RODAS4_RTOL_UNPOLISHED", "SOLVERS",
-           "BAND_FLOPS_MAX", "RopBatch", "band_flops", "reaction_time_step", "rodas4_controller",
-           "RopSolution", "SteadyState", "newton_polish", "rop_linear_solver", "rop_steady_state_newton", "solve_rop", "solve_rop_batch"]
+__all__ = ["BAND_FLOPS_MAX", "LINEAR_SOLVERS", "RODAS4_FIRST_STEP", "RODAS4_I_GAIN", "RODAS4_RTOL",
+           "RODAS4_RTOL_UNPOLISHED", "SOLVERS", "RopBatch", "RopSolution", "SteadyState", "band_flops", "newton_polish",
+           "reaction_time_step", "rodas4_controller", "rop_linear_solver", "rop_steady_state_newton", "solve_rop",
+           "solve_rop_batch"]
 
 
 class RopSolution(eqx.Module):
@@ -102,7 +103,7 @@ def reaction_time_step(system: RopSystem, y) -> jax.Array:
     without rates (ρ = 0) gives infinity, which the caller clips."""
     B = reaction_jacobian_blocks(system, y)
     tr, det = B[:, 0, 0] + B[:, 1, 1], B[:, 0, 0] * B[:, 1, 1] - B[:, 0, 1] * B[:, 1, 0]
-    disc = 0.25 * tr**2 - det  # eigenvalues tr/2 ± √disc: real for disc ≥ 0, a complex pair of modulus √det otherwise
+    disc = 0.25 * tr**2 - det  # eigenvalues tr/2 ± √disc: real if disc ≥ 0, else a complex pair of modulus √det
     rho = jnp.max(jnp.where(disc >= 0, 0.5 * jnp.abs(tr) + jnp.sqrt(jnp.maximum(disc, 0.0)),
                             jnp.sqrt(jnp.maximum(det, 0.0))))
     return jnp.where(rho > 0, RODAS4_FIRST_STEP / jnp.where(rho > 0, rho, 1.0), jnp.inf)
@@ -356,11 +357,12 @@ def _stiff_solver(system: RopSystem, solver: str, linear=DenseLU()):
 
 
 LINEAR_SOLVERS = ("auto", "host-banded", "banded", "sparse", "dense")
-# LAPACK's band LU factorises in `n·kl·(kl + ku)` flops after the RCM ordering (`band_flops`; β ∝ √N on a cell, so
-# ∝ N²), the host sparse direct solver (PARDISO's nested dissection) in less as the band widens. Warm Rodas4 solves
-# of fig2a-like cells, the two interleaved twice (2026-12-24, benchmarks/README.md §1c): the band LU 1.18× faster at
-# 1,000 compartments (1.17e7 flops), PARDISO 1.17× faster at 1,250 (1.92e7), equal at 1,500 (2.54e7), PARDISO 1.26×
-# at 2,000 (4.26e7). The rule reads the band, not the compartment count: a long thin cell keeps a narrow band.
+# LAPACK's band LU factorises in `n·kl·(kl + ku)` flops after the RCM ordering (`band_flops`; β ∝ √N on a
+# cell, so ∝ N²), the host sparse direct solver (PARDISO's nested dissection) in less as the band widens. Warm
+# Rodas4 solves of fig2a-like cells, the two interleaved twice (2026-12-24, benchmarks/README.md §1c): the band LU
+# 1.18× faster at 1,000 compartments (1.17e7 flops), PARDISO 1.17× faster at 1,250 (1.92e7), equal at 1,500
+# (2.54e7), PARDISO 1.26× at 2,000 (4.26e7). The rule reads the band, not the compartment count: a long thin cell
+# keeps a narrow band.
 BAND_FLOPS_MAX = 1.5e7
 
 
