@@ -87,3 +87,12 @@ def test_first_result_quick(tmp_path):
     assert rows["dense", "warm"]["solver_ran"] == "dense" and rows["auto", "warm"]["solver_ran"] in ("pardiso", "superlu")
     r = d["ratios"]["h=4"]
     assert r["alignment_difference"] < 1e-12 and r["gradient_relative_difference"] < 1e-8
+
+
+def test_rop_controller_check_quick(tmp_path):
+    """fig2a with Rodas4's default step control lands on the tight reference (rtol 1e-6 from a 0.01 s start)."""
+    d = _run("rop_controller_check.py", tmp_path, 300)
+    (row,) = d["rows"]
+    assert row["case"] == "fig2a" and row["converged"] and row["polished"] and row["max_growth"] < 0
+    assert _num(row["distance"]) and row["distance"] <= 1e-10 and d["max_distance"] == row["distance"]
+    assert 0 < row["steps"] < row["reference_steps"] and row["factorizations"] >= row["steps"]
