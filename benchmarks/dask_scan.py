@@ -60,12 +60,14 @@ def main():
     def extra(ap):
         ap.add_argument("--h", type=float, default=None, help="mesh size (default 2.5; --quick: 4)")
         ap.add_argument("--more", type=int, default=None, help="points of the large grid beyond the small one")
+        ap.add_argument("--batch", type=int, default=None, help="points per batch (default 8; --quick: 4)")
 
     args = parse_args(__doc__.splitlines()[0], extra)
     name = "dask_scan" if args.h is None else f"dask_scan_h{args.h:g}"
+    name += "" if args.batch is None else f"_batch{args.batch}"
     R = Results(name, quick=args.quick, out=args.out)
     h, n_more, batch, workers = (4.0, 32, 4, 2) if args.quick else (2.5, 96, 8, 2)
-    h, n_more = args.h or h, args.more or n_more
+    h, n_more, batch = args.h or h, args.more or n_more, args.batch or batch
     model = wall_model(h=h)
     small = {"E_ratio": np.linspace(0.55, 0.95, workers * batch), "P_ratio": np.array([1.5])}
     large = {"E_ratio": np.linspace(0.5, 1.0, (workers * batch + n_more) // 4), "P_ratio": np.linspace(1.0, 2.5, 4)}

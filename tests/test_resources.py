@@ -46,9 +46,9 @@ def no_solve(monkeypatch):
     (["run", "fig2a", "--set", "n_compartments=20000", "--set", "auxin_method=time"],
      r"rhjax run fig2a needs about 20.9 GB of memory \(20000 compartments, Rodas4, dense auxin \(time\)\), more "
      r"than the 16 GB available: use a coarser mesh or fewer compartments"),
-    (["scan", "--e-ratio", "0.5:1:100", "--p-ratio", "1:3:100", "--h", "0.5", "--batch-size", "64"],
-     r"rhjax scan of 10000 points needs about 114 GB of memory \(22,884 free wall dofs, .*, 64 at once\).*use a smaller "
-     r"--batch-size or a coarser --h"),
+    # a scan holds one point at a time (its batch is a continuation): the finest mesh is what cannot fit
+    (["scan", "--e-ratio", "0.5:1:100", "--p-ratio", "1:3:100", "--h", "0.15", "--batch-size", "64"],
+     r"rhjax scan of 10000 points needs about 16.7 GB of memory \(205,733 free wall dofs, .*\).*use a coarser --h"),
 ])
 def test_what_cannot_fit_in_memory_is_refused_with_the_estimate(args, message, memory_16gb, no_solve, tmp_path,
                                                                 capsys):
