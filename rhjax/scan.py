@@ -202,6 +202,11 @@ def run_scan(
     # A batch is allocated (and computed) whole: never much larger than the grid. Capped at the power of two
     # above the grid size, so small grids of different sizes still share one compiled batch size.
     batch_size = max(1, min(int(batch_size), 1 << (n - 1).bit_length()))
+    if client is not None:  # a small grid is split over the worker threads: batches of about n / threads points,
+        # rounded up to a power of two (nearby grid sizes share a compiled batch; a padded point of a continuation
+        # repeats its neighbour and costs one residual)
+        threads = max(1, sum(client.nthreads().values()))
+        batch_size = min(batch_size, 1 << (-(-n // threads) - 1).bit_length())
     batch_size = -(-batch_size // n_dev) * n_dev
     points = grid_points(axes)
     signature = _signature(name, axes, attrs)

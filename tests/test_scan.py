@@ -332,3 +332,35 @@ def test_run_scan_hands_out_points_in_grid_order(tmp_path):
     expected = list(zip(X.ravel()[grid_order((3, 4))].tolist(), Y.ravel()[grid_order((3, 4))].tolist()))
     assert seen == expected
     np.testing.assert_array_equal(out["f"], X * 10 + Y)
+
+
+def test_a_cluster_scan_gives_every_worker_thread_a_batch(tmp_path, monkeypatch):
+    """With a client, a small grid is split over the worker threads (batches of about n / threads points, rounded
+    up to a power of two): 24 points on 2 threads with `batch_size=32` run as two batches of 16 (the second padded),
+    on 8 threads as 6 batches of 4, where one process would run one batch. The numbers are the local scan's."""
+    from rhjax import distributed as rd
+
+    seen = []
+
+    def fake_dask_batches(client, make_batch_fn, batches, retries=3):  # runs here, records each batch's size
+        fn = make_batch_fn()
+        for idx, batch in batches:
+            seen.append(len(next(iter(batch.values()))))
+            yield idx, jax.device_get(fn(batch))
+
+    class FakeClient:
+        def __init__(self, threads):
+            self._threads = threads
+
+        def nthreads(self):
+            return {f"tcp://worker-{k}": 1 for k in range(self._threads)}
+
+    monkeypatch.setattr(rd, "dask_batches", fake_dask_batches)
+    axes = {"x": np.linspace(0, 1, 6), "y": [1.0, 2.0, 3.0, 4.0]}
+    local = run_scan("toy", _toy, axes, tmp_path / "local.h5", batch_size=32, progress=False)
+    for threads, sizes in ((2, [16, 16]), (8, [4] * 6)):
+        seen.clear()
+        out = run_scan("toy", _toy, axes, tmp_path / f"c{threads}.h5", batch_size=32, progress=False,
+                       client=FakeClient(threads))
+        assert seen == sizes
+        np.testing.assert_array_equal(out["f"], local["f"])
