@@ -21,12 +21,6 @@ import numpy as np
 
 from .errors import ParameterError, RhjaxError, check_int, check_real
 
-# `rhjax scan`'s points per batch. A batch is a continuation (each point starts from the previous one's equilibrium
-# and tangent), so a longer one factorises less per point, and it holds one point in memory at a time: at h = 2.5,
-# 32 instead of 8 gave 42.2 instead of 31.8 points/s in one process and 59.7 instead of 38.7 on 2 Dask workers
-# (benchmarks/README.md §3b); a killed scan redoes at most one batch per worker.
-SCAN_BATCH = 32
-
 DESCRIPTION = """\
 rhjax: differentiable simulator of root-hair initiation (after Krupinski et al. 2016,
 Front. Plant Sci. 7:1560). Two models: auxin-driven ROP patterning on the outer membrane of a
@@ -227,7 +221,7 @@ def _cmd_scan(args) -> int:
 
     axes = {"E_ratio": _ratios(args, "E_ratio", "e_ratio"), "P_ratio": _ratios(args, "P_ratio", "p_ratio")}
     _, n_points = check_grid(axes)  # before the wall model is built
-    batch_size = check_int("batch-size", args.batch_size, 1, 4096)
+    batch_size = None if args.batch_size is None else check_int("batch-size", args.batch_size, 1, 4096)
     # The scan's points run one after another inside a batch (`shell_point_fn`: a continuation, not a vmap), so one
     # point's solve is in memory at a time whatever the batch size (peak RSS at h = 1: 1.33 GB for batches of 8
     # and of 32 alike; benchmarks/README.md §3b)
@@ -363,8 +357,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--e-ratio", required=True, metavar="a:b:n", help="E ratios: linspace(a, b, n)")
     p.add_argument("--p-ratio", required=True, metavar="a:b:n", help="pressure (turgor) ratios: linspace(a, b, n)")
     p.add_argument("--out", required=True, metavar="FILE.h5", help="output HDF5 file (resumed if it exists)")
-    p.add_argument("--batch-size", type=int, default=SCAN_BATCH,
-                   help="points per compiled batch, a continuation (default %(default)s)")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="points per compiled batch, a continuation (default 32: rhjax.wall.SCAN_BATCH)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--workers", type=int, metavar="N",

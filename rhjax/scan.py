@@ -150,7 +150,7 @@ def run_scan(
     axes: Mapping[str, np.ndarray],
     out: str | os.PathLike,
     *,
-    batch_size: int = 16,
+    batch_size: int | None = None,
     shard: bool = True,
     progress: bool = True,
     batch_fn: Callable | None = None,
@@ -169,7 +169,8 @@ def run_scan(
 
     **Other arguments:**
 
-    - `batch_size`: points per compiled call (rounded up to a multiple of the device count).
+    - `batch_size`: points per compiled call (rounded up to a multiple of the device count); default the point
+      function's own `batch_size` attribute (`rhjax.wall.shell_point_fn`: `rhjax.wall.SCAN_BATCH`), else 16.
     - `shard`: split each batch over all devices.
     - `progress`: show a progress bar (tqdm) on stderr.
     - `batch_fn`: an already compiled batch function (reuse one across scans to avoid recompiling).
@@ -201,6 +202,8 @@ def run_scan(
     n_dev = jax.device_count() if shard and client is None else 1
     # A batch is allocated (and computed) whole: never much larger than the grid. Capped at the power of two
     # above the grid size, so small grids of different sizes still share one compiled batch size.
+    if batch_size is None:
+        batch_size = getattr(point_fn, "batch_size", 16)
     batch_size = max(1, min(int(batch_size), 1 << (n - 1).bit_length()))
     if client is not None:  # a small grid is split over the worker threads: batches of about n / threads points,
         # rounded up to a power of two (nearby grid sizes share a compiled batch; a padded point of a continuation

@@ -426,6 +426,14 @@ def alignment_field_gradients(model: WallModel, theta: WallParams, u0=None, fiel
     return a, fg, u, info
 
 
+# Points per batch of a wall scan (`shell_point_fn`'s `batch_size`, `run_scan`'s and `rhjax scan`'s default). A
+# batch is a continuation (each point starts from the previous one's equilibrium and tangent), so a longer one
+# factorises less per point, and it holds one point in memory at a time: at h = 2.5, 32 instead of 8 gave 42.2
+# instead of 31.8 points/s in one process and 59.7 instead of 38.7 on 2 Dask workers (benchmarks/README.md §3b);
+# a killed scan redoes at most one batch per worker.
+SCAN_BATCH = 32
+
+
 def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectorize: bool = False):
     """A `rhjax.scan.run_scan` point function: `{"E_ratio", "P_ratio"} -> alignment and solver status`.
 
@@ -471,6 +479,7 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
     point.vectorize = vectorize
     if not vectorize:
         point.continued, point.initial_state = continued, initial_state
+        point.batch_size = SCAN_BATCH  # `run_scan`'s default for this point function
     return point
 
 

@@ -364,3 +364,28 @@ def test_a_cluster_scan_gives_every_worker_thread_a_batch(tmp_path, monkeypatch)
                        client=FakeClient(threads))
         assert seen == sizes
         np.testing.assert_array_equal(out["f"], local["f"])
+
+
+def test_the_batch_size_defaults_to_the_point_functions_own(tmp_path, capsys):
+    """`run_scan` without `batch_size` takes the point function's `batch_size` attribute (the wall scan's
+    `rhjax.wall.SCAN_BATCH`), else 16; `rhjax scan --help` names the same default."""
+    import functools
+
+    from rhjax import cli
+    from rhjax.wall import SCAN_BATCH
+
+    axes = {"x": np.arange(5.0), "y": np.arange(8.0)}
+    sizes = []
+
+    def record(batch):
+        sizes.append(len(batch["x"]))
+        return {"f": np.asarray(batch["x"]) + np.asarray(batch["y"])}
+
+    point = functools.partial(_toy)
+    point.batch_size = 4
+    run_scan("a", point, axes, tmp_path / "a.h5", progress=False, batch_fn=record)
+    run_scan("b", _toy, axes, tmp_path / "b.h5", progress=False, batch_fn=record)
+    assert sizes == [4] * 10 + [16] * 3
+    with pytest.raises(SystemExit):
+        cli.main(["scan", "--help"])
+    assert f"default {SCAN_BATCH}: rhjax.wall.SCAN_BATCH" in " ".join(capsys.readouterr().out.split())
