@@ -200,10 +200,10 @@ def run_scan(
                              "their own, give only 'point_fn'")
     # With a client the batches are split over the workers' devices, not this process's.
     n_dev = jax.device_count() if shard and client is None else 1
-    # A batch is allocated (and computed) whole: never much larger than the grid. Capped at the power of two
-    # above the grid size, so small grids of different sizes still share one compiled batch size.
     if batch_size is None:
         batch_size = getattr(point_fn, "batch_size", 16)
+    # A batch is allocated (and computed) whole: never much larger than the grid. Capped at the power of two
+    # above the grid size, so small grids of different sizes still share one compiled batch size.
     batch_size = max(1, min(int(batch_size), 1 << (n - 1).bit_length()))
     if client is not None:  # a small grid is split over the worker threads: batches of about n / threads points,
         # rounded up to a power of two (nearby grid sizes share a compiled batch; a padded point of a continuation
