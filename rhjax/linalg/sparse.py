@@ -342,6 +342,12 @@ class BandFactorization:
         self.n = n
         self._lu = self._piv = None
 
+    @property
+    def flops(self) -> float:
+        """`n·kl·(kl + ku)`: the cost of one factorisation in this ordering (what chooses it over PARDISO,
+        `rhjax.rop.solve.BAND_FLOPS_MAX`)."""
+        return float(self.n) * self.kl * (self.kl + self.ku)
+
     def refactor(self, data):
         from scipy.linalg.lapack import dgbtrf  # noqa: PLC0415
 

@@ -169,8 +169,8 @@ class SparseLU(eqx.Module):
     against `O(n^1.5)` for the band of `BandedLU`, and no sequential scan of `⌈n/β⌉` block steps: PARDISO once
     the band is wide (`rhjax.rop.solve.BAND_FLOPS_MAX`: about 1,100 compartments on a fig2a-like cell,
     benchmarks/README.md §1c); below that LAPACK's band LU, which does the band's `n β²` flops in one Fortran
-    call (at N = 286 a factorisation of 0.17 ms and
-    a solve of 0.03 ms against the in-program `BandedLU`'s ≈ 0.4 and 0.1 ms). Not differentiable (a host
+    call (at N = 286 a factorisation of 0.17 ms and a solve of 0.03 ms against the in-program `BandedLU`'s ≈ 0.4
+    and 0.1 ms). Not differentiable (a host
     solve); vmappable (the host factorises the batch's distinct matrices in parallel threads).
 
     `pattern`: the `CSRPattern` (static); `slot` `(nnz_J,)`: CSR place of each entry of `J`'s pattern;

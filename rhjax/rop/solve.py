@@ -367,25 +367,12 @@ BAND_FLOPS_MAX = 1.5e7
 
 
 def band_flops(lap: Laplacian) -> float:
-    """`n·kl·(kl + ku)`: the flops of one band LU of the ROP Jacobian's pattern (`n = 2N` unknowns) after a
-    reverse Cuthill–McKee ordering (host, from the mesh's walls; `rop_linear_solver` compares it with
-    `BAND_FLOPS_MAX`)."""
-    import scipy.sparse  # noqa: PLC0415
-    from scipy.sparse.csgraph import reverse_cuthill_mckee  # noqa: PLC0415
+    """`n·kl·(kl + ku)`: the flops of one band LU of the ROP Jacobian's pattern (`n = 2N` unknowns) in
+    `BandFactorization`'s reverse Cuthill–McKee ordering (host, from the mesh's walls; `rop_linear_solver` compares
+    it with `BAND_FLOPS_MAX`)."""
+    from ..linalg.sparse import BandFactorization, build_pattern  # noqa: PLC0415
 
-    rows, cols = rop_jacobian_pattern(lap)
-    n = 2 * lap.n
-    graph = scipy.sparse.coo_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n)).tocsr()
-    perm = reverse_cuthill_mckee((graph + graph.T).tocsr(), symmetric_mode=True)
-    rank = np.empty(n, np.int64)
-    rank[perm] = np.arange(n)
-    lower = int(np.max(rank[rows] - rank[cols], initial=0))
-    upper = int(np.max(rank[cols] - rank[rows], initial=0))
-    return float(n) * lower * (lower + upper)
-
-
-def _narrow_band(lap: Laplacian) -> bool:
-    return band_flops(lap) <= BAND_FLOPS_MAX
+    return BandFactorization(build_pattern(*rop_jacobian_pattern(lap), 2 * lap.n)).flops
 
 
 def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0, *, batch: bool = False):
@@ -403,7 +390,7 @@ def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0, *,
     round trip)."""
     check_choice("linear_solver", kind, LINEAR_SOLVERS)
     if kind == "auto":
-        if not _narrow_band(lap):
+        if band_flops(lap) > BAND_FLOPS_MAX:
             kind = "sparse"
         else:
             kind = "banded" if batch or jax.default_backend() != "cpu" else "host-banded"
