@@ -2,6 +2,7 @@
 stability check, one compile per mesh (the same equilibrium as fine RK4 on every Fig 2 scene: test_rop_fast.py)."""
 
 import diffrax
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -72,39 +73,61 @@ def test_banded_lu_solves_like_dense(small):
                 assert float(jnp.max(jnp.abs(x - dense))) <= 1e-10 * float(jnp.max(jnp.abs(x)))
 
 
-def test_auto_linear_solver_is_the_host_band_lu_for_a_single_solve_and_in_program_for_a_batch(small, monkeypatch):
-    """`rop_linear_solver("auto")` while the band is narrow (`band_flops` ≤ `BAND_FLOPS_MAX`): LAPACK's band LU on
-    the host for one solve on a CPU (benchmarks/README.md §1c), the in-program `BandedLU` for a vmapped batch;
-    PARDISO/SuperLU beyond. `band_flops` is the band LU's `n·kl·(kl + ku)` of `BandFactorization`'s ordering."""
+def test_auto_linear_solver_is_the_native_band_lu_while_the_band_is_narrow(small, monkeypatch):
+    """`rop_linear_solver("auto")` while the band is narrow (`band_flops` ≤ `BAND_FLOPS_MAX`): LAPACK's band LU
+    called from the program (`HostBandLU`) for one solve and for a batch on a CPU (benchmarks/README.md §1c), the
+    in-program `BandedLU` for a batch where the native band LU is missing; PARDISO/SuperLU beyond. `band_flops`
+    is the band LU's `n·kl·(kl + ku)` in the ordering the solver uses."""
     import jax
 
-    from rhjax.rop import BandedLU
+    from rhjax.linalg import band as band_module
+    from rhjax.rop import BandedLU, HostBandLU
     from rhjax.rop import solve as rop_solve
 
     mesh, _ = small
     lap = rop_system(mesh, 1.2, RopParams()).lap
-    from rhjax.linalg.sparse import BandFactorization
-
-    band = BandFactorization(rop_linear_solver(lap, "host-banded").pattern)
-    assert rop_solve.band_flops(lap) == band.n * band.kl * (band.kl + band.ku)
-    assert rop_solve.band_flops(lap) <= rop_solve.BAND_FLOPS_MAX and jax.default_backend() == "cpu"
     single = rop_linear_solver(lap)
-    assert isinstance(single, SparseLU) and single.solver == "banded"
+    assert isinstance(single, HostBandLU)
+    lay = single.layout
+    assert rop_solve.band_flops(lap) == lay.n * lay.kl * (lay.kl + lay.ku) > 0
+    assert rop_solve.band_flops(lap) <= rop_solve.BAND_FLOPS_MAX and jax.default_backend() == "cpu"
+    assert band_module.native_available()  # numba is a dependency: the native path is what runs here
+    assert isinstance(rop_linear_solver(lap, batch=True), HostBandLU)
+    monkeypatch.setattr(band_module, "native_available", lambda: False)
     assert isinstance(rop_linear_solver(lap, batch=True), BandedLU)
+    assert isinstance(rop_linear_solver(lap), HostBandLU)  # a single solve keeps it (through its callback)
     monkeypatch.setattr(rop_solve, "BAND_FLOPS_MAX", 0.5 * rop_solve.band_flops(lap))  # this band counted as wide
     for batch in (False, True):
         large = rop_linear_solver(lap, batch=batch)
         assert isinstance(large, SparseLU) and large.solver in ("pardiso", "superlu")
 
 
-@pytest.mark.parametrize("kind", ["sparse", "host-banded"])
+def test_native_band_lu_solves_like_dense_with_values_or_a_dense_jacobian(small):
+    """`HostBandLU`: the factors of `shift·I − J` from the pattern's values and from a dense `J` are the same
+    arrays, and solve `G x = b` to round-off at a small and a huge step (the Newton polish's `shift = 0`)."""
+    mesh, ref = small
+    system = rop_system(mesh, 1.2, RopParams())
+    J = RopJacobian(system.lap.to_dense())(0.0, (ref.Ra, ref.Ri), system)
+    values = RopJacobianValues()(0.0, (ref.Ra, ref.Ri), system)
+    lu = rop_linear_solver(system.lap, "host-banded")
+    rng = np.random.default_rng(1)
+    for shift in (1 / (0.25 * 0.1), 1 / (0.25 * 1e5), 0.0):
+        G = shift * jnp.eye(J.shape[0]) - J
+        f_values, f_dense = lu.factor_shifted(values, shift), lu.factor_shifted(J, shift)
+        np.testing.assert_allclose(f_values[0], f_dense[0], rtol=0, atol=1e-13 * float(jnp.max(jnp.abs(G))))
+        b = jnp.asarray(rng.standard_normal(J.shape[0]))
+        x = jax.jit(lambda f, b: lu.solve(f, b))(f_values, b)
+        assert float(jnp.max(jnp.abs(G @ x - b))) <= 1e-11 * float(jnp.max(jnp.abs(b))), shift
+
+
+@pytest.mark.parametrize("kind", ["auto", "banded"])
 def test_host_lu_solves_like_dense_and_factorises_once_per_matrix(small, kind):
     mesh, ref = small
     system = rop_system(mesh, 1.2, RopParams())
     J = RopJacobian(system.lap.to_dense())(0.0, (ref.Ra, ref.Ri), system)
     values = RopJacobianValues()(0.0, (ref.Ra, ref.Ri), system)
-    lu = rop_linear_solver(system.lap, kind)
-    assert isinstance(lu, SparseLU) and (lu.solver == "banded") == (kind == "host-banded")
+    lu = SparseLU.from_pattern(*rop_jacobian_pattern(system.lap), 2 * system.lap.n, solver=kind)
+    assert lu.solver == kind or (kind == "auto" and lu.solver in ("pardiso", "superlu"))
     rng = np.random.default_rng(1)
     for h in (0.1, 1e5):
         G = jnp.eye(J.shape[0]) / (0.25 * h) - J

@@ -328,25 +328,15 @@ class BandFactorization:
     name = "banded"
 
     def __init__(self, pattern: CSRPattern):
-        from scipy.sparse.csgraph import reverse_cuthill_mckee  # noqa: PLC0415
+        from .band import BandLayout  # noqa: PLC0415
 
         n = pattern.n
-        A = sp.csr_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr), shape=(n, n))
-        self.perm = np.asarray(reverse_cuthill_mckee((A + A.T).tocsr(), symmetric_mode=True), np.int64)
-        rank = np.empty(n, np.int64)
-        rank[self.perm] = np.arange(n)
-        i, j = rank[pattern.rows], rank[pattern.indices]  # every CSR entry's place in the reordered matrix
-        self.kl, self.ku = int(np.max(i - j, initial=0)), int(np.max(j - i, initial=0))
-        self.ldab = 2 * self.kl + self.ku + 1  # gbtrf's packed storage: A[i, j] at ab[kl + ku + i − j, j]
-        self._flat = (self.kl + self.ku + i - j) + j * self.ldab  # ... as a place in the Fortran-ordered array
+        layout = BandLayout.from_pattern(pattern.rows, pattern.indices, n)
+        self.perm, self.kl, self.ku, self.ldab = layout.perm, layout.kl, layout.ku, layout.ldab
+        self._flat = layout.places(pattern.rows, pattern.indices)  # each CSR value's place in the packed array
+        self.flops = layout.flops  # `n·kl·(kl + ku)`: the cost of one factorisation in this ordering
         self.n = n
         self._lu = self._piv = None
-
-    @property
-    def flops(self) -> float:
-        """`n·kl·(kl + ku)`: the cost of one factorisation in this ordering (what chooses it over PARDISO,
-        `rhjax.rop.solve.BAND_FLOPS_MAX`)."""
-        return float(self.n) * self.kl * (self.kl + self.ku)
 
     def refactor(self, data):
         from scipy.linalg.lapack import dgbtrf  # noqa: PLC0415

@@ -36,6 +36,7 @@ from .rk4 import rk4_step as rk4_step
 from .rk4 import rk4_until_steady as rk4_until_steady
 from .rosenbrock import BandedLU as BandedLU
 from .rosenbrock import DenseLU as DenseLU
+from .rosenbrock import HostBandLU as HostBandLU
 from .rosenbrock import Rodas4 as Rodas4
 from .rosenbrock import SparseLU as SparseLU
 from .solve import BAND_FLOPS_MAX as BAND_FLOPS_MAX

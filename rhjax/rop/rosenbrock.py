@@ -18,8 +18,9 @@ The Jacobian must be exact (a Rosenbrock method is not a W-method: a stale `J` c
 `Rodas4(jacobian=...)` takes a function `(t, y, args) -> (n, n)` of the raveled state (`jax.flatten_util`
 order); without one it is `jax.jacfwd` of the vector field. `linear_solver` factors `G` (`DenseLU`: LAPACK
 `getrf` through `rhjax.linalg.dense.lu_factor`; `BandedLU`: block-tridiagonal elimination after a bandwidth-reducing
-ordering, for the sparse Jacobians of mesh problems; `SparseLU`: a direct solver on the host, LAPACK's band LU
-for small meshes and a sparse LU for large ones; all vmappable).
+ordering, for the sparse Jacobians of mesh problems; `HostBandLU`: LAPACK's band LU on the same kind of
+ordering, called natively from the program with its factors as arrays, for small meshes; `SparseLU`: a sparse
+direct solver on the host for large ones; all vmappable).
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from jax.flatten_util import ravel_pytree
 from ..linalg.dense import lu_factor, lu_solve
 from .rk4 import AdaptiveOneStep
 
-__all__ = ["BandedLU", "DenseLU", "Rodas4", "SparseLU"]
+__all__ = ["BandedLU", "DenseLU", "HostBandLU", "Rodas4", "SparseLU"]
 
 
 class DenseLU(eqx.Module):
@@ -167,11 +168,9 @@ class SparseLU(eqx.Module):
     `solve` and keeps the factors (`linalg.sparse.POOL`, keyed by the values), so the six stages of a
     Rodas4 step share one factorisation. A nested-dissection ordering has fill `O(n log n)` on a 2-D mesh,
     against `O(n^1.5)` for the band of `BandedLU`, and no sequential scan of `⌈n/β⌉` block steps: PARDISO once
-    the band is wide (`rhjax.rop.solve.BAND_FLOPS_MAX`: about 1,100 compartments on a fig2a-like cell,
-    benchmarks/README.md §1c); below that LAPACK's band LU, which does the band's `n β²` flops in one Fortran
-    call (at N = 286 a factorisation of 0.17 ms and a solve of 0.03 ms against the in-program `BandedLU`'s ≈ 0.4
-    and 0.1 ms). Not differentiable (a host
-    solve); vmappable (the host factorises the batch's distinct matrices in parallel threads).
+    the band is wide (`rhjax.rop.solve.BAND_FLOPS_MAX`, benchmarks/README.md §1c); below that `HostBandLU` (the
+    same band LU as `solver="banded"` here, without the pool's Python). Not differentiable (a host solve);
+    vmappable (the host factorises the batch's distinct matrices in parallel threads).
 
     `pattern`: the `CSRPattern` (static); `slot` `(nnz_J,)`: CSR place of each entry of `J`'s pattern;
     `diag_slot` `(n,)`: CSR place of each diagonal; `solver`: `"auto"`, `"pardiso"`, `"superlu"` or `"banded"`
@@ -206,6 +205,60 @@ class SparseLU(eqx.Module):
         from ..linalg import sparse as _sparse  # noqa: PLC0415
 
         return _sparse.solve(self.pattern, factors, b, solver=self.solver)
+
+
+class HostBandLU(eqx.Module):
+    """LAPACK's band LU (`gbtrf` / `gbtrs`) after a reverse Cuthill–McKee ordering, called from the program
+    (`rhjax.linalg.band`: a native custom call on a CPU, no Python at run time; a `pure_callback` elsewhere).
+
+    Build with `HostBandLU.from_pattern(rows, cols, n)` (once per mesh). `factor_shifted` scatters `shift·I − J`
+    into LAPACK's packed band inside the program and factorises it; the factors are arrays that the step carries
+    to its six stage solves, so nothing is kept on the host between calls. For the narrow bands of small cells
+    the cheapest factorisation here (fig2a, 286 compartments: β = 23, about 0.1 ms; benchmarks/README.md §1c).
+    Not differentiable; vmappable (a batch is factorised member by member in one call).
+
+    `place` `(nnz_J,)`, `diag_place` `(n,)`: where each entry of `J`'s pattern and each diagonal goes in the flat
+    packed array; `perm`, `rank` `(n,)`: the ordering and its inverse; `rows`, `cols`: the pattern (a dense `J`
+    is read there);
+    `layout`: the `rhjax.linalg.band.BandLayout` (static).
+    """
+
+    place: jax.Array
+    diag_place: jax.Array
+    perm: jax.Array
+    rank: jax.Array
+    rows: jax.Array
+    cols: jax.Array
+    layout: "BandLayout" = eqx.field(static=True)  # noqa: F821  (rhjax.linalg.band, imported when used)
+
+    @classmethod
+    def from_pattern(cls, rows, cols, n: int) -> "HostBandLU":
+        """From the (row, column) positions of every possibly nonzero entry of the `(n, n)` matrix (the order of
+        the values `factor_shifted` takes; repeated entries add)."""
+        from ..linalg.band import BandLayout  # noqa: PLC0415
+
+        rows, cols, k = np.asarray(rows), np.asarray(cols), np.arange(n)
+        layout = BandLayout.from_pattern(np.concatenate([rows, k]), np.concatenate([cols, k]), n)
+        return cls(jnp.asarray(layout.places(rows, cols)), jnp.asarray(layout.places(k, k)),
+                   jnp.asarray(layout.perm), jnp.asarray(layout.rank), jnp.asarray(rows), jnp.asarray(cols), layout)
+
+    def factor_shifted(self, J, shift):
+        """Factors `(lu, piv)` of `shift·I − J`: `J` the `(nnz_J,)` values of the pattern entries (or dense)."""
+        from ..linalg.band import band_factor  # noqa: PLC0415
+
+        lay = self.layout
+        ab = jnp.zeros(lay.n * lay.ldab, dtype=jnp.float64)
+        if J.ndim == 2:  # read at each pattern entry (a repeated one is written twice with the same value)
+            ab = ab.at[self.place].set(-J[self.rows, self.cols])
+        else:
+            ab = ab.at[self.place].add(-J)
+        return band_factor(ab.at[self.diag_place].add(shift).reshape(lay.n, lay.ldab), lay)
+
+    def solve(self, factors, b):
+        from ..linalg.band import band_solve  # noqa: PLC0415
+
+        lu, piv = factors
+        return band_solve(lu, piv, b[self.perm], self.layout)[self.rank].astype(b.dtype)
 
 
 def _lower(rows):

@@ -37,7 +37,7 @@ from ..mesh.cell import CellMesh
 from .etdrk4 import ETDRK4, spectral_diffusion
 from .model import (RopJacobian, RopJacobianValues, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction,
                     reaction_jacobian_blocks, rop_jacobian_pattern, rop_system, rop_vector_field)
-from .rosenbrock import BandedLU, DenseLU, Rodas4, SparseLU
+from .rosenbrock import BandedLU, DenseLU, HostBandLU, Rodas4, SparseLU
 from .transport import Laplacian
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
 
@@ -113,7 +113,7 @@ def _stability_factor(linear) -> str:
     """How `max_growth(method="arnoldi")` factorises after steps that factorised with `linear`
     (`rop_linear_solver`): on the band LU where they did (a narrow band, on the host or in the program), SuperLU
     otherwise."""
-    band = isinstance(linear, BandedLU) or (isinstance(linear, SparseLU) and linear.solver == "banded")
+    band = isinstance(linear, (BandedLU, HostBandLU)) or (isinstance(linear, SparseLU) and linear.solver == "banded")
     return "banded" if band else "superlu"
 
 
@@ -285,12 +285,13 @@ def solve_rop(
     return RopSolution(y[0], y[1], float(t), res, int(n), solver, bool(converged), wall, polished, growth)
 
 
-def newton_polish(system: RopSystem, y, steady_tol: float, linear: BandedLU | SparseLU | DenseLU | None = None):
+def newton_polish(system: RopSystem, y, steady_tol: float,
+                  linear: BandedLU | HostBandLU | SparseLU | DenseLU | None = None):
     """Newton from `y` to `residual ≤ min(1e-13, steady_tol/100)`; returns `((Ra, Ri), residual)`.
 
     At most 25 iterations: from `polish_tol = 1e-5` it takes a handful (quadratic convergence), and a
     start outside the basin should fall back to RK4 quickly rather than grind through step halvings.
-    `linear`: a `BandedLU` or `SparseLU` of the Jacobian's pattern (`rop_linear_solver`) factorises the exact
+    `linear`: a `BandedLU`, `HostBandLU` or `SparseLU` of the Jacobian's pattern (`rop_linear_solver`) factorises the exact
     Jacobian values (`RopJacobianValues`) in `O(N β²)` or less; `None` or `DenseLU`: `jax.jacfwd` and a dense
     solve, `O(N³)`.
     """
@@ -352,7 +353,7 @@ def _stiff_solver(system: RopSystem, solver: str, linear=DenseLU()):
     if solver == "etdrk4":
         return diffrax.ODETerm(rop_reaction), ETDRK4(spectral_diffusion(system.lap), (system.params.D1,
                                                                                       system.params.D2))
-    jac = RopJacobianValues() if isinstance(linear, (BandedLU, SparseLU)) else RopJacobian(system.lap.to_dense())
+    jac = RopJacobianValues() if isinstance(linear, (BandedLU, HostBandLU, SparseLU)) else RopJacobian(system.lap.to_dense())
     return diffrax.ODETerm(rop_vector_field), Rodas4(jac, linear)
 
 
@@ -370,35 +371,40 @@ def band_flops(lap: Laplacian) -> float:
     """`n·kl·(kl + ku)`: the flops of one band LU of the ROP Jacobian's pattern (`n = 2N` unknowns) in
     `BandFactorization`'s reverse Cuthill–McKee ordering (host, from the mesh's walls; `rop_linear_solver` compares
     it with `BAND_FLOPS_MAX`)."""
-    from ..linalg.sparse import BandFactorization, build_pattern  # noqa: PLC0415
+    from ..linalg.band import BandLayout  # noqa: PLC0415
 
-    return BandFactorization(build_pattern(*rop_jacobian_pattern(lap), 2 * lap.n)).flops
+    rows, cols = rop_jacobian_pattern(lap)
+    return BandLayout.from_pattern(rows, cols, 2 * lap.n).flops
 
 
 def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0, *, batch: bool = False):
     """How `Rodas4` (and the Newton polish) factorises `I/(hγ) − J` for the ROP system on a mesh.
 
-    `"host-banded"`: LAPACK's band LU (`gbtrf`/`gbtrs`) after a reverse Cuthill–McKee ordering, on the host
-    (`SparseLU` with `rhjax.linalg.sparse.BandFactorization`): one factorisation per step found again by the
-    later stages. `"banded"`: `BandedLU`, block-tridiagonal elimination on the same ordering *inside* the
-    program (differentiable, vmappable without host round trips, any device). `"sparse"`: `SparseLU`, the host
+    `"host-banded"`: `HostBandLU`, LAPACK's band LU (`gbtrf`/`gbtrs`) after a reverse Cuthill–McKee ordering,
+    called from the program (`rhjax.linalg.band`: a native custom call on a CPU): one factorisation per step,
+    its factors carried to the six stages as arrays. `"banded"`: `BandedLU`, block-tridiagonal elimination on
+    the same ordering *inside* the program (differentiable, vmappable without host round trips, any device). `"sparse"`: `SparseLU`, the host
     sparse direct solver (`rhjax.linalg.sparse`: PARDISO where installed, else SuperLU). `"dense"`: `DenseLU`.
     `"auto"`: `"sparse"` when a band LU would cost more than `BAND_FLOPS_MAX` flops (`band_flops`: from about
-    1,100 compartments on a fig2a-like cell); otherwise `"host-banded"` for a single solve on a CPU, and
-    `"banded"` for a batch (`batch=True`: a vmapped chunk factorises its members in one program, where the host
-    path would factorise them one call at a time) or on another device (where a host solve is a `pure_callback`
-    round trip)."""
+    1,100 compartments on a fig2a-like cell); otherwise `"host-banded"` on a CPU, and `"banded"` on another
+    device (where a host solve is a `pure_callback` round trip) or for a batch (`batch=True`) where the native
+    band LU is missing (no numba: its `pure_callback` takes the GIL, so threads of members would queue)."""
     check_choice("linear_solver", kind, LINEAR_SOLVERS)
     if kind == "auto":
+        from ..linalg.band import native_available  # noqa: PLC0415
+
         if band_flops(lap) > BAND_FLOPS_MAX:
             kind = "sparse"
+        elif jax.default_backend() != "cpu" or (batch and not native_available()):
+            kind = "banded"
         else:
-            kind = "banded" if batch or jax.default_backend() != "cpu" else "host-banded"
+            kind = "host-banded"
     if kind == "dense":
         return DenseLU()
-    if kind in ("sparse", "host-banded"):
-        return SparseLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n,
-                                     solver="banded" if kind == "host-banded" else "auto")
+    if kind == "host-banded":
+        return HostBandLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n)
+    if kind == "sparse":
+        return SparseLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n)
     return BandedLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n, min_block)
 
 

@@ -1,0 +1,238 @@
+"""LAPACK's band LU as two pure, stateless operations inside a compiled program: `band_factor`, `band_solve`.
+
+A narrow-band system (the ROP's `I/(hγ) − J` on a cell after a reverse Cuthill–McKee ordering: half-bandwidth
+23 of 572 unknowns at 286 compartments) is cheapest in LAPACK's `gbtrf` / `gbtrs`: no symbolic phase, no
+indirection, one Fortran call each. This module reaches them from a program without Python at run time:
+
+- **Layout** (`BandLayout`, host, once per pattern): the RCM ordering, the bandwidths `kl`, `ku`, and where
+  each (row, column) entry lives in LAPACK's packed array `ab (ldab, n)` (Fortran order; here the C-ordered
+  `(n, ldab)` array, the same memory), `ldab = 2 kl + ku + 1` (the `kl` extra rows take the pivoting's fill).
+- **Factor** `band_factor(ab, layout) -> (lu, piv)` and **solve** `band_solve(lu, piv, b, layout) -> x`: the
+  factors are ordinary arrays that the program carries (a Rosenbrock step factorises once and its six stages
+  solve with the same arrays), not state kept on the host. On a CPU each is an XLA custom call whose target is
+  a native function (a numba `cfunc` calling scipy's `cython_lapack` directly), so a call costs the LAPACK
+  routine plus about a microsecond, takes no GIL (two threads of programs run side by side) and is kept by
+  JAX's persistent compile cache (the target is a name). Elsewhere, or without numba, the same routines through
+  `jax.pure_callback` (scipy's wrappers: correct everywhere, with Python's cost per call). Batch axes (`vmap`)
+  are leading axes, factorised and solved member by member in the same call.
+
+A zero pivot (an exactly singular matrix) makes that member's factors NaN, so its solves are NaN (the caller's
+failure flag), never an exception inside the program. Not differentiable (like every host solve here).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import dataclasses
+import hashlib
+import logging
+from functools import lru_cache
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = ["BandLayout", "band_factor", "band_solve", "native_available"]
+
+_log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BandLayout:
+    """The band form of a sparse pattern: `perm` (new position → old unknown), `kl`, `ku` (lower and upper
+    half-bandwidths in that ordering), `n`. Build with `BandLayout.from_pattern(rows, cols, n)`; `places(rows,
+    cols)` gives each entry's place in the flat C-ordered `(n, ldab)` packed array. Equal layouts are equal and
+    hash alike (a static field of a jitted module: a new mesh object of the same pattern compiles nothing)."""
+
+    perm: np.ndarray
+    kl: int
+    ku: int
+
+    def _key(self):
+        return (self.kl, self.ku, hashlib.blake2b(np.ascontiguousarray(self.perm).tobytes(), digest_size=16).digest())
+
+    def __hash__(self):
+        return hash(self._key())
+
+    def __eq__(self, other):
+        return isinstance(other, BandLayout) and (self is other or self._key() == other._key())
+
+    @classmethod
+    def from_pattern(cls, rows, cols, n: int) -> "BandLayout":
+        """Reverse Cuthill–McKee on the symmetrised pattern of the (row, column) entries of an `(n, n)` matrix."""
+        import scipy.sparse as sp  # noqa: PLC0415
+        from scipy.sparse.csgraph import reverse_cuthill_mckee  # noqa: PLC0415
+
+        rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+        A = sp.csr_matrix((np.ones(rows.size), (rows, cols)), shape=(n, n))
+        perm = np.asarray(reverse_cuthill_mckee((A + A.T).tocsr(), symmetric_mode=True), np.int64)
+        rank = np.empty(n, np.int64)
+        rank[perm] = np.arange(n)
+        i, j = rank[rows], rank[cols]
+        return cls(perm, int(np.max(i - j, initial=0)), int(np.max(j - i, initial=0)))
+
+    @property
+    def n(self) -> int:
+        return int(self.perm.size)
+
+    @property
+    def ldab(self) -> int:
+        return 2 * self.kl + self.ku + 1
+
+    @property
+    def rank(self) -> np.ndarray:
+        """Old unknown → new position (the inverse of `perm`)."""
+        rank = np.empty(self.n, np.int64)
+        rank[self.perm] = np.arange(self.n)
+        return rank
+
+    @property
+    def flops(self) -> float:
+        """`n·kl·(kl + ku)`: the cost of one factorisation in this ordering."""
+        return float(self.n) * self.kl * (self.kl + self.ku)
+
+    def places(self, rows, cols) -> np.ndarray:
+        """Flat places of entries `(rows, cols)` (old numbering) in the C-ordered `(n, ldab)` packed array:
+        `A[i, j]` (new numbering) is `ab[kl + ku + i − j, j]` in LAPACK's Fortran `(ldab, n)` storage."""
+        rank = self.rank
+        i, j = rank[np.asarray(rows, np.int64)], rank[np.asarray(cols, np.int64)]
+        if np.any(i - j > self.kl) or np.any(j - i > self.ku):
+            raise ValueError("an entry lies outside the band of this layout")
+        return j * self.ldab + (self.kl + self.ku + i - j)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The host routines (numpy + scipy's wrappers): the fallback, and the reference the native ones are tested against.
+
+def _factor_host(ab, kl, ku):
+    from scipy.linalg.lapack import dgbtrf  # noqa: PLC0415
+
+    ab = np.asarray(ab, np.float64)
+    lead, (n, ldab) = ab.shape[:-2], ab.shape[-2:]
+    lu = np.empty(ab.shape, np.float64)
+    piv = np.empty(lead + (n,), np.int32)
+    for k in np.ndindex(*lead):
+        f, p, info = dgbtrf(np.asfortranarray(ab[k].T), kl, ku)
+        lu[k] = np.nan if info > 0 else f.T
+        piv[k] = p + 1  # scipy returns 0-based pivots; the native path keeps LAPACK's 1-based ones
+    return lu, piv
+
+
+def _solve_host(lu, piv, b, kl, ku):
+    from scipy.linalg.lapack import dgbtrs  # noqa: PLC0415
+
+    lu, piv, b = np.asarray(lu, np.float64), np.asarray(piv), np.asarray(b, np.float64)
+    x = np.empty(b.shape, np.float64)
+    for k in np.ndindex(*b.shape[:-1]):
+        x[k] = dgbtrs(np.asfortranarray(lu[k].T), kl, ku, b[k], piv[k] - 1)[0]
+    return x
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The native custom calls (`_band_kernels`): their `dims` input (int32) is (n, kl, ku, ldab, batch, 'N').
+
+_FACTOR, _SOLVE = "rhjax_band_factor", "rhjax_band_solve"
+
+
+@lru_cache(maxsize=1)
+def _native():
+    """Compile (numba, cached on disk) and register the two targets; False where that is not possible."""
+    try:
+        from . import _band_kernels as kernels  # noqa: PLC0415  (numba: imported and loaded only here)
+
+        factor, solve = kernels.factor, kernels.solve
+        new_capsule = ctypes.pythonapi.PyCapsule_New
+        new_capsule.restype = ctypes.py_object
+        new_capsule.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
+        for name, fn in ((_FACTOR, factor), (_SOLVE, solve)):
+            jax.ffi.register_ffi_target(name, new_capsule(fn.address, b"xla._CUSTOM_CALL_TARGET", None),
+                                        platform="cpu", api_version=0)
+        _native.keep = (factor, solve)  # XLA holds only the addresses
+    except Exception:  # noqa: BLE001  (no numba on this platform, or an unusual jaxlib: the callback works)
+        _log.info("rhjax: native band LU unavailable; using scipy through jax.pure_callback", exc_info=True)
+        return False
+    return True
+
+
+def native_available() -> bool:
+    """The native custom calls are registered (numba importable and a CPU-capable jaxlib)."""
+    return _native()
+
+
+def _dims(layout: BandLayout, batch: int) -> jax.Array:
+    return jnp.asarray(np.array([layout.n, layout.kl, layout.ku, layout.ldab, batch, ord("N")], np.int32))
+
+
+def _lead_size(shape) -> int:
+    return int(np.prod(shape, dtype=np.int64))
+
+
+def _factor_call(layout: BandLayout, ab):
+    lead = ab.shape[:-2]
+    shapes = (jax.ShapeDtypeStruct(ab.shape, jnp.float64), jax.ShapeDtypeStruct(lead + (layout.n,), jnp.int32))
+
+    def native(a):
+        return jax.ffi.ffi_call(_FACTOR, shapes, custom_call_api_version=3, legacy_backend_config="",
+                                has_side_effect=False)(a, _dims(layout, _lead_size(lead)))
+
+    def callback(a):
+        return jax.pure_callback(lambda a: _factor_host(a, layout.kl, layout.ku), shapes, a,
+                                 vmap_method="broadcast_all")
+
+    if not _native():
+        return callback(ab)
+    return jax.lax.platform_dependent(ab, cpu=native, default=callback)
+
+
+def _solve_call(layout: BandLayout, lu, piv, b):
+    lead = b.shape[:-1]
+    shape = jax.ShapeDtypeStruct(b.shape, jnp.float64)
+
+    def native(lu, piv, b):
+        return jax.ffi.ffi_call(_SOLVE, shape, custom_call_api_version=3, legacy_backend_config="",
+                                has_side_effect=False)(lu, piv, b, _dims(layout, _lead_size(lead)))
+
+    def callback(lu, piv, b):
+        return jax.pure_callback(lambda *a: _solve_host(*a, layout.kl, layout.ku), shape, lu, piv, b,
+                                 vmap_method="broadcast_all")
+
+    if not _native():
+        return callback(lu, piv, b)
+    return jax.lax.platform_dependent(lu, piv, b, cpu=native, default=callback)
+
+
+def _broadcast(axis_size, args, in_batched):
+    return [a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, batched in zip(args, in_batched)]
+
+
+def band_factor(ab, layout: BandLayout):
+    """LU factors `(lu, piv)` of the packed band matrices `ab (..., n, ldab)` (`layout`'s C-ordered packing;
+    the `kl` rows above the band are zero on input). Leading axes (and `vmap`) are a batch."""
+    ab = jnp.asarray(ab, jnp.float64)
+
+    @jax.custom_batching.custom_vmap
+    def call(ab):
+        return _factor_call(layout, ab)
+
+    @call.def_vmap
+    def _batched(axis_size, in_batched, ab):
+        return call(ab), (True, True)
+
+    return call(ab)
+
+
+def band_solve(lu, piv, b, layout: BandLayout):
+    """`x` with `A x = b` for the factors of `band_factor`; `b (..., n)` in the layout's ordering. Leading axes
+    (and `vmap`) are a batch; factors without a batch axis serve every right-hand side."""
+    b = jnp.asarray(b, jnp.float64)
+    lu, piv = jnp.broadcast_to(lu, b.shape[:-1] + lu.shape[-2:]), jnp.broadcast_to(piv, b.shape)
+
+    @jax.custom_batching.custom_vmap
+    def call(lu, piv, b):
+        return _solve_call(layout, lu, piv, b)
+
+    @call.def_vmap
+    def _batched(axis_size, in_batched, lu, piv, b):
+        return call(*_broadcast(axis_size, (lu, piv, b), in_batched)), True
+
+    return call(lu, piv, b)

@@ -1,0 +1,114 @@
+"""`rhjax.linalg.band`: LAPACK's band LU as two pure custom calls (native on a CPU, a callback elsewhere).
+
+Checked against a dense solve on scrambled banded matrices (the RCM layout must find the band again), against the
+host routines the fallback uses, under `vmap` and with broadcast factors; a singular matrix gives NaN, not an
+exception inside the program; a new matrix of the same layout compiles nothing."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from rhjax.linalg import band
+from rhjax.linalg.band import BandLayout, band_factor, band_solve
+from test_rop_fast import _EVENTS, count_compiles
+
+
+def _scrambled_band(n=60, kl=4, ku=3, seed=0):
+    """A random matrix with bandwidths (kl, ku) in a hidden ordering, its rows and columns scrambled."""
+    rng = np.random.default_rng(seed)
+    A = np.zeros((n, n))
+    for d in range(-kl, ku + 1):
+        A += np.diag(rng.standard_normal(n - abs(d)), d)
+    A += 3.0 * np.diag(np.sign(np.diag(A)) + (np.diag(A) == 0))  # well conditioned, pivoting still happens
+    p = rng.permutation(n)
+    return A[np.ix_(p, p)]
+
+
+def _packed(A, layout):
+    rows, cols = np.nonzero(A)
+    ab = np.zeros(layout.n * layout.ldab)
+    ab[layout.places(rows, cols)] = A[rows, cols]
+    return ab.reshape(layout.n, layout.ldab)
+
+
+def _layout(A):
+    rows, cols = np.nonzero(A)
+    return BandLayout.from_pattern(rows, cols, A.shape[0])
+
+
+def test_layout_recovers_the_band_and_refuses_entries_outside_it():
+    A = _scrambled_band()
+    lay = _layout(A)
+    assert lay.kl <= 8 and lay.ku <= 8  # RCM finds a band near the hidden one (4, 3), not the scrambled 59
+    assert lay.ldab == 2 * lay.kl + lay.ku + 1 and lay.flops == lay.n * lay.kl * (lay.kl + lay.ku)
+    assert _layout(A) == lay and hash(_layout(A)) == hash(lay)  # equal by value: a static field compiles once
+    i, j = lay.perm[0], lay.perm[-1]  # the two ends of the ordering: far outside any narrow band
+    with pytest.raises(ValueError, match="outside the band"):
+        lay.places([i], [j])
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_factor_and_solve_equal_a_dense_solve(native, monkeypatch):
+    if not native:
+        monkeypatch.setattr(band, "_native", lambda: False)  # the pure_callback with scipy's wrappers
+    else:
+        assert band.native_available()
+    A = _scrambled_band()
+    lay = _layout(A)
+    Ap = A[np.ix_(lay.perm, lay.perm)]  # the matrix in the layout's ordering
+    b = np.random.default_rng(3).standard_normal(lay.n)
+    lu, piv = jax.jit(lambda ab: band_factor(ab, lay))(_packed(A, lay))
+    x = np.asarray(jax.jit(lambda lu, piv, b: band_solve(lu, piv, b, lay))(lu, piv, b))
+    np.testing.assert_allclose(x, np.linalg.solve(Ap, b), rtol=1e-12, atol=1e-12)
+    # the same factors as the host routine (both are LAPACK's gbtrf)
+    lu_h, piv_h = band._factor_host(_packed(A, lay), lay.kl, lay.ku)
+    np.testing.assert_array_equal(np.asarray(piv), piv_h)
+    np.testing.assert_allclose(np.asarray(lu), lu_h, rtol=1e-14, atol=1e-14)
+
+
+def test_batches_broadcast_factors_and_singular_members():
+    A = _scrambled_band()
+    lay = _layout(A)
+    Ap = A[np.ix_(lay.perm, lay.perm)]
+    rng = np.random.default_rng(4)
+    shifts = np.array([0.0, 0.5, -0.7])
+    abs_ = np.stack([_packed(A + s * np.eye(lay.n), lay) for s in shifts])
+    bs = rng.standard_normal((3, lay.n))
+
+    @jax.jit
+    def batched(abs_, bs):
+        lu, piv = jax.vmap(lambda ab: band_factor(ab, lay))(abs_)
+        return jax.vmap(lambda lu, piv, b: band_solve(lu, piv, b, lay))(lu, piv, bs), lu, piv
+
+    xs, lu, piv = batched(abs_, bs)
+    for k, s in enumerate(shifts):
+        np.testing.assert_allclose(np.asarray(xs[k]), np.linalg.solve(Ap + s * np.eye(lay.n), bs[k]), rtol=1e-11,
+                                   atol=1e-11)
+    # one factorisation, a batch of right-hand sides (the factors broadcast; also with leading axes, no vmap)
+    x2 = jax.vmap(lambda b: band_solve(lu[1], piv[1], b, lay))(bs)
+    np.testing.assert_allclose(np.asarray(x2), np.linalg.solve(Ap + 0.5 * np.eye(lay.n), bs.T).T, rtol=1e-11,
+                               atol=1e-11)
+    np.testing.assert_allclose(np.asarray(band_solve(lu[1], piv[1], bs, lay)), np.asarray(x2), rtol=0, atol=0)
+    # an exactly singular member: its factors and solves are NaN, the others untouched
+    sing = abs_.copy()
+    sing[2] = 0.0
+    xs2, _, _ = batched(sing, bs)
+    assert np.all(np.isnan(np.asarray(xs2[2]))) and np.all(np.isfinite(np.asarray(xs2[:2])))
+    np.testing.assert_array_equal(np.asarray(xs2[:2]), np.asarray(xs[:2]))
+
+
+def test_a_new_matrix_or_a_new_layout_object_compiles_nothing():
+    A = _scrambled_band(seed=5)
+
+    @jax.jit
+    def run(ab, b):
+        lu, piv = band_factor(ab, _layout(A))
+        return band_solve(lu, piv, b, _layout(A))
+
+    lay = _layout(A)
+    b = np.ones(lay.n)
+    run(_packed(A, lay), b)
+    with count_compiles() as n:
+        x = run(_packed(A + np.eye(lay.n) * 0.1, lay), b)
+    assert np.all(np.isfinite(np.asarray(x))) and n == {e: 0 for e in _EVENTS}, n
