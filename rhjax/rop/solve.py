@@ -187,8 +187,9 @@ def solve_rop(
     - `boundary`: `(N,)` weight of the outline loss `p` per compartment (`rop_system`; default
       `mesh.boundary`; `rhjax.mesh.cell.outline_sides` gives each side of the rectangle).
     - `linear_solver`: how `rodas4` factorises its steps and its polish (`rop_linear_solver`): `"auto"`
-      (default: LAPACK's band LU on the host while its band is narrow, `BAND_FLOPS_MAX`, the host sparse direct
-      solver beyond), `"host-banded"`, `"banded"` (in the program), `"sparse"` or `"dense"`.
+      (default: LAPACK's band LU called natively from the program while its band is narrow, `BAND_FLOPS_MAX`,
+      the host sparse direct solver beyond), `"host-banded"`, `"banded"` (block elimination in the program),
+      `"sparse"` or `"dense"`.
 
     **Returns:** a `RopSolution`. A state that turned non-finite raises `StabilityError`.
     """
