@@ -112,3 +112,59 @@ def test_a_new_matrix_or_a_new_layout_object_compiles_nothing():
     with count_compiles() as n:
         x = run(_packed(A + np.eye(lay.n) * 0.1, lay), b)
     assert np.all(np.isfinite(np.asarray(x))) and n == {e: 0 for e in _EVENTS}, n
+
+
+def test_wrong_shapes_are_refused_before_anything_runs():
+    """The native calls trust the layout's sizes, so every shape is checked first (a transposed `ab`, scipy's
+    `(ldab, n)`, would hold as many values and give wrong factors)."""
+    A = _scrambled_band()
+    lay = _layout(A)
+    ab = _packed(A, lay)
+    with pytest.raises(ValueError, match="'ab'"):
+        band_factor(ab.T, lay)
+    with pytest.raises(ValueError, match="'ab'"):
+        band_factor(ab[:, :-1], lay)
+    lu, piv = band_factor(ab, lay)
+    with pytest.raises(ValueError, match="'b'"):
+        band_solve(lu, piv, np.ones(lay.n + 1), lay)
+    with pytest.raises(ValueError, match="'piv'"):
+        band_solve(lu, piv[:-1], np.ones(lay.n), lay)
+    # 64-bit pivots are cast, not read as pairs of 32-bit ones; batched factors serve one right-hand side
+    b = np.random.default_rng(6).standard_normal(lay.n)
+    x = band_solve(lu, piv.astype(np.int64), b, lay)
+    np.testing.assert_allclose(np.asarray(x), np.linalg.solve(A[np.ix_(lay.perm, lay.perm)], b), rtol=1e-12,
+                               atol=1e-12)
+    xs = band_solve(jnp.stack([lu, lu]), jnp.stack([piv, piv]), b, lay)
+    assert xs.shape == (2, lay.n) and np.array_equal(np.asarray(xs[0]), np.asarray(x))
+
+
+def test_the_native_path_proves_itself_and_the_fallback_warns(monkeypatch, caplog):
+    """`native_available` runs a small factor + solve against numpy; a failure anywhere in it (here the kernels'
+    import) turns the native path off with a warning, and band solves still come out right."""
+    assert band.native_available()
+    band._self_test()  # what `_native()` ran once
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_kernels(name, *args, **kwargs):
+        if name.endswith("_band_kernels") or (args[2:3] and args[2] and "_band_kernels" in args[2]):
+            raise ImportError("no numba here")
+        return real_import(name, *args, **kwargs)
+
+    band._native.cache_clear()
+    try:
+        monkeypatch.setattr(builtins, "__import__", no_kernels)
+        with caplog.at_level("WARNING", logger="rhjax.linalg.band"):
+            assert band._native() is False
+        assert "native band LU is unavailable" in caplog.text
+        monkeypatch.setattr(builtins, "__import__", real_import)
+        A = _scrambled_band(seed=7)
+        lay = _layout(A)
+        b = np.ones(lay.n)
+        lu, piv = band_factor(_packed(A, lay), lay)
+        np.testing.assert_allclose(np.asarray(band_solve(lu, piv, b, lay)),
+                                   np.linalg.solve(A[np.ix_(lay.perm, lay.perm)], b), rtol=1e-12, atol=1e-12)
+    finally:
+        band._native.cache_clear()
+        assert band._native() is True  # registered again for the rest of the session

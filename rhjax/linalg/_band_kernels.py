@@ -7,8 +7,9 @@ loaded in ≈ 0.1 s) is valid in every process.
 
 Both follow XLA's CPU custom-call convention "status returning, unified": `(out, ins, opaque, opaque_len,
 status)`, `out` a pointer to the output buffers when there are several. `dims` (an int32 input buffer) is `(n,
-kl, ku, ldab, batch, 'N')`: LAPACK takes every scalar by pointer, so they are passed as pointers into it (78 is
-`'N'`, the no-transpose flag, read as a character). A batch is solved member by member.
+kl, ku, ldab, batch, 78)`: LAPACK takes every scalar by pointer, so they are passed as pointers into it. A batch
+is solved member by member. The buffers' shapes are checked by the callers (`band.band_factor`, `band.band_solve`)
+before tracing: these functions trust `dims`.
 """
 
 from __future__ import annotations
@@ -20,15 +21,27 @@ import numpy as np
 from numba import carray, cfunc, types
 
 
+# the C signatures these functions are called with (32-bit integers, doubles); another scipy build (e.g. ILP64)
+# would differ, and then the native path is not used
+_SIGNATURES = {"dgbtrf": "void (int *, int *, int *, int *, __pyx_t_5scipy_6linalg_13cython_lapack_d *, int *, "
+                         "int *, int *)",
+               "dgbtrs": "void (char *, int *, int *, int *, int *, __pyx_t_5scipy_6linalg_13cython_lapack_d *, "
+                         "int *, int *, __pyx_t_5scipy_6linalg_13cython_lapack_d *, int *, int *)"}
+
+
 def _lapack_address(name: str) -> int:
     from scipy.linalg import cython_lapack
 
     capsule = cython_lapack.__pyx_capi__[name]
     get_name = ctypes.pythonapi.PyCapsule_GetName
     get_name.restype, get_name.argtypes = ctypes.c_char_p, [ctypes.py_object]
+    signature = get_name(capsule)
+    if signature.decode() != _SIGNATURES[name]:
+        raise ImportError(f"scipy's cython_lapack.{name} has the signature {signature.decode()!r}, not the expected "
+                          f"{_SIGNATURES[name]!r}")
     get_pointer = ctypes.pythonapi.PyCapsule_GetPointer
     get_pointer.restype, get_pointer.argtypes = ctypes.c_void_p, [ctypes.py_object, ctypes.c_char_p]
-    return get_pointer(capsule, get_name(capsule))
+    return get_pointer(capsule, signature)
 
 
 llvm.add_symbol("rhjax_dgbtrf", _lapack_address("dgbtrf"))
@@ -41,7 +54,18 @@ _MANY = types.void(types.CPointer(types.voidptr), types.CPointer(types.voidptr),
 _ONE = types.void(types.voidptr, types.CPointer(types.voidptr), types.voidptr, types.uintp, types.voidptr)
 
 
-@cfunc(_MANY, nopython=True, cache=True)
+def _native_function(signature):
+    """`cfunc(signature)` kept in numba's on-disk cache; compiled afresh each process where no cache location is
+    writable (a read-only install without a writable home: numba then refuses `cache=True`)."""
+    def wrap(fn):
+        try:
+            return cfunc(signature, nopython=True, cache=True)(fn)
+        except RuntimeError:
+            return cfunc(signature, nopython=True)(fn)
+    return wrap
+
+
+@_native_function(_MANY)
 def factor(out, ins, opaque, opaque_len, status):
     """ins: `ab (batch, n, ldab)`, `dims`; out: `lu` (the same shape), `piv (batch, n)` (LAPACK's, 1-based)."""
     dims = carray(ins[1], (6,), np.int32)
@@ -58,9 +82,9 @@ def factor(out, ins, opaque, opaque_len, status):
             lu[k * size:(k + 1) * size] = np.nan
 
 
-@cfunc(_ONE, nopython=True, cache=True)
+@_native_function(_ONE)
 def solve(out, ins, opaque, opaque_len, status):
-    """ins: `lu`, `piv`, `b (batch, n)`, `dims`; out: `x (batch, n)`."""
+    """ins: `lu`, `piv`, `b (batch, n)`, `dims`; out: `x (batch, n)` (NaN for a member LAPACK refused)."""
     dims = carray(ins[3], (6,), np.int32)
     n, ldab, batch = dims[0], dims[3], dims[4]
     size = ldab * n
@@ -70,7 +94,11 @@ def solve(out, ins, opaque, opaque_len, status):
     x[:] = carray(ins[2], (batch * n,), np.float64)
     nrhs = np.ones(1, np.int32)
     info = np.zeros(1, np.int32)
+    trans = np.empty(1, np.uint8)
+    trans[0] = 78  # 'N': no transpose
     for k in range(batch):
-        _gbtrs(dims[5:].ctypes, dims[0:].ctypes, dims[1:].ctypes, dims[2:].ctypes, nrhs.ctypes,
+        _gbtrs(trans.ctypes, dims[0:].ctypes, dims[1:].ctypes, dims[2:].ctypes, nrhs.ctypes,
                lu[k * size:].ctypes, dims[3:].ctypes, piv[k * n:].ctypes, x[k * n:].ctypes, dims[0:].ctypes,
                info.ctypes)
+        if info[0] != 0:
+            x[k * n:(k + 1) * n] = np.nan

@@ -129,29 +129,52 @@ def _solve_host(lu, piv, b, kl, ku):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# The native custom calls (`_band_kernels`): their `dims` input (int32) is (n, kl, ku, ldab, batch, 'N').
+# The native custom calls (`_band_kernels`): their `dims` input (int32) is (n, kl, ku, ldab, batch, 78).
 
 _FACTOR, _SOLVE = "rhjax_band_factor", "rhjax_band_solve"
 
 
 @lru_cache(maxsize=1)
 def _native():
-    """Compile (numba, cached on disk) and register the two targets; False where that is not possible."""
+    """Compile (numba, cached on disk) and register the two targets, then prove they run: a small factor + solve
+    against numpy. False (and a warning) where any of that fails; the `pure_callback` then serves every call."""
     try:
         from . import _band_kernels as kernels  # noqa: PLC0415  (numba: imported and loaded only here)
 
-        factor, solve = kernels.factor, kernels.solve
         new_capsule = ctypes.pythonapi.PyCapsule_New
         new_capsule.restype = ctypes.py_object
         new_capsule.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
-        for name, fn in ((_FACTOR, factor), (_SOLVE, solve)):
+        for name, fn in ((_FACTOR, kernels.factor), (_SOLVE, kernels.solve)):
             jax.ffi.register_ffi_target(name, new_capsule(fn.address, b"xla._CUSTOM_CALL_TARGET", None),
                                         platform="cpu", api_version=0)
-        _native.keep = (factor, solve)  # XLA holds only the addresses
-    except Exception:  # noqa: BLE001  (no numba on this platform, or an unusual jaxlib: the callback works)
-        _log.info("rhjax: native band LU unavailable; using scipy through jax.pure_callback", exc_info=True)
+        _native.keep = (kernels.factor, kernels.solve)  # XLA holds only the addresses
+        _self_test()
+    except Exception:  # noqa: BLE001  (no numba here, another LAPACK ABI, a jaxlib without legacy custom calls)
+        _log.warning("rhjax: the native band LU is unavailable; band solves go through jax.pure_callback "
+                     "(correct, slower)", exc_info=True)
         return False
     return True
+
+
+def _self_test():
+    """A tridiagonal system that needs pivoting, factorised and solved by the native calls, against numpy."""
+    n = 5
+    A = np.diag(np.full(n, 0.5)) + np.diag(np.full(n - 1, 2.0), 1) + np.diag(np.full(n - 1, 1.0), -1)
+    rows, cols = np.nonzero(A)
+    layout = BandLayout(np.arange(n), 1, 1)
+    ab = np.zeros(n * layout.ldab)
+    ab[layout.places(rows, cols)] = A[rows, cols]
+    b = np.arange(1.0, n + 1)
+
+    @jax.jit
+    def run(ab, b):
+        lu, piv = _factor_call(layout, ab, native=True)
+        return _solve_call(layout, lu, piv, b, native=True)
+
+    with jax.default_device(jax.devices("cpu")[0]):  # the CPU branch, whatever the default device
+        x = np.asarray(run(ab.reshape(n, layout.ldab), b))
+    if not np.allclose(x, np.linalg.solve(A, b), rtol=1e-12, atol=1e-12):
+        raise RuntimeError(f"native band LU self-test: {x} against {np.linalg.solve(A, b)}")
 
 
 def native_available() -> bool:
@@ -167,11 +190,11 @@ def _lead_size(shape) -> int:
     return int(np.prod(shape, dtype=np.int64))
 
 
-def _factor_call(layout: BandLayout, ab):
+def _factor_call(layout: BandLayout, ab, native=None):
     lead = ab.shape[:-2]
     shapes = (jax.ShapeDtypeStruct(ab.shape, jnp.float64), jax.ShapeDtypeStruct(lead + (layout.n,), jnp.int32))
 
-    def native(a):
+    def custom_call(a):
         return jax.ffi.ffi_call(_FACTOR, shapes, custom_call_api_version=3, legacy_backend_config="",
                                 has_side_effect=False)(a, _dims(layout, _lead_size(lead)))
 
@@ -179,16 +202,18 @@ def _factor_call(layout: BandLayout, ab):
         return jax.pure_callback(lambda a: _factor_host(a, layout.kl, layout.ku), shapes, a,
                                  vmap_method="broadcast_all")
 
-    if not _native():
+    if native is None:
+        native = _native()
+    if not native:
         return callback(ab)
-    return jax.lax.platform_dependent(ab, cpu=native, default=callback)
+    return jax.lax.platform_dependent(ab, cpu=custom_call, default=callback)
 
 
-def _solve_call(layout: BandLayout, lu, piv, b):
+def _solve_call(layout: BandLayout, lu, piv, b, native=None):
     lead = b.shape[:-1]
     shape = jax.ShapeDtypeStruct(b.shape, jnp.float64)
 
-    def native(lu, piv, b):
+    def custom_call(lu, piv, b):
         return jax.ffi.ffi_call(_SOLVE, shape, custom_call_api_version=3, legacy_backend_config="",
                                 has_side_effect=False)(lu, piv, b, _dims(layout, _lead_size(lead)))
 
@@ -196,19 +221,29 @@ def _solve_call(layout: BandLayout, lu, piv, b):
         return jax.pure_callback(lambda *a: _solve_host(*a, layout.kl, layout.ku), shape, lu, piv, b,
                                  vmap_method="broadcast_all")
 
-    if not _native():
+    if native is None:
+        native = _native()
+    if not native:
         return callback(lu, piv, b)
-    return jax.lax.platform_dependent(lu, piv, b, cpu=native, default=callback)
+    return jax.lax.platform_dependent(lu, piv, b, cpu=custom_call, default=callback)
 
 
 def _broadcast(axis_size, args, in_batched):
     return [a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, batched in zip(args, in_batched)]
 
 
+def _check_shape(name: str, x, tail: tuple) -> None:
+    # the native calls trust the layout's sizes: a wrong shape would be read (and written) out of bounds
+    if tuple(x.shape[x.ndim - len(tail):]) != tail or x.ndim < len(tail):
+        raise ValueError(f"parameter '{name}': its last axes must be {tail} for this BandLayout, got shape "
+                         f"{tuple(x.shape)}")
+
+
 def band_factor(ab, layout: BandLayout):
     """LU factors `(lu, piv)` of the packed band matrices `ab (..., n, ldab)` (`layout`'s C-ordered packing;
     the `kl` rows above the band are zero on input). Leading axes (and `vmap`) are a batch."""
     ab = jnp.asarray(ab, jnp.float64)
+    _check_shape("ab", ab, (layout.n, layout.ldab))
 
     @jax.custom_batching.custom_vmap
     def call(ab):
@@ -223,9 +258,15 @@ def band_factor(ab, layout: BandLayout):
 
 def band_solve(lu, piv, b, layout: BandLayout):
     """`x` with `A x = b` for the factors of `band_factor`; `b (..., n)` in the layout's ordering. Leading axes
-    (and `vmap`) are a batch; factors without a batch axis serve every right-hand side."""
-    b = jnp.asarray(b, jnp.float64)
-    lu, piv = jnp.broadcast_to(lu, b.shape[:-1] + lu.shape[-2:]), jnp.broadcast_to(piv, b.shape)
+    (and `vmap`) are a batch, broadcast between the factors and `b` (one factorisation serves many right-hand
+    sides, or one right-hand side many factorisations)."""
+    lu, piv, b = jnp.asarray(lu, jnp.float64), jnp.asarray(piv, jnp.int32), jnp.asarray(b, jnp.float64)
+    _check_shape("lu", lu, (layout.n, layout.ldab))
+    _check_shape("piv", piv, (layout.n,))
+    _check_shape("b", b, (layout.n,))
+    lead = jnp.broadcast_shapes(lu.shape[:-2], piv.shape[:-1], b.shape[:-1])
+    lu, piv = jnp.broadcast_to(lu, lead + lu.shape[-2:]), jnp.broadcast_to(piv, lead + piv.shape[-1:])
+    b = jnp.broadcast_to(b, lead + b.shape[-1:])
 
     @jax.custom_batching.custom_vmap
     def call(lu, piv, b):
