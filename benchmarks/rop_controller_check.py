@@ -4,8 +4,8 @@ For the Fig 2 scenes (fig2a: the auxin gradient; fig2b–d: constant auxin 1.1 /
 and the ROP hard cases (many peaks: constant 1.3 on an aspect-8 cell of 286; D2 = 0.01, D2 = 100 and Table 1 on
 120 compartments, aspect 4), `solve_rop(solver="rodas4")` with its defaults (`rodas4_controller`: an I controller
 of gain `RODAS4_I_GAIN`; first step `reaction_time_step`) against the same solve at rtol 1e-6 from a first step
-of 0.01 s: ‖ΔRa‖/‖Ra‖, accepted steps, step attempts (host factorisations, the polish's included), residual and
-the stability check of both. The slow tests hold fig2a–d against fine RK4 (tests/test_rop_fast.py) and the four
+of 0.01 s: ‖ΔRa‖/‖Ra‖, accepted steps, step attempts (factorisations, the polish's included, counted on the host
+sparse solver's path), residual and the stability check of both. The slow tests hold fig2a–d against fine RK4 (tests/test_rop_fast.py) and the four
 hard cases against this reference (tests/test_rop_rosenbrock.py).
 
 Writes `results/rop_controller_check.json`.
@@ -42,9 +42,13 @@ def main():
     R = Results("rop_controller_check", quick=args.quick, out=args.out)
     rows = []
     for name, (mesh, auxin, params) in cases(args.quick).items():
-        before = sparse.POOL.counts["factorizations"]
         sol = solve_rop(mesh, auxin, params, solver="rodas4")
+        # step attempts + polish iterations, counted by the host sparse solver's pool (the default band LU keeps
+        # its factors in the program, where nothing counts them; every linear solver takes the same steps)
+        before = sparse.POOL.counts["factorizations"]
+        counted = solve_rop(mesh, auxin, params, solver="rodas4", linear_solver="sparse")
         factorizations = sparse.POOL.counts["factorizations"] - before
+        assert counted.n_steps == sol.n_steps, (counted.n_steps, sol.n_steps)
         ref = solve_rop(mesh, auxin, params, solver="rodas4", rtol=1e-6, dt=0.01)
         dist = float(np.linalg.norm(np.asarray(sol.Ra) - np.asarray(ref.Ra)) / np.linalg.norm(np.asarray(ref.Ra)))
         row = dict(case=name, compartments=mesh.n, steps=sol.n_steps, factorizations=factorizations,
