@@ -168,3 +168,22 @@ def test_the_native_path_proves_itself_and_the_fallback_warns(monkeypatch, caplo
     finally:
         band._native.cache_clear()
         assert band._native() is True  # registered again for the rest of the session
+
+
+def test_the_native_path_is_found_when_first_asked_inside_a_trace():
+    """The first band solve of a process is usually met while another program is traced: the self-test must still
+    run (eagerly), not fail on tracers and turn the native path off."""
+    band._native.cache_clear()
+    seen = []
+
+    @jax.jit
+    def f(x):
+        seen.append(band.native_available())
+        return x + 1.0
+
+    try:
+        f(1.0)
+        assert seen == [True]
+    finally:
+        band._native.cache_clear()
+        assert band._native() is True

@@ -149,9 +149,10 @@ def _native():
                                         platform="cpu", api_version=0)
         _native.keep = (kernels.factor, kernels.solve)  # XLA holds only the addresses
         _self_test()
-    except Exception:  # noqa: BLE001  (no numba here, another LAPACK ABI, a jaxlib without legacy custom calls)
-        _log.warning("rhjax: the native band LU is unavailable; band solves go through jax.pure_callback "
-                     "(correct, slower)", exc_info=True)
+    except Exception as err:  # noqa: BLE001  (no numba here, another LAPACK ABI, a jaxlib without legacy custom calls)
+        _log.warning("rhjax: the native band LU is unavailable (%s: %s); band solves go through jax.pure_callback "
+                     "(correct, slower)", type(err).__name__, err)
+        _log.debug("why the native band LU is unavailable", exc_info=True)
         return False
     return True
 
@@ -171,7 +172,8 @@ def _self_test():
         lu, piv = _factor_call(layout, ab, native=True)
         return _solve_call(layout, lu, piv, b, native=True)
 
-    with jax.default_device(jax.devices("cpu")[0]):  # the CPU branch, whatever the default device
+    # run now, even when the first band solve is being traced inside another program (eagerly, on the CPU branch)
+    with jax.ensure_compile_time_eval(), jax.default_device(jax.devices("cpu")[0]):
         x = np.asarray(run(ab.reshape(n, layout.ldab), b))
     if not np.allclose(x, np.linalg.solve(A, b), rtol=1e-12, atol=1e-12):
         raise RuntimeError(f"native band LU self-test: {x} against {np.linalg.solve(A, b)}")
