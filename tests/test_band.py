@@ -152,7 +152,7 @@ def test_the_native_path_proves_itself_and_the_fallback_warns(monkeypatch, caplo
             raise ImportError("no numba here")
         return real_import(name, *args, **kwargs)
 
-    band._native.cache_clear()
+    band._reset_native()
     try:
         monkeypatch.setattr(builtins, "__import__", no_kernels)
         with caplog.at_level("WARNING", logger="rhjax.linalg.band"):
@@ -166,14 +166,14 @@ def test_the_native_path_proves_itself_and_the_fallback_warns(monkeypatch, caplo
         np.testing.assert_allclose(np.asarray(band_solve(lu, piv, b, lay)),
                                    np.linalg.solve(A[np.ix_(lay.perm, lay.perm)], b), rtol=1e-12, atol=1e-12)
     finally:
-        band._native.cache_clear()
+        band._reset_native()
         assert band._native() is True  # registered again for the rest of the session
 
 
 def test_the_native_path_is_found_when_first_asked_inside_a_trace():
     """The first band solve of a process is usually met while another program is traced: the self-test must still
     run (eagerly), not fail on tracers and turn the native path off."""
-    band._native.cache_clear()
+    band._reset_native()
     seen = []
 
     @jax.jit
@@ -185,5 +185,5 @@ def test_the_native_path_is_found_when_first_asked_inside_a_trace():
         f(1.0)
         assert seen == [True]
     finally:
-        band._native.cache_clear()
+        band._reset_native()
         assert band._native() is True

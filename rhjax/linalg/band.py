@@ -26,7 +26,7 @@ import ctypes
 import dataclasses
 import hashlib
 import logging
-from functools import lru_cache
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -134,8 +134,27 @@ def _solve_host(lu, piv, b, kl, ku):
 _FACTOR, _SOLVE = "rhjax_band_factor", "rhjax_band_solve"
 
 
-@lru_cache(maxsize=1)
-def _native():
+_NATIVE_LOCK = threading.Lock()
+_KEEP: list = []  # the registered functions, alive for as long as the module
+_NATIVE: list = []  # the outcome of the one load of this process, once known: [True] or [False]
+
+
+def _native() -> bool:
+    """The native targets are registered and proven (`_load_native`, once per process; concurrent callers, e.g.
+    the threads of a batch tracing their first chunk, wait for the one load)."""
+    with _NATIVE_LOCK:
+        if not _NATIVE:
+            _NATIVE.append(_load_native())
+        return _NATIVE[0]
+
+
+def _reset_native() -> None:
+    """Forget the outcome (tests: load again, or pretend the load failed)."""
+    with _NATIVE_LOCK:
+        _NATIVE.clear()
+
+
+def _load_native() -> bool:
     """Compile (numba, cached on disk) and register the two targets, then prove they run: a small factor + solve
     against numpy. False (and a warning) where any of that fails; the `pure_callback` then serves every call."""
     try:
@@ -147,7 +166,7 @@ def _native():
         for name, fn in ((_FACTOR, kernels.factor), (_SOLVE, kernels.solve)):
             jax.ffi.register_ffi_target(name, new_capsule(fn.address, b"xla._CUSTOM_CALL_TARGET", None),
                                         platform="cpu", api_version=0)
-        _native.keep = (kernels.factor, kernels.solve)  # XLA holds only the addresses
+        _KEEP[:] = [kernels.factor, kernels.solve]  # XLA holds only the addresses
         _self_test()
     except Exception as err:  # noqa: BLE001  (no numba here, another LAPACK ABI, a jaxlib without legacy custom calls)
         _log.warning("rhjax: the native band LU is unavailable (%s: %s); band solves go through jax.pure_callback "
