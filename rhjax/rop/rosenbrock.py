@@ -288,17 +288,18 @@ class Rodas4(AdaptiveOneStep):
     **Arguments:**
 
     - `jacobian`: `(t, y, args) -> J`, the exact Jacobian of the vector field with respect to the raveled state
-      (`jax.flatten_util.ravel_pytree(y)` order): dense `(n, n)`, or with a `BandedLU` or `SparseLU` the
-      `(nnz,)` values of its pattern; pass an `eqx.Module` or a `jax.tree_util.Partial` so a new value of its
+      (`jax.flatten_util.ravel_pytree(y)` order): dense `(n, n)`, or with a `BandedLU`, `HostBandLU` or
+      `SparseLU` the `(nnz,)` values of its pattern; pass an `eqx.Module` or a `jax.tree_util.Partial` so a new value of its
       data compiles nothing.
       `None`: `jax.jacfwd` of the vector field (dense).
     - `linear_solver`: factors `G = I/(hγ) − J` once per step (`factor_shifted(J, 1/(hγ))`,
       `solve(factors, b)`): `DenseLU()` (default), or for a sparse Jacobian `BandedLU.from_pattern(...)` (in the
-      program, differentiable) or `SparseLU.from_pattern(...)` (host sparse direct: large meshes).
+      program, differentiable), `HostBandLU.from_pattern(...)` (LAPACK's band LU, native: narrow bands) or
+      `SparseLU.from_pattern(...)` (host sparse direct: large meshes).
     """
 
     jacobian: Callable | None = None
-    linear_solver: DenseLU | BandedLU = DenseLU()
+    linear_solver: DenseLU | BandedLU | HostBandLU | SparseLU = DenseLU()
     gamma: ClassVar[float] = 0.25
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
