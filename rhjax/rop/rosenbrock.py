@@ -232,13 +232,15 @@ class HostBandLU(eqx.Module):
     layout: "BandLayout" = eqx.field(static=True)  # noqa: F821  (rhjax.linalg.band, imported when used)
 
     @classmethod
-    def from_pattern(cls, rows, cols, n: int) -> "HostBandLU":
+    def from_pattern(cls, rows, cols, n: int, layout=None) -> "HostBandLU":
         """From the (row, column) positions of every possibly nonzero entry of the `(n, n)` matrix (the order of
-        the values `factor_shifted` takes; repeated entries add)."""
+        the values `factor_shifted` takes; repeated entries add); `layout`: its `BandLayout` with the diagonal,
+        where the caller has made it already."""
         from ..linalg.band import BandLayout  # noqa: PLC0415
 
         rows, cols, k = np.asarray(rows), np.asarray(cols), np.arange(n)
-        layout = BandLayout.from_pattern(np.concatenate([rows, k]), np.concatenate([cols, k]), n)
+        if layout is None:
+            layout = BandLayout.from_pattern(np.concatenate([rows, k]), np.concatenate([cols, k]), n)
         return cls(jnp.asarray(layout.places(rows, cols)), jnp.asarray(layout.places(k, k)),
                    jnp.asarray(layout.perm), jnp.asarray(layout.rank), jnp.asarray(rows), jnp.asarray(cols), layout)
 

@@ -372,10 +372,14 @@ def band_flops(lap: Laplacian) -> float:
     """`n·kl·(kl + ku)`: the flops of one band LU of the ROP Jacobian's pattern (`n = 2N` unknowns) in
     `BandFactorization`'s reverse Cuthill–McKee ordering (host, from the mesh's walls; `rop_linear_solver` compares
     it with `BAND_FLOPS_MAX`)."""
+    return _band_layout(lap).flops
+
+
+def _band_layout(lap: Laplacian):
+    """The `BandLayout` of the ROP Jacobian's pattern (its diagonals included), made once per call that needs it."""
     from ..linalg.band import BandLayout  # noqa: PLC0415
 
-    rows, cols = rop_jacobian_pattern(lap)
-    return BandLayout.from_pattern(rows, cols, 2 * lap.n).flops
+    return BandLayout.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n)
 
 
 def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0, *, batch: bool = False):
@@ -391,10 +395,11 @@ def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0, *,
     device (where a host solve is a `pure_callback` round trip) or for a batch (`batch=True`) where the native
     band LU is missing (no numba: its `pure_callback` takes the GIL, so threads of members would queue)."""
     check_choice("linear_solver", kind, LINEAR_SOLVERS)
+    layout = _band_layout(lap) if kind in ("auto", "host-banded") else None
     if kind == "auto":
         from ..linalg.band import native_available  # noqa: PLC0415
 
-        if band_flops(lap) > BAND_FLOPS_MAX:
+        if layout.flops > BAND_FLOPS_MAX:
             kind = "sparse"
         elif jax.default_backend() != "cpu" or (batch and not native_available()):
             kind = "banded"
@@ -403,7 +408,7 @@ def rop_linear_solver(lap: Laplacian, kind: str = "auto", min_block: int = 0, *,
     if kind == "dense":
         return DenseLU()
     if kind == "host-banded":
-        return HostBandLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n)
+        return HostBandLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n, layout=layout)
     if kind == "sparse":
         return SparseLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n)
     return BandedLU.from_pattern(*rop_jacobian_pattern(lap), 2 * lap.n, min_block)
