@@ -631,13 +631,16 @@ def solve_rop_batch(
         raise ParameterError("solve_rop_batch: the batch is empty (a leading axis of length 0)")
     P = jax.tree_util.tree_map(lambda v: jnp.broadcast_to(jnp.asarray(v, dtype=float), (b,)), params)
     A = _batched(auxin, b, (n,)) if jnp.ndim(auxin) else jnp.full((b, n), float(auxin))
+    # members are picked out on the host (numpy indexing: a jax gather per leaf and member cost 7 % of a
+    # 64-member batch on fig2a); the programs take the numpy arrays as they would jax ones
+    P_host, A_host = jax.tree_util.tree_map(np.asarray, P), np.asarray(A)
     if y0 is None:
         seeds = [0] * b if seeds is None else [check_int("seeds[k]", s, 0) for s in seeds]
-        Pk = [jax.tree_util.tree_map(lambda v: v[k], P) for k in range(b)]
-        ys = [initial_state(mesh, A[k], Pk[k], seed=seeds[k], noise=noise) for k in range(b)]
-        y0 = tuple(jnp.stack([y[s] for y in ys]) for s in range(2))
+        Pk = [jax.tree_util.tree_map(lambda v: v[k], P_host) for k in range(b)]
+        ys = [initial_state(mesh, A_host[k], Pk[k], seed=seeds[k], noise=noise) for k in range(b)]
+        y0 = tuple(np.stack([np.asarray(y[s]) for y in ys]) for s in range(2))
     else:
-        y0 = tuple(_batched(u, b, (n,)) for u in y0)
+        y0 = tuple(np.asarray(_batched(u, b, (n,))) for u in y0)
     base = rop_system(mesh, jnp.ones(n), RopParams())
     num = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  (arrays: new values compile nothing)
     threads = check_int("threads", threads, 1) if threads is not None else _cores()
@@ -670,7 +673,7 @@ def solve_rop_batch(
         ks = np.arange(k0, k0 + chunk)  # worst member: padding with another chunk's member would couple them)
         idx = np.where(ks < b, ks, k0)
         take = lambda v: v[idx]  # noqa: E731
-        return core(jax.tree_util.tree_map(take, P), A[idx], tuple(map(take, y0)))
+        return core(jax.tree_util.tree_map(take, P_host), A_host[idx], tuple(map(take, y0)))
 
     if threads > 1 and len(starts) > 1:
         with ThreadPoolExecutor(max_workers=threads) as pool:
@@ -686,8 +689,8 @@ def solve_rop_batch(
                              f"{np.flatnonzero(np.asarray(bad)).tolist()} became non-finite{fix}")
     growth = jnp.full((b,), jnp.nan)
     if stability:
-        growth = jnp.asarray([max_growth(RopSystem(base.lap, A[k], base.boundary,
-                                                   jax.tree_util.tree_map(lambda v: v[k], P)),
+        growth = jnp.asarray([max_growth(RopSystem(base.lap, A_host[k], base.boundary,
+                                                   jax.tree_util.tree_map(lambda v: v[k], P_host)),
                                          (y[0][k], y[1][k]), method="arnoldi", factor=_stability_factor(linear))
                               for k in range(b)])
     return RopBatch(y[0], y[1], t, res, steps, res <= steady_tol, growth)
