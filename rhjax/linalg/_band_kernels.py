@@ -7,8 +7,8 @@ loaded in ≈ 0.1 s) is valid in every process.
 
 Both follow XLA's CPU custom-call convention "status returning, unified": `(out, ins, opaque, opaque_len,
 status)`, `out` a pointer to the output buffers when there are several. `dims` (an int32 input buffer) is `(n,
-kl, ku, ldab, batch, 78)`: LAPACK takes every scalar by pointer, so they are passed as pointers into it. A batch
-is solved member by member. The buffers' shapes are checked by the callers (`band.band_factor`, `band.band_solve`)
+kl, ku, ldab, batch)`: LAPACK takes every scalar by pointer, so they are passed as pointers into it. A batch is
+solved member by member. The buffers' shapes are checked by the callers (`band.band_factor`, `band.band_solve`)
 before tracing: these functions trust `dims`.
 """
 
@@ -68,7 +68,7 @@ def _native_function(signature):
 @_native_function(_MANY)
 def factor(out, ins, opaque, opaque_len, status):
     """ins: `ab (batch, n, ldab)`, `dims`; out: `lu` (the same shape), `piv (batch, n)` (LAPACK's, 1-based)."""
-    dims = carray(ins[1], (6,), np.int32)
+    dims = carray(ins[1], (5,), np.int32)
     n, ldab, batch = dims[0], dims[3], dims[4]
     size = ldab * n
     lu = carray(out[0], (batch * size,), np.float64)
@@ -85,7 +85,7 @@ def factor(out, ins, opaque, opaque_len, status):
 @_native_function(_ONE)
 def solve(out, ins, opaque, opaque_len, status):
     """ins: `lu`, `piv`, `b (batch, n)`, `dims`; out: `x (batch, n)` (NaN for a member LAPACK refused)."""
-    dims = carray(ins[3], (6,), np.int32)
+    dims = carray(ins[3], (5,), np.int32)
     n, ldab, batch = dims[0], dims[3], dims[4]
     size = ldab * n
     lu = carray(ins[0], (batch * size,), np.float64)

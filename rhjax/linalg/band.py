@@ -129,7 +129,7 @@ def _solve_host(lu, piv, b, kl, ku):
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# The native custom calls (`_band_kernels`): their `dims` input (int32) is (n, kl, ku, ldab, batch, 78).
+# The native custom calls (`_band_kernels`): their `dims` input (int32) is (n, kl, ku, ldab, batch).
 
 _FACTOR, _SOLVE = "rhjax_band_factor", "rhjax_band_solve"
 
@@ -204,7 +204,7 @@ def native_available() -> bool:
 
 
 def _dims(layout: BandLayout, batch: int) -> jax.Array:
-    return jnp.asarray(np.array([layout.n, layout.kl, layout.ku, layout.ldab, batch, ord("N")], np.int32))
+    return jnp.asarray(np.array([layout.n, layout.kl, layout.ku, layout.ldab, batch], np.int32))
 
 
 def _lead_size(shape) -> int:
@@ -255,7 +255,7 @@ def _broadcast(axis_size, args, in_batched):
 
 def _check_shape(name: str, x, tail: tuple) -> None:
     # the native calls trust the layout's sizes: a wrong shape would be read (and written) out of bounds
-    if tuple(x.shape[x.ndim - len(tail):]) != tail or x.ndim < len(tail):
+    if x.ndim < len(tail) or tuple(x.shape[-len(tail):]) != tail:
         raise ValueError(f"parameter '{name}': its last axes must be {tail} for this BandLayout, got shape "
                          f"{tuple(x.shape)}")
 
