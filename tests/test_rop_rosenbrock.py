@@ -298,5 +298,8 @@ def test_rodas4_defaults_land_on_the_tight_equilibrium_on_the_hard_cases(case):
     ref = solve_rop(mesh, 1.3, P, solver="rodas4", rtol=1e-6, dt=0.01)
     dist = float(jnp.linalg.norm(sol.Ra - ref.Ra) / jnp.linalg.norm(ref.Ra))
     assert sol.converged and sol.polished and sol.max_growth < 0 and dist <= 1e-10, (dist, sol.max_growth)
-    # the gain-1 controller from diffrax's first step took 14 / 70 / 62 / 80 steps (908e61d): no more now
-    assert sol.n_steps <= {"D2=0.01": 14, "D2=100": 70, "Table 1": 62, "many peaks": 80}[case]
+    # the gain-1 controller from diffrax's first step took 14 / 70 / 62 / 80 steps to the handover at residual 1e-5
+    # (908e61d): no more now at that handover (the default hands over at 1e-6, `POLISH_TOL`)
+    early = solve_rop(mesh, 1.3, P, solver="rodas4", polish_tol=1e-5)
+    assert early.n_steps <= {"D2=0.01": 14, "D2=100": 70, "Table 1": 62, "many peaks": 80}[case]
+    np.testing.assert_allclose(early.Ra, sol.Ra, rtol=1e-10, atol=1e-12)

@@ -42,6 +42,7 @@ from .rosenbrock import SparseLU as SparseLU
 from .solve import BAND_FLOPS_MAX as BAND_FLOPS_MAX
 from .solve import RODAS4_FIRST_STEP as RODAS4_FIRST_STEP
 from .solve import RODAS4_I_GAIN as RODAS4_I_GAIN
+from .solve import POLISH_TOL as POLISH_TOL
 from .solve import RODAS4_RTOL as RODAS4_RTOL
 from .solve import RODAS4_RTOL_UNPOLISHED as RODAS4_RTOL_UNPOLISHED
 from .solve import SOLVERS as SOLVERS

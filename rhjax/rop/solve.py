@@ -5,7 +5,8 @@
 equilibrium when it is `≤ steady_tol`.
 
 **Newton polish** (default for `solver="rk4"`, `polish=True`): RK4 runs only until the residual is
-`≤ polish_tol` (default 1e-5, i.e. the pattern has formed and only drifts slowly), then Newton's
+`≤ polish_tol` (`POLISH_TOL`: 1e-5 for RK4, i.e. the pattern has formed and only drifts slowly; 1e-6 for
+Rodas4, whose steps cross the slow tail cheaply and hand Newton a start inside its quadratic basin), then Newton's
 method (`rop_steady_state_newton`'s iteration) solves for the equilibrium of that basin. The result
 is accepted only if (i) Newton reaches `residual ≤ steady_tol`, (ii) the Jacobian there has no
 eigenvalue with positive real part (`max_growth < 0`: a linearly stable equilibrium, not a saddle
@@ -41,7 +42,7 @@ from .rosenbrock import BandedLU, DenseLU, HostBandLU, Rodas4, SparseLU
 from .transport import Laplacian
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
 
-__all__ = ["BAND_FLOPS_MAX", "LINEAR_SOLVERS", "RODAS4_FIRST_STEP", "RODAS4_I_GAIN", "RODAS4_RTOL",
+__all__ = ["BAND_FLOPS_MAX", "LINEAR_SOLVERS", "POLISH_TOL", "RODAS4_FIRST_STEP", "RODAS4_I_GAIN", "RODAS4_RTOL",
            "RODAS4_RTOL_UNPOLISHED", "SOLVERS", "RopBatch", "RopSolution", "SteadyState", "band_flops", "newton_polish",
            "reaction_time_step", "rodas4_controller", "rop_linear_solver", "rop_steady_state_newton", "solve_rop",
            "solve_rop_batch"]
@@ -80,6 +81,13 @@ RODAS4_RTOL = 1e-3
 # Without the polish (`solve_rop_batch`, `polish=False`) the steps themselves must reach residual 1e-10: at
 # rtol 1e-3 26 of 64 fig2a members stalled near 6e-11 until t_max; at 1e-4 all 64 converge.
 RODAS4_RTOL_UNPOLISHED = 1e-4
+# Where the integrator hands over to the Newton polish (`polish_tol=None`). RK4 and ETDRK4 hand over early: the
+# slow tail is most of an explicit run (fig2a: t ≈ 1.7e3 → 8.1e3 for residual 1e-5 → 1e-8). Rodas4's L-stable steps
+# cross that tail in a few large steps, and at 1e-5 the equilibrium is still outside Newton's quadratic basin on
+# larger cells: from there the damped Newton took 18 / 15 iterations at 1,000 / 2,000 compartments (the full step
+# overshoots along the slow mode ~10×), from 1e-6 3 / 3, for 3 / 2 more Rodas4 steps (same equilibria to
+# ≤ 2e-14; benchmarks/README.md §1c).
+POLISH_TOL = {"rk4": 1e-5, "etdrk4": 1e-5, "rodas4": 1e-6}
 # Rodas4's step-size control (benchmarks/README.md §1c, "Fewer rejected steps"): an I controller of gain 0.7
 # (diffrax's plain I controller has 1: on fig2a–d it rejected 14–26 of 60–97 step attempts in the pattern's fast
 # transient), and a first step of `RODAS4_FIRST_STEP` times the fastest local reaction time at the start
@@ -142,7 +150,7 @@ def solve_rop(
     max_steps: int = 2_000_000,
     throw: bool = False,
     polish: bool = True,
-    polish_tol: float = 1e-5,
+    polish_tol: float | None = None,
     polish_max_change: float = 0.05,
     boundary=None,
     linear_solver: str = "auto",
@@ -181,7 +189,8 @@ def solve_rop(
     - `y0`: initial `(Ra, Ri)`; default `initial_state(mesh, auxin, params, seed=seed, noise=noise)`.
     - `throw`: raise `ConvergenceError` instead of returning `converged=False`.
     - `polish`, `polish_tol`, `polish_max_change`: the Newton polish of the module docstring (for
-      `solver="rk4"`, `"etdrk4"` and `"rodas4"`; `polish=False` integrates to `steady_tol`). No effect when
+      `solver="rk4"`, `"etdrk4"` and `"rodas4"`; `polish=False` integrates to `steady_tol`); `polish_tol=None`:
+      the solver's handover residual `POLISH_TOL` (1e-5 for `rk4` and `etdrk4`, 1e-6 for `rodas4`). No effect when
       `polish_tol ≤ steady_tol`.
 
     - `boundary`: `(N,)` weight of the outline loss `p` per compartment (`rop_system`; default
@@ -247,7 +256,8 @@ def solve_rop(
                                           pcoeff=0.3, icoeff=0.4))
             advance = lambda y, tol, t_left: _integrate(term, slv, ctrl, system, y, dt, tol, t_left,  # noqa: E731
                                                         max_steps)
-        polish_tol = check_real("polish_tol", polish_tol, 0.0, lo_open=True)
+        polish_tol = check_real("polish_tol", POLISH_TOL[solver] if polish_tol is None else polish_tol, 0.0,
+                                lo_open=True)
         polish_max_change = check_real("polish_max_change", polish_max_change, 0.0, lo_open=True)
         first_tol = max(polish_tol, steady_tol) if polish else steady_tol
         y, t, res, n = advance(y0, first_tol, t_max)
@@ -290,7 +300,8 @@ def newton_polish(system: RopSystem, y, steady_tol: float,
                   linear: BandedLU | HostBandLU | SparseLU | DenseLU | None = None):
     """Newton from `y` to `residual ≤ min(1e-13, steady_tol/100)`; returns `((Ra, Ri), residual)`.
 
-    At most 25 iterations: from `polish_tol = 1e-5` it takes a handful (quadratic convergence), and a
+    At most 25 iterations: from RK4's `polish_tol = 1e-5` it takes a handful on fig2a (quadratic convergence;
+    15–18 damped ones on cells of 1,000–2,000 compartments, hence Rodas4's 1e-6), and a
     start outside the basin should fall back to RK4 quickly rather than grind through step halvings.
     `linear`: a `BandedLU`, `HostBandLU` or `SparseLU` of the Jacobian's pattern (`rop_linear_solver`) factorises the exact
     Jacobian values (`RopJacobianValues`) in `O(N β²)` or less; `None` or `DenseLU`: `jax.jacfwd` and a dense
