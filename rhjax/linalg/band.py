@@ -104,27 +104,42 @@ class BandLayout:
 # ---------------------------------------------------------------------------------------------------------------
 # The host routines (numpy + scipy's wrappers): the fallback, and the reference the native ones are tested against.
 
-def _factor_host(ab, kl, ku):
+def host_band_factor(ab, kl: int, ku: int, overwrite: bool = False):
+    """LAPACK's `gbtrf` on one packed band matrix `ab (n, ldab)` (C-ordered: LAPACK's Fortran `(ldab, n)`, the
+    same memory) through scipy's wrapper: `(lu (n, ldab), piv (n,), info)`, pivots 0-based as scipy gives them
+    (the native path keeps LAPACK's 1-based ones); `info > 0` is an exactly zero pivot. `overwrite`: factorise
+    in `ab`'s memory (a buffer the caller owns)."""
     from scipy.linalg.lapack import dgbtrf  # noqa: PLC0415
 
+    lu, piv, info = dgbtrf(np.asarray(ab, np.float64).T, kl, ku, overwrite_ab=int(overwrite))
+    return lu.T, piv, int(info)
+
+
+def host_band_solve(lu, piv, b, kl: int, ku: int, trans: int = 0, overwrite: bool = False):
+    """LAPACK's `gbtrs` with one matrix's factors from `host_band_factor` (0-based pivots): `b (n,)` or `(n, k)`;
+    `trans=1` solves with the transpose; `overwrite`: solve in `b`'s memory (a copy the caller owns)."""
+    from scipy.linalg.lapack import dgbtrs  # noqa: PLC0415
+
+    return dgbtrs(np.asarray(lu, np.float64).T, kl, ku, b, piv, trans=trans, overwrite_b=int(overwrite))[0]
+
+
+def _factor_host(ab, kl, ku):
     ab = np.asarray(ab, np.float64)
     lead, (n, ldab) = ab.shape[:-2], ab.shape[-2:]
     lu = np.empty(ab.shape, np.float64)
     piv = np.empty(lead + (n,), np.int32)
     for k in np.ndindex(*lead):
-        f, p, info = dgbtrf(np.asfortranarray(ab[k].T), kl, ku)
-        lu[k] = np.nan if info > 0 else f.T
-        piv[k] = p + 1  # scipy returns 0-based pivots; the native path keeps LAPACK's 1-based ones
+        f, p, info = host_band_factor(ab[k], kl, ku)
+        lu[k] = np.nan if info > 0 else f
+        piv[k] = p + 1  # the native path's convention: LAPACK's 1-based pivots
     return lu, piv
 
 
 def _solve_host(lu, piv, b, kl, ku):
-    from scipy.linalg.lapack import dgbtrs  # noqa: PLC0415
-
     lu, piv, b = np.asarray(lu, np.float64), np.asarray(piv), np.asarray(b, np.float64)
     x = np.empty(b.shape, np.float64)
     for k in np.ndindex(*b.shape[:-1]):
-        x[k] = dgbtrs(np.asfortranarray(lu[k].T), kl, ku, b[k], piv[k] - 1)[0]
+        x[k] = host_band_solve(lu[k], piv[k] - 1, b[k], kl, ku)
     return x
 
 

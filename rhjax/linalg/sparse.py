@@ -313,8 +313,8 @@ class PardisoFactorization:
 
 
 class BandFactorization:
-    """LAPACK's banded LU (`gbtrf` / `gbtrs` with partial pivoting, through `scipy.linalg.lapack`) after a
-    reverse Cuthill–McKee ordering of the pattern, on one pattern.
+    """LAPACK's banded LU (`gbtrf` / `gbtrs` with partial pivoting, `rhjax.linalg.band`'s host wrappers) after a
+    reverse Cuthill–McKee ordering of the pattern (its `BandLayout`), on one pattern.
 
     For matrices whose pattern has a small bandwidth once reordered (the `I/(hγ) − J` of the ROP system on a
     cell: half-bandwidth 23 of 572 unknowns at 286 compartments, 54 of 2,000 at 1,000), a band LU has no
@@ -339,23 +339,23 @@ class BandFactorization:
         self._lu = self._piv = None
 
     def refactor(self, data):
-        from scipy.linalg.lapack import dgbtrf  # noqa: PLC0415
+        from .band import host_band_factor  # noqa: PLC0415  (the one wrapper of LAPACK's band LU)
 
         buf = np.zeros(self.ldab * self.n)
         buf[self._flat] = np.asarray(data, float)
-        lu, piv, info = dgbtrf(buf.reshape((self.ldab, self.n), order="F"), self.kl, self.ku, overwrite_ab=1)
+        lu, piv, info = host_band_factor(buf.reshape(self.n, self.ldab), self.kl, self.ku, overwrite=True)
         if info > 0:  # an exactly zero pivot: singular (the caller turns this into NaN)
             raise RuntimeError(f"banded LU: the matrix is singular (zero pivot at row {info})")
         self._lu, self._piv = lu, piv
         return self
 
     def solve(self, b, transpose: bool = False):
-        from scipy.linalg.lapack import dgbtrs  # noqa: PLC0415
+        from .band import host_band_solve  # noqa: PLC0415
 
+        # a reordered copy (Fortran-ordered for a block `(n, k)`), which LAPACK then overwrites in place
         b = np.asarray(b, float)
-        # a reordered copy, Fortran-ordered for a block `(n, k)` too, which LAPACK then overwrites in place
         bp = b[self.perm] if b.ndim == 1 else np.asfortranarray(b.T[:, self.perm].T)
-        y, info = dgbtrs(self._lu, self.kl, self.ku, bp, self._piv, trans=1 if transpose else 0, overwrite_b=1)
+        y = host_band_solve(self._lu, self._piv, bp, self.kl, self.ku, int(transpose), overwrite=True)
         x = np.empty_like(y)
         x[self.perm] = y
         return x
