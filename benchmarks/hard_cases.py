@@ -50,8 +50,9 @@ E, NU, THICK, TURGOR, R0, H = 100.0, 0.2, 0.5, 0.2, 2.5, 2.0
 class Case:
     """One hard case. `run(quick)` returns a dict with `iterations`, `residual` (and extras) or raises.
 
-    `expect`: `None` (converge or raise a documented RhjaxError), `"converged"`, or an error class that
-    must be raised (with `match`, a regex its message must contain). `gradient`: the case also checks that
+    `expect`: `"converged"`, an error class that must be raised (with `match`, a regex its message must
+    contain), or `None` (converge or raise a documented RhjaxError: for a new case whose outcome is not yet
+    known). Every case of the table states its outcome, so a case that converged and starts raising fails. `gradient`: the case also checks that
     a gradient is finite (reported as `grad_finite`).
     """
 
@@ -194,41 +195,41 @@ def _first(fn):
 
 
 CASES: list[Case] = [
-    Case("shell/E_ratio=0.05", "shell", "very soft patch (5 MPa)", lambda q: _shell(E_ratio=0.05)),
-    Case("shell/E_ratio=20", "shell", "very stiff patch (2000 MPa)", lambda q: _shell(E_ratio=20.0)),
-    Case("shell/P_ratio=0.5 (load)", "shell", "patch load half the wall's", lambda q: _shell(P_ratio=0.5, ratio_of="load")),
+    Case("shell/E_ratio=0.05", "shell", "very soft patch (5 MPa)", lambda q: _shell(E_ratio=0.05), expect="converged"),
+    Case("shell/E_ratio=20", "shell", "very stiff patch (2000 MPa)", lambda q: _shell(E_ratio=20.0), expect="converged"),
+    Case("shell/P_ratio=0.5 (load)", "shell", "patch load half the wall's", lambda q: _shell(P_ratio=0.5, ratio_of="load"), expect="converged"),
     Case("shell/P_ratio=0.5 (turgor)", "shell", "patch turgor 0.1 MPa < 1 atm: no outward load, must be refused",
          lambda q: _shell(P_ratio=0.5), expect=ParameterError, match=r"parameter 'patch_ratio' = 0.5: must be in \(0.506"),
-    Case("shell/P_ratio=5", "shell", "patch turgor 1 MPa", lambda q: _shell(P_ratio=5.0)),
-    Case("shell/thickness=0.05", "shell", "membrane limit (t = 0.05 µm)", lambda q: _shell(thickness=0.05)),
-    Case("shell/thickness=2", "shell", "plate limit (t = 2 µm)", lambda q: _shell(thickness=2.0)),
-    Case("shell/radius=0.5", "shell", "patch of one near-feature edge (h/grading)", lambda q: _shell(E_ratio=0.7, radius=0.5)),
+    Case("shell/P_ratio=5", "shell", "patch turgor 1 MPa", lambda q: _shell(P_ratio=5.0), expect="converged"),
+    Case("shell/thickness=0.05", "shell", "membrane limit (t = 0.05 µm)", lambda q: _shell(thickness=0.05), expect="converged"),
+    Case("shell/thickness=2", "shell", "plate limit (t = 2 µm)", lambda q: _shell(thickness=2.0), expect="converged"),
+    Case("shell/radius=0.5", "shell", "patch of one near-feature edge (h/grading)", lambda q: _shell(E_ratio=0.7, radius=0.5), expect="converged"),
     Case("shell/radius=6", "shell", "largest patch with the alignment annulus (1.5 R < 9.5)",
-         lambda q: _shell(E_ratio=0.7, radius=6.0)),
-    Case("shell/radius=9", "shell", "half the wall (no annulus)", lambda q: _shell(E_ratio=0.7, radius=9.0, annulus=None)),
-    Case("shell/h=4", "shell", "coarse mesh", lambda q: _shell(E_ratio=0.7, h=4.0)),
+         lambda q: _shell(E_ratio=0.7, radius=6.0), expect="converged"),
+    Case("shell/radius=9", "shell", "half the wall (no annulus)", lambda q: _shell(E_ratio=0.7, radius=9.0, annulus=None), expect="converged"),
+    Case("shell/h=4", "shell", "coarse mesh", lambda q: _shell(E_ratio=0.7, h=4.0), expect="converged"),
     Case("shell/h=0.7", "shell", "fine mesh", lambda q: _shell(E_ratio=0.7, h=0.7), quick=False),
-    Case("shell/threshold", "shell", "E ratio 0.7, P ratio 2 (alignment ≈ 0)", lambda q: _shell(E_ratio=0.7, P_ratio=2.0)),
+    Case("shell/threshold", "shell", "E ratio 0.7, P ratio 2 (alignment ≈ 0)", lambda q: _shell(E_ratio=0.7, P_ratio=2.0), expect="converged"),
     Case("shell/float32", "shell", "single precision", _shell_float32, expect=Unsupported),
-    Case("shell/grad threshold", "shell", "implicit gradient at E 0.7, P 2", lambda q: _shell_grad(0.7, 2.0), gradient=True),
+    Case("shell/grad threshold", "shell", "implicit gradient at E 0.7, P 2", lambda q: _shell_grad(0.7, 2.0), gradient=True, expect="converged"),
     Case("shell/grad E_ratio=0.05", "shell", "implicit gradient, very soft patch", lambda q: _shell_grad(0.05, 1.0),
-         gradient=True),
+         gradient=True, expect="converged"),
     Case("shell/grad P_ratio=5", "shell", "implicit gradient, high patch pressure", lambda q: _shell_grad(1.0, 5.0),
-         gradient=True),
-    Case("rop/dt=limit", "rop", "RK4 dt = 2.785/λ_max(y0)", _first(lambda q: _rop(dt_factor=1.0))),
+         gradient=True, expect="converged"),
+    Case("rop/dt=limit", "rop", "RK4 dt = 2.785/λ_max(y0)", _first(lambda q: _rop(dt_factor=1.0)), expect=ConvergenceError, match=r"ROP not at steady state by t="),
     Case("rop/dt=1.01 limit", "rop", "RK4 dt 1 % beyond the limit: refused before stepping",
          _first(lambda q: _rop(dt_factor=1.01)), expect=StabilityError, match=r"RK4 step dt=.* is beyond the stability limit"),
-    Case("rop/D2=0.01", "rop", "slow inactive ROP (D2 = D1): no Turing instability", _first(lambda q: _rop(D2=0.01))),
-    Case("rop/D2=100", "rop", "fast inactive ROP (stiff: kvaerno5)", _first(lambda q: _rop(D2=100.0, solver="kvaerno5"))),
+    Case("rop/D2=0.01", "rop", "slow inactive ROP (D2 = D1): no Turing instability", _first(lambda q: _rop(D2=0.01)), expect="converged"),
+    Case("rop/D2=100", "rop", "fast inactive ROP (stiff: kvaerno5)", _first(lambda q: _rop(D2=100.0, solver="kvaerno5")), expect="converged"),
     Case("rop/many peaks (rk4)", "rop", "constant auxin 1.3 on an aspect-8 cell, default RK4 step 0.8× the limit at y0",
-         _first(lambda q: _rop(n=160 if q else 286, aspect=8.0))),
+         _first(lambda q: _rop(n=160 if q else 286, aspect=8.0)), expect=ConvergenceError, match=r"ROP not at steady state by t="),
     Case("rop/many peaks (kvaerno5)", "rop", "the same with the stiff adaptive solver",
-         _first(lambda q: _rop(n=160 if q else 286, aspect=8.0, solver="kvaerno5"))),
+         _first(lambda q: _rop(n=160 if q else 286, aspect=8.0, solver="kvaerno5")), expect="converged"),
     # Adaptive: a fixed-step run that oscillates instead of settling would step all the way to t_max.
     Case("rop/long horizon", "rop", "t_max = 1e9 (kvaerno5; must stop at the steady state)",
-         _first(lambda q: _rop(t_max=1e9, solver="kvaerno5"))),
+         _first(lambda q: _rop(t_max=1e9, solver="kvaerno5")), expect="converged"),
     Case("rop/float32", "rop", "single precision", _rop_float32, expect=Unsupported),
-    Case("rop/grad k2", "rop", "implicit equilibrium gradient d(∫Ra)/dk2", _rop_grad, gradient=True),
+    Case("rop/grad k2", "rop", "implicit equilibrium gradient d(∫Ra)/dk2", _rop_grad, gradient=True, expect="converged"),
 ]
 
 

@@ -147,7 +147,13 @@ def main():
     R["tolerance_sweep"] = dict(h=C["h_tol"], rows=trows)
 
     # --- float32
-    R["float32"] = dict(supported=False, reason=(
+    # measured, not declared: a float32 path would need a dtype option on the solve, and a float32 material
+    # would have to stay float32 (ShellMaterial casts its numbers to float64 under rhjax's x64)
+    import inspect  # noqa: PLC0415
+
+    f32 = ShellMaterial(E=np.float32(100.0), nu=np.float32(0.2), thickness=np.float32(0.5))
+    R["float32"] = dict(supported="dtype" in inspect.signature(solve_shell).parameters
+                        or np.asarray(f32.E).dtype == np.float32, reason=(
         "solve_shell has no dtype option: materials, loads and geometry are cast to float (float64 under "
         "rhjax's x64), the tangent is factorised on the host by rhjax.linalg.sparse (scipy/SuperLU, float64). "
         "research/jax-notes.md §6: CHOLMOD and klujax are float64-only; f32 element Hessians were 2.1x "

@@ -3,6 +3,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from helpers import primitive_counts
+from rhjax.rop import auxin as auxin_module
 from rhjax.rop.auxin import AuxinParams, auxin_equilibrium, auxin_time_stepped, is_constant
 from rhjax.mesh.cell import cell_mesh
 from rhjax.errors import ParameterError, StabilityError
@@ -60,10 +62,14 @@ def test_constant_auxin_solves_nothing(mesh, monkeypatch):
     def boom(*a, **k):
         raise AssertionError("a constant-auxin scene must not solve")
 
-    monkeypatch.setattr(jnp.linalg, "solve", boom)
+    # the solve auxin_equilibrium would call (the module's own `dense.solve`), and no LU anywhere in its program
+    # (sub-jaxprs included: a solve sits inside a custom-derivative rule)
+    monkeypatch.setattr(auxin_module.dense, "solve", boom)
     np.testing.assert_allclose(auxin_equilibrium(mesh, p), 1.2, rtol=1e-14)
-    jaxpr = jax.make_jaxpr(lambda: auxin_equilibrium(mesh, p))()
-    assert not any("lu" in e.primitive.name or "solve" in e.primitive.name for e in jaxpr.jaxpr.eqns)
+    counts = primitive_counts(lambda: auxin_equilibrium(mesh, p))
+    assert not any("lu" in name or "solve" in name for name in counts), counts
+    with pytest.raises(AssertionError, match="must not solve"):  # the guard is live: a non-constant field solves
+        auxin_equilibrium(mesh, AuxinParams())
 
 
 def test_differentiable_wrt_params(mesh):

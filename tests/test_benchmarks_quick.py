@@ -65,7 +65,7 @@ def test_shell_accuracy_quick(tmp_path):
                                                             "factorisation_s", "floor_s", "ratio_total_vs_floor"))
     # (no `converged` column: `solve_shell` raises `ConvergenceError` instead of returning an unconverged row)
     assert any(r["status"] == "ok" and _num(r["err_w"]) for r in d["tolerance_sweep"]["rows"])
-    assert d["float32"]["supported"] in (True, False)
+    assert d["float32"]["supported"] is False  # reported, not silently run in float64
 
 
 @pytest.mark.slow

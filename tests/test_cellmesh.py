@@ -50,8 +50,13 @@ def test_source_sink_rows(mesh):
 
 
 def test_deterministic():
-    a, b = cell_mesh(n_compartments=60, seed=3), cell_mesh(n_compartments=60, seed=3)
-    assert a is b or np.array_equal(a.vertices, b.vertices)
+    # built twice (the uncached factory: the cached one returns the same object)
+    build = cell_mesh.__wrapped__
+    a, b = build(n_compartments=60, seed=3), build(n_compartments=60, seed=3)
+    assert a is not b
+    for field in ("vertices", "centroids", "area"):
+        assert np.array_equal(getattr(a, field), getattr(b, field)), field
+    assert cell_mesh(n_compartments=60, seed=3) is cell_mesh(n_compartments=60, seed=3)  # and the cache keeps one
     c = cell_mesh(n_compartments=60, seed=4)
     assert not np.allclose(a.centroids, c.centroids)
 

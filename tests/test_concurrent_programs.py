@@ -122,7 +122,8 @@ def test_rop_batch_with_dense_lu_in_two_threads_finishes():
 
 def test_vmapped_auxin_equilibrium_solves_one_system_at_a_time():
     """`auxin_equilibrium` (a dense N × N solve) vmapped over parameter sets, as a scan or a batch would: one LU per
-    member (286³ flops each, far above jaxlib's split), the same values as a loop of single solves."""
+    member (on 60 compartments here; fig2a's 286 are far above jaxlib's split), the same values as a loop of
+    single solves."""
     from rhjax.mesh.cell import cell_mesh
     from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
 

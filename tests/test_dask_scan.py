@@ -236,7 +236,8 @@ def test_the_wall_model_survives_the_trip_to_a_worker():
     model = wall_model(h=4.0)
     back = cloudpickle.loads(cloudpickle.dumps(model))
     geom = back.system_for(back.params()).geom
-    for a, b in zip(jax.tree_util.tree_leaves(geom), jax.tree_util.tree_leaves(model.system.geom)):
+    assert jax.tree_util.tree_structure(geom) == jax.tree_util.tree_structure(model.system.geom)
+    for a, b in zip(jax.tree_util.tree_leaves(geom), jax.tree_util.tree_leaves(model.system.geom), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12)
 
 

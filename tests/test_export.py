@@ -15,8 +15,14 @@ def test_rop_result_exports_polygons_with_cell_data(tmp_path):
     m = meshio.read(vtu)
     n_cells = sum(len(block.data) for block in m.cells)
     assert n_cells == len(res.groups["rop"]["Ra"])
-    ra = np.concatenate(m.cell_data["Ra"])
-    np.testing.assert_allclose(np.sort(ra), np.sort(res.groups["rop"]["Ra"]))
+    # each cell carries its own compartment's value (cells are grouped by polygon size, so match by vertices)
+    g = res.groups["mesh"]
+    off, pv = np.asarray(g["poly_offsets"]), np.asarray(g["poly_vertices"])
+    compartment = {frozenset(pv[a:b].tolist()): i for i, (a, b) in enumerate(zip(off[:-1], off[1:]))}
+    Ra = np.asarray(res.groups["rop"]["Ra"])
+    for block, values in zip(m.cells, m.cell_data["Ra"]):
+        ids = [compartment[frozenset(c.tolist())] for c in block.data]
+        np.testing.assert_array_equal(values, Ra[ids])
 
 
 def _membrane_file(path, offsets, poly_vertices, n_vertices=6):

@@ -20,6 +20,7 @@ pytestmark = pytest.mark.slow
 
 DOCUMENTED = (RhjaxError,)  # ParameterError, MeshError, ConvergenceError, StabilityError
 STEADY_TOL = 1e-8  # solve_rop default steady_tol
+SHELL_RESIDUAL = 1e-7  # µN; the quick table's shell residuals are 2.8e-13 – 2.5e-10
 
 
 @pytest.mark.parametrize("case", [c for c in hard_cases.CASES if c.quick], ids=lambda c: c.name)
@@ -28,7 +29,7 @@ def test_hard_case_converges_or_raises_a_documented_error(case):
         out = case.run(True)
     except hard_cases.Unsupported as exc:
         assert case.expect is hard_cases.Unsupported, f"unexpectedly unsupported: {exc}"
-        pytest.skip(f"{case.name}: unsupported: {exc}")
+        return  # expected: reported as unsupported (the float32 test below checks the report)
     except DOCUMENTED as exc:
         msg = str(exc)
         assert msg and len(msg) > 20, "the error must say what went wrong"
@@ -48,6 +49,8 @@ def test_hard_case_converges_or_raises_a_documented_error(case):
     assert math.isfinite(out["residual"]), out
     if case.model == "rop":
         assert out["residual"] <= STEADY_TOL, out
+    else:  # ‖r‖₂ in µN: the Newton stops at 1e-9·‖f_ext‖, and these walls carry ‖f_ext‖ ≲ 100 µN
+        assert out["residual"] <= SHELL_RESIDUAL, out
     for key in ("alignment", "w_max"):
         if key in out:
             assert math.isfinite(out[key]), out

@@ -32,7 +32,7 @@ def test_rop_notebook(tmp_path):
     assert 0.15 < r["auxin_gradient"] < 0.25
     assert r["gradient_at_D1_over_D10"] > 3  # slower auxin diffusion, steeper gradient
     assert r["dgradient_dD_a"] < 0
-    assert 0.0 <= r["rop_peak_axial_snapshot"] <= 1.0
+    assert 0.0 <= r["rop_peak_axial_snapshot"] < 0.4  # the patch forms basally, where auxin is high (0.23 measured)
 
 
 def test_wall_notebook(tmp_path):

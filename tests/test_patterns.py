@@ -97,3 +97,5 @@ def test_fig2b_report(mesh):
     met = _constant(mesh, 1.1)
     print("A=1.1:", met)  # measured: 1 peak at axial 0.530 (paper: no clear peak), see design.md §1
     assert met["residual"] <= 1e-8
+    # the model's outcome, pinned (it differs from the paper's; the report says so)
+    assert met["rop_peaks"] == 1 and met["rop_peak_axial"] == pytest.approx(0.53, abs=0.05), met

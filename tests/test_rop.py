@@ -156,5 +156,7 @@ def test_other_solvers_reach_same_equilibrium(mesh, fig2a, solver):
     sol = solve_rop(mesh, A, solver=solver, steady_tol=1e-8, t_max=1e5)
     print(f"{solver}: converged {sol.converged}, t_eq {sol.t_equilibrium:.0f}, steps {sol.n_steps}, "
           f"residual {sol.residual:.2e}, wall {sol.wall_time:.1f}s")
-    if sol.converged:
-        assert int(jnp.argmax(sol.Ra)) == int(jnp.argmax(ref.Ra))
+    assert sol.converged and sol.residual <= 1e-8, (sol.residual, sol.t_equilibrium)
+    # the polished reference's equilibrium, to the accuracy of an unpolished run (as the plain RK4 test above)
+    assert int(jnp.argmax(sol.Ra)) == int(jnp.argmax(ref.Ra))
+    assert float(jnp.max(jnp.abs(sol.Ra - ref.Ra))) < 1e-4 * float(jnp.max(ref.Ra))

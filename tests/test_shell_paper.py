@@ -64,7 +64,7 @@ def test_stiff_and_pressure_more_radial_than_stiff(scenes):  # Fig 4C
 def test_soft_bulges_stiff_flattens(scenes):  # Fig 3D
     mesh, out = scenes
     wc = {k: float(np.asarray(v[1].x)[np.argmin(np.hypot(*mesh.nodes.T)), 2]) for k, v in out.items()}
-    assert wc["stiff"] < wc["uniform"]
+    assert wc["soft"] > wc["uniform"] > wc["stiff"]
 
 
 def test_default_solve_converges_in_few_newton_steps(scenes):

@@ -73,8 +73,10 @@ def test_converges_to_continuum_laplacian():
     order_op = np.polyfit(np.log(h), np.log(e_op), 1)[0]
     print(f"h={h}, operator error {e_op} (order {order_op:.2f}), solution error {e_sol} (order {order_sol:.2f})")
     # Second order for the solution (measured 1.96). The pointwise operator error does not shrink
-    # (measured ~0.2 relative at every h: the two-point flux is inconsistent on irregular polygons),
-    # the classic supraconvergence of cell-centred finite volumes; assert it at least stays bounded.
+    # (0.15–0.22 absolute at every h: the two-point flux is inconsistent on irregular polygons), the classic
+    # supraconvergence of cell-centred finite volumes; assert it stays small and bounded.
     assert order_sol > 1.7
-    assert e_op.max() < 0.5 * ((np.pi / 2) ** 2 + np.pi**2)
+    # relative to the RMS of Δu itself (k²·½ for this u): 2.5–3.5 % measured, bounded at 6 %, no growth with h
+    rms_lap = 0.5 * ((np.pi / 2) ** 2 + np.pi**2)
+    assert e_op.max() < 0.06 * rms_lap and e_op[-1] <= 1.2 * e_op[0], e_op / rms_lap
     assert e_sol[-1] < 1e-3

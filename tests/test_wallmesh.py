@@ -42,12 +42,20 @@ def test_outline_clamped_and_adjacency():
     m = patch_mesh(h=1.5)
     on = (np.abs(np.abs(m.nodes[:, 0]) - 10) < 1e-9) | (np.abs(np.abs(m.nodes[:, 1]) - 10) < 1e-9)
     assert np.array_equal(m.fixed, on)
-    # opposite vertex across edge k is not a vertex of the triangle, and adjacency is symmetric
-    for e in range(0, m.n_triangles, 7):
+    # across edge k (vertices k+1, k+2) lies a triangle made of that edge and `opposite[e, k]`, and its own
+    # opposite across the same edge is vertex k of e (symmetric adjacency); -1 exactly on the outline
+    tri = m.triangles
+    by_vertices = {frozenset(map(int, t)): f for f, t in enumerate(tri)}
+    for e in range(m.n_triangles):
         for k in range(3):
-            o = m.opposite[e, k]
-            if o >= 0:
-                assert o not in m.triangles[e]
+            a, b, o = int(tri[e, (k + 1) % 3]), int(tri[e, (k + 2) % 3]), int(m.opposite[e, k])
+            if o < 0:
+                assert m.fixed[a] and m.fixed[b], (e, k)
+                continue
+            assert o not in tri[e]
+            f = by_vertices[frozenset((a, b, o))]
+            kf = list(tri[f]).index(o)  # edge kf of f is the shared edge (a, b)
+            assert m.opposite[f, kf] == tri[e, k], (e, k, f)
 
 
 def test_rect_and_disc():
