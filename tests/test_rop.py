@@ -153,7 +153,10 @@ def test_polish_refuses_a_saddle():
 @pytest.mark.parametrize("solver", ["rk4-diffrax", "tsit5", "kvaerno5"])
 def test_other_solvers_reach_same_equilibrium(mesh, fig2a, solver):
     A, ref = fig2a
-    sol = solve_rop(mesh, A, solver=solver, steady_tol=1e-8, t_max=1e5)
+    # tsit5 at its default rtol (1e-6) reaches the reference state to 7e-13 but sits at the stability edge of the
+    # diffusion, where its residual stalls near 1e-7 until t_max (1.3M steps, reported as not converged); at rtol
+    # 1e-8 the accuracy, not the stability, sets its steps (107k steps to residual 1e-8, 10 s)
+    sol = solve_rop(mesh, A, solver=solver, steady_tol=1e-8, t_max=1e5, rtol=1e-8 if solver == "tsit5" else None)
     print(f"{solver}: converged {sol.converged}, t_eq {sol.t_equilibrium:.0f}, steps {sol.n_steps}, "
           f"residual {sol.residual:.2e}, wall {sol.wall_time:.1f}s")
     assert sol.converged and sol.residual <= 1e-8, (sol.residual, sol.t_equilibrium)

@@ -169,7 +169,9 @@ def solve_rop(
       step with an embedded error estimate; on Fig 2A's cell it is limited by the reaction's own
       stiffness, ≈ 12/s at the patch, see benchmarks/README.md), `"rk4-diffrax"` (the same RK4 through
       diffrax with a steady-state `Event`), `"tsit5"`, `"dopri5"` (adaptive explicit, PID
-      controller), `"kvaerno5"` (adaptive implicit, stiff), `"rodas4"` (linearly implicit Rosenbrock,
+      controller; at rtol 1e-6 tsit5 settles at the diffusion's stability edge on Fig 2A, where its residual
+      stalls near 1e-7 though the state is the equilibrium to 1e-12: ask for `rtol=1e-8` to reach `steady_tol`
+      1e-8), `"kvaerno5"` (adaptive implicit, stiff), `"rodas4"` (linearly implicit Rosenbrock,
       `rhjax.rop.rosenbrock.Rodas4`: L-stable, the exact Jacobian (`RopJacobianValues` on its pattern; dense
       `RopJacobian` with `linear_solver="dense"`) factorised once per step,
       no step limit; then the same polish, its stability check by Arnoldi, `max_growth(method="arnoldi")`;
