@@ -422,3 +422,48 @@ def test_cli_run_stopped_at_t_max_exits_1_saying_so(tmp_path):
     assert proc.returncode == 1 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
     assert "rhjax: error: fig2a did not converge: no steady state by t_max = 10 s" in proc.stderr
     assert (tmp_path / "a.h5").exists()
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(solver="tsit5", rtol=-1.0), r"parameter 'rtol' = -1: must be in \(0, 1\)"),
+    (dict(rtol=NAN), r"parameter 'rtol' = nan: must be finite"),
+    (dict(atol=-1.0), r"parameter 'atol' = -1: must be in \[0, inf\)"),
+    (dict(solver="tsit5", dt=-1.0), r"parameter 'dt' = -1: must be in \(0, inf\)"),
+    (dict(solver="kvaerno5", dt=NAN), r"parameter 'dt' = nan: must be finite"),
+    (dict(solver="tsit5", max_steps=0), r"parameter 'max_steps' = 0: must be an integer in \[1, inf\)"),
+    (dict(max_steps=2.5), r"parameter 'max_steps' = 2.5: must be an integer"),
+])
+def test_solve_rop_step_options(cell, kwargs, message):
+    """Tolerances, first step and step cap of every solver, checked before tracing (a negative rtol returned
+    negative concentrations, a NaN dt ran to t_max, max_steps = 0 failed inside diffrax)."""
+    from rhjax.rop import solve_rop
+
+    with pytest.raises(ParameterError, match=message):
+        solve_rop(cell, 1.2, **kwargs)
+
+
+def test_one_parameter_set_per_single_solve(cell):
+    from rhjax.rop import RopParams, solve_rop
+    from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
+
+    with pytest.raises(ParameterError, match=r"'params.k2' has shape \(3,\).*solve_rop_batch"):
+        solve_rop(cell, 1.2, RopParams(k2=jnp.array([0.01, 0.02, 0.03])))
+    with pytest.raises(ParameterError, match=r"'D_a' has shape \(2,\).*vmap"):
+        auxin_equilibrium(cell, AuxinParams(D_a=jnp.array([1.0, 2.0])))
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(auxin=-5.0), r"parameter 'auxin' = -5: must be in \[0, inf\)"),
+    (dict(auxin=NAN), r"parameter 'auxin' = nan: must be finite"),
+    (dict(auxin=np.ones((2, 3))), r"parameter 'auxin' has shape \(2, 3\)"),
+    (dict(y0=(-np.ones(40), np.ones(40))), r"parameter 'y0\[0\]\[0\]' = -1: must be in \[0, inf\)"),
+    (dict(noise=-3.0), r"parameter 'noise' = -3: must be in \[0, inf\)"),
+    (dict(rtol=NAN), r"parameter 'rtol' = nan: must be finite"),
+    (dict(max_steps=-3), r"parameter 'max_steps' = -3"),
+])
+def test_solve_rop_batch_checks_what_solve_rop_checks(cell, kwargs, message):
+    from rhjax.rop import RopParams, solve_rop_batch
+
+    kwargs = {"auxin": 1.2, **kwargs}
+    with pytest.raises(ParameterError, match=message):
+        solve_rop_batch(cell, kwargs.pop("auxin"), RopParams(k2=jnp.array([0.015, 0.016])), **kwargs)

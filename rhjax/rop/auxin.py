@@ -52,6 +52,11 @@ class AuxinParams(eqx.Module):
     def validate(self) -> "AuxinParams":
         """Concrete values in their ranges (`rhjax.spec.check_params`) and some degradation (`q` or `s_out` > 0)."""
         check_params(self)
+        for name in self.__dataclass_fields__:
+            v = getattr(self, name)
+            if _concrete(v) and np.ndim(v) != 0:
+                raise ParameterError(f"parameter '{name}' has shape {np.shape(v)}: auxin parameters are scalars (for "
+                                     f"several parameter sets, jax.vmap over them)")
         if _concrete(self.q) and _concrete(self.s_out) and float(self.q) == 0 and float(self.s_out) == 0:
             raise ParameterError("auxin has no equilibrium: q = 0 and s_out = 0 leave no degradation")
         if all(_concrete(v) and float(v) == 0 for v in (self.q, self.D_a)) and not is_constant(self):

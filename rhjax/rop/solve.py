@@ -98,6 +98,26 @@ RODAS4_I_GAIN = 0.7
 RODAS4_FIRST_STEP = 0.25
 
 
+def _check_step_options(rtol, atol, dt, max_steps):
+    """The adaptive-step options of `solve_rop` and `solve_rop_batch`, checked before anything is traced
+    (`rtol=None`, `dt=None`: the solver's default)."""
+    if rtol is not None:
+        rtol = check_real("rtol", rtol, 0.0, 1.0, lo_open=True, hi_open=True)
+    atol = check_real("atol", atol, 0.0)
+    if dt is not None:
+        dt = check_real("dt", dt, 0.0, lo_open=True)
+    return rtol, atol, dt, check_int("max_steps", max_steps, 1)
+
+
+def _check_scalar_params(where: str, params: RopParams) -> None:
+    """A single solve takes one parameter set: every concrete field a scalar (a batch: `solve_rop_batch`)."""
+    for name in type(params).__dataclass_fields__:
+        v = getattr(params, name)
+        if not isinstance(v, jax.core.Tracer) and np.ndim(v) != 0:
+            raise ParameterError(f"parameter 'params.{name}' has shape {np.shape(v)}: {where} takes one parameter "
+                                 f"set (scalars); for several, use solve_rop_batch")
+
+
 def rodas4_controller(rtol, atol) -> diffrax.PIDController:
     """Rodas4's step-size controller (`RODAS4_I_GAIN`), RMS norm; `rtol`, `atol` go in as arrays."""
     return diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
@@ -208,9 +228,11 @@ def solve_rop(
     check_choice("solver", solver, SOLVERS)
     check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
     params.validate()
+    _check_scalar_params("solve_rop", params)
     steady_tol = check_real("steady_tol", steady_tol, 0.0, lo_open=True)
     t_max = check_real("t_max", t_max, 0.0, lo_open=True)
     check_every = check_int("check_every", check_every, 1)
+    rtol, atol, dt, max_steps = _check_step_options(rtol, atol, dt, max_steps)
     if not isinstance(mesh, CellMesh):
         raise ParameterError(f"parameter 'mesh': must be a rhjax.mesh.cell.CellMesh, got {type(mesh).__name__}")
     if callable(auxin):
@@ -630,7 +652,16 @@ def solve_rop_batch(
     check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
     steady_tol = check_real("steady_tol", steady_tol, 0.0)
     t_max = check_real("t_max", t_max, 0.0, lo_open=True)
+    rtol, atol, dt, max_steps = _check_step_options(rtol, atol, dt, max_steps)
+    check_real("noise", noise, 0.0)
     n = mesh.n
+    # the same checks as solve_rop's, with an optional leading batch axis
+    auxin = check_array("auxin", auxin, (None, n) if np.ndim(auxin) == 2 else (n,), 0.0, allow_scalar=True)
+    if y0 is not None:
+        if not isinstance(y0, (tuple, list)) or len(y0) != 2:
+            raise ParameterError(f"parameter 'y0': must be a pair (Ra, Ri) of ({n},) or (B, {n}) arrays")
+        y0 = tuple(check_array(f"y0[{k}]", v, (None, n) if np.ndim(v) == 2 else (n,), 0.0)
+                   for k, v in enumerate(y0))
     leaves = [jnp.asarray(v) for v in jax.tree_util.tree_leaves(params)]
     sizes = [v.shape[0] for v in leaves if v.ndim == 1] + ([jnp.shape(auxin)[0]] if jnp.ndim(auxin) == 2 else [])
     if y0 is not None:
