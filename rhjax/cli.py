@@ -259,13 +259,16 @@ def _scan_on(args, axes, batch_size, client) -> int:
     out = run_scan("shell_alignment", shell_point_fn(model, base), axes, args.out, batch_size=batch_size,
                    progress=not args.no_progress, attrs=attrs, client=client)
     bad = int(np.sum(out["converged"] < 1))
+    finite = out["alignment"][np.isfinite(out["alignment"])]  # JSON has no NaN: a grid of failures reports null
     summary = {"out": str(args.out), "points": int(out["done"].size), "not_converged": bad,
-               "alignment_min": float(np.nanmin(out["alignment"])), "alignment_max": float(np.nanmax(out["alignment"]))}
+               "alignment_min": float(finite.min()) if finite.size else None,
+               "alignment_max": float(finite.max()) if finite.size else None}
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"wrote {args.out}: {summary['points']} points, alignment in "
-              f"[{summary['alignment_min']:.4g}, {summary['alignment_max']:.4g}], {bad} not converged")
+        span = (f"alignment in [{summary['alignment_min']:.4g}, {summary['alignment_max']:.4g}]" if finite.size
+                else "no finite alignment")
+        print(f"wrote {args.out}: {summary['points']} points, {span}, {bad} not converged")
     if bad:
         print(f"rhjax: warning: {bad} of {summary['points']} points did not converge (converged = 0 in the file)",
               file=sys.stderr)

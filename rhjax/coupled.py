@@ -170,7 +170,9 @@ class CoupledModel(eqx.Module):
         A0 = self.auxin_of(base)
         sol = solve_rop(self.cell, A0, RopParams(k2=float(base.k2), **self.rop_fixed), seed=init_seed)
         if not bool(sol.converged):
-            raise ConvergenceError("reference ROP pattern did not reach a steady state")
+            raise ConvergenceError(f"reference ROP pattern did not reach a steady state: residual {sol.residual:.3g} "
+                                   f"after {sol.n_steps} steps (t = {sol.t_equilibrium:g} s)", iterations=sol.n_steps,
+                                   residual=float(sol.residual))
         self.y0 = (jnp.asarray(sol.Ra), jnp.asarray(sol.Ri))
         self.t_rop_reference = time.perf_counter() - t0
         # interpolation matrix compartments -> triangle centroids (wall coordinates mapped to the cell)
@@ -272,7 +274,8 @@ class CoupledModel(eqx.Module):
                                    f"{int(inf.iterations)} iterations", iterations=int(inf.iterations),
                                    residual=float(inf.residual_norm))
         if not float(out.rop_residual) <= 1e-10:
-            raise ConvergenceError(f"ROP Newton did not converge: relative residual {float(out.rop_residual):.3g}")
+            raise ConvergenceError(f"ROP Newton did not converge: relative residual {float(out.rop_residual):.3g}",
+                                   residual=float(out.rop_residual))
 
     def run(self, theta: CoupledParams):
         """Host: `(out, out_uniform)`, checked (`ConvergenceError`). The uniform reference is the same chain with

@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from ._version import __version__
-from .errors import ParameterError, check_call
+from .errors import ParameterError, check_call, check_int
 from .io import atomic_h5, exclusive, open_h5, reading
 
 
@@ -191,9 +191,15 @@ def run_scan(
     if not axes:
         raise ParameterError("parameter 'axes': a scan needs at least one axis")
     for k, v in axes.items():
-        v = np.asarray(v, float)
+        try:
+            v = np.asarray(v, float)
+        except (TypeError, ValueError):
+            raise ParameterError(f"scan axis '{k}' = {v!r}: must be a non-empty 1-D array of finite reals") from None
         if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)):
             raise ParameterError(f"scan axis '{k}': must be a non-empty 1-D array of finite values")
+    if batch_size is not None:
+        batch_size = check_int("batch_size", batch_size, 1)
+    retries = check_int("retries", retries, 0)
     shape, n = check_grid(axes)
     if client is not None and batch_fn is not None:
         raise ParameterError("run_scan: 'batch_fn' is a compiled local function; with 'client' the workers compile "
@@ -262,6 +268,17 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
         bar.close()
     if not out.exists():  # an already complete grid of zero pending points still gets its file
         _save(out, signature, name, axes, points, done, results, attrs)
+    # a point whose solve failed is finished (a resume would compute the same) but must not pass unnoticed
+    bad = np.zeros(n, bool)
+    for v in results.values():
+        if np.issubdtype(v.dtype, np.floating):
+            bad |= done & ~np.isfinite(v)
+    if bad.any():
+        import warnings  # noqa: PLC0415
+
+        first = {k: float(v[np.flatnonzero(bad)[0]]) for k, v in points.items()}
+        warnings.warn(f"scan '{name}': {int(bad.sum())} of {n} points have non-finite outputs (the solve failed "
+                      f"there; first at {first}); they are kept as NaN in {out}", RuntimeWarning, stacklevel=3)
     grid = {k: v.reshape(shape) for k, v in results.items()}
     grid["done"] = done.reshape(shape)
     return grid

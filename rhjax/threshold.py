@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from .errors import ConvergenceError, ParameterError, check_call, check_real
+from .errors import ConvergenceError, ParameterError, check_call, check_int, check_real
 from .spec import specs
 
 __all__ = ["ThresholdResult", "alignment_level", "bisection", "threshold_curve", "threshold_pressure",
@@ -133,9 +133,12 @@ def _safeguarded_newton(fg, x0, lo, hi, *, xtol, ftol, max_solves):
     return x, f, df, aux, n, False, hist
 
 
+P_BOUNDS = (0.6, 20.0)  # the pressure ratios a threshold search looks in (threshold_pressure's `bounds`)
+
+
 def threshold_pressure(E_ratio, *, model, level=0.0, P0: float = 2.0, theta=None, u0=None, tangent0=None,
                        xtol: float = 1e-9, ftol: float = 1e-11, max_solves: int = 30,
-                       bounds=(0.6, 20.0), throw: bool = True) -> ThresholdResult:
+                       bounds=P_BOUNDS, throw: bool = True) -> ThresholdResult:
     """Pressure ratio P* with `alignment(E_ratio, P*) = level`, by safeguarded Newton with implicit gradients.
 
     **Main arguments:**
@@ -171,10 +174,26 @@ def threshold_stiffness(*, model, level=0.0, E0: float = 1.5, P_ratio: float = 1
                                           f"(best |a − level| = {abs(f):.3g} after {n} solves)")
 
 
+def _check_search(start_name: str, start, bounds, xtol, ftol, max_solves, bounds_name: str = "bounds"):
+    """The search settings, checked before any solve: `(start, (lo, hi), xtol, ftol, max_solves)`."""
+    if not isinstance(bounds, (tuple, list)) or len(bounds) != 2:
+        raise ParameterError(f"parameter '{bounds_name}' = {bounds!r}: must be a pair (lo, hi) of finite reals")
+    lo, hi = (check_real(f"{bounds_name}[{k}]", b) for k, b in enumerate(bounds))
+    if not lo < hi:
+        raise ParameterError(f"parameter '{bounds_name}' = {tuple(bounds)}: must be ordered, lo < hi")
+    if start is not None:
+        start = check_real(start_name, start, lo, hi)
+    xtol = check_real("xtol", xtol, 0.0)
+    ftol = check_real("ftol", ftol, 0.0) if ftol is not None else None
+    return start, (lo, hi), xtol, ftol, check_int("max_solves", max_solves, 1)
+
+
 def _threshold(model, theta, level, variable, fixed_name, fixed_value, start, bounds, warm, xtol, ftol, max_solves,
                throw, failure):
     """Safeguarded Newton on `alignment(variable; fixed) = level` with implicit gradients, each solve started
     from the previous one's solution and tangent (`warm = (u0, tangent0)` for the first)."""
+    start, bounds, xtol, ftol, max_solves = _check_search({"P_ratio": "P0", "E_ratio": "E0"}[variable], start, bounds,
+                                                          xtol, ftol, max_solves)
     t0 = time.perf_counter()
     theta = theta or model.params()
     lev, nlev = alignment_level(model, level, theta)
@@ -201,6 +220,7 @@ def bisection(E_ratio, *, model, level=0.0, bracket=(1.0, 4.0), theta=None, xtol
               max_solves: int = 80) -> ThresholdResult:
     """Reference threshold P* by bisection on `bracket` (forward solves only). Raises `ParameterError` if the
     bracket holds no sign change."""
+    _, bracket, xtol, _, max_solves = _check_search("", None, bracket, xtol, None, max_solves, "bracket")
     t0 = time.perf_counter()
     theta = theta or model.params()
     lev, nlev = alignment_level(model, level, theta)
@@ -259,7 +279,7 @@ def threshold_curve(E_ratios, *, model, level=0.0, P0: float = 2.0, theta=None, 
     for i, e in enumerate(E):
         if prev is not None and np.isfinite(prev.dvalue_dfixed):
             P = prev.value + prev.dvalue_dfixed * (e - prev.fixed)
-            P = min(max(P, 0.5 * prev.value), 2.0 * prev.value)
+            P = min(max(P, 0.5 * prev.value, P_BOUNDS[0]), 2.0 * prev.value, P_BOUNDS[1])  # inside the search's bounds
         try:
             r = threshold_pressure(e, model=model, level=lev, P0=P, theta=theta, u0=u, tangent0=tangent, xtol=xtol,
                                    ftol=ftol, throw=throw)

@@ -467,3 +467,61 @@ def test_solve_rop_batch_checks_what_solve_rop_checks(cell, kwargs, message):
     kwargs = {"auxin": 1.2, **kwargs}
     with pytest.raises(ParameterError, match=message):
         solve_rop_batch(cell, kwargs.pop("auxin"), RopParams(k2=jnp.array([0.015, 0.016])), **kwargs)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(max_solves=0), r"parameter 'max_solves' = 0: must be an integer in \[1, inf\)"),
+    (dict(P0="x"), r"parameter 'P0' = 'x': must be a real number in \[0.6, 20\]"),
+    (dict(P0=-1.0), r"parameter 'P0' = -1: must be in \[0.6, 20\]"),
+    (dict(bounds=(20.0, 0.6)), r"parameter 'bounds' = \(20.0, 0.6\): must be ordered, lo < hi"),
+    (dict(bounds=(1.0,)), r"parameter 'bounds' = \(1.0,\): must be a pair"),
+    (dict(xtol=-1.0), r"parameter 'xtol' = -1: must be in \[0, inf\)"),
+    (dict(ftol=NAN), r"parameter 'ftol' = nan: must be finite"),
+])
+def test_threshold_search_settings_checked_before_any_solve(kwargs, message, monkeypatch):
+    from rhjax.threshold import threshold_pressure
+    from rhjax.wall import WallModel, wall_model
+
+    model = wall_model(h=4.0)
+    monkeypatch.setattr(WallModel, "alignment_and_grad", lambda *a, **k: pytest.fail("solved before checking"))
+    with pytest.raises(ParameterError, match=message):
+        threshold_pressure(0.7, model=model, **kwargs)
+
+
+def test_scan_options_checked_and_failed_points_reported(tmp_path):
+    import warnings
+
+    from rhjax.scan import run_scan
+
+    def point(p):
+        return {"y": jnp.where(p["x"] > 1.5, jnp.nan, 2 * p["x"])}
+
+    axes = {"x": np.array([1.0, 2.0])}
+    for kw, message in [(dict(batch_size=0), r"'batch_size' = 0: must be an integer in \[1, inf\)"),
+                        (dict(batch_size=NAN), r"'batch_size' = nan"), (dict(retries=-1), r"'retries' = -1")]:
+        with pytest.raises(ParameterError, match=message):
+            run_scan("t", point, axes, tmp_path / "a.h5", progress=False, **kw)
+    with pytest.raises(ParameterError, match=r"scan axis 'x' = \['a', 'b'\]: must be a non-empty 1-D array"):
+        run_scan("t", point, {"x": ["a", "b"]}, tmp_path / "b.h5", progress=False)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        grid = run_scan("t", point, axes, tmp_path / "c.h5", progress=False)
+    assert grid["done"].all() and np.isnan(grid["y"][1]) and grid["y"][0] == 2.0
+    assert any("1 of 2 points have non-finite outputs" in str(w.message) and "'x': 2.0" in str(w.message)
+               for w in caught), [str(w.message) for w in caught]
+
+
+def test_mesh_and_material_inputs():
+    from rhjax.errors import ResourceError
+    from rhjax.mesh.cell import cell_mesh
+    from rhjax.mesh.wall import rect_wall_mesh
+
+    with pytest.raises(ResourceError, match=r"patch_mesh\(h=0.0001\): a wall solve on about .* dofs .*use a larger h"):
+        patch_mesh(h=1e-4)  # refused before meshing (it would make ~1e11 triangles first)
+    with pytest.raises(ResourceError, match=r"rect_wall_mesh\(h=0.001\)"):
+        rect_wall_mesh(h=1e-3)
+    for width in (1e308, 1e-300):
+        with pytest.raises(ParameterError, match=r"parameter 'width' = .*: must be in \[1e-06, 1e\+06\]"):
+            cell_mesh(width=width)
+    with pytest.raises(ParameterError, match=r"parameter 'E' = 'abc': must be a real number"):
+        ShellMaterial(E="abc")

@@ -219,7 +219,9 @@ def cell_mesh(
     """
     n = check_int("n_compartments", n_compartments, 16, 200_000)
     aspect = check_real("aspect", aspect, 0.0, 1e3, lo_open=True)
-    width = check_real("width", width, 0.0, None, lo_open=True)
+    # a scale-free tessellation, but Qhull and the Lloyd sweeps work in absolute coordinates: 1e-300 is lost to
+    # round-off and 1e308 overflows, so the width keeps to a range of well-scaled floats
+    width = check_real("width", width, 1e-6, 1e6)
     seed = check_int("seed", seed, 0)
     iters = check_int("lloyd_iterations", lloyd_iterations, 0, 100_000)
     src_rows = check_int("source_rows", source_rows, 1)

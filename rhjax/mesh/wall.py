@@ -280,6 +280,16 @@ def _finish(nodes, tris, region, on_outline, center, radius, name) -> TriMesh:
     return check_mesh(mesh)
 
 
+def _check_solvable(what: str, sides: dict, h: float, grading: float) -> None:
+    """`ResourceError` before meshing when a wall solve on this mesh could not fit in memory (`rhjax.resources`:
+    its estimated dofs): a tiny `h` would otherwise spend minutes meshing billions of triangles first."""
+    from ..resources import check_cost, shell_cost, wall_dofs  # noqa: PLC0415
+
+    dofs = wall_dofs(sides.get("size"), h, grading, length=sides.get("length"), width=sides.get("width"))
+    check_cost(f"{what}(h={h:g}): a wall solve on about {dofs:,} dofs", shell_cost(dofs), warn=lambda message: None,
+               hint="use a larger h")
+
+
 @cached(maxsize=32)
 def patch_mesh(
     size: float = 20.0,
@@ -312,6 +322,7 @@ def patch_mesh(
     radius = check_real("radius", radius, 0.0, lo_open=True)
     h = check_real("h", h, 0.0, size / 4, lo_open=True)
     grading = check_real("grading", grading, 1.0, 50.0)
+    _check_solvable("patch_mesh", dict(size=size), h, grading)
     half = size / 2
     r_max = half - h / grading  # keep one near-feature edge between the patch circle and the clamp
     if radius >= r_max:
@@ -363,6 +374,7 @@ def rect_wall_mesh(length: float = 80.0, width: float = 20.0, h: float = 1.0, gr
     width = check_real("width", width, 0.0, lo_open=True)
     h = check_real("h", h, 0.0, min(length, width) / 4, lo_open=True)
     grading = check_real("grading", grading, 1.0, 50.0)
+    _check_solvable("rect_wall_mesh", dict(length=length, width=width), h, grading)
     h_min = h / grading
     outline = _rect_outline(-length / 2, length / 2, -width / 2, width / 2, h_min)
     segs = _polyline_segments(0, len(outline))

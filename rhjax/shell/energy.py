@@ -44,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import MeshError, check_array
+from ..errors import MeshError, ParameterError, check_array
 
 __all__ = [
     "GeometryStencil",
@@ -62,6 +62,15 @@ __all__ = [
 ]
 
 
+def _real_array(name: str, value):
+    """`value` as a float array (traced values pass through); a string or other non-number is refused by name."""
+    try:
+        return jnp.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(f"parameter '{name}' = {value!r}: must be a real number or an array of them (MPa for "
+                             f"E, µm for thickness)") from None
+
+
 class ShellMaterial(eqx.Module):
     """Isotropic SVK wall material: each field a scalar (uniform wall) or a per-triangle `(T,)` array.
 
@@ -75,9 +84,8 @@ class ShellMaterial(eqx.Module):
     thickness: jnp.ndarray
 
     def __init__(self, E=100.0, nu=0.2, thickness=0.5):
-        self.E = jnp.asarray(E, dtype=float)
-        self.nu = jnp.asarray(nu, dtype=float)
-        self.thickness = jnp.asarray(thickness, dtype=float)
+        self.E, self.nu, self.thickness = (_real_array(k, v) for k, v in
+                                           (("E", E), ("nu", nu), ("thickness", thickness)))
 
     def as_fields(self, n_triangles: int) -> "ShellMaterial":
         """The same material with `E` per element `(T,)` (a scalar broadcast): the canonical shape of the

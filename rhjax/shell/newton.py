@@ -474,7 +474,7 @@ def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: N
         if jnp.ndim(v) not in (0, 1) or (jnp.ndim(v) == 1 and v.shape[0] != T):
             raise ParameterError(f"parameter '{name}' must be a scalar or have shape ({T},), got {jnp.shape(v)}")
     if not np.all(np.isfinite(np.asarray(load.p))):
-        raise ParameterError("pressure must be finite")
+        raise ParameterError("parameter 'p' (the load's pressure, MPa): must be finite, in (-inf, inf)")
     if jnp.ndim(load.p) == 1 and not load.follower:
         raise ParameterError("a per-element pressure needs the follower path (PressureLoad.follower=True)")
     system = shell_system(mesh)
