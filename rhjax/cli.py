@@ -134,7 +134,9 @@ class _SpecDefault:
 def _value(args, name: str, dest: str | None = None) -> float:
     """The option `dest` (default `name`) parsed and range-checked by the spec of `name`."""
     v = getattr(args, dest or name)
-    return _spec(name).default if isinstance(v, _SpecDefault) else _spec(name).parse(name, v)
+    # the message names what the user typed: the option (`--p0`) where it differs from the spec's name
+    return _spec(name).default if isinstance(v, _SpecDefault) else _spec(name).parse(
+        name if dest is None else "--" + dest.replace("_", "-"), v)
 
 
 def parse_range(text: str, name: str) -> np.ndarray:

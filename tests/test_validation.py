@@ -525,3 +525,9 @@ def test_mesh_and_material_inputs():
             cell_mesh(width=width)
     with pytest.raises(ParameterError, match=r"parameter 'E' = 'abc': must be a real number"):
         ShellMaterial(E="abc")
+
+
+def test_cli_option_named_as_typed():
+    proc = _cli("threshold", "--e-ratio", "0.7", "--p0", "nan")
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert "parameter '--p0' = nan: must be finite" in proc.stderr, proc.stderr
