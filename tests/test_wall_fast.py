@@ -199,6 +199,48 @@ def test_symmetric_pardiso_reads_the_upper_triangle_and_solves_like_the_unsymmet
     np.testing.assert_allclose(f.solve(b[0], transpose=True), x_sym, rtol=1e-12, atol=1e-12 * np.abs(x_sym).max())
 
 
+@pytest.mark.parametrize("solver", ["superlu", "pardiso", "banded"])
+def test_indefinite_and_singular_matrices(solver):
+    """Every host solver on the matrices the Newton can meet away from a stable equilibrium: an indefinite
+    symmetric shell-tangent-like matrix (SuperLU's symmetric mode pivots on the diagonal only) solves like scipy,
+    and an exactly singular matrix without a zero row (two equal rows) gives NaN — PARDISO, which perturbs a
+    pivot it cannot use and carries on, returned |x| ~ 1e20 with ‖Ax − b‖ ~ 3e4 ‖b‖ before its residual check."""
+    import jax
+    import scipy.sparse as sps
+    import scipy.sparse.linalg as spsl
+
+    from rhjax.linalg.sparse import POOL, build_pattern, pardiso_available, solve
+
+    if solver == "pardiso" and not pardiso_available():
+        pytest.skip("pypardiso not installed")
+    system, _, _, K, b = _shell_tangents(seed=1)
+    S = 0.5 * (K + K.T)
+    ev = np.linalg.eigvalsh(S.toarray())
+    k = ev.size // 2
+    S = (S - 0.5 * (ev[k] + ev[k + 1]) * sps.eye(S.shape[0])).tocsr()  # half the spectrum below zero
+    sym = np.asarray(S[system.pattern.rows, system.pattern.indices]).ravel()
+    exact = spsl.spsolve(S.tocsc(), b[0])
+    for symmetric in (True, False):
+        POOL.clear()
+        x = np.asarray(jax.jit(lambda d, r: solve(system.pattern, d, r, symmetric=symmetric, solver=solver))(sym, b[0]))
+        np.testing.assert_allclose(x, exact, rtol=1e-9, atol=1e-9 * np.abs(exact).max())
+    n = 30
+    A = sps.diags([np.ones(n - 1), np.tile([1e-8, -1e-8], n // 2), np.ones(n - 1)], [-1, 0, 1]).tolil()
+    A[5, :] = A[4, :]  # rank n − 1, every row nonzero
+    A = A.tocsr()
+    rows, cols = A.nonzero()
+    pattern = build_pattern(rows, cols, n)
+    data = np.asarray(A[pattern.rows, pattern.indices]).ravel()
+    rhs = np.random.default_rng(0).standard_normal((2, n))
+    POOL.clear()
+    x = np.asarray(jax.jit(lambda d, r: solve(pattern, d, r, solver=solver))(data, rhs))
+    assert np.all(np.isnan(x)), (solver, np.abs(x).max())
+    for transpose in (False, True):  # and the transposed solve of the same factors
+        POOL.clear()
+        x = np.asarray(jax.jit(lambda d, r: solve(pattern, d, r, solver=solver, transpose=transpose))(data, rhs[0]))
+        assert np.all(np.isnan(x)), (solver, transpose)
+
+
 def test_pardiso_handles_after_the_first_do_not_search_for_mkl_again(monkeypatch, tmp_path):
     """pypardiso searches the Python environment for MKL's library (a recursive glob, 0.16 s) for every solver
     it makes; after the first handle rhjax points it at the loaded library (`PYPARDISO_MKL_RT`), so a new pool

@@ -294,7 +294,7 @@ class PardisoFactorization:
         else:
             self._take, indptr, indices = slice(None), pattern.indptr, pattern.indices
         self._a = sp.csr_matrix((np.zeros(len(indices)), indices, indptr), shape=(pattern.n,) * 2)
-        self._analysed = False
+        self._analysed, self._perturbed = False, None
 
     def _call(self, phase, b, transpose=False):
         self._s.iparm[11] = 2 if transpose and not self.symmetric else 0
@@ -305,11 +305,28 @@ class PardisoFactorization:
         self._a.data[:] = np.asarray(data, float)[self._take]
         self._call(22 if self._analysed else 12, np.zeros((self.pattern.n, 1)))
         self._analysed = True
+        # A pivot PARDISO cannot use it replaces by ±1e-13·‖A‖ and carries on (`iparm[13]` counts them), so the
+        # factors of a singular matrix give a finite, wrong solution (two equal rows: |x| ~ 1e20, ‖Ax − b‖ ~ 3e4‖b‖)
+        # where SuperLU and LAPACK stop. Only then, each solve checks its residual (`_solved_or_nan`).
+        self._perturbed = to_scipy(data, self.pattern) if int(self._s.iparm[13]) > 0 else None
         return self
 
     def solve(self, b, transpose: bool = False):
-        x = self._call(33, np.asfortranarray(np.asarray(b, float).reshape(self.pattern.n, -1)), transpose)
-        return x.reshape(np.shape(b))
+        shape = np.shape(b)
+        b = np.asfortranarray(np.asarray(b, float).reshape(self.pattern.n, -1))
+        x = self._call(33, b, transpose).reshape(b.shape)
+        if self._perturbed is not None:
+            x = _solved_or_nan(self._perturbed.T if transpose else self._perturbed, x, b)
+        return x.reshape(shape)
+
+
+def _solved_or_nan(A, x, b, tol: float = 1e-6):
+    """`x (n, k)`, each column NaN unless `‖A x − b‖∞ ≤ tol·‖b‖∞`. The residual relative to `b`, not to `‖A‖‖x‖`:
+    the enormous `x` of a singular system makes the latter small. A backward-stable solve of a nonsingular system
+    has `‖A x − b‖ ≲ κ ε ‖b‖`, so 1e-6 passes condition numbers up to ~1e9."""
+    r = np.max(np.abs(A @ x - b), axis=0)
+    ok = np.isfinite(r) & (r <= tol * np.max(np.abs(b), axis=0))
+    return np.where(ok[None, :], x, np.nan)
 
 
 class BandFactorization:
