@@ -303,3 +303,28 @@ def test_rodas4_defaults_land_on_the_tight_equilibrium_on_the_hard_cases(case):
     early = solve_rop(mesh, 1.3, P, solver="rodas4", polish_tol=1e-5)
     assert early.n_steps <= {"D2=0.01": 14, "D2=100": 70, "Table 1": 62, "many peaks": 80}[case]
     np.testing.assert_allclose(early.Ra, sol.Ra, rtol=1e-10, atol=1e-12)
+
+
+def test_linear_solvers_backward_stable_at_unstable_and_stable_states(small):
+    """`shift·I − J` at the Turing-unstable start and at the equilibrium, for the shifts the solvers meet: 0 (the
+    Newton polish), just above the growth rate (where `σI − J` is nearly singular) and `1/(hγ)` of a short and a
+    long Rodas4 step. The in-program block elimination (`BandedLU`: no pivoting across blocks), the native band
+    LU and the host sparse solver all solve it backward stably (measured ≤ 2.6e-16 on 40 and 286 compartments,
+    condition numbers to 2.8e6)."""
+    mesh, ref = small
+    system = rop_system(mesh, 1.2, RopParams())
+    rows, cols = rop_jacobian_pattern(system.lap)
+    n = 2 * mesh.n
+    b = np.random.default_rng(0).standard_normal(n)
+    for y in (tuple(jnp.asarray(u) for u in initial_state(mesh, 1.2, RopParams())), (ref.Ra, ref.Ri)):
+        values = RopJacobianValues()(0.0, y, system)
+        J = np.zeros((n, n))
+        np.add.at(J, (rows, cols), np.asarray(values))
+        growth = max_growth(system, y)
+        for kind in ("banded", "host-banded", "sparse"):
+            lin = rop_linear_solver(system.lap, kind)
+            for shift in (0.0, growth + 0.01 * abs(growth), 1 / (0.25 * 0.1), 1 / (0.25 * 100.0)):
+                x = np.asarray(lin.solve(lin.factor_shifted(values, shift), jnp.asarray(b)))
+                A = shift * np.eye(n) - J
+                backward = np.linalg.norm(A @ x - b) / (np.linalg.norm(A, 2) * np.linalg.norm(x))
+                assert backward < 1e-14, (kind, shift, backward)

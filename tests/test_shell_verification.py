@@ -127,13 +127,24 @@ def test_hencky_constant_matches_literature():
 
 def test_hencky_membrane_large_deflection():
     """Thin (t/a = 1e-3) clamped disc, w0/a ≈ 0.05: membrane dominated, moderate rotations; within 2 %."""
+    from rhjax.shell import shell_system
+    from rhjax.shell.stress import membrane_stresses
+
     a, t, E, nu = 10.0, 0.01, 100.0, 0.3
-    c, _ = hencky_coefficient(nu)
+    c, n0 = hencky_coefficient(nu)
     q = (0.05 / c) ** 3 * E * t / a
     mesh = disc_mesh(10.0, 0.7, grading=2.0)  # the plate test's mesh: its compiled system is reused
-    sol = solve_shell(mesh, ShellMaterial(E, nu, t), pressure_load(mesh, q, atmospheric_offset=False))
+    mat = ShellMaterial(E, nu, t)
+    sol = solve_shell(mesh, mat, pressure_load(mesh, q, atmospheric_offset=False))
     ref = c * a * (q * a / (E * t)) ** (1 / 3)
     assert abs(_center_w(mesh, sol) / ref - 1) < 0.02
+    # and the stress itself, not only the shape: equibiaxial at the centre, σ0 = n0 (E q² a² / t²)^(1/3)
+    # (measured within 0.3–0.6 % on the elements with centroid r < 1, principal ratio 1.003)
+    sigma = np.asarray(membrane_stresses(shell_system(mesh), sol.x, mat).sigma_principal)
+    centre = np.hypot(*mesh.nodes[mesh.triangles].mean(axis=1).T) < 1.0
+    assert centre.sum() >= 10
+    np.testing.assert_allclose(sigma[centre].mean(axis=0), n0 * (E * q * q * a * a / t**2) ** (1 / 3), rtol=0.02)
+    assert np.all(np.abs(sigma[centre, 0] / sigma[centre, 1] - 1) < 0.02)
 
 
 def axisymmetric_svk(a, t, E, nu, p, n=200):
