@@ -88,6 +88,18 @@ def test_differentiable_wrt_params(mesh):
     np.testing.assert_allclose(batch[1], auxin_equilibrium(mesh), rtol=1e-12)
 
 
+@pytest.mark.parametrize("name, value, h", [("t", 0.01, 1e-5), ("s_out", 0.31, 1e-4), ("q", 2e-3, 1e-6)])
+def test_gradient_wrt_the_other_rates(mesh, name, value, h):
+    """∂/∂t, ∂/∂s_out, ∂/∂q of the same functional against central differences (s_in and D_a above)."""
+    def F(v):
+        A = auxin_equilibrium(mesh, AuxinParams(**{"t": 0.01, "q": 2e-3, name: v}))  # uniform production too
+        return (jnp.max(A) - jnp.min(A)) / jnp.max(A) + jnp.mean(A)
+
+    g = float(jax.grad(F)(value))
+    fd = (float(F(value + h)) - float(F(value - h))) / (2 * h)
+    assert g != 0.0 and g == pytest.approx(fd, rel=1e-6), (g, fd)
+
+
 @pytest.mark.parametrize("kw", [dict(D_a=-1.0), dict(q=float("inf")), dict(q=0.0, s_out=0.0)])
 def test_bad_params(mesh, kw):
     with pytest.raises(ParameterError):

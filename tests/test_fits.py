@@ -81,3 +81,35 @@ def test_modulus_map_refuses_a_negative_prior_before_building_anything(tmp_path,
     name = option[0].lstrip("-").replace("scan-", "")
     assert p.returncode != 0 and "ParameterError" in p.stderr and f"'{name}'" in p.stderr, p.stderr[-2000:]
     assert "mesh h=" not in p.stdout  # refused before the wall was built
+
+
+@pytest.mark.slow
+def test_coupling_strength_quick(tmp_path):
+    """The end-to-end auxin → ROP → wall Newton reaches its level, and the scanned curve crosses that level
+    where the Newton says (between the two curve points that bracket P*)."""
+    import h5py
+    import numpy as np
+
+    r = _run("coupling_strength", tmp_path)
+    assert r["converged"] and r["iterations"] < 30
+    with h5py.File(tmp_path / "coupling_strength.h5") as f:
+        assert f.attrs["kind"] == "coupling_strength"
+        assert abs(f["newton/alignment"][-1] - r["level"]) <= 1e-8
+        P, a = f["curve/P_ratio"][()], f["curve/alignment"][()] - r["level"]
+    k = np.searchsorted(P, r["P_star"])
+    assert 0 < k < P.size and a[k - 1] * a[k] <= 0, (P, a, r["P_star"])
+
+
+@pytest.mark.slow
+def test_identifiability_quick(tmp_path):
+    """The identifiability map: at ≥ 80 % of the grid positive standard errors and E–P correlations in [−1, 1],
+    with the radius fitted and with it known."""
+    import numpy as np
+
+    r = _run("identifiability", tmp_path)
+    rho, se = np.array(r["rho_EP"], float), np.array(r["se_logE"], float)
+    done = np.isfinite(rho)
+    assert done.sum() >= 0.8 * done.size
+    assert np.all(np.abs(rho[done]) <= 1.0) and np.all(se[done] > 0)
+    rho_known = np.array(r["rho_EP_Rknown"], float)
+    assert np.all(np.isfinite(rho_known[done]))
