@@ -78,3 +78,22 @@ def test_ten_replicates_coverage_and_spread(ten):
     assert min(ten["within_2se"]) >= 9, ten
     ratio = np.asarray(ten["se_over_spread"])
     assert np.all((ratio > 1 / 1.5) & (ratio < 1.5)), ten
+
+
+@pytest.mark.slow  # the field and Jacobian programs of the h = 4 wall, then six field solves
+def test_patch_jacobian_equals_finite_differences(setup):
+    """∂r/∂(log E ratio, log P ratio, log R) through the implicit adjoint against central differences of the
+    residuals (weights frozen), at a point off the truth so the residuals are not zero. The R column goes
+    through the radius morph of the mesh and the pixel blur."""
+    model, pix, q = setup
+    angle, mask = _data(q, pix, 2)
+    z = Z_TRUE + np.array([0.05, -0.05, 0.03])
+    r, J, w, u = of.jacobian(model, pix, z, angle, mask)
+    assert np.all(np.isfinite(J)) and np.linalg.matrix_rank(J) == 3
+    for k in range(3):
+        e = np.zeros(3)
+        e[k] = 1e-5
+        rp, rm = (np.asarray(of.residuals(of.field(model, pix, z + s * e, u)[0], angle, mask, w)[0]) for s in (1, -1))
+        fd = (rp - rm) / 2e-5
+        assert np.linalg.norm(fd - J[:, k]) <= 1e-5 * np.linalg.norm(J[:, k]), (k, np.linalg.norm(fd - J[:, k]),
+                                                                               np.linalg.norm(J[:, k]))
