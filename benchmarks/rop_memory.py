@@ -1,8 +1,8 @@
 """Peak resident memory of a ROP scene against `rhjax.resources.rop_cost` (issue 13, the memory estimate).
 
 Each (scene, N) runs `rhjax.run_scene(scene, {"n_compartments": N})` in a fresh Python process and reports
-that process's peak resident set (`resource.getrusage(RUSAGE_SELF).ru_maxrss`: XLA's buffers included, which
-tracemalloc does not see), its resident set after importing rhjax and starting JAX's CPU runtime (the base),
+that process's peak resident set (`VmHWM` of /proc/self/status, `ru_maxrss` elsewhere: XLA's buffers included,
+which tracemalloc does not see), its resident set after importing rhjax and starting JAX's CPU runtime (the base),
 compiled cold (`RHJAX_NO_CACHE=1`), and the estimate `rhjax.resources.scene_cost` gives the same run.
 
     python benchmarks/rop_memory.py --sizes 286,1000,2000,4000 --scenes fig2a,fig2c
@@ -25,15 +25,24 @@ jax.config.update("jax_enable_x64", True)
 import rhjax
 from rhjax import resources
 from rhjax.scenes.registry import get_scene
+def peak_bytes():
+    # VmHWM: the high-water mark of this process's own memory map. ru_maxrss is not it on Linux: it keeps the
+    # high-water mark of the process that forked this one across the exec (a pytest worker that ran big tests
+    # before made a fresh process report a 2.5 GB "base")
+    try:
+        with open("/proc/self/status") as f:
+            return next(int(ln.split()[1]) for ln in f if ln.startswith("VmHWM:")) * 1024
+    except (OSError, StopIteration):
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 jnp.zeros(1).block_until_ready()
-base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+base = peak_bytes()
 scene, n = sys.argv[1], int(sys.argv[2])
 over = {"n_compartments": n, **json.loads(sys.argv[3])}
 cost = resources.scene_cost(get_scene(scene), get_scene(scene).resolve(over))
 t0 = time.perf_counter()
 res = rhjax.run_scene(scene, over)
 wall = time.perf_counter() - t0
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+peak = peak_bytes()
 print("RESULT " + json.dumps(dict(scene=scene, n=n, overrides=over, base_MB=base / 1e6, peak_MB=peak / 1e6,
                                   estimate_MB=cost.memory / 1e6, seconds=wall, basis=cost.basis,
                                   converged=res.metrics["converged"])), flush=True)
