@@ -176,11 +176,15 @@ def threshold_stiffness(*, model, level=0.0, E0: float = 1.5, P_ratio: float = 1
 
 def _check_search(start_name: str, start, bounds, xtol, ftol, max_solves, bounds_name: str = "bounds"):
     """The search settings, checked before any solve: `(start, (lo, hi), xtol, ftol, max_solves)`."""
-    if not isinstance(bounds, (tuple, list)) or len(bounds) != 2:
+    try:
+        pair = np.asarray(bounds, float)
+    except (TypeError, ValueError):
+        pair = None
+    if pair is None or pair.shape != (2,):
         raise ParameterError(f"parameter '{bounds_name}' = {bounds!r}: must be a pair (lo, hi) of finite reals")
-    lo, hi = (check_real(f"{bounds_name}[{k}]", b) for k, b in enumerate(bounds))
+    lo, hi = (check_real(f"{bounds_name}[{k}]", b) for k, b in enumerate(pair))
     if not lo < hi:
-        raise ParameterError(f"parameter '{bounds_name}' = {tuple(bounds)}: must be ordered, lo < hi")
+        raise ParameterError(f"parameter '{bounds_name}' = {(lo, hi)}: must be ordered, lo < hi")
     if start is not None:
         start = check_real(start_name, start, lo, hi)
     xtol = check_real("xtol", xtol, 0.0)

@@ -82,7 +82,7 @@ def _scene_and_fine_rk4(name):
 
     scene = get_scene(name)
     p = scene.resolve()
-    mesh, A, _ = rop_fields(scene, {**p, "t_max": 1.0, "polish": False})  # the scene's mesh and auxin field
+    mesh, A, _ = rop_fields(scene, {**p, "t_max": 1.0, "polish_tol": 0.0})  # the scene's mesh and auxin field
     P = from_values(RopParams, p)
     lam = rop_lambda_max(rop_system(mesh, A, P), initial_state(mesh, A, P))
     return mesh, A, P, p["t_max"], solve_rop(mesh, A, P, dt=0.4 * RK4_STABILITY / lam, t_max=p["t_max"])

@@ -446,10 +446,18 @@ def test_one_parameter_set_per_single_solve(cell):
     from rhjax.rop import RopParams, solve_rop
     from rhjax.rop.auxin import AuxinParams, auxin_equilibrium
 
-    with pytest.raises(ParameterError, match=r"'params.k2' has shape \(3,\).*solve_rop_batch"):
+    with pytest.raises(ParameterError, match=r"'params.k2' has shape \(3,\).*per-compartment.*solve_rop_batch"):
         solve_rop(cell, 1.2, RopParams(k2=jnp.array([0.01, 0.02, 0.03])))
-    with pytest.raises(ParameterError, match=r"'D_a' has shape \(2,\).*vmap"):
+    with pytest.raises(ParameterError, match=r"'D_a' has shape \(2,\).*per-compartment.*vmap"):
         auxin_equilibrium(cell, AuxinParams(D_a=jnp.array([1.0, 2.0])))
+    # a per-compartment field is one parameter set: it runs (production only in the basal half here)
+    t = jnp.where(jnp.asarray(cell.centroids[:, 0]) < 0.5 * cell.length, 0.02, 0.0)
+    A = auxin_equilibrium(cell, AuxinParams(t=t))
+    assert A.shape == (cell.n,) and bool(jnp.all(jnp.isfinite(A)))
+    constant = auxin_equilibrium(cell, AuxinParams(D_a=0.0, s_in=0.0, s_out=0.0, q=0.1, t=t))  # no transport
+    np.testing.assert_allclose(constant, t / 0.1, rtol=1e-14)
+    sol = solve_rop(cell, 1.2, RopParams(k2=jnp.full(cell.n, 0.015)), t_max=5.0)
+    assert sol.Ra.shape == (cell.n,)
 
 
 @pytest.mark.parametrize("kwargs, message", [
@@ -483,6 +491,9 @@ def test_threshold_search_settings_checked_before_any_solve(kwargs, message, mon
     from rhjax.wall import WallModel, wall_model
 
     model = wall_model(h=4.0)
+    from rhjax.threshold import _check_search
+
+    assert _check_search("P0", 2.0, np.array([0.6, 20.0]), 1e-9, 1e-11, 30)[1] == (0.6, 20.0)  # an array pair is a pair
     monkeypatch.setattr(WallModel, "alignment_and_grad", lambda *a, **k: pytest.fail("solved before checking"))
     with pytest.raises(ParameterError, match=message):
         threshold_pressure(0.7, model=model, **kwargs)

@@ -239,6 +239,16 @@ def test_indefinite_and_singular_matrices(solver):
         POOL.clear()
         x = np.asarray(jax.jit(lambda d, r: solve(pattern, d, r, solver=solver, transpose=transpose))(data, rhs[0]))
         assert np.all(np.isnan(x)), (solver, transpose)
+    if solver == "pardiso":  # the residual check keeps its own copy of the values: the caller's buffer (an XLA
+        # buffer view, reused after the call) may change while the factors stay in the pool
+        from rhjax.linalg.sparse import PardisoFactorization
+
+        buffer = data.copy()
+        f = PardisoFactorization(pattern).refactor(buffer)
+        checked = f._perturbed.toarray()  # the matrix its solves are checked against (perturbed pivots: kept)
+        buffer[:] = np.random.default_rng(1).standard_normal(buffer.size)
+        np.testing.assert_array_equal(f._perturbed.toarray(), checked)
+        assert np.all(np.isnan(f.solve(rhs[0])))
 
 
 def test_pardiso_handles_after_the_first_do_not_search_for_mkl_again(monkeypatch, tmp_path):

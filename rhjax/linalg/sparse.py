@@ -308,7 +308,8 @@ class PardisoFactorization:
         # A pivot PARDISO cannot use it replaces by ±1e-13·‖A‖ and carries on (`iparm[13]` counts them), so the
         # factors of a singular matrix give a finite, wrong solution (two equal rows: |x| ~ 1e20, ‖Ax − b‖ ~ 3e4‖b‖)
         # where SuperLU and LAPACK stop. Only then, each solve checks its residual (`_solved_or_nan`).
-        self._perturbed = to_scipy(data, self.pattern) if int(self._s.iparm[13]) > 0 else None
+        # (a copy: `data` may be a view of an XLA buffer that is reused once the call returns)
+        self._perturbed = to_scipy(np.array(data, float), self.pattern) if int(self._s.iparm[13]) > 0 else None
         return self
 
     def solve(self, b, transpose: bool = False):

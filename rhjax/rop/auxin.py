@@ -52,11 +52,6 @@ class AuxinParams(eqx.Module):
     def validate(self) -> "AuxinParams":
         """Concrete values in their ranges (`rhjax.spec.check_params`) and some degradation (`q` or `s_out` > 0)."""
         check_params(self)
-        for name in self.__dataclass_fields__:
-            v = getattr(self, name)
-            if _concrete(v) and np.ndim(v) != 0:
-                raise ParameterError(f"parameter '{name}' has shape {np.shape(v)}: auxin parameters are scalars (for "
-                                     f"several parameter sets, jax.vmap over them)")
         if _concrete(self.q) and _concrete(self.s_out) and float(self.q) == 0 and float(self.s_out) == 0:
             raise ParameterError("auxin has no equilibrium: q = 0 and s_out = 0 leave no degradation")
         if all(_concrete(v) and float(v) == 0 for v in (self.q, self.D_a)) and not is_constant(self):
@@ -75,7 +70,7 @@ def is_constant(params: AuxinParams) -> bool:
     Decided from concrete values only (a traced parameter could be anything, so it is never constant).
     """
     vals = (params.D_a, params.s_in, params.s_out)
-    return all(_concrete(v) and float(v) == 0.0 for v in vals)
+    return all(_concrete(v) and bool(np.all(np.asarray(v) == 0.0)) for v in vals)
 
 
 def auxin_operator(mesh: CellMesh, params: AuxinParams):
@@ -107,6 +102,11 @@ def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> ja
     **Returns:** `A`, shape `(N,)`.
     """
     check_call("auxin_equilibrium", mesh=(mesh, CellMesh), params=(params, AuxinParams))
+    for name in params.__dataclass_fields__:  # one parameter set: scalars or per-compartment fields
+        v = getattr(params, name)
+        if _concrete(v) and np.shape(v) not in ((), (mesh.n,)):
+            raise ParameterError(f"parameter '{name}' has shape {np.shape(v)}: must be a scalar or a per-compartment "
+                                 f"field ({mesh.n},) (for several parameter sets, jax.vmap over them)")
     params.validate()
     if is_constant(params):
         return jnp.full((mesh.n,), params.t / params.q)

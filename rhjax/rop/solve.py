@@ -109,13 +109,14 @@ def _check_step_options(rtol, atol, dt, max_steps):
     return rtol, atol, dt, check_int("max_steps", max_steps, 1)
 
 
-def _check_scalar_params(where: str, params: RopParams) -> None:
-    """A single solve takes one parameter set: every concrete field a scalar (a batch: `solve_rop_batch`)."""
+def _check_param_shapes(where: str, params: RopParams, n: int) -> None:
+    """A single solve takes one parameter set: every concrete field a scalar or a per-compartment field `(N,)`
+    (several parameter sets: `solve_rop_batch`)."""
     for name in type(params).__dataclass_fields__:
         v = getattr(params, name)
-        if not isinstance(v, jax.core.Tracer) and np.ndim(v) != 0:
-            raise ParameterError(f"parameter 'params.{name}' has shape {np.shape(v)}: {where} takes one parameter "
-                                 f"set (scalars); for several, use solve_rop_batch")
+        if not isinstance(v, jax.core.Tracer) and np.shape(v) not in ((), (n,)):
+            raise ParameterError(f"parameter 'params.{name}' has shape {np.shape(v)}: {where} takes a scalar or a "
+                                 f"per-compartment field ({n},); for several parameter sets, use solve_rop_batch")
 
 
 def rodas4_controller(rtol, atol) -> diffrax.PIDController:
@@ -228,13 +229,13 @@ def solve_rop(
     check_choice("solver", solver, SOLVERS)
     check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
     params.validate()
-    _check_scalar_params("solve_rop", params)
     steady_tol = check_real("steady_tol", steady_tol, 0.0, lo_open=True)
     t_max = check_real("t_max", t_max, 0.0, lo_open=True)
     check_every = check_int("check_every", check_every, 1)
     rtol, atol, dt, max_steps = _check_step_options(rtol, atol, dt, max_steps)
     if not isinstance(mesh, CellMesh):
         raise ParameterError(f"parameter 'mesh': must be a rhjax.mesh.cell.CellMesh, got {type(mesh).__name__}")
+    _check_param_shapes("solve_rop", params, mesh.n)
     if callable(auxin):
         auxin = np.asarray(auxin(mesh.centroids[:, 0], mesh.centroids[:, 1]), dtype=float)
     auxin = check_array("auxin", auxin, (mesh.n,), 0.0, allow_scalar=True)

@@ -38,15 +38,13 @@ ROP_SETTINGS: dict[str, ParamSpec] = {
                         "paper's explicit method)", choices=ROP_SOLVERS),
     "dt": ParamSpec(0.0, "s", "RK4 step (0 = automatic, a safe fraction of the stability limit)", **_NONNEG),
     "rtol": ParamSpec(0.0, "1", "relative tolerance of adaptive solvers (0 = the solver's default: 1e-3 for "
-                      "rodas4, 1e-6 otherwise)", lo=0.0, hi=1e-1),
+                      "rodas4, 1e-4 for rodas4 without the polish, 1e-6 otherwise)", lo=0.0, hi=1e-1),
     "steady_tol": ParamSpec(1e-8, "1/s", "steady state when max|dy/dt| / max|y| falls below this", lo=1e-14, hi=1e-2),
     "t_max": ParamSpec(2.0e5, "s", "give up (and say so) if no steady state by this time", **_POS),
-    "polish": ParamSpec(True, "", "hand over to a Newton polish once the residual is below polish_tol (accepted only "
-                        "if Newton converges to a linearly stable state nearby; false: integrate to steady_tol; rk4, "
-                        "etdrk4 and rodas4)"),
-    "polish_tol": ParamSpec(0.0, "1/s", "relative residual at which the integrator hands over to the polish (0 = the "
-                            "solver's default, rhjax.rop.POLISH_TOL: 1e-6 for rodas4, 1e-5 for rk4 and etdrk4)",
-                            lo=0.0, hi=1e-2),
+    "polish_tol": ParamSpec(-1.0, "1/s", "hand over to a Newton polish once the relative residual is below this "
+                            "(accepted only if Newton converges to a linearly stable state nearby; 0 = off: integrate "
+                            "to steady_tol; negative = the solver's default, rhjax.rop.POLISH_TOL: 1e-6 for rodas4, "
+                            "1e-5 for rk4 and etdrk4)", lo=-1.0, hi=1e-2),
     "init_seed": ParamSpec(0, "1", "seed of the small random perturbation of the initial state", lo=0, hi=2**31 - 1),
 }
 

@@ -57,7 +57,7 @@ def rop_fields(scene, p):
         A = jnp.full((mesh.n,), p["t"] / p["q"])
     sol = solve_rop(mesh, A, from_values(RopParams, p), solver=p["solver"], dt=p["dt"] or None, rtol=p["rtol"] or None,
                     steady_tol=p["steady_tol"], t_max=p["t_max"], seed=p["init_seed"],
-                    polish=p["polish"], polish_tol=p["polish_tol"] or None)
+                    polish=p["polish_tol"] != 0, polish_tol=p["polish_tol"] if p["polish_tol"] > 0 else None)
     return mesh, A, sol
 
 
