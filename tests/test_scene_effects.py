@@ -51,3 +51,25 @@ def test_rop_scene_imports_no_mechanics():
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "clean" in proc.stdout
+
+
+@pytest.mark.parametrize("value, polish, tol", [(None, True, None), (-1.0, True, None), (0.0, False, None),
+                                                 (1e-4, True, 1e-4)])
+def test_scene_polish_tol(monkeypatch, value, polish, tol):
+    """`polish_tol`: negative (the default) = the solver's handover (`rhjax.rop.POLISH_TOL`), 0 = no polish, a
+    positive value = that handover — what each scene hands to `solve_rop`."""
+    import rhjax.rop.solve
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake(*args, **kwargs):
+        seen.update(kwargs)
+        raise Stop
+
+    monkeypatch.setattr(rhjax.rop.solve, "solve_rop", fake)
+    with pytest.raises(Stop):
+        run_scene("fig2b", {} if value is None else {"polish_tol": value})
+    assert seen["polish"] is polish and seen["polish_tol"] == tol, seen
