@@ -19,6 +19,7 @@ import functools
 import itertools
 import json
 import os
+import warnings
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -274,8 +275,6 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
         if np.issubdtype(v.dtype, np.floating):
             bad |= done & ~np.isfinite(v)
     if bad.any():
-        import warnings  # noqa: PLC0415
-
         first = {k: float(v[np.flatnonzero(bad)[0]]) for k, v in points.items()}
         warnings.warn(f"scan '{name}': {int(bad.sum())} of {n} points have non-finite outputs (the solve failed "
                       f"there; first at {first}); they are kept as NaN in {out}", RuntimeWarning, stacklevel=3)

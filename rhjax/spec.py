@@ -105,6 +105,18 @@ def from_values(cls, values):
     return cls(**{f.name: values[f.name] for f in dataclasses.fields(cls) if f.name in values})
 
 
+def check_param_shapes(params, n: int, where: str, hint: str, prefix: str = ""):
+    """One parameter set: every concrete field of `params` a scalar or a per-compartment field `(n,)`, else a
+    `ParameterError` naming the field (`prefix` + name), `where` it was given and `hint` (how to pass several sets).
+    Traced fields pass through. Returns `params`."""
+    for name in type(params).__dataclass_fields__:
+        v = getattr(params, name)
+        if not isinstance(v, jax.core.Tracer) and np.shape(v) not in ((), (n,)):
+            raise ParameterError(f"parameter '{prefix}{name}' has shape {np.shape(v)}: {where} takes a scalar or a "
+                                 f"per-compartment field ({n},); {hint}")
+    return params
+
+
 def check_params(params):
     """Check every concrete field of `params` against its spec; traced fields pass through.
 

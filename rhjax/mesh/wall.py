@@ -280,7 +280,7 @@ def _finish(nodes, tris, region, on_outline, center, radius, name) -> TriMesh:
     return check_mesh(mesh)
 
 
-def _check_solvable(what: str, sides: dict, h: float, grading: float) -> None:
+def _check_solvable(what: str, h: float, grading: float, **sides) -> None:
     """`ResourceError` before meshing when a wall solve on this mesh could not fit in memory (`rhjax.resources`:
     its estimated dofs): a tiny `h` would otherwise spend minutes meshing billions of triangles first."""
     from ..resources import check_cost, shell_cost, wall_dofs  # noqa: PLC0415
@@ -322,7 +322,7 @@ def patch_mesh(
     radius = check_real("radius", radius, 0.0, lo_open=True)
     h = check_real("h", h, 0.0, size / 4, lo_open=True)
     grading = check_real("grading", grading, 1.0, 50.0)
-    _check_solvable("patch_mesh", dict(size=size), h, grading)
+    _check_solvable("patch_mesh", h, grading, size=size)
     half = size / 2
     r_max = half - h / grading  # keep one near-feature edge between the patch circle and the clamp
     if radius >= r_max:
@@ -374,7 +374,7 @@ def rect_wall_mesh(length: float = 80.0, width: float = 20.0, h: float = 1.0, gr
     width = check_real("width", width, 0.0, lo_open=True)
     h = check_real("h", h, 0.0, min(length, width) / 4, lo_open=True)
     grading = check_real("grading", grading, 1.0, 50.0)
-    _check_solvable("rect_wall_mesh", dict(length=length, width=width), h, grading)
+    _check_solvable("rect_wall_mesh", h, grading, length=length, width=width)
     h_min = h / grading
     outline = _rect_outline(-length / 2, length / 2, -width / 2, width / 2, h_min)
     segs = _polyline_segments(0, len(outline))

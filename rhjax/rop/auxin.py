@@ -17,7 +17,7 @@ import numpy as np
 from ..linalg import dense
 from ..mesh.cell import CellMesh
 from ..errors import ConvergenceError, ParameterError, check_call, check_real, check_solution
-from ..spec import check_params, param
+from ..spec import check_param_shapes, check_params, param
 from .rk4 import check_rk4_step, rk4_until_steady
 from .transport import laplacian
 
@@ -102,11 +102,7 @@ def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> ja
     **Returns:** `A`, shape `(N,)`.
     """
     check_call("auxin_equilibrium", mesh=(mesh, CellMesh), params=(params, AuxinParams))
-    for name in params.__dataclass_fields__:  # one parameter set: scalars or per-compartment fields
-        v = getattr(params, name)
-        if _concrete(v) and np.shape(v) not in ((), (mesh.n,)):
-            raise ParameterError(f"parameter '{name}' has shape {np.shape(v)}: must be a scalar or a per-compartment "
-                                 f"field ({mesh.n},) (for several parameter sets, jax.vmap over them)")
+    check_param_shapes(params, mesh.n, "auxin_equilibrium", "for several parameter sets, jax.vmap over them")
     params.validate()
     if is_constant(params):
         return jnp.full((mesh.n,), params.t / params.q)

@@ -35,6 +35,7 @@ from ..errors import (ConvergenceError, ParameterError, StabilityError, check_ar
                       check_real)
 from ..linalg import dense
 from ..mesh.cell import CellMesh
+from ..spec import check_param_shapes
 from .etdrk4 import ETDRK4, spectral_diffusion
 from .model import (RopJacobian, RopJacobianValues, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction,
                     reaction_jacobian_blocks, rop_jacobian_pattern, rop_system, rop_vector_field)
@@ -107,16 +108,6 @@ def _check_step_options(rtol, atol, dt, max_steps):
     if dt is not None:
         dt = check_real("dt", dt, 0.0, lo_open=True)
     return rtol, atol, dt, check_int("max_steps", max_steps, 1)
-
-
-def _check_param_shapes(where: str, params: RopParams, n: int) -> None:
-    """A single solve takes one parameter set: every concrete field a scalar or a per-compartment field `(N,)`
-    (several parameter sets: `solve_rop_batch`)."""
-    for name in type(params).__dataclass_fields__:
-        v = getattr(params, name)
-        if not isinstance(v, jax.core.Tracer) and np.shape(v) not in ((), (n,)):
-            raise ParameterError(f"parameter 'params.{name}' has shape {np.shape(v)}: {where} takes a scalar or a "
-                                 f"per-compartment field ({n},); for several parameter sets, use solve_rop_batch")
 
 
 def rodas4_controller(rtol, atol) -> diffrax.PIDController:
@@ -235,7 +226,7 @@ def solve_rop(
     rtol, atol, dt, max_steps = _check_step_options(rtol, atol, dt, max_steps)
     if not isinstance(mesh, CellMesh):
         raise ParameterError(f"parameter 'mesh': must be a rhjax.mesh.cell.CellMesh, got {type(mesh).__name__}")
-    _check_param_shapes("solve_rop", params, mesh.n)
+    check_param_shapes(params, mesh.n, "solve_rop", "for several parameter sets, use solve_rop_batch", "params.")
     if callable(auxin):
         auxin = np.asarray(auxin(mesh.centroids[:, 0], mesh.centroids[:, 1]), dtype=float)
     auxin = check_array("auxin", auxin, (mesh.n,), 0.0, allow_scalar=True)
