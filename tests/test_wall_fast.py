@@ -1,6 +1,7 @@
 """The wall equilibrium compiles once per mesh (issue 12): all wall scenes on one mesh share one forward
 program, and the per-element field gradients come from the same adjoint as the parameter gradient."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -377,29 +378,44 @@ def test_a_singular_matrix_gives_nan_and_its_factors_are_not_kept(solver):
     np.testing.assert_allclose(np.asarray(run(regular, np.ones(3))), [1.0, 1 / 3, 1 / 3], rtol=1e-14)
 
 
-def test_block_pattern_ordered_and_pair_blocks_equal_a_dense_assembly():
-    """`build_block_pattern` + `assemble_blocks` against a dense numpy assembly of the same blocks: ordered
-    blocks add once, pair blocks add B at (I, J) and Bᵀ at (J, I) — also when I = J (a node repeated in a
-    stencil) — and blocks on dropped nodes (-1) vanish."""
-    from rhjax.linalg.sparse import assemble_blocks, build_block_pattern, to_scipy
+@pytest.mark.parametrize("native", [True, False])
+def test_tangent_scatter_equals_a_dense_assembly(native, monkeypatch):
+    """`scatter_tangent` (the native kernel, and the XLA scatter that serves where it is unavailable) against a dense
+    numpy assembly of the same element blocks on a random stencil: own columns at (row, own col), their far rows
+    also transposed, far-far blocks `M[lo, hi] n nᵀ` — also where a node is repeated in a stencil (the entries add)
+    — and nothing from a clamped node; under `vmap` member by member."""
+    from rhjax.linalg.sparse import to_scipy
+    from rhjax.shell import assembly as A
 
     rng = np.random.default_rng(3)
-    n, b = 7, 3
-    ro, co = rng.integers(-1, n, 40), rng.integers(-1, n, 40)
-    rp, cp = rng.integers(-1, n, 60), rng.integers(-1, n, 60)
-    rp[:5] = cp[:5] = rng.integers(0, n, 5)  # pair blocks on the diagonal
-    vo, vp = rng.standard_normal((40, b, b)), rng.standard_normal((60, b, b))
-    dense = np.zeros((n * b, n * b))
-    for (i, j, v, both) in [(i, j, v, False) for i, j, v in zip(ro, co, vo)] + [(i, j, v, True) for i, j, v in zip(rp, cp, vp)]:
-        if i < 0 or j < 0:
-            continue
-        dense[i * b:(i + 1) * b, j * b:(j + 1) * b] += v
-        if both:
-            dense[j * b:(j + 1) * b, i * b:(i + 1) * b] += v.T
-    pattern, block_map, gather, n_slots = build_block_pattern(ro, co, rp, cp, n, b)
-    data = assemble_blocks(jnp.asarray(np.concatenate([vo, vp])), jnp.asarray(block_map), jnp.asarray(gather), n_slots)
-    np.testing.assert_allclose(to_scipy(data, pattern).toarray(), dense, rtol=0, atol=1e-14)
-    assert pattern.nnz == np.count_nonzero(np.abs(dense) > 0)  # no entry outside the blocks' node pairs
+    S, T, n_nodes = 12, 6, 9
+    slot_node = rng.integers(-1, n_nodes, (S, T))
+    slot_node[0, 1], slot_node[5, 2] = slot_node[1, 1], slot_node[3, 2]  # repeated nodes (own and far)
+    pattern, offsets = A._tangent_pattern(slot_node, n_nodes)
+    k_own, M, nrm = rng.standard_normal((9, 3 * S, T)), rng.standard_normal((S - 3, S - 3, T)), rng.standard_normal((3, T))
+    dense = np.zeros((3 * n_nodes, 3 * n_nodes))
+    for e in range(T):
+        K = np.zeros((3 * S, 3 * S))  # K[row, col] of the element
+        K[:, :9] = k_own[:, :, e].T
+        K[:9, 9:] = k_own[:, 9:, e]
+        Mu = np.triu(M[:, :, e]) + np.triu(M[:, :, e], 1).T  # the far blocks read M on and above its diagonal
+        K[9:, 9:] = np.kron(Mu, np.outer(nrm[:, e], nrm[:, e]))
+        dof = np.repeat(3 * slot_node[:, e], 3) + np.tile(np.arange(3), S)
+        dof[np.repeat(slot_node[:, e] < 0, 3)] = -1
+        ok = dof >= 0
+        np.add.at(dense, (dof[ok][:, None], dof[ok][None, :]), K[np.ix_(ok, ok)])
+    system = type("Stencil", (), dict(pattern=pattern, csr_offsets=jnp.asarray(offsets, jnp.int32)))()
+    if not native:
+        monkeypatch.setattr(A._TARGETS, "available", lambda: False)
+    data = jax.jit(lambda *b: A.scatter_tangent(system, *b))(k_own, M, nrm)
+    np.testing.assert_allclose(to_scipy(np.asarray(data), pattern).toarray(), dense, rtol=0, atol=1e-13)
+    assert pattern.nnz == np.count_nonzero(np.abs(dense) > 0)  # no entry outside the elements' node pairs
+    batch = jax.jit(jax.vmap(lambda k: A.scatter_tangent(system, k, M, nrm)))(np.stack([k_own, 2 * k_own]))
+    np.testing.assert_allclose(np.asarray(batch[1]) - np.asarray(batch[0]),
+                               np.asarray(jax.jit(lambda k: A.scatter_tangent(system, k, 0 * M, nrm))(k_own)),
+                               rtol=0, atol=1e-13)
+    if native:
+        assert A._TARGETS.available()
 
 
 @pytest.mark.parametrize("patch_ratio", [None, 2.0])

@@ -18,7 +18,9 @@ import ctypes
 
 import llvmlite.binding as llvm
 import numpy as np
-from numba import carray, cfunc, types
+from numba import carray, types
+
+from ._numba_ffi import MANY_OUTPUTS, ONE_OUTPUT, native_function
 
 
 # the C signatures these functions are called with (32-bit integers, doubles); another scipy build (e.g. ILP64)
@@ -49,23 +51,7 @@ llvm.add_symbol("rhjax_dgbtrs", _lapack_address("dgbtrs"))
 _gbtrf = types.ExternalFunction("rhjax_dgbtrf", types.void(*[types.voidptr] * 8))
 _gbtrs = types.ExternalFunction("rhjax_dgbtrs", types.void(*[types.voidptr] * 11))
 
-_MANY = types.void(types.CPointer(types.voidptr), types.CPointer(types.voidptr), types.voidptr, types.uintp,
-                   types.voidptr)
-_ONE = types.void(types.voidptr, types.CPointer(types.voidptr), types.voidptr, types.uintp, types.voidptr)
-
-
-def _native_function(signature):
-    """`cfunc(signature)` kept in numba's on-disk cache; compiled afresh each process where no cache location is
-    writable (a read-only install without a writable home: numba then refuses `cache=True`)."""
-    def wrap(fn):
-        try:
-            return cfunc(signature, nopython=True, cache=True)(fn)
-        except RuntimeError:
-            return cfunc(signature, nopython=True)(fn)
-    return wrap
-
-
-@_native_function(_MANY)
+@native_function(MANY_OUTPUTS)
 def factor(out, ins, opaque, opaque_len, status):
     """ins: `ab (batch, n, ldab)`, `dims`; out: `lu` (the same shape), `piv (batch, n)` (LAPACK's, 1-based)."""
     dims = carray(ins[1], (5,), np.int32)
@@ -82,7 +68,7 @@ def factor(out, ins, opaque, opaque_len, status):
             lu[k * size:(k + 1) * size] = np.nan
 
 
-@_native_function(_ONE)
+@native_function(ONE_OUTPUT)
 def solve(out, ins, opaque, opaque_len, status):
     """ins: `lu`, `piv`, `b (batch, n)`, `dims`; out: `x (batch, n)` (NaN for a member LAPACK refused)."""
     dims = carray(ins[3], (5,), np.int32)

@@ -22,15 +22,15 @@ failure flag), never an exception inside the program. Not differentiable (like e
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import hashlib
 import logging
-import threading
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from .native import NativeTargets
 
 __all__ = ["BandLayout", "band_factor", "band_solve", "native_available"]
 
@@ -149,46 +149,10 @@ def _solve_host(lu, piv, b, kl, ku):
 _FACTOR, _SOLVE = "rhjax_band_factor", "rhjax_band_solve"
 
 
-_NATIVE_LOCK = threading.Lock()
-_KEEP: list = []  # the registered functions, alive for as long as the module
-_NATIVE: list = []  # the outcome of the one load of this process, once known: [True] or [False]
+def _load_kernels() -> dict:
+    from . import _band_kernels as kernels  # noqa: PLC0415  (numba: imported and loaded only here)
 
-
-def _native() -> bool:
-    """The native targets are registered and proven (`_load_native`, once per process; concurrent callers, e.g.
-    the threads of a batch tracing their first chunk, wait for the one load)."""
-    with _NATIVE_LOCK:
-        if not _NATIVE:
-            _NATIVE.append(_load_native())
-        return _NATIVE[0]
-
-
-def _reset_native() -> None:
-    """Forget the outcome (tests: load again, or pretend the load failed)."""
-    with _NATIVE_LOCK:
-        _NATIVE.clear()
-
-
-def _load_native() -> bool:
-    """Compile (numba, cached on disk) and register the two targets, then prove they run: a small factor + solve
-    against numpy. False (and a warning) where any of that fails; the `pure_callback` then serves every call."""
-    try:
-        from . import _band_kernels as kernels  # noqa: PLC0415  (numba: imported and loaded only here)
-
-        new_capsule = ctypes.pythonapi.PyCapsule_New
-        new_capsule.restype = ctypes.py_object
-        new_capsule.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_void_p]
-        for name, fn in ((_FACTOR, kernels.factor), (_SOLVE, kernels.solve)):
-            jax.ffi.register_ffi_target(name, new_capsule(fn.address, b"xla._CUSTOM_CALL_TARGET", None),
-                                        platform="cpu", api_version=0)
-        _KEEP[:] = [kernels.factor, kernels.solve]  # XLA holds only the addresses
-        _self_test()
-    except Exception as err:  # noqa: BLE001  (no numba here, another LAPACK ABI, a jaxlib without legacy custom calls)
-        _log.warning("rhjax: the native band LU is unavailable (%s: %s); band solves go through jax.pure_callback "
-                     "(correct, slower)", type(err).__name__, err)
-        _log.debug("why the native band LU is unavailable", exc_info=True)
-        return False
-    return True
+    return {_FACTOR: kernels.factor, _SOLVE: kernels.solve}
 
 
 def _self_test():
@@ -211,6 +175,13 @@ def _self_test():
         x = np.asarray(run(ab.reshape(n, layout.ldab), b))
     if not np.allclose(x, np.linalg.solve(A, b), rtol=1e-12, atol=1e-12):
         raise RuntimeError(f"native band LU self-test: {x} against {np.linalg.solve(A, b)}")
+
+
+# compiled (numba, cached on disk), registered and proven by a small factor + solve against numpy, once per process
+_TARGETS = NativeTargets("native band LU", "band solves go through jax.pure_callback", _load_kernels,
+                         lambda: _self_test(), _log)
+_native = _TARGETS.available  # the native targets are registered and proven
+_reset_native = _TARGETS.reset  # forget the outcome (tests)
 
 
 def native_available() -> bool:

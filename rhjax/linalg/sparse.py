@@ -2,11 +2,8 @@
 
 The pattern of a finite-element tangent never changes, so it is built once on the host (`np.unique` of
 the element (row, col) keys) together with an *entry map*: for every element-matrix entry the position
-of its CSR slot (or a dump slot `nnz` for entries on fixed dofs). Element matrices made of dense `b × b`
-node blocks (`build_block_pattern`) are assembled as one `jax.ops.segment_sum` of `b²`-wide rows into the
-distinct blocks and three gathers into CSR order (`assemble_blocks`: a ninth of the indices of a scalar
-scatter at b = 3; `BCOO.sum_duplicates` is ~50× slower than a segment sum, jax-notes §2); a symmetric pair
-of blocks is passed once (a *pair* block) and its transpose read by the gather.
+of its CSR slot (or a dump slot `nnz` for entries on fixed dofs). How element matrices are added into the CSR
+values is the element's business (the wall's tangent: `rhjax.shell.assembly.scatter_tangent`, a native kernel).
 
 **Solvers** (`solver=`, `resolve_solver`): MKL PARDISO (`PardisoFactorization`, pip `pypardiso`, x86-64) where
 importable, with its symbolic analysis once per pattern and a numeric factorisation per matrix; otherwise
@@ -60,7 +57,7 @@ from ..errors import ParameterError
 from .dense import lu_factor, lu_solve
 
 __all__ = ["DENSE_MAX_N", "POOL", "SOLVERS", "BandFactorization", "CSRPattern", "Factorization", "PardisoFactorization",
-           "assemble_blocks", "build_block_pattern", "build_pattern", "check_dense_size", "factorize",
+           "build_pattern", "check_dense_size", "factorize",
            "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
 
 
@@ -144,76 +141,6 @@ def build_pattern(rows: np.ndarray, cols: np.ndarray, n: int) -> CSRPattern:
     tkeys = c * n + r
     symmetric = bool(np.array_equal(np.sort(tkeys), uniq))
     return CSRPattern(n=n, indptr=indptr, indices=c.astype(np.int32), entry_map=entry_map, rows=r, symmetric=symmetric)
-
-
-def build_block_pattern(rows: np.ndarray, cols: np.ndarray, pair_rows: np.ndarray, pair_cols: np.ndarray,
-                        n_nodes: int, b: int):
-    """Pattern of an `(n_nodes·b)²` matrix assembled from dense `b × b` node blocks of two kinds (negative node
-    indices are dropped: a clamped node):
-
-    - *ordered* blocks `B` at node `(rows, cols)`: `K[I, J] += B`;
-    - *pair* blocks `B` at node `(pair_rows, pair_cols)`: `K[I, J] += B` and `K[J, I] += Bᵀ` (the symmetric
-      part of an element matrix is passed once, not as both transposes).
-
-    Returns `(pattern, block_map, gather, n_slots)`: `block_map (M,)` the accumulator slot of every block (the
-    ordered ones first, then the pair ones; `n_slots` for dropped blocks), `gather (3, nnz)` the three
-    accumulator entries summed into every CSR entry (row-major within a slot; `(n_slots + 1)·b²` is a zero
-    entry). Ordered blocks go to one slot per node pair `(I, J)`; a pair block goes to one of two slots of
-    its unordered pair `{I, J}`, by orientation (I < J or I > J), so no block is transposed before the scatter:
-    `K[lo, hi] = O[lo, hi] + A₀ + A₁ᵀ`, `K[hi, lo] = O[hi, lo] + A₀ᵀ + A₁`, `K[I, I] = O[I, I] + A₀ + A₀ᵀ`.
-    `assemble_blocks` is then one scatter of `M` rows of `b²` values and three gathers.
-    """
-    ro, co = (np.asarray(v, np.int64).ravel() for v in (rows, cols))
-    rp, cp = (np.asarray(v, np.int64).ravel() for v in (pair_rows, pair_cols))
-    n = n_nodes
-    ok_o, ok_p = (ro >= 0) & (co >= 0), (rp >= 0) & (cp >= 0)
-    uo, inv_o = np.unique(ro[ok_o] * n + co[ok_o], return_inverse=True)
-    lo, hi = np.minimum(rp[ok_p], cp[ok_p]), np.maximum(rp[ok_p], cp[ok_p])
-    up, inv_p = np.unique(lo * n + hi, return_inverse=True)
-    n_o, n_p = uo.shape[0], up.shape[0]
-    n_slots = n_o + 2 * n_p
-    block_map = np.full(ro.shape[0] + rp.shape[0], n_slots, np.int64)
-    block_map[: ro.shape[0]][ok_o] = inv_o
-    block_map[ro.shape[0]:][ok_p] = n_o + 2 * inv_p + (rp[ok_p] > cp[ok_p])  # A₀: I ≤ J, A₁: I > J
-    # Node pairs of the matrix: every ordered block and both orientations of every pair block.
-    node_r = np.concatenate([uo // n, up // n, up % n])
-    node_c = np.concatenate([uo % n, up % n, up // n])
-    keys = np.unique(node_r * n + node_c)
-    br, bc = keys // n, keys % n
-    a = np.arange(b)
-    shape = (keys.shape[0], b, b)  # [node pair, row comp, col comp]
-    dof_r = np.broadcast_to(br[:, None, None] * b + a[None, :, None], shape)
-    dof_c = np.broadcast_to(bc[:, None, None] * b + a[None, None, :], shape)
-    pattern = build_pattern(dof_r, dof_c, n * b)
-    zero = (n_slots + 1) * b * b  # the accumulator has a dump slot (n_slots) and a zero slot after it
-    comp_ab = np.broadcast_to(a[:, None] * b + a[None, :], shape)
-    comp_ba = np.broadcast_to(a[None, :] * b + a[:, None], shape)
-    # ordered slot of each node pair (or none)
-    pos = np.searchsorted(uo, keys)
-    has_o = (pos < n_o) & (uo[np.minimum(pos, n_o - 1)] == keys)
-    g0 = np.where(has_o[:, None, None], np.minimum(pos, n_o - 1)[:, None, None] * b * b + comp_ab, zero)
-    # pair slots of each node pair (or none)
-    pk = np.minimum(br, bc) * n + np.maximum(br, bc)
-    pos = np.searchsorted(up, pk)
-    has_p = ((pos < n_p) & (up[np.minimum(pos, n_p - 1)] == pk))[:, None, None]
-    s0 = (n_o + 2 * np.minimum(pos, n_p - 1))[:, None, None] * b * b  # A₀ of the pair; A₁ is b² further
-    upper, diag = (br < bc)[:, None, None], (br == bc)[:, None, None]
-    g1 = np.where(has_p, s0 + np.where(upper | diag, comp_ab, comp_ba), zero)
-    g2 = np.where(has_p, np.where(diag, s0 + comp_ba, np.where(upper, s0 + b * b + comp_ba, s0 + b * b + comp_ab)),
-                  zero)
-    gather = np.empty((3, pattern.nnz), np.int64)
-    for k, g in enumerate((g0, g1, g2)):
-        gather[k, pattern.entry_map] = g.ravel()  # every dof entry of a node pair is one CSR entry
-    return pattern, block_map, gather, int(n_slots)
-
-
-def assemble_blocks(values: jnp.ndarray, block_map: jnp.ndarray, gather: jnp.ndarray, n_slots: int) -> jnp.ndarray:
-    """CSR data `(nnz,)` from node blocks `values (M, b, b)` at accumulator slots `block_map (M,)`
-    (`build_block_pattern`: ordered and pair blocks; slot `n_slots` is dropped, slot `n_slots + 1` is zero)."""
-    m, b = values.shape[0], values.shape[1]
-    acc = jax.ops.segment_sum(values.reshape(m, b * b), block_map, num_segments=n_slots + 1)
-    flat = jnp.concatenate([acc.reshape(-1), jnp.zeros(b * b, values.dtype)])
-    return flat[gather[0]] + flat[gather[1]] + flat[gather[2]]
 
 
 def to_scipy(data, pattern: CSRPattern) -> sp.csr_matrix:

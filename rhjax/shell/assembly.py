@@ -18,6 +18,7 @@ the compiled program, its pattern a static key).
 from __future__ import annotations
 
 import functools
+import logging
 
 import equinox as eqx
 import jax
@@ -26,9 +27,10 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from ..linalg.sparse import CSRPattern, assemble_blocks, build_block_pattern
+from ..linalg.sparse import CSRPattern, build_pattern
 from .energy import (ShellGeometry, ShellMaterial, build_geometry, element_energy, lame_plane_stress, slot_positions,
                      unit_normal)
+from ..linalg.native import NativeTargets
 from .loads import PressureLoad, pressure_forces, volume_energy
 
 __all__ = [
@@ -88,10 +90,10 @@ class ShellSystem(eqx.Module):
     `bump (n_free,)`/`bump_radius`: the membrane guess's shape (`membrane_bump`).
     **Index maps** (int leaves: arguments of compiled programs, not constants): `free (n_free,)` flat
     indices into the `(3N,)` positions, `res_map (3S·T,)` free dof of each element residual entry (SoA
-    order, `n_free` if clamped), `block_map (M,)` accumulator slot of each 3×3 element tangent block (in
-    the order of `_tangent_node_pairs`), `gather (3, nnz)` the accumulator entries of each CSR entry
-    (`rhjax.linalg.sparse.build_block_pattern`).
-    **Static:** `pattern` (`CSRPattern`, hashed by content), `n_blocks` (accumulator slots).
+    order, `n_free` if clamped), `csr_offsets (S, S, 3, T)` the CSR place of the tangent entry (row dof
+    `3I + a`, column dof `3J`) for the nodes I, J of the stencil slots (r, c) of each element, −1 where
+    either is clamped (a node's three column dofs are adjacent in its CSR rows; `scatter_tangent`).
+    **Static:** `pattern` (`CSRPattern`, hashed by content).
     """
 
     geom: ShellGeometry
@@ -100,9 +102,7 @@ class ShellSystem(eqx.Module):
     bump_radius: jax.Array
     free: jax.Array
     res_map: jax.Array
-    block_map: jax.Array
-    gather: jax.Array
-    n_blocks: int = eqx.field(static=True)
+    csr_offsets: jax.Array
     pattern: CSRPattern = eqx.field(static=True)
 
     @property
@@ -161,40 +161,40 @@ def build_system(mesh) -> ShellSystem:
     # SoA residual (3S, T) → free dofs.
     rd = slot_dofs.T
     res_map = np.where(rd >= 0, rd, nf).ravel()
-    # The tangent is scattered as 3×3 node blocks (row node, column node) in the block order of
-    # `_tangent_node_pairs`; clamped nodes are dropped.
     node = np.where(freen, np.cumsum(freen) - 1, -1)  # free node index (free dofs are node-major)
-    pattern, block_map, gather, n_blocks = build_block_pattern(*_tangent_node_pairs(node[slots].T),
-                                                               int(freen.sum()), 3)
+    pattern, csr_offsets = _tangent_pattern(node[slots].T, int(freen.sum()))
     shape, a_eq = membrane_bump(mesh)
     bump = np.zeros((n, 3))
     bump[:, 2] = shape
     i32 = lambda a: jnp.asarray(a, jnp.int32)  # noqa: E731
     return ShellSystem(geom=geom, x_ref=jnp.asarray(x_ref), bump=jnp.asarray(bump.ravel()[free]),
                        bump_radius=jnp.asarray(a_eq), free=i32(free), res_map=i32(res_map),
-                       block_map=i32(block_map), gather=i32(gather), n_blocks=n_blocks, pattern=pattern)
+                       csr_offsets=i32(csr_offsets), pattern=pattern)
 
 
-def _tangent_node_pairs(slot_node):
-    """Node pairs of the 3×3 blocks `residual_and_tangent` scatters, from the node of each slot
-    `slot_node (S, T)`: `(rows, cols)` of the ordered blocks — own-own (column slot c < 3, row slot r < 3,
-    in [c, r, T] order) and the far diagonal (s, s), s ≥ 3 — then `(rows, cols)` of the pair blocks (each
-    also adds its transpose, `build_block_pattern`) — own column, far row ([c, r ≥ 3, T]) and far-far s < s'
-    (in `_far_upper_pairs` order)."""
-    o = OWN_DOFS // 3
-    S = slot_node.shape[0]
-    own, far = slot_node[:o], slot_node[o:]
-    col = lambda src, nr: np.broadcast_to(src[:, None], (o, nr) + src.shape[1:])  # noqa: E731  [c, r, T]
-    row = lambda src: np.broadcast_to(src[None], (o,) + src.shape)  # noqa: E731
-    iu, ju = _far_upper_pairs(S - o)
-    cat = lambda *a: np.concatenate([x.ravel() for x in a])  # noqa: E731
-    return (cat(row(own), far), cat(col(own, o), far),
-            cat(row(far), far[iu]), cat(col(own, S - o), far[ju]))
-
-
-def _far_upper_pairs(n):
-    """Slot pairs s < s' of the n far slots: the order of the far-far pair blocks (pattern and values)."""
-    return np.triu_indices(n, 1)
+def _tangent_pattern(slot_node, n_nodes: int):
+    """CSR pattern of the tangent and the place of every element block in it, from the free node of each stencil
+    slot `slot_node (S, T)` (−1: clamped): every slot pair (r, c) of an element couples its two nodes by a dense
+    3×3 block. Returns `(pattern, offsets (S, S, 3, T))`, `offsets[r, c, a, e]` the CSR place of the entry (row
+    dof `3I + a`, column dof `3J`), −1 where either node is clamped; the entry of column dof `3J + b` is `b` further
+    (every node pair carries a full block, so a node's three column dofs are adjacent in each CSR row)."""
+    S, T = slot_node.shape
+    I = np.broadcast_to(slot_node[:, None, :], (S, S, T))
+    J = np.broadcast_to(slot_node[None, :, :], (S, S, T))
+    ok = (I >= 0) & (J >= 0)
+    keys, pair = np.unique(I[ok] * n_nodes + J[ok], return_inverse=True)
+    a = np.arange(3)
+    dof_r = (keys // n_nodes)[:, None, None] * 3 + a[None, :, None]  # [node pair, row comp, col comp]
+    dof_c = (keys % n_nodes)[:, None, None] * 3 + a[None, None, :]
+    shape = (keys.shape[0], 3, 3)
+    pattern = build_pattern(np.broadcast_to(dof_r, shape), np.broadcast_to(dof_c, shape), n_nodes * 3)
+    place = pattern.entry_map.reshape(shape)
+    if not np.array_equal(place, place[:, :, :1] + a[None, None, :]):  # adjacency: what the scatter relies on
+        raise AssertionError("tangent pattern: a node's column dofs are not adjacent in its CSR rows")
+    offsets = np.full((S, S, T, 3), -1, np.int64)
+    offsets[ok] = place[pair, :, 0]  # (row comp a) -> the place of (3I + a, 3J)
+    offsets = np.ascontiguousarray(np.moveaxis(offsets, 3, 2))  # (S, S, 3, T): the element axis innermost
+    return pattern, offsets
 
 
 # The host build costs a geometry (edge-patch least-squares fits) and `np.unique` over 36²·T tangent keys
@@ -302,20 +302,98 @@ def element_tangents(system: ShellSystem, u, params: ShellParams):
 def residual_and_tangent(system: ShellSystem, u, params: ShellParams):
     """Residual `(n_free,)` and tangent CSR data `(nnz,)` on `system.pattern`."""
     re, k_own, M, n = _tangent_blocks(system, u, params)
-    o, nt = OWN_DOFS // 3, re.shape[1]
-    S = re.shape[0] // 3
-    # Blocks [row comp, col comp] per (slot pair, element), T-major, in the order of `_tangent_node_pairs`.
-    k = k_own.reshape(o, 3, S, 3, nt)  # [col slot, col comp, row slot, row comp, T]
-    own = jnp.transpose(k, (0, 2, 4, 3, 1))  # [c, r, T, row comp, col comp]
-    nT = n.T
-    nn = nT[:, :, None] * nT[:, None, :]  # (T, 3, 3)
-    iu, ju = _far_upper_pairs(S - o)
-    far_diag = jnp.diagonal(M).T[:, :, None, None] * nn[None]  # [s, T, 3, 3]
-    far_upper = M[iu, ju][:, :, None, None] * nn[None]  # [pair, T, 3, 3]
-    blocks = jnp.concatenate([own[:, :o].reshape(-1, 3, 3), far_diag.reshape(-1, 3, 3),
-                              own[:, o:].reshape(-1, 3, 3), far_upper.reshape(-1, 3, 3)])
-    return (_scatter_residual(system, re),
-            assemble_blocks(blocks, system.block_map, system.gather, system.n_blocks))
+    return _scatter_residual(system, re), scatter_tangent(system, k_own, M, n)
+
+
+# ------------------------------------------------------------------------------- the tangent's scatter
+
+# XLA:CPU runs the scatter of the element blocks as a serial loop over ~3.8 M entries after transposing them into
+# block order: 46 ms of an 83 ms tangent at h = 1 (the 9 jvps took 37 ms). The native kernel reads the blocks
+# where the jvps leave them and adds each entry at its CSR place: 5 ms (benchmarks/README.md §2).
+_SCATTER = "rhjax_shell_tangent_scatter"
+_log = logging.getLogger(__name__)
+
+
+def scatter_tangent(system: ShellSystem, k_own, M, n):
+    """CSR values `(nnz,)` of the tangent from the element blocks of `_tangent_blocks`: the own-vertex columns
+    `k_own (9, 3S, T)` (their far rows also transposed: the own rows of the far columns) and the far-far blocks
+    `M[s, s'] n nᵀ` (`M (S−3, S−3, T)` read on and above its diagonal, `n (3, T)`), each entry added at its place
+    `system.csr_offsets`. On a CPU a native custom call (`rhjax.shell._tangent_kernel`), elsewhere (or without
+    numba) one XLA scatter of the same entries; equal to round-off, each run to the bit. Vmappable (member by
+    member); not differentiable (nothing differentiates a tangent: the adjoint uses it as a matrix)."""
+    nnz = system.pattern.nnz
+    offsets = system.csr_offsets
+    S, T = offsets.shape[0], offsets.shape[3]
+    if k_own.shape != (OWN_DOFS, 3 * S, T) or M.shape != (S - 3, S - 3, T) or n.shape != (3, T):
+        raise ValueError(f"scatter_tangent: blocks of shapes {k_own.shape}, {M.shape}, {n.shape} do not fit a "
+                         f"stencil of {S} slots on {T} elements")
+    if not _TARGETS.available():
+        return _scatter_tangent_xla(k_own, M, n, offsets, nnz)
+
+    def native(k_own, M, n, offsets):
+        dims = jnp.asarray(np.array([T, S, nnz, 1], np.int32))
+        out = jax.ffi.ffi_call(_SCATTER, jax.ShapeDtypeStruct((1, nnz), jnp.float64), custom_call_api_version=3,
+                               legacy_backend_config="", has_side_effect=False, vmap_method="sequential")
+        return out(k_own.astype(jnp.float64), M.astype(jnp.float64), n.astype(jnp.float64),
+                   offsets.astype(jnp.int32), dims)[0]
+
+    return jax.lax.platform_dependent(k_own, M, n, offsets, cpu=native,
+                                      default=lambda *a: _scatter_tangent_xla(*a, nnz))
+
+
+def _scatter_tangent_xla(k_own, M, n, offsets, nnz):
+    """`scatter_tangent` as XLA operations: the same entries, one `segment_sum` (a dump segment `nnz` for the
+    clamped ones)."""
+    S = offsets.shape[0]
+    i, k = np.arange(3 * S), np.arange(OWN_DOFS)
+    r, a, c, b = i // 3, i % 3, k // 3, k % 3
+
+    def at(place, shift):
+        return jnp.where(place >= 0, place + shift, nnz)
+
+    own = at(offsets[r[None, :], c[:, None], a[None, :]], b[:, None, None])  # (9, 3S, T): (row (r, a), col (c, b))
+    far_rows = slice(OWN_DOFS, None)
+    own_t = at(offsets[c[:, None], r[None, far_rows], b[:, None]], a[None, far_rows, None])  # (9, 3S − 9, T)
+    s = np.arange(3, S)
+    lo, hi = np.minimum(s[:, None], s[None, :]) - 3, np.maximum(s[:, None], s[None, :]) - 3
+    coef = M[lo, hi][:, :, None, None, :] * n[None, None, :, None, :] * n[None, None, None, :, :]  # (S−3, S−3, 3, 3, T)
+    far = at(offsets[3:, 3:][:, :, :, None, :], np.arange(3)[None, None, None, :, None])
+    values = jnp.concatenate([k_own.ravel(), k_own[:, far_rows].ravel(), coef.ravel()])
+    places = jnp.concatenate([own.ravel(), own_t.ravel(), far.ravel()])
+    return jax.ops.segment_sum(values, places, num_segments=nnz + 1)[:nnz]
+
+
+def _load_kernel() -> dict:
+    from . import _tangent_kernel  # noqa: PLC0415  (numba: imported and loaded only here)
+
+    return {_SCATTER: _tangent_kernel.tangent_scatter}
+
+
+def _self_test():
+    """The native scatter of random blocks on a small stencil (a node repeated, one clamped) against the XLA one."""
+    rng = np.random.default_rng(0)
+    slot_node = rng.integers(0, 5, (12, 3))
+    slot_node[4, 1], slot_node[0, 2] = -1, slot_node[1, 2]
+    pattern, offsets = _tangent_pattern(slot_node, 5)
+    blocks = (rng.standard_normal((9, 36, 3)), rng.standard_normal((9, 9, 3)), rng.standard_normal((3, 3)),
+              offsets.astype(np.int32))
+    dims = np.array([3, 12, pattern.nnz, 1], np.int32)
+
+    @jax.jit
+    def run(k_own, M, n, offsets):
+        return jax.ffi.ffi_call(_SCATTER, jax.ShapeDtypeStruct((1, pattern.nnz), jnp.float64),
+                                custom_call_api_version=3, legacy_backend_config="")(k_own, M, n, offsets, dims)[0]
+
+    # run now, even when the first tangent is being traced inside another program (eagerly, on the CPU; every
+    # array made inside this block, or it would be a tracer of that program)
+    with jax.ensure_compile_time_eval(), jax.default_device(jax.devices("cpu")[0]):
+        args = tuple(jnp.asarray(b) for b in blocks)
+        got, want = np.asarray(run(*args)), np.asarray(_scatter_tangent_xla(*args, pattern.nnz))
+    if not np.allclose(got, want, rtol=1e-13, atol=1e-13):
+        raise RuntimeError(f"native tangent scatter self-test: differs from the XLA scatter by {np.abs(got - want).max()}")
+
+
+_TARGETS = NativeTargets("native tangent scatter", "tangents are scattered by XLA", _load_kernel, _self_test, _log)
 
 
 def external_force_norm(system: ShellSystem, params: ShellParams) -> jnp.ndarray:
