@@ -309,7 +309,7 @@ def residual_and_tangent(system: ShellSystem, u, params: ShellParams):
 
 # XLA:CPU runs the scatter of the element blocks as a serial loop over ~3.8 M entries after transposing them into
 # block order: 46 ms of an 83 ms tangent at h = 1 (the 9 jvps took 37 ms). The native kernel reads the blocks
-# where the jvps leave them and adds each entry at its CSR place: 5 ms (benchmarks/README.md §2).
+# where the jvps leave them and adds each entry at its CSR place: 5 ms (benchmarks/README.md §2b).
 _SCATTER = "rhjax_shell_tangent_scatter"
 _log = logging.getLogger(__name__)
 

@@ -295,47 +295,43 @@ def _geometry_values(xp, stencil, X):
     ) / det[:, None, None]
     area = 0.5 * det
     a, b = P[:, [1, 2, 0]], P[:, [2, 0, 1]]  # (T, 3, 2) edge end points
-    # Below, every small axis (patch points, fit coefficients, slots) is a Python list of (T, 3) arrays and every
-    # contraction an explicit sum of products: XLA:CPU fuses them into loops over the elements, where the
-    # einsums over (T, 3, 9, 6) blocks this replaced ran as 15,516 tiny batched matrix products (h = 1 wall:
-    # 21.4 → 6.8 ms for the geometry, its jvp 72 → 26 ms, the same numbers to 5e-15; benchmarks/README.md §3).
-    tx, ty = b[..., 0] - a[..., 0], b[..., 1] - a[..., 1]
-    ell = xp.sqrt(tx * tx + ty * ty)  # (T, 3)
-    nu_k = (ty / ell, -tx / ell)  # outward unit normal (CCW triangles), components (T, 3)
-    mx, my = 0.5 * (a[..., 0] + b[..., 0]), 0.5 * (a[..., 1] + b[..., 1])
+    t_edge = b - a
+    ell = xp.sqrt(t_edge[..., 0] * t_edge[..., 0] + t_edge[..., 1] * t_edge[..., 1])  # (T, 3)
+    t_edge = t_edge / ell[..., None]
+    nu_k = xp.stack([t_edge[..., 1], -t_edge[..., 0]], axis=2)  # outward unit normal (CCW triangles)
     # Edge gradient at each edge midpoint: least-squares quadratic through the edge's patch. Coordinates are
     # scaled by the edge length; a tiny ridge on the three quadratic coefficients keeps the fit defined where a
     # patch does not determine a quadratic (fewer than 6 points, or points on a conic: corners and criss-cross
     # grids); it never affects linear fields, so the gradient stays exact for linear and (up to O(ridge)) for
     # quadratic surfaces wherever the patch determines them. A clamped edge's patch holds only e's vertices
-    # (well posed, weight zero).
-    Xp = X[patch]  # (T, 3, 9, 2)
-    n_points, n_coef = patch.shape[-1], 6
-    V = []  # V[p][c]: the fit's design matrix, (T, 3) each
-    for p in range(n_points):
-        x, y = (Xp[..., p, 0] - mx) / ell, (Xp[..., p, 1] - my) / ell
-        # e's own vertices (p < 3) always count: they keep every fit well posed
-        v = 1.0 if p < 3 else xp.where(point_slot[..., p] >= 0, 1.0, 0.0)
-        V.append([v * xp.ones_like(x), v * x, v * y, v * x * x, v * x * y, v * y * y])
-    Nm = [[None] * n_coef for _ in range(n_coef)]
-    for i in range(n_coef):
-        for j in range(i, n_coef):
-            Nm[i][j] = Nm[j][i] = sum(V[p][i] * V[p][j] for p in range(n_points)) + (stencil.ridge if i == j >= 3 else 0.0)
-    N = xp.stack([xp.stack(row, axis=-1) for row in Nm], axis=-2)  # (T, 3, 6, 6)
+    # (well posed, weight zero). e's own vertices keep every fit well posed.
+    valid = xp.where((point_slot >= 0) | (xp.arange(9)[None, None] < 3), 1.0, 0.0)  # (T, 3, 9)
+    xi = (X[patch] - 0.5 * (a + b)[:, :, None]) / ell[..., None, None]  # (T, 3, 9, 2)
+    x, y = xi[..., 0], xi[..., 1]
+    V = xp.stack([xp.ones_like(x), x, y, x * x, x * y, y * y], axis=-1) * valid[..., None]  # (T, 3, 9, 6)
+    # Each contraction over a small axis is a Python sum of broadcast products (9 or 6 terms, each one fused
+    # elementwise operation over the elements): as einsums XLA:CPU ran them as 15,516 tiny batched matrix
+    # products (h = 1 wall: 21 → 6.5 ms for the geometry, its jvp 72 → 29 ms); unrolled over every small axis
+    # they compiled 3–4× slower (benchmarks/README.md §2b).
+    n_points = V.shape[2]
+    N = sum(V[:, :, p, :, None] * V[:, :, p, None, :] for p in range(n_points))  # (T, 3, 6, 6)
+    N = N + stencil.ridge * xp.asarray(np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0]))
     # rows 1-2 of N⁻¹Vᵀ (the gradient coefficients) as (N⁻¹ e₁,₂)ᵀ Vᵀ: N symmetric, 2 right-hand sides, not P
     rows = _spd_inverse_columns(xp, N, (1, 2))  # (T, 3, 6, 2)
-    w_slot = [[0.0] * N_SLOTS for _ in range(2)]  # w_slot[α][s]: weight of slot s in r_,α at the edge midpoint
-    for p in range(n_points):
-        onehot = [xp.where(point_slot[..., p] == s, 1.0, 0.0) for s in range(N_SLOTS)]
-        for al in range(2):
-            g = sum(rows[..., c, al] * V[p][c] for c in range(n_coef)) / ell
-            w_slot[al] = [w + g * o for w, o in zip(w_slot[al], onehot)]
+    gw = sum(rows[:, :, c, :, None] * V[:, :, None, :, c] for c in range(6)) / ell[..., None, None]  # (T, 3, 2, 9)
+    # A patch point carries its weight to one stencil slot, and distinct points to distinct slots
+    # (`geometry_stencil`: a repeated point is invalid, a node's first slot carries it): a gather, no sum.
+    hit = point_slot[..., None] == xp.arange(N_SLOTS)  # (T, 3, 9, 12)
+    point_of_slot = xp.where(xp.any(hit, axis=2), xp.argmax(hit, axis=2), n_points)  # (T, 3, 12); 9: none
+    gw0 = xp.concatenate([gw, xp.zeros_like(gw[..., :1])], axis=-1)  # (T, 3, 2, 10)
+    w_slot = xp.take_along_axis(gw0, xp.broadcast_to(point_of_slot[:, :, None, :], gw.shape[:3] + (N_SLOTS,)),
+                                axis=-1)  # (T, 3, 2, 12)
     # Divergence form: B_αβ = (1/A) Σ_k ℓ_k ν_kβ r_,α(m_k) over interior edges; clamped edges add ν_kβ e_α.
-    fac = [ell / area[:, None] * nu for nu in nu_k]  # (T, 3) each: ℓ ν_β / A
-    curv = xp.stack([xp.stack([xp.stack([xp.sum(interior * w_slot[al][s] * fac[be], axis=1) for s in range(N_SLOTS)],
-                                        axis=-1) for be in range(2)], axis=1) for al in range(2)], axis=1)  # (T, 2, 2, 12)
+    fac = (ell / area[:, None])[..., None] * nu_k  # (T, 3, 2) = ℓ ν_β / A
+    curv = sum(interior[:, k, None, None, None] * w_slot[:, k, :, None, :] * fac[:, k, None, :, None]
+               for k in range(3))  # (T, 2, 2, 12)
     edge_clamp = (1.0 - interior) * ell / area[:, None]
-    clamp = xp.stack([xp.sum(edge_clamp * nu, axis=1) for nu in nu_k], axis=-1)  # (T, 2)
+    clamp = sum(edge_clamp[:, k, None] * nu_k[:, k] for k in range(3))  # (T, 2)
     return area, dm_inv, curv, clamp, N[..., :3, :3]
 
 
