@@ -315,13 +315,13 @@ def _geometry_values(xp, stencil, X):
     # they compiled 3–4× slower (benchmarks/README.md §2b).
     n_points = V.shape[2]
     N = sum(V[:, :, p, :, None] * V[:, :, p, None, :] for p in range(n_points))  # (T, 3, 6, 6)
-    N = N + stencil.ridge * xp.asarray(np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0]))
+    N = N + stencil.ridge * xp.asarray(np.diag([0.0, 0.0, 0.0, 1.0, 1.0, 1.0]))[None, None]
     # rows 1-2 of N⁻¹Vᵀ (the gradient coefficients) as (N⁻¹ e₁,₂)ᵀ Vᵀ: N symmetric, 2 right-hand sides, not P
     rows = _spd_inverse_columns(xp, N, (1, 2))  # (T, 3, 6, 2)
     gw = sum(rows[:, :, c, :, None] * V[:, :, None, :, c] for c in range(6)) / ell[..., None, None]  # (T, 3, 2, 9)
     # A patch point carries its weight to one stencil slot, and distinct points to distinct slots
     # (`geometry_stencil`: a repeated point is invalid, a node's first slot carries it): a gather, no sum.
-    hit = point_slot[..., None] == xp.arange(N_SLOTS)  # (T, 3, 9, 12)
+    hit = point_slot[..., None] == xp.arange(N_SLOTS)[None, None, None]  # (T, 3, 9, 12)
     point_of_slot = xp.where(xp.any(hit, axis=2), xp.argmax(hit, axis=2), n_points)  # (T, 3, 12); 9: none
     gw0 = xp.concatenate([gw, xp.zeros_like(gw[..., :1])], axis=-1)  # (T, 3, 2, 10)
     w_slot = xp.take_along_axis(gw0, xp.broadcast_to(point_of_slot[:, :, None, :], gw.shape[:3] + (N_SLOTS,)),
