@@ -341,15 +341,15 @@ def scatter_tangent(system: ShellSystem, k_own, M, n):
                                       default=lambda *a: _scatter_tangent_xla(*a, nnz))
 
 
-def _scatter_tangent_xla(k_own, M, n, offsets, nnz):
-    """`scatter_tangent` as XLA operations: the same entries, one `segment_sum` (a dump segment `nnz` for the
-    clamped ones)."""
+def _tangent_entries(xp, k_own, M, n, offsets, nnz):
+    """`(values, places)`: every entry `scatter_tangent` adds and its CSR place (`nnz`, a dump place, for the
+    clamped ones), in the array namespace `xp` (jax.numpy for the XLA scatter, numpy for the kernel's self-test)."""
     S = offsets.shape[0]
     i, k = np.arange(3 * S), np.arange(OWN_DOFS)
     r, a, c, b = i // 3, i % 3, k // 3, k % 3
 
     def at(place, shift):
-        return jnp.where(place >= 0, place + shift, nnz)
+        return xp.where(place >= 0, place + shift, nnz)
 
     own = at(offsets[r[None, :], c[:, None], a[None, :]], b[:, None, None])  # (9, 3S, T): (row (r, a), col (c, b))
     far_rows = slice(OWN_DOFS, None)
@@ -358,8 +358,14 @@ def _scatter_tangent_xla(k_own, M, n, offsets, nnz):
     lo, hi = np.minimum(s[:, None], s[None, :]) - 3, np.maximum(s[:, None], s[None, :]) - 3
     coef = M[lo, hi][:, :, None, None, :] * n[None, None, :, None, :] * n[None, None, None, :, :]  # (S−3, S−3, 3, 3, T)
     far = at(offsets[3:, 3:][:, :, :, None, :], np.arange(3)[None, None, None, :, None])
-    values = jnp.concatenate([k_own.ravel(), k_own[:, far_rows].ravel(), coef.ravel()])
-    places = jnp.concatenate([own.ravel(), own_t.ravel(), far.ravel()])
+    values = xp.concatenate([k_own.ravel(), k_own[:, far_rows].ravel(), coef.ravel()])
+    places = xp.concatenate([own.ravel(), own_t.ravel(), far.ravel()])
+    return values, places
+
+
+def _scatter_tangent_xla(k_own, M, n, offsets, nnz):
+    """`scatter_tangent` as XLA operations: the same entries, one `segment_sum`."""
+    values, places = _tangent_entries(jnp, k_own, M, n, offsets, nnz)
     return jax.ops.segment_sum(values, places, num_segments=nnz + 1)[:nnz]
 
 
@@ -370,7 +376,8 @@ def _load_kernel() -> dict:
 
 
 def _self_test():
-    """The native scatter of random blocks on a small stencil (a node repeated, one clamped) against the XLA one."""
+    """The native scatter of random blocks on a small stencil (a node repeated, one clamped) against the same
+    entries added by numpy."""
     rng = np.random.default_rng(0)
     slot_node = rng.integers(0, 5, (12, 3))
     slot_node[4, 1], slot_node[0, 2] = -1, slot_node[1, 2]
@@ -385,12 +392,15 @@ def _self_test():
                                 custom_call_api_version=3, legacy_backend_config="")(k_own, M, n, offsets, dims)[0]
 
     # run now, even when the first tangent is being traced inside another program (eagerly, on the CPU; every
-    # array made inside this block, or it would be a tracer of that program)
+    # array made inside this block, or it would be a tracer of that program); the reference in numpy
     with jax.ensure_compile_time_eval(), jax.default_device(jax.devices("cpu")[0]):
-        args = tuple(jnp.asarray(b) for b in blocks)
-        got, want = np.asarray(run(*args)), np.asarray(_scatter_tangent_xla(*args, pattern.nnz))
+        got = np.asarray(run(*(jnp.asarray(b) for b in blocks)))
+    values, places = _tangent_entries(np, *blocks, pattern.nnz)
+    want = np.zeros(pattern.nnz + 1)
+    np.add.at(want, places, values)
+    want = want[:-1]
     if not np.allclose(got, want, rtol=1e-13, atol=1e-13):
-        raise RuntimeError(f"native tangent scatter self-test: differs from the XLA scatter by {np.abs(got - want).max()}")
+        raise RuntimeError(f"native tangent scatter self-test: differs from numpy's sums by {np.abs(got - want).max()}")
 
 
 _TARGETS = NativeTargets("native tangent scatter", "tangents are scattered by XLA", _load_kernel, _self_test, _log)
