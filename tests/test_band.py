@@ -187,3 +187,36 @@ def test_the_native_path_is_found_when_first_asked_inside_a_trace():
     finally:
         band._reset_native()
         assert band._native() is True
+
+
+def test_native_targets_load_once_warn_once_and_fall_back(caplog):
+    """`rhjax.linalg.native.NativeTargets` (the loader of the band LU's and the tangent scatter's kernels): a load that
+    fails says False with one warning naming the kernels and the fallback, and is not retried until `reset`; a
+    failing self-test counts as a failed load."""
+    import logging
+
+    from rhjax.linalg.native import NativeTargets
+
+    calls = []
+
+    def no_numba():
+        calls.append(1)
+        raise ImportError("no numba here")
+
+    targets = NativeTargets("test kernels", "the portable path serves", no_numba, lambda: None,
+                            logging.getLogger("rhjax.test_native"))
+    with caplog.at_level("WARNING", logger="rhjax.test_native"):
+        assert targets.available() is False
+        assert targets.available() is False
+    assert len(calls) == 1
+    assert caplog.text.count("test kernels is unavailable") == 1 and "the portable path serves" in caplog.text
+    targets.reset()
+    assert targets.available() is False and len(calls) == 2
+
+    def bad_self_test():
+        raise RuntimeError("wrong numbers")
+
+    failing = NativeTargets("checked kernels", "fallback", lambda: {}, bad_self_test, logging.getLogger("rhjax.test_native"))
+    with caplog.at_level("WARNING", logger="rhjax.test_native"):
+        assert failing.available() is False
+    assert "checked kernels is unavailable (RuntimeError: wrong numbers)" in caplog.text
