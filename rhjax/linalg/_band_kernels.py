@@ -1,9 +1,9 @@
 """The native targets of `rhjax.linalg.band`'s custom calls: numba `cfunc`s calling LAPACK's `dgbtrf` / `dgbtrs`.
 
-Imported only by `band._native()` (numba costs ≈ 0.4 s to import). LAPACK comes from scipy's `cython_lapack`, as
-external symbols that LLVM resolves when it loads the machine code (`llvmlite.binding.add_symbol`), not as
-addresses compiled in, so numba's on-disk cache of these functions (`cache=True`: compiled once, ≈ 3 s, then
-loaded in ≈ 0.1 s) is valid in every process.
+Imported only when `band`'s `NativeTargets` load them (`rhjax.linalg.native`; numba costs ≈ 0.4 s to import).
+LAPACK comes from scipy's `cython_lapack`, as external symbols that LLVM resolves when it loads the machine code
+(`llvmlite.binding.add_symbol`), not as addresses compiled in, so numba's on-disk cache of these functions
+(`cache=True`: compiled once, ≈ 3 s, then loaded in ≈ 0.1 s) is valid in every process.
 
 Both follow XLA's CPU custom-call convention "status returning, unified": `(out, ins, opaque, opaque_len,
 status)`, `out` a pointer to the output buffers when there are several. `dims` (an int32 input buffer) is `(n,

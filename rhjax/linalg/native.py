@@ -53,6 +53,11 @@ class NativeTargets:
 
     def _register(self) -> bool:
         try:
+            jax.devices("cpu")
+        except RuntimeError:  # no CPU backend (e.g. JAX_PLATFORMS=cuda): these targets could never run
+            self._log.info("rhjax: no CPU backend, so the %s is not loaded; %s", self.what, self.fallback)
+            return False
+        try:
             targets = self._load()
             new_capsule = ctypes.pythonapi.PyCapsule_New
             new_capsule.restype = ctypes.py_object

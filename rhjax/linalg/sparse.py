@@ -1,4 +1,4 @@
-"""Fixed-pattern sparse matrices: element scatter into CSR, host factorisation, one differentiable solve.
+"""Fixed-pattern sparse matrices: CSR patterns with entry maps, host factorisation, one differentiable solve.
 
 The pattern of a finite-element tangent never changes, so it is built once on the host (`np.unique` of
 the element (row, col) keys) together with an *entry map*: for every element-matrix entry the position

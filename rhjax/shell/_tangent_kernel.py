@@ -10,7 +10,8 @@ nnz)`. The entry (row `(r, a)`, column `(c, b)`) of an element block goes to `of
 node's three column dofs are adjacent in its CSR row). The far rows of the own columns are also added
 transposed (the own rows of the far columns: the far dofs see only the strain energy, whose Hessian is
 symmetric). The element axis is the innermost loop, so every input is read contiguously; the values are added
-in a fixed order (the same sums to the bit in every run). The shapes are checked by the caller before tracing:
+in a fixed order (the same sums to the bit in every run). `B` is 1 as called (`scatter_tangent`: under `vmap`
+the call runs member by member) but any batch is read. The shapes are checked by the caller before tracing:
 this function trusts `dims`.
 """
 

@@ -27,10 +27,11 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from ..errors import check_x64
+from ..linalg.native import NativeTargets
 from ..linalg.sparse import CSRPattern, build_pattern
 from .energy import (ShellGeometry, ShellMaterial, build_geometry, element_energy, lame_plane_stress, slot_positions,
                      unit_normal)
-from ..linalg.native import NativeTargets
 from .loads import PressureLoad, pressure_forces, volume_energy
 
 __all__ = [
@@ -318,9 +319,11 @@ def scatter_tangent(system: ShellSystem, k_own, M, n):
     """CSR values `(nnz,)` of the tangent from the element blocks of `_tangent_blocks`: the own-vertex columns
     `k_own (9, 3S, T)` (their far rows also transposed: the own rows of the far columns) and the far-far blocks
     `M[s, s'] n nᵀ` (`M (S−3, S−3, T)` read on and above its diagonal, `n (3, T)`), each entry added at its place
-    `system.csr_offsets`. On a CPU a native custom call (`rhjax.shell._tangent_kernel`), elsewhere (or without
-    numba) one XLA scatter of the same entries; equal to round-off, each run to the bit. Vmappable (member by
-    member); not differentiable (nothing differentiates a tangent: the adjoint uses it as a matrix)."""
+    `system.csr_offsets`. On a CPU a native custom call (`rhjax.shell._tangent_kernel`: every run the same sums
+    to the bit), elsewhere (or without numba) one XLA scatter of the same entries (equal to round-off; on a GPU
+    its atomic adds may order them differently from run to run). Vmappable (the native call member by member);
+    not differentiable (nothing differentiates a tangent: the adjoint uses it as a matrix)."""
+    check_x64("scatter_tangent")  # the kernel reads float64 buffers
     nnz = system.pattern.nnz
     offsets = system.csr_offsets
     S, T = offsets.shape[0], offsets.shape[3]
