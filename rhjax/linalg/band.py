@@ -170,9 +170,7 @@ def _self_test():
         lu, piv = _factor_call(layout, ab, native=True)
         return _solve_call(layout, lu, piv, b, native=True)
 
-    # run now, even when the first band solve is being traced inside another program (eagerly, on the CPU branch)
-    with jax.ensure_compile_time_eval(), jax.default_device(jax.devices("cpu")[0]):
-        x = np.asarray(run(ab.reshape(n, layout.ldab), b))
+    x = np.asarray(run(ab.reshape(n, layout.ldab), b))  # eagerly, on the CPU (`NativeTargets`)
     if not np.allclose(x, np.linalg.solve(A, b), rtol=1e-12, atol=1e-12):
         raise RuntimeError(f"native band LU self-test: {x} against {np.linalg.solve(A, b)}")
 

@@ -26,7 +26,8 @@ class NativeTargets:
     """A set of custom-call targets, loaded (registered and proven) at the first `available()` of a process.
 
     `load()` returns `{target name: numba cfunc}` (it imports the kernels module: numba is loaded only then);
-    `self_test()` runs the registered targets on a small case and raises if they disagree with a reference.
+    `self_test()` runs the registered targets on a small case and raises if they disagree with a reference (it is
+    run eagerly on the CPU, also when the first `available()` comes inside a trace).
     `what` names the kernels in the warning, `fallback` says what serves the calls instead; `logger` is the
     caller's (the warning is the caller's module's).
     """
@@ -66,7 +67,10 @@ class NativeTargets:
                 jax.ffi.register_ffi_target(name, new_capsule(fn.address, b"xla._CUSTOM_CALL_TARGET", None),
                                             platform="cpu", api_version=0)
             self._keep[:] = list(targets.values())
-            self._self_test()
+            # the first call is usually met while another program is traced: the self-test runs eagerly, on the
+            # CPU (every array it makes is then concrete, not a tracer of that program)
+            with jax.ensure_compile_time_eval(), jax.default_device(jax.devices("cpu")[0]):
+                self._self_test()
         except Exception as err:  # noqa: BLE001  (no numba, another ABI, a jaxlib without legacy custom calls)
             self._log.warning("rhjax: the %s is unavailable (%s: %s); %s (correct, slower)", self.what,
                               type(err).__name__, err, self.fallback)

@@ -290,8 +290,8 @@ def element_tangents(system: ShellSystem, u, params: ShellParams):
     column `K[k<9]` exactly, on both load paths. The rows `i<9` of the far columns are their transposes (the
     far dofs see only the strain energy, whose Hessian is symmetric, and the load has no far rows), and the
     far-far block is `_bending_far_coefficients`: a quarter of the 3S jvps of a dense autodiff tangent, equal
-    to it to round-off (tests/test_shell_energy.py). `residual_and_tangent` scatters these blocks without
-    forming this dense array (and each symmetric pair of blocks once).
+    to it to round-off (tests/test_shell_energy.py). `residual_and_tangent` adds these blocks into the CSR values
+    (`scatter_tangent`) without forming this dense array.
     """
     re, k_own, M, n = _tangent_blocks(system, u, params)
     ns = M.shape[0]
@@ -394,10 +394,7 @@ def _self_test():
         return jax.ffi.ffi_call(_SCATTER, jax.ShapeDtypeStruct((1, pattern.nnz), jnp.float64),
                                 custom_call_api_version=3, legacy_backend_config="")(k_own, M, n, offsets, dims)[0]
 
-    # run now, even when the first tangent is being traced inside another program (eagerly, on the CPU; every
-    # array made inside this block, or it would be a tracer of that program); the reference in numpy
-    with jax.ensure_compile_time_eval(), jax.default_device(jax.devices("cpu")[0]):
-        got = np.asarray(run(*(jnp.asarray(b) for b in blocks)))
+    got = np.asarray(run(*(jnp.asarray(b) for b in blocks)))  # eagerly, on the CPU (`NativeTargets`)
     values, places = _tangent_entries(np, *blocks, pattern.nnz)
     want = np.zeros(pattern.nnz + 1)
     np.add.at(want, places, values)
