@@ -11,8 +11,11 @@ cancelled, and the totals are reported beside it. The large scans must agree poi
 Modes, in one run: one process (all cores); `cluster_client(workers=2)` (each worker its share of the cores,
 `rhjax.distributed.core_shares`); the same 2 workers without the share (the behaviour before it: each worker's
 XLA and MKL sized for the whole machine); one worker with one core's share — twice its throughput is what
-2 workers on 2 cores can at best reach, so `one process / (2 × one core)` is how much of that one process
-already takes with its own threads.
+2 workers on 2 cores could reach if two processes did not slow each other down, so `one process / (2 × one
+core)` is how much of that one process already takes with its own threads; and two plain processes without
+Dask, each pinned to its share with a worker's environment (single-threaded XLA and MKL for one core),
+scanning half of each grid at the same time (started together at a file barrier before each scan): what two
+processes reach on this machine without Dask (`plain_ceiling_ratio`; `dask_over_plain`, Dask's own cost).
 
     python benchmarks/dask_scan.py [--quick] [--h H] [--more N] [--out DIR]
 
@@ -24,6 +27,10 @@ already takes with its own threads.
 from __future__ import annotations
 
 import contextlib
+import json
+import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -33,7 +40,7 @@ from _common import Results, log, parse_args
 
 import numpy as np  # noqa: E402
 
-from rhjax.distributed import cluster_client, core_shares, worker_environment  # noqa: E402
+from rhjax.distributed import _PinCores, cluster_client, core_shares, worker_environment  # noqa: E402
 from rhjax.scan import run_scan  # noqa: E402
 from rhjax.wall import shell_point_fn, wall_model  # noqa: E402
 
@@ -46,17 +53,82 @@ def scan(model, axes, path, client, batch):
 
 
 @contextlib.contextmanager
-def local_cluster(workers, env):
-    """A plain `LocalCluster` client (single-threaded workers, `env` for their processes): the two reference
-    modes that `cluster_client` does not make."""
+def local_cluster(workers, env, pin=None):
+    """A plain `LocalCluster` client (single-threaded workers, `env` for their processes, worker k pinned to
+    `pin[k]`): the reference modes that `cluster_client` does not make."""
     import distributed
 
     with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                                   env=env) as cluster, distributed.Client(cluster) as client:
+        if pin is not None:
+            client.register_plugin(_PinCores(pin), name="rhjax-pin-cores")
         yield client
 
 
+
+
+def _barrier(folder: Path, phase: str, rank: int, size: int, timeout: float = 600.0) -> None:
+    """Wait until all `size` plain processes have reached `phase` (a file each in `folder`)."""
+    (folder / f"{phase}.{rank}").touch()
+    end = time.monotonic() + timeout
+    while sum((folder / f"{phase}.{k}").exists() for k in range(size)) < size:
+        if time.monotonic() > end:
+            raise SystemExit(f"plain process {rank}: the others did not reach '{phase}'")
+        time.sleep(0.002)
+
+
+def plain_worker(rank: int, size: int, h: float, batch: int, grids: dict, folder: Path) -> dict:
+    """One of the plain processes: its share of each grid (E_ratio split in `size` contiguous parts), scanned
+    by `run_scan` without a client after the others are ready; seconds from the barrier to its own end."""
+    model = wall_model(h=h)
+    out = {}
+    for phase in ("first", "small", "large"):
+        g = grids["small" if phase == "first" else phase]
+        mine = {"E_ratio": np.array_split(np.asarray(g["E_ratio"]), size)[rank], "P_ratio": np.asarray(g["P_ratio"])}
+        _barrier(folder, phase, rank, size)
+        t, res = scan(model, mine, folder / f"{phase}-{rank}.h5", None, batch)
+        out[f"{phase}_s"] = t
+        out[f"{phase}_alignment"] = np.asarray(res["alignment"]).tolist()
+    return out
+
+
+def plain_processes(size: int, h: float, batch: int, small: dict, large: dict) -> dict:
+    """`size` plain processes at once, each pinned to its share of the cores with a Dask worker's environment;
+    a phase lasts from the barrier to the slower process's end (started together, so ≈ the later end)."""
+    shares = core_shares(size)
+    grids = {"small": {k: np.asarray(v).tolist() for k, v in small.items()},
+             "large": {k: np.asarray(v).tolist() for k, v in large.items()}}
+    with tempfile.TemporaryDirectory() as tmp:
+        procs = []
+        for rank in range(size):
+            env = dict(os.environ, **worker_environment(len(shares[rank])))
+            cmd = ["taskset", "-c", ",".join(map(str, shares[rank])), sys.executable, str(Path(__file__).resolve()),
+                   "--plain-worker", json.dumps(dict(rank=rank, size=size, h=h, batch=batch, grids=grids, folder=tmp))]
+            procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        results = []
+        for p in procs:
+            stdout, stderr = p.communicate()
+            line = [ln for ln in stdout.splitlines() if ln.startswith("RESULT ")]
+            if p.returncode or not line:
+                raise SystemExit(f"plain process failed:\n{stderr[-3000:]}")
+            results.append(json.loads(line[0][7:]))
+    row = {f"{ph}_s": max(r[f"{ph}_s"] for r in results) for ph in ("first", "small", "large")}
+    n1, n2 = len(small["E_ratio"]) * len(small["P_ratio"]), len(large["E_ratio"]) * len(large["P_ratio"])
+    row.update(first_scan_s=row.pop("first_s"), small_points=n1, large_points=n2,
+               steady_points_per_s=(n2 - n1) / (row["large_s"] - row["small_s"]),
+               per_process_s={ph: [r[f"{ph}_s"] for r in results] for ph in ("small", "large")})
+    # the halves back on the grid (E_ratio split in contiguous parts, each (E_part, P))
+    row["alignment"] = np.concatenate([np.asarray(r["large_alignment"]) for r in results], axis=0)
+    return row
+
+
 def main():
+    if len(sys.argv) == 3 and sys.argv[1] == "--plain-worker":
+        a = json.loads(sys.argv[2])
+        print("RESULT " + json.dumps(plain_worker(a["rank"], a["size"], a["h"], a["batch"], a["grids"],
+                                                  Path(a["folder"]))), flush=True)
+        return
+
     def extra(ap):
         ap.add_argument("--h", type=float, default=None, help="mesh size (default 2.5; --quick: 4)")
         ap.add_argument("--more", type=int, default=None, help="points of the large grid beyond the small one")
@@ -78,7 +150,8 @@ def main():
         (f"{workers} Dask workers", lambda: cluster_client(workers=workers)),
         # Before the core share: distributed's defaults (MKL/OpenMP 1 thread, XLA sized for the whole machine).
         (f"{workers} Dask workers, unshared", lambda: local_cluster(workers, None)),
-        (f"1 Dask worker, {share} core(s)", lambda: local_cluster(1, worker_environment(share))),
+        (f"1 Dask worker, {share} core(s)", lambda: local_cluster(1, worker_environment(share),
+                                                                 pin=core_shares(workers)[:1] if share > 1 else None)),
     ]
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -90,6 +163,9 @@ def main():
             rows[label] = dict(first_scan_s=t0, small_points=n1, small_s=t1, large_points=n2, large_s=t2,
                                steady_points_per_s=(n2 - n1) / (t2 - t1), alignment=np.asarray(out["alignment"]))
             log(label, {k: v for k, v in rows[label].items() if k != "alignment"})
+    plain = f"{workers} plain processes, {share} core(s) each (no Dask)"
+    rows[plain] = plain_processes(workers, h, batch, small, large)
+    log(plain, {k: v for k, v in rows[plain].items() if k != "alignment"})
     one, many = rows["one process"], rows[f"{workers} Dask workers"]
     unshared, single = rows[f"{workers} Dask workers, unshared"], rows[f"1 Dask worker, {share} core(s)"]
     R["h"], R["batch_size"], R["workers"], R["n_free"] = h, batch, workers, int(model.system.n_free)
@@ -99,10 +175,12 @@ def main():
     R["unshared_steady_throughput_ratio"] = unshared["steady_points_per_s"] / one["steady_points_per_s"]
     R["ceiling_ratio"] = workers * single["steady_points_per_s"] / one["steady_points_per_s"]
     R["worker_efficiency"] = many["steady_points_per_s"] / (workers * single["steady_points_per_s"])
+    R["plain_ceiling_ratio"] = rows[plain]["steady_points_per_s"] / one["steady_points_per_s"]
+    R["dask_over_plain"] = many["steady_points_per_s"] / rows[plain]["steady_points_per_s"]
     R["large_scan_time_ratio"] = one["large_s"] / many["large_s"]
     R["max_abs_alignment_diff"] = float(max(np.nanmax(np.abs(r["alignment"] - one["alignment"])) for r in rows.values()))
     log({k: R[k] for k in ("steady_throughput_ratio", "unshared_steady_throughput_ratio", "ceiling_ratio",
-                           "worker_efficiency", "large_scan_time_ratio", "max_abs_alignment_diff")})
+                           "plain_ceiling_ratio", "dask_over_plain", "worker_efficiency", "large_scan_time_ratio", "max_abs_alignment_diff")})
     R.write()
 
 
