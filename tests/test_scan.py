@@ -206,12 +206,20 @@ _SHARDED_WALL = textwrap.dedent("""
     from rhjax.scan import batched
     from rhjax.wall import shell_point_fn, wall_model
     assert jax.device_count() == 2
+    from rhjax.linalg import sparse
     point = shell_point_fn(wall_model(h=4))
     pts = {"E_ratio": jnp.full(4, 0.7), "P_ratio": jnp.linspace(1.2, 2.4, 4)}
+    seen, orig = [], sparse.PardisoFactorization.refactor
+    if sparse.pardiso_available():  # each slice's solves get half of the (affinity's) cores, at least one
+        lib = sparse._mkl_runtime()
+        sparse.PardisoFactorization.refactor = lambda self, d: seen.append(int(lib.MKL_Get_Max_Threads())) or orig(self, d)
     a = batched(point)(pts)["alignment"]
+    want = max(1, len(os.sched_getaffinity(0)) // 2)
+    assert all(n == want for n in seen), (seen, want)
+    sparse.PardisoFactorization.refactor = orig
     b = batched(point, shard=False)(pts)["alignment"]
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-12)
-    print("OK", np.asarray(a).round(6).tolist())
+    print("OK", len(seen), np.asarray(a).round(6).tolist())
 """)
 
 

@@ -283,6 +283,57 @@ def test_pardiso_handles_after_the_first_do_not_search_for_mkl_again(monkeypatch
     assert os.environ["PYPARDISO_MKL_RT"] == str(mine)
 
 
+def test_pardiso_threads_limits_mkl_while_it_runs_nests_and_restores():
+    """`pardiso_threads(n)`: PARDISO's factorisations see at most n MKL threads inside the block (the smallest of
+    nested or overlapping blocks), MKL's own setting again after the last one, also when the block raises; a
+    factorisation inside still solves."""
+    import threading
+
+    from rhjax.linalg import sparse
+
+    if not sparse.pardiso_available():
+        pytest.skip("pypardiso not installed")
+    lib = sparse._mkl_runtime()
+    before = int(lib.MKL_Get_Max_Threads())
+    seen = []
+    orig = sparse.PardisoFactorization.refactor
+
+    def refactor(self, data):
+        seen.append(int(lib.MKL_Get_Max_Threads()))
+        return orig(self, data)
+
+    pattern = sparse.build_pattern(np.arange(4), np.arange(4), 4)
+    f = sparse.PardisoFactorization(pattern)
+    try:
+        sparse.PardisoFactorization.refactor = refactor
+        with sparse.pardiso_threads(before + 1):  # (MKL caps a request at the cores it sees)
+            assert int(lib.MKL_Get_Max_Threads()) == before
+            with sparse.pardiso_threads(1):
+                x = f.refactor(np.array([2.0, 4.0, 5.0, 8.0])).solve(np.ones(4))
+            assert int(lib.MKL_Get_Max_Threads()) == before
+            inside, leave = threading.Event(), threading.Event()
+
+            def other():  # another thread's block, overlapping this one
+                with sparse.pardiso_threads(1):
+                    inside.set()
+                    leave.wait(30)
+
+            t = threading.Thread(target=other)
+            t.start()
+            inside.wait(30)
+            assert int(lib.MKL_Get_Max_Threads()) == 1
+            leave.set()
+            t.join()
+            assert int(lib.MKL_Get_Max_Threads()) == before
+        with pytest.raises(RuntimeError), sparse.pardiso_threads(1):
+            raise RuntimeError("inside")
+    finally:
+        sparse.PardisoFactorization.refactor = orig
+    assert seen == [1]
+    np.testing.assert_allclose(x, [0.5, 0.25, 0.2, 0.125])
+    assert int(lib.MKL_Get_Max_Threads()) == before and not sparse._MKL_LIMITS
+
+
 def test_band_lu_solves_an_unsymmetric_matrix_and_its_transpose_like_dense():
     """`solver="banded"` (LAPACK's band LU after an RCM ordering) on a scrambled banded matrix with an
     unsymmetric pattern and unsymmetric values, which needs partial pivoting (a zero diagonal entry), equals a

@@ -34,6 +34,7 @@ converged stops paying). `sparse_solve` is the same solve with a `custom_vjp` (o
 from __future__ import annotations
 
 import _thread
+import contextlib
 import ctypes
 import dataclasses
 import hashlib
@@ -58,7 +59,7 @@ from .dense import lu_factor, lu_solve
 
 __all__ = ["DENSE_MAX_N", "POOL", "SOLVERS", "BandFactorization", "CSRPattern", "Factorization", "PardisoFactorization",
            "build_pattern", "check_dense_size", "factorize",
-           "pardiso_available", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
+           "pardiso_available", "pardiso_threads", "resolve_solver", "solve", "sparse_solve", "to_scipy"]
 
 
 #: Every live pattern by its digest (weak references: a registry must not keep meshes alive), registered whenever
@@ -313,6 +314,46 @@ def pardiso_available() -> bool:
     except Exception:  # noqa: BLE001  (missing wheel or MKL library: fall back to SuperLU)
         return False
     return True
+
+
+_MKL_LOCK = threading.Lock()
+_MKL_LIMITS: list[int] = []  # the limits of the `pardiso_threads` blocks running now (any thread)
+_MKL_SAVED = [0]  # MKL's own setting before the first of them
+
+
+@lru_cache(maxsize=1)
+def _mkl_runtime():
+    """pypardiso's MKL runtime library (ctypes), the one every `PyPardisoSolver` calls; None without PARDISO."""
+    return _pardiso_solver(11).libmkl if pardiso_available() else None
+
+
+@contextlib.contextmanager
+def pardiso_threads(n: int):
+    """At most `n` MKL threads for PARDISO's factorisations and solves while the block runs, in the whole process.
+
+    For work that runs several host solves side by side (`rhjax.scan.batched` on several CPU devices: one slice
+    of the batch per device, each in its own thread): MKL otherwise gives every solve all the cores, and its
+    threads, spinning between calls, take the cores the other slices' programs are computing on. MKL's global
+    setting, since the threads that run a program's host solves are XLA's. Blocks may nest and overlap (in any
+    thread): the smallest limit holds, and MKL's own setting returns when the last one ends. A no-op without
+    PARDISO.
+    """
+    lib = _mkl_runtime()
+    if lib is None:
+        yield
+        return
+    n = max(1, int(n))
+    with _MKL_LOCK:
+        if not _MKL_LIMITS:
+            _MKL_SAVED[0] = int(lib.MKL_Get_Max_Threads())
+        _MKL_LIMITS.append(n)
+        lib.MKL_Set_Num_Threads(ctypes.c_int(min(_MKL_LIMITS)))
+    try:
+        yield
+    finally:
+        with _MKL_LOCK:
+            _MKL_LIMITS.remove(n)
+            lib.MKL_Set_Num_Threads(ctypes.c_int(min(_MKL_LIMITS) if _MKL_LIMITS else _MKL_SAVED[0]))
 
 
 SOLVERS = ("pardiso", "superlu", "banded", "dense")
