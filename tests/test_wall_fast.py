@@ -1,6 +1,8 @@
 """The wall equilibrium compiles once per mesh (issue 12): all wall scenes on one mesh share one forward
 program, and the per-element field gradients come from the same adjoint as the parameter gradient."""
 
+import contextlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -332,6 +334,34 @@ def test_pardiso_threads_limits_mkl_while_it_runs_nests_and_restores():
     assert seen == [1]
     np.testing.assert_allclose(x, [0.5, 0.25, 0.2, 0.125])
     assert int(lib.MKL_Get_Max_Threads()) == before and not sparse._MKL_LIMITS
+
+
+def test_a_pardiso_handle_refactored_under_a_lower_thread_limit_is_analysed_again():
+    """PARDISO sizes its work arrays for the MKL thread count of its analysis: a numeric factorisation with fewer
+    threads than that crashed MKL (segmentation fault, a 2-D Laplacian of 22,500 unknowns analysed with 2 threads
+    and factorised with 1). A handle analysed outside `pardiso_threads(1)` and refactored inside it is analysed
+    again with one thread, and every phase runs with its analysis's count; the solves stay right throughout."""
+    import scipy.sparse as sps
+
+    from rhjax.linalg import sparse
+
+    if not sparse.pardiso_available():
+        pytest.skip("pypardiso not installed")
+    m = 120
+    T = sps.diags([-1.0, 2.5, -1.0], [-1, 0, 1], shape=(m, m))
+    A = (sps.kron(T, sps.eye(m)) + sps.kron(sps.eye(m), T)).tocsr()
+    A.sort_indices()
+    pattern = sparse.build_pattern(*A.nonzero(), m * m)
+    data = np.asarray(A[pattern.rows, pattern.indices]).ravel()
+    b = np.linspace(1.0, 2.0, m * m)
+    before = int(sparse._mkl_runtime().MKL_Get_Max_Threads())
+    f = sparse.PardisoFactorization(pattern).refactor(data)
+    assert f._threads == before
+    for limit in (1, None, 1):
+        with sparse.pardiso_threads(limit) if limit else contextlib.nullcontext():
+            x = f.refactor(data).solve(b)
+        assert f._threads == (limit or before)
+        np.testing.assert_allclose(A @ x, b, rtol=0, atol=1e-10)
 
 
 def test_band_lu_solves_an_unsymmetric_matrix_and_its_transpose_like_dense():

@@ -190,8 +190,9 @@ class PardisoFactorization:
     """MKL PARDISO (through `pypardiso`'s ctypes binding) on one pattern: real unsymmetric (`mtype=11`), or
     real symmetric indefinite (`mtype=-2`, Bunch–Kaufman pivoting) on the upper triangle with `symmetric=True`.
 
-    The symbolic analysis (phase 11: METIS ordering, symbolic factorisation) is done once, when the handle
-    is made; `refactor(data)` is the numeric factorisation only (phase 22), `solve(b, transpose)` phase 33
+    The symbolic analysis (phase 11: METIS ordering, symbolic factorisation) is done once, with the first
+    matrix (and again when MKL's thread count has changed since, e.g. inside `pardiso_threads`: every phase runs
+    with its analysis's count); `refactor(data)` is the numeric factorisation only (phase 22), `solve(b, transpose)` phase 33
     (`iparm[11] = 2`: `Aᵀ x = b` with the same factors). Measured on the default h = 1 follower tangent
     (7,281 dofs, one thread): analysis 0.10–0.19 s, numeric factorisation 0.14–0.17 s, SuperLU 0.26–0.43 s.
     The follower tangent takes the unsymmetric factorisation: a symmetric factor of its symmetric part is 2×
@@ -222,15 +223,26 @@ class PardisoFactorization:
         else:
             self._take, indptr, indices = slice(None), pattern.indptr, pattern.indices
         self._a = sp.csr_matrix((np.zeros(len(indices)), indices, indptr), shape=(pattern.n,) * 2)
-        self._analysed, self._perturbed = False, None
+        self._analysed, self._perturbed, self._threads = False, None, 0
 
     def _call(self, phase, b, transpose=False):
         self._s.iparm[11] = 2 if transpose and not self.symmetric else 0
         self._s.set_phase(phase)
-        return self._s._call_pardiso(self._a, b)
+        # Every phase runs with the MKL thread count of the handle's analysis (this thread's own setting for
+        # the call): PARDISO sizes its work for that count, and a factorisation with fewer threads than its
+        # analysis crashes MKL (measured: analysis with 2, numeric factorisation with 1: segmentation fault).
+        lib = self._s.libmkl
+        previous = lib.MKL_Set_Num_Threads_Local(ctypes.c_int(self._threads))
+        try:
+            return self._s._call_pardiso(self._a, b)
+        finally:
+            lib.MKL_Set_Num_Threads_Local(ctypes.c_int(previous))
 
     def refactor(self, data):
         self._a.data[:] = np.asarray(data, float)[self._take]
+        threads = int(self._s.libmkl.MKL_Get_Max_Threads())  # MKL's setting now (a `pardiso_threads` limit)
+        if threads != self._threads:  # analysed with another count: analyse again with this one
+            self._analysed, self._threads = False, threads
         self._call(22 if self._analysed else 12, np.zeros((self.pattern.n, 1)))
         self._analysed = True
         # A pivot PARDISO cannot use it replaces by ±1e-13·‖A‖ and carries on (`iparm[13]` counts them), so the
