@@ -65,13 +65,13 @@ def cluster_client(*, workers: int | None = None, scheduler: str | None = None, 
         # One task thread per worker process: the batch program is the unit of parallelism. Each worker gets
         # its own share of the cores for XLA's and MKL's threads (`worker_environment`, `_PinCores`), so N
         # workers on C cores run C compute threads, not XLA's N × C (distributed itself only sets MKL/OpenMP
-        # to one thread). Measured neutral with one core per worker (benchmarks/README.md §3b); the share is
-        # for workers that own several cores.
+        # to one thread). Pinned also with one core each: two unpinned single-threaded workers shared cores with
+        # each other and the client (2 workers on 2 cores, interleaved rounds: 0.86–1.49× one process unpinned,
+        # 1.17–1.75× pinned; benchmarks/README.md §3b).
         with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                       dashboard_address=None, env=worker_environment(len(share[0]))) as cluster, \
                 distributed.Client(cluster) as client:
-            if len(share[0]) > 1:
-                client.register_plugin(_PinCores(share), name="rhjax-pin-cores")
+            client.register_plugin(_PinCores(share), name="rhjax-pin-cores")
             yield client
         return
     try:
@@ -104,8 +104,9 @@ def worker_environment(threads: int) -> dict[str, str]:
 
 
 class _PinCores(_WorkerPlugin):
-    """Worker plugin: restricts worker `k` of a `LocalCluster` (named 0 … N−1) to its share of the cores, before
-    its first task creates XLA's thread pool (every thread of the process, so whichever one starts JAX)."""
+    """Worker plugin: restricts worker `k` of a `LocalCluster` (named 0 … N−1) to its share of the cores (one core
+    included), before its first task creates XLA's thread pool (every thread of the process, so whichever one
+    starts JAX)."""
 
     def __init__(self, shares: list[list[int]]):
         self.shares = shares

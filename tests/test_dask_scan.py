@@ -167,21 +167,22 @@ def _threads_seen():
 
 
 def test_each_local_worker_gets_its_own_share_of_the_cores(client):
-    """N workers on C cores: each may use ⌊C/N⌋ compute threads (MKL, and XLA: single-threaded Eigen for one,
-    else pinned to its cores), so the workers do not oversubscribe the machine."""
+    """N workers on C cores: each may use ⌊C/N⌋ compute threads (MKL, and XLA: single-threaded Eigen for one)
+    and is pinned to its own cores (one core included: two unpinned single-threaded workers shared cores with
+    each other and the client), so the workers do not oversubscribe the machine."""
     from rhjax.distributed import core_shares
 
-    share = len(core_shares(2)[0])
+    shares = core_shares(2)
+    share = len(shares[0])
     seen = client.run(_threads_seen)
     assert len(seen) == 2
     for s in seen.values():
         assert s["mkl"] == str(share)
         assert ("--xla_cpu_multi_thread_eigen=false" in s["xla"]) == (share == 1)
-        if share > 1 and s["cores"] is not None:
+        if s["cores"] is not None:
             assert len(s["cores"]) == share
-    if share > 1 and all(s["cores"] is not None for s in seen.values()):
-        a, b = (set(s["cores"]) for s in seen.values())
-        assert not a & b
+    if all(s["cores"] is not None for s in seen.values()):
+        assert sorted(s["cores"] for s in seen.values()) == sorted(shares)
 
 
 def test_core_shares_are_disjoint_and_equal():
