@@ -194,7 +194,8 @@ class PardisoFactorization:
     matrix (and again when MKL's thread count has changed since, e.g. inside `pardiso_threads`: every phase
     runs with its analysis's count); `refactor(data)` is the numeric factorisation only (phase 22),
     `solve(b, transpose)` phase 33 (`iparm[11] = 2`: `Aᵀ x = b` with the same factors). Measured on the default
-    h = 1 follower tangent (7,281 dofs, one thread): analysis 0.10–0.19 s, numeric factorisation 0.14–0.17 s, SuperLU 0.26–0.43 s.
+    h = 1 follower tangent (7,281 dofs, one thread): analysis 0.10–0.19 s, numeric factorisation 0.14–0.17 s,
+    SuperLU 0.26–0.43 s.
     The follower tangent takes the unsymmetric factorisation: a symmetric factor of its symmetric part is 2×
     cheaper, but refining it against the unsymmetric tangent gains only ~20× per sweep (benchmarks/README.md),
     which costs more solves than it saves. The conservative path's tangent *is* symmetric (to 2e-16, the
