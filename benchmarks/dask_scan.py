@@ -40,7 +40,7 @@ from _common import Results, log, parse_args
 
 import numpy as np  # noqa: E402
 
-from rhjax.distributed import _PinCores, cluster_client, core_shares, worker_environment  # noqa: E402
+from rhjax.distributed import cluster_client, core_shares, worker_environment  # noqa: E402
 from rhjax.scan import run_scan  # noqa: E402
 from rhjax.wall import shell_point_fn, wall_model  # noqa: E402
 
@@ -53,18 +53,14 @@ def scan(model, axes, path, client, batch):
 
 
 @contextlib.contextmanager
-def local_cluster(workers, env, pin=None):
-    """A plain `LocalCluster` client (single-threaded workers, `env` for their processes, worker k pinned to
-    `pin[k]`): the reference modes that `cluster_client` does not make."""
+def local_cluster(workers, env):
+    """A plain `LocalCluster` client (single-threaded workers, `env` for their processes): the two reference
+    modes that `cluster_client` does not make."""
     import distributed
 
     with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                                   env=env) as cluster, distributed.Client(cluster) as client:
-        if pin is not None:
-            client.register_plugin(_PinCores(pin), name="rhjax-pin-cores")
         yield client
-
-
 
 
 def _barrier(folder: Path, phase: str, rank: int, size: int, timeout: float = 600.0) -> None:
@@ -150,8 +146,7 @@ def main():
         (f"{workers} Dask workers", lambda: cluster_client(workers=workers)),
         # Before the core share: distributed's defaults (MKL/OpenMP 1 thread, XLA sized for the whole machine).
         (f"{workers} Dask workers, unshared", lambda: local_cluster(workers, None)),
-        (f"1 Dask worker, {share} core(s)", lambda: local_cluster(1, worker_environment(share),
-                                                                 pin=core_shares(workers)[:1] if share > 1 else None)),
+        (f"1 Dask worker, {share} core(s)", lambda: local_cluster(1, worker_environment(share))),
     ]
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
@@ -180,7 +175,8 @@ def main():
     R["large_scan_time_ratio"] = one["large_s"] / many["large_s"]
     R["max_abs_alignment_diff"] = float(max(np.nanmax(np.abs(r["alignment"] - one["alignment"])) for r in rows.values()))
     log({k: R[k] for k in ("steady_throughput_ratio", "unshared_steady_throughput_ratio", "ceiling_ratio",
-                           "plain_ceiling_ratio", "dask_over_plain", "worker_efficiency", "large_scan_time_ratio", "max_abs_alignment_diff")})
+                           "plain_ceiling_ratio", "dask_over_plain", "worker_efficiency", "large_scan_time_ratio",
+                           "max_abs_alignment_diff")})
     R.write()
 
 

@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterable, Iterator
 import numpy as np
 
 from .errors import ParameterError, RhjaxError
+from .resources import usable_cores
 
 try:  # the optional extra; without it `cluster_client` raises ClusterError before a plugin is made
     from distributed.diagnostics.plugin import WorkerPlugin as _WorkerPlugin
@@ -87,7 +88,7 @@ def core_shares(workers: int, cores: list[int] | None = None) -> list[list[int]]
     """The cores (this process's CPU affinity, else `os.cpu_count()`) dealt out to `workers` local worker processes:
     disjoint, equal shares of `⌊C / workers⌋` cores (at least one; with more workers than cores, shared in turn)."""
     if cores is None:
-        cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+        cores = usable_cores()
     per = max(1, len(cores) // workers)
     return [[cores[(k * per + j) % len(cores)] for j in range(per)] for k in range(workers)]
 

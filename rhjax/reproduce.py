@@ -250,10 +250,9 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
 
 def default_helpers() -> int:
     """Helper processes `reproduce` starts by default: 2 where this process may use two cores or more, else 0."""
-    import os
+    from .resources import usable_cores  # noqa: PLC0415
 
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return 2 if cores >= 2 else 0
+    return 2 if len(usable_cores()) >= 2 else 0
 
 
 def _timed_scene(name, quick):

@@ -227,6 +227,13 @@ def scenes_cost(scenes_and_params) -> Cost:
     return total
 
 
+def usable_cores() -> list[int]:
+    """The CPU cores this process may run on: its affinity (Linux), else `0 … os.cpu_count() − 1`."""
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
+
+
 def available_memory() -> float:
     """Bytes of memory available now: `MemAvailable` of /proc/meminfo, else free physical pages (`os.sysconf`)."""
     try:

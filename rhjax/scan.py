@@ -70,9 +70,9 @@ def batched(point_fn: Callable, *, shard: bool = True, vectorize: bool | None = 
 
     With `shard` and more than one device the batch is split into one slice per device, each slice placed on
     its device and run by the same jitted vmap in its own thread (XLA releases the GIL while a program runs),
-    with MKL's threads for the host solves limited to the slice's share of the cores (`linalg.sparse.pardiso_threads`);
-    the batch size must then be a multiple of `jax.device_count()` (`run_scan` pads to ensure it). Not an
-    SPMD-sharded jit: there XLA put the wall's host solve (then a `pure_callback`) on device 0 only and the other
+    with MKL's threads for the host solves limited to the slice's share of the cores
+    (`linalg.sparse.pardiso_threads`); the batch size must then be a multiple of `jax.device_count()`
+    (`run_scan` pads to ensure it). Not an SPMD-sharded jit: there XLA put the wall's host solve (then a `pure_callback`) on device 0 only and the other
     devices wait in a collective that never completes (the wall model on 2 CPU devices hung, then aborted).
     One compile per device. The slices' programs run at the same time, so a point function must not make
     batched LAPACK calls that jaxlib splits over its thread pool (on a 2-core CPU two such calls wait for each
@@ -94,9 +94,9 @@ def batched(point_fn: Callable, *, shard: bool = True, vectorize: bool | None = 
         # The slices run side by side: each one's host solves get its share of the cores (MKL would give every
         # solve all of them; 2 devices on 2 cores, batch of 32 at h = 1: 1.17–1.20× one device, 1.53–1.56× so).
         from .linalg.sparse import pardiso_threads  # noqa: PLC0415
+        from .resources import usable_cores  # noqa: PLC0415
 
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-        with pardiso_threads(cores // n), ThreadPoolExecutor(max_workers=n) as pool:
+        with pardiso_threads(len(usable_cores()) // n), ThreadPoolExecutor(max_workers=n) as pool:
             # blocked on inside the block: dispatch is asynchronous, and the solves must run under its limit
             parts = list(pool.map(lambda d: jax.block_until_ready(program(point_fn, jax.device_put(
                 {name: v[d * k:(d + 1) * k] for name, v in batch.items()}, devices[d]))), range(n)))

@@ -308,7 +308,9 @@ def test_pardiso_threads_limits_mkl_while_it_runs_nests_and_restores():
     f = sparse.PardisoFactorization(pattern)
     try:
         sparse.PardisoFactorization.refactor = refactor
-        with sparse.pardiso_threads(before + 1):  # (MKL caps a request at the cores it sees)
+        # (MKL's setting at the start need not be the number of cores, seen at 1 in a pytest-xdist worker, and
+        # MKL caps a request at the cores: the outer block asks for the setting itself)
+        with sparse.pardiso_threads(before):
             assert int(lib.MKL_Get_Max_Threads()) == before
             with sparse.pardiso_threads(1):
                 x = f.refactor(np.array([2.0, 4.0, 5.0, 8.0])).solve(np.ones(4))

@@ -21,7 +21,6 @@ relative, see tests/test_rop.py).
 
 from __future__ import annotations
 
-import os
 import time
 from concurrent.futures import ThreadPoolExecutor
 
@@ -35,6 +34,7 @@ from ..errors import (ConvergenceError, ParameterError, StabilityError, check_ar
                       check_real)
 from ..linalg import dense
 from ..mesh.cell import CellMesh
+from ..resources import usable_cores
 from ..spec import check_param_shapes
 from .etdrk4 import ETDRK4, spectral_diffusion
 from .model import (RopJacobian, RopJacobianValues, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction,
@@ -572,13 +572,6 @@ def _rk4_batch(base, params, auxin, y0, dt, steady_tol, t_max, check_every):
     return (y[0].T, y[1].T), t, _member_residuals(f(y), y), n
 
 
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
-
 def solve_rop_batch(
     mesh: CellMesh,
     auxin,
@@ -625,7 +618,7 @@ def solve_rop_batch(
     - `stability`: compute every member's `max_growth(method="arnoldi")` on the host afterwards.
     - `chunk`: members per vmapped chunk (default `⌈B / threads⌉`, at most 4: on fig2a 16 members took 1.3 s in
       chunks of 4, 1.9 s in chunks of 2, 2.5 s in chunks of 8, two threads); `threads`: chunks run at once
-      (default: the cores this process may use, `os.sched_getaffinity`).
+      (default: the cores this process may use, `rhjax.resources.usable_cores`).
     - `linear_solver`: as in `solve_rop` (`rop_linear_solver`).
     - `solver`: `"rodas4"` (default: the vmapped chunks above) or `"rk4"`: the paper's method for the whole
       batch at once, with the batch as the *last* axis of every field (`(N, B)`: each wall's gather and scatter
@@ -679,7 +672,7 @@ def solve_rop_batch(
         y0 = tuple(np.asarray(_batched(u, b, (n,))) for u in y0)
     base = rop_system(mesh, jnp.ones(n), RopParams())
     num = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  (arrays: new values compile nothing)
-    threads = check_int("threads", threads, 1) if threads is not None else _cores()
+    threads = check_int("threads", threads, 1) if threads is not None else len(usable_cores())
     linear = None  # RK4: no linear solver (the stability check then factorises with SuperLU)
     if solver == "rk4":
         lam = rop_lambda_max(_batch_last(base, P, A), (y0[0].T, y0[1].T))
