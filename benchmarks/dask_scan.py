@@ -40,7 +40,8 @@ from _common import Results, log, parse_args
 
 import numpy as np  # noqa: E402
 
-from rhjax.distributed import cluster_client, core_shares, worker_environment  # noqa: E402
+from rhjax.distributed import (LOCAL_CLUSTER_CONFIG, cluster_client, config_environment, core_shares,  # noqa: E402
+                               worker_environment)
 from rhjax.scan import run_scan  # noqa: E402
 from rhjax.wall import shell_point_fn, wall_model  # noqa: E402
 
@@ -53,12 +54,15 @@ def scan(model, axes, path, client, batch):
 
 
 @contextlib.contextmanager
-def local_cluster(workers, env):
-    """A plain `LocalCluster` client (single-threaded workers, `env` for their processes): the two reference
-    modes that `cluster_client` does not make."""
+def local_cluster(workers, env, config=None):
+    """A plain `LocalCluster` client (single-threaded workers, `env` for their processes, the Dask `config` in
+    this process and theirs): the two reference modes that `cluster_client` does not make."""
+    import dask
     import distributed
 
-    with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+    config = config or {}
+    env = {**(env or {}), **config_environment(config)} or None
+    with dask.config.set(config), distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
                                   env=env) as cluster, distributed.Client(cluster) as client:
         yield client
 
@@ -144,9 +148,11 @@ def main():
     modes = [
         ("one process", contextlib.nullcontext),
         (f"{workers} Dask workers", lambda: cluster_client(workers=workers)),
-        # Before the core share: distributed's defaults (MKL/OpenMP 1 thread, XLA sized for the whole machine).
+        # Before the core share and LOCAL_CLUSTER_CONFIG: distributed's defaults (MKL/OpenMP 1 thread, XLA sized
+        # for the whole machine, the profiler and monitors at their default rates).
         (f"{workers} Dask workers, unshared", lambda: local_cluster(workers, None)),
-        (f"1 Dask worker, {share} core(s)", lambda: local_cluster(1, worker_environment(share))),
+        (f"1 Dask worker, {share} core(s)",
+         lambda: local_cluster(1, worker_environment(share), LOCAL_CLUSTER_CONFIG)),
     ]
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:

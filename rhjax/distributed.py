@@ -35,6 +35,25 @@ class ClusterError(RhjaxError, ConnectionError):
     """No Dask scheduler at the address given, or `distributed` is not installed."""
 
 
+# Dask's background work on a local cluster's processes, slowed down or off. On 2 cores with 2 pinned workers
+# every wake-up takes CPU from a task: idle, the client (scheduler and nannies) and the two workers used 1.44 s
+# of CPU per 10 s with distributed's defaults and 0.20 s with these; in 3 interleaved 512-point wall scans
+# (h = 2.5, batches of 32) the client's CPU fell from 0.9–1.7 s to 0.4–0.5 s and the steady throughput rose
+# 1.02–1.35× (benchmarks/README.md §3b). Only for clusters `cluster_client` starts: a user's scheduler and
+# workers keep their own configuration.
+LOCAL_CLUSTER_CONFIG = {
+    "distributed.worker.profile.enabled": False,  # the statistical profiler: the task thread's stack every 10 ms
+    "distributed.admin.tick.interval": "1s",  # event-loop health checks, every 20 ms
+    "distributed.admin.system-monitor.interval": "5s",  # the dashboard's CPU, memory and network samples, 500 ms
+    "distributed.worker.memory.monitor-interval": "1s",  # the memory-limit checks, 100 ms
+}
+
+
+def config_environment(config: dict) -> dict[str, str]:
+    """Dask configuration as the `DASK_...` environment variables a new worker process reads at start."""
+    return {"DASK_" + key.upper().replace(".", "__").replace("-", "_"): str(value) for key, value in config.items()}
+
+
 def _distributed():
     try:
         import distributed
@@ -68,9 +87,14 @@ def cluster_client(*, workers: int | None = None, scheduler: str | None = None, 
         # workers on C cores run C compute threads, not XLA's N × C (distributed itself only sets MKL/OpenMP
         # to one thread). Pinned also with one core each: two unpinned single-threaded workers shared cores with
         # each other and the client (2 workers on 2 cores, interleaved rounds: 0.86–1.49× one process unpinned,
-        # 1.17–1.75× pinned; benchmarks/README.md §3b).
-        with distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                      dashboard_address=None, env=worker_environment(len(share[0]))) as cluster, \
+        # 1.17–1.75× pinned; benchmarks/README.md §3b). Dask's own background work slowed down in every
+        # process of the cluster (`LOCAL_CLUSTER_CONFIG`: this one's scheduler and nannies, the workers' env).
+        import dask
+
+        env = {**worker_environment(len(share[0])), **config_environment(LOCAL_CLUSTER_CONFIG)}
+        with dask.config.set(LOCAL_CLUSTER_CONFIG), \
+                distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                         dashboard_address=None, env=env) as cluster, \
                 distributed.Client(cluster) as client:
             client.register_plugin(_PinCores(share), name="rhjax-pin-cores")
             yield client

@@ -185,6 +185,38 @@ def test_each_local_worker_gets_its_own_share_of_the_cores(client):
         assert sorted(s["cores"] for s in seen.values()) == sorted(shares)
 
 
+def _config_seen(keys):
+    import dask
+
+    return {k: dask.config.get(k) for k in keys}
+
+
+def test_a_local_cluster_runs_with_dask_s_background_work_slowed_down(client):
+    """The workers (a new process each: configured by environment) and this process's scheduler see
+    `LOCAL_CLUSTER_CONFIG` (the profiler off, the monitors' intervals long), so Dask's wake-ups do not take the
+    cores from the tasks."""
+    from rhjax.distributed import LOCAL_CLUSTER_CONFIG, config_environment
+
+    keys = list(LOCAL_CLUSTER_CONFIG)
+    seen = client.run(_config_seen, keys)
+    assert len(seen) == 2
+    for s in seen.values():
+        assert s == LOCAL_CLUSTER_CONFIG
+    assert _config_seen(keys) == LOCAL_CLUSTER_CONFIG  # the scheduler runs in this process
+    assert config_environment({"distributed.admin.system-monitor.interval": "5s"}) == {
+        "DASK_DISTRIBUTED__ADMIN__SYSTEM_MONITOR__INTERVAL": "5s"}
+
+
+def test_the_user_s_dask_configuration_is_restored_after_a_local_cluster():
+    import dask
+
+    key = "distributed.worker.profile.enabled"
+    before = dask.config.get(key)
+    with cluster_client(workers=1):
+        assert dask.config.get(key) is False
+    assert dask.config.get(key) == before
+
+
 def test_core_shares_are_disjoint_and_equal():
     from rhjax.distributed import core_shares, worker_environment
 
