@@ -91,8 +91,9 @@ def check_int(name: str, value, lo: int | None = None, hi: int | None = None) ->
 
 
 def check_choice(name: str, value, choices) -> str:
-    """Check that `value` is one of `choices`."""
-    if value not in choices:
+    """Check that `value` is one of `choices` (names: strings; anything else, e.g. an array, is refused before
+    `in` compares it element by element)."""
+    if not isinstance(value, str) or value not in choices:
         raise ParameterError(f"parameter '{name}' = {value!r}: must be one of {sorted(choices)}")
     return value
 

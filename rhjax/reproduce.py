@@ -290,14 +290,14 @@ def _write_report(out, results, times, figures, quick) -> Path:
     return path
 
 
-def agreement_table(report: str | Path) -> dict[str, str]:
-    """Parse `report.md` back into `{figure: agrees}` (used by the tests)."""
+def report_rows(report: str | Path) -> dict[str, tuple[str, str]]:
+    """Parse `report.md` back into `{figure: (rhjax measured, agrees)}` (used by the tests)."""
     rows = {}
     for line in Path(report).read_text().splitlines():
         cells = [c.strip() for c in line.strip().strip("|").split("|")]
         if len(cells) == 4 and cells[0].startswith("Fig "):
-            rows[cells[0]] = cells[3]
+            rows[cells[0]] = (cells[2], cells[3])
     return rows
 
 
-__all__ = ["CHECKS", "PAPER_FIGURES", "agreement_table", "reproduce"]
+__all__ = ["CHECKS", "PAPER_FIGURES", "report_rows", "reproduce"]

@@ -25,6 +25,27 @@ def test_rop_result_exports_polygons_with_cell_data(tmp_path):
         np.testing.assert_array_equal(values, Ra[ids])
 
 
+def test_wall_result_exports_the_deformed_wall_with_its_stresses(tmp_path):
+    import h5py
+
+    res = run_scene("fig3b", {}, quick=True)
+    h5 = res.save(tmp_path / "w.h5", figure=False)
+    (vtu,) = export_paraview(h5)
+    m = meshio.read(vtu)
+    with h5py.File(h5) as f:
+        s = f["shell"]
+        tri, pts = s["triangles"][()], s["nodes_deformed"][()]
+        (block,) = m.cells
+        assert block.type == "triangle"
+        np.testing.assert_array_equal(block.data, tri)
+        np.testing.assert_allclose(m.points, pts, rtol=0, atol=0)
+        np.testing.assert_array_equal(m.point_data["displacement"], s["displacement"][()])
+        for name in ("sigma", "sigma_principal", "sigma_directions", "E", "p"):  # per triangle; tensors flattened
+            (values,) = m.cell_data[name]
+            np.testing.assert_array_equal(values, s[name][()].reshape(len(tri), -1).squeeze())
+    assert m.points[:, 2].max() > 0.1  # the deformed wall (µm), not the flat reference
+
+
 def _membrane_file(path, offsets, poly_vertices, n_vertices=6):
     from rhjax.io import write_result
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 hypothesis = pytest.importorskip("hypothesis")
-from hypothesis import HealthCheck, given, settings  # noqa: E402
+from hypothesis import HealthCheck, example, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 import rhjax  # noqa: E402
@@ -42,15 +42,34 @@ def _finite(*arrays) -> bool:
     return all(np.all(np.isfinite(np.asarray(a, float))) for a in arrays)
 
 
-@FAST
-@given(n=st.one_of(st.integers(10, 48), anything), aspect=st.one_of(st.floats(0.5, 3.0), anything),
-       seed=st.one_of(st.integers(0, 5), anything))
-def test_cell_mesh_gives_a_finite_mesh_or_a_named_error(n, aspect, seed):
-    try:
-        mesh = rhjax.cell_mesh(n, aspect=aspect, seed=seed)
-    except RhjaxError:
-        return
-    assert mesh.n == int(n) and _finite(mesh.vertices, mesh.centroids, mesh.area) and np.all(mesh.area > 0)
+class Outcomes:
+    """Counts the examples of a property that took its "valid result" branch: a property whose every example
+    ended in a named error would check nothing of the results, so each test asserts that some did not."""
+
+    def __init__(self):
+        self.valid = 0
+
+    def check(self):
+        assert self.valid > 0, "every example ended in an error: the result checks never ran"
+
+
+def test_cell_mesh_gives_a_finite_mesh_or_a_named_error():
+    seen = Outcomes()
+
+    @FAST
+    @given(n=st.one_of(st.integers(16, 48), anything), aspect=st.one_of(st.floats(0.5, 3.0), anything),
+           seed=st.one_of(st.integers(0, 5), anything))
+    @example(n=24, aspect=1.5, seed=0)  # a valid one always among them (16 compartments is the least allowed)
+    def prop(n, aspect, seed):
+        try:
+            mesh = rhjax.cell_mesh(n, aspect=aspect, seed=seed)
+        except RhjaxError:
+            return
+        assert mesh.n == int(n) and _finite(mesh.vertices, mesh.centroids, mesh.area) and np.all(mesh.area > 0)
+        seen.valid += 1
+
+    prop()
+    seen.check()
 
 
 def _model_params(cls, names, values):
@@ -61,6 +80,7 @@ def _model_params(cls, names, values):
 def test_parameter_classes_accept_valid_values_and_name_the_bad_ones(cls_name):
     cls = getattr(rhjax, cls_name)
     names = list(specs(cls))
+    seen = Outcomes()
 
     @FAST
     @given(picked=st.lists(st.sampled_from(names), min_size=1, max_size=3, unique=True), data=st.data())
@@ -76,8 +96,10 @@ def test_parameter_classes_accept_valid_values_and_name_the_bad_ones(cls_name):
             assert _finite(v)
             s = specs(cls)[n]
             assert (s.lo is None or np.all(v >= s.lo)) and (s.hi is None or np.all(v <= s.hi))
+        seen.valid += 1
 
     prop()
+    seen.check()
 
 
 @pytest.fixture(scope="module")
@@ -89,6 +111,8 @@ rates = st.one_of(st.floats(0.0, 50.0), st.floats(-1.0, 1.0), st.sampled_from([0
 
 
 def test_auxin_equilibrium_is_finite_and_nonnegative_or_a_named_error(small_cell):
+    seen = Outcomes()
+
     @FAST
     @given(D_a=rates, t=rates, s_in=rates, s_out=rates, q=rates)
     def prop(D_a, t, s_in, s_out, q):
@@ -99,29 +123,40 @@ def test_auxin_equilibrium_is_finite_and_nonnegative_or_a_named_error(small_cell
         A = np.asarray(A)
         assert A.shape == (small_cell.n,) and _finite(A), A
         assert A.min() >= -1e-12 * max(1.0, A.max()), A.min()
+        seen.valid += 1
 
     prop()
+    seen.check()
 
 
 scene_names = st.one_of(st.sampled_from(sorted(SCENES)), st.text(max_size=8))
 
 
-@FAST
-@given(name=scene_names, data=st.data())
-def test_scene_resolve_gives_checked_values_or_a_named_error(name, data):
-    try:
-        scene = get_scene(name)
-    except RhjaxError as exc:
-        assert "unknown scene" in str(exc)
-        return
-    key = data.draw(st.one_of(st.sampled_from(sorted(scene.specs())), st.text(max_size=5)))
-    value = data.draw(anything)
-    try:
-        params = scene.resolve({key: value})
-    except RhjaxError as exc:
-        assert f"'{key}" in str(exc), str(exc)
-        return
-    assert set(params) == set(scene.specs())
+def test_scene_resolve_gives_checked_values_or_a_named_error():
+    seen = Outcomes()
+
+    @FAST
+    @given(name=scene_names, data=st.data())
+    def prop(name, data):
+        try:
+            scene = get_scene(name)
+        except RhjaxError as exc:
+            assert "unknown scene" in str(exc)
+            return
+        specs_ = scene.specs()
+        key = data.draw(st.one_of(st.sampled_from(sorted(specs_)), st.text(max_size=5)))
+        # the parameter's own default among the draws, so that some examples resolve (and are checked)
+        value = data.draw(st.one_of(st.just(specs_[key].default), anything) if key in specs_ else anything)
+        try:
+            params = scene.resolve({key: value})
+        except RhjaxError as exc:
+            assert f"'{key}" in str(exc), str(exc)
+            return
+        assert set(params) == set(scene.specs())
+        seen.valid += 1
+
+    prop()
+    seen.check()
 
 
 class _WouldRun(Exception):

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from rhjax.reproduce import CHECKS, PAPER_FIGURES, agreement_table
+from rhjax.reproduce import CHECKS, PAPER_FIGURES, report_rows
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -28,16 +28,22 @@ def test_every_figure_is_a_valid_png(quick_run):
             assert (quick_run / "scenes" / f"{scene}.h5").stat().st_size > 0
 
 
+# The model's own outcome where it differs from the paper (README, "Where the model differs from the paper"):
+# pinned, so that a change of outcome is seen, not absorbed by the report's "no — see ..." text.
+KNOWN_DIFFERENCES = {"Fig 2B": "1 peak(s)", "Fig 2D": "1 peak(s)"}
+
+
 def test_report_agreement_column(quick_run):
-    table = agreement_table(quick_run / "report.md")
-    assert set(table) == {c.figure for c in CHECKS}
+    rows = report_rows(quick_run / "report.md")
+    assert set(rows) == {c.figure for c in CHECKS}
+    assert {c.figure for c in CHECKS if c.explained} == set(KNOWN_DIFFERENCES)
     for check in CHECKS:
-        verdict = table[check.figure]
-        if check.explained:
-            # Known differences from the paper must point at their explanation when they occur.
-            assert verdict == "yes" or check.explained in verdict, (check.figure, verdict)
+        measured, verdict = rows[check.figure]
+        if check.explained:  # a known difference: the model's outcome, and the pointer to its explanation
+            assert measured.startswith(KNOWN_DIFFERENCES[check.figure]), (check.figure, measured)
+            assert verdict == "no — see " + check.explained, (check.figure, verdict)
         else:
-            assert verdict == "yes", (check.figure, verdict)
+            assert verdict == "yes", (check.figure, measured, verdict)
 
 
 def test_sigkill_during_reproduce_keeps_every_earlier_output(tmp_path):

@@ -542,3 +542,16 @@ def test_cli_option_named_as_typed():
     proc = _cli("threshold", "--e-ratio", "0.7", "--p0", "nan")
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
     assert "parameter '--p0' = nan: must be finite" in proc.stderr, proc.stderr
+
+
+@pytest.mark.parametrize("value", [np.zeros(0), np.array(["rk4", "rk4"]), ["rk4"], 3, None])
+def test_a_choice_that_is_not_a_name_is_a_named_error(value):
+    """Found by the property tests: an empty array as a scene's `auxin_method` raised numpy's "truth value of an
+    empty array is ambiguous" from `value not in choices` instead of a ParameterError naming the parameter."""
+    from rhjax.errors import check_choice
+
+    with pytest.raises(ParameterError, match=r"parameter 'solver' = .*: must be one of \['rk4', 'rodas4'\]"):
+        check_choice("solver", value, ("rk4", "rodas4"))
+    assert check_choice("solver", "rk4", ("rk4", "rodas4")) == "rk4"
+    with pytest.raises(ParameterError, match="parameter 'auxin_method'"):
+        get_scene("fig2a").resolve({"auxin_method": np.zeros(0)})

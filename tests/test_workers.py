@@ -80,8 +80,6 @@ def test_a_helper_never_outlives_its_parent():
               "time.sleep(120)")
     parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     helper = int(parent.stdout.readline())
-    parent.kill()
-    parent.wait()
 
     def running(pid):
         try:
@@ -89,6 +87,10 @@ def test_a_helper_never_outlives_its_parent():
                 return "\tZ" not in next(line for line in fh if line.startswith("State:"))
         except FileNotFoundError:
             return False
+
+    assert running(helper)  # else the check below would pass without testing anything
+    parent.kill()
+    parent.wait()
 
     deadline = time.monotonic() + 60
     while running(helper) and time.monotonic() < deadline:
