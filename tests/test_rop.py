@@ -163,3 +163,16 @@ def test_other_solvers_reach_same_equilibrium(mesh, fig2a, solver):
     # the polished reference's equilibrium, to the accuracy of an unpolished run (as the plain RK4 test above)
     assert int(jnp.argmax(sol.Ra)) == int(jnp.argmax(ref.Ra))
     assert float(jnp.max(jnp.abs(sol.Ra - ref.Ra))) < 1e-4 * float(jnp.max(ref.Ra))
+
+
+def test_rk4_stops_at_t_max_whatever_the_check_interval():
+    """The last chunk of steps between two residual tests ends at t_max: before, a run went on to the end of its
+    chunk (t_max = 5 s ran 200 steps to t = 51 s), and `check_every = 10**12` never ended (found by probing)."""
+    cell = cell_mesh(24, aspect=1.5)
+    for every in (200, 7, 10**12):
+        sol = solve_rop(cell, 1.2, t_max=5.0, check_every=every)
+        dt = sol.t_equilibrium / sol.n_steps
+        assert sol.n_steps == int(np.ceil(5.0 / dt - 1e-9)) and 5.0 <= sol.t_equilibrium < 5.0 + dt, (every, sol)
+        assert not sol.converged
+    full = solve_rop(cell, 1.2)  # where the residual test stops the run, every chunk is whole: as before
+    assert full.converged and full.n_steps % 200 == 0

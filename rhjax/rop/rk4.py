@@ -67,7 +67,7 @@ def rk4_step(f, y, dt):
 
 def rk4_until_steady(f, y0, dt, tol, t_max, check_every: int, residual=relative_residual):
     """Fixed-step RK4 from `y0` until `residual ≤ tol` (default `relative_residual`; tested every `check_every`
-    steps) or `t_max`.
+    steps) or `t_max` (`⌈t_max / dt⌉` steps at most).
 
     **Main arguments:**
 
@@ -91,19 +91,22 @@ def rk4_until_steady(f, y0, dt, tol, t_max, check_every: int, residual=relative_
 
 @eqx.filter_jit
 def _rk4_until_steady(f, y0, dt, tol, t_max, check_every, residual):
-    max_chunks = jnp.ceil(t_max / (dt * check_every))
+    max_steps = jnp.ceil(t_max / dt)
 
     def cond(c):
-        _, k, res = c
-        return (res > tol) & (k < max_chunks)  # a NaN residual also stops the loop
+        _, n, res = c
+        return (res > tol) & (n < max_steps)  # a NaN residual also stops the loop
 
     def body(c):
-        y, k, _ = c
-        y = jax.lax.fori_loop(0, check_every, lambda _, u: rk4_step(f, u, dt), y)
-        return y, k + 1, residual(f(y), y)
+        y, n, _ = c
+        # the last chunk stops at t_max: a chunk of `check_every` steps past it would overshoot the limit by up
+        # to check_every − 1 steps (with check_every = 10¹² a run of 5 s never ended)
+        m = jnp.minimum(check_every, max_steps - n)
+        y = jax.lax.fori_loop(0, m.astype(jnp.int64), lambda _, u: rk4_step(f, u, dt), y)
+        return y, n + m, residual(f(y), y)
 
-    y, k, res = jax.lax.while_loop(cond, body, (y0, jnp.asarray(0.0), residual(f(y0), y0)))
-    return y, k * check_every * dt, res, k * check_every
+    y, n, res = jax.lax.while_loop(cond, body, (y0, jnp.asarray(0.0), residual(f(y0), y0)))
+    return y, n * dt, res, n
 
 
 _rk4_tableau = diffrax.ButcherTableau(
