@@ -176,3 +176,13 @@ def test_rk4_stops_at_t_max_whatever_the_check_interval():
         assert not sol.converged
     full = solve_rop(cell, 1.2)  # where the residual test stops the run, every chunk is whole: as before
     assert full.converged and full.n_steps % 200 == 0
+
+
+def test_rk4_gives_up_after_max_steps_when_its_stable_step_is_tiny():
+    """A huge auxin level makes the diffusion-reaction Jacobian's λ_max huge and RK4's stable step tiny (here
+    1e-298 s): `max_steps` caps the run, reported as not converged, instead of ⌈t_max / dt⌉ steps that never end."""
+    cell = cell_mesh(24, aspect=1.5)
+    sol = solve_rop(cell, 1e300, max_steps=1000)
+    assert sol.n_steps == 1000 and not sol.converged and np.isfinite(sol.residual)
+    with pytest.raises(ConvergenceError, match=r"after 1000 steps \(solver rk4; max_steps reached\)"):
+        solve_rop(cell, 1e300, max_steps=1000, throw=True)

@@ -199,7 +199,8 @@ def solve_rop(
       `etdrk4` 1e-6 follows the RK4 trajectory into the same basin on every Fig 2 scene,
       tests/test_rop_fast.py; looser steps sit at the reaction's stability edge and the residual stalls).
     - `steady_tol`: equilibrium when the relative residual (module docstring) is ≤ this.
-    - `t_max`: give up at this time; `max_steps`: step cap for diffrax solvers.
+    - `t_max`: give up at this time; `max_steps`: give up after this many steps (every solver, per integration:
+      RK4's steps are fixed, so it stops at `min(t_max, max_steps·dt)`), reported as not converged.
     - `y0`: initial `(Ra, Ri)`; default `initial_state(mesh, auxin, params, seed=seed, noise=noise)`.
     - `throw`: raise `ConvergenceError` instead of returning `converged=False`.
     - `polish`, `polish_tol`, `polish_max_change`: the Newton polish of the module docstring (for
@@ -257,7 +258,10 @@ def solve_rop(
         linear = rop_linear_solver(system.lap, linear_solver) if solver == "rodas4" else None
         if solver == "rk4":
             dt = check_rk4_step(dt, lam, _ROP)
-            advance = lambda y, tol, t_left: rk4_until_steady(f, y, dt, tol, t_left, check_every)  # noqa: E731
+            # `max_steps` caps RK4's steps too, as it caps each diffrax integration: a huge auxin level makes
+            # λ_max huge and the stable step tiny, and ⌈t_max / dt⌉ steps then never end (auxin 1e300 ran for hours)
+            advance = lambda y, tol, t_left: rk4_until_steady(  # noqa: E731
+                f, y, dt, tol, min(float(t_left), max_steps * float(dt)), check_every)
         else:
             term, slv = _stiff_solver(system, solver, linear)
             if dt is not None:
@@ -305,9 +309,10 @@ def solve_rop(
         )
     converged = res <= steady_tol
     if throw and not converged:
+        capped = "; max_steps reached" if int(n) >= max_steps else ""
         raise ConvergenceError(
-            f"ROP not at steady state by t={float(t):g} (solver {solver}): residual {res:.3g} > {steady_tol:g}",
-            iterations=int(n), residual=res,
+            f"ROP not at steady state by t={float(t):g} after {int(n)} steps (solver {solver}{capped}): residual "
+            f"{res:.3g} > {steady_tol:g}", iterations=int(n), residual=res,
         )
     return RopSolution(y[0], y[1], float(t), res, int(n), solver, bool(converged), wall, polished, growth)
 
