@@ -21,8 +21,8 @@ def setup():
     mesh = cell_mesh(n_compartments=40, aspect=2.0)
     P = RopParams()
     system = rop_system(mesh, 1.2, P)
-    # a rough start (30 % noise): the fast diffusive modes are excited, the stiff regime is exercised
-    y0 = tuple(jnp.asarray(u) for u in initial_state(mesh, 1.2, P, noise=0.3))
+    # a rough start (25 % noise, the most that keeps seed 0 positive): the fast diffusive modes are excited, the stiff regime is exercised
+    y0 = tuple(jnp.asarray(u) for u in initial_state(mesh, 1.2, P, noise=0.25))
     return system, y0
 
 

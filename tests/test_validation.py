@@ -352,6 +352,9 @@ def test_solve_rop_auxin_of_wrong_shape_or_value(cell, auxin, message):
         (dict(params_r=0.0), r"parameter 'r' = 0: must be in \(0, inf\)"),
         (dict(seed=-1), r"parameter 'seed' = -1: must be an integer in \[0, inf\)"),
         (dict(noise=NAN), r"parameter 'noise' = nan: must be finite"),
+        # noise so large that 1 + noise·ξ < 0 somewhere: a negative start (1e300 used to end in 'dt=nan')
+        (dict(noise=1e300), r"parameter 'noise': 1e\+300 makes the initial state negative .* must be < 0\.[0-9]+"),
+        (dict(noise=2.0, seed=3), r"parameter 'noise': 2 makes the initial state negative .* of seed 3\)"),
     ],
 )
 def test_solve_rop_initial_state_values(cell, kwargs, message):
@@ -360,6 +363,21 @@ def test_solve_rop_initial_state_values(cell, kwargs, message):
     params = RopParams(r=kwargs.pop("params_r")) if "params_r" in kwargs else RopParams()
     with pytest.raises(ParameterError, match=message):
         solve_rop(cell, 1.2, params, t_max=1.0, **kwargs)
+
+
+def test_the_largest_noise_the_message_names_is_the_bound(cell):
+    """The bound in the message is exact for that seed: just below it the run starts, at it it is refused."""
+    import re
+
+    from rhjax.rop import RopParams, initial_state
+
+    with pytest.raises(ParameterError) as info:
+        initial_state(cell, 1.2, RopParams(), seed=5, noise=1.0)
+    bound = float(re.search(r"must be < ([0-9.e+-]+)", str(info.value)).group(1))
+    ra, ri = initial_state(cell, 1.2, RopParams(), seed=5, noise=bound * (1 - 1e-3))
+    assert float(min(ra.min(), ri.min())) >= 0.0
+    with pytest.raises(ParameterError, match="makes the initial state negative"):
+        initial_state(cell, 1.2, RopParams(), seed=5, noise=bound * (1 + 1e-3))
 
 
 # ---------------------------------------------------------- a time step beyond the RK4 limit (CLI-reachable)

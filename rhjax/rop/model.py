@@ -10,7 +10,8 @@ compartment i's reaction depends on compartment i's state only.
 
 **Initial condition** (`initial_state`): the interior uniform fixed point for the local auxin level
 (`uniform_fixed_point(params, A)`, elementwise) multiplied by `1 + noise·ξ`, ξ standard normal
-from `numpy.random.default_rng(seed)`, independently per compartment and species (noise = 1 %).
+from `numpy.random.default_rng(seed)`, independently per compartment and species (noise = 1 %). A noise
+large enough to make a concentration negative (`noise ≥ 1/max(−ξ)`, about 0.25 for 286 compartments) is refused.
 
 **Jacobian**: `rop_jacobian` is `jax.jacfwd` of the vector field (dense 2N × 2N). `rop_lambda_max`
 (the RK4 step bound) and `max_growth` (the linear stability of an equilibrium) both read it from
@@ -26,7 +27,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse.linalg
 
-from ..errors import check_choice
+from ..errors import ParameterError, check_choice
 from ..mesh.cell import CellMesh
 from ..spec import check_params, param
 from .transport import Laplacian, laplacian
@@ -149,6 +150,13 @@ def initial_state(mesh: CellMesh, auxin, params: RopParams, *, seed: int = 0, no
     ra, ri = (np.asarray(u) for u in uniform_fixed_point(params, A))
     rng = np.random.default_rng(seed)
     xi = rng.standard_normal((2, mesh.n))
+    # a draw below -1/noise would start a compartment at a negative concentration, which the model cannot hold
+    # (and an explicit step then reads a meaningless λ_max): refused, with the largest noise this seed allows
+    if noise * -xi.min() >= 1.0:
+        raise ParameterError(
+            f"parameter 'noise': {noise:g} makes the initial state negative (a draw of {xi.min():.3g} standard "
+            f"deviations among the {xi.size} of seed {seed}); with this seed and {mesh.n} compartments it must be "
+            f"< {1.0 / -xi.min():.4g}")
     return jnp.asarray(ra * (1 + noise * xi[0])), jnp.asarray(ri * (1 + noise * xi[1]))
 
 
