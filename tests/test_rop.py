@@ -186,3 +186,8 @@ def test_rk4_gives_up_after_max_steps_when_its_stable_step_is_tiny():
     assert sol.n_steps == 1000 and not sol.converged and np.isfinite(sol.residual)
     with pytest.raises(ConvergenceError, match=r"after 1000 steps \(solver rk4; max_steps reached\)"):
         solve_rop(cell, 1e300, max_steps=1000, throw=True)
+    # an adaptive solver counts its rejected attempts against max_steps too: the message still says so
+    with pytest.raises(ConvergenceError, match=r"after [0-5] steps \(solver rodas4; max_steps reached\)"):
+        solve_rop(cell, 1.2, solver="rodas4", max_steps=5, throw=True)
+    with pytest.raises(ConvergenceError, match=r"by t=3 after [0-9]+ steps \(solver rodas4\): residual"):
+        solve_rop(cell, 1.2, solver="rodas4", t_max=3.0, throw=True)

@@ -73,3 +73,15 @@ def test_scene_polish_tol(monkeypatch, value, polish, tol):
     with pytest.raises(Stop):
         run_scene("fig2b", {} if value is None else {"polish_tol": value})
     assert seen["polish"] is polish and seen["polish_tol"] == tol, seen
+
+
+def test_a_rop_scene_says_which_limit_ended_its_run():
+    """Out of steps before `t_max` the warning names `max_steps` (the scene setting to raise), not `t_max`."""
+    small = {"n_compartments": 40, "aspect": 2.0}
+    out_of_steps = r"no steady state: out of steps \(max_steps = 5\) at t = .* s of t_max = .*, [0-5] accepted: residual"
+    with pytest.warns(UserWarning, match=out_of_steps + r" .* \(raise max_steps\)"):
+        capped = run_scene("fig2b", {**small, "max_steps": 5})
+    assert capped.metrics["converged"] == 0.0 and "raise max_steps" in capped.warning
+    with pytest.warns(UserWarning, match=r"no steady state by t_max = 3 s: .* \(raise t_max\)"):
+        run_scene("fig2b", {**small, "t_max": 3.0})
+    assert run_scene("fig2b", {**small, "max_steps": 10**6}).metrics["converged"] == 1.0

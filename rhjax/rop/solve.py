@@ -309,7 +309,8 @@ def solve_rop(
         )
     converged = res <= steady_tol
     if throw and not converged:
-        capped = "; max_steps reached" if int(n) >= max_steps else ""
+        # out of steps (diffrax counts rejected attempts too, `n` only the accepted ones): stopped short of t_max
+        capped = "; max_steps reached" if float(t) < t_max * (1 - 1e-12) else ""
         raise ConvergenceError(
             f"ROP not at steady state by t={float(t):g} after {int(n)} steps (solver {solver}{capped}): residual "
             f"{res:.3g} > {steady_tol:g}", iterations=int(n), residual=res,

@@ -41,6 +41,8 @@ ROP_SETTINGS: dict[str, ParamSpec] = {
                       "rodas4, 1e-4 for rodas4 without the polish, 1e-6 otherwise)", lo=0.0, hi=1e-1),
     "steady_tol": ParamSpec(1e-8, "1/s", "steady state when max|dy/dt| / max|y| falls below this", lo=1e-14, hi=1e-2),
     "t_max": ParamSpec(2.0e5, "s", "give up (and say so) if no steady state by this time", **_POS),
+    "max_steps": ParamSpec(0, "1", "give up (and say so) after this many integrator steps (0 = the solver's "
+                           "default, rhjax.solve_rop's max_steps)", lo=0, hi=10**9),
     "polish_tol": ParamSpec(-1.0, "1/s", "hand over to a Newton polish once the relative residual is below this "
                             "(accepted only if Newton converges to a linearly stable state nearby; 0 = off: integrate "
                             "to steady_tol; negative = the solver's default, rhjax.rop.POLISH_TOL: 1e-6 for rodas4, "

@@ -57,8 +57,20 @@ def rop_fields(scene, p):
         A = jnp.full((mesh.n,), p["t"] / p["q"])
     sol = solve_rop(mesh, A, from_values(RopParams, p), solver=p["solver"], dt=p["dt"] or None, rtol=p["rtol"] or None,
                     steady_tol=p["steady_tol"], t_max=p["t_max"], seed=p["init_seed"],
+                    **({"max_steps": p["max_steps"]} if p["max_steps"] else {}),
                     polish=p["polish_tol"] != 0, polish_tol=p["polish_tol"] if p["polish_tol"] > 0 else None)
     return mesh, A, sol
+
+
+def _not_converged(sol, p) -> str:
+    """Why a ROP scene's solve is not at steady state, and which setting to raise: the integration ended at
+    `t_max`, or before it when it ran out of steps (`max_steps`)."""
+    residual = f"residual {float(sol.residual):.3g} > steady_tol {p['steady_tol']:g}"
+    if sol.t_equilibrium < p["t_max"] * (1 - 1e-12):
+        cap = f"max_steps = {p['max_steps']}" if p["max_steps"] else "max_steps, the solver's default"
+        return (f"no steady state: out of steps ({cap}) at t = {sol.t_equilibrium:g} s of t_max = {p['t_max']:g} s, "
+                f"{sol.n_steps} accepted: {residual} (raise max_steps)")
+    return f"no steady state by t_max = {p['t_max']:g} s: {residual} (raise t_max)"
 
 
 def run_rop_scene(scene, p) -> SceneResult:
@@ -71,9 +83,7 @@ def run_rop_scene(scene, p) -> SceneResult:
     metrics = {k: float(v) for k, v in rop_metrics(mesh, sol.Ra, sol.Ri, auxin, sol, from_values(RopParams, p)).items()}
     metrics["converged"] = float(sol.converged)
     metrics["wall_time"] = time.perf_counter() - t0
-    warning = "" if sol.converged else (
-        f"no steady state by t_max = {p['t_max']:g} s: residual {float(sol.residual):.3g} > steady_tol "
-        f"{p['steady_tol']:g} (raise t_max)")
+    warning = "" if sol.converged else _not_converged(sol, p)
     if warning:
         warnings.warn(f"scene {scene.name}: {warning}", stacklevel=3)
     groups = {
