@@ -300,8 +300,15 @@ def _load_for_resume(path: Path, signature: dict):
         if stored.get("name") != signature["name"]:
             raise ParameterError(f"scan file {path} holds a different scan ('{stored.get('name')}', not "
                                  f"'{signature['name']}'): {refuse}")
-        if stored.get("axes") != signature["axes"]:
-            raise ParameterError(f"scan file {path} holds a different scan (its grid differs): {refuse}")
+        # in order: the results are stored flat in the first scan's axis order, so the same axes named in
+        # another order are another grid (a dict comparison ignores the order and reshaped the old data wrongly)
+        old_axes, new_axes = stored.get("axes", {}), signature["axes"]
+        if list(old_axes.items()) != list(new_axes.items()):
+            same_axes = old_axes == new_axes
+            raise ParameterError(
+                f"scan file {path} holds a different scan ("
+                + (f"the same axes in another order: ({', '.join(old_axes)}), this scan ({', '.join(new_axes)})"
+                   if same_axes else "its grid differs") + f"): {refuse}")
         old, new = stored.get("fixed", {}), signature["fixed"]
         for k in sorted(set(old) | set(new)):
             if old.get(k) != new.get(k):

@@ -61,6 +61,18 @@ def test_resume_refuses_another_grid(tmp_path):
         run_scan("toy", _toy, {"x": [0.0, 2.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
 
 
+def test_resume_refuses_the_same_axes_in_another_order(tmp_path):
+    """The results are stored flat in the first scan's axis order: the same axes named the other way round are
+    another grid (it used to be taken as the same scan and the old values reshaped wrongly)."""
+    axes = {"x": [1.0, 2.0, 3.0], "y": [10.0, 20.0]}
+    first = run_scan("toy", _toy, axes, tmp_path / "s.h5", progress=False)
+    with pytest.raises(ParameterError, match=r"the same axes in another order: \(x, y\), this scan \(y, x\)"):
+        run_scan("toy", _toy, {"y": axes["y"], "x": axes["x"]}, tmp_path / "s.h5", progress=False)
+    again = run_scan("toy", _toy, axes, tmp_path / "s.h5", progress=False)  # the same order resumes as before
+    np.testing.assert_array_equal(again["g"], first["g"])
+    np.testing.assert_allclose(again["g"], np.add.outer(axes["x"], axes["y"]), rtol=1e-15)
+
+
 def test_resume_refuses_another_scene_on_the_same_grid(tmp_path):
     run_scan("toy", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
     with pytest.raises(ParameterError, match="holds a different scan"):
