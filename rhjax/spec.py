@@ -78,6 +78,8 @@ def _as_float_array(v):
     # not a number at all is kept too, so that `check_params` refuses it naming the parameter and its range.
     if isinstance(v, jax.core.Tracer):
         return v
+    if isinstance(v, (str, bytes, bool, np.bool_)):  # jnp.asarray would read "0.7" and True as numbers
+        return v
     try:
         return jnp.asarray(v, dtype=float)
     except (TypeError, ValueError):

@@ -169,6 +169,10 @@ def threshold_pressure(E_ratio, *, model, level=0.0, P0: float = 2.0, theta=None
 def threshold_stiffness(*, model, level=0.0, E0: float = 1.5, P_ratio: float = 1.0, theta=None, xtol: float = 1e-9,
                         ftol: float = 1e-11, max_solves: int = 30, bounds=(1.0, 20.0), throw: bool = True):
     """E ratio at which a patch of pressure ratio `P_ratio` (default 1: stiffened patch alone) reaches `level`."""
+    from .wall import WallModel, WallParams  # noqa: PLC0415
+
+    check_call("threshold_stiffness", model=(model, WallModel), theta=(theta, (WallParams, type(None))))
+    P_ratio = float(_spec(theta or model.params(), "P_ratio").check("P_ratio", P_ratio))
     return _threshold(model, theta, level, "E_ratio", "P_ratio", P_ratio, E0, bounds, (None, None), xtol, ftol,
                       max_solves, throw, lambda n, f: f"no E ratio in {bounds} turns the stress radial at P_ratio={P_ratio:g} "
                                           f"(best |a − level| = {abs(f):.3g} after {n} solves)")
@@ -224,6 +228,10 @@ def bisection(E_ratio, *, model, level=0.0, bracket=(1.0, 4.0), theta=None, xtol
               max_solves: int = 80) -> ThresholdResult:
     """Reference threshold P* by bisection on `bracket` (forward solves only). Raises `ParameterError` if the
     bracket holds no sign change."""
+    from .wall import WallModel, WallParams  # noqa: PLC0415
+
+    check_call("bisection", model=(model, WallModel), theta=(theta, (WallParams, type(None))))
+    E_ratio = float(_spec(theta or model.params(), "E_ratio").check("E_ratio", E_ratio))
     _, bracket, xtol, _, max_solves = _check_search("", None, bracket, xtol, None, max_solves, "bracket")
     t0 = time.perf_counter()
     theta = theta or model.params()
@@ -269,9 +277,12 @@ def threshold_curve(E_ratios, *, model, level=0.0, P0: float = 2.0, theta=None, 
 
     check_call("threshold_curve", model=(model, WallModel), theta=(theta, (WallParams, type(None))))
     t0 = time.perf_counter()
-    E = np.asarray(E_ratios, float)
-    if E.ndim != 1 or E.size == 0:
-        raise ParameterError("parameter 'E_ratios' must be a non-empty 1-D sequence")
+    try:
+        E = np.asarray(E_ratios, float)
+    except (TypeError, ValueError):
+        E = None
+    if E is None or E.ndim != 1 or E.size == 0:
+        raise ParameterError(f"parameter 'E_ratios' = {E_ratios!r}: must be a non-empty 1-D sequence of reals")
     theta = theta or model.params()
     for e in E:
         _spec(theta, "E_ratio").check("E_ratio", float(e))

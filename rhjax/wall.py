@@ -50,7 +50,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .analysis.alignment import DEFAULT_ANNULUS, Annulus, alignment, annulus_mask
-from .errors import ConvergenceError, ParameterError, cached, check_call, check_choice
+from .errors import ConvergenceError, ParameterError, cached, check_array, check_call, check_choice
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.energy import GeometryStencil, geometry_stencil, reference_geometry
 from .shell.loads import ATM, patch_fields, patch_loads
@@ -181,12 +181,22 @@ class WallModel(eqx.Module):
     # -- parameters
     def params(self, **kw) -> WallParams:
         """`WallParams` with this mesh's radius as default; validates concrete values (`ParameterError`)."""
+        unknown = sorted(set(kw) - set(PARAM_NAMES))
+        if unknown:
+            raise ParameterError(f"unknown wall parameter{'s' * (len(unknown) > 1)} {', '.join(map(repr, unknown))}: "
+                                 f"the parameters are {', '.join(PARAM_NAMES)}")
         kw.setdefault("radius", self.R0)
         return self.validate(WallParams(**kw))
 
     def validate(self, theta: WallParams) -> WallParams:
         """Host checks of concrete values: the spec ranges, positive loads, the morph's radius range
         (traced values pass through)."""
+        check_call("WallModel.validate", theta=(theta, WallParams))
+        for name in PARAM_NAMES:  # one wall per call: several values are a scan (`shell_point_fn`, `run_scan`)
+            v = getattr(theta, name)
+            if not isinstance(v, jax.core.Tracer) and np.ndim(v) != 0:
+                raise ParameterError(f"parameter '{name}' has shape {np.shape(v)}: a WallParams holds one value of "
+                                     f"each; for several walls use rhjax.wall.shell_point_fn with rhjax.scan.run_scan")
         check_params(theta)
         if any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(theta)):
             return theta
@@ -282,8 +292,8 @@ class WallModel(eqx.Module):
     def alignment_and_grad(self, theta: WallParams, u0=None, *, tangent0=None):
         return alignment_and_grad(self, theta, u0, tangent0=tangent0)
 
-    def alignment_field_gradients(self, theta: WallParams, u0=None, *, tangent0=None):
-        return alignment_field_gradients(self, theta, u0, tangent0=tangent0)
+    def alignment_field_gradients(self, theta: WallParams, u0=None, fields=None, *, tangent0=None):
+        return alignment_field_gradients(self, theta, u0, fields, tangent0=tangent0)
 
 
 # The lru_cache keeps one model (hence one mesh, one ShellSystem, one set of compiled programs) per argument
@@ -347,7 +357,10 @@ def _forward(model: WallModel, theta, u0, fields=None, *, tangent_at_root=False,
     """Host: `(system, params, (u*, info, tangent, root_tangent))` at `theta` (+ `fields`), from `u0` (and
     its `tangent0`, if given); if the Newton failed (and with `fallback`), again from the load continuation's
     solution; `ConvergenceError` if that fails too. `info.tangent` holds `tangent`."""
+    check_call("rhjax.wall", model=(model, WallModel), theta=(theta, WallParams))
     model.validate(theta)
+    if u0 is not None:  # a displacement of the free dofs, e.g. a nearby solve's `u*`
+        u0 = check_array("u0", u0, (model.system.n_free,))
     system, params, guess = _setup_program(model, theta, _no_fields(model) if fields is None else fields)
     start = guess if u0 is None else jnp.asarray(u0, float)
     out = find_equilibrium(system, params, start, model.options, tangent_at_root=tangent_at_root,
@@ -410,6 +423,25 @@ class FieldGradients(eqx.Module):
     p: jax.Array
 
 
+def _check_fields(model: WallModel, theta: WallParams, fields):
+    """`(dE, dp)` as two `(T,)` float arrays, checked on the host: finite, and the modulus and load they make
+    positive in every triangle (as `validate` asks of `theta`'s own; a negative modulus solved to a number)."""
+    check_call("alignment_field_gradients", model=(model, WallModel), theta=(theta, WallParams))
+    model.validate(theta)
+    T = model.system.n_triangles
+    if not isinstance(fields, (tuple, list)) or len(fields) != 2:
+        raise ParameterError(f"parameter 'fields': must be a pair (dE, dp) of ({T},) arrays (MPa per triangle)")
+    dE, dp = (check_array(f"fields[{k}]", f, (T,)) for k, f in enumerate(fields))
+    params = model.shell_params(theta)
+    for name, base, d in (("modulus E + dE", params.E, dE), ("load p + dp", params.p, dp)):
+        total = np.asarray(base, float) + d
+        if np.any(total <= 0):
+            e = int(np.argmin(total))
+            raise ParameterError(f"parameter 'fields': the {name} must be > 0 MPa in every triangle; triangle {e} "
+                                 f"has {total[e]:g} ({np.count_nonzero(total <= 0)} of {T} are ≤ 0)")
+    return jnp.asarray(dE), jnp.asarray(dp)
+
+
 def alignment_field_gradients(model: WallModel, theta: WallParams, u0=None, fields=None, *, tangent0=None):
     """Host: `(alignment, FieldGradients, u*, info)`: the alignment's gradient with respect to the per-element
     modulus and load fields, from the same adjoint (and compiled program) as `alignment_and_grad`: one
@@ -421,7 +453,7 @@ def alignment_field_gradients(model: WallModel, theta: WallParams, u0=None, fiel
     increments (MPa) added to the modulus and load fields of `theta` (default zero), e.g. to check the map by
     finite differences.
     """
-    fields = _no_fields(model) if fields is None else tuple(jnp.asarray(f, float) for f in fields)
+    fields = _no_fields(model) if fields is None else _check_fields(model, theta, fields)
     a, _, fg, u, info = _value_and_gradients(model, theta, u0, fields, tangent0)
     return a, fg, u, info
 

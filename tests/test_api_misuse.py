@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 
 import rhjax
@@ -136,3 +137,60 @@ def test_auxin_without_a_unique_equilibrium_is_refused(cell):
                                                      r"(negative|NaN or Inf).*singular or too ill-conditioned"):
         rhjax.auxin_equilibrium(rhjax.cell_mesh(24, aspect=1.5),
                                 rhjax.AuxinParams(D_a=3.0, s_in=1.0, s_out=0.0, q=1.1754943508222875e-38))
+
+
+# ------------------------------------------------- the wall's host helpers (found by probing the API, 2026-12-25)
+
+@pytest.fixture(scope="module")
+def model():
+    return rhjax.wall_model(h=5.0)  # the mesh and its system only: every case below is refused before a solve
+
+
+WALL_CASES = {
+    "u0 of the wrong length": (lambda m, W, T: m.solve(m.params(), np.zeros(5)),
+                               r"parameter 'u0' has shape \(5,\): must have shape \(\d+,\)"),
+    "u0 of the wrong rank": (lambda m, W, T: m.alignment_value(m.params(), np.zeros((m.system.n_free, 1))),
+                             r"parameter 'u0' has shape \(\d+, 1\)"),
+    "u0 not finite": (lambda m, W, T: m.solve(m.params(), np.full(m.system.n_free, np.nan)),
+                      r"parameter 'u0\[0\]' = nan: must be finite"),
+    "theta a dict": (lambda m, W, T: m.solve({"E": 1}), r"parameter 'theta' must be a WallParams, got dict"),
+    "theta None": (lambda m, W, T: m.alignment_and_grad(None), r"parameter 'theta' must be a WallParams, got NoneType"),
+    "several E ratios": (lambda m, W, T: m.params(E_ratio=[0.7, 0.8]),
+                         r"parameter 'E_ratio' has shape \(2,\): a WallParams holds one value of each"),
+    "an unknown name": (lambda m, W, T: m.params(foo=1),
+                        r"unknown wall parameter 'foo': the parameters are E_ratio, P_ratio, E, turgor"),
+    "a string E ratio": (lambda m, W, T: m.params(E_ratio="0.7"), r"parameter 'E_ratio' = '0.7': must be a real"),
+    "a bool E ratio": (lambda m, W, T: m.params(E_ratio=True), r"parameter 'E_ratio' = True: must be a real"),
+    "fields not a pair": (lambda m, W, T: W.alignment_field_gradients(m, m.params(), fields=np.zeros(T)),
+                          r"parameter 'fields': must be a pair \(dE, dp\)"),
+    "fields of the wrong length": (lambda m, W, T: W.alignment_field_gradients(m, m.params(),
+                                                                               fields=(np.zeros(3), np.zeros(3))),
+                                   r"parameter 'fields\[0\]' has shape \(3,\)"),
+    "fields making E negative": (lambda m, W, T: m.alignment_field_gradients(m.params(),
+                                                                             fields=(np.full(T, -200.0), np.zeros(T))),
+                                 r"the modulus E \+ dE must be > 0 MPa in every triangle; triangle \d+ has -100"),
+    "fields making a suction": (lambda m, W, T: W.alignment_field_gradients(m, m.params(),
+                                                                            fields=(np.zeros(T), np.full(T, -1.0))),
+                                r"the load p \+ dp must be > 0 MPa"),
+    "fields not finite": (lambda m, W, T: W.alignment_field_gradients(m, m.params(),
+                                                                      fields=(np.full(T, np.nan), np.zeros(T))),
+                          r"parameter 'fields\[0\]\[0\]' = nan: must be finite"),
+    "threshold_stiffness without a model": (lambda m, W, T: rhjax.threshold.threshold_stiffness(model=None),
+                                            r"threshold_stiffness: parameter 'model' must be a WallModel"),
+    "bisection without a model": (lambda m, W, T: rhjax.threshold.bisection(0.7, model=None),
+                                  r"bisection: parameter 'model' must be a WallModel"),
+    "threshold_curve of text": (lambda m, W, T: rhjax.threshold.threshold_curve("abc", model=m),
+                                r"parameter 'E_ratios' = 'abc': must be a non-empty 1-D sequence of reals"),
+    "threshold u0 of the wrong length": (lambda m, W, T: rhjax.threshold.threshold_pressure(0.7, model=m, u0=np.zeros(3)),
+                                         r"parameter 'u0' has shape \(3,\)"),
+}
+
+
+@pytest.mark.parametrize("case", list(WALL_CASES))
+def test_wall_helpers_refuse_bad_arguments_by_name(case, model):
+    import rhjax.threshold  # noqa: F401
+    import rhjax.wall as W
+
+    call, message = WALL_CASES[case]
+    with pytest.raises(ParameterError, match=message):
+        call(model, W, model.system.n_triangles)
