@@ -43,13 +43,14 @@ matrices of a batch are factorised in parallel host threads.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .analysis.alignment import DEFAULT_ANNULUS, Annulus, alignment, annulus_mask
+from .analysis.alignment import DEFAULT_ANNULUS, Annulus, alignment, annulus_mask, compressed_fraction
 from .errors import ConvergenceError, ParameterError, cached, check_array, check_call, check_choice
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.energy import GeometryStencil, geometry_stencil, reference_geometry
@@ -266,6 +267,15 @@ class WallModel(eqx.Module):
         st = tangent_stress(system, positions(system, u), params.material)
         return alignment(st, system.centroids(), self.center, theta.radius, Annulus(*self.annulus), system.geom.area)
 
+    def compression_of(self, u, theta: WallParams, system=None, params=None):
+        """The share of the alignment annulus where σ_rr or σ_θθ is compressive
+        (`rhjax.analysis.alignment.compressed_fraction`): 0 where `alignment_of` measures direction."""
+        system = self.system_for(theta) if system is None else system
+        params = self.shell_params(theta) if params is None else params
+        st = tangent_stress(system, positions(system, u), params.material)
+        return compressed_fraction(st, system.centroids(), self.center, theta.radius, Annulus(*self.annulus),
+                                   system.geom.area)
+
     def system_and_params(self, theta: WallParams, fields=None):
         """`(system_for(theta), shell_params(theta))`, the latter with `fields = (dE (T,), dp (T,))` added to
         E and p (per-element increments, default none)."""
@@ -331,7 +341,7 @@ def _setup_program(model: WallModel, theta, fields):
 
 @eqx.filter_jit
 def _alignment_program(model: WallModel, theta, system, params, u):
-    return model.alignment_of(u, theta, system, params)
+    return model.alignment_of(u, theta, system, params), model.compression_of(u, theta, system, params)
 
 
 @eqx.filter_jit
@@ -342,10 +352,18 @@ def _gradient_program(model: WallModel, theta, fields, u, tangent, root_tangent)
     def f(th, d):
         system, params = model.system_and_params(th, d)
         u_star = implicit_equilibrium(system, params, u, model.options, tangent, root_tangent)
-        return model.alignment_of(u_star, th, system, params)
+        return model.alignment_of(u_star, th, system, params), model.compression_of(u_star, th, system, params)
 
-    a, (g, (gE, gp)) = jax.value_and_grad(f, argnums=(0, 1))(theta, fields)
-    return a, g, FieldGradients(E=gE, p=gp)
+    (a, compressed), (g, (gE, gp)) = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(theta, fields)
+    return a, g, FieldGradients(E=gE, p=gp), compressed
+
+
+def _warn_if_compressed(compressed, theta):
+    """The alignment is a number in every case; where the annulus is in compression it is not an alignment."""
+    if float(compressed) > 0:
+        warnings.warn(f"{100 * float(compressed):.3g} % of the alignment annulus is in compression (σ_rr or σ_θθ < 0; "
+                      f"ν = {float(theta.nu):g}): the radial alignment is no measure of direction there",
+                      RuntimeWarning, stacklevel=3)
 
 
 def _no_fields(model: WallModel):
@@ -396,13 +414,16 @@ def solve(model: WallModel, theta: WallParams, u0=None, *, fallback: bool = True
 def alignment_value(model: WallModel, theta: WallParams, u0=None, *, tangent0=None):
     """Host: `(alignment (float), u*, info)`; raises `ConvergenceError` on failure (`u0`, `tangent0`: `solve`)."""
     system, params, (u, info, _, _) = _forward(model, theta, u0, tangent0=tangent0)
-    return float(_alignment_program(model, theta, system, params, u)), u, info
+    a, compressed = _alignment_program(model, theta, system, params, u)
+    _warn_if_compressed(compressed, theta)
+    return float(a), u, info
 
 
 def _value_and_gradients(model: WallModel, theta, u0, fields, tangent0=None):
     _, _, (u, info, tangent, root_tangent) = _forward(model, theta, u0, fields, tangent_at_root=True,
                                                       tangent0=tangent0)
-    a, g, fg = _gradient_program(model, theta, fields, u, tangent, root_tangent)
+    a, g, fg, compressed = _gradient_program(model, theta, fields, u, tangent, root_tangent)
+    _warn_if_compressed(compressed, theta)
     return float(a), g, fg, u, info
 
 

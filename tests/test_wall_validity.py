@@ -5,8 +5,11 @@ import types
 import numpy as np
 import pytest
 
-from rhjax import patch_mesh
+from rhjax import ShellMaterial, patch_mesh, run_scene
 from rhjax.scenes.shell import MAX_VALID_STRAIN, _max_strain, _validity
+
+
+MATERIAL = ShellMaterial(100.0, 0.2, 0.5)
 
 
 def _solution(mesh, x):
@@ -25,15 +28,48 @@ def test_uniform_stretch_strain_is_the_green_lagrange_value():
     s = 1.05
     strain = _max_strain(mesh, _solution(mesh, _lifted(mesh, s)))
     assert strain == pytest.approx(0.5 * (s * s - 1.0), rel=1e-12)
-    metrics, warning = _validity(mesh, _solution(mesh, _lifted(mesh, s)))
-    assert metrics["valid"] == 1.0 and warning == ""
+    metrics, warning = _validity(mesh, _solution(mesh, _lifted(mesh, s)), MATERIAL)
+    assert metrics["valid"] == 1.0 and warning == "" and metrics["annulus_compression"] == 0.0
 
 
 def test_large_strain_and_balloon_are_flagged_with_the_reason():
     mesh = patch_mesh(h=4.0)
-    metrics, warning = _validity(mesh, _solution(mesh, _lifted(mesh, 1.3)))
+    metrics, warning = _validity(mesh, _solution(mesh, _lifted(mesh, 1.3)), MATERIAL)
     assert metrics["valid"] == 0.0 and metrics["max_strain"] > MAX_VALID_STRAIN
     assert "exceeds the small-strain range of the St Venant-Kirchhoff law (0.1)" in warning
-    metrics, warning = _validity(mesh, _solution(mesh, _lifted(mesh, 1.0, bulge=15.0)))
+    metrics, warning = _validity(mesh, _solution(mesh, _lifted(mesh, 1.0, bulge=15.0)), MATERIAL)
     assert metrics["valid"] == 0.0
     assert "larger than half the wall's width (10 µm)" in warning
+
+
+def test_an_annulus_in_compression_is_flagged():
+    """(σ_rr − σ_θθ)/(σ_rr + σ_θθ) measures direction only in tension: a uniformly shrunk wall is compressed
+    everywhere, and the result is marked invalid with the reason."""
+    mesh = patch_mesh(h=4.0)
+    metrics, warning = _validity(mesh, _solution(mesh, _lifted(mesh, 0.98)), MATERIAL)
+    assert metrics["annulus_compression"] == pytest.approx(1.0) and metrics["valid"] == 0.0
+    assert "100 % of the alignment annulus is in compression" in warning
+
+
+def test_a_strongly_auxetic_wall_is_not_reported_as_a_valid_alignment():
+    """ν = −0.999 (allowed: the range is (−1, 0.5)) puts part of the annulus in compression and the metric
+    left [−1, 1] (2.35 on fig3b --quick) while the run said valid = 1 (found by probing the API)."""
+    with pytest.warns(UserWarning, match="of the alignment annulus is in compression"):
+        res = run_scene("fig3b", {"nu": -0.999}, quick=True)
+    assert res.metrics["annulus_compression"] > 0 and res.metrics["valid"] == 0.0
+    assert run_scene("fig3b", quick=True).metrics["annulus_compression"] == 0.0
+
+
+def test_the_wall_model_warns_when_its_alignment_is_no_measure_of_direction():
+    import warnings
+
+    import rhjax
+
+    model = rhjax.wall_model(h=5.0)
+    with pytest.warns(RuntimeWarning, match=r"% of the alignment annulus is in compression .*ν = -0.999"):
+        model.alignment_value(model.params(nu=-0.999, E_ratio=0.7))
+    with pytest.warns(RuntimeWarning, match="in compression"):
+        model.alignment_and_grad(model.params(nu=-0.999, E_ratio=0.7))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the paper's walls are in tension: no warning
+        model.alignment_and_grad(model.params(E_ratio=0.7))

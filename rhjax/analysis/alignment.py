@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import ParameterError, check_real
 
-__all__ = ["DEFAULT_ANNULUS", "Annulus", "alignment", "annulus_mask"]
+__all__ = ["DEFAULT_ANNULUS", "Annulus", "alignment", "annulus_mask", "compressed_fraction"]
 
 #: Default annulus (inner, outer) as multiples of the patch radius.
 DEFAULT_ANNULUS = (1.0, 1.5)
@@ -94,15 +94,30 @@ def alignment(stress, centroids, center, radius, window: Annulus, areas):
     - `window`: an `Annulus` (hard or smooth).
     - `areas (T,)`: reference areas (weights; a zero area excludes a triangle, e.g. one without free node).
 
-    Triangles with zero weight or exactly zero mean stress (σ_rr + σ_θθ = 0: unstressed) are left out.
+    Triangles with zero weight or exactly zero mean stress (σ_rr + σ_θθ = 0: unstressed) are left out. The
+    ratio measures direction only where both σ_rr and σ_θθ are tensile: with one of them compressive it leaves
+    [−1, 1] (e.g. a hoop compression under a strongly negative ν), with both its sign flips;
+    `compressed_fraction` says how much of the window is so.
     """
-    rel = centroids - center[None, :]
-    r = jnp.sqrt(jnp.sum(rel * rel, axis=1))
-    rad = jnp.concatenate([rel, jnp.zeros((rel.shape[0], 1), rel.dtype)], axis=1).T
-    srr, stt = _radial_hoop(*stress.sigma, stress.t1, stress.t2, rad)
+    srr, stt, w = _window_stresses(stress, centroids, center, radius, window, areas)
     den = srr + stt
-    w = areas * window(r, radius)
     ok = (w > 0) & (den != 0)
     a = jnp.where(ok, (srr - stt) / jnp.where(ok, den, 1.0), 0.0)
     w = jnp.where(ok, w, 0.0)
     return jnp.sum(w * a) / jnp.sum(w)
+
+
+def compressed_fraction(stress, centroids, center, radius, window: Annulus, areas):
+    """The share of the window's weight (arguments as in `alignment`) on triangles where σ_rr or σ_θθ is
+    compressive (< 0), where the alignment's ratio is no measure of direction: 0 for a wall in tension."""
+    srr, stt, w = _window_stresses(stress, centroids, center, radius, window, areas)
+    return jnp.sum(jnp.where(jnp.minimum(srr, stt) < 0, w, 0.0)) / jnp.sum(w)
+
+
+def _window_stresses(stress, centroids, center, radius, window, areas):
+    """`(σ_rr, σ_θθ, window weight)` per triangle `(T,)` about `center`."""
+    rel = centroids - center[None, :]
+    r = jnp.sqrt(jnp.sum(rel * rel, axis=1))
+    rad = jnp.concatenate([rel, jnp.zeros((rel.shape[0], 1), rel.dtype)], axis=1).T
+    srr, stt = _radial_hoop(*stress.sigma, stress.t1, stress.t2, rad)
+    return srr, stt, areas * window(r, radius)

@@ -26,8 +26,10 @@ SHELL_METRIC_DOC = {
     "residual": "final equilibrium residual norm",
     "load_steps": "load levels used (1 = no continuation needed)",
     "max_strain": "largest principal Green-Lagrange membrane strain (the SVK law is credible below 0.1)",
-    "valid": "1 when strain and deflection are in the range where the thin SVK wall model is credible, else 0 "
-             "(the reason is in the run's warning)",
+    "annulus_compression": "area share of the alignment annulus where s_rr or s_tt is compressive (< 0; 0 for a "
+                           "wall in tension; above 0 radial_alignment is no measure of direction)",
+    "valid": "1 when strain and deflection are in the range where the thin SVK wall model is credible and the "
+             "alignment annulus is in tension, else 0 (the reason is in the run's warning)",
     "transverse_fraction": "area fraction of the wall whose first principal stress is closer to the short "
                            "(transverse) axis than to the long axis",
     "transverse_order": "area-weighted mean of cos 2(angle between first principal stress and the transverse axis)",
@@ -149,11 +151,19 @@ def _max_strain(mesh, sol) -> float:
     return float(np.abs(np.linalg.eigvalsh(Egl)).max())
 
 
-def _validity(mesh, sol) -> tuple[dict, str]:
-    """Metrics `max_strain` and `valid` (1/0) and a warning text when the result is physically dubious."""
+def _validity(mesh, sol, material) -> tuple[dict, str]:
+    """Metrics `max_strain`, `annulus_compression` (patch walls) and `valid` (1/0), and a warning text when the
+    result is physically dubious."""
+    from ..shell.stress import annulus_compression
+
     strain, (w_max, _) = _max_strain(mesh, sol), _deflection(mesh, sol)
     extent = np.ptp(np.asarray(mesh.nodes), axis=0)
-    problems = []
+    problems, metrics = [], {"max_strain": strain}
+    if mesh.patch_radius is not None:
+        metrics["annulus_compression"] = compressed = annulus_compression(mesh, sol, material)
+        if compressed > 0:
+            problems.append(f"{100 * compressed:.3g} % of the alignment annulus is in compression (σ_rr or σ_θθ < 0, "
+                            f"e.g. under a strongly negative ν): radial_alignment is no measure of direction there")
     if strain > MAX_VALID_STRAIN:
         problems.append(f"largest membrane strain {strain:.3g} exceeds the small-strain range of the "
                         f"St Venant-Kirchhoff law ({MAX_VALID_STRAIN:g})")
@@ -161,7 +171,7 @@ def _validity(mesh, sol) -> tuple[dict, str]:
         half = 0.5 * float(extent.min())
         problems.append(f"deflection {w_max:.3g} µm is larger than half the wall's width ({half:.3g} µm): "
                         "a balloon, not a wall")
-    return {"max_strain": strain, "valid": float(not problems)}, "; ".join(problems)
+    return {**metrics, "valid": float(not problems)}, "; ".join(problems)
 
 
 def _profile(mesh, sol, xs):
@@ -210,7 +220,7 @@ def run_wall_scene(scene, p) -> SceneResult:
     w_max, w_center = _deflection(mesh, sol)
     metrics = {"w_max": w_max, "w_center": w_center, "newton_iterations": sol.iterations,
                "residual": sol.residual_norm, "load_steps": sol.load_steps, "energy": sol.energy}
-    validity, warning = _validity(mesh, sol)
+    validity, warning = _validity(mesh, sol, material)
     metrics.update(validity)
     if warning:
         warnings.warn(f"scene {scene.name}: {warning}", stacklevel=2)

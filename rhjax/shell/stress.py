@@ -20,13 +20,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from ..analysis.alignment import DEFAULT_ANNULUS, Annulus, alignment, annulus_mask
+from ..analysis.alignment import DEFAULT_ANNULUS, Annulus, alignment, annulus_mask, compressed_fraction
 from .assembly import ShellSystem, shell_system
 from .energy import (ShellMaterial, deformation_gradient, lame_plane_stress, membrane_strain, unit_normal, vec_cross,
                      vec_dot)
 
 
-__all__ = ["MembraneStress", "TangentStress", "membrane_stresses", "principal_2x2", "radial_alignment", "tangent_stress"]
+__all__ = ["MembraneStress", "TangentStress", "annulus_compression", "membrane_stresses", "principal_2x2", "radial_alignment",
+           "tangent_stress"]
 
 
 class TangentStress(eqx.Module):
@@ -124,16 +125,30 @@ def _membrane_stresses(system: ShellSystem, x, material: ShellMaterial) -> Membr
 
 def radial_alignment(mesh, sol, material: ShellMaterial, *, annulus=DEFAULT_ANNULUS) -> float:
     """Host (the convenience of `rhjax.analysis.alignment.alignment` for a solved patch wall): the hard-annulus alignment about the mesh's patch of `sol` (a `ShellSolution` or positions
-    `(N, 3)`) with `material`; the geometry is the mesh's (cached) `ShellSystem`."""
+    `(N, 3)`) with `material`; the geometry is the mesh's (cached) `ShellSystem`. A measure of direction only
+    where the annulus is in tension: `annulus_compression` says how much of it is not."""
+    return _alignment_and_compression(mesh, sol, material, annulus)[0]
+
+
+def annulus_compression(mesh, sol, material: ShellMaterial, *, annulus=DEFAULT_ANNULUS) -> float:
+    """Host: the share of the annulus (by area) where σ_rr or σ_θθ is compressive
+    (`rhjax.analysis.alignment.compressed_fraction`; arguments as in `radial_alignment`): 0 for a wall in
+    tension, where `radial_alignment` lies in [−1, 1]; above 0 it is not an alignment (e.g. a strongly auxetic ν)."""
+    return _alignment_and_compression(mesh, sol, material, annulus)[1]
+
+
+def _alignment_and_compression(mesh, sol, material, annulus):
     annulus_mask(mesh, annulus)  # validates the mesh and the annulus
     x = jnp.asarray(getattr(sol, "x", sol))
     system = shell_system(mesh)
-    return float(_alignment_at(system, x, material.as_fields(system.n_triangles),
-                               jnp.asarray(mesh.patch_center, float), jnp.asarray(float(mesh.patch_radius)),
-                               Annulus(*annulus)))
+    a, frac = _alignment_at(system, x, material.as_fields(system.n_triangles),
+                            jnp.asarray(mesh.patch_center, float), jnp.asarray(float(mesh.patch_radius)),
+                            Annulus(*annulus))
+    return float(a), float(frac)
 
 
 @eqx.filter_jit  # one program per mesh (and annulus, whose multiples are static), every material and radius traced
 def _alignment_at(system, x, material, center, radius, window):
-    return alignment(tangent_stress(system, x, material), system.centroids(), center, radius, window,
-                     system.geom.area)
+    stress, centroids, areas = tangent_stress(system, x, material), system.centroids(), system.geom.area
+    return (alignment(stress, centroids, center, radius, window, areas),
+            compressed_fraction(stress, centroids, center, radius, window, areas))
