@@ -50,7 +50,7 @@ from .errors import ConvergenceError, ParameterError, cached, check_call
 from .rop.auxin import AuxinParams
 from .rop.model import RopParams
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
-from .shell.loads import ATM, patch_fields, patch_loads
+from .shell.loads import ATM, check_patch_loads, patch_fields, patch_loads
 from .shell.newton import EquilibriumInfo, NewtonOptions, equilibrium, membrane_guess
 from .shell.stress import tangent_stress
 from .spec import ParamSpec, check_params, param, specs
@@ -267,7 +267,24 @@ class CoupledModel(eqx.Module):
 
     # -- host helpers (programs compiled by eqx.filter_jit below)
     @staticmethod
-    def _check(out: CoupledOutput):
+    def _validate(theta, where: str) -> CoupledParams:
+        """Host checks before a program runs: a `CoupledParams` within its ranges, loads > 0 (as the wall's)."""
+        check_call(where, theta=(theta, CoupledParams))
+        check_params(theta)
+        check_patch_loads(theta.turgor, theta.P_ratio, offset=ATM)
+        return theta
+
+    @staticmethod
+    def _check(out: CoupledOutput, theta: CoupledParams):
+        # the wall's patch is where the switch s is on: with no ROP peak above Ra_half (or every compartment
+        # above it) there is none, and the found patch is 0/0 (NaN) or the whole wall, not a patch
+        s = np.asarray(out.s)
+        if not (s.max() >= 0.5 >= s.min()):
+            ra = np.asarray(out.Ra_tri)
+            raise ParameterError(
+                f"no ROP patch switches the wall: the switch s lies in [{s.min():.3g}, {s.max():.3g}] (a patch needs "
+                f"s ≥ 1/2 somewhere and ≤ 1/2 elsewhere): active ROP on the wall spans [{ra.min():.3g}, "
+                f"{ra.max():.3g}] against Ra_half = {float(theta.Ra_half):g}; set Ra_half inside that range")
         inf = out.info
         if not bool(inf.converged):
             raise ConvergenceError(f"coupled shell Newton failed: |r| = {float(inf.residual_norm):.3e} after "
@@ -281,17 +298,18 @@ class CoupledModel(eqx.Module):
         """Host: `(out, out_uniform)`, checked (`ConvergenceError`). The uniform reference is the same chain with
         `E_ratio = P_ratio = 1` (the found patch depends only on Ra, Ra_half, Ra_width, so it measures the same
         annulus)."""
+        self._validate(theta, "CoupledModel.run")
         outs = []
         for th in (theta, theta.replace(E_ratio=1.0, P_ratio=1.0)):
             out = _evaluate_program(self, check_params(th))
-            self._check(out)
+            self._check(out, th)
             outs.append(out)
         return outs[0], outs[1]
 
     def value_and_grad(self, theta: CoupledParams):
         """Host: `(alignment, grad (CoupledParams), output)`; one ROP and one shell adjoint (no uniform solve)."""
-        (a, out), g = _value_and_grad_program(self, check_params(theta))
-        self._check(out)
+        (a, out), g = _value_and_grad_program(self, self._validate(theta, "CoupledModel.value_and_grad"))
+        self._check(out, theta)
         return float(a), g, out
 
     def timed_parts(self, theta: CoupledParams, repeat: int = 1):

@@ -54,7 +54,7 @@ from .analysis.alignment import DEFAULT_ANNULUS, Annulus, alignment, annulus_mas
 from .errors import ConvergenceError, ParameterError, cached, check_array, check_call, check_choice
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.energy import GeometryStencil, geometry_stencil, reference_geometry
-from .shell.loads import ATM, patch_fields, patch_loads
+from .shell.loads import ATM, check_patch_loads, patch_fields, patch_loads
 from .shell.newton import (EquilibriumInfo, NewtonOptions, check_solver_size, continuation, equilibrium,
                            find_equilibrium, implicit_equilibrium, membrane_guess, newton)
 from .shell.stress import tangent_stress
@@ -201,9 +201,7 @@ class WallModel(eqx.Module):
         check_params(theta)
         if any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(theta)):
             return theta
-        p_bg, p_patch = (float(v) for v in self.loads(theta))
-        if p_bg <= 0 or p_patch <= 0:
-            raise ParameterError(f"loads must be > 0 MPa (background {p_bg:g}, patch {p_patch:g}): raise turgor or P_ratio")
+        check_patch_loads(theta.turgor, theta.P_ratio, ratio_of=self.ratio_of, offset=self.offset)
         s = float(theta.radius) / self.R0
         if not (0.5 <= s <= 1.35):
             raise ParameterError(f"parameter 'radius' = {float(theta.radius):g}: the node morph is valid for "

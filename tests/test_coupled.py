@@ -80,3 +80,35 @@ def test_scenes_run_and_save(tmp_path):
     assert res["coupled-pressure"]["radial_alignment"] > res["coupled-pressure"]["radial_alignment_uniform"]
     for m in res.values():
         assert abs(m["patch_axial"] - m["rop_peak_axial"]) < 0.05
+
+
+# ------------------------------------------------------------------ found by probing the API (2026-12-25)
+
+@pytest.mark.parametrize("theta, message", [
+    (dict(Ra_half=1e6), r"no ROP patch switches the wall: the switch s lies in \[0, 0\].*Ra_half = 1e\+06"),
+    (dict(k2=0.0), r"no ROP patch switches the wall"),  # no ROP peak: s ≈ 2e-4 everywhere (a phantom patch before)
+])
+def test_a_chain_without_a_patch_says_so_instead_of_returning_nan(theta, message):
+    from rhjax.coupled import CoupledParams, coupled_model
+    from rhjax.errors import ParameterError
+
+    model = coupled_model(h=5.0)
+    with pytest.raises(ParameterError, match=message):
+        model.run(CoupledParams(**theta))
+    with pytest.raises(ParameterError, match=message):
+        model.value_and_grad(CoupledParams(**theta))
+
+
+@pytest.mark.parametrize("theta, message", [
+    (dict(turgor=0.1), r"loads must be > 0 MPa \(background -0.001325"),
+    (dict(P_ratio=0.3), r"loads must be > 0 MPa \(background 0.098675, patch -0.041325; the load is the turgor less 0.101325 MPa\)"),
+])
+def test_the_chain_refuses_a_suction_as_the_wall_does(theta, message):
+    from rhjax.coupled import CoupledParams, coupled_model
+    from rhjax.errors import ParameterError
+
+    model = coupled_model(h=5.0)
+    with pytest.raises(ParameterError, match=message):
+        model.run(CoupledParams(**theta))
+    with pytest.raises(ParameterError, match=r"CoupledModel.run: parameter 'theta' must be a CoupledParams, got dict"):
+        model.run({"E_ratio": 0.7})

@@ -127,6 +127,16 @@ def patch_loads(turgor, ratio, *, ratio_of: str = "turgor", offset: float = ATM)
     return p_bg, (ratio * turgor - offset if ratio_of == "turgor" else ratio * p_bg)
 
 
+def check_patch_loads(turgor, ratio, *, ratio_of: str = "turgor", offset: float = ATM):
+    """Host: `patch_loads` of concrete values, or `ParameterError` when either load is ≤ 0 (a suction, which
+    neither the wall nor the alignment are made for). Returns `(p_bg, p_patch)` as floats."""
+    p_bg, p_patch = (float(v) for v in patch_loads(turgor, ratio, ratio_of=ratio_of, offset=offset))
+    if p_bg <= 0 or p_patch <= 0:
+        raise ParameterError(f"loads must be > 0 MPa (background {p_bg:g}, patch {p_patch:g}; the load is the turgor "
+                             f"less {offset:g} MPa): raise turgor or P_ratio")
+    return p_bg, p_patch
+
+
 def patch_fields(E, E_ratio, p_bg, p_patch, s):
     """Per-element `(E_e, p_e)` for a patch indicator `s (T,)` (0 outside, 1 inside, or a smooth switch):
     `E_e = E (1 + (E_ratio − 1) s)`, `p_e = p_bg + (p_patch − p_bg) s`. Traceable."""
