@@ -107,6 +107,14 @@ def _shell(E_ratio=1.0, P_ratio=None, thickness=THICK, h=H, radius=R0, annulus=1
     return out
 
 
+def _shell_modulus(modulus):
+    from rhjax.wall import wall_model
+
+    model = wall_model(radius=R0, h=H, grading=4.0)
+    a, u, info = model.alignment_value(model.params(E_ratio=0.7, E=modulus, turgor=TURGOR, nu=NU, thickness=THICK))
+    return {"iterations": int(info.iterations), "residual": float(info.residual_norm), "alignment": a}
+
+
 def _shell_grad(E_ratio, P_ratio):
     from rhjax.wall import wall_model
 
@@ -203,6 +211,11 @@ CASES: list[Case] = [
     Case("shell/P_ratio=5", "shell", "patch turgor 1 MPa", lambda q: _shell(P_ratio=5.0), expect="converged"),
     Case("shell/thickness=0.05", "shell", "membrane limit (t = 0.05 µm)", lambda q: _shell(thickness=0.05), expect="converged"),
     Case("shell/thickness=2", "shell", "plate limit (t = 2 µm)", lambda q: _shell(thickness=2.0), expect="converged"),
+    # the residual's round-off floor sits above rtol·‖f_ext‖ here: converged by the floor test (it failed before)
+    Case("shell/thickness=100", "shell", "a block, not a shell (t = 100 µm, the range's top)",
+         lambda q: _shell(thickness=100.0), expect="converged"),
+    Case("shell/E=1e6", "shell", "a wall 1e4 times stiffer (1e6 MPa: strains ~1e-6)",
+         lambda q: _shell_modulus(1e6), expect="converged"),
     Case("shell/radius=0.5", "shell", "patch of one near-feature edge (h/grading)", lambda q: _shell(E_ratio=0.7, radius=0.5), expect="converged"),
     Case("shell/radius=6", "shell", "largest patch with the alignment annulus (1.5 R < 9.5)",
          lambda q: _shell(E_ratio=0.7, radius=6.0), expect="converged"),

@@ -75,8 +75,10 @@ class WallParams(eqx.Module):
                                lo=1e-3, hi=1e3)
     P_ratio: jax.Array = param(1.0, "1", "patch / wall pressure ratio (2 = the paper's 0.4 vs 0.2 MPa)",
                                lo=1e-3, hi=1e3)
-    E: jax.Array = param(100.0, "MPa", "Young's modulus of the wall", lo=0.0, lo_open=True)
-    turgor: jax.Array = param(0.2, "MPa", "turgor pressure", lo=0.0, lo_open=True)
+    # upper bounds far beyond any wall (cellulose ~1e5 MPa; turgor < 10 MPa) but finite: 1e300 reached the
+    # Newton as |r| = inf (found by probing the API); the solves converge up to them (the round-off floor test)
+    E: jax.Array = param(100.0, "MPa", "Young's modulus of the wall", lo=0.0, hi=1e7, lo_open=True)
+    turgor: jax.Array = param(0.2, "MPa", "turgor pressure", lo=0.0, hi=1e3, lo_open=True)
     nu: jax.Array = param(0.2, "1", "Poisson ratio", lo=-1.0, hi=0.5, lo_open=True, hi_open=True)
     thickness: jax.Array = param(0.5, "µm", "wall thickness", lo=1e-3, hi=100.0)
     radius: jax.Array = param(2.5, "µm", "patch radius R (not given in the paper)", lo=0.05, hi=500.0)

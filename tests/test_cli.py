@@ -189,7 +189,7 @@ def test_run_checks_its_outputs_before_running(tmp_path, out, message):
 @pytest.mark.parametrize("args, message", [
     (("run", "fig3b", "--set", "E_ratio=1_0"), r"parameter 'E_ratio': cannot read '1_0' as float"),
     (("threshold", "--e-ratio", "1e-4"), r"parameter 'E_ratio' = 0.0001: must be in \[0.001, 1000\]"),
-    (("threshold", "--e-ratio", "0.7", "--E", "-1"), r"parameter 'E' = -1: must be in \(0, inf\)"),
+    (("threshold", "--e-ratio", "0.7", "--E", "-1"), r"parameter 'E' = -1: must be in \(0, 1e\+07\]"),
     (("scan", "--e-ratio", "0.5:1:3", "--p-ratio", "1:2000:3", "--out", "s.h5"),
      r"parameter 'P_ratio' = 2000: must be in \[0.001, 1000\]"),
     (("scan", "--e-ratio", "0.5:1:3", "--p-ratio", "1:2:3", "--out", "s.h5", "--batch-size", "0"),
@@ -204,3 +204,18 @@ def test_threshold_and_scan_options_use_the_parameter_specs(tmp_path, args, mess
     proc = _run(*args, cwd=tmp_path)
     assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
     assert re.search("rhjax: error: " + message, proc.stderr), proc.stderr
+
+
+def test_threshold_over_a_range_reports_a_point_without_a_root_and_goes_on(capsys):
+    """E ratio 1 has no root at level 0 (the uniform wall is already above it): reported as not converged with
+    the other points, exit status 1 (it ended the command with exit 2 and lost the rest; found by probing)."""
+    import json
+
+    from rhjax.cli import main
+
+    assert main(["threshold", "--e-ratio", "1:0.75:2", "--h", "5", "--json"]) == 1
+    out = capsys.readouterr()
+    rows = json.loads(out.out)
+    assert [r["converged"] for r in rows] == [False, True]
+    assert rows[0]["P_star"] is None and rows[1]["P_star"] == pytest.approx(1.8159524, rel=1e-6)
+    assert "no threshold pressure ratio found for E_ratio 1 (1 of 2)" in out.err

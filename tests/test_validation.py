@@ -75,7 +75,7 @@ def test_nonpositive_patch_modulus_and_thickness(wall):
 @pytest.mark.parametrize(
     "scene, item, message",
     [
-        ("uniform", "E=0", r"parameter 'E' = 0: must be in \(0, inf\)"),
+        ("uniform", "E=0", r"parameter 'E' = 0: must be in \(0, 1e\+07\]"),
         ("fig3b", "E_ratio=0", r"parameter 'E_ratio' = 0: must be in \[0.001, 1000\]"),
         ("fig3b", "E_ratio=-0.7", r"parameter 'E_ratio' = -0.7: must be in \[0.001, 1000\]"),
         ("uniform", "thickness=0", r"parameter 'thickness' = 0: must be in \[0.001, 100\]"),

@@ -73,3 +73,22 @@ def test_the_wall_model_warns_when_its_alignment_is_no_measure_of_direction():
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the paper's walls are in tension: no warning
         model.alignment_and_grad(model.params(E_ratio=0.7))
+
+
+def test_thick_and_stiff_walls_converge_at_the_round_off_floor():
+    """Thick (20, 100 µm: the range's top) and stiff (1e6, 1e7 MPa: the range's top) walls: the residual's
+    round-off floor (≈ 3e-11 – 1e-7 µN) sits above rtol·‖f_ext‖ and every Newton step there is ≈ 0.75 ulp of the
+    positions; they failed after the whole load continuation before the floor test (found by probing the API).
+    Where the deflection is far below the thickness the plate is linear (Kirchhoff): w ∝ p / (E t³)."""
+    from rhjax.shell import ShellMaterial, pressure_load, solve_shell
+
+    mesh = patch_mesh(h=5.0)
+
+    def w_max(E, t):
+        sol = solve_shell(mesh, ShellMaterial(E, 0.2, t), pressure_load(mesh, 0.2))
+        w = np.asarray(sol.x)[:, 2]
+        assert np.all(np.isfinite(w))
+        return float(w.max())
+
+    assert w_max(100.0, 100.0) / w_max(100.0, 20.0) == pytest.approx((20.0 / 100.0) ** 3, rel=0.01)
+    assert w_max(1e7, 0.5) / w_max(1e6, 0.5) == pytest.approx(0.1, rel=0.01)

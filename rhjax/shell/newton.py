@@ -20,7 +20,10 @@ damping, is followed by a new tangent (a failed line search is a failure only on
 on the paper's wall (h = 1): 3 tangents + 5 chord steps instead of 5 tangents on the fig3b (conservative)
 path, 4 + 5 instead of 7 on the follower path, the same tolerance. Converged when ‖r‖₂ ≤ `rtol`·‖f_ext‖₂ +
 `atol` (f_ext: the pressure force at the reference) or a new tangent's full step changes u by ≤
-`xtol`·‖u‖∞ (the round-off floor). Nothing raises inside `jit`: the status is `EquilibriumInfo`.
+`xtol`·‖u‖∞ + 4ε‖X‖∞ (the round-off floor: the positions X + u are stored to ε‖X‖∞, and at the floor a Newton
+step measured 0.7–0.8 ε‖X‖∞ on thin, thick (t = 20, 100 µm) and stiff (E = 1e8 MPa) walls alike, where the
+residual's floor sat above rtol‖f_ext‖ and no relative step test could be met). Nothing raises inside `jit`: the
+status is `EquilibriumInfo`.
 
 **Implicit adjoint** (`jax.custom_vjp`): at the solution u*, with the tangent K = ∂r/∂u at u* (assembled by the
 backward pass, unless the forward handed it over: `tangent_at_root` below), one transposed solve `Kᵀ λ = ū` and `(system, params)‾ = −(∂r/∂(system, params))ᵀ λ`
@@ -76,8 +79,9 @@ class NewtonOptions:
       round-off floor of the residual on the paper's meshes (≈ 1e-14 relative), so that the solution is exact
       to well below the 1e-5 finite-difference steps the gradient checks use (their error scales as
       rtol / step); the scenes pass their own `newton_rtol` (1e-9, ample for the figures).
-    - `xtol`: also converged when a full Newton step changes u by ≤ xtol·‖u‖∞ (the round-off floor of
-      the residual can sit above rtol‖f_ext‖ for tiny loads).
+    - `xtol`: also converged when a full Newton step changes u by ≤ xtol·‖u‖∞ + 4ε‖X‖∞ (X: the reference
+      positions; the round-off floor of the residual sits above rtol‖f_ext‖ for tiny loads, thick or stiff
+      walls, and a displacement below a few ulps of the positions cannot be resolved).
     - `max_iterations`: Newton steps per solve (per load level in the continuation).
     - `min_step`: smallest line-search step before a solve is declared failed.
     - `continuation_start`: first load level of the fallback continuation (fraction of the load).
@@ -162,6 +166,8 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, t
     (module docstring); `tangent0` as in `newton`."""
     nrm = lambda v: jnp.sqrt(jnp.sum(v * v))  # noqa: E731
     ftol = opts.rtol * external_force_norm(system, params) + opts.atol
+    # a few ulps of the positions X + u: no step below it can be resolved (the module docstring's floor)
+    xfloor = 4.0 * jnp.finfo(u0.dtype).eps * jnp.max(jnp.abs(system.x_ref))
     symmetric = ~params.follower  # traced: both load paths are one program
     solver = resolve_solver(opts.solver)
 
@@ -203,7 +209,7 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, t
         step, rt, r_trial = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(2.0), jnp.asarray(jnp.inf), r))
         accepted = du_ok & jnp.isfinite(rt) & (rt <= (1.0 - 1e-4 * step) * rn) & ~stop
         umax = jnp.maximum(jnp.max(jnp.abs(u)), 1e-300)
-        negligible = du_ok & (jnp.max(jnp.abs(du)) <= opts.xtol * umax)
+        negligible = du_ok & (jnp.max(jnp.abs(du)) <= opts.xtol * umax + xfloor)
         un = jnp.where(accepted, u + step * du, u)
         rnext = jnp.where(accepted, r_trial, r)
         # a rejected but negligible step of an exact tangent is the round-off floor: converged; a chord step
@@ -413,7 +419,8 @@ def continuation(system: ShellSystem, params: ShellParams, options: NewtonOption
         else:
             lam = lam_prev + 0.5 * (lam - lam_prev)
             if lam - lam_prev < 1e-4:
-                raise ConvergenceError(f"shell Newton failed at load level {lam:.4g} (|r| = {rn:.3e})",
+                raise ConvergenceError(f"shell Newton failed at load level {lam:.4g} after {iterations} iterations "
+                                       f"(|r| = {rn:.3e} > tolerance {float(info.tolerance):.3e})",
                                        iterations=iterations, residual=rn)
 
 
