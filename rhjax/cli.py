@@ -199,9 +199,13 @@ def _cmd_threshold(args) -> int:
     model, base, fixed = _model_and_base(args)
     rows = []
     for e in e_ratios:
-        r = threshold_pressure(float(e), model=model, level=level, P0=p0, theta=base)
-        rows.append({"E_ratio": float(e), "P_star": r.value, "level": r.level, "level_kind": r.level_kind,
-                     "alignment_residual": r.residual, "dalignment_dP": r.slope, "dPstar_dE": r.dvalue_dfixed,
+        # a ratio without a root in the search's bounds (e.g. E_ratio 1 at level 0) is reported with the others
+        # (converged false, exit status 1) instead of ending the command and losing the rest
+        r = threshold_pressure(float(e), model=model, level=level, P0=p0, theta=base, throw=False)
+        rows.append({"E_ratio": float(e), "P_star": r.value if r.converged else None, "level": r.level,
+                     "level_kind": r.level_kind,
+                     "alignment_residual": r.residual, "dalignment_dP": r.slope if r.converged else None,
+                     "dPstar_dE": r.dvalue_dfixed if r.converged else None,
                      "forward_solves": r.forward_solves, "level_solves": r.level_solves, "converged": r.converged,
                      "h": fixed["h"], "n_free_dofs": int(model.system.n_free), "ratio_of": model.ratio_of})
     if args.json:
@@ -210,8 +214,17 @@ def _cmd_threshold(args) -> int:
         print(f"threshold pressure ratio (patch/background turgor) where radial alignment = {rows[0]['level']:.6g}"
               f" ({rows[0]['level_kind']}); mesh h={fixed['h']:g}, {model.system.n_free} dofs")
         for row in rows:
-            print(f"  E_ratio {row['E_ratio']:.4g}:  P* = {row['P_star']:.8g}   dP*/dE = {row['dPstar_dE']:.4g}"
-                  f"   ({row['forward_solves']} solves)")
+            if row["converged"]:
+                print(f"  E_ratio {row['E_ratio']:.4g}:  P* = {row['P_star']:.8g}   dP*/dE = {row['dPstar_dE']:.4g}"
+                      f"   ({row['forward_solves']} solves)")
+            else:
+                print(f"  E_ratio {row['E_ratio']:.4g}:  no threshold in the search's bounds (best |a − level| = "
+                      f"{abs(row['alignment_residual']):.3g} after {row['forward_solves']} solves)")
+    missed = [row["E_ratio"] for row in rows if not row["converged"]]
+    if missed:
+        print(f"rhjax: warning: no threshold pressure ratio found for E_ratio {', '.join(f'{e:g}' for e in missed)} "
+              f"({len(missed)} of {len(rows)})", file=sys.stderr)
+        return 1
     return 0
 
 

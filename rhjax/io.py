@@ -94,9 +94,11 @@ def check_writable(path) -> Path:
     """`path` as a `Path` once a file can be written there: its folder exists (created if need be) and is
     writable, and `path` itself is not a folder. `FileError` naming the file and the problem otherwise.
     Call it before a long computation, so the run does not fail at the end."""
+    if str(path) == "":  # Path("") is the current folder, whose "name" is empty
+        raise FileError("cannot write '': the file name is empty")
     path = Path(path)
     try:
-        if path.is_dir():
+        if path.is_dir() or path.name == "":
             raise IsADirectoryError(errno.EISDIR, "is a folder", str(path))
         if len(path.name.encode()) > 200:  # room for the temporary's prefix and suffix (NAME_MAX is 255)
             raise OSError(errno.ENAMETOOLONG, "file name too long")
@@ -196,9 +198,8 @@ def exclusive(path):
     A second process asking for the same file gets a `FileError` naming the holder's pid; a lock whose
     holder no longer runs (killed) is taken over.
     """
-    path = Path(path)
+    path = check_writable(path)  # first: an empty name has no lock file name either
     lock = path.with_name(path.name + ".lock")
-    check_writable(path)
     for _ in range(2):
         try:
             fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, _mode())

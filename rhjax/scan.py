@@ -28,7 +28,7 @@ import jax
 import numpy as np
 
 from ._version import __version__
-from .errors import ParameterError, check_call, check_int
+from .errors import FileError, ParameterError, check_call, check_int
 from .io import atomic_h5, exclusive, open_h5, reading
 
 
@@ -198,6 +198,12 @@ def run_scan(
                              f"{type(point_fn).__name__}")
     if not axes:
         raise ParameterError("parameter 'axes': a scan needs at least one axis")
+    for k in axes:
+        _check_name("axis", k)
+    reserved = sorted(set(attrs or {}) & _RESERVED_ATTRS)
+    if reserved:
+        raise ParameterError(f"run_scan: parameter 'attrs' may not set {', '.join(map(repr, reserved))}: the scan file's "
+                             f"own attributes ({', '.join(sorted(_RESERVED_ATTRS))})")
     for k, v in axes.items():
         try:
             v = np.asarray(v, float)
@@ -240,6 +246,30 @@ def run_scan(
         return _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs)
 
 
+#: Root attributes of a scan file that `run_scan` writes itself (an `attrs` entry of the same name would
+#: overwrite them and make the file unreadable as a scan).
+_RESERVED_ATTRS = frozenset({"rhjax_version", "scan", "signature", "kind"})
+
+
+def _check_name(what: str, name) -> str:
+    """An axis or output name is an HDF5 dataset name: a non-empty string without '/' (a '/' makes a group)."""
+    if not isinstance(name, str) or not name or "/" in name:
+        raise ParameterError(f"scan {what} name {name!r}: must be a non-empty string without '/'")
+    return name
+
+
+def _check_outputs(outputs, n_points: int):
+    """The outputs of one batch: a mapping of output names to one number per point (`(batch,)` arrays)."""
+    if not isinstance(outputs, Mapping):
+        raise ParameterError(f"run_scan: 'point_fn' must return a dict of scalars (one number per output), got "
+                             f"{type(outputs).__name__}")
+    for k, v in outputs.items():
+        _check_name("output", k)
+        if np.ndim(v) != 1 or np.shape(v)[0] < n_points:
+            raise ParameterError(f"run_scan: output {k!r} has shape {np.shape(v)[1:]} per point: a scan stores one "
+                                 f"number per point and output (return each component as its own output)")
+
+
 def _pending_batches(points, todo, batch_size):
     """`(indices, batch)` for the points `todo`, each batch padded to `batch_size` by repeating its last point."""
     for start in range(0, len(todo), batch_size):
@@ -263,6 +293,7 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
         from tqdm.auto import tqdm
         bar = tqdm(total=n, initial=n - len(todo), desc=name, unit="pt")
     for idx, outputs in run(_pending_batches(points, todo, batch_size)):
+        _check_outputs(outputs, len(idx))
         for k, v in outputs.items():
             v = np.asarray(v)[: len(idx)]
             if k not in results:
@@ -297,6 +328,8 @@ def _load_for_resume(path: Path, signature: dict):
         if version != __version__:
             raise ParameterError(f"scan file {path} was written by rhjax {version}, this is {__version__}: {refuse}")
         stored = json.loads(f.attrs.get("signature", "{}"))
+        if not isinstance(stored, dict):
+            raise FileError(f"scan file {path}: its signature is not a scan's (a JSON {type(stored).__name__}): {refuse}")
         if stored.get("name") != signature["name"]:
             raise ParameterError(f"scan file {path} holds a different scan ('{stored.get('name')}', not "
                                  f"'{signature['name']}'): {refuse}")
@@ -311,11 +344,16 @@ def _load_for_resume(path: Path, signature: dict):
                    if same_axes else "its grid differs") + f"): {refuse}")
         old, new = stored.get("fixed", {}), signature["fixed"]
         for k in sorted(set(old) | set(new)):
-            if old.get(k) != new.get(k):
+            if json.dumps(old.get(k)) != json.dumps(new.get(k)):  # as text: a NaN equals a NaN
                 raise ParameterError(f"scan file {path} was made with {k} = {old.get(k)}, this scan has {k} = "
                                      f"{new.get(k)}: {refuse}")
         done = f["done"][()].reshape(-1).astype(bool)
         results = {k: f["results"][k][()].reshape(-1) for k in f["results"]}
+    n = int(np.prod([len(v) for v in signature["axes"].values()]))
+    for what, v in (("done", done), *((f"results/{k}", v) for k, v in results.items())):
+        if v.shape != (n,):
+            raise FileError(f"scan file {path}: '{what}' holds {v.size} values for a grid of {n} points (damaged): "
+                            f"{refuse}")
     return done, results
 
 

@@ -194,3 +194,15 @@ def test_sigkill_while_a_figure_is_written_keeps_the_old_figure(tmp_path):
     with atomic_path(png) as tmp:
         tmp.write_bytes(b"new figure")
     assert png.read_bytes() == b"new figure" and sorted(os.listdir(tmp_path)) == ["fig.png"]
+
+
+def test_an_empty_file_name_is_a_file_error_not_a_traceback():
+    """`rhjax scan --out ""` ended in pathlib's "PosixPath('.') has an empty name" (found by probing the CLI)."""
+    from rhjax.errors import FileError
+    from rhjax.io import check_writable, exclusive
+
+    with pytest.raises(FileError, match="cannot write '': the file name is empty"):
+        check_writable("")
+    with pytest.raises(FileError, match="cannot write '': the file name is empty"):
+        with exclusive(""):
+            pass

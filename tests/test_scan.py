@@ -409,3 +409,43 @@ def test_the_batch_size_defaults_to_the_point_functions_own(tmp_path, capsys):
     with pytest.raises(SystemExit):
         cli.main(["scan", "--help"])
     assert f"default {SCAN_BATCH}: rhjax.wall.SCAN_BATCH" in " ".join(capsys.readouterr().out.split())
+
+
+# ------------------------------------------------------------ found by probing the API (2026-12-25)
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(point_fn=lambda p: {"v/w": p["x"]}), r"scan output name 'v/w': must be a non-empty string without '/'"),
+    (dict(point_fn=lambda p: jnp.zeros(3) + p["x"]), r"'point_fn' must return a dict of scalars .* got ndarray"),
+    (dict(point_fn=lambda p: {"v": jnp.zeros(3) + p["x"]}), r"output 'v' has shape \(3,\) per point"),
+    (dict(axes={"a/b": [1.0, 2.0]}), r"scan axis name 'a/b'"),
+    (dict(attrs={"kind": "shell"}), r"'attrs' may not set 'kind': the scan file's own attributes"),
+    (dict(attrs={"rhjax_version": "0"}), r"'attrs' may not set 'rhjax_version'"),
+])
+def test_scan_names_and_outputs_that_would_spoil_its_file_are_refused(tmp_path, kwargs, message):
+    kwargs = {"point_fn": _toy, "axes": {"x": [1.0, 2.0], "y": [1.0]}, **kwargs}
+    with pytest.raises(ParameterError, match=message):
+        run_scan("t", kwargs.pop("point_fn"), kwargs.pop("axes"), tmp_path / "s.h5", progress=False, **kwargs)
+
+
+def test_a_nan_fixed_parameter_resumes(tmp_path):
+    axes = {"x": [1.0, 2.0], "y": [1.0]}
+    first = run_scan("t", _toy, axes, tmp_path / "s.h5", progress=False, attrs={"level": float("nan")})
+    again = run_scan("t", _toy, axes, tmp_path / "s.h5", progress=False, attrs={"level": float("nan")})
+    np.testing.assert_array_equal(again["g"], first["g"])
+
+
+def test_a_damaged_scan_file_is_a_file_error(tmp_path):
+    from rhjax.errors import FileError
+
+    axes = {"x": [1.0, 2.0, 3.0], "y": [1.0]}
+    run_scan("t", _toy, axes, tmp_path / "s.h5", progress=False)
+    with h5py.File(tmp_path / "s.h5", "a") as f:
+        del f["done"]
+        f["done"] = np.ones(2, bool)
+    with pytest.raises(FileError, match=r"'done' holds 2 values for a grid of 3 points \(damaged\)"):
+        run_scan("t", _toy, axes, tmp_path / "s.h5", progress=False)
+    run_scan("u", _toy, axes, tmp_path / "u.h5", progress=False)
+    with h5py.File(tmp_path / "u.h5", "a") as f:
+        f.attrs["signature"] = "[1, 2]"
+    with pytest.raises(FileError, match=r"its signature is not a scan's \(a JSON list\)"):
+        run_scan("u", _toy, axes, tmp_path / "u.h5", progress=False)
