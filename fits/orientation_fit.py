@@ -43,6 +43,7 @@ writes `orientation_fit.h5` / `.png` and a `RESULT {json}` line.
 from __future__ import annotations
 
 import time
+import warnings
 
 import _common  # noqa: F401  (path, float64)
 import equinox as eqx
@@ -51,7 +52,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from rhjax.errors import ConvergenceError, ParameterError, check_array, check_real
+from rhjax.errors import ConvergenceError, ParameterError, check_array, check_call, check_int, check_real
 from rhjax.shell import implicit_equilibrium, newton, tangent_stress
 from rhjax.wall import WallModel, WallParams, wall_model
 
@@ -84,6 +85,10 @@ class Pixels(eqx.Module):
 
 def pixels(model: WallModel, *, window: float = 3.0, spacing: float = 1.0, blur: float = 1.0) -> Pixels:
     """Host: a square pixel grid of `spacing` (µm) centred on the patch, kept within `window`·R₀."""
+    check_call("pixels", model=(model, WallModel))
+    window = check_real("window", window, 0.0, lo_open=True)
+    spacing = check_real("spacing", spacing, 0.0, lo_open=True)
+    blur = check_real("blur", blur, 0.0)
     mesh = model.mesh
     c0 = np.asarray(mesh.patch_center, float)
     R0 = model.R0
@@ -112,6 +117,8 @@ class PatchFit(eqx.Module):
     """What a fit varies: `z = log(E_ratio, P_ratio, R)` of the patch (the default of every fit here).
     `__call__(model, z) -> (theta, log_modulus)` as `orientation` takes them."""
 
+    n_params = 3
+
     def __call__(self, model: WallModel, z):
         return theta_of(model, z), None
 
@@ -130,6 +137,10 @@ class ModulusMap(eqx.Module):
     theta: WallParams
     basis: jax.Array
 
+    @property
+    def n_params(self) -> int:
+        return int(self.basis.shape[1])
+
     def __call__(self, model: WallModel, c):
         return self.theta, self.basis @ c
 
@@ -147,6 +158,10 @@ class ModulusMapAndPressure(eqx.Module):
 
     theta: WallParams
     basis: jax.Array
+
+    @property
+    def n_params(self) -> int:
+        return int(self.basis.shape[1]) + 1
 
     def __call__(self, model: WallModel, z):
         return self.theta.replace(P_ratio=jnp.exp(z[-1])), self.basis @ z[:-1]
@@ -337,6 +352,21 @@ def prior_precision(prior, p: int) -> np.ndarray:
     return P
 
 
+def _check_fit(where, model, pix, angle, mask, z0, param):
+    """The data and start of a fit, checked on the host before anything is traced: `(angle, mask, z0)` as
+    float arrays. A fit needs more present pixels than parameters (else JᵀJ is singular)."""
+    check_call(where, model=(model, WallModel), pix=(pix, Pixels))
+    n = int(np.shape(pix.phi)[0])
+    angle = check_array("angle", angle, (n,))
+    mask = check_array("mask", mask, (n,), 0.0)
+    p = param.n_params
+    z0 = check_array("z0", z0, (p,))
+    present = int(np.count_nonzero(mask > 0))
+    if present <= p:
+        raise ParameterError(f"parameter 'mask': {present} present pixel(s) for {p} parameters; a fit needs more")
+    return angle, mask, z0
+
+
 def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: int = 40, se_tol: float = 0.05,
            lam0: float = 1e-2, param=PatchFit(), prior=0.0):
     """Levenberg–Marquardt on the residuals, weights re-frozen at every accepted point (IRLS; host loop).
@@ -353,21 +383,29 @@ def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: i
     negligible fraction of its error bar. Only present pixels (`mask` > 0) are used. `param`: what z is
     (`PatchFit`, `ModulusMap`, `ModulusMapAndPressure`).
 
-    Returns a dict with `z`, `misfit` (Σ w (1 − cos 2Δ), without the prior), `iterations` (trial points),
-    `jacobian_evals`, `history` (z, misfit per accepted step) and `r`, `J`, `w` (all pixels, zero rows where
-    missing) at the optimum.
+    Returns a dict with `z`, `misfit` (Σ w (1 − cos 2Δ), without the prior), `converged` (the step test
+    passed; otherwise a `RuntimeWarning` says why it stopped), `iterations` (trial points), `jacobian_evals`,
+    `history` (z, misfit per accepted step) and `r`, `J`, `w` (all pixels, zero rows where missing) at the
+    optimum.
     """
+    angle, mask, z0 = _check_fit("fit_lm", model, pix, angle, mask, z0, param)
+    jitter_deg = check_real("jitter_deg", jitter_deg, 0.0, lo_open=True)
+    max_iter = check_int("max_iter", max_iter, 1)
+    se_tol = check_real("se_tol", se_tol, 0.0, lo_open=True)
+    lam0 = check_real("lam0", lam0, 0.0, lo_open=True)
     keep = np.flatnonzero(np.asarray(mask) > 0)
     pk, ak, mk = take(pix, keep), np.asarray(angle)[keep], np.ones(keep.size)
     z = np.asarray(z0, float)
     P = prior_precision(prior, z.size)
     r, J, w, u = jacobian(model, pk, z, ak, mk, _start(model, z, None, param), param)
     lam, hist, nj, it, fresh = lam0, [(*z, float(r @ r))], 1, 0, True
+    converged, why = False, f"max_iter = {max_iter} trial points"
     while it < max_iter:
         A, g = J.T @ J + P, J.T @ r + P @ z
         if fresh:
             se = error_bars(J, r, w, mk, jitter_deg, P)["se"]
             if np.max(np.abs(np.linalg.solve(A, -g)) / se) < se_tol:
+                converged = True
                 break
         fresh = False
         it += 1
@@ -386,19 +424,26 @@ def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: i
         else:
             lam *= 4
             if lam > 1e8:
+                why = "no step lowers the misfit (damping above 1e8)"
                 break
+    if not converged:
+        warnings.warn(f"fit_lm: not converged ({why}); the Gauss–Newton step is still ≥ {se_tol:g} of its standard "
+                      f"errors: the result is the best point found, not the optimum", RuntimeWarning, stacklevel=2)
     out = {}  # back on all pixels (zero rows where missing) for error_bars
     for k, a in (("r", r), ("J", J), ("w", w)):
         b = np.zeros((np.size(mask),) + np.shape(a)[1:])
         b[keep] = a
         out[k] = b
-    return {"z": z, "misfit": float(r @ r), "iterations": it, "jacobian_evals": nj, "history": np.array(hist),
-            "u": u, **out}
+    return {"z": z, "misfit": float(r @ r), "converged": converged, "iterations": it, "jacobian_evals": nj,
+            "history": np.array(hist), "u": u, **out}
 
 
 def fit_adam(model, pix, angle, mask, z0, *, steps: int = 200, lr: float = 0.03, param=PatchFit()):
     """optax Adam on `misfit` in log space (pure init/update loop, Newton warm-started from the last step).
     Returns a dict with `z`, `misfit`, `history` (z, misfit per step)."""
+    angle, mask, z0 = _check_fit("fit_adam", model, pix, angle, mask, z0, param)
+    steps = check_int("steps", steps, 1)
+    lr = check_real("lr", lr, 0.0, lo_open=True)
     keep = np.flatnonzero(np.asarray(mask) > 0)
     pk, ak, mk = take(pix, keep), np.asarray(angle)[keep], np.ones(keep.size)
     z = jnp.asarray(z0, float)
@@ -428,7 +473,7 @@ def error_bars(J, r, w, mask, jitter_deg: float, prior=0.0) -> dict:
     a Bayesian posterior).
     """
     J, r, w, mask = (np.asarray(a, float) for a in (J, r, w, mask))
-    s = np.deg2rad(jitter_deg)
+    s = np.deg2rad(check_real("jitter_deg", jitter_deg, 0.0, lo_open=True))  # 0 gave zero error bars, NaN NaN
     v = (1 - np.exp(-2 * s * s)) / 2
     P = prior_precision(prior, J.shape[1])
     A = J.T @ J + P
@@ -480,6 +525,8 @@ def replicates(model, pix, truth, n, *, jitter_deg=10.0, missing=0.3, sector_sta
 
 def summary(reps, truth) -> dict:
     """Coverage (truth within the fit's own 2σ, per parameter), replicate spread vs mean reported SE."""
+    if len(reps) < 2:
+        raise ParameterError(f"parameter 'reps': {len(reps)} replicate(s); a spread needs at least 2")
     Z = np.array([r["z"] for r in reps])
     SE = np.array([r["se"] for r in reps])
     zt = np.log(np.asarray(truth, float))

@@ -97,3 +97,38 @@ def test_patch_jacobian_equals_finite_differences(setup):
         fd = (rp - rm) / 2e-5
         assert np.linalg.norm(fd - J[:, k]) <= 1e-5 * np.linalg.norm(J[:, k]), (k, np.linalg.norm(fd - J[:, k]),
                                                                                np.linalg.norm(J[:, k]))
+
+
+def _nan(a):
+    return np.full_like(a, np.nan)
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(jitter_deg=0.0), r"parameter 'jitter_deg' = 0: must be in \(0, inf\)"),  # gave error bars [0, 0, 0]
+    (dict(jitter_deg=float("nan")), r"parameter 'jitter_deg' = nan"),
+    (dict(jitter_deg=-10.0), r"parameter 'jitter_deg' = -10"),
+    (dict(max_iter=0), r"parameter 'max_iter' = 0"),  # returned the start as "the fit"
+    (dict(mask=np.zeros_like), r"parameter 'mask': 0 present pixel\(s\) for 3 parameters"),  # raw LinAlgError
+    (dict(mask=lambda m: np.eye(1, m.size)[0]), r"parameter 'mask': 1 present pixel\(s\) for 3 parameters"),
+    (dict(angle=_nan), r"parameter 'angle\[0\]' = nan: must be finite"),  # raw LinAlgError
+    (dict(angle=lambda a: a[:3]), r"parameter 'angle' has shape \(3,\)"),  # raw IndexError
+    (dict(z0=np.log([1.0, 1.5])), r"parameter 'z0' has shape \(2,\): must have shape \(3,\)"),
+])
+def test_fit_inputs_are_checked_before_any_solve(setup, change, message):
+    """Found by probing the fits: each of these ran (or crashed deep in numpy) instead of a named error."""
+    from rhjax.errors import ParameterError
+
+    model, pix, q = setup
+    angle, mask = _data(q, pix, 0)
+    kw = {"jitter_deg": 10.0, "max_iter": 40, "z0": Z0, **change}
+    angle, mask = kw.pop("angle", lambda a: a)(angle), kw.pop("mask", lambda m: m)(mask)
+    with pytest.raises(ParameterError, match=message):
+        of.fit_lm(model, pix, angle, mask, kw.pop("z0"), **kw)
+
+
+def test_a_fit_stopped_by_max_iter_says_so(setup):
+    model, pix, q = setup
+    angle, mask = _data(q, pix, 0)
+    with pytest.warns(RuntimeWarning, match=r"fit_lm: not converged \(max_iter = 1 trial points\)"):
+        fit = of.fit_lm(model, pix, angle, mask, Z0, max_iter=1)
+    assert fit["converged"] is False
