@@ -417,7 +417,10 @@ def main(argv: list[str] | None = None) -> int:
 
     callback_log = logging.getLogger("jax._src.callback")
     callback_log.addFilter(not_after_ctrl_c)
+    # SIGTERM (`timeout`, a batch scheduler's kill) ends a run as Ctrl-C does: a scan writes what it computed,
+    # temporaries and the lock are removed
     previous = signal.signal(signal.SIGINT, on_sigint)
+    previous_term = signal.signal(signal.SIGTERM, on_sigint)
     previous_show, warnings.showwarning = warnings.showwarning, show_warning
     try:
         return args.func(args)
@@ -432,10 +435,11 @@ def main(argv: list[str] | None = None) -> int:
             raise
     finally:
         signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGTERM, previous_term)
         warnings.showwarning = previous_show
         callback_log.removeFilter(not_after_ctrl_c)
     print("rhjax: interrupted (files written so far are complete; rerun a scan to resume it)", file=sys.stderr)
-    return 130
+    return 128 + (interrupted[0] if interrupted else signal.SIGINT)  # 130 for Ctrl-C, 143 for SIGTERM
 
 
 if __name__ == "__main__":

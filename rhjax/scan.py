@@ -19,6 +19,7 @@ import functools
 import itertools
 import json
 import os
+import time
 import warnings
 from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
@@ -173,7 +174,8 @@ def run_scan(
     - `name`: what is scanned (stored; a file of another name is refused on resume).
     - `point_fn`: pure JAX function of a dict of scalar parameters returning a dict of scalars.
     - `axes`: `{parameter: 1-D values}`; the scan covers their Cartesian product.
-    - `out`: HDF5 file; written after every batch, resumed if it exists.
+    - `out`: HDF5 file; written after every batch (for a grid so large that one save is slow, at most ~10 % of
+      the run: `SAVE_ALWAYS_BELOW`), resumed if it exists.
 
     **Other arguments:**
 
@@ -246,6 +248,12 @@ def run_scan(
         return _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs)
 
 
+#: A scan's file is written after every batch while one save takes less than this (s); beyond, once the time
+#: since the last save is `SAVE_EVERY` times what that save took (writing ≤ ~1/SAVE_EVERY of the run; a
+#: SIGKILL then loses at most that long of computed points, a SIGINT, SIGTERM or an error none).
+SAVE_ALWAYS_BELOW = 0.1
+SAVE_EVERY = 10.0
+
 #: Root attributes of a scan file that `run_scan` writes itself (an `attrs` entry of the same name would
 #: overwrite them and make the file unreadable as a scan).
 _RESERVED_ATTRS = frozenset({"rhjax_version", "scan", "signature", "kind"})
@@ -280,7 +288,10 @@ def _pending_batches(points, todo, batch_size):
 
 def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs):
     # `run` maps the pending batches to their `(indices, outputs)`, in any order (a cluster returns them
-    # as they finish); each is written to the file before the next is taken.
+    # as they finish). Each is written to the file before the next is taken while a save is cheap; once a save
+    # costs more than `SAVE_ALWAYS_BELOW` (the file is rewritten whole: 441 MB per batch on a 3000 x 3000 grid),
+    # the file is written when the time since the last save is `SAVE_EVERY` of those saves, so writing takes at
+    # most ~1/SAVE_EVERY of the run; batches not yet written are written when the loop ends for any reason.
     done = np.zeros(n, bool)
     results: dict[str, np.ndarray] = {}
     if out.exists():
@@ -292,19 +303,32 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
     if progress:
         from tqdm.auto import tqdm
         bar = tqdm(total=n, initial=n - len(todo), desc=name, unit="pt")
-    for idx, outputs in run(_pending_batches(points, todo, batch_size)):
-        _check_outputs(outputs, len(idx))
-        for k, v in outputs.items():
-            v = np.asarray(v)[: len(idx)]
-            if k not in results:
-                results[k] = np.full(n, np.nan, dtype=np.result_type(v.dtype, np.float64))
-            results[k][idx] = v
-        done[idx] = True
+    saved = {"at": time.perf_counter(), "took": 0.0, "pending": False}
+
+    def save():
+        tic = time.perf_counter()
         _save(out, signature, name, axes, points, done, results, attrs)
+        saved.update(at=time.perf_counter(), took=time.perf_counter() - tic, pending=False)
+
+    try:
+        for idx, outputs in run(_pending_batches(points, todo, batch_size)):
+            _check_outputs(outputs, len(idx))
+            for k, v in outputs.items():
+                v = np.asarray(v)[: len(idx)]
+                if k not in results:
+                    results[k] = np.full(n, np.nan, dtype=np.result_type(v.dtype, np.float64))
+                results[k][idx] = v
+            done[idx] = True
+            saved["pending"] = True
+            if saved["took"] < SAVE_ALWAYS_BELOW or time.perf_counter() - saved["at"] >= SAVE_EVERY * saved["took"]:
+                save()
+            if bar is not None:
+                bar.update(len(idx))
+    finally:  # an exception, Ctrl-C or the end: what was computed is kept
+        if saved["pending"]:
+            save()
         if bar is not None:
-            bar.update(len(idx))
-    if bar is not None:
-        bar.close()
+            bar.close()
     if not out.exists():  # an already complete grid of zero pending points still gets its file
         _save(out, signature, name, axes, points, done, results, attrs)
     # a point whose solve failed is finished (a resume would compute the same) but must not pass unnoticed

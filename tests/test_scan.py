@@ -449,3 +449,39 @@ def test_a_damaged_scan_file_is_a_file_error(tmp_path):
         f.attrs["signature"] = "[1, 2]"
     with pytest.raises(FileError, match=r"its signature is not a scan's \(a JSON list\)"):
         run_scan("u", _toy, axes, tmp_path / "u.h5", progress=False)
+
+
+def test_a_slow_save_is_made_less_often_and_nothing_computed_is_lost(tmp_path, monkeypatch):
+    """Each save rewrites the whole file (441 MB a batch on a 3000 x 3000 grid, found by probing): once a save
+    takes longer than SAVE_ALWAYS_BELOW the file is written about every SAVE_EVERY saves' time, and what is
+    not yet written is written when the scan ends, here by an error in the 30th batch."""
+    import time
+
+    import rhjax.scan as scan
+
+    real, saves = scan._save, []
+
+    def slow_save(*args):
+        saves.append(int(args[5].sum()))  # points done at this save
+        time.sleep(0.15)
+        real(*args)
+
+    monkeypatch.setattr(scan, "_save", slow_save)
+    calls = []
+
+    def batch_fn(batch):
+        calls.append(1)
+        if len(calls) == 30:
+            raise RuntimeError("a failing batch")
+        return {"g": np.asarray(batch["x"]) + np.asarray(batch["y"])}
+
+    axes = {"x": np.arange(40.0), "y": [0.5]}
+    with pytest.raises(RuntimeError, match="a failing batch"):
+        run_scan("t", _toy, axes, tmp_path / "s.h5", batch_size=1, progress=False, batch_fn=batch_fn)
+    assert len(saves) < 10 and saves[-1] == 29, saves  # 29 batches, a few saves, the last one on the error
+    monkeypatch.setattr(scan, "_save", real)
+    calls.clear()
+    out = run_scan("t", _toy, axes, tmp_path / "s.h5", batch_size=1, progress=False,
+                   batch_fn=lambda b: (calls.append(1), {"g": np.asarray(b["x"]) + np.asarray(b["y"])})[1])
+    assert len(calls) == 11 and out["done"].all()  # only the 11 points not computed before
+    np.testing.assert_array_equal(out["g"][:, 0], axes["x"] + 0.5)
