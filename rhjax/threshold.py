@@ -82,7 +82,7 @@ def alignment_level(model, level=0.0, theta=None):
         theta = theta or model.params()
         a, _, _ = model.alignment_value(theta.replace(E_ratio=1.0, P_ratio=1.0))
         return a, 1
-    return check_real("level", level), 0
+    return check_real("level", level, -1.0, 1.0), 0  # the alignment's own range (as the CLI's --level)
 
 
 def _spec(theta, name):
@@ -196,6 +196,17 @@ def _check_search(start_name: str, start, bounds, xtol, ftol, max_solves, bounds
     return start, (lo, hi), xtol, ftol, check_int("max_solves", max_solves, 1)
 
 
+def _check_bounds(theta, variable, bounds, name: str = "bounds"):
+    """Both ends of the search interval within the variable's range, so that a search is refused before its
+    first solve instead of failing at the end it reaches (`E_ratio` = 1024 mid-search; found by probing). (A
+    load ≤ 0 at one end is not refused here: a search may never go there.)"""
+    for end in bounds:
+        try:
+            _spec(theta, variable).check(variable, end)
+        except ParameterError as exc:
+            raise ParameterError(f"parameter '{name}' = {tuple(bounds)}: {exc}") from None
+
+
 def _threshold(model, theta, level, variable, fixed_name, fixed_value, start, bounds, warm, xtol, ftol, max_solves,
                throw, failure):
     """Safeguarded Newton on `alignment(variable; fixed) = level` with implicit gradients, each solve started
@@ -204,6 +215,7 @@ def _threshold(model, theta, level, variable, fixed_name, fixed_value, start, bo
                                                           xtol, ftol, max_solves)
     t0 = time.perf_counter()
     theta = theta or model.params()
+    _check_bounds(theta, variable, bounds)
     lev, nlev = alignment_level(model, level, theta)
     state = dict(zip(("u", "tangent"), warm))
 
@@ -235,6 +247,7 @@ def bisection(E_ratio, *, model, level=0.0, bracket=(1.0, 4.0), theta=None, xtol
     _, bracket, xtol, _, max_solves = _check_search("", None, bracket, xtol, None, max_solves, "bracket")
     t0 = time.perf_counter()
     theta = theta or model.params()
+    _check_bounds(theta, "P_ratio", bracket, "bracket")
     lev, nlev = alignment_level(model, level, theta)
     hist = []
 

@@ -100,3 +100,20 @@ def test_cli_ranges_and_help():
     assert main(["scan", "--e-ratio", "1:2", "--p-ratio", "1:2:2", "--out", "/tmp/never.h5"]) == 2
     text = build_parser()._subparsers._group_actions[0].choices["threshold"].format_help()
     assert "--level" in text and "uniform" in text
+
+
+def test_search_bounds_and_level_outside_their_ranges_are_refused_before_a_solve():
+    """(found by probing: E_ratio = 1024 was refused mid-search after solves; level had no range in Python)"""
+    import rhjax
+    from rhjax.errors import ParameterError
+    from rhjax.threshold import bisection, threshold_pressure, threshold_stiffness
+
+    model = rhjax.wall_model(h=5.0)
+    with pytest.raises(ParameterError, match=r"parameter 'bounds' = \(0.5, 1000000.0\): parameter 'E_ratio' = 1e\+06"):
+        threshold_stiffness(model=model, bounds=(0.5, 1e6), level=0.9)
+    with pytest.raises(ParameterError, match=r"parameter 'bounds' = \(-1.0, 5.0\): parameter 'P_ratio' = -1"):
+        threshold_pressure(1.3, model=model, bounds=(-1.0, 5.0), P0=1.0)
+    with pytest.raises(ParameterError, match=r"parameter 'bracket' = \(0.0001, 4.0\): parameter 'P_ratio'"):
+        bisection(0.7, model=model, bracket=(1e-4, 4.0))
+    with pytest.raises(ParameterError, match=r"parameter 'level' = 3: must be in \[-1, 1\]"):
+        threshold_pressure(0.7, model=model, level=3.0)
