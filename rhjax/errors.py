@@ -239,6 +239,15 @@ def cached(maxsize: int = 32):
                     except TypeError:
                         raise ParameterError(f"{fn.__name__}: parameter '{name}' = {value!r}: must be a number or a "
                                              f"string, not {type(value).__name__}") from None
+            # the cache takes True for 1 (equal and of one hash): a bool where the default is a number would be
+            # handed the model of 1 made earlier instead of being refused by the factory's own checks
+            for name, value in signature.bind(*args, **kwargs).arguments.items():
+                default = signature.parameters[name].default
+                if (isinstance(value, bool) != isinstance(default, bool) and default is not inspect.Parameter.empty
+                        and default is not None):
+                    kind = "True or False" if isinstance(default, bool) else (
+                        "a number" if isinstance(default, (int, float)) else f"a {type(default).__name__}")
+                    raise ParameterError(f"{fn.__name__}: parameter '{name}' = {value!r}: must be {kind}")
             return inner(*args, **kwargs)
 
         factory.cache_info, factory.cache_clear = inner.cache_info, inner.cache_clear

@@ -317,14 +317,17 @@ def write_result(
 
 
 def read_result(path: str | os.PathLike) -> dict:
-    """Read a result file back into plain Python: `{attrs, params, metrics, <group>: {...}}`."""
+    """Read a result file back into plain Python: `{attrs, params, metrics, <group>: {...}}`; a scan file
+    (`rhjax scan`, `run_scan`) as `{attrs, axes: {...}, results: {...}, done}` (its flat arrays as stored)."""
     out: dict = {}
     with open_h5(path) as f:
         out["attrs"] = {k: _decode(v) for k, v in f.attrs.items()}
         for gname in f:
             with reading(path, f"group '{gname}'"):
                 g = f[gname]
-                if gname == "params":
+                if isinstance(g, h5py.Dataset):  # a scan's `done` mask lies at the root
+                    out[gname] = g[()]
+                elif gname == "params":
                     out["params"] = {k: _decode(v) for k, v in g.attrs.items() if k != "_units"}
                     out["units"] = json.loads(g.attrs.get("_units", "{}"))
                 elif gname == "metrics":

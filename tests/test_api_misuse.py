@@ -194,3 +194,15 @@ def test_wall_helpers_refuse_bad_arguments_by_name(case, model):
     call, message = WALL_CASES[case]
     with pytest.raises(ParameterError, match=message):
         call(model, W, model.system.n_triangles)
+
+
+@pytest.mark.parametrize("call, message", [
+    # the factories' cache takes True for 1: wall_model(h=True) returned the h = 1 model made earlier
+    (lambda: rhjax.wall_model(h=True), r"wall_model: parameter 'h' = True: must be a number"),
+    (lambda: rhjax.wall_model(h=5.0, atmospheric_offset="no"),
+     r"wall_model: parameter 'atmospheric_offset' = 'no': must be True or False"),
+    (lambda: rhjax.cell_mesh(n_compartments=True), r"cell_mesh: parameter 'n_compartments' = True: must be a number"),
+])
+def test_a_cached_factory_refuses_a_bool_for_a_number_and_a_word_for_a_bool(call, message):
+    with pytest.raises(ParameterError, match=message):
+        call()

@@ -206,3 +206,14 @@ def test_an_empty_file_name_is_a_file_error_not_a_traceback():
     with pytest.raises(FileError, match="cannot write '': the file name is empty"):
         with exclusive(""):
             pass
+
+
+def test_read_result_reads_a_scan_file(tmp_path):
+    """A scan file was reported as 'corrupt' by read_result (its `done` mask is a root dataset; found by probing)."""
+    from rhjax.scan import run_scan
+
+    run_scan("t", lambda p: {"v": p["a"] * 2.0}, {"a": [1.0, 2.0]}, tmp_path / "s.h5", progress=False)
+    r = read_result(tmp_path / "s.h5")
+    assert r["attrs"]["kind"] == "scan" and r["done"].all()
+    np.testing.assert_array_equal(r["results"]["v"].ravel(), [2.0, 4.0])
+    np.testing.assert_array_equal(r["axes"]["a"], [1.0, 2.0])
