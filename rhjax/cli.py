@@ -275,7 +275,9 @@ def _scan_on(args, axes, batch_size, client) -> int:
                    progress=not args.no_progress, attrs=attrs, client=client)
     bad = int(np.sum(out["converged"] < 1))
     finite = out["alignment"][np.isfinite(out["alignment"])]  # JSON has no NaN: a grid of failures reports null
+    compressed = int(np.sum(out["annulus_compression"] > 0))
     summary = {"out": str(args.out), "points": int(out["done"].size), "not_converged": bad,
+               "compressed_annulus": compressed,
                "alignment_min": float(finite.min()) if finite.size else None,
                "alignment_max": float(finite.max()) if finite.size else None}
     if args.json:
@@ -286,6 +288,10 @@ def _scan_on(args, axes, batch_size, client) -> int:
         print(f"wrote {args.out}: {summary['points']} points, {span}, {bad} not converged")
     if bad:
         print(f"rhjax: warning: {bad} of {summary['points']} points did not converge (converged = 0 in the file)",
+              file=sys.stderr)
+    if compressed:
+        print(f"rhjax: warning: at {compressed} of {summary['points']} points part of the annulus is in compression "
+              f"(annulus_compression > 0 in the file): the alignment is no measure of direction there",
               file=sys.stderr)
     return 1 if bad else 0
 

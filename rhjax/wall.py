@@ -491,8 +491,9 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
     """A `rhjax.scan.run_scan` point function: `{"E_ratio", "P_ratio"} -> alignment and solver status`.
 
     Pure (the Newton is a `while_loop`, the solves one host solve) and differentiable (the root's implicit
-    adjoint). Outputs: `alignment`, `converged` (1.0/0.0), `iterations`, `residual_norm`, `max_deflection` (µm),
-    `tangents` (tangents assembled and factorised). Called on one point it starts from the membrane guess.
+    adjoint). Outputs: `alignment`, `annulus_compression` (`WallModel.compression_of`: 0 where the alignment
+    measures direction), `converged` (1.0/0.0), `iterations`, `residual_norm`, `max_deflection` (µm), `tangents`
+    (tangents assembled and factorised). Called on one point it starts from the membrane guess.
 
     By default the scan runs its points one after another in one compiled loop (`point.vectorize = False`,
     `rhjax.scan.batched`) as a continuation (`point.continued`): each point's Newton starts from the previous
@@ -518,7 +519,9 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
         u, info, tangent, _ = newton(found[0], found[1], jnp.where(have, u_prev, found[2]), options,
                                      tangent0=jnp.where(have, tangent_prev, 0.0), restart=found[2], retry=have)
         u = implicit_equilibrium(system, params, u, options, tangent)
-        out = {"alignment": model.alignment_of(u, th, system, params), "converged": info.converged.astype(float),
+        out = {"alignment": model.alignment_of(u, th, system, params),
+               "annulus_compression": model.compression_of(u, th, system, params),
+               "converged": info.converged.astype(float),
                "iterations": info.iterations, "residual_norm": info.residual_norm,
                "max_deflection": jnp.max(model.positions(u, th)[:, 2]), "tangents": info.tangents}
         return out, jax.lax.stop_gradient((u, tangent, info.converged))

@@ -104,3 +104,34 @@ def test_gradient_wrt_the_other_rates(mesh, name, value, h):
 def test_bad_params(mesh, kw):
     with pytest.raises(ParameterError):
         auxin_equilibrium(mesh, AuxinParams(**kw))
+
+
+# ------------------------------------------------------------- found by probing the API (2026-12-25)
+
+def test_per_compartment_rates_give_the_same_equilibrium_both_ways():
+    """A per-compartment D_a is D_i (ΔA)_i in both solvers (the direct one scaled the Laplacian's columns: 68 %
+    apart on 24 compartments); a per-compartment q passes `validate` (its float() raised a TypeError)."""
+    mesh = cell_mesh(24, aspect=1.5)
+    for P in (AuxinParams(D_a=np.linspace(1.0, 9.0, mesh.n)), AuxinParams(q=np.full(mesh.n, 1e-3))):
+        direct = np.asarray(auxin_equilibrium(mesh, P))
+        stepped = np.asarray(auxin_time_stepped(mesh, P, steady_tol=1e-12)[0])
+        assert np.max(np.abs(direct - stepped)) <= 1e-8 * np.max(np.abs(direct))
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    (dict(check_every=0), r"parameter 'check_every' = 0: must be an integer in \[1, inf\)"),  # never ended
+    (dict(check_every=-1), r"parameter 'check_every' = -1"),
+    (dict(check_every="10"), r"parameter 'check_every' = '10'"),
+    (dict(check_every=1.5), r"parameter 'check_every' = 1.5"),
+    (dict(t_max=float("inf"), steady_tol=0.0), r"parameter 'steady_tol' = 0: must be in \(0, inf\)"),
+    (dict(t_max=float("nan")), r"parameter 't_max' = nan: must be finite"),
+    (dict(t_max=-1.0), r"parameter 't_max' = -1"),
+    (dict(steady_tol=-1.0), r"parameter 'steady_tol' = -1"),  # ran the whole t_max before failing
+    (dict(throw="no"), r"parameter 'throw' = 'no': must be True or False"),
+    # parameters of the wrong shape are named, as auxin_equilibrium names them (a raw TypeError before)
+    (dict(params=AuxinParams(q=np.ones((2, 2)))), r"parameter 'q' has shape \(2, 2\)"),
+])
+def test_auxin_time_stepped_checks_its_options_before_running(kwargs, message):
+    mesh = cell_mesh(24, aspect=1.5)
+    with pytest.raises(ParameterError, match=message):
+        auxin_time_stepped(mesh, **kwargs)

@@ -56,6 +56,27 @@ def test_structured_jacobian_and_arnoldi_growth(small):
         assert abs(arnoldi - dense) <= 1e-8 * abs(dense), (dense, arnoldi)
 
 
+def test_the_structured_jacobians_with_per_compartment_diffusion_rates(small):
+    """D1, D2 one value per compartment (`check_param_shapes` allows it): entry (i, j) of D·Δ is D_i Δ_ij, as
+    the vector field's `D * lap.apply(u)` computes it. `D * L` scaled the columns instead (found by probing),
+    so Rodas4's Jacobian, the polish and the stability check read another operator than the one integrated."""
+    mesh, _ = small
+    rng = np.random.default_rng(3)
+    P = RopParams(D1=0.1 * (1 + rng.random(mesh.n)), D2=5.0 * (1 + rng.random(mesh.n)))
+    system = rop_system(mesh, 1.2, P)
+    y = initial_state(mesh, 1.2, P, noise=0.1)
+    exact = rop_jacobian(system, y)  # jax.jacfwd of the vector field
+    J = RopJacobian(system.lap.to_dense())(0.0, y, system)
+    rows, cols = rop_jacobian_pattern(system.lap)
+    Js = jnp.zeros_like(J).at[rows, cols].add(RopJacobianValues()(0.0, y, system))
+    scale = float(jnp.max(jnp.abs(exact)))
+    assert float(jnp.max(jnp.abs(J - exact))) <= 1e-12 * scale
+    assert float(jnp.max(jnp.abs(Js - exact))) <= 1e-12 * scale
+    # and the whole solve: Rodas4 + polish lands on a steady state of the same field RK4 integrates
+    sol = solve_rop(mesh, 1.2, P, solver="rodas4")
+    assert sol.converged and sol.polished and sol.max_growth < 0 and sol.residual <= 1e-8
+
+
 def test_banded_lu_solves_like_dense(small):
     mesh, ref = small
     system = rop_system(mesh, 1.2, RopParams())

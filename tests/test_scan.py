@@ -301,6 +301,7 @@ def test_wall_scan_continues_from_the_previous_point_to_the_same_roots():
     step = jax.jit(point.continued)  # one program for the points alone and for the failing start
     alone = [step({k: v[i] for k, v in pts.items()}, point.initial_state())[0] for i in range(5)]
     assert np.all(np.asarray(chain["converged"]) == 1)
+    assert np.all(np.asarray(chain["annulus_compression"]) == 0)  # the paper's range: the annulus in tension
     np.testing.assert_allclose(np.asarray(chain["alignment"]), [float(o["alignment"]) for o in alone], rtol=0,
                                atol=1e-10)
     assert int(np.sum(chain["tangents"])) < sum(int(o["tangents"]) for o in alone)

@@ -16,10 +16,10 @@ import numpy as np
 
 from ..linalg import dense
 from ..mesh.cell import CellMesh
-from ..errors import ConvergenceError, ParameterError, check_call, check_real, check_solution
+from ..errors import ConvergenceError, ParameterError, check_call, check_int, check_real, check_solution
 from ..spec import check_param_shapes, check_params, param
 from .rk4 import check_rk4_step, rk4_until_steady
-from .transport import laplacian
+from .transport import laplacian, row_scaled
 
 
 class AuxinParams(eqx.Module):
@@ -52,9 +52,11 @@ class AuxinParams(eqx.Module):
     def validate(self) -> "AuxinParams":
         """Concrete values in their ranges (`rhjax.spec.check_params`) and some degradation (`q` or `s_out` > 0)."""
         check_params(self)
-        if _concrete(self.q) and _concrete(self.s_out) and float(self.q) == 0 and float(self.s_out) == 0:
+        # elementwise: a field may be per compartment (`float()` of one raised numpy's TypeError)
+        zero = lambda v: _concrete(v) and bool(np.all(np.asarray(v) == 0))  # noqa: E731
+        if zero(self.q) and zero(self.s_out):
             raise ParameterError("auxin has no equilibrium: q = 0 and s_out = 0 leave no degradation")
-        if all(_concrete(v) and float(v) == 0 for v in (self.q, self.D_a)) and not is_constant(self):
+        if zero(self.q) and zero(self.D_a) and not is_constant(self):
             raise ParameterError("auxin has no unique equilibrium: q = 0 and D_a = 0 leave the compartments outside "
                                  "the sink with neither degradation nor diffusion to it (give q > 0 or D_a > 0)")
         return self
@@ -78,7 +80,7 @@ def auxin_operator(mesh: CellMesh, params: AuxinParams):
     lap = laplacian(mesh).to_dense()
     src = jnp.asarray(mesh.source, dtype=float)
     snk = jnp.asarray(mesh.sink, dtype=float)
-    J = params.D_a * lap - jnp.diag(params.s_out * snk + params.q)
+    J = row_scaled(params.D_a, lap) - jnp.diag(params.s_out * snk + params.q)
     f = params.t + params.s_in * src
     return J, f
 
@@ -141,7 +143,14 @@ def auxin_time_stepped(
     **Returns:** `(A, t_equilibrium, residual)`.
     """
     check_call("auxin_time_stepped", mesh=(mesh, CellMesh), params=(params, AuxinParams))
+    check_param_shapes(params, mesh.n, "auxin_time_stepped", "for several parameter sets, call it per set")
     params.validate()
+    # as solve_rop checks them (check_every ≤ 0 never ended the loop; a NaN t_max ran to a NaN message)
+    steady_tol = check_real("steady_tol", steady_tol, 0.0, lo_open=True)
+    t_max = check_real("t_max", t_max, 0.0, lo_open=True)
+    check_every = check_int("check_every", check_every, 1)
+    if not isinstance(throw, bool):
+        raise ParameterError(f"parameter 'throw' = {throw!r}: must be True or False")
     J, f = auxin_operator(mesh, params)
     lam = float(np.abs(np.linalg.eigvals(np.asarray(J))).max())
     dt = check_rk4_step(dt, lam, "auxin (D_a Δ − s_out·sink − q)")

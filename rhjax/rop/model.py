@@ -30,7 +30,7 @@ import scipy.sparse.linalg
 from ..errors import ParameterError, check_choice
 from ..mesh.cell import CellMesh
 from ..spec import check_params, param
-from .transport import Laplacian, laplacian
+from .transport import Laplacian, at_rows, laplacian, row_scaled
 
 __all__ = ["RopJacobian", "RopParams", "RopSystem", "initial_state", "max_growth", "reaction_jacobian_blocks",
            "RopJacobianValues", "rop_jacobian", "rop_jacobian_pattern", "rop_lambda_max", "rop_reaction", "rop_system",
@@ -204,8 +204,8 @@ class RopJacobian(eqx.Module):
         del t  # autonomous
         B = reaction_jacobian_blocks(system, y)
         P, L = system.params, self.laplacian
-        top = jnp.concatenate([P.D1 * L + jnp.diag(B[:, 0, 0]), jnp.diag(B[:, 0, 1])], axis=1)
-        bottom = jnp.concatenate([jnp.diag(B[:, 1, 0]), P.D2 * L + jnp.diag(B[:, 1, 1])], axis=1)
+        top = jnp.concatenate([row_scaled(P.D1, L) + jnp.diag(B[:, 0, 0]), jnp.diag(B[:, 0, 1])], axis=1)
+        bottom = jnp.concatenate([jnp.diag(B[:, 1, 0]), row_scaled(P.D2, L) + jnp.diag(B[:, 1, 1])], axis=1)
         return jnp.concatenate([top, bottom], axis=0)
 
 
@@ -232,7 +232,9 @@ class RopJacobianValues(eqx.Module):
         w = lap.weight
         lap_ij, lap_ji = w / lap.area[lap.i], w / lap.area[lap.j]  # Δ's off-diagonal entries (i, j) and (j, i)
         lap_kk = -(jax.ops.segment_sum(w, lap.i, lap.n) + jax.ops.segment_sum(w, lap.j, lap.n)) / lap.area
-        return jnp.concatenate([P.D1 * lap_ij, P.D1 * lap_ji, P.D2 * lap_ij, P.D2 * lap_ji, B[:, 0, 1], B[:, 1, 0],
+        # entry (i, j) of D·Δ is D_i Δ_ij: a per-compartment rate is read at the entry's row
+        D1i, D1j, D2i, D2j = (at_rows(D, r) for D in (P.D1, P.D2) for r in (lap.i, lap.j))
+        return jnp.concatenate([D1i * lap_ij, D1j * lap_ji, D2i * lap_ij, D2j * lap_ji, B[:, 0, 1], B[:, 1, 0],
                                 P.D1 * lap_kk + B[:, 0, 0], P.D2 * lap_kk + B[:, 1, 1]])
 
 

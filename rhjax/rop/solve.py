@@ -228,6 +228,11 @@ def solve_rop(
     if not isinstance(mesh, CellMesh):
         raise ParameterError(f"parameter 'mesh': must be a rhjax.mesh.cell.CellMesh, got {type(mesh).__name__}")
     check_param_shapes(params, mesh.n, "solve_rop", "for several parameter sets, use solve_rop_batch", "params.")
+    if solver == "etdrk4":  # its exact diffusion is the eigenbasis of one D·Δ per species
+        for name in ("D1", "D2"):
+            if np.ndim(getattr(params, name)) != 0:
+                raise ParameterError(f"parameter 'params.{name}': a per-compartment diffusion rate has no common "
+                                     f"eigenbasis, which etdrk4 integrates in; use solver='rodas4' or 'rk4'")
     if callable(auxin):
         auxin = np.asarray(auxin(mesh.centroids[:, 0], mesh.centroids[:, 1]), dtype=float)
     auxin = check_array("auxin", auxin, (mesh.n,), 0.0, allow_scalar=True)

@@ -79,6 +79,20 @@ class Laplacian(eqx.Module):
         return float(scipy.sparse.linalg.eigsh(sym, k=1, which="LA", return_eigenvectors=False)[0])
 
 
+def row_scaled(D, L):
+    """The matrix of `u ↦ D · (L u)` (what `D * lap.apply(u)` computes) for a rate `D` that is a scalar or one
+    value per compartment `(N,)`: row i scaled by D_i. (`D * L` would scale the *columns* of a per-compartment
+    field, another operator: a 68 % different auxin equilibrium on a 24-compartment cell, found by probing.)"""
+    D = jnp.asarray(D)
+    return D[:, None] * L if D.ndim == 1 else D * L
+
+
+def at_rows(D, rows):
+    """`D` at the compartments `rows` (a per-compartment `(N,)` rate), or `D` itself when it is one number."""
+    D = jnp.asarray(D)
+    return D[rows] if D.ndim == 1 else D
+
+
 def laplacian(mesh: CellMesh) -> Laplacian:
     """Build the finite-volume Laplacian of `mesh` (see the module docstring)."""
     return Laplacian(
