@@ -191,3 +191,40 @@ def test_rk4_gives_up_after_max_steps_when_its_stable_step_is_tiny():
         solve_rop(cell, 1.2, solver="rodas4", max_steps=5, throw=True)
     with pytest.raises(ConvergenceError, match=r"by t=3 after [0-9]+ steps \(solver rodas4\): residual"):
         solve_rop(cell, 1.2, solver="rodas4", t_max=3.0, throw=True)
+
+
+# ---------------------------------------------- inputs without a steady state (found by probing, 2026-12-25)
+
+@pytest.mark.parametrize("solver", ["rodas4", "rk4"])
+@pytest.mark.parametrize("case, message", [
+    (dict(auxin=0.0, params=dict(k1=0.0)), r"no finite uniform steady state in 24 of 24 .* Ri\* = inf"),
+    (dict(params=dict(k1=0.0, k2=0.0)), r"no finite uniform steady state"),
+    (dict(params=dict(a=0.0, b=0.0)), r"a = b = 0: no ROP is made"),
+    (dict(params=dict(b=1e300)), r"the rates dRa/dt, dRi/dt at the initial state are not finite"),
+    (dict(params=dict(r=1e-300)), r"the rates dRa/dt, dRi/dt at the initial state are not finite"),
+    (dict(y0=1e300), r"the rates dRa/dt, dRi/dt at the initial state are not finite"),
+])
+def test_a_start_without_finite_rates_is_refused_at_once(solver, case, message):
+    """Each of these ground through 2e6 rejected Rodas4 attempts (65-160 s on 24 compartments) before a
+    StabilityError that advised a smaller rtol, or ran RK4 at dt = nan."""
+    import time
+
+    cell = cell_mesh(24, aspect=1.5)
+    kw = {"y0": (np.full(cell.n, case["y0"]),) * 2} if "y0" in case else {}
+    if "boundary" in case:
+        kw["boundary"] = np.full(cell.n, case["boundary"])
+    tic = time.perf_counter()
+    with pytest.raises(ParameterError, match=message):
+        solve_rop(cell, case.get("auxin", 1.2), RopParams(**case.get("params", {})), solver=solver, **kw)
+    assert time.perf_counter() - tic < 30  # refused before an integration, not after one
+
+
+def test_a_collapsing_step_stops_the_solve_as_stalled(monkeypatch):
+    """A state whose stages overflow mid-run rejects every step: the step then falls below DT_MIN and the
+    solve stops with a StabilityError saying so, instead of spending max_steps attempts."""
+    import rhjax.rop.solve as solve_module
+
+    cell = cell_mesh(24, aspect=1.5)
+    monkeypatch.setattr(solve_module, "DT_MIN", 1e3)  # every step of this solve is below it: stalls at once
+    with pytest.raises(StabilityError, match=r"stalled .* its step fell below 1000 s"):
+        solve_rop(cell, 1.2, solver="rodas4")

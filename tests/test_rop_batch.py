@@ -113,3 +113,12 @@ def test_the_batch_stability_check_after_rk4_and_after_rodas4():
     rates = [np.asarray(solve_rop_batch(mesh, 1.2, P, solver=s, stability=True, seeds=[0, 1], t_max=2e4).max_growth)
              for s in ("rk4", "rodas4")]
     assert np.all(rates[0] < 0) and np.allclose(rates[0], rates[1], rtol=1e-4)
+
+
+def test_the_rk4_batch_stops_at_max_steps():
+    """auxin 1e9 makes the stable step tiny: the batch-last RK4 ran ~1e12 steps (found by probing); it now stops
+    at `min(t_max, max_steps·dt)` as a single RK4 solve does, reported as not converged."""
+    mesh = cell_mesh(24, aspect=1.5)
+    out = solve_rop_batch(mesh, 1e9, RopParams(k2=np.array([0.015, 0.016])), solver="rk4", max_steps=500,
+                          check_every=100)
+    assert not np.any(out.converged) and np.all(np.asarray(out.n_steps) <= 500)

@@ -106,8 +106,9 @@ def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> ja
     check_call("auxin_equilibrium", mesh=(mesh, CellMesh), params=(params, AuxinParams))
     check_param_shapes(params, mesh.n, "auxin_equilibrium", "for several parameter sets, jax.vmap over them")
     params.validate()
-    if is_constant(params):
-        return jnp.full((mesh.n,), params.t / params.q)
+    if is_constant(params):  # checked as the solve's result is (t = 1, q = 1e-310 returned inf, found by probing)
+        return check_solution("auxin_equilibrium", "A", jnp.full((mesh.n,), params.t / params.q), nonnegative=True,
+                              hint="the constant level t/q overflows")
     J, f = auxin_operator(mesh, params)
     return check_solution("auxin_equilibrium", "A", dense.solve(J, -f), nonnegative=True,
                           hint="the linear system is singular or too ill-conditioned (degradation q, s_out ≈ 0?)")

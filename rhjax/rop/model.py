@@ -148,6 +148,18 @@ def initial_state(mesh: CellMesh, auxin, params: RopParams, *, seed: int = 0, no
     """The documented default initial condition (module docstring): `(Ra, Ri)`, each `(N,)`."""
     A = np.broadcast_to(np.asarray(auxin, dtype=float), (mesh.n,))
     ra, ri = (np.asarray(u) for u in uniform_fixed_point(params, A))
+    # the start is the reaction's uniform steady state: where it does not exist the model has no steady state to
+    # find (an infinite Ri, or Ra = (a + b)/r overflowing), and a solve from it ground through 2e6 rejected steps
+    if not (np.all(np.isfinite(ra)) and np.all(np.isfinite(ri))):
+        k = np.flatnonzero(~(np.isfinite(ra) & np.isfinite(ri)))
+        raise ParameterError(
+            f"the reaction has no finite uniform steady state in {k.size} of {mesh.n} compartments (first: {k[0]}, "
+            f"auxin {A[k[0]]:g}: Ra* = {ra[k[0]]:.3g}, Ri* = {ri[k[0]]:.3g}): with k1 + k2·Ra*²·A = 0 (no "
+            f"activation: k1 = 0 where the auxin is 0, or k1 = k2 = 0) Ri grows without bound, and a degradation r "
+            f"≈ 0 makes Ra* = (a + b)/r overflow; give the parameters (or y0) a finite steady state")
+    if not (np.any(ra) or np.any(ri)):
+        raise ParameterError("a = b = 0: no ROP is made, the only steady state is Ra = Ri = 0 (whose relative "
+                             "residual is 0/0); give a or b > 0")
     rng = np.random.default_rng(seed)
     xi = rng.standard_normal((2, mesh.n))
     # a draw below -1/noise would start a compartment at a negative concentration, which the model cannot hold

@@ -42,6 +42,10 @@ def check_rk4_step(dt, lam: float, what: str) -> float:
     `dt=None` gives 0.8× the stability limit `RK4_STABILITY / lam`; a given `dt` beyond the limit raises
     `StabilityError` naming `what` (the system) and the limit.
     """
+    if not (np.isfinite(lam) and lam > 0):  # an overflowing state or rate (a NaN limit ran to a NaN state) or none
+        raise StabilityError(f"RK4 has no stable step for {what}: the Jacobian's spectral radius at the start is "
+                             f"{lam:g} (the state or its rates overflow: parameters or initial state far outside the "
+                             f"model's range?)")
     limit = RK4_STABILITY / lam
     if dt is None:
         return 0.8 * limit

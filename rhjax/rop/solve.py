@@ -110,10 +110,23 @@ def _check_step_options(rtol, atol, dt, max_steps):
     return rtol, atol, dt, check_int("max_steps", max_steps, 1)
 
 
+# Steps per integration before a solve gives up (`max_steps`): a single solve's (RK4's steps are fixed, so it
+# stops at `min(t_max, MAX_STEPS·dt)`) and a Rodas4 batch member's
+MAX_STEPS = 2_000_000
+MAX_STEPS_BATCH = 100_000
+
+# The smallest step an adaptive solver may take (s) before the solve stops as stalled. Steps only collapse when a
+# stage or the error estimate is not finite (an overflowing state): rejected again and again, 2e6 attempts took
+# 90-160 s on 24 compartments before (found by probing). Far below any step of a solve that works: Rodas4 starts
+# at a quarter of the fastest local reaction time (10.6 s on fig2a) and its smallest accepted steps are ~0.5 s.
+DT_MIN = 1e-9
+
+
 def rodas4_controller(rtol, atol) -> diffrax.PIDController:
-    """Rodas4's step-size controller (`RODAS4_I_GAIN`), RMS norm; `rtol`, `atol` go in as arrays."""
+    """Rodas4's step-size controller (`RODAS4_I_GAIN`), RMS norm; `rtol`, `atol` go in as arrays; stops below
+    `DT_MIN`."""
     return diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
-                                 pcoeff=0.0, icoeff=RODAS4_I_GAIN)
+                                 pcoeff=0.0, icoeff=RODAS4_I_GAIN, dtmin=DT_MIN, force_dtmin=False)
 
 
 def reaction_time_step(system: RopSystem, y) -> jax.Array:
@@ -159,7 +172,7 @@ def solve_rop(
     seed: int = 0,
     noise: float = 0.01,
     check_every: int = 200,
-    max_steps: int = 2_000_000,
+    max_steps: int = MAX_STEPS,
     throw: bool = False,
     polish: bool = True,
     polish_tol: float | None = None,
@@ -248,6 +261,7 @@ def solve_rop(
     if y0 is None:
         y0 = initial_state(mesh, system.auxin, params, seed=seed, noise=noise)
     y0 = tuple(jnp.asarray(u, dtype=float) for u in y0)
+    _check_finite_rates(rop_vector_field(0.0, y0, system), "solve_rop")
     # the explicit step bound (a dense eigenvalue problem of the Laplacian): Rodas4 has no step limit
     lam = None if solver == "rodas4" else rop_lambda_max(system, y0)
     if rtol is None:
@@ -265,8 +279,8 @@ def solve_rop(
             dt = check_rk4_step(dt, lam, _ROP)
             # `max_steps` caps RK4's steps too, as it caps each diffrax integration: a huge auxin level makes
             # λ_max huge and the stable step tiny, and ⌈t_max / dt⌉ steps then never end (auxin 1e300 ran for hours)
-            advance = lambda y, tol, t_left: rk4_until_steady(  # noqa: E731
-                f, y, dt, tol, min(float(t_left), max_steps * float(dt)), check_every)
+            advance = lambda y, tol, t_left: (*rk4_until_steady(  # noqa: E731
+                f, y, dt, tol, min(float(t_left), max_steps * float(dt)), check_every), False)  # fixed steps: no stall
         else:
             term, slv = _stiff_solver(system, solver, linear)
             if dt is not None:
@@ -278,14 +292,14 @@ def solve_rop(
             # steps than the PID on fig2a)
             ctrl = (rodas4_controller(rtol, atol) if solver == "rodas4" else
                     diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
-                                          pcoeff=0.3, icoeff=0.4))
+                                          pcoeff=0.3, icoeff=0.4, dtmin=DT_MIN, force_dtmin=False))
             advance = lambda y, tol, t_left: _integrate(term, slv, ctrl, system, y, dt, tol, t_left,  # noqa: E731
                                                         max_steps)
         polish_tol = check_real("polish_tol", POLISH_TOL[solver] if polish_tol is None else polish_tol, 0.0,
                                 lo_open=True)
         polish_max_change = check_real("polish_max_change", polish_max_change, 0.0, lo_open=True)
         first_tol = max(polish_tol, steady_tol) if polish else steady_tol
-        y, t, res, n = advance(y0, first_tol, t_max)
+        y, t, res, n, stalled = advance(y0, first_tol, t_max)
         if first_tol > steady_tol and float(res) <= first_tol:
             y_new, res_new = newton_polish(system, y, steady_tol, linear)
             change = float(jnp.max(jnp.abs(y_new[0] - y[0])) / jnp.max(jnp.abs(y[0])))
@@ -299,13 +313,18 @@ def solve_rop(
             if polished:
                 y, res = y_new, res_new
             else:  # a saddle, a far jump or no convergence: keep stepping, as without the polish
-                y, t2, res, n2 = advance(y, steady_tol, t_max - float(t))
+                y, t2, res, n2, stalled = advance(y, steady_tol, t_max - float(t))
                 t, n = t + t2, n + n2
     else:
-        y, t, res, n = _solve_diffrax(system, y0, solver, dt, lam, rtol, atol, steady_tol, t_max, max_steps)
+        y, t, res, n, stalled = _solve_diffrax(system, y0, solver, dt, lam, rtol, atol, steady_tol, t_max, max_steps)
     y = tuple(jax.block_until_ready(u) for u in y)
     wall = time.perf_counter() - tic
     res = float(res)
+    if bool(stalled):
+        raise StabilityError(
+            f"ROP solve stalled with solver {solver!r} at t = {float(t):g} s after {int(n)} accepted steps: its step "
+            f"fell below {DT_MIN:g} s, every attempt rejected (a stage or the error estimate is not finite: the state "
+            f"overflows; residual {res:.3g}). Check that the parameters and the initial state are in the model's range")
     if not (np.isfinite(res) and all(bool(jnp.all(jnp.isfinite(u))) for u in y)):
         limit = "" if lam is None else f"; RK4 limit at y0 is dt ≤ {RK4_STABILITY / lam:.4g}"
         raise StabilityError(
@@ -350,6 +369,17 @@ class SteadyState(eqx.Module):
         return max_abs(solver.func(terms, t, y, args)) < self.tol * max_abs(y)
 
 
+def _check_finite_rates(f0, where: str, member: str = ""):
+    """The rates at the initial state are finite, or `ParameterError`: an overflowing start (e.g. b = 1e300,
+    r = 1e-300, a state of 1e300) left an adaptive solver rejecting step after step for 2e6 attempts (65-160 s
+    on 24 compartments), then raised a misleading 'use a smaller rtol' (found by probing)."""
+    bad = [k for k, v in enumerate(f0) if not bool(jnp.all(jnp.isfinite(v)))]
+    if bad:
+        raise ParameterError(f"{where}{member}: the rates dRa/dt, dRi/dt at the initial state are not finite (they "
+                             f"overflow in {'Ra' if bad[0] == 0 else 'Ri'}): the parameters, auxin, boundary loss or "
+                             f"y0 are far outside the model's range")
+
+
 def _solve_diffrax(system, y0, solver, dt, lam, rtol, atol, steady_tol, t_max, max_steps):
     term = diffrax.ODETerm(rop_vector_field)
     if solver == "rk4-diffrax":
@@ -358,14 +388,15 @@ def _solve_diffrax(system, y0, solver, dt, lam, rtol, atol, steady_tol, t_max, m
     else:
         slv = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "kvaerno5": diffrax.Kvaerno5}[solver]()
         ctrl = diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
-                                     pcoeff=0.3, icoeff=0.4, norm=max_abs)
+                                     pcoeff=0.3, icoeff=0.4, norm=max_abs, dtmin=DT_MIN, force_dtmin=False)
         dt = RK4_STABILITY / lam if dt is None else dt
     return _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps)
 
 
 def _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps):
     """`diffeqsolve` from `y0` until the steady-state criterion `≤ steady_tol` (an `Event`) or `t_max`;
-    `(y, t, residual, accepted steps)`. Every number goes in as an array: new values compile nothing."""
+    `(y, t, residual, accepted steps, stalled)` (stalled: the step fell below `DT_MIN`). Every number goes in as
+    an array: new values compile nothing."""
     event = diffrax.Event(SteadyState(jnp.asarray(steady_tol, dtype=float)))
     return _diffeqsolve(term, slv, ctrl, event, tuple(y0), system, None if dt is None else jnp.asarray(dt, dtype=float),
                         jnp.asarray(t_max, dtype=float), max_steps)
@@ -373,7 +404,7 @@ def _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps):
 
 @eqx.filter_jit
 def _diffeqsolve(term, slv, ctrl, event, y0, system, dt, t_max, max_steps):
-    """`(y, t, residual, accepted steps)` of the end state, all in one program (the residual op by op cost 12 ms,
+    """`(y, t, residual, accepted steps, stalled)` of the end state, all in one program (the residual op by op cost 12 ms,
     an eighth of a 286-compartment Rodas4 solve). Rodas4 without `dt` starts at `reaction_time_step`."""
     if dt is None and isinstance(slv, Rodas4):  # not differentiated (its square roots have no derivative at 0)
         dt = jax.lax.stop_gradient(jnp.minimum(reaction_time_step(system, y0), t_max))
@@ -382,7 +413,9 @@ def _diffeqsolve(term, slv, ctrl, event, y0, system, dt, t_max, max_steps):
         stepsize_controller=ctrl, event=event, max_steps=max_steps, throw=False,
     )
     y = tuple(u[-1] for u in sol.ys)
-    return y, sol.ts[-1], relative_residual(rop_vector_field(0.0, y, system), y), sol.stats["num_accepted_steps"]
+    stalled = sol.result == diffrax.RESULTS.dt_min_reached  # the step collapsed (`DT_MIN`)
+    return (y, sol.ts[-1], relative_residual(rop_vector_field(0.0, y, system), y), sol.stats["num_accepted_steps"],
+            stalled)
 
 
 def _stiff_solver(system: RopSystem, solver: str, linear=DenseLU()):
@@ -595,7 +628,7 @@ def solve_rop_batch(
     atol: float = 1e-9,
     steady_tol: float = 1e-10,
     t_max: float = 2e5,
-    max_steps: int = 100_000,
+    max_steps: int | None = None,
     stability: bool = False,
     chunk: int | None = None,
     threads: int | None = None,
@@ -625,7 +658,9 @@ def solve_rop_batch(
 
     - `y0`: `(Ra, Ri)`, each `(N,)` or `(B, N)`; default `initial_state` of each member (its parameters and
       auxin) with seed `seeds[k]` (default `0` for every member) and `noise`.
-    - `rtol`, `atol`, `steady_tol`, `t_max`, `max_steps`: as in `solve_rop` (all traced but `max_steps`).
+    - `rtol`, `atol`, `steady_tol`, `t_max`, `max_steps`: as in `solve_rop` (all traced but `max_steps`; its
+      default is 100,000 per member for Rodas4 and `solve_rop`'s 2,000,000 for RK4, which stops at
+      `min(t_max, max_steps·dt)`).
     - `stability`: compute every member's `max_growth(method="arnoldi")` on the host afterwards.
     - `chunk`: members per vmapped chunk (default `⌈B / threads⌉`, at most 4: on fig2a 16 members took 1.3 s in
       chunks of 4, 1.9 s in chunks of 2, 2.5 s in chunks of 8, two threads); `threads`: chunks run at once
@@ -636,8 +671,7 @@ def solve_rop_batch(
       in the Laplacian moves a contiguous B-vector: 2.3× the compartment-steps/s of a `vmap` of single RK4
       loops at 64 members on fig2a, benchmarks/README.md §1c), one chunk per thread (`chunk` default
       `⌈B / threads⌉`), each until its every member's residual is `≤ steady_tol` or `t_max` (so `n_steps` is
-      per chunk; no polish: for trajectories and the paper's path; `rtol`, `atol`, `max_steps`,
-      `linear_solver` unused). `dt`: the step (default 0.8× the stability limit of the stiffest member;
+      per chunk; no polish: for trajectories and the paper's path; `rtol`, `atol`, `linear_solver` unused). `dt`: the step (default 0.8× the stability limit of the stiffest member;
       beyond the limit `StabilityError`); `check_every`: steps between residual tests.
 
     **Returns:** a `RopBatch`.
@@ -648,6 +682,8 @@ def solve_rop_batch(
     check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
     steady_tol = check_real("steady_tol", steady_tol, 0.0)
     t_max = check_real("t_max", t_max, 0.0, lo_open=True)
+    if max_steps is None:
+        max_steps = MAX_STEPS if solver == "rk4" else MAX_STEPS_BATCH
     rtol, atol, dt, max_steps = _check_step_options(rtol, atol, dt, max_steps)
     check_real("noise", noise, 0.0)
     n = mesh.n
@@ -682,6 +718,11 @@ def solve_rop_batch(
     else:
         y0 = tuple(np.asarray(_batched(u, b, (n,))) for u in y0)
     base = rop_system(mesh, jnp.ones(n), RopParams())
+    for k in range(b):  # each member's start (as solve_rop checks its one)
+        Pk_, Ak_ = jax.tree_util.tree_map(lambda v: v[k], P_host), A_host[k]
+        _check_finite_rates(rop_vector_field(0.0, (jnp.asarray(y0[0][k]), jnp.asarray(y0[1][k])),
+                                             RopSystem(base.lap, jnp.asarray(Ak_), base.boundary, Pk_)),
+                            "solve_rop_batch", f" (member {k})")
     num = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  (arrays: new values compile nothing)
     threads = check_int("threads", threads, 1) if threads is not None else len(usable_cores())
     linear = None  # RK4: no linear solver (the stability check then factorises with SuperLU)
@@ -693,8 +734,11 @@ def solve_rop_batch(
         chunk = check_int("chunk", chunk, 1) if chunk is not None else -(-b // threads)
 
         def core(Pk, Ak, yk):
-            y, t, res, n = _rk4_batch(base, Pk, Ak, yk, num(dt), num(steady_tol), num(t_max), every)
-            return y, jnp.full(res.shape, t), res, jnp.full(res.shape, n, dtype=int)
+            # `max_steps` caps the batch's steps as it caps a single RK4 solve's (auxin 1e9: ~1e12 steps)
+            y, t, res, n = _rk4_batch(base, Pk, Ak, yk, num(dt), num(steady_tol), num(min(t_max, max_steps * dt * (1 - 1e-12))),
+                                      every)
+            return (y, jnp.full(res.shape, t), res, jnp.full(res.shape, n, dtype=int),
+                    jnp.zeros(res.shape, dtype=bool))  # fixed steps: no stall
     else:
         chunk = check_int("chunk", chunk, 1) if chunk is not None else min(4, -(-b // threads))
         linear = rop_linear_solver(base.lap, linear_solver, batch=True)
@@ -721,10 +765,12 @@ def solve_rop_batch(
     else:
         parts = [run(k0) for k0 in starts]
     cat = lambda *xs: jnp.concatenate(xs)[:b]  # noqa: E731
-    y, t, res, steps = jax.tree_util.tree_map(cat, *parts)
-    bad = ~(jnp.isfinite(res) & jnp.all(jnp.isfinite(y[0]), axis=1) & jnp.all(jnp.isfinite(y[1]), axis=1))
+    y, t, res, steps, stalled = jax.tree_util.tree_map(cat, *parts)
+    bad = ~(jnp.isfinite(res) & jnp.all(jnp.isfinite(y[0]), axis=1) & jnp.all(jnp.isfinite(y[1]), axis=1)) | stalled
     if bool(jnp.any(bad)):
-        fix = f" at dt = {float(dt):.4g}: use a smaller dt" if solver == "rk4" else ": use a smaller rtol"
+        fix = (f" at dt = {float(dt):.4g}: use a smaller dt" if solver == "rk4" else
+               f" or stalled (a step below {DT_MIN:g} s, every attempt rejected: the state overflows); check the "
+               f"parameters, or use a smaller rtol")
         raise StabilityError(f"solve_rop_batch ({solver}): the state of member(s) "
                              f"{np.flatnonzero(np.asarray(bad)).tolist()} became non-finite{fix}")
     growth = jnp.full((b,), jnp.nan)
