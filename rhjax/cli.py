@@ -395,6 +395,65 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Seconds a SIGTERM waits for the run to end on its own (a scan writes what it computed, at its next batch)
+#: before the process exits anyway: Python runs a signal handler only between bytecodes, and a compiled program
+#: can hold the main thread for minutes (a solve without a steady state ignored `timeout`'s SIGTERM).
+TERM_GRACE = 10.0
+
+
+class _TermWatchdog:
+    """A thread that learns of SIGTERM at once, through the interpreter's wakeup file descriptor (written by the
+    C-level handler from whatever thread the signal lands on), and ends the process `TERM_GRACE` seconds later if
+    the handler in the main thread has not ended the run by then. Files stay whole: every write is atomic."""
+
+    def __init__(self):
+        import os
+        import signal
+        import threading
+
+        self._read, self._write = os.pipe()
+        os.set_blocking(self._write, False)
+        try:
+            self._previous = signal.set_wakeup_fd(self._write, warn_on_full_buffer=False)
+        except ValueError:  # not the main thread (an embedding caller): no watchdog
+            self._previous = None
+            os.close(self._read), os.close(self._write)
+            self._read = None
+            return
+        self._thread = threading.Thread(target=self._watch, name="rhjax-sigterm", daemon=True)
+        self._thread.start()
+
+    def _watch(self):
+        import os
+        import signal
+        import time
+
+        while True:
+            try:
+                data = os.read(self._read, 64)
+            except OSError:
+                return  # closed: the run ended
+            if not data or 0 in data:  # 0: `close` (no signal has number 0)
+                return
+            if signal.SIGTERM in data:
+                time.sleep(TERM_GRACE)
+                print("rhjax: terminated (SIGTERM; files written so far are complete)", file=sys.stderr, flush=True)
+                os._exit(128 + signal.SIGTERM)
+
+    def close(self):
+        import os
+        import signal
+
+        if self._read is None:
+            return
+        signal.set_wakeup_fd(self._previous)
+        os.write(self._write, b"\0")  # ends the thread's read before its descriptor is closed (and reused)
+        self._thread.join(timeout=5.0)
+        os.close(self._write)
+        os.close(self._read)
+        self._read = None
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line `argv` (default `sys.argv[1:]`); returns the exit status."""
     parser = build_parser()
@@ -427,6 +486,7 @@ def main(argv: list[str] | None = None) -> int:
     # temporaries and the lock are removed
     previous = signal.signal(signal.SIGINT, on_sigint)
     previous_term = signal.signal(signal.SIGTERM, on_sigint)
+    watchdog = _TermWatchdog()
     previous_show, warnings.showwarning = warnings.showwarning, show_warning
     try:
         return args.func(args)
@@ -440,6 +500,7 @@ def main(argv: list[str] | None = None) -> int:
         if not interrupted:
             raise
     finally:
+        watchdog.close()
         signal.signal(signal.SIGINT, previous)
         signal.signal(signal.SIGTERM, previous_term)
         warnings.showwarning = previous_show

@@ -3,6 +3,7 @@
 import json
 import subprocess
 import sys
+import textwrap
 
 import h5py
 import pytest
@@ -219,3 +220,44 @@ def test_threshold_over_a_range_reports_a_point_without_a_root_and_goes_on(capsy
     assert [r["converged"] for r in rows] == [False, True]
     assert rows[0]["P_star"] is None and rows[1]["P_star"] == pytest.approx(1.8159524, rel=1e-6)
     assert "no threshold pressure ratio found for E_ratio 1 (1 of 2)" in out.err
+
+
+_LONG_COMPILED_RUN = textwrap.dedent("""
+    import argparse, sys
+    import jax, jax.numpy as jnp
+    import rhjax.cli as cli
+
+    cli.TERM_GRACE = 2.0
+
+    def long_run(args):  # one compiled call that holds the main thread for hours
+        f = jax.jit(lambda x: jax.lax.fori_loop(0, 10**11, lambda i, v: v * 1.0000001 + 1e-9, x))
+        print("started", flush=True)
+        f(jnp.ones(4)).block_until_ready()
+        return 0
+
+    parser = argparse.ArgumentParser()
+    parser.set_defaults(func=long_run)
+    cli.build_parser = lambda: parser
+    sys.exit(cli.main([]))
+""")
+
+
+def test_sigterm_ends_a_run_held_in_a_compiled_program():
+    """Python runs a signal handler only between bytecodes: a SIGTERM during one long compiled call waited for
+    it (a solve without a steady state ignored `timeout`; found by probing). The watchdog ends the process
+    TERM_GRACE seconds later with status 143."""
+    import signal
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-c", _LONG_COMPILED_RUN], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "started"
+        time.sleep(0.5)
+        tic = time.perf_counter()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 143
+        assert time.perf_counter() - tic < 30
+        assert "rhjax: terminated (SIGTERM; files written so far are complete)" in proc.stderr.read()
+    finally:
+        proc.kill()
