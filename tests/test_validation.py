@@ -573,3 +573,19 @@ def test_a_choice_that_is_not_a_name_is_a_named_error(value):
     assert check_choice("solver", "rk4", ("rk4", "rodas4")) == "rk4"
     with pytest.raises(ParameterError, match="parameter 'auxin_method'"):
         get_scene("fig2a").resolve({"auxin_method": np.zeros(0)})
+
+
+def test_solve_rop_batch_names_a_parameter_of_too_many_axes(cell):
+    from rhjax.rop import RopParams, solve_rop_batch
+
+    with pytest.raises(ParameterError, match=r"parameter 'params.k2' has shape \(2, 40\): solve_rop_batch takes "
+                                             r"one value per member"):
+        solve_rop_batch(cell, 1.2, RopParams(k2=np.full((2, cell.n), 0.015)))
+
+
+@pytest.mark.parametrize("flag", ["polish", "throw"])
+def test_solve_rop_flags_must_be_bools(cell, flag):
+    from rhjax.rop import solve_rop
+
+    with pytest.raises(ParameterError, match=rf"parameter '{flag}' = 'no': must be True or False"):
+        solve_rop(cell, 1.2, **{flag: "no"})

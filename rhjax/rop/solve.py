@@ -238,6 +238,9 @@ def solve_rop(
     t_max = check_real("t_max", t_max, 0.0, lo_open=True)
     check_every = check_int("check_every", check_every, 1)
     rtol, atol, dt, max_steps = _check_step_options(rtol, atol, dt, max_steps)
+    for name, flag in (("polish", polish), ("throw", throw)):  # "no" is truthy (found by probing)
+        if not isinstance(flag, (bool, np.bool_)):
+            raise ParameterError(f"parameter '{name}' = {flag!r}: must be True or False")
     if not isinstance(mesh, CellMesh):
         raise ParameterError(f"parameter 'mesh': must be a rhjax.mesh.cell.CellMesh, got {type(mesh).__name__}")
     check_param_shapes(params, mesh.n, "solve_rop", "for several parameter sets, use solve_rop_batch", "params.")
@@ -694,6 +697,11 @@ def solve_rop_batch(
             raise ParameterError(f"parameter 'y0': must be a pair (Ra, Ri) of ({n},) or (B, {n}) arrays")
         y0 = tuple(check_array(f"y0[{k}]", v, (None, n) if np.ndim(v) == 2 else (n,), 0.0)
                    for k, v in enumerate(y0))
+    for name in type(params).__dataclass_fields__:  # (2, N) ended in jax's "Cannot broadcast" (found by probing)
+        if np.ndim(getattr(params, name)) > 1:
+            raise ParameterError(f"parameter 'params.{name}' has shape {np.shape(getattr(params, name))}: "
+                                 f"solve_rop_batch takes one value per member, shape (B,) (a 1-D field is the batch "
+                                 f"axis, not one value per compartment); for per-compartment fields call solve_rop")
     leaves = [jnp.asarray(v) for v in jax.tree_util.tree_leaves(params)]
     sizes = [v.shape[0] for v in leaves if v.ndim == 1] + ([jnp.shape(auxin)[0]] if jnp.ndim(auxin) == 2 else [])
     if y0 is not None:
