@@ -228,3 +228,11 @@ def test_a_collapsing_step_stops_the_solve_as_stalled(monkeypatch):
     monkeypatch.setattr(solve_module, "DT_MIN", 1e3)  # every step of this solve is below it: stalls at once
     with pytest.raises(StabilityError, match=r"stalled .* its step fell below 1000 s"):
         solve_rop(cell, 1.2, solver="rodas4")
+
+
+def test_a_stability_check_that_cannot_run_is_a_named_error():
+    """A boundary loss of 1e300 (finite rates, Jacobian entries from 3e-3 to 1e298): ARPACK's raw ArpackError
+    became a StabilityError naming the Jacobian's span (found by probing)."""
+    cell = cell_mesh(24, aspect=1.5)
+    with pytest.raises(StabilityError, match=r"the stability check could not run at this state .* span"):
+        solve_rop(cell, 1.2, boundary=np.full(cell.n, 1e300), solver="rodas4")

@@ -27,7 +27,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse.linalg
 
-from ..errors import ParameterError, check_choice
+from ..errors import ParameterError, StabilityError, check_choice
 from ..mesh.cell import CellMesh
 from ..spec import check_params, param
 from .transport import Laplacian, at_rows, laplacian, row_scaled
@@ -330,7 +330,13 @@ def max_growth(system: RopSystem, y, *, method: str = "dense", start=None, facto
         # all the sign needs. Asking for 4 made ARPACK resolve the 3rd and 4th inside the cluster of fast modes
         # near μ = −1: at N = 2,000 1,460 products at tol 1e-6 (0.94 s), against 117 at tol 1e-10 for k = 2
         # (0.07 s; 79 at 1e-6, but 1e-10 keeps the value within 1e-8 of the dense one); ncv 40 (20: 146)
-        mu = scipy.sparse.linalg.eigs(op, k=2, which="LM", tol=1e-10, ncv=ncv, v0=v0, return_eigenvectors=False)
+        try:
+            mu = scipy.sparse.linalg.eigs(op, k=2, which="LM", tol=1e-10, ncv=ncv, v0=v0, return_eigenvectors=False)
+        except scipy.sparse.linalg.ArpackError as exc:  # e.g. a Jacobian of 1e300 rates (found by probing)
+            raise StabilityError(f"the stability check could not run at this state (ARPACK: {str(exc)[:60]}...): "
+                                 f"the Jacobian's entries span {np.nanmin(np.abs(J_data)):.3g} to "
+                                 f"{np.nanmax(np.abs(J_data)):.3g}; the parameters are far outside the model's "
+                                 f"range") from None
         lam = sigma * (mu - 1) / (mu + 1)
         top = float(lam.real.max())
         # A fast mode (Re λ < −σ) among the largest |μ| means the fast rates crowd μ = −1 more closely than
