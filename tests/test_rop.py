@@ -230,9 +230,17 @@ def test_a_collapsing_step_stops_the_solve_as_stalled(monkeypatch):
         solve_rop(cell, 1.2, solver="rodas4")
 
 
-def test_a_stability_check_that_cannot_run_is_a_named_error():
-    """A boundary loss of 1e300 (finite rates, Jacobian entries from 3e-3 to 1e298): ARPACK's raw ArpackError
-    became a StabilityError naming the Jacobian's span (found by probing)."""
+def test_a_stability_check_that_cannot_run_is_a_named_error(monkeypatch):
+    """ARPACK failing (as it did on a Jacobian of 1e300 boundary-loss rates, found by probing) is a StabilityError
+    naming the Jacobian's span, not scipy's raw ArpackError. (ARPACK is made to fail here: whether a solve with
+    such rates reaches the check at all depends on where its steps land.)"""
+    import scipy.sparse.linalg
+
+    def failing(*args, **kwargs):
+        raise scipy.sparse.linalg.ArpackError(-9999)
+
     cell = cell_mesh(24, aspect=1.5)
+    system = rop_system(cell, 1.2, RopParams())
+    monkeypatch.setattr(scipy.sparse.linalg, "eigs", failing)
     with pytest.raises(StabilityError, match=r"the stability check could not run at this state .* span"):
-        solve_rop(cell, 1.2, boundary=np.full(cell.n, 1e300), solver="rodas4")
+        max_growth(system, initial_state(cell, 1.2, RopParams()), method="arnoldi")

@@ -589,3 +589,18 @@ def test_solve_rop_flags_must_be_bools(cell, flag):
 
     with pytest.raises(ParameterError, match=rf"parameter '{flag}' = 'no': must be True or False"):
         solve_rop(cell, 1.2, **{flag: "no"})
+
+
+@pytest.mark.parametrize("name, args, message", [
+    ("find_peaks", lambda m: (np.zeros(0),), r"field 'Ra' has shape \(0,\): must have shape \(40,\)"),
+    ("find_peaks", lambda m: ("abc",), r"field 'Ra': cannot read str as an array of reals"),
+    # an all-NaN field gave 7 "peaks" of NaN prominence
+    ("peak_prominences", lambda m: (np.full(m.n, np.nan),), r"field 'field' holds 40 NaN/Inf values"),
+    ("rop_metrics", lambda m: (np.ones(m.n), np.ones(m.n), np.ones(3)), r"field 'auxin' has shape \(3,\)"),
+])
+def test_the_read_outs_name_a_field_they_cannot_read(cell, name, args, message):
+    """(found by probing: numpy's own ValueError, or NaN peaks)"""
+    import rhjax.analysis.peaks as peaks
+
+    with pytest.raises(ParameterError, match=message):
+        getattr(peaks, name)(cell, *args(cell))

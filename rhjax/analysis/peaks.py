@@ -16,9 +16,7 @@ def peak_prominences(mesh: CellMesh, field) -> tuple[np.ndarray, np.ndarray]:
     maximum: above the field minimum), computed by a union–find sweep from the top down (0-dim
     persistence). **Returns:** `(indices, prominences)`, highest maximum first.
     """
-    u = np.asarray(field, dtype=float)
-    if u.shape != (mesh.n,):
-        raise ParameterError(f"field must have shape ({mesh.n},), got {u.shape}")
+    u = finite_field("field", field, mesh.n)  # an all-NaN field gave 7 "peaks" of NaN prominence
     adj = [[] for _ in range(mesh.n)]
     for i, j in mesh.edges:
         adj[i].append(j)
@@ -53,9 +51,16 @@ def peak_prominences(mesh: CellMesh, field) -> tuple[np.ndarray, np.ndarray]:
     return idx, np.array([prom[k] for k in idx])
 
 
-def finite_field(name: str, field) -> np.ndarray:
-    """`field` as a float array, or `ParameterError` if it holds NaN or Inf: no read-out of a failed solve."""
-    u = np.asarray(field, dtype=float)
+def finite_field(name: str, field, n: int | None = None, *, allow_scalar: bool = False) -> np.ndarray:
+    """`field` as a float array (of shape `(n,)` when `n` is given; or a scalar with `allow_scalar`), or
+    `ParameterError` if it is not an array of reals of that shape or holds NaN or Inf: no read-out of a failed
+    solve (an empty, text or wrongly shaped field raised numpy's own errors; found by probing)."""
+    try:
+        u = np.asarray(field, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(f"field '{name}': cannot read {type(field).__name__} as an array of reals") from None
+    if n is not None and u.shape != (n,) and not (allow_scalar and u.ndim == 0):
+        raise ParameterError(f"field '{name}' has shape {u.shape}: must have shape ({n},), one value per compartment")
     bad = ~np.isfinite(u)
     if bad.any():
         raise ParameterError(f"field '{name}' holds {int(bad.sum())} NaN/Inf values (first at compartment "
@@ -75,7 +80,7 @@ def find_peaks(mesh: CellMesh, Ra, prominence: float = 0.1, flat_tol: float = 0.
     """
     prominence = check_real("prominence", prominence, 0.0, 1.0, lo_open=True)
     flat_tol = check_real("flat_tol", flat_tol, 0.0, 1.0)
-    u = finite_field("Ra", Ra)
+    u = finite_field("Ra", Ra, mesh.n)
     span = u.max() - u.min()
     if span <= flat_tol * np.abs(u).max():
         return np.zeros(0, dtype=np.int64)
@@ -109,7 +114,7 @@ def rop_metrics(mesh: CellMesh, Ra, Ri, auxin, sol=None, params=None, *, promine
     """
     del Ri  # part of the contract for future metrics; the current ones read Ra only
     peaks = find_peaks(mesh, Ra, prominence)
-    A = np.broadcast_to(finite_field("auxin", auxin), (mesh.n,))
+    A = np.broadcast_to(finite_field("auxin", auxin, mesh.n, allow_scalar=True), (mesh.n,))
     if peaks.size:
         x, y = mesh.centroids[peaks[0]]
         axial, lateral = x / mesh.length, y / mesh.width
