@@ -90,6 +90,15 @@ def check_int(name: str, value, lo: int | None = None, hi: int | None = None) ->
     return v
 
 
+def check_bool(name: str, value) -> bool:
+    """`value` when it is a bool (Python or numpy), else `ParameterError` (a word such as "no" is truthy)."""
+    import numpy as np
+
+    if not isinstance(value, (bool, np.bool_)):
+        raise ParameterError(f"parameter '{name}' = {value!r}: must be True or False")
+    return bool(value)
+
+
 def check_choice(name: str, value, choices) -> str:
     """Check that `value` is one of `choices` (names: strings; anything else, e.g. an array, is refused before
     `in` compares it element by element)."""

@@ -16,7 +16,8 @@ import numpy as np
 
 from ..linalg import dense
 from ..mesh.cell import CellMesh
-from ..errors import ConvergenceError, ParameterError, check_call, check_int, check_real, check_solution
+from ..errors import (ConvergenceError, ParameterError, check_bool, check_call, check_int, check_real,
+                      check_solution)
 from ..spec import check_param_shapes, check_params, param
 from .rk4 import check_rk4_step, rk4_until_steady
 from .transport import laplacian, row_scaled
@@ -150,8 +151,7 @@ def auxin_time_stepped(
     steady_tol = check_real("steady_tol", steady_tol, 0.0, lo_open=True)
     t_max = check_real("t_max", t_max, 0.0, lo_open=True)
     check_every = check_int("check_every", check_every, 1)
-    if not isinstance(throw, bool):
-        raise ParameterError(f"parameter 'throw' = {throw!r}: must be True or False")
+    check_bool("throw", throw)
     J, f = auxin_operator(mesh, params)
     lam = float(np.abs(np.linalg.eigvals(np.asarray(J))).max())
     dt = check_rk4_step(dt, lam, "auxin (D_a Δ − s_out·sink − q)")

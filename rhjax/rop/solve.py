@@ -30,8 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import (ConvergenceError, ParameterError, StabilityError, check_array, check_call, check_choice, check_int,
-                      check_real)
+from ..errors import (ConvergenceError, ParameterError, StabilityError, check_array, check_bool, check_call,
+                      check_choice, check_int, check_real)
 from ..linalg import dense
 from ..mesh.cell import CellMesh
 from ..resources import usable_cores
@@ -238,9 +238,7 @@ def solve_rop(
     t_max = check_real("t_max", t_max, 0.0, lo_open=True)
     check_every = check_int("check_every", check_every, 1)
     rtol, atol, dt, max_steps = _check_step_options(rtol, atol, dt, max_steps)
-    for name, flag in (("polish", polish), ("throw", throw)):  # "no" is truthy (found by probing)
-        if not isinstance(flag, (bool, np.bool_)):
-            raise ParameterError(f"parameter '{name}' = {flag!r}: must be True or False")
+    check_bool("polish", polish), check_bool("throw", throw)  # "no" is truthy (found by probing)
     if not isinstance(mesh, CellMesh):
         raise ParameterError(f"parameter 'mesh': must be a rhjax.mesh.cell.CellMesh, got {type(mesh).__name__}")
     check_param_shapes(params, mesh.n, "solve_rop", "for several parameter sets, use solve_rop_batch", "params.")
@@ -264,7 +262,7 @@ def solve_rop(
     if y0 is None:
         y0 = initial_state(mesh, system.auxin, params, seed=seed, noise=noise)
     y0 = tuple(jnp.asarray(u, dtype=float) for u in y0)
-    _check_finite_rates(rop_vector_field(0.0, y0, system), "solve_rop")
+    _check_finite_rates(_rates_finite(system, y0)[None], "solve_rop")
     # the explicit step bound (a dense eigenvalue problem of the Laplacian): Rodas4 has no step limit
     lam = None if solver == "rodas4" else rop_lambda_max(system, y0)
     if rtol is None:
@@ -372,15 +370,30 @@ class SteadyState(eqx.Module):
         return max_abs(solver.func(terms, t, y, args)) < self.tol * max_abs(y)
 
 
-def _check_finite_rates(f0, where: str, member: str = ""):
-    """The rates at the initial state are finite, or `ParameterError`: an overflowing start (e.g. b = 1e300,
-    r = 1e-300, a state of 1e300) left an adaptive solver rejecting step after step for 2e6 attempts (65-160 s
-    on 24 compartments), then raised a misleading 'use a smaller rtol' (found by probing)."""
-    bad = [k for k, v in enumerate(f0) if not bool(jnp.all(jnp.isfinite(v)))]
-    if bad:
+@eqx.filter_jit  # one small program per mesh (op by op it would dispatch ~40 operations every solve)
+def _rates_finite(system: RopSystem, y) -> jax.Array:
+    """`(Ra's rates finite, Ri's rates finite)` at `y`, a `(2,)` bool array."""
+    f = rop_vector_field(0.0, y, system)
+    return jnp.stack([jnp.all(jnp.isfinite(f[0])), jnp.all(jnp.isfinite(f[1]))])
+
+
+@eqx.filter_jit
+def _members_rates_finite(base: RopSystem, params, auxin, y0) -> jax.Array:
+    """`_rates_finite` of every batch member, `(B, 2)`."""
+    return jax.vmap(lambda P, A, y: _rates_finite(RopSystem(base.lap, A, base.boundary, P), y))(params, auxin, y0)
+
+
+def _check_finite_rates(finite, where: str):
+    """`finite (B, 2)` (`_rates_finite` per member) all true, or `ParameterError`: an overflowing start (e.g.
+    b = 1e300, r = 1e-300, a state of 1e300) left an adaptive solver rejecting step after step for 2e6 attempts
+    (65-160 s on 24 compartments), then raised a misleading 'use a smaller rtol' (found by probing)."""
+    finite = np.asarray(finite)
+    if not finite.all():
+        k, s = (int(i[0]) for i in np.nonzero(~finite))
+        member = f" (member {k})" if finite.shape[0] > 1 else ""
         raise ParameterError(f"{where}{member}: the rates dRa/dt, dRi/dt at the initial state are not finite (they "
-                             f"overflow in {'Ra' if bad[0] == 0 else 'Ri'}): the parameters, auxin, boundary loss or "
-                             f"y0 are far outside the model's range")
+                             f"overflow in {'Ra' if s == 0 else 'Ri'}): the parameters, auxin, boundary loss or y0 "
+                             f"are far outside the model's range")
 
 
 def _solve_diffrax(system, y0, solver, dt, lam, rtol, atol, steady_tol, t_max, max_steps):
@@ -726,11 +739,8 @@ def solve_rop_batch(
     else:
         y0 = tuple(np.asarray(_batched(u, b, (n,))) for u in y0)
     base = rop_system(mesh, jnp.ones(n), RopParams())
-    for k in range(b):  # each member's start (as solve_rop checks its one)
-        Pk_, Ak_ = jax.tree_util.tree_map(lambda v: v[k], P_host), A_host[k]
-        _check_finite_rates(rop_vector_field(0.0, (jnp.asarray(y0[0][k]), jnp.asarray(y0[1][k])),
-                                             RopSystem(base.lap, jnp.asarray(Ak_), base.boundary, Pk_)),
-                            "solve_rop_batch", f" (member {k})")
+    # each member's start, as solve_rop checks its one (one program for the whole batch)
+    _check_finite_rates(_members_rates_finite(base, P_host, A_host, tuple(map(np.asarray, y0))), "solve_rop_batch")
     num = lambda v: jnp.asarray(v, dtype=float)  # noqa: E731  (arrays: new values compile nothing)
     threads = check_int("threads", threads, 1) if threads is not None else len(usable_cores())
     linear = None  # RK4: no linear solver (the stability check then factorises with SuperLU)
