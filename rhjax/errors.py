@@ -81,7 +81,7 @@ def check_int(name: str, value, lo: int | None = None, hi: int | None = None) ->
     """Return `value` as an int after checking it is an integer in [lo, hi]."""
     interval = _fmt_interval(lo, hi, False, False)
     if isinstance(value, bool) or not isinstance(value, int) and not (
-        _is_scalar_array(value) and float(value) == int(value)
+        _is_scalar_array(value) and math.isfinite(float(value)) and float(value) == int(value)
     ):
         raise ParameterError(f"parameter '{name}' = {value!r}: must be an integer in {interval}")
     v = int(value)
@@ -108,8 +108,9 @@ def check_choice(name: str, value, choices) -> str:
 
 
 def _is_scalar_array(value) -> bool:
+    # A 0-d numpy/jax number; numpy's bool_ is not one (it has a shape and a dtype, and True would read as 1).
     shape = getattr(value, "shape", None)
-    return shape == () and hasattr(value, "dtype")
+    return shape == () and getattr(getattr(value, "dtype", None), "kind", "") in "iuf" and hasattr(value, "dtype")
 
 
 def check_array(

@@ -22,7 +22,12 @@ import numpy as np
 
 from .errors import ParameterError, check_choice, check_int, check_real
 
-__all__ = ["ParamSpec", "check_params", "from_values", "param", "specs"]
+__all__ = ["RATE_MAX", "ParamSpec", "check_params", "from_values", "param", "specs"]
+
+# Upper end of every rate of the molecular model (1/s, conc/s, length²/s, 1/(conc³ s)): eight orders above
+# Table 1's values. Beyond it a rate has no biological reading and only carries the state toward overflow
+# (found by probing: c = 1e300 "converged" to Ri ≈ 3.6e301).
+RATE_MAX = 1e6
 
 
 @dataclasses.dataclass(frozen=True)

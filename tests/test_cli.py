@@ -66,7 +66,7 @@ def test_run_writes_self_describing_h5_png_and_json(tmp_path):
     [
         (("run", "fig9"), "unknown scene 'fig9'"),
         (("run", "fig2a", "--set", "k9=1"), "unknown parameter 'k9'"),
-        (("run", "fig2a", "--set", "k2=-3"), "parameter 'k2' = -3: must be in [0, inf)"),
+        (("run", "fig2a", "--set", "k2=-3"), "parameter 'k2' = -3: must be in [0, 1e+06]"),
         (("run", "fig2a", "--set", "k2"), "--set expects NAME=VALUE"),
     ],
 )

@@ -107,13 +107,15 @@ def small_cell():
     return rhjax.cell_mesh(24, aspect=1.5)
 
 
-rates = st.one_of(st.floats(0.0, 50.0), st.floats(-1.0, 1.0), st.sampled_from([0.0, 1e-300, 1e300, math.nan, math.inf]))
+rates = st.one_of(st.floats(0.0, 50.0), st.floats(-1.0, 1.0),
+                  st.sampled_from([0.0, 1e-300, 1e6, 1e300, math.nan, math.inf]))  # 1e6: RATE_MAX, the upper end
 
 
 def test_auxin_equilibrium_is_finite_and_nonnegative_or_a_named_error(small_cell):
     seen = Outcomes()
 
-    @FAST
+    # five rates each valid with probability ~2/3: 100 examples so that some take the valid branch
+    @settings(FAST, max_examples=100)
     @given(D_a=rates, t=rates, s_in=rates, s_out=rates, q=rates)
     def prop(D_a, t, s_in, s_out, q):
         try:

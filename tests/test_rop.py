@@ -77,6 +77,28 @@ def test_rk4_beyond_stability_limit_raises(mesh):
     assert np.all(np.isfinite(sol.Ra))
 
 
+
+def test_the_balance_holds_with_every_source_and_sink_and_per_compartment_rates():
+    """Conservation of total ROP, independent of the solver: with a, e ≠ 0 and a per-compartment p (which
+    raised a raw TypeError in rop_metrics, found by probing) the equilibrium balances production and loss."""
+    from rhjax.analysis.peaks import rop_metrics
+
+    cell = cell_mesh(24, aspect=1.5)
+    p = np.random.default_rng(3).uniform(0.0, 0.03, cell.n)
+    params = RopParams(a=0.004, e=0.002, p=p)
+    sol = solve_rop(cell, 1.2, params, solver="rodas4")
+    assert sol.converged and sol.residual <= 1e-10
+    rates = dict(a=0.004, b=0.01, r=0.01, p=p, e=0.002)
+    assert rop_balance_error(cell, sol.Ra, Ri=sol.Ri, **rates) < 1e-9
+    assert rop_metrics(cell, sol.Ra, sol.Ri, 1.2, sol, params)["rop_balance_error"] < 1e-9
+    # the check can fail: leaving out a source or a sink breaks the balance by percents
+    assert rop_balance_error(cell, sol.Ra, Ri=sol.Ri, **{**rates, "a": 0.0}) > 1e-2
+    assert rop_balance_error(cell, sol.Ra, **{**rates, "e": 0.0}) > 1e-2
+    with pytest.raises(ParameterError, match="e ≠ 0 .* pass its field Ri"):
+        rop_balance_error(cell, sol.Ra, **rates)
+    with pytest.raises(ParameterError, match="field 'p' has shape"):
+        rop_balance_error(cell, sol.Ra, Ri=sol.Ri, **{**rates, "p": p[:5]})
+
 def test_fig2a_equilibrium_and_balance(mesh, fig2a):
     A, sol = fig2a
     print(f"fig2a: t_eq {sol.t_equilibrium:.0f}, steps {sol.n_steps}, residual {sol.residual:.2e}, "
@@ -200,7 +222,8 @@ def test_rk4_gives_up_after_max_steps_when_its_stable_step_is_tiny():
     (dict(auxin=0.0, params=dict(k1=0.0)), r"no finite uniform steady state in 24 of 24 .* Ri\* = inf"),
     (dict(params=dict(k1=0.0, k2=0.0)), r"no finite uniform steady state"),
     (dict(params=dict(a=0.0, b=0.0)), r"a = b = 0: no ROP is made"),
-    (dict(params=dict(b=1e300)), r"the rates dRa/dt, dRi/dt at the initial state are not finite"),
+    (dict(params=dict(b=1e300)), r"parameter 'b' = 1e\+300: must be in \[0, 1e\+06\]"),
+    (dict(params=dict(c=1e300)), r"parameter 'c' = 1e\+300: must be in \[0, 1e\+06\]"),  # 'converged' to Ri ~ 3.6e301
     (dict(params=dict(r=1e-300)), r"the rates dRa/dt, dRi/dt at the initial state are not finite"),
     (dict(y0=1e300), r"the rates dRa/dt, dRi/dt at the initial state are not finite"),
 ])

@@ -42,8 +42,8 @@ def test_unknown_parameter_lists_valid_names():
     [
         ("k2", r"--set expects NAME=VALUE"),
         ("k2=abc", r"parameter 'k2': cannot read 'abc' as float"),
-        ("k2=-1", r"parameter 'k2' = -1: must be in \[0, inf\)"),
-        ("r=0", r"parameter 'r' = 0: must be in \(0, inf\)"),
+        ("k2=-1", r"parameter 'k2' = -1: must be in \[0, 1e\+06\]"),
+        ("r=0", r"parameter 'r' = 0: must be in \(0, 1e\+06\]"),
         ("k2=nan", r"parameter 'k2' = nan: must be finite"),
         ("n_compartments=2.5", r"parameter 'n_compartments': cannot read '2.5' as int"),
         ("n_compartments=5", r"parameter 'n_compartments' = 5: must be an integer in \[20, 20000\]"),

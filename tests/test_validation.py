@@ -79,7 +79,7 @@ def test_nonpositive_patch_modulus_and_thickness(wall):
         ("fig3b", "E_ratio=0", r"parameter 'E_ratio' = 0: must be in \[0.001, 1000\]"),
         ("fig3b", "E_ratio=-0.7", r"parameter 'E_ratio' = -0.7: must be in \[0.001, 1000\]"),
         ("uniform", "thickness=0", r"parameter 'thickness' = 0: must be in \[0.001, 100\]"),
-        ("fig2b", "r=0", r"parameter 'r' = 0: must be in \(0, inf\)"),
+        ("fig2b", "r=0", r"parameter 'r' = 0: must be in \(0, 1e\+06\]"),
     ],
 )
 def test_scene_moduli_ranges(scene, item, message):
@@ -130,16 +130,23 @@ def test_nonfinite_floats_in_rop_api(cell):
     from rhjax.mesh.cell import cell_mesh
     from rhjax.rop import RopParams, solve_rop
 
-    with pytest.raises(ParameterError, match=r"parameter 'k2' = nan: must be finite, in \[0, inf\)"):
+    with pytest.raises(ParameterError, match=r"parameter 'k2' = nan: must be finite, in \[0, 1e\+06\]"):
         solve_rop(cell, 1.2, RopParams(k2=NAN), t_max=1.0)
     with pytest.raises(ParameterError, match=r"parameter 'dt' = nan: must be finite, in \(0, inf\)"):
         solve_rop(cell, 1.2, RopParams(), dt=NAN, t_max=1.0)
     with pytest.raises(ParameterError, match=r"parameter 't_max' = inf: must be finite, in \(0, inf\)"):
         solve_rop(cell, 1.2, RopParams(), t_max=INF)
-    with pytest.raises(ParameterError, match=r"parameter 'D_a' = inf: must be finite, in \[0, inf\)"):
+    with pytest.raises(ParameterError, match=r"parameter 'D_a' = inf: must be finite, in \[0, 1e\+06\]"):
         auxin_equilibrium(cell, AuxinParams(D_a=INF))
     with pytest.raises(ParameterError, match=r"parameter 'aspect' = nan: must be finite, in \(0, 1000\]"):
         cell_mesh(40, NAN)
+    # numpy's bool_ has a shape and a dtype like a 0-d number, and True read as aspect 1 (found by probing)
+    with pytest.raises(ParameterError, match=r"parameter 'aspect' = np.True_: must be a real number"):
+        cell_mesh(40, np.bool_(True))
+    with pytest.raises(ParameterError, match=r"parameter 'n_compartments' = np.True_: must be an integer"):
+        cell_mesh(np.bool_(True), 2.0)
+    with pytest.raises(ParameterError, match=r"parameter 'n_compartments' = np.float64\(nan\): must be an integer"):
+        cell_mesh(np.float64("nan"), 2.0)  # int(nan) raised a raw ValueError
 
 
 @pytest.mark.parametrize("item, name", [("k2=nan", "k2"), ("D2=inf", "D2"), ("t_max=-inf", "t_max"), ("k1=1e999", "k1")])
@@ -155,7 +162,7 @@ def test_nonfinite_set_values_shell(item, name):
 
 
 def test_cli_nonfinite_exits_2_without_traceback():
-    _assert_cli_error(_cli("run", "fig2b", "--set", "k2=inf"), r"parameter 'k2' = inf: must be finite, in \[0, inf\)")
+    _assert_cli_error(_cli("run", "fig2b", "--set", "k2=inf"), r"parameter 'k2' = inf: must be finite, in \[0, 1e\+06\]")
 
 
 # ------------------------------------------------------------------------------ patch outside the domain
@@ -294,7 +301,7 @@ def test_string_where_float_expected(wall, cell):
         validate_material("abc", 0.2, 0.5)
     with pytest.raises(ParameterError, match=r"parameter 'turgor' = 'x': must be a real number in \(0.101325, inf\)"):
         pressure_load(wall, "x")
-    with pytest.raises(ParameterError, match=r"parameter 'k2' = 'a': must be a real number in \[0, inf\)"):
+    with pytest.raises(ParameterError, match=r"parameter 'k2' = 'a': must be a real number in \[0, 1e\+06\]"):
         solve_rop(cell, 1.2, RopParams(k2="a"), t_max=1.0)
     with pytest.raises(ParameterError, match=r"parameter 'dt' = 'x': must be a real number in \(0, inf\)"):
         solve_rop(cell, 1.2, RopParams(), dt="x", t_max=1.0)
@@ -349,7 +356,7 @@ def test_solve_rop_auxin_of_wrong_shape_or_value(cell, auxin, message):
     "kwargs, message",
     [
         (dict(y0=(np.full(40, NAN), np.ones(40))), r"parameter 'y0\[0\]\[0\]' = nan: must be finite"),
-        (dict(params_r=0.0), r"parameter 'r' = 0: must be in \(0, inf\)"),
+        (dict(params_r=0.0), r"parameter 'r' = 0: must be in \(0, 1e\+06\]"),
         (dict(seed=-1), r"parameter 'seed' = -1: must be an integer in \[0, inf\)"),
         (dict(noise=NAN), r"parameter 'noise' = nan: must be finite"),
         # noise so large that 1 + noise·ξ < 0 somewhere: a negative start (1e300 used to end in 'dt=nan')

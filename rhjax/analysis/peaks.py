@@ -88,16 +88,27 @@ def find_peaks(mesh: CellMesh, Ra, prominence: float = 0.1, flat_tol: float = 0.
     return idx[prom >= prominence * span]
 
 
-def rop_balance_error(mesh: CellMesh, Ra, *, b: float, r: float, p: float) -> float:
-    """Relative error of the total-ROP balance `b Σ a_i = Σ (r + p·boundary_i) Ra_i a_i`.
+def rop_balance_error(mesh: CellMesh, Ra, *, b, r, p, a=0.0, e=0.0, Ri=None) -> float:
+    """Relative error of the total-ROP balance `Σ (a + b)_i A_i = Σ ((r + p·boundary)_i Ra_i + e_i Ri_i) A_i`
+    (`A_i` the compartment areas).
 
-    Summing Eqs 2–3 with area weights cancels diffusion and activation, so at equilibrium the
-    inactive production `b` balances active degradation (`r`, plus `p` on the outline; valid when
-    `a = e = 0`).
+    Summing Eqs 2–3 with area weights cancels diffusion and activation, so at equilibrium production (`a`,
+    `b`) balances degradation (`r`, plus `p` on the outline, and `e` of the inactive form). Each rate is a
+    number or a per-compartment field `(n,)`; `Ri` is needed only when `e` is not 0.
     """
-    a = mesh.area
-    prod = float(b) * a.sum()
-    loss = float(np.sum((float(r) + float(p) * mesh.boundary) * np.asarray(Ra) * a))
+    n = mesh.n
+    rate = {k: finite_field(k, v, n, allow_scalar=True) for k, v in dict(a=a, b=b, r=r, p=p, e=e).items()}
+    Ra = finite_field("Ra", Ra, n)
+    area = mesh.area
+    inactive_loss = 0.0
+    if np.any(rate["e"] != 0):
+        if Ri is None:
+            raise ParameterError("rop_balance_error: e ≠ 0 degrades the inactive form; pass its field Ri")
+        inactive_loss = rate["e"] * finite_field("Ri", Ri, n)
+    prod = float(np.sum((rate["a"] + rate["b"]) * area))
+    loss = float(np.sum(((rate["r"] + rate["p"] * mesh.boundary) * Ra + inactive_loss) * area))
+    if prod == 0:
+        raise ParameterError("rop_balance_error: a = b = 0, no ROP is made: there is no balance to compare with")
     return float(abs(prod - loss) / abs(prod))
 
 
@@ -109,10 +120,10 @@ def rop_metrics(mesh: CellMesh, Ra, Ri, auxin, sol=None, params=None, *, promine
     - `rop_peak_lateral`: y/width of the highest peak (0.5 = centre line), NaN without peaks;
     - `auxin_gradient`: `(max A − min A)/max A`;
     - `t_equilibrium`, `residual`: from `sol` (a `RopSolution`), NaN if not given;
-    - `rop_balance_error`: `rop_balance_error` with the rates `b`, `r`, `p` read from `params` (a
-      `RopParams`, or anything with those attributes); NaN if not given.
+    - `rop_balance_error`: `rop_balance_error` with the rates `a`, `b`, `r`, `p`, `e` read from `params` (a
+      `RopParams`, or anything with `b`, `r`, `p`; `a`, `e` default to 0), each a number or per compartment;
+      NaN if not given.
     """
-    del Ri  # part of the contract for future metrics; the current ones read Ra only
     peaks = find_peaks(mesh, Ra, prominence)
     A = np.broadcast_to(finite_field("auxin", auxin, mesh.n, allow_scalar=True), (mesh.n,))
     if peaks.size:
@@ -121,7 +132,8 @@ def rop_metrics(mesh: CellMesh, Ra, Ri, auxin, sol=None, params=None, *, promine
     else:
         axial = lateral = float("nan")
     balance = (float("nan") if params is None
-               else rop_balance_error(mesh, Ra, b=params.b, r=params.r, p=params.p))
+               else rop_balance_error(mesh, Ra, b=params.b, r=params.r, p=params.p, a=getattr(params, "a", 0.0),
+                                      e=getattr(params, "e", 0.0), Ri=Ri))
     return {
         "rop_peaks": int(peaks.size),
         "rop_peak_axial": float(axial),

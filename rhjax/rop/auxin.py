@@ -18,7 +18,7 @@ from ..linalg import dense
 from ..mesh.cell import CellMesh
 from ..errors import (ConvergenceError, ParameterError, check_bool, check_call, check_int, check_real,
                       check_solution)
-from ..spec import check_param_shapes, check_params, param
+from ..spec import RATE_MAX, check_param_shapes, check_params, param
 from .rk4 import check_rk4_step, rk4_until_steady
 from .transport import laplacian, row_scaled
 
@@ -36,12 +36,12 @@ class AuxinParams(eqx.Module):
     `rhjax.spec.specs(AuxinParams)`; besides, `q` and `s_out` must not both be 0 (no degradation).
     """
 
-    D_a: jax.Array = param(5.0, "length^2/s", "auxin diffusion rate", lo=0.0)
-    t: jax.Array = param(0.0, "conc/s", "auxin production throughout the cell", lo=0.0)
-    s_in: jax.Array = param(0.25, "conc/s", "auxin production at the basal source", lo=0.0)
-    s_out: jax.Array = param(0.31, "1/s", "auxin degradation at the apical sink", lo=0.0)
+    D_a: jax.Array = param(5.0, "length^2/s", "auxin diffusion rate", lo=0.0, hi=RATE_MAX)
+    t: jax.Array = param(0.0, "conc/s", "auxin production throughout the cell", lo=0.0, hi=RATE_MAX)
+    s_in: jax.Array = param(0.25, "conc/s", "auxin production at the basal source", lo=0.0, hi=RATE_MAX)
+    s_out: jax.Array = param(0.31, "1/s", "auxin degradation at the apical sink", lo=0.0, hi=RATE_MAX)
     # q = 0 is physical when the sink degrades (s_out > 0); `validate` refuses q = s_out = 0.
-    q: jax.Array = param(2.0e-5, "1/s", "auxin degradation rate", lo=0.0)
+    q: jax.Array = param(2.0e-5, "1/s", "auxin degradation rate", lo=0.0, hi=RATE_MAX)
 
     @classmethod
     def constant(cls, level: float, q: float = 0.1) -> "AuxinParams":

@@ -29,7 +29,7 @@ import scipy.sparse.linalg
 
 from ..errors import ParameterError, StabilityError, check_choice
 from ..mesh.cell import CellMesh
-from ..spec import check_params, param
+from ..spec import RATE_MAX, check_params, param
 from .transport import Laplacian, at_rows, laplacian, row_scaled
 
 __all__ = ["RopJacobian", "RopParams", "RopSystem", "initial_state", "max_growth", "reaction_jacobian_blocks",
@@ -47,17 +47,17 @@ class RopParams(eqx.Module):
     inactive production; `e` 0 (1/s): inactive degradation. Ranges: `rhjax.spec.specs(RopParams)`.
     """
 
-    D1: jax.Array = param(0.01, "length^2/s", "active ROP diffusion rate", lo=0.0)
-    a: jax.Array = param(0.0, "conc/s", "active ROP production", lo=0.0)
+    D1: jax.Array = param(0.01, "length^2/s", "active ROP diffusion rate", lo=0.0, hi=RATE_MAX)
+    a: jax.Array = param(0.0, "conc/s", "active ROP production", lo=0.0, hi=RATE_MAX)
     # r > 0: the uniform fixed point of the initial state is Ra* = (a + b)/r and the total balance needs a sink.
-    r: jax.Array = param(0.01, "1/s", "active ROP degradation", lo=0.0, lo_open=True)
-    p: jax.Array = param(0.01, "1/s", "extra active ROP loss in boundary compartments", lo=0.0)
-    k1: jax.Array = param(0.01, "1/s", "constant ROP activation", lo=0.0)
-    k2: jax.Array = param(0.015, "1/(conc^3 s)", "auxin-dependent ROP auto-activation", lo=0.0)
-    c: jax.Array = param(0.1, "1/s", "constant ROP inactivation", lo=0.0)
-    D2: jax.Array = param(1.0, "length^2/s", "inactive ROP diffusion rate", lo=0.0)
-    b: jax.Array = param(0.01, "conc/s", "inactive ROP production", lo=0.0)
-    e: jax.Array = param(0.0, "1/s", "inactive ROP degradation", lo=0.0)
+    r: jax.Array = param(0.01, "1/s", "active ROP degradation", lo=0.0, lo_open=True, hi=RATE_MAX)
+    p: jax.Array = param(0.01, "1/s", "extra active ROP loss in boundary compartments", lo=0.0, hi=RATE_MAX)
+    k1: jax.Array = param(0.01, "1/s", "constant ROP activation", lo=0.0, hi=RATE_MAX)
+    k2: jax.Array = param(0.015, "1/(conc^3 s)", "auxin-dependent ROP auto-activation", lo=0.0, hi=RATE_MAX)
+    c: jax.Array = param(0.1, "1/s", "constant ROP inactivation", lo=0.0, hi=RATE_MAX)
+    D2: jax.Array = param(1.0, "length^2/s", "inactive ROP diffusion rate", lo=0.0, hi=RATE_MAX)
+    b: jax.Array = param(0.01, "conc/s", "inactive ROP production", lo=0.0, hi=RATE_MAX)
+    e: jax.Array = param(0.0, "1/s", "inactive ROP degradation", lo=0.0, hi=RATE_MAX)
 
     def validate(self) -> "RopParams":
         """`rhjax.spec.check_params(self)`: concrete values in their ranges (traced values pass through)."""
