@@ -26,6 +26,8 @@ FORMATS = {".vtu": "vtu", ".xdmf": "xdmf", ".vtk": "vtk"}
 
 def _cell_data(group, n_cells):
     data = {}
+    if n_cells == 0:  # no cells, no cell data (reshape(0, -1) fails); the mesh check names the empty mesh
+        return data
     for k, d in group.items():
         if isinstance(d, h5py.Dataset) and d.ndim >= 1 and d.shape[0] == n_cells:
             data[k] = [np.asarray(d[()], float).reshape(n_cells, -1).squeeze()]
@@ -52,6 +54,9 @@ def _membrane(path, f):
         raise MeshError(f"{path}: 'mesh/vertices' must have shape (N, 2), found {verts.shape}")
     pv = _indices(path, "mesh/poly_vertices", pv, len(verts), 1)
     off = np.asarray(off)
+    if off.ndim != 1 or not np.issubdtype(off.dtype, np.integer):  # float offsets cannot slice (raw TypeError)
+        raise MeshError(f"{path}: 'mesh/poly_offsets' must be 1-D integer indices, found shape {off.shape}, "
+                        f"dtype {off.dtype}")
     if (off.ndim != 1 or len(off) < 2 or off[0] != 0 or off[-1] != len(pv) or np.any(np.diff(off) < 3)):
         raise MeshError(f"{path}: 'mesh/poly_offsets' must rise from 0 to len(poly_vertices) = {len(pv)} in steps "
                         f"of at least 3 (one polygon each); found {len(off)} offsets from {off[:1]} to {off[-1:]}")

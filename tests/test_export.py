@@ -59,6 +59,7 @@ def _membrane_file(path, offsets, poly_vertices, n_vertices=6):
     ([0, 2, 6], [0, 1, 2, 3, 4, 5], r"in steps of at least 3"),
     ([0, 3, 6], [0, 1, 2, 3, 4, 9], r"'mesh/poly_vertices' indexes points 0..9, but there are 6 points"),
     ([0, 3, 6], [0.0, 1, 2, 3, 4, 5], r"'mesh/poly_vertices' must be 1-D integer indices"),
+    ([0.0, 3.0, 6.0], [0, 1, 2, 3, 4, 5], r"'mesh/poly_offsets' must be 1-D integer indices"),  # raw TypeError
 ])
 def test_inconsistent_membrane_mesh_is_refused_with_the_reason(tmp_path, offsets, poly_vertices, message):
     from rhjax.errors import MeshError
@@ -76,6 +77,11 @@ def test_wall_without_triangles_and_unknown_format_are_refused(tmp_path):
     h5 = write_result(tmp_path / "w.h5", scene="demo", kind="shell", params={}, metrics={},
                       groups={"shell": {"nodes": np.zeros((3, 2))}})
     with pytest.raises(MeshError, match="group 'shell' has no wall mesh"):
+        export_paraview(h5)
+    # no triangles at all: named as such, not as a corrupt file (found by probing)
+    h5 = write_result(tmp_path / "w0.h5", scene="demo", kind="shell", params={}, metrics={},
+                      groups={"shell": {"nodes": np.zeros((3, 2)), "triangles": np.zeros((0, 3), int)}})
+    with pytest.raises(MeshError, match=r"'shell/triangles' must have shape \(T, 3\) with T > 0, found \(0, 3\)"):
         export_paraview(h5)
     with pytest.raises(ParameterError, match=r"unknown format '.png'; use one of .vtu, .xdmf, .vtk"):
         export_paraview(h5, tmp_path / "w.png")
