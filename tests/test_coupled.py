@@ -100,8 +100,9 @@ def test_a_chain_without_a_patch_says_so_instead_of_returning_nan(theta, message
 
 
 @pytest.mark.parametrize("theta, message", [
-    (dict(turgor=0.1), r"loads must be > 0 MPa \(background -0.001325"),
-    (dict(P_ratio=0.3), r"loads must be > 0 MPa \(background 0.098675, patch -0.041325; the load is the turgor less 0.101325 MPa\)"),
+    (dict(turgor=0.1), r"parameter 'turgor' = 0.1: the load \(turgor less 0.101325 MPa\) must be > 0 MPa, found -0.001325"),
+    (dict(P_ratio=0.3), r"parameter 'P_ratio' = 0.3: the patch load must be > 0 MPa, found -0.041325 \(the patch turgor "
+                        r"less 0.101325 MPa\); P_ratio must be > 0.506625 at this turgor"),
 ])
 def test_the_chain_refuses_a_suction_as_the_wall_does(theta, message):
     from rhjax.coupled import CoupledParams, coupled_model

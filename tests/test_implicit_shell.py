@@ -57,7 +57,7 @@ def test_info_flags_inside_jit_and_error_outside(model):
 def test_bad_parameters(model):
     with pytest.raises(ParameterError, match="radius"):
         model.params(radius=10.0)
-    with pytest.raises(ParameterError, match="loads must be > 0"):
+    with pytest.raises(ParameterError, match=r"parameter 'P_ratio' = 0.3: the patch load must be > 0 MPa"):
         model.params(P_ratio=0.3)
     with pytest.raises(ParameterError, match="nu"):
         model.params(nu=0.7)

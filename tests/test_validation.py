@@ -87,6 +87,13 @@ def test_scene_moduli_ranges(scene, item, message):
         get_scene(scene).parse_overrides([item])
 
 
+def test_a_scene_s_patch_suction_names_P_ratio():
+    """0.4 × 0.2 MPa is below 1 atm: the patch would suck. The scene named pressure_load's internal
+    'patch_ratio' (found by probing); now its own parameter and the least value at this turgor."""
+    with pytest.raises(ParameterError, match=r"parameter 'P_ratio' = 0.4: .* P_ratio must be > 0.506625 at this turgor"):
+        run_scene("fig4a", {"P_ratio": 0.4}, quick=True)
+
+
 def test_cli_zero_modulus_exits_2_without_traceback():
     _assert_cli_error(_cli("run", "fig3b", "--set", "E_ratio=0"), r"parameter 'E_ratio' = 0: must be in \[0.001, 1000\]")
 

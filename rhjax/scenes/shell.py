@@ -86,6 +86,10 @@ def _check_effects(scene, p):
                 f"scenes with it: {', '.join(with_effect)}")
     if p["geometry"] == "rect" and scene.effects & {"patch_material", "patch_pressure"}:
         raise ParameterError("parameter 'geometry' = 'rect': patch effects need geometry 'patch'")
+    if "patch_pressure" in scene.effects:  # named as the scene's P_ratio, before pressure_load's own check
+        from ..shell.loads import ATM, check_patch_loads
+
+        check_patch_loads(p["turgor"], p["P_ratio"], ratio_of=p["ratio_of"], offset=ATM if p["atm_offset"] else 0.0)
 
 
 def _scenes():

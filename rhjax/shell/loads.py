@@ -131,9 +131,13 @@ def check_patch_loads(turgor, ratio, *, ratio_of: str = "turgor", offset: float 
     """Host: `patch_loads` of concrete values, or `ParameterError` when either load is ≤ 0 (a suction, which
     neither the wall nor the alignment are made for). Returns `(p_bg, p_patch)` as floats."""
     p_bg, p_patch = (float(v) for v in patch_loads(turgor, ratio, ratio_of=ratio_of, offset=offset))
-    if p_bg <= 0 or p_patch <= 0:
-        raise ParameterError(f"loads must be > 0 MPa (background {p_bg:g}, patch {p_patch:g}; the load is the turgor "
-                             f"less {offset:g} MPa): raise turgor or P_ratio")
+    if p_bg <= 0:
+        raise ParameterError(f"parameter 'turgor' = {float(turgor):g}: the load (turgor less {offset:g} MPa) must be "
+                             f"> 0 MPa, found {p_bg:g}: raise turgor")
+    if p_patch <= 0:
+        least = f"; P_ratio must be > {offset / float(turgor):g} at this turgor" if ratio_of == "turgor" else ""
+        raise ParameterError(f"parameter 'P_ratio' = {float(ratio):g}: the patch load must be > 0 MPa, found "
+                             f"{p_patch:g} (the patch turgor less {offset:g} MPa){least}")
     return p_bg, p_patch
 
 
