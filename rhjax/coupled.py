@@ -45,8 +45,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .analysis.alignment import Annulus, alignment
-from .errors import ConvergenceError, ParameterError, cached, check_call
+from .analysis.alignment import Annulus, alignment, compressed_fraction, warn_if_compressed
+from .errors import ConvergenceError, ParameterError, cached, check_call, check_int
 from .rop.auxin import AuxinParams
 from .rop.model import RopParams
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
@@ -110,6 +110,7 @@ class CoupledOutput(eqx.Module):
     rop_residual: jax.Array
     info: EquilibriumInfo
     info_uniform: EquilibriumInfo
+    compressed: jax.Array  # share of the annulus in compression (`compressed_fraction`): 0 for a wall in tension
 
 
 class CoupledModel(eqx.Module):
@@ -247,6 +248,13 @@ class CoupledModel(eqx.Module):
         window = Annulus(softness=self.delta) if smooth else Annulus()
         return alignment(st, self.cent, center, radius, window, self.areas)
 
+    def compression_of(self, u, sp_: ShellParams, center, radius, *, smooth: bool = True):
+        """The share of the same annulus where σ_rr or σ_θθ is compressive (`compressed_fraction`): 0 where
+        `alignment_of` measures direction."""
+        st = tangent_stress(self.system, self.positions(u), sp_.material)
+        window = Annulus(softness=self.delta) if smooth else Annulus()
+        return compressed_fraction(st, self.cent, center, radius, window, self.areas)
+
     def evaluate(self, theta: CoupledParams, *, uniform: bool = True) -> CoupledOutput:
         """The whole chain (pure, jittable, differentiable in `theta`); `uniform` also solves the wall with
         the background fields (s = 0) and measures the same annulus (the reference `radial_alignment_uniform`)."""
@@ -255,7 +263,7 @@ class CoupledModel(eqx.Module):
         Ra_t, s, sp_ = self.coupling(theta, Ra)
         c, R = self.found_patch(s)
         u, info = self.equilibrium(sp_)
-        a = self.alignment_of(u, sp_, c, R)
+        a, compressed = self.alignment_of(u, sp_, c, R), self.compression_of(u, sp_, c, R)
         if uniform:
             T = s.shape[0]
             sp0 = ShellParams(jnp.full((T,), theta.E), theta.nu, theta.thickness, jnp.full((T,), theta.turgor - ATM))
@@ -263,13 +271,18 @@ class CoupledModel(eqx.Module):
             a0 = self.alignment_of(u0, sp0, c, R)
         else:
             u0, info0, a0 = jnp.zeros_like(u), info, jnp.nan
-        return CoupledOutput(a, a0, Ra, Ri, A, Ra_t, s, sp_.E, sp_.p, c, R, u, u0, res, info, info0)
+        return CoupledOutput(a, a0, Ra, Ri, A, Ra_t, s, sp_.E, sp_.p, c, R, u, u0, res, info, info0, compressed)
 
     # -- host helpers (programs compiled by eqx.filter_jit below)
     @staticmethod
     def _validate(theta, where: str) -> CoupledParams:
         """Host checks before a program runs: a `CoupledParams` within its ranges, loads > 0 (as the wall's)."""
         check_call(where, theta=(theta, CoupledParams))
+        for name in PARAM_NAMES:  # one chain per call (an array ended in jax's 'incompatible shapes')
+            v = getattr(theta, name)
+            if not isinstance(v, jax.core.Tracer) and np.ndim(v) != 0:
+                raise ParameterError(f"{where}: parameter '{name}' has shape {np.shape(v)}: a CoupledParams holds one "
+                                     f"value of each; evaluate several values one by one (or vmap `evaluate`)")
         check_params(theta)
         check_patch_loads(theta.turgor, theta.P_ratio, offset=ATM)
         return theta
@@ -277,14 +290,17 @@ class CoupledModel(eqx.Module):
     @staticmethod
     def _check(out: CoupledOutput, theta: CoupledParams):
         # the wall's patch is where the switch s is on: with no ROP peak above Ra_half (or every compartment
-        # above it) there is none, and the found patch is 0/0 (NaN) or the whole wall, not a patch
+        # above it) there is none, and the found patch is 0/0 (NaN) or the whole wall, not a patch. A switch so
+        # wide that s stays near 1/2 everywhere (Ra_width = 1e12: s = 0.5 ± 2e-12) switches nothing either,
+        # and its s-weighted "patch" is half the wall (found by probing): s must span at least half of [0, 1].
         s = np.asarray(out.s)
-        if not (s.max() >= 0.5 >= s.min()):
+        if not (s.max() >= 0.5 >= s.min()) or s.max() - s.min() < 0.5:
             ra = np.asarray(out.Ra_tri)
             raise ParameterError(
                 f"no ROP patch switches the wall: the switch s lies in [{s.min():.3g}, {s.max():.3g}] (a patch needs "
-                f"s ≥ 1/2 somewhere and ≤ 1/2 elsewhere): active ROP on the wall spans [{ra.min():.3g}, "
-                f"{ra.max():.3g}] against Ra_half = {float(theta.Ra_half):g}; set Ra_half inside that range")
+                f"s ≥ 1/2 somewhere and ≤ 1/2 elsewhere, over a span of at least 1/2): active ROP on the wall spans "
+                f"[{ra.min():.3g}, {ra.max():.3g}] against Ra_half = {float(theta.Ra_half):g} and Ra_width = "
+                f"{float(theta.Ra_width):g}; set Ra_half inside that range and Ra_width below it")
         inf = out.info
         if not bool(inf.converged):
             raise ConvergenceError(f"coupled shell Newton failed: |r| = {float(inf.residual_norm):.3e} after "
@@ -304,18 +320,22 @@ class CoupledModel(eqx.Module):
             out = _evaluate_program(self, check_params(th))
             self._check(out, th)
             outs.append(out)
+        warn_if_compressed(outs[0].compressed, theta.nu)
         return outs[0], outs[1]
 
     def value_and_grad(self, theta: CoupledParams):
         """Host: `(alignment, grad (CoupledParams), output)`; one ROP and one shell adjoint (no uniform solve)."""
         (a, out), g = _value_and_grad_program(self, self._validate(theta, "CoupledModel.value_and_grad"))
         self._check(out, theta)
+        warn_if_compressed(out.compressed, theta.nu)
         return float(a), g, out
 
     def timed_parts(self, theta: CoupledParams, repeat: int = 1):
         """Host timings (s, after compile) of the ROP part (auxin + ROP Newton + interpolation + coupling), the
         wall part (one shell Newton + alignment, given the fields) and the whole chain without the uniform
-        reference: `{"t_rop", "t_wall", "t_total"}` (best of `repeat`)."""
+        reference: `{"t_rop", "t_wall", "t_total"}` (best of `repeat` ≥ 1)."""
+        self._validate(theta, "CoupledModel.timed_parts")
+        repeat = check_int("repeat", repeat, 1)
         _, s, sp_ = jax.block_until_ready(_rop_part(self, theta))
         jax.block_until_ready(_wall_part(self, sp_, s))
         jax.block_until_ready(_evaluate_program(self, theta))
@@ -333,7 +353,8 @@ class CoupledModel(eqx.Module):
         return best
 
     def sharp_alignment(self, out: CoupledOutput, theta: CoupledParams):
-        """Host: the alignment with the hard annulus about the found patch."""
+        """Host: the alignment with the hard annulus about the found patch of `out` (from `run` or `evaluate`)."""
+        check_call("CoupledModel.sharp_alignment", out=(out, CoupledOutput), theta=(theta, CoupledParams))
         T = out.E.shape[0]
         sp_ = ShellParams(out.E, theta.nu, theta.thickness, jnp.zeros(T))
         return float(self.alignment_of(out.u, sp_, out.center, out.radius, smooth=False))

@@ -43,14 +43,14 @@ matrices of a batch are factorised in parallel host threads.
 from __future__ import annotations
 
 import dataclasses
-import warnings
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .analysis.alignment import DEFAULT_ANNULUS, Annulus, alignment, annulus_mask, compressed_fraction
+from .analysis.alignment import (DEFAULT_ANNULUS, Annulus, alignment, annulus_mask, compressed_fraction,
+                                 warn_if_compressed)
 from .errors import ConvergenceError, ParameterError, cached, check_array, check_call, check_choice
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.energy import GeometryStencil, geometry_stencil, reference_geometry
@@ -358,14 +358,6 @@ def _gradient_program(model: WallModel, theta, fields, u, tangent, root_tangent)
     return a, g, FieldGradients(E=gE, p=gp), compressed
 
 
-def _warn_if_compressed(compressed, theta):
-    """The alignment is a number in every case; where the annulus is in compression it is not an alignment."""
-    if float(compressed) > 0:
-        warnings.warn(f"{100 * float(compressed):.3g} % of the alignment annulus is in compression (σ_rr or σ_θθ < 0; "
-                      f"ν = {float(theta.nu):g}): the radial alignment is no measure of direction there",
-                      RuntimeWarning, stacklevel=3)
-
-
 def _no_fields(model: WallModel):
     zero = jnp.zeros(model.system.n_triangles)
     return zero, zero
@@ -415,7 +407,7 @@ def alignment_value(model: WallModel, theta: WallParams, u0=None, *, tangent0=No
     """Host: `(alignment (float), u*, info)`; raises `ConvergenceError` on failure (`u0`, `tangent0`: `solve`)."""
     system, params, (u, info, _, _) = _forward(model, theta, u0, tangent0=tangent0)
     a, compressed = _alignment_program(model, theta, system, params, u)
-    _warn_if_compressed(compressed, theta)
+    warn_if_compressed(compressed, theta.nu, stacklevel=3)
     return float(a), u, info
 
 
@@ -423,7 +415,7 @@ def _value_and_gradients(model: WallModel, theta, u0, fields, tangent0=None):
     _, _, (u, info, tangent, root_tangent) = _forward(model, theta, u0, fields, tangent_at_root=True,
                                                       tangent0=tangent0)
     a, g, fg, compressed = _gradient_program(model, theta, fields, u, tangent, root_tangent)
-    _warn_if_compressed(compressed, theta)
+    warn_if_compressed(compressed, theta.nu, stacklevel=3)
     return float(a), g, fg, u, info
 
 

@@ -80,6 +80,7 @@ def test_scenes_run_and_save(tmp_path):
     assert res["coupled-pressure"]["radial_alignment"] > res["coupled-pressure"]["radial_alignment_uniform"]
     for m in res.values():
         assert abs(m["patch_axial"] - m["rop_peak_axial"]) < 0.05
+        assert m["valid"] == 1.0 and m["annulus_compression"] == 0.0
 
 
 # ------------------------------------------------------------------ found by probing the API (2026-12-25)
@@ -87,6 +88,8 @@ def test_scenes_run_and_save(tmp_path):
 @pytest.mark.parametrize("theta, message", [
     (dict(Ra_half=1e6), r"no ROP patch switches the wall: the switch s lies in \[0, 0\].*Ra_half = 1e\+06"),
     (dict(k2=0.0), r"no ROP patch switches the wall"),  # no ROP peak: s ≈ 2e-4 everywhere (a phantom patch before)
+    # a switch so wide that s = 0.5 ± 2e-12 everywhere: its 'patch' was half the wall (R = 16 µm), alignment -0.53
+    (dict(Ra_width=1e12), r"no ROP patch switches the wall: the switch s lies in \[0.5, 0.5\] .* span of at least 1/2"),
 ])
 def test_a_chain_without_a_patch_says_so_instead_of_returning_nan(theta, message):
     from rhjax.coupled import CoupledParams, coupled_model
@@ -113,3 +116,38 @@ def test_the_chain_refuses_a_suction_as_the_wall_does(theta, message):
         model.run(CoupledParams(**theta))
     with pytest.raises(ParameterError, match=r"CoupledModel.run: parameter 'theta' must be a CoupledParams, got dict"):
         model.run({"E_ratio": 0.7})
+
+
+def test_a_compressed_annulus_is_flagged_in_the_chain_as_in_the_wall():
+    """ν = -0.99 puts the annulus in compression: the chain returned alignments 1.66 (scene: uniform -3.68,
+    sharp 3.11) as valid results (found by probing). The model warns, its output carries the share, and the
+    scene marks the run invalid; a wall in tension does neither."""
+    import warnings
+
+    from rhjax.coupled import CoupledParams, coupled_model
+
+    model = coupled_model(h=5.0)
+    with pytest.warns(RuntimeWarning, match=r"% of the alignment annulus is in compression .* ν = -0.99"):
+        a, _, out = model.value_and_grad(CoupledParams(E_ratio=0.7, nu=-0.99))
+    assert not -1.0 <= a <= 1.0 and float(out.compressed) > 0.1
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        a, _, out = model.value_and_grad(CoupledParams(E_ratio=0.7))
+    assert -1.0 <= a <= 1.0 and float(out.compressed) == 0.0
+
+
+def test_the_chain_s_host_helpers_check_their_arguments():
+    """Found by probing: a dict, a negative modulus, repeat = 0 (inf timings) and an array value went through."""
+    from rhjax.errors import ParameterError
+
+    model = coupled_model(h=5.0)
+    with pytest.raises(ParameterError, match=r"CoupledModel.timed_parts: parameter 'theta' must be a CoupledParams"):
+        model.timed_parts({"E_ratio": 0.7})
+    with pytest.raises(ParameterError, match=r"parameter 'E_ratio' = -5: must be in"):
+        model.timed_parts(CoupledParams(E_ratio=-5.0))
+    with pytest.raises(ParameterError, match=r"parameter 'repeat' = 0: must be an integer in \[1, inf\)"):
+        model.timed_parts(CoupledParams(), repeat=0)
+    with pytest.raises(ParameterError, match=r"parameter 'E_ratio' has shape \(2,\): a CoupledParams holds one value"):
+        model.value_and_grad(CoupledParams(E_ratio=np.array([0.7, 0.8])))
+    with pytest.raises(ParameterError, match=r"sharp_alignment: parameter 'out' must be a CoupledOutput, got NoneType"):
+        model.sharp_alignment(None, CoupledParams())

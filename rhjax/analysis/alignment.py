@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import ParameterError, check_real
 
-__all__ = ["DEFAULT_ANNULUS", "Annulus", "alignment", "annulus_mask", "compressed_fraction"]
+__all__ = ["DEFAULT_ANNULUS", "Annulus", "alignment", "annulus_mask", "compressed_fraction", "warn_if_compressed"]
 
 #: Default annulus (inner, outer) as multiples of the patch radius.
 DEFAULT_ANNULUS = (1.0, 1.5)
@@ -112,6 +112,20 @@ def compressed_fraction(stress, centroids, center, radius, window: Annulus, area
     compressive (< 0), where the alignment's ratio is no measure of direction: 0 for a wall in tension."""
     srr, stt, w = _window_stresses(stress, centroids, center, radius, window, areas)
     return jnp.sum(jnp.where(jnp.minimum(srr, stt) < 0, w, 0.0)) / jnp.sum(w)
+
+
+def warn_if_compressed(compressed, nu, *, stacklevel: int = 3) -> bool:
+    """Host: a `RuntimeWarning` when the share `compressed` (`compressed_fraction`) is above 0, naming it and
+    the Poisson ratio `nu` (the usual cause: a strongly negative ν): the alignment is then a number but no
+    measure of direction. Returns whether it warned."""
+    import warnings  # noqa: PLC0415
+
+    share = float(compressed)
+    if share > 0:
+        warnings.warn(f"{100 * share:.3g} % of the alignment annulus is in compression (σ_rr or σ_θθ < 0; "
+                      f"ν = {float(nu):g}): the radial alignment is no measure of direction there",
+                      RuntimeWarning, stacklevel=stacklevel)
+    return share > 0
 
 
 def _window_stresses(stress, centroids, center, radius, window, areas):

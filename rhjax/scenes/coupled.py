@@ -24,6 +24,9 @@ COUPLED_METRIC_DOC = {
                         "(s_rr - s_tt)/(s_rr + s_tt): +1 radial, -1 circumferential (rhjax.coupled)",
     "radial_alignment_uniform": "the same metric and annulus for the uniform wall (E_ratio = P_ratio = 1)",
     "radial_alignment_sharp": "the rhjax.analysis.alignment metric with the hard annulus about the found patch",
+    "annulus_compression": "share of the smooth annulus (by weight) where s_rr or s_tt is compressive (< 0; 0 for a "
+                           "wall in tension; above 0 radial_alignment is no measure of direction)",
+    "valid": "1 when the alignment annulus is in tension, else 0 (the run warns why)",
     "newton_iterations": "shell Newton steps (coupled wall)",
     "rop_residual": "relative ROP residual max|dy/dt| / max|y| after the Newton",
     "t_rop": "time of the ROP part: auxin + ROP Newton + interpolation + coupling law (compiled, s)",
@@ -58,6 +61,7 @@ def run_coupled_scene(scene, p) -> SceneResult:
                "rop_peaks": float(rm["rop_peaks"]),
                "radial_alignment": float(out.alignment), "radial_alignment_uniform": float(uni.alignment),
                "radial_alignment_sharp": model.sharp_alignment(out, theta),
+               "annulus_compression": float(out.compressed), "valid": float(float(out.compressed) == 0.0),
                "newton_iterations": float(out.info.iterations), "residual": float(out.info.residual_norm),
                "rop_residual": float(out.rop_residual), **timing,
                "cost_ratio": timing["t_total"] / (timing["t_rop"] + timing["t_wall"]),
