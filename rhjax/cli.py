@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import warnings
 from pathlib import Path
@@ -68,7 +69,8 @@ def _cmd_run(args) -> int:
     overrides = scene.parse_overrides(args.set or [])
     cost = check_cost(f"rhjax run {scene.name}", scene_cost(scene, scene.resolve(overrides, quick=args.quick)),
                       warn=_warn)
-    out = check_writable(args.out or f"{scene.name}.h5")  # before the run, not after it
+    # before the run, not after it; an empty --out is refused there, not taken for the default
+    out = check_writable(f"{scene.name}.h5" if args.out is None else args.out)
     if not args.no_figure:
         check_writable(SceneResult.figure_path(out))
     with exclusive(out):
@@ -79,7 +81,7 @@ def _cmd_run(args) -> int:
             result = run_scene(scene.name, overrides, quick=args.quick)
         result.save(out, figure=not args.no_figure)
     if args.json:
-        print(json.dumps(result.metrics))
+        _print_json(result.metrics)
     else:
         print(f"{scene.name}  ({scene.kind}{', quick' if args.quick else ''})")
         for k, v in result.metrics.items():
@@ -129,6 +131,21 @@ class _SpecDefault:
 
     def __str__(self) -> str:
         return f"{_spec(self.name).default:g}"
+
+
+def _print_json(obj) -> None:
+    """`obj` as strict JSON on stdout: NaN and ±inf (a run without a ROP peak, a threshold without a root) become
+    null, since `json.dumps` writes `NaN`, which strict JSON parsers refuse."""
+    def strict(v):
+        if isinstance(v, dict):
+            return {k: strict(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [strict(x) for x in v]
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        return v
+
+    print(json.dumps(strict(obj), allow_nan=False))
 
 
 def _value(args, name: str, dest: str | None = None) -> float:
@@ -191,11 +208,12 @@ def _model_and_base(args):
 
 
 def _cmd_threshold(args) -> int:
-    from .threshold import threshold_pressure
+    from .threshold import P_BOUNDS, threshold_pressure
 
     e_ratios = _ratios(args, "E_ratio", "e_ratio")
     level = _level(args.level)
-    p0 = _value(args, "P_ratio", "p0")
+    # inside the search's bounds, named as typed (the search itself names its argument 'P0'), before the mesh
+    p0 = check_real("--p0", _value(args, "P_ratio", "p0"), *P_BOUNDS)
     model, base, fixed = _model_and_base(args)
     rows = []
     for e in e_ratios:
@@ -209,7 +227,7 @@ def _cmd_threshold(args) -> int:
                      "forward_solves": r.forward_solves, "level_solves": r.level_solves, "converged": r.converged,
                      "h": fixed["h"], "n_free_dofs": int(model.system.n_free), "ratio_of": model.ratio_of})
     if args.json:
-        print(json.dumps(rows[0] if len(rows) == 1 else rows))
+        _print_json(rows[0] if len(rows) == 1 else rows)
     else:
         print(f"threshold pressure ratio (patch/background turgor) where radial alignment = {rows[0]['level']:.6g}"
               f" ({rows[0]['level_kind']}); mesh h={fixed['h']:g}, {model.system.n_free} dofs")
@@ -281,7 +299,7 @@ def _scan_on(args, axes, batch_size, client) -> int:
                "alignment_min": float(finite.min()) if finite.size else None,
                "alignment_max": float(finite.max()) if finite.size else None}
     if args.json:
-        print(json.dumps(summary))
+        _print_json(summary)
     else:
         span = (f"alignment in [{summary['alignment_min']:.4g}, {summary['alignment_max']:.4g}]" if finite.size
                 else "no finite alignment")
@@ -367,7 +385,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--e-ratio", required=True, metavar="X|a:b:n", help="patch/background modulus ratio (or a range)")
     p.add_argument("--level", default="0", metavar="L|uniform",
                    help="alignment level in [-1, 1] (default 0 = isotropic; 'uniform' = the uniform wall's value)")
-    p.add_argument("--p0", default="2.0", help="starting pressure ratio (default %(default)s)")
+    p.add_argument("--p0", default="2.0",
+                   help="starting pressure ratio, inside the search's bounds rhjax.threshold.P_BOUNDS (default "
+                        "%(default)s)")
     _wall_options(p)
     p.set_defaults(func=_cmd_threshold)
 

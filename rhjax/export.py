@@ -17,7 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from .errors import MeshError, ParameterError
+from .errors import FileError, MeshError, ParameterError
 from .io import atomic_path, check_writable, open_h5, reading
 
 #: Output formats by suffix (meshio writes each; VTU is ParaView's native unstructured grid).
@@ -110,7 +110,9 @@ def export_paraview(h5_path: str | Path, out: str | Path | None = None) -> list[
     import meshio
 
     h5_path = Path(h5_path)
-    out = Path(out) if out else h5_path.with_suffix(".vtu")
+    if out is not None and str(out) == "":  # an empty --out is a mistake, not a request for the default
+        raise FileError("cannot write '': the file name is empty")
+    out = Path(out) if out is not None else h5_path.with_suffix(".vtu")
     if out.suffix.lower() not in FORMATS:
         raise ParameterError(f"--out {str(out)!r}: unknown format '{out.suffix}'; use one of {', '.join(FORMATS)}")
     meshes = []

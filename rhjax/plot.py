@@ -163,9 +163,10 @@ def close_up(ax, mesh, shell, metrics, n=19, title=None):
                      title or f"close-up; radial alignment {al:+.3f} (uniform wall {au:+.3f})")
 
 
-def plot_wall(mesh, shell, path, *, scene, metrics, groups):
+def plot_wall(mesh, shell, path, *, scene, params, metrics, groups):
     """Principal-stress line fields (whole wall and close-up, as the paper's Figs 3-4), plus the
-    deflection profiles (Fig 3D) or the alignment-vs-pressure curve (Fig 4D) when the scene has them."""
+    deflection profiles (Fig 3D) or the alignment-vs-pressure curve (Fig 4D) when the scene has them;
+    `params`: the run's resolved parameters (the legend names the E ratio that was run, not the scene's)."""
     plt = _pyplot()
     lo, hi = mesh.nodes.min(0), mesh.nodes.max(0)
     extra = "profiles" in groups or "sweep" in groups
@@ -181,16 +182,11 @@ def plot_wall(mesh, shell, path, *, scene, metrics, groups):
     if "profiles" in groups:
         _profile_panel(axes[-1], mesh, groups["profiles"])
     if "sweep" in groups:
-        _sweep_panel(axes[-1], groups["sweep"], scene_param(scene, "E_ratio"))
+        _sweep_panel(axes[-1], groups["sweep"], params["E_ratio"])
     fig.suptitle(f"{scene.name}: {scene.summary}", fontsize=10)
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return Path(path)
-
-
-def scene_param(scene, name):
-    """A scene's value of `name` (its own, else the kind's default)."""
-    return scene.values.get(name, scene.specs()[name].default)
 
 
 def paper_figure(fig: str, results, path):

@@ -163,13 +163,15 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
     `ResourceError` when a scene cannot fit in memory, a `CostWarning` when it all should take more than a few
     minutes. A figure that cannot be drawn raises `FigureError` naming it, once every scene is saved.
     """
-    from .errors import FigureError, check_int
+    from .errors import FigureError, FileError, check_int
     from .plot import draw_atomically, paper_figure
     from .resources import Cost, check_cost, program_group, scene_cost, scenes_cost
     from .scenes.registry import get_scene
     from .workers import Helpers
 
     helpers = default_helpers() if helpers is None else check_int("helpers", helpers, 0, 8)
+    if str(out) == "":  # Path("") is the current folder: a dozen files would land there unasked
+        raise FileError("cannot write into '': the folder name is empty (give a folder, e.g. out)")
     out = check_writable(Path(out) / "report.md").parent
     check_writable(out / "scenes" / "fig2a.h5")
     names = [n for group in PAPER_FIGURES.values() for n in group]

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import ParameterError, check_choice, check_int, check_real
+from .errors import ParameterError, check_bool, check_choice, check_int, check_real
 
 __all__ = ["RATE_MAX", "ParamSpec", "check_params", "from_values", "param", "specs"]
 
@@ -48,9 +48,7 @@ class ParamSpec:
         if self.choices is not None:
             return check_choice(name, value, self.choices)
         if isinstance(self.default, bool):
-            if not isinstance(value, bool):
-                raise ParameterError(f"parameter '{name}' = {value!r}: must be true or false")
-            return value
+            return check_bool(name, value)  # numpy's bool_ too (an array's element)
         if isinstance(self.default, int):
             return check_int(name, value, self.lo, self.hi)
         return check_real(name, value, self.lo, self.hi, lo_open=self.lo_open, hi_open=self.hi_open)

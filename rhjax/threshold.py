@@ -29,7 +29,7 @@ import time
 
 import numpy as np
 
-from .errors import ConvergenceError, ParameterError, check_call, check_int, check_real
+from .errors import ConvergenceError, ParameterError, check_bool, check_call, check_int, check_real
 from .spec import specs
 
 __all__ = ["ThresholdResult", "alignment_level", "bisection", "threshold_curve", "threshold_pressure",
@@ -192,7 +192,7 @@ def _check_search(start_name: str, start, bounds, xtol, ftol, max_solves, bounds
     if start is not None:
         start = check_real(start_name, start, lo, hi)
     xtol = check_real("xtol", xtol, 0.0)
-    ftol = check_real("ftol", ftol, 0.0) if ftol is not None else None
+    ftol = check_real("ftol", ftol, 0.0)  # None passed here and failed at the first comparison (found by probing)
     return start, (lo, hi), xtol, ftol, check_int("max_solves", max_solves, 1)
 
 
@@ -213,6 +213,7 @@ def _threshold(model, theta, level, variable, fixed_name, fixed_value, start, bo
     from the previous one's solution and tangent (`warm = (u0, tangent0)` for the first)."""
     start, bounds, xtol, ftol, max_solves = _check_search({"P_ratio": "P0", "E_ratio": "E0"}[variable], start, bounds,
                                                           xtol, ftol, max_solves)
+    throw = check_bool("throw", throw)  # "no" is truthy
     t0 = time.perf_counter()
     theta = theta or model.params()
     _check_bounds(theta, variable, bounds)
@@ -289,6 +290,7 @@ def threshold_curve(E_ratios, *, model, level=0.0, P0: float = 2.0, theta=None, 
     from .wall import WallModel, WallParams  # noqa: PLC0415
 
     check_call("threshold_curve", model=(model, WallModel), theta=(theta, (WallParams, type(None))))
+    progress, throw = check_bool("progress", progress), check_bool("throw", throw)
     t0 = time.perf_counter()
     try:
         E = np.asarray(E_ratios, float)
@@ -320,7 +322,8 @@ def threshold_curve(E_ratios, *, model, level=0.0, P0: float = 2.0, theta=None, 
             out["P_star"][i], out["residual"][i], out["slope"][i], out["dP_dE"][i] = (
                 r.value, r.residual, r.slope, r.dvalue_dfixed)
             prev, u, tangent = r, r.u, r.tangent
-        if progress:
-            print(f"  E_ratio {e:.4g}: P* = {r.value:.8g}  ({r.forward_solves} solves, |res| {abs(r.residual):.1e})")
+        if progress:  # a point without a root says so (it printed the search's last value as P*)
+            found = f"P* = {r.value:.8g}" if r.converged else "no root (not converged)"
+            print(f"  E_ratio {e:.4g}: {found}  ({r.forward_solves} solves, |res| {abs(r.residual):.1e})")
     return dict(E_ratio=E, **out, forward_solves=solves, converged=conv, level=lev, level_solves=nlev,
                 wall_time=time.perf_counter() - t0)

@@ -222,6 +222,27 @@ def test_threshold_over_a_range_reports_a_point_without_a_root_and_goes_on(capsy
     assert "no threshold pressure ratio found for E_ratio 1 (1 of 2)" in out.err
 
 
+def test_run_json_is_strict_json_when_a_metric_is_nan(capsys, tmp_path):
+    """k2 = 0 forms no peak, so the peak position is NaN: `--json` printed `NaN`, which strict JSON parsers
+    refuse (found by probing); it is null now. An empty --out is refused, not taken for the default."""
+    import json
+
+    from rhjax.cli import main
+
+    out = tmp_path / "r.h5"
+    assert main(["run", "fig2a", "--set", "k2=0", "--set", "n_compartments=24", "--json", "--no-figure",
+                 "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    metrics = json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
+    assert metrics["rop_peaks"] == 0 and metrics["rop_peak_axial"] is None
+    assert main(["run", "fig2a", "--set", "n_compartments=24", "--no-figure", "--out", ""]) == 2
+    assert "cannot write '': the file name is empty" in capsys.readouterr().err
+    assert main(["reproduce", "--quick", "--out", ""]) == 2
+    assert "cannot write into '': the folder name is empty" in capsys.readouterr().err
+    assert main(["threshold", "--e-ratio", "0.7", "--p0", "50"]) == 2  # before a mesh is built
+    assert "parameter '--p0' = 50: must be in [0.6, 20]" in capsys.readouterr().err
+
+
 _LONG_COMPILED_RUN = textwrap.dedent("""
     import argparse, sys
     import jax, jax.numpy as jnp

@@ -94,6 +94,39 @@ def test_a_scene_s_patch_suction_names_P_ratio():
         run_scene("fig4a", {"P_ratio": 0.4}, quick=True)
 
 
+def test_flags_and_search_settings_are_checked_before_a_solve():
+    """Found by probing: threshold ftol=None failed at its first comparison (raw TypeError); throw="no" and
+    run_scene(quick="no") were taken as true; numpy's True_ for a bool setting was refused; fig3d with
+    E_ratio 2.5 failed after two solves naming 'E' = -50 (its mirrored patch 2 - E_ratio)."""
+    import rhjax
+    from rhjax.threshold import threshold_curve, threshold_pressure
+
+    model = rhjax.wall_model(h=5.0)
+    with pytest.raises(ParameterError, match=r"parameter 'ftol' = None: must be a real number"):
+        threshold_pressure(0.7, model=model, ftol=None)
+    with pytest.raises(ParameterError, match=r"parameter 'throw' = 'no': must be True or False"):
+        threshold_pressure(0.7, model=model, throw="no")
+    with pytest.raises(ParameterError, match=r"parameter 'progress' = 'no': must be True or False"):
+        threshold_curve([0.7], model=model, progress="no")
+    with pytest.raises(ParameterError, match=r"parameter 'quick' = 'no': must be True or False"):
+        run_scene("uniform", quick="no")
+    assert get_scene("uniform").resolve({"atm_offset": np.True_}, quick=True)["atm_offset"] is True
+    with pytest.raises(ParameterError, match=r"parameter 'E_ratio' = 2.5: scene 'fig3d' also solves the mirrored "
+                                             r"patch 2 - E_ratio, so E_ratio must be in \[0.001, 1.999\]"):
+        run_scene("fig3d", {"E_ratio": 2.5, "h": 5.0}, quick=True)
+
+
+def test_the_sweep_legend_names_the_e_ratio_that_was_run(tmp_path, monkeypatch):
+    """fig4d run at E_ratio 0.5 was labelled 'patch E ratio 0.7' (the scene's value; found by probing)."""
+    import rhjax.plot as plot
+
+    labels = []
+    real = plot._sweep_panel
+    monkeypatch.setattr(plot, "_sweep_panel", lambda ax, sw, e: (labels.append(e), real(ax, sw, e)))
+    run_scene("fig4d", {"E_ratio": 0.5, "h": 5.0, "sweep_points": 2}, quick=True).save(tmp_path / "f.h5")
+    assert labels == [0.5]
+
+
 def test_cli_zero_modulus_exits_2_without_traceback():
     _assert_cli_error(_cli("run", "fig3b", "--set", "E_ratio=0"), r"parameter 'E_ratio' = 0: must be in \[0.001, 1000\]")
 

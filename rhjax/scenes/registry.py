@@ -233,7 +233,7 @@ register(Scene(
     paper="Fig 4C: stiffening plus increased pressure gives a slightly stronger radial pattern.",
 ))
 register(Scene(
-    "fig4d", "shell", "alignment vs patch pressure ratio 1..2, uniform and softened patch",
+    "fig4d", "shell", "alignment vs patch pressure ratio 1..sweep_max (2.5), uniform and softened patch",
     _MAT | _PRS | {"pressure_sweep"}, _SOFT, quick=dict(_SHELL_QUICK, sweep_points=4),
     paper="Fig 4D: a large pressure difference is needed to turn the pattern radial.",
 ))

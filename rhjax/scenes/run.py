@@ -13,7 +13,7 @@ from types import NoneType
 
 import numpy as np
 
-from ..errors import ConvergenceError, check_call
+from ..errors import ConvergenceError, check_bool, check_call
 from .registry import get_scene
 from .result import SceneResult
 
@@ -51,6 +51,7 @@ def run_scene(name: str, overrides: Mapping[str, object] | None = None, *, quick
     Returns a `SceneResult` (metrics, fields; `.save(path)` writes the HDF5 file and the figure).
     """
     check_call("run_scene", name=(name, str), overrides=(overrides, (Mapping, NoneType)))
+    quick = check_bool("quick", quick)  # "no" is truthy
     from ..resources import check_cost, scene_cost
 
     scene = get_scene(name)

@@ -86,6 +86,14 @@ def _check_effects(scene, p):
                 f"scenes with it: {', '.join(with_effect)}")
     if p["geometry"] == "rect" and scene.effects & {"patch_material", "patch_pressure"}:
         raise ParameterError("parameter 'geometry' = 'rect': patch effects need geometry 'patch'")
+    if "deflection_profiles" in scene.effects:  # its stiff profile has the mirrored ratio 2 - E_ratio (E = -50 at 2.5)
+        from ..spec import specs
+        from ..wall import WallParams
+
+        lo = specs(WallParams)["E_ratio"].lo
+        if not lo <= p["E_ratio"] <= 2.0 - lo:
+            raise ParameterError(f"parameter 'E_ratio' = {p['E_ratio']:g}: scene '{scene.name}' also solves the mirrored "
+                                 f"patch 2 - E_ratio, so E_ratio must be in [{lo:g}, {2.0 - lo:g}]")
     if "patch_pressure" in scene.effects:  # named as the scene's P_ratio, before pressure_load's own check
         from ..shell.loads import ATM, check_patch_loads
 
@@ -267,7 +275,7 @@ def run_wall_scene(scene, p) -> SceneResult:
     from ..plot import plot_wall
 
     # a partial, not a closure: it pickles, so `rhjax reproduce` can draw it in a helper process
-    plot = functools.partial(plot_wall, mesh, shell_group, scene=scene, metrics=metrics, groups=groups)
+    plot = functools.partial(plot_wall, mesh, shell_group, scene=scene, params=p, metrics=metrics, groups=groups)
     return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot, mesh, warning)
 
 
