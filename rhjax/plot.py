@@ -183,7 +183,7 @@ def plot_wall(mesh, shell, path, *, scene, params, metrics, groups):
         _profile_panel(axes[-1], mesh, groups["profiles"])
     if "sweep" in groups:
         _sweep_panel(axes[-1], groups["sweep"], params["E_ratio"])
-    fig.suptitle(f"{scene.name}: {scene.summary}", fontsize=10)
+    fig.suptitle(scene.title(params), fontsize=10)
     fig.savefig(path, dpi=130)
     plt.close(fig)
     return Path(path)

@@ -61,3 +61,12 @@ def test_constant_auxin_needs_degradation():
 
     with pytest.raises(ParameterError, match=r"parameter 'q' = 0: scene 'fig2c' has constant auxin A = t/q"):
         run_scene("fig2c", {"q": 0.0})
+
+
+def test_a_figure_title_names_the_values_a_run_changed():
+    """The summary carries the scene's numbers ('softened patch (70 MPa)'): a run with another E ratio says so
+    on its figure; the scene's own and quick values add nothing."""
+    scene = get_scene("fig3b")
+    assert scene.title() == scene.title(scene.resolve({}, quick=True)) == f"fig3b: {scene.summary}"
+    assert scene.title(scene.resolve({"E_ratio": 0.5, "h": 3.0}, quick=True)) == (
+        f"fig3b: {scene.summary}\nrun with E_ratio = 0.5, h = 3")

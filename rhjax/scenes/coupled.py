@@ -96,7 +96,7 @@ def run_coupled_scene(scene, p) -> SceneResult:
         "shell/p": "applied load per triangle (turgor field - 1 atm)"}
 
     def plot(path):
-        plot_coupled(model, groups, metrics, path, title=f"{scene.name}: {scene.summary}")
+        plot_coupled(model, groups, metrics, path, title=scene.title(p))
 
     return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot, mesh)
 

@@ -97,6 +97,18 @@ class Scene:
                 params[k] = v
         return {k: specs[k].check(k, v) for k, v in params.items()}
 
+    def title(self, params: Mapping[str, object] | None = None) -> str:
+        """`"NAME: summary"` for a figure; with `params` (a run's resolved parameters) a second line names the values
+        the run set otherwise than the scene (its own and its quick ones), since the summary carries the scene's
+        numbers ("softened patch (70 MPa)") and a figure of another run must not show them alone."""
+        head = f"{self.name}: {self.summary}"
+        if not params:
+            return head
+        plain, quick = self.resolve(), self.resolve(quick=True)
+        changed = [f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}"
+                   for k, v in params.items() if k in plain and v != plain[k] and v != quick[k]]
+        return head + ("\nrun with " + ", ".join(changed) if changed else "")
+
     def parse_overrides(self, assignments: list[str]) -> dict:
         """Parse `NAME=VALUE` strings (from `--set`) into typed, range-checked overrides."""
         specs = self.specs()

@@ -97,6 +97,6 @@ def run_rop_scene(scene, p) -> SceneResult:
 
     # a partial, not a closure: it pickles, so `rhjax reproduce` can draw it in a helper process
     plot = functools.partial(plot_rop, mesh, np.asarray(auxin), np.asarray(sol.Ra),
-                             title=f"{scene.name}: {scene.summary}", peaks_metric=metrics)
+                             title=scene.title(p), peaks_metric=metrics)
 
     return SceneResult.of_scene(scene, p, metrics, groups, UNITS, DESCRIPTIONS, plot, mesh, warning)
