@@ -3,8 +3,8 @@
 Result files are self-describing HDF5. Layout (the contract later tools rely on):
 
 * root attributes: `scene`, `rhjax_version`, `created` (ISO 8601, UTC), `kind`;
-* group `params`: every scene parameter as an attribute; the attribute `_units` is a JSON object
-  mapping parameter names to units;
+* group `params`: every scene parameter as an attribute (a number, bool, string or array of numbers); the
+  attribute `_units` is a JSON object mapping parameter names to units;
 * group `metrics`: one scalar dataset per metric, with a `description` attribute where known;
 * one group per model (`mesh`, `rop`, `shell`, ...): arrays, each with `units`/`description` attributes
   where known.
@@ -35,10 +35,10 @@ import h5py
 import numpy as np
 
 from ._version import __version__
-from .errors import FileError, RhjaxError
+from .errors import FileError, ParameterError, RhjaxError
 
-__all__ = ["atomic_h5", "atomic_path", "check_writable", "exclusive", "open_h5", "read_result", "reading",
-           "write_result"]
+__all__ = ["atomic_h5", "atomic_path", "check_name", "check_writable", "exclusive", "open_h5", "read_result",
+           "reading", "write_result"]
 
 
 # ------------------------------------------------------------------------------------------------ errors
@@ -81,6 +81,36 @@ def reading(path, what: str = ""):
         raise FileError(f"{path}: {where}{_reason(exc)}") from None
 
 
+# ------------------------------------------------------------------------------------------------- names
+
+
+def check_name(what: str, name, *, attribute: bool = False, reserved: Mapping[str, str] | None = None) -> str:
+    """`name` when HDF5 stores it as given and reads it back under the same name, else `ParameterError` naming
+    `what` (e.g. `"scan axis"`) and the rule: a non-empty string without NUL (HDF5 cuts a name there) and, for a
+    group or dataset (not an `attribute`), without '/' (a path: it makes nested groups) and not '.' (the group
+    itself). `reserved` maps the names the file uses for its own contents to what they hold."""
+    rule = "a non-empty string without NUL" if attribute else "a non-empty string without '/' or NUL, other than '.'"
+    if (not isinstance(name, str) or not name or "\0" in name
+            or not attribute and ("/" in name or name == ".")):
+        raise ParameterError(f"{what} name {name!r}: must be {rule}")
+    if reserved and name in reserved:
+        raise ParameterError(f"{what} name {name!r} is reserved: it is {reserved[name]}")
+    return name
+
+
+def _as_path(path, where: str = "") -> Path:
+    # bytes are refused, not decoded: every other rhjax entry point (`check_call`) takes str or os.PathLike only
+    try:
+        text = os.fspath(path)
+    except TypeError:
+        text = None
+    if not isinstance(text, str):
+        prefix = f"{where}: " if where else ""
+        raise ParameterError(f"{prefix}parameter 'path' = {path!r}: must be a file name (a str or os.PathLike), "
+                             f"got {type(path).__name__}")
+    return Path(text)
+
+
 # ----------------------------------------------------------------------------------------------- writing
 
 
@@ -96,7 +126,7 @@ def check_writable(path) -> Path:
     Call it before a long computation, so the run does not fail at the end."""
     if str(path) == "":  # Path("") is the current folder, whose "name" is empty
         raise FileError("cannot write '': the file name is empty")
-    path = Path(path)
+    path = _as_path(path)
     try:
         if path.is_dir() or path.name == "":
             raise IsADirectoryError(errno.EISDIR, "is a folder", str(path))
@@ -234,7 +264,7 @@ def exclusive(path):
 def open_h5(path, *, kind: str | None = None):
     """Open an rhjax HDF5 file for reading; `FileError` if it is missing, a folder, not HDF5, not written by
     rhjax (no `rhjax_version` attribute), of another `kind` (e.g. `"scan"`), truncated or corrupt."""
-    path = Path(path)
+    path = _as_path(path, "open_h5")
     if path.is_dir():
         raise FileError(f"cannot read {path}: is a folder, not a file")
     with reading(path):
@@ -250,14 +280,98 @@ def open_h5(path, *, kind: str | None = None):
         yield f
 
 
-def _attr_value(value):
-    if value is None:
-        return "None"
+#: Names a result file (or `read_result`'s answer) uses for its own contents: a model group of one of these
+#: names would be read back in their place or not at all.
+_RESULT_GROUPS = {"params": "the group of the parameters", "metrics": "the group of the metrics",
+                  "attrs": "read_result's key for the root attributes",
+                  "units": "read_result's key for the parameters' units"}
+_PARAM_ATTRS = {"_units": "the attribute holding the parameters' units"}
+
+
+def _short(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _as_array(value):
+    """`np.asarray(value)`, or None where numpy cannot make an array of it (a ragged list, an odd object)."""
+    try:
+        return np.asarray(value)
+    except Exception:  # noqa: BLE001 - numpy raises ValueError, TypeError or whatever `__array__` raises
+        return None
+
+
+def _param_value(name: str, value):
+    """The attribute stored for parameter `name`, which `read_result` gives back equal (a list or tuple of numbers
+    as an array). None, dicts and lists of strings are refused: stored as text they would read back as a string."""
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
-    if isinstance(value, (int, float, str, np.integer, np.floating)):
+    if isinstance(value, str) and "\0" not in value:  # h5py refuses a NUL in a string
         return value
-    return json.dumps(value, default=str)
+    arr = None if value is None or isinstance(value, str) else _as_array(value)
+    if arr is None or arr.dtype.kind not in "biuf":  # "O": an int beyond int64 too, which HDF5 cannot hold
+        raise ParameterError(f"write_result: parameter '{name}' = {_short(value)}: must be a number, True/False, "
+                             f"a string without NUL or an array of numbers, got {type(value).__name__}")
+    return arr.item() if arr.ndim == 0 else arr
+
+
+def _metric_value(name: str, value) -> np.ndarray:
+    # read_result gives each metric back as one Python scalar (`.item()`): what it cannot give back is refused
+    arr = None if isinstance(value, str) else _as_array(value)
+    if arr is None or arr.ndim != 0 or arr.dtype.kind not in "biuf":
+        got = f"an array of shape {arr.shape}" if arr is not None and arr.ndim else type(value).__name__
+        raise ParameterError(f"write_result: metric '{name}' = {_short(value)}: must be one real number (NaN "
+                             f"allowed) or True/False, got {got}")
+    return arr
+
+
+def _field_value(group: str, name: str, value) -> np.ndarray:
+    arr = _as_array(value)
+    if arr is None or arr.dtype.kind not in "biufc":  # what HDF5 stores natively and h5py reads back alike
+        got = "a ragged sequence" if arr is None else f"dtype {arr.dtype}"
+        raise ParameterError(f"write_result: group '{group}' dataset '{name}': must be an array of numbers or "
+                             f"booleans, got {got}")
+    return arr
+
+
+def _mapping(name: str, value, *, optional: bool = False) -> Mapping:
+    if value is None and optional:
+        return {}
+    if not isinstance(value, Mapping):
+        none = " or None" if optional else ""
+        raise ParameterError(f"write_result: parameter '{name}' must be a dict{none}, got {type(value).__name__}")
+    return value
+
+
+def _checked(scene, kind, params, metrics, groups, units, descriptions):
+    """Every argument of `write_result` checked and converted before the file is opened: an argument the file
+    cannot hold, or that `read_result` would not give back, is a `ParameterError` naming it."""
+    for name, value in (("scene", scene), ("kind", kind)):
+        if not isinstance(value, str) or not value or "\0" in value:
+            raise ParameterError(f"write_result: parameter '{name}' = {_short(value)}: must be a non-empty string "
+                                 "without NUL")
+    if kind == "scan":  # open_h5(kind="scan") and a scan's resume would take the file for a scan
+        raise ParameterError("write_result: parameter 'kind' = 'scan' is reserved for the files of run_scan")
+    texts = {}
+    for name, value in (("units", units), ("descriptions", descriptions)):
+        texts[name] = dict(_mapping(name, value, optional=True))
+        for k, v in texts[name].items():
+            if not isinstance(v, str) or "\0" in v:
+                raise ParameterError(f"write_result: parameter '{name}' entry {k!r} = {_short(v)}: must be a string "
+                                     "without NUL")
+    params = {check_name("write_result: parameter", k, attribute=True, reserved=_PARAM_ATTRS): _param_value(k, v)
+              for k, v in _mapping("params", params).items()}
+    metrics = {check_name("write_result: metric", k): _metric_value(k, v)
+               for k, v in _mapping("metrics", metrics).items()}
+    fields = {}
+    for gname, arrays in _mapping("groups", groups).items():
+        check_name("write_result: group", gname, reserved=_RESULT_GROUPS)
+        if not isinstance(arrays, Mapping):
+            raise ParameterError(f"write_result: group '{gname}' must be a dict of arrays, got "
+                                 f"{type(arrays).__name__}")
+        fields[gname] = {check_name(f"write_result: group '{gname}' dataset", k): _field_value(gname, k, v)
+                         for k, v in arrays.items()}
+    return params, metrics, fields, texts["units"], texts["descriptions"]
 
 
 def write_result(
@@ -276,18 +390,23 @@ def write_result(
     **Main arguments:**
 
     - `path`: destination `.h5` file.
-    - `scene`, `kind`: scene name and model kind (`rop`, `shell`, ...).
-    - `params`: every parameter of the run, stored as attributes of group `params`.
-    - `metrics`: scalar results, one dataset each in group `metrics`.
-    - `groups`: `{group: {dataset: array}}` for the model fields.
+    - `scene`, `kind`: scene name and model kind (`rop`, `shell`, ...; not `scan`).
+    - `params`: every parameter of the run, stored as attributes of group `params`: numbers, True/False,
+      strings, arrays of numbers (a list or tuple of numbers is read back as an array).
+    - `metrics`: scalar results (a real number, NaN allowed, or True/False), one dataset each in group `metrics`.
+    - `groups`: `{group: {dataset: array}}` for the model fields (arrays of numbers or booleans); a group may
+      not be named `params`, `metrics`, `attrs` or `units`.
 
     **Other arguments:**
 
     - `units`: units keyed by parameter name, metric name or `"group/dataset"`.
     - `descriptions`: same keys, free-text descriptions.
+
+    Every argument is checked before the file is opened: `ParameterError` naming the one that is wrong.
     """
-    units = dict(units or {})
-    descriptions = dict(descriptions or {})
+    _as_path(path, "write_result")  # `path` itself goes on: as a Path, '' would read as the current folder
+    params, metrics, groups, units, descriptions = _checked(scene, kind, params, metrics, groups, units,
+                                                            descriptions)
     with atomic_h5(path) as f:
         f.attrs["scene"] = scene
         f.attrs["kind"] = kind
@@ -295,19 +414,19 @@ def write_result(
         f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
         g = f.create_group("params")
         for k, v in params.items():
-            g.attrs[k] = _attr_value(v)
+            g.attrs[k] = v
         g.attrs["_units"] = json.dumps({k: units[k] for k in params if k in units})
         g = f.create_group("metrics")
         for k, v in metrics.items():
-            d = g.create_dataset(k, data=np.asarray(v))
+            d = g.create_dataset(k, data=v)
             if k in units:
                 d.attrs["units"] = units[k]
             if k in descriptions:
                 d.attrs["description"] = descriptions[k]
         for gname, arrays in groups.items():
-            g = f.require_group(gname)
+            g = f.create_group(gname)
             for k, v in arrays.items():
-                d = g.create_dataset(k, data=np.asarray(v))
+                d = g.create_dataset(k, data=v)
                 key = f"{gname}/{k}"
                 if key in units:
                     d.attrs["units"] = units[key]
@@ -318,7 +437,11 @@ def write_result(
 
 def read_result(path: str | os.PathLike) -> dict:
     """Read a result file back into plain Python: `{attrs, params, metrics, <group>: {...}}`; a scan file
-    (`rhjax scan`, `run_scan`) as `{attrs, axes: {...}, results: {...}, done}` (its flat arrays as stored)."""
+    (`rhjax scan`, `run_scan`) as `{attrs, axes: {...}, results: {...}, done}` (its flat arrays as stored).
+
+    A parameter given as an array or a list is read back as an array; in a file written before rhjax checked
+    its parameters, it (or a None) is the text it was stored as."""
+    path = _as_path(path, "read_result")
     out: dict = {}
     with open_h5(path) as f:
         out["attrs"] = {k: _decode(v) for k, v in f.attrs.items()}

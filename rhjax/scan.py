@@ -30,7 +30,7 @@ import numpy as np
 
 from ._version import __version__
 from .errors import FileError, ParameterError, check_call, check_int
-from .io import atomic_h5, exclusive, open_h5, reading
+from .io import atomic_h5, check_name, exclusive, open_h5, reading
 
 
 @functools.partial(jax.jit, static_argnums=0)
@@ -194,7 +194,8 @@ def run_scan(
 
     Returns `{output: array of shape [len(a) for a in axes.values()]}`, plus the `done` mask.
     """
-    check_call("run_scan", name=(name, str), axes=(axes, Mapping), out=(out, (str, os.PathLike)))
+    check_call("run_scan", name=(name, str), axes=(axes, Mapping), out=(out, (str, os.PathLike)),
+               attrs=(attrs, (Mapping, type(None))))
     if not callable(point_fn):
         raise ParameterError(f"run_scan: parameter 'point_fn' must be a function of a dict of scalars, got "
                              f"{type(point_fn).__name__}")
@@ -202,6 +203,8 @@ def run_scan(
         raise ParameterError("parameter 'axes': a scan needs at least one axis")
     for k in axes:
         _check_name("axis", k)
+    for k in attrs or {}:  # stored as root attributes when the first batch is saved: refused before it runs
+        check_name("run_scan: parameter 'attrs'", k, attribute=True)
     reserved = sorted(set(attrs or {}) & _RESERVED_ATTRS)
     if reserved:
         raise ParameterError(f"run_scan: parameter 'attrs' may not set {', '.join(map(repr, reserved))}: the scan file's "
@@ -259,11 +262,14 @@ SAVE_EVERY = 10.0
 _RESERVED_ATTRS = frozenset({"rhjax_version", "scan", "signature", "kind"})
 
 
+#: Outputs of `run_scan` it returns itself, beside the point function's (an output of that name would be
+#: replaced by it without a word).
+_RESERVED_OUTPUTS = {"done": "run_scan's own mask of the computed points"}
+
+
 def _check_name(what: str, name) -> str:
-    """An axis or output name is an HDF5 dataset name: a non-empty string without '/' (a '/' makes a group)."""
-    if not isinstance(name, str) or not name or "/" in name:
-        raise ParameterError(f"scan {what} name {name!r}: must be a non-empty string without '/'")
-    return name
+    """An axis or output name is an HDF5 dataset name (`rhjax.io.check_name`); `done` is no output's."""
+    return check_name(f"scan {what}", name, reserved=_RESERVED_OUTPUTS if what == "output" else None)
 
 
 def _check_outputs(outputs, n_points: int):

@@ -61,13 +61,16 @@ def test_sigkill_mid_write_leaves_a_readable_file(tmp_path):
 
 
 def test_scene_result_save_is_atomic(tmp_path):
-    """`rhjax run` writes through `SceneResult.save`: a write that fails half-way keeps the previous file."""
+    """`rhjax run` writes through `SceneResult.save`: a field HDF5 cannot hold (it failed half-way through the
+    write) is refused before the file is opened, and the previous file is kept."""
+    from rhjax.errors import ParameterError
     from rhjax.scenes.run import SceneResult
 
     path = _write(tmp_path / "run.h5", 3.0)
     bad = SceneResult("demo", "rop", {"k2": 0.015}, {"rop_peaks": 9.0},
                       {"rop": {"Ra": np.arange(3.0), "broken": np.array([object()], dtype=object)}}, {}, {})
-    with pytest.raises(TypeError):
+    with pytest.raises(ParameterError, match=r"group 'rop' dataset 'broken': must be an array of numbers or "
+                                             r"booleans, got dtype object"):
         bad.save(path, figure=False)
     assert read_result(path)["metrics"]["rop_peaks"] == 3.0
     assert os.listdir(tmp_path) == ["run.h5"]
@@ -217,3 +220,84 @@ def test_read_result_reads_a_scan_file(tmp_path):
     assert r["attrs"]["kind"] == "scan" and r["done"].all()
     np.testing.assert_array_equal(r["results"]["v"].ravel(), [2.0, 4.0])
     np.testing.assert_array_equal(r["axes"]["a"], [1.0, 2.0])
+
+
+# ------------------------------------------------- write_result refuses what read_result cannot give back
+# (found by probing, 2026-12-25: each was written and then unreadable, read back altered, or a raw h5py error)
+
+_GOOD = dict(scene="demo", kind="rop", params={"k2": 0.015}, metrics={"m": 1.0}, groups={"rop": {"Ra": np.arange(3.0)}})
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(metrics={"m": np.arange(3)}), r"metric 'm' = array\(\[0, 1, 2\]\): must be one real number \(NaN allowed\) "
+                                        r"or True/False, got an array of shape \(3,\)"),
+    (dict(metrics={"m": "hello"}), r"metric 'm' = 'hello': must be one real number .* got str"),
+    (dict(metrics={"m": None}), r"metric 'm' = None: must be one real number .* got NoneType"),
+    (dict(metrics={"m/n": 1.0}), r"metric name 'm/n': must be a non-empty string without '/'"),
+    (dict(metrics=[1.0]), r"parameter 'metrics' must be a dict, got list"),
+    (dict(groups={"rop": {"Ra": [np.arange(2), np.arange(3)]}}), r"group 'rop' dataset 'Ra': .* got a ragged sequence"),
+    (dict(groups={"rop": {"Ra": np.array(["a", "b"])}}), r"group 'rop' dataset 'Ra': must be an array of numbers"),
+    (dict(groups={"rop": np.arange(3)}), r"group 'rop' must be a dict of arrays, got ndarray"),
+    (dict(groups={"g/h": {"x": np.arange(3)}}), r"group name 'g/h': must be a non-empty string without '/'"),
+    (dict(groups={"rop": {".": np.arange(3)}}), r"group 'rop' dataset name '.': .* other than '.'"),
+    (dict(groups={"params": {"x": np.arange(3)}}), r"group name 'params' is reserved: it is the group of the "
+                                                   r"parameters"),
+    (dict(groups={"metrics": {"x": np.arange(3)}}), r"group name 'metrics' is reserved"),
+    (dict(groups={"attrs": {"x": np.arange(3)}}), r"group name 'attrs' is reserved: it is read_result's key"),
+    (dict(groups={"units": {"x": np.arange(3)}}), r"group name 'units' is reserved"),
+    (dict(params={"": 1.0}), r"parameter name '': must be a non-empty string"),
+    (dict(params={"_units": 1.0}), r"parameter name '_units' is reserved"),
+    (dict(params={"a": None}), r"parameter 'a' = None: must be a number, True/False, a string without NUL or an array "
+                               r"of numbers, got NoneType"),
+    (dict(params={"a": {"x": 1}}), r"parameter 'a' = \{'x': 1\}: must be a number, .* got dict"),
+    (dict(params={"a": ["x", "y"]}), r"parameter 'a' = \['x', 'y'\]: must be a number, .* got list"),
+    (dict(params={"a": 2 ** 70}), r"parameter 'a' = 1180591620717411303424: must be a number"),
+    (dict(scene=None), r"parameter 'scene' = None: must be a non-empty string"),
+    (dict(kind=""), r"parameter 'kind' = '': must be a non-empty string"),
+    (dict(kind="scan"), r"parameter 'kind' = 'scan' is reserved for the files of run_scan"),
+    (dict(units={"k2": None}), r"parameter 'units' entry 'k2' = None: must be a string"),
+])
+def test_write_result_refuses_what_read_result_cannot_give_back_before_writing(tmp_path, change, message):
+    from rhjax.errors import ParameterError
+
+    with pytest.raises(ParameterError, match=r"^write_result: " + message):
+        write_result(tmp_path / "r.h5", **{**_GOOD, **change})
+    assert os.listdir(tmp_path) == []
+
+
+def test_a_path_of_another_type_is_refused_by_name(tmp_path):
+    from rhjax.errors import ParameterError
+
+    with pytest.raises(ParameterError, match=r"write_result: parameter 'path' = b'.*r.h5': must be a file name "
+                                             r"\(a str or os.PathLike\), got bytes"):
+        write_result(str(tmp_path / "r.h5").encode(), **_GOOD)
+    for bad in (None, 3):
+        with pytest.raises(ParameterError, match=rf"read_result: parameter 'path' = {bad}: must be a file name"):
+            read_result(bad)
+    assert os.listdir(tmp_path) == []
+
+
+def test_params_and_metrics_read_back_as_written(tmp_path):
+    """Arrays and lists of numbers as parameters came back as text ('"[1. 2.]"'): now as arrays. Metrics come
+    back as Python scalars of their kind (NaN, ints and bools included)."""
+    params = {"x": 0.5, "n": 3, "flag": True, "solver": "rk4", "v": np.array([1.0, 2.0]), "l": [1, 2],
+              "m": [[True, False]], "z": np.float64("nan")}
+    metrics = {"f": 1.5, "i": np.int64(7), "b": np.bool_(True), "nan": float("nan"), "zero_d": np.array(2.0)}
+    back = read_result(write_result(tmp_path / "r.h5", **{**_GOOD, "params": params, "metrics": metrics}))
+    assert set(back["params"]) == set(params)
+    for k, v in params.items():
+        np.testing.assert_array_equal(back["params"][k], v)
+    assert isinstance(back["params"]["v"], np.ndarray) and back["params"]["m"].dtype == bool
+    assert back["metrics"]["i"] == 7 and type(back["metrics"]["i"]) is int
+    assert back["metrics"]["b"] is True and np.isnan(back["metrics"]["nan"]) and back["metrics"]["zero_d"] == 2.0
+
+
+def test_a_file_written_before_the_checks_still_reads(tmp_path):
+    """Earlier files stored a list, array or None parameter as text: they read as that text, as before."""
+    path = _write(tmp_path / "old.h5", 1.0)
+    with h5py.File(path, "a") as f:
+        f["params"].attrs["v"] = '"[1. 2.]"'
+        f["params"].attrs["none"] = "None"
+    back = read_result(path)
+    assert back["params"]["v"] == '"[1. 2.]"' and back["params"]["none"] == "None"
+    assert back["metrics"]["rop_peaks"] == 1.0

@@ -65,23 +65,31 @@ def test_sigkill_during_reproduce_keeps_every_earlier_output(tmp_path):
                       groups={"rop": {"Ra": np.arange(3.0)}})
     script = textwrap.dedent(f"""
         import os, signal
+        import h5py
         import numpy as np
         import rhjax.scenes.run
         from rhjax.cli import main
         from rhjax.scenes.result import SceneResult
 
-        class DiesWhenWritten:
-            def __array__(self, dtype=None, copy=None):
+        # killed inside the HDF5 write (the temporary is open, half written): write_result checks its
+        # arguments before it opens the file, so a value that dies when read would die before the write
+        create = h5py.Group.create_dataset
+        def dies_on_ra(self, name, *args, **kwargs):
+            if name == "Ra":
                 os.kill(os.getpid(), signal.SIGKILL)
+            return create(self, name, *args, **kwargs)
+        h5py.Group.create_dataset = dies_on_ra
 
         def run_scene(name, overrides=None, quick=False):
-            return SceneResult(name, "rop", {{}}, {{"rop_peaks": 2.0}}, {{"rop": {{"Ra": DiesWhenWritten()}}}}, {{}}, {{}})
+            return SceneResult(name, "rop", {{}}, {{"rop_peaks": 2.0}}, {{"rop": {{"Ra": np.arange(4.0)}}}}, {{}}, {{}})
 
         rhjax.scenes.run.run_scene = run_scene
         main(["reproduce", "--quick", "--no-progress", "--helpers", "0", "--out", {str(out)!r}])
     """)
     proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-2000:]
+    # it died inside the write: its half-written temporary is there (a later run removes it), the file is not
+    assert list((out / "scenes").glob(f".{first}.h5.*.tmp.h5"))
     for path, data in earlier.items():
         assert path.read_bytes() == data, path
     assert read_result(h5)["metrics"]["rop_peaks"] == 1.0

@@ -421,11 +421,20 @@ def test_the_batch_size_defaults_to_the_point_functions_own(tmp_path, capsys):
     (dict(axes={"a/b": [1.0, 2.0]}), r"scan axis name 'a/b'"),
     (dict(attrs={"kind": "shell"}), r"'attrs' may not set 'kind': the scan file's own attributes"),
     (dict(attrs={"rhjax_version": "0"}), r"'attrs' may not set 'rhjax_version'"),
+    # found by probing (2026-12-25): an output 'done' was replaced by the done mask without a word, and an empty
+    # attrs name ended in h5py's RuntimeError once the first batch was saved
+    (dict(point_fn=lambda p: {"done": p["x"] * 2.0}), r"scan output name 'done' is reserved: it is run_scan's own "
+                                                      r"mask of the computed points"),
+    (dict(attrs={"": 1}), r"run_scan: parameter 'attrs' name '': must be a non-empty string without NUL"),
+    (dict(attrs={"a\0b": 1}), r"run_scan: parameter 'attrs' name 'a\\x00b': must be a non-empty string"),
+    (dict(attrs=[("h", 2.5)]), r"run_scan: parameter 'attrs' must be a Mapping or None, got list"),
+    (dict(axes={".": [1.0, 2.0]}), r"scan axis name '.': must be a non-empty string without '/' or NUL, other than"),
 ])
 def test_scan_names_and_outputs_that_would_spoil_its_file_are_refused(tmp_path, kwargs, message):
     kwargs = {"point_fn": _toy, "axes": {"x": [1.0, 2.0], "y": [1.0]}, **kwargs}
     with pytest.raises(ParameterError, match=message):
         run_scan("t", kwargs.pop("point_fn"), kwargs.pop("axes"), tmp_path / "s.h5", progress=False, **kwargs)
+    assert os.listdir(tmp_path) == []
 
 
 def test_a_nan_fixed_parameter_resumes(tmp_path):
