@@ -63,6 +63,10 @@ __all__ = ["FIT_NAMES", "TRUTH", "ModulusMap", "ModulusMapAndPressure", "PatchFi
 FIT_NAMES = ("E_ratio", "P_ratio", "radius")
 TRUTH = (0.7, 2.0, 2.5)  # (E_ratio, P_ratio, radius µm) of the synthetic studies (issue 15)
 EPS = 1e-3  # smoothing of |q| (anisotropies in the window are 0.01 … 0.6)
+#: Most pixels `pixels` makes: the nearest-triangle search and the blur kernel are dense (pixels × triangles),
+#: so a fine spacing or a wide window ran out of memory (168 GiB at spacing 1e-4) instead of being refused.
+#: 20,000 is ~110× the study's grid (177 pixels) and admits a 0.1 µm spacing over the default window.
+MAX_PIXELS = 20_000
 
 
 # ------------------------------------------------------------------------------------- observation
@@ -84,7 +88,10 @@ class Pixels(eqx.Module):
 
 
 def pixels(model: WallModel, *, window: float = 3.0, spacing: float = 1.0, blur: float = 1.0) -> Pixels:
-    """Host: a square pixel grid of `spacing` (µm) centred on the patch, kept within `window`·R₀."""
+    """Host: a square pixel grid of `spacing` (µm) centred on the patch, kept within `window`·R₀.
+
+    Raises `ParameterError` naming `spacing` and `window` when the grid would hold more than `MAX_PIXELS`
+    pixels (checked before any array of that size is made)."""
     check_call("pixels", model=(model, WallModel))
     window = check_real("window", window, 0.0, lo_open=True)
     spacing = check_real("spacing", spacing, 0.0, lo_open=True)
@@ -92,9 +99,21 @@ def pixels(model: WallModel, *, window: float = 3.0, spacing: float = 1.0, blur:
     mesh = model.mesh
     c0 = np.asarray(mesh.patch_center, float)
     R0 = model.R0
-    k = np.arange(-np.floor(window * R0 / spacing), np.floor(window * R0 / spacing) + 1) * spacing
+    steps = float(window * R0 / spacing)  # grid steps from the centre to the edge of the window
+
+    def too_many(count):
+        return ParameterError(f"parameter 'spacing' = {spacing:g} µm with 'window' = {window:g} (radius "
+                              f"{window * R0:g} µm): {count} pixels, more than MAX_PIXELS = {MAX_PIXELS}; use a "
+                              "larger spacing or a smaller window")
+
+    area = np.pi * steps * steps  # Python floats: inf past the range, no overflow error
+    if area > 4 * MAX_PIXELS:  # far over: the disc's area says so before the square grid is made
+        raise too_many(f"about {area:.3g}")
+    k = np.arange(-np.floor(steps), np.floor(steps) + 1) * spacing
     xy = np.stack(np.meshgrid(k, k, indexing="ij"), -1).reshape(-1, 2)
     xy = xy[np.hypot(*xy.T) <= window * R0 + 1e-9] + c0
+    if xy.shape[0] > MAX_PIXELS:
+        raise too_many(xy.shape[0])
     cen = np.asarray(mesh.centroids)
     area = np.asarray(model.system.geom.area)
     nearest = np.argmin(((xy[:, None, :] - cen[None]) ** 2).sum(-1), axis=1)
@@ -105,6 +124,13 @@ def pixels(model: WallModel, *, window: float = 3.0, spacing: float = 1.0, blur:
     rel = xy - c0
     return Pixels(jnp.asarray(xy), jnp.asarray(ell), jnp.asarray(src), np.arctan2(rel[:, 1], rel[:, 0]),
                   np.hypot(*rel.T) / R0)
+
+
+def _check_z(name: str, z, param, **interval) -> np.ndarray:
+    """`z` as the float `(param.n_params,)` vector of what a fit varies (host, before anything is traced): JAX
+    clamps an index past the end, so a short vector would run with its last entry standing in for the missing
+    ones (a radius of 2.0 for `(0.7, 2.0)`). `interval`: the `lo`, `hi`, … of `check_array`."""
+    return check_array(name, z, (param.n_params,), **interval)
 
 
 def theta_of(model: WallModel, z, base=None):
@@ -235,9 +261,15 @@ def misfit(q, angle, mask):
 
 
 def synthetic(q_true, pix: Pixels, rng, *, jitter_deg: float = 10.0, missing: float = 0.3, sector_start=None):
-    """Host: `(angle (n,), mask (n,))`: the true σ1 angles plus Gaussian jitter, with a contiguous sector of
-    `missing`·360° (starting at `sector_start` rad, default drawn from `rng`) removed."""
-    q = np.asarray(q_true)
+    """Host: `(angle (n,), mask (n,))`: the true σ1 angles plus Gaussian jitter (`jitter_deg` ≥ 0), with a
+    contiguous sector of `missing`·360° (`missing` in [0, 1); starting at `sector_start` rad, default drawn from
+    `rng`) removed."""
+    q = check_array("q_true", q_true, (int(np.shape(pix.phi)[0]), 2))
+    jitter_deg = check_real("jitter_deg", jitter_deg, 0.0)
+    # missing = 1 leaves only the centre pixel; above 1 or NaN the sector test silently kept or dropped everything
+    missing = check_real("missing", missing, 0.0, 1.0, hi_open=True)
+    if sector_start is not None:
+        sector_start = check_real("sector_start", sector_start)
     ang = 0.5 * np.arctan2(q[:, 1], q[:, 0]) + np.deg2rad(jitter_deg) * rng.standard_normal(q.shape[0])
     start = rng.uniform(0, 2 * np.pi) if sector_start is None else sector_start
     inside = np.mod(pix.phi - start, 2 * np.pi) < missing * 2 * np.pi
@@ -312,6 +344,7 @@ def field(model, pix, z, u0=None, param=PatchFit(), *, tangent: bool = False):
     """Host: `(q (n, 2), u*)` at z; with `tangent=True` `(q, u*, tangents)`, the Newton's last factorised
     tangent and K(u*) too (one assembly more), so that `jacobian(..., at=(u*, tangents))` at the same z runs
     no Newton, assembles nothing and refines its adjoint solve on factors that are kept."""
+    z = _check_z("z", z, param)
     u0 = _start(model, z, None, param) if u0 is None else u0
     q, u, _, t = _run(_field_program, model, param, pix, z, tangent, u0=u0, info_of=lambda o: o[2])
     return (q, u, t) if tangent else (q, u)
@@ -321,6 +354,9 @@ def jacobian(model, pix, z, angle, mask, u0=None, param=PatchFit(), *, at=None):
     """Host: `(r, J (n, p), w, u*)` at z (J = ∂r/∂z, e.g. z = log(E_ratio, P_ratio, R); reverse mode through the
     adjoint). `at = (u*, tangents)`: the equilibrium at z found already by `field(..., tangent=True)` (no Newton
     is run then); otherwise the field program finds it, starting from `u0`."""
+    z = _check_z("z", z, param)
+    n = int(np.shape(pix.phi)[0])
+    angle, mask = check_array("angle", angle, (n,)), check_array("mask", mask, (n,), 0.0)
     if at is not None:
         u, tangents = at
     else:
@@ -360,7 +396,7 @@ def _check_fit(where, model, pix, angle, mask, z0, param):
     angle = check_array("angle", angle, (n,))
     mask = check_array("mask", mask, (n,), 0.0)
     p = param.n_params
-    z0 = check_array("z0", z0, (p,))
+    z0 = _check_z("z0", z0, param)
     present = int(np.count_nonzero(mask > 0))
     if present <= p:
         raise ParameterError(f"parameter 'mask': {present} present pixel(s) for {p} parameters; a fit needs more")
@@ -466,38 +502,71 @@ def fit_adam(model, pix, angle, mask, z0, *, steps: int = 200, lr: float = 0.03,
 def error_bars(J, r, w, mask, jitter_deg: float, prior=0.0) -> dict:
     """Host: standard errors (log space) and correlations of the fit from the Jacobian (module docstring).
 
-    Returns `cov`, `se` (known jitter), `se_hat` (jitter estimated from `r`), `jitter_hat_deg`, `corr`,
-    `crb` (Cramér–Rao SEs; NaN with a prior), `eigvals`, `eigvecs` of JᵀJ (ascending; column 0 the
-    near-degenerate direction). `prior`: that of `fit_lm`, a ridge α or a precision matrix P
-    (`prior_precision`; `H = JᵀJ + P` in the sandwich: the spread of the penalised estimator over noise, not
-    a Bayesian posterior).
+    Returns `cov`, `se` (known jitter), `se_hat` (jitter estimated from `r`), `jitter_hat_deg`, `corr` (NaN
+    in the row and column of a parameter with SE 0), `crb` (Cramér–Rao SEs; NaN with a prior), `eigvals`,
+    `eigvecs` of JᵀJ (ascending; column 0 the near-degenerate direction). `prior`: that of `fit_lm`, a ridge
+    α or a precision matrix P (`prior_precision`; `H = JᵀJ + P` in the sandwich: the spread of the penalised
+    estimator over noise, not a Bayesian posterior).
+
+    `J (n, p)`, `r (n,)`, `w (n,)`, `mask (n,)` must be finite, `w` and `mask` ≥ 0, with more present pixels
+    (mask > 0) than parameters and a weight > 0 at each (`ParameterError` naming the argument otherwise).
+
+    **Parameters the data do not determine.** When `H` is singular (to rounding), a direction of the parameters
+    changes no residual to first order and the prior does not hold it: its variance is infinite, and so is the
+    standard error of every parameter that has a share in it. That is refused with a `ParameterError` ("not
+    identifiable from these data", giving the direction) rather than returned as `inf`, which a replicate
+    summary would average and a plot would draw, or as a pseudo-inverse's finite numbers, which describe a
+    constrained fit that was not made. A nearly singular `H` gives large, finite standard errors.
     """
-    J, r, w, mask = (np.asarray(a, float) for a in (J, r, w, mask))
+    J = check_array("J", J, (None, None))
+    n, p = J.shape
+    if p == 0:
+        raise ParameterError("parameter 'J' has shape (n, 0): needs a column per fitted parameter")
+    r = check_array("r", r, (n,))
+    w = check_array("w", w, (n,), 0.0)
+    mask = check_array("mask", mask, (n,), 0.0)
     s = np.deg2rad(check_real("jitter_deg", jitter_deg, 0.0, lo_open=True))  # 0 gave zero error bars, NaN NaN
+    present = mask > 0
+    if np.count_nonzero(present) <= p:
+        raise ParameterError(f"parameter 'mask': {np.count_nonzero(present)} present pixel(s) for {p} parameters; "
+                             "error bars need more")
+    if np.any(w[present] == 0):  # the jitter estimate divides by Σ 2 m w, the Cramér–Rao bound by each w
+        raise ParameterError(f"parameter 'w': {np.count_nonzero(w[present] == 0)} present pixel(s) (mask > 0) of "
+                             "weight 0; the weights (anisotropies |q|_ε ≥ 1e-3) must be > 0 where mask > 0")
     v = (1 - np.exp(-2 * s * s)) / 2
-    P = prior_precision(prior, J.shape[1])
+    P = prior_precision(prior, p)
     A = J.T @ J + P
+    ev_A, V_A = np.linalg.eigh(A)
+    tol = p * np.finfo(float).eps * max(ev_A[-1], 0.0)  # the rank rule of np.linalg.matrix_rank
+    if ev_A[0] <= tol:
+        direction = ", ".join(f"{x:+.3g}" for x in V_A[:, 0])
+        raise ParameterError(f"parameter 'J': the parameters are not identifiable from these data: JᵀJ + prior has "
+                             f"rank {np.count_nonzero(ev_A > tol)} of {p}, and the direction ({direction}) of z "
+                             "changes no residual and is not penalised (its standard error would be infinite)")
     Ai = np.linalg.inv(A)
     B = J.T @ ((2 * w * mask)[:, None] * J)
     cov = v * Ai @ B @ Ai
-    n, p = mask.sum(), J.shape[1]
-    v_hat = float(r @ r) / float(np.sum(2 * w * mask)) * n / max(n - p, 1)
+    m = mask.sum()
+    v_hat = float(r @ r) / float(np.sum(2 * w * mask)) * m / max(m - p, 1)
     se = np.sqrt(np.diag(cov))
     G = J / np.sqrt(2 * np.where(mask > 0, w, 1.0))[:, None]
     crb = np.sqrt(np.diag(np.linalg.inv(G.T @ G / (s * s)))) if not P.any() else np.full(J.shape[1], np.nan)
     ev, V = np.linalg.eigh(J.T @ J)
     V = V * np.sign(V[1:2, :] + 1e-300)  # sign convention: P_ratio component ≥ 0
+    # a parameter that only the prior holds (its J column zero) has SE 0 and no correlation: NaN, not 0 / 0
+    outer = np.outer(se, se)
+    corr = np.divide(cov, outer, out=np.full(cov.shape, np.nan), where=outer > 0)
     return {"cov": cov, "se": se, "se_hat": se * np.sqrt(v_hat / v),
             "jitter_hat_deg": float(np.rad2deg(np.sqrt(-0.5 * np.log(max(1 - 2 * v_hat, 1e-300))))),
-            "corr": cov / np.outer(se, se), "crb": crb, "eigvals": ev, "eigvecs": V}
+            "corr": corr, "crb": crb, "eigvals": ev, "eigvecs": V}
 
 
 # ------------------------------------------------------------------------------------- study
 
 
 def true_field(model, pix, truth):
-    """Host: the noise-free blurred field q (n, 2) at `truth` = (E_ratio, P_ratio, R)."""
-    q, _ = field(model, pix, np.log(np.asarray(truth, float)))
+    """Host: the noise-free blurred field q (n, 2) at `truth` = (E_ratio, P_ratio, R), each > 0."""
+    q, _ = field(model, pix, np.log(_check_z("truth", truth, PatchFit(), lo=0.0, lo_open=True)))
     return np.asarray(q)
 
 
@@ -524,18 +593,23 @@ def replicates(model, pix, truth, n, *, jitter_deg=10.0, missing=0.3, sector_sta
 
 
 def summary(reps, truth) -> dict:
-    """Coverage (truth within the fit's own 2σ, per parameter), replicate spread vs mean reported SE."""
+    """Coverage (truth within the fit's own 2σ, per parameter), replicate spread vs mean reported SE.
+
+    `se_over_spread` is NaN for a parameter whose replicates are all equal (zero spread: a noise-free study,
+    one seed repeated), where there is no spread to compare the standard error with."""
     if len(reps) < 2:
         raise ParameterError(f"parameter 'reps': {len(reps)} replicate(s); a spread needs at least 2")
     Z = np.array([r["z"] for r in reps])
     SE = np.array([r["se"] for r in reps])
     zt = np.log(np.asarray(truth, float))
     spread = Z.std(axis=0, ddof=1)
+    mean_se = SE.mean(axis=0)
+    se_over_spread = np.divide(mean_se, spread, out=np.full(spread.shape, np.nan), where=spread > 0)
     return {"n": len(reps), "within_2se": (np.abs(Z - zt) <= 2 * SE).sum(axis=0).tolist(),
             "within_2se_all": int(np.all(np.abs(Z - zt) <= 2 * SE, axis=1).sum()),
             "mean_fit": np.exp(Z.mean(axis=0)).tolist(), "bias_log": (Z.mean(axis=0) - zt).tolist(),
-            "spread_log": spread.tolist(), "mean_se_log": SE.mean(axis=0).tolist(),
-            "se_over_spread": (SE.mean(axis=0) / spread).tolist(),
+            "spread_log": spread.tolist(), "mean_se_log": mean_se.tolist(),
+            "se_over_spread": se_over_spread.tolist(),
             "mean_corr": np.mean([r["corr"] for r in reps], axis=0).tolist(),
             "degenerate_direction": np.mean([r["eigvecs"][:, 0] for r in reps], axis=0).tolist(),
             "jitter_hat_deg": float(np.mean([r["jitter_hat_deg"] for r in reps]))}
@@ -581,11 +655,24 @@ def _plot(path, pix, rep0, reps, truth, mean_cov):
 
 
 def study_parser(description: str):
-    """The command line of a synthetic-orientation study: `--quick`, `--out`, `--jitter`, `--missing`."""
+    """The command line of a synthetic-orientation study: `--quick`, `--out`, `--jitter` (> 0: the error bars
+    need noise), `--missing` (in [0, 1)), checked when parsed (`_common.Parser`)."""
     p = _common.parser(description)
-    p.add_argument("--jitter", type=float, default=10.0, help="angle noise (degrees, Gaussian)")
-    p.add_argument("--missing", type=float, default=0.3, help="fraction of the annulus missing (one sector)")
+    p.add_argument("--jitter", type=float, default=10.0, help="angle noise (degrees, Gaussian; > 0)")
+    p.add_argument("--missing", type=float, default=0.3, help="fraction of the annulus missing (one sector; [0, 1))")
+    p.add_check(_check_study_args)
     return p
+
+
+def _check_study_args(args) -> None:
+    check_real("--jitter", args.jitter, 0.0, lo_open=True)
+    check_real("--missing", args.missing, 0.0, 1.0, hi_open=True)
+
+
+def _check_args(args) -> None:
+    check_int("--replicates", args.replicates, 2)
+    check_int("--seed0", args.seed0, 0)  # numpy's default_rng refuses one too, but after the wall's solve
+    check_int("--adam", args.adam, 0)
 
 
 def study_wall(quick: bool):
@@ -595,14 +682,16 @@ def study_wall(quick: bool):
     return h, model, pixels(model)
 
 
-def main():
+def main(argv=None):
     from rhjax.io import atomic_h5  # noqa: PLC0415
 
     p = study_parser(__doc__)
-    p.add_argument("--replicates", type=int, default=10)
-    p.add_argument("--seed0", type=int, default=0, help="first noise seed (replicates use seed0, seed0 + 1, …)")
+    p.add_argument("--replicates", type=int, default=10, help="noise replicates (≥ 2: the summary compares their "
+                   "spread with the error bars)")
+    p.add_argument("--seed0", type=int, default=0, help="first noise seed ≥ 0 (replicates: seed0, seed0 + 1, …)")
     p.add_argument("--adam", type=int, default=0, help="also fit replicate 0 with optax Adam for this many steps")
-    args = p.parse_args()
+    p.add_check(_check_args)
+    args = p.parse_args(argv)
     out = _common.out_dir(args)
     truth = TRUTH
     t0 = time.perf_counter()

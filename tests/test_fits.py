@@ -1,4 +1,5 @@
-"""The fit scripts run in quick mode and print sensible numbers (subprocess; slow: each compiles its own)."""
+"""The fit scripts run in quick mode and print sensible numbers (subprocess; slow: each compiles its own), and
+refuse a bad argument before computing anything (fast: nothing is built)."""
 
 import json
 import os
@@ -6,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -113,3 +115,61 @@ def test_identifiability_quick(tmp_path):
     assert np.all(np.abs(rho[done]) <= 1.0) and np.all(se[done] > 0)
     rho_known = np.array(r["rho_EP_Rknown"], float)
     assert np.all(np.isfinite(rho_known[done]))
+
+
+@pytest.mark.parametrize("name, option, message", [
+    # ran the whole fit (55 s), then a ParameterError traceback with exit 1 and nothing written
+    ("orientation_fit", ("--replicates", "1"), "parameter '--replicates' = 1: must be an integer in [2, inf)"),
+    # 29 s of compute, then a raw ValueError
+    ("coupling_strength", ("--level", "foo"), "parameter '--level' = 'foo': must be 'uniform' or a number in [-1, 1]"),
+    # ran, and wrote the bracket's end P_star = 3.99999 as the result with exit 0
+    ("coupling_strength", ("--level", "5"), "parameter '--level' = 5: must be in [-1, 1]"),
+    ("coupling_strength", ("--E-ratio", "0"), "parameter '--E-ratio' = 0: must be in [0.001, 1000]"),
+])
+def test_a_bad_argument_ends_the_script_with_one_line_and_exit_2(tmp_path, name, option, message):
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, str(ROOT / "fits" / f"{name}.py"), "--quick", "--out", str(out), *option],
+                       capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 2, p.stderr[-2000:]
+    assert f"{name}.py: error: {message}" in p.stderr.splitlines() and "Traceback" not in p.stderr, p.stderr
+    assert "mesh h=" not in p.stdout and not out.exists()  # refused before anything was built or made
+
+
+def _coupling_strength():
+    sys.path.insert(0, str(ROOT / "fits"))
+    import coupling_strength  # noqa: PLC0415
+
+    return coupling_strength
+
+
+@pytest.mark.parametrize("level, root", [(0.5, 2 + np.arctanh(0.5)), (0.99, None), (-0.9, None)])
+def test_the_coupling_search_reports_a_level_it_does_not_reach_as_not_converged(level, root):
+    """a(P) = tanh(P − 2) on the bracket [1, 4] spans (−0.76, 0.96): a level outside that has no root, and the
+    search, which ends at the bracket's end, must not give that end as P*."""
+    cs = _coupling_strength()
+    P, converged, hist, _ = cs.find_level(lambda P: (np.tanh(P - 2), 1 / np.cosh(P - 2) ** 2, None), level,
+                                          log=lambda *a: None)
+    if root is None:
+        assert not converged and np.isnan(P)
+        assert min(abs(hist[-1][0] - b) for b in cs.BRACKET) < 1e-3  # where the old script reported "P*"
+    else:
+        assert converged and P == pytest.approx(root, abs=1e-9) and P == hist[-1][0]
+
+
+@pytest.mark.slow
+def test_coupling_strength_without_a_root_exits_1_and_writes_no_threshold(tmp_path):
+    """A level in [-1, 1] that the coupled alignment does not reach for P_ratio in [1, 4] (0.9; it is ~0.02 at
+    P 1.5): the run writes its search, with P_star NaN and converged false, says so on stderr and exits 1."""
+    import h5py
+
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, str(ROOT / "fits" / "coupling_strength.py"), "--quick", "--out", str(tmp_path),
+                        "--level", "0.9"], capture_output=True, text=True, env=env, timeout=1200)
+    assert p.returncode == 1, p.stderr[-3000:]
+    assert "coupling_strength.py: warning: no threshold pressure ratio found in (1.0, 4.0)" in p.stderr
+    r = json.loads([ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")][-1][len("RESULT "):])
+    assert r["P_star"] is None and r["converged"] is False
+    with h5py.File(tmp_path / "coupling_strength.h5") as f:
+        assert np.isnan(f.attrs["P_star"]) and not f.attrs["converged"]
+        assert f["newton/P_ratio"].size > 0

@@ -132,3 +132,128 @@ def test_a_fit_stopped_by_max_iter_says_so(setup):
     with pytest.warns(RuntimeWarning, match=r"fit_lm: not converged \(max_iter = 1 trial points\)"):
         fit = of.fit_lm(model, pix, angle, mask, Z0, max_iter=1)
     assert fit["converged"] is False
+
+
+# ------------------------------------------------------------------ inputs checked before any solve (probing)
+
+
+@pytest.fixture(scope="module")
+def wall():
+    """The coarse wall and its pixels, nothing solved: the checks below must refuse before any solve."""
+    model = wall_model(h=4)
+    return model, of.pixels(model)
+
+
+@pytest.mark.parametrize("call, message", [
+    # the radius missing: JAX clamped z[2] to z[1] and solved a patch of radius 2.0 without a word
+    (lambda m, pix: of.true_field(m, pix, (0.7, 2.0)), r"parameter 'truth' has shape \(2,\): must have shape \(3,\)"),
+    (lambda m, pix: of.true_field(m, pix, (0.7, 2.0, -2.5)), r"parameter 'truth\[2\]' = -2.5: must be in \(0, inf\)"),
+    (lambda m, pix: of.field(m, pix, np.log([0.7, 2.0])), r"parameter 'z' has shape \(2,\): must have shape \(3,\)"),
+    (lambda m, pix: of.jacobian(m, pix, np.log([0.7, 2.0]), np.zeros(pix.phi.size), np.ones(pix.phi.size)),
+     r"parameter 'z' has shape \(2,\): must have shape \(3,\)"),
+    (lambda m, pix: of.jacobian(m, pix, Z_TRUE, np.zeros(5), np.ones(pix.phi.size)),
+     r"parameter 'angle' has shape \(5,\)"),
+])
+def test_a_parameter_vector_of_the_wrong_length_is_refused(wall, call, message):
+    from rhjax.errors import ParameterError
+
+    with pytest.raises(ParameterError, match=message):
+        call(*wall)
+
+
+@pytest.mark.parametrize("kw, count", [
+    (dict(spacing=1e-4), r"about 1.77e\+10 pixels"),  # raw MemoryError (168 GiB)
+    (dict(window=1e6), r"about 1.96e\+13 pixels"),
+    (dict(spacing=1e-320), r"about inf pixels"),
+    (dict(spacing=0.09), r"\(radius 7.5 µm\): \d{5} pixels"),  # near the cap: the grid is counted exactly
+])
+def test_a_pixel_grid_beyond_the_cap_is_refused_before_it_is_made(wall, kw, count):
+    from rhjax.errors import ParameterError
+
+    with pytest.raises(ParameterError, match=rf"parameter 'spacing' = .* with 'window' = .*{count}, more than "
+                                             rf"MAX_PIXELS = {of.MAX_PIXELS}"):
+        of.pixels(wall[0], **kw)
+
+
+@pytest.mark.parametrize("kw, message", [
+    (dict(missing=2.0), r"parameter 'missing' = 2: must be in \[0, 1\)"),  # kept every pixel
+    (dict(missing=float("nan")), r"parameter 'missing' = nan: must be finite"),  # kept every pixel
+    (dict(missing=1.0), r"parameter 'missing' = 1: must be in \[0, 1\)"),  # only the centre pixel left
+    (dict(jitter_deg=-10.0), r"parameter 'jitter_deg' = -10: must be in \[0, inf\)"),
+])
+def test_synthetic_data_settings_are_checked(wall, kw, message):
+    from rhjax.errors import ParameterError
+
+    pix = wall[1]
+    with pytest.raises(ParameterError, match=message):
+        of.synthetic(np.ones((pix.phi.size, 2)), pix, np.random.default_rng(0), **kw)
+
+
+def _eb(n=20):
+    rng = np.random.default_rng(0)
+    return {"J": rng.normal(size=(n, 3)), "r": 0.1 * rng.normal(size=n), "w": np.full(n, 0.3), "mask": np.ones(n)}
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(J=np.ones((20, 3))), r"parameter 'J': the parameters are not identifiable from these data: JᵀJ \+ prior "
+                               r"has rank 1 of 3"),  # raw LinAlgError: Singular matrix
+    (dict(J=_eb()["J"] * [1.0, 1.0, 0.0]), r"rank 2 of 3, and the direction \([^,]+, [^,]+, [+-]1\) of z"),
+    (dict(J=np.full((20, 3), np.nan)), r"parameter 'J\[0, 0\]' = nan: must be finite"),  # raw LinAlgError
+    (dict(r=np.zeros(5)), r"parameter 'r' has shape \(5,\): must have shape \(20,\)"),  # accepted, SEs wrong
+    (dict(mask=np.zeros(20)), r"parameter 'mask': 0 present pixel\(s\) for 3 parameters"),  # ZeroDivisionError
+    (dict(w=np.zeros(20)), r"parameter 'w': 20 present pixel\(s\) \(mask > 0\) of weight 0"),  # ZeroDivisionError
+    (dict(w=-np.ones(20)), r"parameter 'w\[0\]' = -1: must be in \[0, inf\)"),
+])
+def test_error_bars_refuse_bad_or_uninformative_inputs_by_name(change, message):
+    from rhjax.errors import ParameterError
+
+    kw = {**_eb(), **change}
+    with pytest.raises(ParameterError, match=message):
+        of.error_bars(kw["J"], kw["r"], kw["w"], kw["mask"], 10.0)
+
+
+def test_error_bars_of_a_parameter_held_by_the_prior_alone():
+    """A parameter that the data do not see but the ridge holds is identifiable (H = JᵀJ + P is regular): it
+    gets SE 0 and no correlation (NaN, without numpy's 0 / 0 warning), the others finite SEs."""
+    import warnings
+
+    kw = _eb()
+    kw["J"] = kw["J"] * [1.0, 1.0, 0.0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        eb = of.error_bars(kw["J"], kw["r"], kw["w"], kw["mask"], 10.0, prior=1.0)
+    assert np.all(eb["se"][:2] > 0) and eb["se"][2] == 0
+    assert np.all(np.isnan(eb["corr"][2])) and np.all(np.isfinite(eb["corr"][:2, :2]))
+
+
+def test_summary_of_replicates_without_spread_says_nan():
+    """Identical replicates (no spread) gave se_over_spread = inf with only numpy's divide warning."""
+    import warnings
+
+    rep = {"z": Z_TRUE, "se": np.full(3, 0.1), "corr": np.eye(3), "eigvecs": np.eye(3), "jitter_hat_deg": 10.0}
+    other = {**rep, "z": Z_TRUE + [0.2, 0.0, 0.0]}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        same, one = of.summary([rep, rep], TRUTH), of.summary([rep, other], TRUTH)
+    assert np.all(np.isnan(same["se_over_spread"]))
+    assert one["se_over_spread"][0] == pytest.approx(0.1 / np.std([0.0, 0.2], ddof=1))
+    assert np.all(np.isnan(one["se_over_spread"][1:]))
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--replicates", "1"], "parameter '--replicates' = 1: must be an integer in [2, inf)"),  # after 55 s of fits
+    (["--replicates", "x"], "argument --replicates: invalid int value: 'x'"),
+    (["--seed0", "-1"], "parameter '--seed0' = -1: must be an integer in [0, inf)"),
+    (["--adam", "-1"], "parameter '--adam' = -1: must be an integer in [0, inf)"),
+    (["--jitter", "0"], "parameter '--jitter' = 0: must be in (0, inf)"),
+    (["--missing", "1"], "parameter '--missing' = 1: must be in [0, 1)"),
+    (["--missing", "nan"], "parameter '--missing' = nan: must be finite, in [0, 1)"),
+])
+def test_the_script_refuses_a_bad_argument_in_one_line_before_building_the_wall(tmp_path, capsys, argv, message):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as stop:
+        of.main(["--quick", "--out", str(out), *argv])
+    captured = capsys.readouterr()
+    assert stop.value.code == 2
+    assert captured.err.splitlines() == [f"{Path(sys.argv[0]).name}: error: {message}"]
+    assert "mesh h=" not in captured.out and not out.exists()
