@@ -275,7 +275,8 @@ def open_h5(path, *, kind: str | None = None):
             found = f.attrs.get("kind")
         if version is None:
             raise FileError(f"{path}: not an rhjax file (no 'rhjax_version' attribute)")
-        if kind is not None and found != kind:
+        # `!=` of an array attribute (a foreign file's) is an array, whose truth numpy refuses: compare strings
+        if kind is not None and not (isinstance(found, str) and found == kind):
             raise FileError(f"{path}: holds a '{found}' result, not a '{kind}' file")
         yield f
 

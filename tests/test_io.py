@@ -301,3 +301,20 @@ def test_a_file_written_before_the_checks_still_reads(tmp_path):
     back = read_result(path)
     assert back["params"]["v"] == '"[1. 2.]"' and back["params"]["none"] == "None"
     assert back["metrics"]["rop_peaks"] == 1.0
+
+
+def test_a_foreign_kind_attribute_that_is_an_array_is_named(tmp_path):
+    """`kind` stored as an array (a file not written by rhjax, with an rhjax_version attribute): the kind check
+    compared arrays and raised numpy's ambiguous-truth ValueError (found by probing)."""
+    import h5py
+
+    from rhjax.errors import FileError
+    from rhjax.io import open_h5
+
+    path = tmp_path / "foreign.h5"
+    with h5py.File(path, "w") as f:
+        f.attrs["rhjax_version"] = "0"
+        f.attrs["kind"] = np.arange(3)
+    with pytest.raises(FileError, match=r"holds a '\[0 1 2\]' result, not a 'scan' file"):
+        with open_h5(path, kind="scan"):
+            pass
