@@ -319,6 +319,12 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
     try:
         for idx, outputs in run(_pending_batches(points, todo, batch_size)):
             _check_outputs(outputs, len(idx))
+            if results and set(outputs) != set(results):
+                # another point function on a resumed file: its points done before would keep NaN in the new
+                # outputs and lose the old ones, all marked done (found by probing)
+                raise ParameterError(f"scan {name!r}: the point function returns the outputs {sorted(outputs)}, but "
+                                     f"{out} holds {sorted(results)}: a scan resumes with the point function that "
+                                     f"began it; write another point function's scan to a new file")
             for k, v in outputs.items():
                 v = np.asarray(v)[: len(idx)]
                 if k not in results:

@@ -79,6 +79,27 @@ def test_resume_refuses_another_scene_on_the_same_grid(tmp_path):
         run_scan("other", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
 
 
+def test_resume_refuses_a_point_function_with_other_outputs(tmp_path):
+    """A resume whose point function returns other outputs kept NaN in a new output at the points done before
+    and NaN in the old one at the new points, all marked done (found by probing)."""
+    axes, path = {"x": [0.0, 1.0, 2.0, 3.0], "y": [1.0]}, tmp_path / "s.h5"
+    calls = []
+
+    def stops_after_one_batch(batch):
+        calls.append(1)
+        if len(calls) > 1:
+            raise RuntimeError("interrupted")
+        return jax.vmap(_toy)(batch)
+
+    with pytest.raises(RuntimeError, match="interrupted"):
+        run_scan("toy", _toy, axes, path, batch_size=2, progress=False, batch_fn=stops_after_one_batch)
+    more = lambda p: {**_toy(p), "h": p["x"]}  # noqa: E731
+    with pytest.raises(ParameterError, match=r"returns the outputs \['f', 'g', 'h'\], but .* holds \['f', 'g'\]"):
+        run_scan("toy", more, axes, path, batch_size=2, progress=False)
+    out = run_scan("toy", _toy, axes, path, batch_size=2, progress=False)  # the same function still resumes
+    assert out["done"].all() and np.isfinite(out["f"]).all()
+
+
 def test_resume_refuses_another_version(tmp_path):
     run_scan("toy", _toy, {"x": [0.0, 1.0], "y": [1.0]}, tmp_path / "s.h5", progress=False)
     with h5py.File(tmp_path / "s.h5", "a") as f:
