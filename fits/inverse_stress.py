@@ -23,11 +23,23 @@ from rhjax.shell import positions, tangent_stress
 from rhjax.wall import wall_model
 
 
+def _check_args(args) -> None:
+    from rhjax.errors import check_int, check_real  # noqa: PLC0415
+    from rhjax.spec import specs  # noqa: PLC0415
+    from rhjax.wall import WallParams  # noqa: PLC0415
+
+    check_real("--noise", args.noise, 0.0)
+    for name, value in zip(("E_ratio", "P_ratio"), args.true):
+        specs(WallParams)[name].check(f"--true {name}", value)
+    check_int("--seed", args.seed, 0)
+
+
 def main():
     p = _common.parser(__doc__)
     p.add_argument("--noise", type=float, default=0.02, help="noise std on each orientation component")
     p.add_argument("--true", type=float, nargs=2, default=(0.7, 2.0), metavar=("E_RATIO", "P_RATIO"))
     p.add_argument("--seed", type=int, default=0)
+    p.add_check(_check_args)
     args = p.parse_args()
     out = _common.out_dir(args)
     h = 4.0 if args.quick else 2.5

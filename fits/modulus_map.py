@@ -276,6 +276,24 @@ def _plot(path, model, fit, log_true, proj, centres):
     plt.close(fig)
 
 
+def _check_args(args) -> None:
+    """Before the wall is built (`_common.Parser`): a negative β or spacing ended in a traceback after the solves."""
+    from rhjax.errors import check_int, check_real  # noqa: PLC0415
+    from rhjax.spec import specs  # noqa: PLC0415
+    from rhjax.wall import WallParams  # noqa: PLC0415
+
+    if args.spacing is not None:
+        check_real("--spacing", args.spacing, 0.0, lo_open=True)
+    check_real("--prior", args.prior, 0.0)
+    if args.smooth is not None:
+        check_real("--smooth", args.smooth, 0.0)
+    specs(WallParams)["P_ratio"].check("--pressure-start", args.pressure_start)
+    check_int("--seed", args.seed, 0)
+    check_int("--replicates", args.replicates, 1)
+    for beta in args.scan_smooth:
+        check_real("--scan-smooth", beta, 0.0)
+
+
 def main():
     from rhjax.io import atomic_h5  # noqa: PLC0415
 
@@ -295,6 +313,7 @@ def main():
     p.add_argument("--scan-smooth", type=float, nargs="+", default=[], metavar="β",
                    help="after the study, the same replicates again at each of these β (the table of fits/README.md; "
                         "one process, so the programs are compiled once)")
+    p.add_check(_check_args)
     args = p.parse_args()
     if args.smooth is None:
         args.smooth = SMOOTH_WITH_PRESSURE if args.fit_pressure else SMOOTH

@@ -19,7 +19,7 @@ import optax
 
 from rhjax.rop import AuxinParams, auxin_equilibrium
 from rhjax.mesh.cell import cell_mesh
-from rhjax.errors import ConvergenceError
+from rhjax.errors import ConvergenceError, check_real
 from rhjax.io import atomic_h5
 from rhjax.rop import RopParams, rop_steady_state_newton, solve_rop
 
@@ -34,6 +34,7 @@ def position(mesh, log_s_in, y0):
 def main():
     p = _common.parser(__doc__)
     p.add_argument("--shift", type=float, default=-0.2, help="target = initial position + shift (length units)")
+    p.add_check(lambda a: check_real("--shift", a.shift))  # a target position is a finite number
     args = p.parse_args()
     out = _common.out_dir(args)
     mesh = cell_mesh()

@@ -125,6 +125,10 @@ def test_identifiability_quick(tmp_path):
     # ran, and wrote the bracket's end P_star = 3.99999 as the result with exit 0
     ("coupling_strength", ("--level", "5"), "parameter '--level' = 5: must be in [-1, 1]"),
     ("coupling_strength", ("--E-ratio", "0"), "parameter '--E-ratio' = 0: must be in [0.001, 1000]"),
+    # the other fits' options, each checked before the wall is built
+    ("modulus_map", ("--smooth", "-0.1"), "parameter '--smooth' = -0.1: must be in [0, inf)"),
+    ("inverse_stress", ("--true", "0.7", "-2"), "parameter '--true P_ratio' = -2: must be in [0.001, 1000]"),
+    ("rop_patch_position", ("--shift", "inf"), "parameter '--shift' = inf: must be finite, in (-inf, inf)"),
 ])
 def test_a_bad_argument_ends_the_script_with_one_line_and_exit_2(tmp_path, name, option, message):
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1")
