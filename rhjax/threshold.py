@@ -245,7 +245,7 @@ def bisection(E_ratio, *, model, level=0.0, bracket=(1.0, 4.0), theta=None, xtol
 
     check_call("bisection", model=(model, WallModel), theta=(theta, (WallParams, type(None))))
     E_ratio = float(_spec(theta or model.params(), "E_ratio").check("E_ratio", E_ratio))
-    _, bracket, xtol, _, max_solves = _check_search("", None, bracket, xtol, None, max_solves, "bracket")
+    _, bracket, xtol, _, max_solves = _check_search("", None, bracket, xtol, 0.0, max_solves, "bracket")  # no f-test
     t0 = time.perf_counter()
     theta = theta or model.params()
     _check_bounds(theta, "P_ratio", bracket, "bracket")
