@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-import _common  # noqa: F401  (path, env, float64)
+import _fits_common as _common  # noqa: F401  (path, env, float64)
 import numpy as np
 
 from rhjax.coupled import CoupledParams, coupled_model

@@ -19,7 +19,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
-import _common  # noqa: F401
+import _fits_common as _common  # noqa: F401
 import numpy as np
 import orientation_fit as of
 

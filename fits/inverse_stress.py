@@ -12,7 +12,7 @@ shell Newton + one adjoint solve (rhjax.wall). Reports the recovery error. Write
 
 import time
 
-import _common  # noqa: F401
+import _fits_common as _common  # noqa: F401
 import jax
 import jax.numpy as jnp
 import numpy as np

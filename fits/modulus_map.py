@@ -62,7 +62,7 @@ from __future__ import annotations
 
 import time
 
-import _common  # noqa: F401  (path, float64)
+import _fits_common as _common  # noqa: F401  (path, float64)
 import jax.numpy as jnp
 import numpy as np
 

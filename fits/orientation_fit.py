@@ -45,7 +45,7 @@ from __future__ import annotations
 import time
 import warnings
 
-import _common  # noqa: F401  (path, float64)
+import _fits_common as _common  # noqa: F401  (path, float64)
 import equinox as eqx
 import jax
 import jax.numpy as jnp

@@ -11,7 +11,7 @@ Loss `((x_c − target)/width)²`, optax Adam on log s_in. Writes rop_patch_posi
 
 import time
 
-import _common  # noqa: F401
+import _fits_common as _common  # noqa: F401
 import jax
 import jax.numpy as jnp
 import numpy as np

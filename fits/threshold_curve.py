@@ -9,7 +9,7 @@ gradients continued along the curve (rhjax.threshold). Writes threshold_curve.h5
 
 import time
 
-import _common  # noqa: F401  (path, env, float64)
+import _fits_common as _common  # noqa: F401  (path, env, float64)
 import numpy as np
 
 from rhjax.wall import wall_model

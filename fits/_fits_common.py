@@ -1,4 +1,8 @@
-"""Shared helpers of the fit scripts: argument parsing, output paths, result line."""
+"""Shared helpers of the fit scripts: argument parsing, output paths, result line.
+
+Named apart from `benchmarks/_common.py`: the tests import scripts of both folders into one process, where a
+second module called `_common` would be the first one's (whichever was imported first).
+"""
 
 import argparse
 import json
