@@ -206,3 +206,58 @@ def test_wall_helpers_refuse_bad_arguments_by_name(case, model):
 def test_a_cached_factory_refuses_a_bool_for_a_number_and_a_word_for_a_bool(call, message):
     with pytest.raises(ParameterError, match=message):
         call()
+
+
+# ------------------------------------------------- third probing round (2026-12-25): meshes and the molecular API
+
+def test_the_molecular_api_checks_what_the_arrays_path_checks(cell):
+    """Found by probing: source_rows = 1e8 looped for minutes; a callable auxin of complex or bool values was
+    cast (the imaginary part dropped, bools read as 0/1) where the same array is refused; the documented bool
+    mask of one side of the outline was refused by solve_rop; a boundary of the wrong length, seeds = 5 and a
+    non-mesh for outline_sides ended in raw errors."""
+    import time
+
+    from rhjax.errors import MeshError
+    from rhjax.mesh.cell import outline_sides
+    from rhjax.rop import RopParams, rop_system, solve_rop_batch
+
+    tic = time.perf_counter()
+    with pytest.raises(ParameterError, match=r"parameter 'source_rows' = 100000000: must be an integer in \[1, 30\]"):
+        rhjax.cell_mesh(30, aspect=2.0, source_rows=10**8)
+    assert time.perf_counter() - tic < 5
+    with pytest.raises(MeshError, match="source and sink sets must be non-empty and disjoint"):
+        rhjax.cell_mesh(20, aspect=1.0, source_rows=20)  # in range: its rings reach the sink, and it says so
+    for bad, dtype in ((lambda x, y: np.ones_like(x) + 1j, "complex128"), (lambda x, y: x > 0.5, "bool"),
+                       (lambda x, y: "abc", "<U3")):
+        with pytest.raises(ParameterError, match=rf"parameter 'auxin' has dtype {dtype}: must be real numbers"):
+            rhjax.solve_rop(cell, bad)
+    lower = outline_sides(cell)["lower"]
+    with pytest.raises(ParameterError, match=r"parameter 'boundary' has shape \(3,\): must have shape \(20,\)"):
+        rop_system(cell, 1.2, RopParams(), boundary=np.ones(3))
+    with pytest.raises(ParameterError, match=r"parameter 'seeds' = 5: must be a sequence of seeds"):
+        solve_rop_batch(cell, 1.2, RopParams(k2=np.array([0.015, 0.016])), seeds=5)
+    with pytest.raises(ParameterError, match=r"outline_sides: parameter 'mesh' must be a CellMesh .*, got str"):
+        outline_sides("x")
+    a = rhjax.solve_rop(cell, 1.2, boundary=lower, solver="rodas4")
+    b = rhjax.solve_rop(cell, 1.2, boundary=lower.astype(float), solver="rodas4")
+    assert a.converged and np.array_equal(np.asarray(a.Ra), np.asarray(b.Ra))
+    full = rhjax.solve_rop(cell, 1.2, solver="rodas4")  # the loss on one side only is another equilibrium
+    assert not np.allclose(np.asarray(a.Ra), np.asarray(full.Ra))
+
+
+def test_a_hand_built_wall_gets_the_generators_checks_and_a_patch_modulus_needs_a_patch():
+    """Found by probing: a wall with no node clamped ran a whole load continuation (8.7 s) before a
+    ConvergenceError; with_patch on a mesh without a patch dropped E_patch without a word."""
+    import dataclasses
+
+    from rhjax.errors import MeshError
+    from rhjax.mesh.wall import rect_wall_mesh
+    from rhjax.shell import ShellMaterial, pressure_load, solve_shell
+
+    rect = rect_wall_mesh(20.0, 10.0, h=2.5)
+    free = dataclasses.replace(rect, fixed=np.zeros_like(rect.fixed))
+    with pytest.raises(MeshError, match="every outline node must be clamped"):
+        solve_shell(free, ShellMaterial(100.0, 0.2, 0.5), pressure_load(free, 0.2))
+    with pytest.raises(ParameterError, match=r"a patch modulus needs a mesh with a patch"):
+        ShellMaterial.with_patch(rect, 100.0, 70.0)
+    assert float(ShellMaterial.with_patch(rect, 100.0, 100.0).E) == 100.0  # equal moduli are a uniform wall

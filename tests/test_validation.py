@@ -243,8 +243,8 @@ def test_inverted_triangle(wall):
     with pytest.raises(MeshError, match=r"1 inverted \(clockwise, negative area; first: triangle 3\) triangles; "
                                         r"every triangle must be counter-clockwise with positive area"):
         check_mesh(bad)
-    # The solver refuses it as well, before anything is traced.
-    with pytest.raises(MeshError, match=r"inverted or degenerate triangle"):
+    # The solver refuses it as well, before anything is traced, with check_mesh's message (it runs check_mesh).
+    with pytest.raises(MeshError, match=r"1 inverted \(clockwise, negative area; first: triangle 3\) triangles"):
         solve_shell(bad, ShellMaterial(), pressure_load(wall, 0.2))
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import scipy.spatial
 
-from ..errors import MeshError, cached, check_int, check_real
+from ..errors import MeshError, cached, check_call, check_int, check_real
 
 DEFAULT_WIDTH = 3.2
 
@@ -180,6 +180,8 @@ def _rows(mesh_adj: list[set[int]], seed_mask: np.ndarray, rows: int) -> np.ndar
     frontier = set(np.flatnonzero(mask))
     for _ in range(rows - 1):
         frontier = {j for i in frontier for j in mesh_adj[i] if not mask[j]}
+        if not frontier:  # every compartment reached: more rings add nothing
+            break
         mask[list(frontier)] = True
     return mask
 
@@ -224,8 +226,9 @@ def cell_mesh(
     width = check_real("width", width, 1e-6, 1e6)
     seed = check_int("seed", seed, 0)
     iters = check_int("lloyd_iterations", lloyd_iterations, 0, 100_000)
-    src_rows = check_int("source_rows", source_rows, 1)
-    snk_rows = check_int("sink_rows", sink_rows, 1)
+    # at most one ring per compartment (source_rows = 1e8 looped on an empty frontier; found by probing)
+    src_rows = check_int("source_rows", source_rows, 1, n)
+    snk_rows = check_int("sink_rows", sink_rows, 1, n)
     length = aspect * width
     if min(length, width) ** 2 < 4.0 * length * width / n:
         raise MeshError(
@@ -328,6 +331,7 @@ def outline_sides(mesh: CellMesh) -> dict[str, np.ndarray]:
     For a boundary loss on some edges only, e.g. `rop_system(..., boundary=sides["lower"] | sides["upper"])`
     (`solve_rop(..., boundary=...)`); their union is `mesh.boundary`.
     """
+    check_call("outline_sides", mesh=(mesh, CellMesh))
     tol = 1e-7 * max(mesh.length, mesh.width)
     lines = {"basal": (0, 0.0), "apical": (0, mesh.length), "lower": (1, 0.0), "upper": (1, mesh.width)}
     out = {}

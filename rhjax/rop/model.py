@@ -32,7 +32,8 @@ from ..mesh.cell import CellMesh
 from ..spec import RATE_MAX, check_params, param
 from .transport import Laplacian, at_rows, laplacian, row_scaled
 
-__all__ = ["RopJacobian", "RopParams", "RopSystem", "initial_state", "max_growth", "reaction_jacobian_blocks",
+__all__ = ["RopJacobian", "RopParams", "RopSystem", "boundary_weights", "initial_state", "max_growth",
+           "reaction_jacobian_blocks",
            "RopJacobianValues", "rop_jacobian", "rop_jacobian_pattern", "rop_lambda_max", "rop_reaction", "rop_system",
            "rop_vector_field", "uniform_fixed_point"]
 
@@ -80,8 +81,20 @@ def rop_system(mesh: CellMesh, auxin, params: RopParams, boundary=None) -> RopSy
     compartment with an outline wall; e.g. `rhjax.mesh.cell.outline_sides(mesh)["lower"]` for one side only).
     """
     A = jnp.broadcast_to(jnp.asarray(auxin, dtype=float), (mesh.n,))
-    w = mesh.boundary if boundary is None else boundary
+    w = mesh.boundary if boundary is None else boundary_weights(mesh, boundary)
     return RopSystem(laplacian(mesh), A, jnp.broadcast_to(jnp.asarray(w, dtype=float), (mesh.n,)), params)
+
+
+def boundary_weights(mesh: CellMesh, boundary):
+    """Host check of a boundary-loss weight `(N,)`: a bool mask (`rhjax.mesh.cell.outline_sides`) as 0/1, or real
+    weights ≥ 0; `ParameterError` otherwise (a wrong length ended in jax's broadcast error). Traced values pass."""
+    from ..errors import check_array  # noqa: PLC0415
+
+    if isinstance(boundary, jax.core.Tracer):
+        return boundary
+    if np.asarray(boundary).dtype == bool:  # the documented mask of a side of the outline
+        boundary = np.asarray(boundary, dtype=float)
+    return check_array("boundary", boundary, (mesh.n,), 0.0)
 
 
 def _rates(y, args: RopSystem, diffusion: bool):

@@ -37,8 +37,9 @@ from ..mesh.cell import CellMesh
 from ..resources import usable_cores
 from ..spec import check_param_shapes
 from .etdrk4 import ETDRK4, spectral_diffusion
-from .model import (RopJacobian, RopJacobianValues, RopParams, RopSystem, initial_state, max_growth, rop_lambda_max, rop_reaction,
-                    reaction_jacobian_blocks, rop_jacobian_pattern, rop_system, rop_vector_field)
+from .model import (RopJacobian, RopJacobianValues, RopParams, RopSystem, boundary_weights, initial_state, max_growth,
+                    rop_lambda_max, rop_reaction, reaction_jacobian_blocks, rop_jacobian_pattern, rop_system,
+                    rop_vector_field)
 from .rosenbrock import BandedLU, DenseLU, HostBandLU, Rodas4, SparseLU
 from .transport import Laplacian
 from .rk4 import RK4, RK4_STABILITY, check_rk4_step, max_abs, relative_residual, rk4_until_steady
@@ -247,11 +248,11 @@ def solve_rop(
             if np.ndim(getattr(params, name)) != 0:
                 raise ParameterError(f"parameter 'params.{name}': a per-compartment diffusion rate has no common "
                                      f"eigenbasis, which etdrk4 integrates in; use solver='rodas4' or 'rk4'")
-    if callable(auxin):
-        auxin = np.asarray(auxin(mesh.centroids[:, 0], mesh.centroids[:, 1]), dtype=float)
+    if callable(auxin):  # its values are checked as an array's (a cast to float kept 1 of 1+1j and read bools as 0/1)
+        auxin = auxin(mesh.centroids[:, 0], mesh.centroids[:, 1])
     auxin = check_array("auxin", auxin, (mesh.n,), 0.0, allow_scalar=True)
     if boundary is not None:
-        boundary = check_array("boundary", boundary, (mesh.n,), 0.0)
+        boundary = boundary_weights(mesh, boundary)
     check_int("seed", seed, 0)
     check_real("noise", noise, 0.0)
     if y0 is not None:
@@ -720,6 +721,8 @@ def solve_rop_batch(
     if y0 is not None:
         sizes += [jnp.asarray(u).shape[0] for u in y0 if jnp.ndim(u) == 2]
     if seeds is not None:
+        if np.ndim(seeds) != 1:  # one seed per member (len() of an int was a raw TypeError)
+            raise ParameterError(f"parameter 'seeds' = {seeds!r}: must be a sequence of seeds, one per member")
         sizes.append(len(seeds))
     b = max(sizes, default=1)
     if any(s != b for s in sizes):

@@ -98,9 +98,13 @@ class ShellMaterial(eqx.Module):
 
     @staticmethod
     def with_patch(mesh, E=100.0, E_patch=None, nu=0.2, thickness=0.5) -> "ShellMaterial":
-        """Wall with modulus `E` and `E_patch` inside the patch (mesh.region == 1); scalar if no patch."""
+        """Wall with modulus `E` and `E_patch` inside the patch (mesh.region == 1); scalar when `E_patch` is None
+        or equal to `E`. A patch modulus on a mesh without a patch is refused (it was silently dropped)."""
         validate_material(E, nu, thickness)
-        if E_patch is None or mesh.patch_radius is None or float(E_patch) == float(E):
+        if E_patch is not None and mesh.patch_radius is None and float(E_patch) != float(E):
+            raise ParameterError("a patch modulus needs a mesh with a patch (mesh.patch_radius is None): "
+                                 "use rhjax.mesh.wall.patch_mesh, or E_patch = None for a uniform wall")
+        if E_patch is None or float(E_patch) == float(E):
             return ShellMaterial(E, nu, thickness)
         validate_material(E_patch, nu, thickness)
         return ShellMaterial(np.where(mesh.region == 1, float(E_patch), float(E)), nu, thickness)

@@ -470,10 +470,13 @@ def solve_shell(mesh, material: ShellMaterial, load: PressureLoad, *, options: N
 
     Raises `ConvergenceError` when no load path converges, `ParameterError` on bad inputs.
     """
-    from ..mesh.wall import TriMesh  # noqa: PLC0415
+    from ..mesh.wall import TriMesh, check_mesh  # noqa: PLC0415
 
     check_call("solve_shell", mesh=(mesh, TriMesh), material=(material, ShellMaterial), load=(load, PressureLoad),
                options=(options, NewtonOptions))
+    # a hand-built mesh gets the generators' checks: every node clamped failed in a raw reduction, none
+    # clamped (free edges) only after a whole load continuation (found by probing)
+    check_mesh(mesh)
     t_start = time.perf_counter()
     validate_material(material.E, material.nu, material.thickness)
     T = mesh.n_triangles
