@@ -22,7 +22,7 @@ from collections.abc import Callable, Iterable, Iterator
 
 import numpy as np
 
-from .errors import ParameterError, RhjaxError
+from .errors import ParameterError, RhjaxError, check_int, check_real
 from .resources import usable_cores
 
 try:  # the optional extra; without it `cluster_client` raises ClusterError before a plugin is made
@@ -62,25 +62,41 @@ def _distributed():
     return distributed
 
 
+#: The scheduler address schemes `cluster_client` connects to: Dask's plain TCP (a bare HOST:PORT is TCP too).
+#: Dask's others need what `cluster_client` does not take: tls:// a `Security` with certificates, ucx:// the
+#: UCX extras, inproc:// a scheduler in this very process.
+SCHEMES = ("tcp",)
+
+#: The most local worker processes `cluster_client(workers=...)` starts (the bound of `rhjax scan --workers`).
+MAX_WORKERS = 1024
+
+
 @contextlib.contextmanager
 def cluster_client(*, workers: int | None = None, scheduler: str | None = None, timeout: float = 10.0):
     """A `distributed.Client` for a scan, closed (with its local cluster) on exit.
 
     **Main arguments:**
 
-    - `workers`: start a `LocalCluster` of this many single-threaded worker processes.
-    - `scheduler`: or connect to a running scheduler, e.g. `"tcp://10.0.0.5:8786"` (`dask scheduler`).
+    - `workers`: start a `LocalCluster` of this many single-threaded worker processes (1-1024).
+    - `scheduler`: or connect to a running scheduler, e.g. `"tcp://10.0.0.5:8786"` (`dask scheduler`); only
+      `tcp://HOST:PORT` addresses (or `HOST:PORT`), see `SCHEMES`.
 
     **Other arguments:**
 
-    - `timeout`: seconds to wait for the scheduler before `ClusterError`.
+    - `timeout`: seconds (> 0) to wait for the scheduler to accept the connection and answer Dask's handshake
+      before `ClusterError` (a server that accepts and stays silent, or answers in another protocol, is no
+      scheduler either).
     """
     if (workers is None) == (scheduler is None):
         raise ParameterError("cluster_client: give exactly one of 'workers' and 'scheduler'")
+    timeout = check_real("timeout", timeout, 0.0, None, lo_open=True)
+    if workers is not None:
+        workers = check_int("workers", workers, 1, MAX_WORKERS)
+    elif not isinstance(scheduler, str):
+        raise ParameterError(f"parameter 'scheduler' = {scheduler!r}: must be a Dask scheduler address, a string "
+                             "tcp://HOST:PORT")
     distributed = _distributed()
     if workers is not None:
-        if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
-            raise ParameterError(f"parameter 'workers' must be a positive integer, got {workers!r}")
         share = core_shares(workers)
         # One task thread per worker process: the batch program is the unit of parallelism. Each worker gets
         # its own share of the cores for XLA's and MKL's threads (`worker_environment`, `_PinCores`), so N
@@ -99,13 +115,79 @@ def cluster_client(*, workers: int | None = None, scheduler: str | None = None, 
             client.register_plugin(_PinCores(share), name="rhjax-pin-cores")
             yield client
         return
+    address = _tcp_address(scheduler)
+    hint = "start one with 'dask scheduler' and give its tcp://HOST:PORT address"
+    # Dask's `timeout` bounds only the TCP connect: the handshake read after it has none, so a server that
+    # accepts and never answers hung `Client(...)` for good, and one answering in another protocol (HTTP)
+    # had its first bytes read as a frame length (an exabyte allocation). The handshake is read first here,
+    # under a deadline, and any failure to read one is this error.
+    _check_handshake(distributed, scheduler, address, timeout, hint)
     try:
-        client = distributed.Client(scheduler, timeout=timeout)
+        client = distributed.Client(address, timeout=timeout)
     except (OSError, TimeoutError, ValueError) as exc:
-        raise ClusterError(f"no Dask scheduler at {scheduler!r} ({type(exc).__name__}: {exc}); start one with "
-                           "'dask scheduler' and give its tcp://HOST:PORT address") from exc
+        raise ClusterError(f"no Dask scheduler at {scheduler!r} ({type(exc).__name__}: {exc}); {hint}") from exc
     with client:
         yield client
+
+
+def _tcp_address(scheduler: str) -> str:
+    """`scheduler` as `tcp://HOST:PORT`, else `ParameterError` naming it, the supported schemes and the form
+    (Dask's other schemes failed with a `TypeError` from deep inside its connectors)."""
+    from distributed.comm.addressing import parse_host_port
+
+    scheme, sep, location = scheduler.strip().rpartition("://")
+    want = (f"parameter 'scheduler' = {scheduler!r}: must be a Dask scheduler address tcp://HOST:PORT (schemes "
+            f"supported: {', '.join(s + '://' for s in SCHEMES)}; HOST:PORT alone is tcp://)")
+    if sep and scheme not in SCHEMES:
+        raise ParameterError(f"{want}, not {scheme}://")
+    try:
+        host, port = parse_host_port(location)
+    except ValueError:
+        host, port = "", 0
+    if not host or not 1 <= port <= 65535:
+        raise ParameterError(f"{want} with PORT in [1, 65535]")
+    return f"tcp://{location}"
+
+
+def _check_handshake(distributed, scheduler: str, address: str, timeout: float, hint: str) -> None:
+    """`ClusterError` unless `address` accepts a connection and sends Dask's handshake within `timeout` s."""
+    import asyncio
+    import threading
+
+    async def probe():
+        comm = await distributed.comm.connect(address, timeout=timeout)
+        await comm.close()
+
+    outcome: list = []
+    # The connect's own `timeout` ends first for an address that refuses or does not route (Dask's OSError,
+    # named as such); the deadline, a second later, for a server that accepted and stays silent.
+    deadline = timeout + 1.0
+
+    def run():
+        try:
+            # cancelled at the deadline: Dask's comm then aborts its stream, so nothing is left open
+            asyncio.run(asyncio.wait_for(probe(), deadline))
+            outcome.append(None)
+        except BaseException as exc:  # noqa: BLE001 - every way of not being a scheduler, reported below
+            outcome.append(exc)
+
+    # A thread with its own event loop: the caller may be running one already (a notebook), where a second
+    # one cannot run in its thread.
+    thread = threading.Thread(target=run, name="rhjax-scheduler-handshake", daemon=True)
+    thread.start()
+    thread.join(deadline + 10.0)  # the probe ends by its own deadline; the margin is for a loop that did not
+    exc = outcome[0] if outcome else TimeoutError()
+    if exc is None:
+        return
+    if isinstance(exc, TimeoutError):
+        why = f"it accepted the connection but sent no Dask handshake within {deadline:g} s"
+    elif isinstance(exc, OSError):  # refused, unreachable, closed by the other end (Dask's CommClosedError)
+        why = f"{type(exc).__name__}: {exc}"
+    else:
+        text = str(exc)
+        why = (f"it answered, but not in Dask's protocol ({type(exc).__name__}: "
+               f"{text[:160] + '…' if len(text) > 160 else text})")
+    raise ClusterError(f"no Dask scheduler at {scheduler!r} ({why}); {hint}") from exc
 
 
 def core_shares(workers: int, cores: list[int] | None = None) -> list[list[int]]:

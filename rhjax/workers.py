@@ -21,32 +21,44 @@ import sys
 import threading
 from pathlib import Path
 
-__all__ = ["Helpers", "WorkerError"]
+from .errors import RhjaxError, check_int
+
+__all__ = ["Helpers", "WorkerError", "MAX_PROCESSES"]
+
+#: The most helper processes `Helpers` starts: the bound of `rhjax.reproduce(helpers=...)` (0-8, where 0 starts
+#: none). Each helper is a Python process importing JAX and matplotlib on its own, so more than there are
+#: jobs running side by side costs memory and start-up without overlapping anything more.
+MAX_PROCESSES = 8
 
 
-class WorkerError(RuntimeError):
-    """A job failed in a helper process with an exception that could not be sent back as itself."""
+class WorkerError(RhjaxError, RuntimeError):
+    """A job failed in a helper process with an exception that could not be sent back as itself, could not be
+    unpickled there, or its helper stopped before answering."""
 
 
 class Helpers:
     """`processes` helper Python processes running picklable calls (`submit`), each job's answer a `Future`.
 
-    **Arguments:** `processes` (≥ 1).
+    **Arguments:** `processes` (1-8, `MAX_PROCESSES`).
 
     Use as a context manager: `submit(fn, *args, helper=None, **kwargs)` queues `fn(*args, **kwargs)` on helper
     number `helper` (default the one with the fewest unfinished jobs) and returns a
     `concurrent.futures.Future` of its return value or exception (the warnings it issued are issued again
     by `Helpers.result(future)`, in the thread that takes the answer). Jobs of one helper run in order. A job
-    that cannot be pickled runs here, at once. Leaving the block waits for every job; leaving it with an
-    exception stops the helpers at once (their unfinished jobs fail with `WorkerError`).
+    that cannot be pickled runs here, at once; one that pickles by reference to something the helper cannot
+    import (a function defined in the `__main__` script) fails with `WorkerError`: a helper is a fresh Python
+    process, so a job's function must come from an importable module. Leaving the block waits for every job;
+    leaving it with an exception stops the helpers at once (their unfinished jobs fail with `WorkerError`).
     """
 
     def __init__(self, processes: int = 2):
+        # before any process starts: max(1, int(...)) made 0 or -3 one helper and 2.7 two
+        processes = check_int("processes", processes, 1, MAX_PROCESSES)
         root = str(Path(__file__).resolve().parent.parent)
         # -P: the helper's sys.path does not start with the current folder; rhjax's own root comes first
         code = f"import sys; sys.path.insert(0, {root!r}); from rhjax.workers import _serve; _serve()"
         self._procs = [subprocess.Popen([sys.executable, "-P", "-c", code], stdin=subprocess.PIPE,
-                                        stdout=subprocess.PIPE) for _ in range(max(1, int(processes)))]
+                                        stdout=subprocess.PIPE) for _ in range(processes)]
         self._lock = threading.Lock()
         self._pending: list[dict[int, concurrent.futures.Future]] = [{} for _ in self._procs]
         self._next = 0
@@ -60,13 +72,16 @@ class Helpers:
         return len(self._procs)
 
     def submit(self, fn, /, *args, helper: int | None = None, **kwargs) -> concurrent.futures.Future:
-        """Queue `fn(*args, **kwargs)` (see the class); returns its `Future`."""
+        """Queue `fn(*args, **kwargs)` (see the class) on helper number `helper` (0 … processes − 1, or None for
+        the least busy); returns its `Future`."""
+        if helper is not None:  # -1 would have run on the last helper, 5 of 2 raised IndexError
+            helper = check_int("helper", helper, 0, len(self._procs) - 1)
         future: concurrent.futures.Future = concurrent.futures.Future()
         with self._lock:
             job_id = self._next
             self._next += 1
         try:
-            job = pickle.dumps((job_id, fn, args, kwargs), protocol=pickle.HIGHEST_PROTOCOL)
+            job = pickle.dumps((fn, args, kwargs), protocol=pickle.HIGHEST_PROTOCOL)
         except Exception:  # a closure or a live model: run it here
             return _run_here(future, fn, args, kwargs)
         order = [helper] if helper is not None else sorted(range(len(self._procs)), key=lambda k: len(self._pending[k]))
@@ -74,7 +89,8 @@ class Helpers:
             with self._lock:
                 self._pending[k][job_id] = future
             try:
-                self._procs[k].stdin.write(len(job).to_bytes(8, "little") + job)
+                # the job id travels outside the pickle, so that the helper can answer a job it cannot unpickle
+                self._procs[k].stdin.write(len(job).to_bytes(8, "little") + job_id.to_bytes(8, "little") + job)
                 self._procs[k].stdin.flush()
                 return future
             except (BrokenPipeError, OSError, ValueError):  # that helper is gone: the next one
@@ -183,23 +199,35 @@ def _serve() -> None:
     def read():
         # take every job as it comes, so that the parent never blocks on a full pipe while a job runs
         while True:
-            head = jobs_in.read(8)
-            if len(head) < 8:
+            head = jobs_in.read(16)
+            if len(head) < 16:
                 jobs.put(None)
                 return
-            jobs.put(jobs_in.read(int.from_bytes(head, "little")))
+            jobs.put((int.from_bytes(head[8:], "little"), jobs_in.read(int.from_bytes(head[:8], "little"))))
 
     threading.Thread(target=read, daemon=True).start()
-    while (job := jobs.get()) is not None:
-        job_id, ok, value, caught = None, False, None, []
+    while (item := jobs.get()) is not None:
+        job_id, job = item
+        ok, value, caught = False, None, []
         try:
-            job_id, fn, args, kwargs = pickle.loads(job)
-            with warnings.catch_warnings(record=True) as record:
-                warnings.simplefilter("always")
-                value, ok = fn(*args, **kwargs), True
-            caught = [(w.category, str(w.message)) for w in record]
+            fn, args, kwargs = pickle.loads(job)
         except Exception as exc:
-            value = _portable(exc)
+            # pickle sends a module-level function by name and the helper imports it from its module: a
+            # `__main__` script's function is not in the helper's `__main__`. Answered under the job's id, which
+            # travels outside the pickle (an answer without one was dropped, and the job waited forever).
+            value = WorkerError(
+                f"the job could not be unpickled in the helper process ({type(exc).__name__}: {exc}): a helper is "
+                "a fresh Python process that imports a job's function and arguments by module and name, so they "
+                "must be importable there: define the function in a module (installed or on PYTHONPATH), not in "
+                "the __main__ script or at an interactive prompt")
+        else:
+            try:
+                with warnings.catch_warnings(record=True) as record:
+                    warnings.simplefilter("always")
+                    value, ok = fn(*args, **kwargs), True
+                caught = [(w.category, str(w.message)) for w in record]
+            except Exception as exc:
+                value = _portable(exc)
         try:
             answer = pickle.dumps((job_id, ok, value, caught), protocol=pickle.HIGHEST_PROTOCOL)
         except Exception as exc:  # an unpicklable return value

@@ -261,6 +261,106 @@ def test_cli_scan_on_a_bad_scheduler_exits_2_naming_it(capsys):
     assert "no Dask scheduler at 'tcp://127.0.0.1:9'" in capsys.readouterr().err
 
 
+@pytest.fixture
+def not_a_scheduler():
+    """`serve(mode)`: the tcp:// address of a server in a thread that accepts connections and either stays silent
+    or answers in HTTP (`mode` "silent" or "http"), closing each connection after 8 s (so that a client without a
+    deadline on Dask's handshake fails, late, instead of hanging the test run)."""
+    import socket
+    import threading
+
+    stop, listeners = threading.Event(), []
+
+    def serve(mode):
+        listener = socket.create_server(("127.0.0.1", 0))
+        listener.settimeout(0.2)
+        listeners.append(listener)
+
+        def hold(conn):
+            with conn:
+                if mode == "http":
+                    conn.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n" * 4)
+                stop.wait(8.0)
+
+        def accept():
+            while not stop.is_set():
+                try:
+                    conn, _ = listener.accept()
+                except OSError:  # the 0.2 s timeout (to look at `stop`), or the listener closed
+                    continue
+                threading.Thread(target=hold, args=(conn,), daemon=True).start()
+
+        threading.Thread(target=accept, daemon=True).start()
+        return f"tcp://127.0.0.1:{listener.getsockname()[1]}"
+
+    yield serve
+    stop.set()
+    for listener in listeners:
+        listener.close()
+
+
+def test_a_server_that_never_answers_is_a_named_error_within_the_timeout(not_a_scheduler):
+    """Dask's timeout bounds the TCP connect only: a server that accepts and stays silent hung the client for
+    good (here: until the server closes, 8 s)."""
+    address = not_a_scheduler("silent")
+    tic = time.monotonic()
+    with pytest.raises(ClusterError, match=f"no Dask scheduler at '{address}'.*no Dask handshake within 2 s"):
+        with cluster_client(scheduler=address, timeout=1):
+            pass
+    assert time.monotonic() - tic < 6
+
+
+def test_a_server_answering_another_protocol_is_a_named_error(not_a_scheduler):
+    """An HTTP answer's first bytes once read as a Dask frame length: an exabyte allocation's MemoryError."""
+    address = not_a_scheduler("http")
+    with pytest.raises(ClusterError, match=f"no Dask scheduler at '{address}'.*not in Dask's protocol"):
+        with cluster_client(scheduler=address, timeout=5):
+            pass
+
+
+def test_cli_scan_on_a_server_that_is_no_scheduler_or_another_scheme_exits_2(not_a_scheduler, capsys):
+    from rhjax.cli import main
+
+    args = ["scan", "--e-ratio", "0.5:1:2", "--p-ratio", "1:2:2", "--out", "unused.h5", "--no-progress", "--scheduler"]
+    address = not_a_scheduler("http")
+    assert main([*args, address]) == 2
+    assert f"no Dask scheduler at '{address}'" in capsys.readouterr().err
+    assert main([*args, "ucx://127.0.0.1:8786"]) == 2  # was a TypeError from Dask's UCX connector
+    assert "'scheduler' = 'ucx://127.0.0.1:8786'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("kwargs", "match"), [
+    ({"scheduler": "ucx://127.0.0.1:8786"}, r"'ucx://127.0.0.1:8786'.*schemes supported: tcp://.*not ucx://"),
+    ({"scheduler": "tls://127.0.0.1:8786"}, r"'tls://127.0.0.1:8786'.*schemes supported: tcp://.*not tls://"),
+    ({"scheduler": 8786}, r"parameter 'scheduler' = 8786: must be .*tcp://HOST:PORT"),
+    ({"scheduler": "tcp://127.0.0.1"}, r"'scheduler' = 'tcp://127.0.0.1'.*PORT in \[1, 65535\]"),
+    ({"scheduler": "127.0.0.1:99999"}, r"PORT in \[1, 65535\]"),
+    ({"scheduler": "tcp://127.0.0.1:9", "timeout": float("nan")}, r"parameter 'timeout' = nan: must be finite"),
+    ({"scheduler": "tcp://127.0.0.1:9", "timeout": "x"}, r"parameter 'timeout' = 'x': .*\(0, inf\)"),
+    ({"scheduler": "tcp://127.0.0.1:9", "timeout": -1}, r"parameter 'timeout' = -1: must be in \(0, inf\)"),
+    ({"scheduler": "tcp://127.0.0.1:9", "timeout": 0}, r"parameter 'timeout' = 0: must be in \(0, inf\)"),
+    ({"workers": 0}, r"parameter 'workers' = 0: must be an integer in \[1, 1024\]"),
+    ({"workers": 2.0}, r"parameter 'workers' = 2.0: must be an integer in \[1, 1024\]"),
+])
+def test_bad_cluster_arguments_are_refused_by_name_before_connecting(kwargs, match):
+    """ucx:// and tls:// raised Dask's TypeError, an int scheduler TypeError, a NaN or text timeout KeyError,
+    and -1 a ClusterError blaming the address."""
+    from rhjax.errors import ParameterError
+
+    with pytest.raises(ParameterError, match=match):
+        with cluster_client(**kwargs):
+            pass
+
+
+def test_a_running_scheduler_is_reached_by_its_address(client):
+    """The handshake checked first does not stand in the way of a real scheduler (here the local cluster's)."""
+    address = client.scheduler.address
+    assert address.startswith("tcp://")
+    with cluster_client(scheduler=address, timeout=10) as remote:
+        assert len(remote.nthreads()) == 2
+        assert remote.submit(sum, [1, 2, 3]).result(timeout=30) == 6
+
+
 def test_the_wall_model_survives_the_trip_to_a_worker():
     """What a worker receives: a pickled wall model whose geometry morph still builds the reference geometry
     (a kept PyTreeDef of an equinox Module once unpickled as '_Missing' and failed every batch on the workers)."""

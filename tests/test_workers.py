@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 import time
+import types
 import warnings
 
 import numpy as np
@@ -98,3 +99,48 @@ def test_a_helper_never_outlives_its_parent():
     if running(helper):
         os.kill(helper, 9)
         pytest.fail("the helper outlived its killed parent by 60 s")
+
+
+def _square(x):
+    return x * x
+
+
+def test_a_job_the_helper_cannot_unpickle_fails_at_once_saying_why(monkeypatch):
+    """A function of the `__main__` script pickles here (by name) but cannot be found in the helper's own
+    `__main__`: the job fails at once with `WorkerError` saying so (its answer once came without a job id and
+    was dropped, so the job waited forever); the helper goes on serving."""
+    from rhjax.errors import RhjaxError
+    from rhjax.workers import WorkerError
+
+    square = types.FunctionType(_square.__code__, {}, "rhjax_test_square")
+    square.__module__, square.__qualname__ = "__main__", "rhjax_test_square"
+    monkeypatch.setattr(sys.modules["__main__"], "rhjax_test_square", square, raising=False)
+    with Helpers(1) as pool:
+        lost = pool.submit(square, 3)
+        after = pool.submit(math.sqrt, 9.0)
+        with pytest.raises(WorkerError, match=r"could not be unpickled in the helper.*rhjax_test_square.*__main__ "
+                                              r"script") as caught:
+            pool.result(lost, timeout=20)
+        assert isinstance(caught.value, RhjaxError)
+        assert pool.result(after, timeout=20) == 3.0
+
+
+@pytest.mark.parametrize("processes", [0, -3, 9, 2.7, None, True, "2"])
+def test_a_bad_number_of_processes_is_refused_before_any_starts(processes, monkeypatch):
+    """0 and -3 once started one helper and 2.7 two; None raised TypeError; nothing bounded the count."""
+    def no_process(*args, **kwargs):
+        raise AssertionError("a helper process was started")
+
+    monkeypatch.setattr(subprocess, "Popen", no_process)
+    with pytest.raises(ParameterError, match=r"parameter 'processes' .*must be an integer in \[1, 8\]"):
+        Helpers(processes)
+
+
+def test_a_bad_helper_number_is_refused_by_name():
+    """helper=-1 once ran on the last helper, 5 raised IndexError and 1.0 TypeError."""
+    with Helpers(2) as pool:
+        for helper in (2, 5, -1, 1.0, "0", True):
+            with pytest.raises(ParameterError, match=r"parameter 'helper' .*must be an integer in \[0, 1\]"):
+                pool.submit(math.sqrt, 4.0, helper=helper)
+        pids = {pool.result(pool.submit(os.getpid, helper=k), timeout=60) for k in (np.int64(0), 1)}
+    assert len(pids) == 2 and os.getpid() not in pids
