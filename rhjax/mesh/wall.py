@@ -25,10 +25,12 @@ import math
 
 import numpy as np
 
-from ..errors import MeshError, ParameterError, cached, check_real
+from ..errors import MeshError, ParameterError, cached, check_call, check_choice, check_int, check_real
 
 __all__ = [
+    "DEFAULT_ANNULUS_RATIO",
     "DEFAULT_PATCH_RADIUS",
+    "GRADING_RANGE",
     "MIN_ANGLE_BOUND",
     "TriMesh",
     "check_mesh",
@@ -46,6 +48,27 @@ DEFAULT_PATCH_RADIUS = 2.5
 
 #: Smallest angle (degrees) a mesh of this module may have; Triangle is asked for 30°.
 MIN_ANGLE_BOUND = 25.0
+
+#: Default `annulus_ratio` of `patch_mesh`: the outer edge 1.5 R of the alignment annulus (`rhjax.analysis.alignment`).
+DEFAULT_ANNULUS_RATIO = 1.5
+
+#: Allowed `grading` (far-field / near-feature edge length) of every factory here. At 50 the patch mesh's annulus
+#: R..1.5R alone, meshed at h/50 throughout, holds 2500× the triangles it has at h (408,585 free dofs at h = 1):
+#: such meshes are refused by their cost (`_check_solvable`), not by this range.
+GRADING_RANGE = (1.0, 50.0)
+
+#: Slope of the target edge length away from a feature (`_size_at`); the dof estimates integrate the same field.
+GRADING_SLOPE = 0.5
+
+#: Fewest segments of a resolved circle (`_circle`): below 2π r / 16 a circle's edges are finer than h/grading.
+MIN_CIRCLE_SEGMENTS = 16
+
+#: Free dofs per unit of the size integral ∫ dA / s(x)² of a mesh's target edge length s (the area of an
+#: equilateral triangle of edge s is √3 s²/4, so Triangle's node count follows the integral). Measured on 250
+#: patch, rectangle and disc meshes over size 1-100 µm, h 0.05-5, grading 1-50, radius 0.05-30, annulus_ratio
+#: None/1.1-2: free dofs / integral = 2.4-5.58 (4.4-5.58 above 10,000 dofs; Triangle's triangles are smaller than
+#: the bound it is given), so the estimate is an upper bound, within 1.3× of every mesh above 10,000 dofs.
+FREE_DOFS_PER_SIZE_INTEGRAL = 5.6
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -192,10 +215,10 @@ def check_mesh(mesh: TriMesh, *, min_angle_bound: float = MIN_ANGLE_BOUND) -> Tr
 
 
 def _size_at(points: np.ndarray, h: float, h_min: float, features) -> np.ndarray:
-    """Target edge length: h_min on each feature, growing with slope 1/2 away from it, capped at h."""
+    """Target edge length: h_min on each feature, growing with slope `GRADING_SLOPE` away from it, capped at h."""
     s = np.full(points.shape[0], h)
     for dist in features:
-        s = np.minimum(s, h_min + 0.5 * dist(points))
+        s = np.minimum(s, h_min + GRADING_SLOPE * dist(points))
     return s
 
 
@@ -205,22 +228,30 @@ def _triangulate(vertices, segments, holes_regions, h, h_min, features, name, ma
     except ImportError as exc:  # pragma: no cover - dependency declared in pyproject
         raise ImportError("rhjax.mesh.wall needs the 'triangle' package (pip install triangle)") from exc
 
-    geom = {"vertices": np.asarray(vertices, float), "segments": np.asarray(segments, np.int32)}
+    # Triangle meshes in units of `scale`, the power of two nearest h: its area switch is read in fixed-point
+    # decimals only (no exponent), so printed in µm the bound of an h below ~1e-6 rounded to 0 ("Maximum area
+    # must be greater than zero"), and Triangle's exact predicates multiply up to four coordinate differences,
+    # which must stay normal doubles. A power of two scales every floating-point operation exactly, so the mesh
+    # of a usual h is the one Triangle made unscaled (the switch's 12 decimals aside).
+    scale = 2.0 ** round(math.log2(h))
+    geom = {"vertices": np.asarray(vertices, float) / scale, "segments": np.asarray(segments, np.int32)}
     if holes_regions:
-        geom["regions"] = np.asarray(holes_regions, float)
-    area0 = math.sqrt(3.0) / 4.0 * h * h
+        regions = np.asarray(holes_regions, float)
+        regions[:, :2] /= scale
+        geom["regions"] = regions
+    area0 = math.sqrt(3.0) / 4.0 * (h / scale) ** 2
     out = tr.triangulate(geom, f"pq30Aa{area0:.12f}")
     for _ in range(max_passes):
         p = out["vertices"][out["triangles"]]
         cen = p.mean(axis=1)
         e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
         area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-        target = math.sqrt(3.0) / 4.0 * _size_at(cen, h, h_min, features) ** 2
+        target = math.sqrt(3.0) / 4.0 * (_size_at(cen * scale, h, h_min, features) / scale) ** 2
         if np.all(area <= 1.05 * target):
             break
         out["triangle_max_area"] = np.where(area > 1.05 * target, target, -1.0)
         out = tr.triangulate(out, "rpq30Aa")
-    nodes = np.asarray(out["vertices"], float)
+    nodes = np.asarray(out["vertices"], float) * scale
     tris = np.asarray(out["triangles"], np.int64)
     attr = out.get("triangle_attributes")
     region = np.zeros(tris.shape[0], np.int64) if attr is None else np.rint(attr[:, 0]).astype(np.int64)
@@ -234,8 +265,17 @@ def _triangulate(vertices, segments, holes_regions, h, h_min, features, name, ma
     return nodes, tris, region
 
 
+def _circle_segments(radius: float, h_edge: float) -> int:
+    return max(MIN_CIRCLE_SEGMENTS, int(math.ceil(2 * math.pi * radius / h_edge)))
+
+
+def _circle_edge(radius: float, h_edge: float) -> float:
+    """Edge length of the polygon `_circle(·, radius, h_edge)`: h_edge or less (finer on a small circle)."""
+    return 2 * math.pi * radius / _circle_segments(radius, h_edge)
+
+
 def _circle(center, radius, h_edge):
-    m = max(16, int(math.ceil(2 * math.pi * radius / h_edge)))
+    m = _circle_segments(radius, h_edge)
     th = 2 * math.pi * np.arange(m) / m
     return np.stack([center[0] + radius * np.cos(th), center[1] + radius * np.sin(th)], axis=1)
 
