@@ -6,9 +6,10 @@ degradation (a = e = 0), and with a *prescribed* auxin profile α(x) = exp(−ν
 end. Their Set A (restated in `research/rop-anchors.md` §2): L = 50, L_y = 20 µm; D1 = 0.1, D2 = 10 µm²/s;
 k1 = b = 0.01; c = 0.1; r = 0.01; k20 = 0.1 /s; ν = 1.5. Expected: one ROP spot at the high-auxin (basal) end.
 Measured here (random 1 % start, seed 0): 120 compartments (spacing ≈ 2.9 µm, coarser than the spot,
-ε·L ≈ 1 µm): a stable equilibrium with peaks at x/L = 0.03 and 0.44; 400 compartments: peaks at x/L = 0.095
-and 0.51 (max Ra 19.1, min 0.038; 159 Rodas4 steps, 18 s with compile on a loaded 2-core box). So two spots,
-the basal one strongest, not the single basal spot expected: not yet checked against the FreeFEM reference
+ε·L ≈ 1 µm): a stable equilibrium with three peaks, at x/L = 0.44 (Ra 20.2, the highest) and two at the basal
+end side by side (0.027 and 0.028, Ra 10.4 and 9.8; rechecked 2026-12-25); 400 compartments: peaks at x/L = 0.095
+and 0.51 (max Ra 19.1, min 0.038; 159 Rodas4 steps, 18 s with compile on a loaded 2-core box). So two or three
+spots, not the single basal spot expected: not yet checked against the FreeFEM reference
 (finer meshes, the published initial state, and the 2-D stripe/spot multiplicity of Breña-Medina 2015 are the
 open questions).
 
