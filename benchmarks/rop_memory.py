@@ -3,7 +3,7 @@
 Each (scene, N) runs `rhjax.run_scene(scene, {"n_compartments": N})` in a fresh Python process and reports
 that process's peak resident set (`VmHWM` of /proc/self/status, `ru_maxrss` elsewhere: XLA's buffers included,
 which tracemalloc does not see), its resident set after importing rhjax and starting JAX's CPU runtime (the base),
-compiled cold (`RHJAX_NO_CACHE=1`), and the estimate `rhjax.resources.scene_cost` gives the same run.
+compiled cold (`RHJAX_NO_CACHE=1`), and the estimate `rhjax.scenes.cost.scene_cost` gives the same run.
 
     python benchmarks/rop_memory.py --sizes 286,1000,2000,4000 --scenes fig2a,fig2c
 
@@ -23,7 +23,7 @@ import json, resource, sys, time
 import jax, jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
 import rhjax
-from rhjax import resources
+from rhjax.scenes import cost as scene_costs
 from rhjax.scenes.registry import get_scene
 def peak_bytes():
     # VmHWM: the high-water mark of this process's own memory map. ru_maxrss is not it on Linux: it keeps the
@@ -38,7 +38,7 @@ jnp.zeros(1).block_until_ready()
 base = peak_bytes()
 scene, n = sys.argv[1], int(sys.argv[2])
 over = {"n_compartments": n, **json.loads(sys.argv[3])}
-cost = resources.scene_cost(get_scene(scene), get_scene(scene).resolve(over))
+cost = scene_costs.scene_cost(get_scene(scene), get_scene(scene).resolve(over))
 t0 = time.perf_counter()
 res = rhjax.run_scene(scene, over)
 wall = time.perf_counter() - t0

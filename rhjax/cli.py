@@ -63,7 +63,8 @@ def _cmd_run(args) -> int:
     from .scenes.result import SceneResult
     from .scenes.run import run_scene
 
-    from .resources import CostWarning, check_cost, progress, scene_cost
+    from .resources import CostWarning, check_cost, progress
+    from .scenes.cost import scene_cost
 
     scene = get_scene(args.scene)
     overrides = scene.parse_overrides(args.set or [])
@@ -249,7 +250,8 @@ def _cmd_threshold(args) -> int:
 def _cmd_scan(args) -> int:
     import contextlib
 
-    from .resources import check_cost, shell_cost, wall_dofs
+    from .resources import check_cost, shell_cost
+    from .scenes.cost import wall_dofs
     from .scan import check_grid
 
     axes = {"E_ratio": _ratios(args, "E_ratio", "e_ratio"), "P_ratio": _ratios(args, "P_ratio", "p_ratio")}

@@ -193,6 +193,7 @@ def _check_handshake(distributed, scheduler: str, address: str, timeout: float, 
 def core_shares(workers: int, cores: list[int] | None = None) -> list[list[int]]:
     """The cores (this process's CPU affinity, else `os.cpu_count()`) dealt out to `workers` local worker processes:
     disjoint, equal shares of `⌊C / workers⌋` cores (at least one; with more workers than cores, shared in turn)."""
+    workers = check_int("workers", workers, 1)  # a share of zero workers is a ZeroDivisionError
     if cores is None:
         cores = usable_cores()
     per = max(1, len(cores) // workers)

@@ -165,7 +165,8 @@ def reproduce(out: str | Path = "out", *, quick: bool = False, progress: bool = 
     """
     from .errors import FigureError, FileError, check_int
     from .plot import draw_atomically, paper_figure
-    from .resources import Cost, check_cost, program_group, scene_cost, scenes_cost
+    from .resources import Cost, check_cost
+    from .scenes.cost import program_group, scene_cost, scenes_cost
     from .scenes.registry import get_scene
     from .workers import Helpers
 

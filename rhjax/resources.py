@@ -50,9 +50,13 @@ from there), plus `ROP_COMPILE_SECONDS`. Both add the cell mesh (`rop_mesh_secon
 5 steps at 7281 dofs, §2b, rounded up), `SHELL_NEWTON_STEPS` steps a solve, plus the compile (`COMPILE_SECONDS`:
 forward 6 s, gradient 16 s at h = 1, §2b). Warned above `WARN_SECONDS`.
 
-Free dofs of `patch_mesh(size, h, grading)` ≈ `4161 (size/20)² / h² + 3120 (size/20)(grading/4) / h`, fitted to the
-measured 7281 (h = 1) and 22 884 (h = 0.5) dofs of benchmarks/README.md §2 (it overestimates coarse meshes:
-1040 for the measured 834 at h = 4); a rectangle `L × W` uses `L·W` for `size²` and `(L + W)/2` for `size`.
+Free dofs of a wall mesh: `rhjax.mesh.wall.patch_free_dofs` / `rect_free_dofs`, from the mesh's arguments without
+meshing: `FREE_DOFS_PER_SIZE_INTEGRAL` × ∫ dA / s(x)² of the mesh's target edge length (far field h, h/grading on
+the outline and the circles, growing with slope 1/2, the patch annulus at h/grading throughout). An upper bound
+of the real count, within 1.3× above 10,000 dofs (338 meshes measured; at the default h = 1, grading 4: 8,413 for
+7,281). The formula it replaces, `4161 (size/20)² / h² + 3120 (size/20)(grading/4) / h`, fitted at grading 4 only,
+was linear in grading where the annulus grows as grading²: 43,161 for the 408,585 dofs of `patch_mesh(h=1,
+grading=50)`, 94,644 for the 1,492,098 of h = 0.5, so the memory check let a 116 GB solve start.
 """
 
 from __future__ import annotations
@@ -63,7 +67,7 @@ import math
 import os
 import sys
 
-from .errors import ResourceError
+from .errors import ParameterError, ResourceError, check_bool, check_call, check_choice, check_int, check_real
 
 CSR_NNZ_PER_ROW = 106
 LU_FILL = 5.5
@@ -91,6 +95,14 @@ DENSE_COPIES = 3
 DENSE_FACTORISATIONS = 8
 DENSE_FLOPS = 5.0e9
 SHELL_NEWTON_STEPS = 6
+# A strongly graded wall mesh needs the load continuation: `rhjax run ... --json` newton_iterations / load_steps on
+# the 2-core box (2026-12-25): 8 / 1 at grading 4 and 6 (uniform, h = 1), 9 / 1 at 2 (fig3a), but 54-56 / 6 at
+# grading 10 (uniform and fig3a, h = 1; uniform h = 2 at 20) and 63 / 10 at 25 (fig3a, 54,312 dofs, 59.9 s): ten
+# times SHELL_NEWTON_STEPS, which had fig3a at grading 50 estimated at 41 s and running past 280 s. The seconds per
+# dof and Newton step there (1.75-2.2e-5 from 24,639 to 54,312 dofs) stay below SHELL_SECONDS_PER_DOF_STEP: linear in
+# the dofs, the exponent holds; the step count was what was missing.
+SHELL_CONTINUATION_GRADING = 6.0
+SHELL_CONTINUATION_NEWTON_STEPS = 65
 COMPILE_SECONDS = 20.0
 WARN_SECONDS = 180.0
 
@@ -106,6 +118,15 @@ class Cost:
     memory: float
     seconds: float
     basis: str
+
+    def __post_init__(self):
+        # a NaN memory compares False with the memory available, so check_cost let it through; checked here, every
+        # cost that reaches check_cost or progress is finite
+        check_real("memory", self.memory, 0.0)
+        check_real("seconds", self.seconds, 0.0)
+        if not isinstance(self.basis, str):
+            raise ParameterError(f"parameter 'basis' = {self.basis!r}: must be a string (what the cost was estimated "
+                                 "from)")
 
     def __add__(self, other: "Cost") -> "Cost":
         # the two halves of a coupled scene run one after the other, on one runtime
@@ -124,19 +145,20 @@ def _duration(s: float) -> str:
     return f"{s / 3600:.3g} h"
 
 
-def wall_dofs(size: float | None = None, h: float = 1.0, grading: float = 4.0, *, length: float | None = None,
-              width: float | None = None) -> int:
-    """Estimated free dofs of a patch wall of side `size` (or a `length × width` rectangle) at mesh size `h`."""
-    area = size * size if size is not None else length * width
-    side = size if size is not None else (length + width) / 2
-    return int(4161 * area / 400 / h**2 + 3120 * (side / 20) * (grading / 4) / h)
-
-
 def rop_cost(n: int, dt: float = 0.0, t_max: float = 2e5, solver: str = "rk4", auxin: str = "direct") -> Cost:
     """Cost of one ROP solve on `n` compartments: RK4 with step `dt` (0: automatic), or `solver="rodas4"`
-    (adaptive steps: `ROP_RODAS4_SECONDS (n/286)^ROP_RODAS4_EXPONENT` plus its compile). `auxin`: how the
-    auxin field is found (`"direct"`: one dense solve, `"time"`: dense RK4 with a dense eigenvalue bound,
-    `"constant"`: none); it counts only for Rodas4, whose own storage is sparse (module docstring)."""
+    (adaptive steps: `ROP_RODAS4_SECONDS (n/286)^ROP_RODAS4_EXPONENT` plus its compile); the other solvers of
+    `rhjax.rop.solve.SOLVERS` are costed as RK4. `auxin`: how the auxin field is found (`"direct"`: one dense
+    solve, `"time"`: dense RK4 with a dense eigenvalue bound, `"constant"`: none); it counts only for Rodas4, whose
+    own storage is sparse (module docstring). Bad arguments: `ParameterError`."""
+    # n = -5 made complex seconds (a fractional power of a negative) and n = 0 a ZeroDivisionError; an unknown
+    # solver was costed as RK4 and an unknown auxin method was a KeyError
+    n = check_int("n", n, 1)
+    dt = check_real("dt", dt, 0.0)
+    t_max = check_real("t_max", t_max, 0.0, lo_open=True)
+    if not isinstance(solver, str):  # the names are the scene's and solve_rop's to check (rhjax.scenes.cost)
+        raise ParameterError(f"parameter 'solver' = {solver!r}: must be a solver name")
+    check_choice("auxin", auxin, ROP_AUXIN_MATRICES)
     if solver == "rodas4":
         memory = BASE_MEMORY + rop_rodas4_storage(n) + 8.0 * ROP_AUXIN_MATRICES[auxin] * n**2
         seconds = (rop_mesh_seconds(n) + ROP_COMPILE_SECONDS
@@ -154,6 +176,7 @@ def rop_cost(n: int, dt: float = 0.0, t_max: float = 2e5, solver: str = "rk4", a
 def rop_mesh_seconds(n: int) -> float:
     """Seconds to build the cell mesh of `n` compartments (`ROP_MESH_SECONDS (n/286)^ROP_MESH_EXPONENT`): at
     4,000 compartments about a minute, more than the Rodas4 solve; built once per process and mesh."""
+    n = check_int("n", n, 1)
     return ROP_MESH_SECONDS * (n / ROP_REFERENCE_N) ** ROP_MESH_EXPONENT
 
 
@@ -161,70 +184,40 @@ def rop_rodas4_storage(n: int) -> float:
     """Bytes of the Rodas4 path's own storage on `n` compartments beyond `BASE_MEMORY`: `ROP_BAND_COPIES` float64
     copies of the block-tridiagonal band `3 (2n) β` with half-bandwidth `β = ROP_BANDWIDTH √n` (module
     docstring; it also bounds the sparse LU's fill and the Arnoldi check's sparse LU)."""
+    n = check_int("n", n, 1)
     beta = ROP_BANDWIDTH * math.sqrt(n)
     return 8.0 * ROP_BAND_COPIES * 3 * (2 * n) * beta
 
 
-def shell_cost(dofs: int, solves: int = 1, batch: int = 1, solver: str = "auto") -> Cost:
+def shell_cost(dofs: int, solves: int = 1, batch: int = 1, solver: str = "auto", grading: float | None = None) -> Cost:
     """Cost of `solves` wall solves of `dofs` free dofs, `batch` of them held in memory at once (a scan batch).
     `solver="dense"` (the in-program LU) adds `DENSE_COPIES` `n × n` float64 arrays per member and
-    `DENSE_FACTORISATIONS` LUs of `2n³/3` flops at `DENSE_FLOPS` per solve."""
+    `DENSE_FACTORISATIONS` LUs of `2n³/3` flops at `DENSE_FLOPS` per solve. `solver`: `"auto"` or one of
+    `rhjax.linalg.sparse.SOLVERS`. `grading`: the mesh's; above `SHELL_CONTINUATION_GRADING` a solve is costed at
+    `SHELL_CONTINUATION_NEWTON_STEPS` Newton steps (the load continuation; one LU each with `"dense"`). Bad
+    arguments: `ParameterError` (a NaN `dofs` made a NaN memory, which the memory check let through)."""
+    from .linalg.sparse import SOLVERS  # noqa: PLC0415 - the wall's solvers; not imported by a ROP run
+
+    dofs = check_int("dofs", dofs, 1)
+    solves = check_int("solves", solves, 1)
+    batch = check_int("batch", batch, 1)
+    check_choice("solver", solver, ("auto", *SOLVERS))
+    continuation = grading is not None and check_real("grading", grading, 1.0) > SHELL_CONTINUATION_GRADING
+    steps = SHELL_CONTINUATION_NEWTON_STEPS if continuation else SHELL_NEWTON_STEPS
     nnz = CSR_NNZ_PER_ROW * dofs
     triangles = 2 * dofs / 3
     memory = BASE_MEMORY + batch * (12.0 * nnz * (1 + LU_FILL) + ELEMENT_COPIES * 8.0 * 36**2 * triangles)
-    seconds = COMPILE_SECONDS + solves * SHELL_NEWTON_STEPS * dofs * SHELL_SECONDS_PER_DOF_STEP
+    seconds = COMPILE_SECONDS + solves * steps * dofs * SHELL_SECONDS_PER_DOF_STEP
     dense = ""
     if solver == "dense":
         memory += batch * DENSE_COPIES * 8.0 * dofs**2
-        seconds += solves * DENSE_FACTORISATIONS * (2.0 / 3.0) * dofs**3 / DENSE_FLOPS
+        factorisations = SHELL_CONTINUATION_NEWTON_STEPS if continuation else DENSE_FACTORISATIONS
+        seconds += solves * factorisations * (2.0 / 3.0) * dofs**3 / DENSE_FLOPS
         dense = ", dense LU"
     at_once = f", {batch} at once" if batch > 1 else ""
-    return Cost(memory, seconds, f"{dofs:,} free wall dofs, {nnz:.3g} tangent entries, {solves} solve(s){at_once}{dense}")
-
-
-def scene_cost(scene, p) -> Cost:
-    """Estimated cost of the scene `scene` with resolved parameters `p` (`Scene.resolve`)."""
-    if scene.kind == "rop":
-        auxin = str(p["auxin_method"]) if "auxin_transport" in scene.effects else "constant"
-        return rop_cost(int(p["n_compartments"]), float(p["dt"]), float(p["t_max"]), str(p["solver"]), auxin)
-    if scene.kind == "shell":
-        solves = 1 + (1 if scene.effects - {"shell"} else 0) + (int(p["sweep_points"]) if "pressure_sweep" in
-                                                               scene.effects else 0)
-        solver = str(p.get("wall_solver", "auto"))
-        if p["geometry"] == "rect":
-            return shell_cost(wall_dofs(h=p["h"], grading=p["grading"], length=p["length"], width=p["width"]), solves,
-                              solver=solver)
-        return shell_cost(wall_dofs(p["size"], p["h"], p["grading"]), solves, solver=solver)
-    return rop_cost(int(p["n_compartments"]), solver=str(p.get("solver", "rk4"))) + shell_cost(wall_dofs(h=p["h"], grading=p["grading"], length=80.0,
-                                                                     width=20.0), 2)
-
-
-def program_group(scene, p) -> tuple:
-    """What a scene shares with the scenes of the same group: its mesh, hence its compiled programs (every wall
-    scene on one mesh runs the same programs) or its cell mesh (`cell_mesh` is cached). A coupled scene is its
-    own group."""
-    if scene.kind == "shell":
-        return ("wall",) + tuple(p.get(k) for k in ("geometry", "size", "h", "grading", "length", "width", "radius"))
-    if scene.kind == "rop":
-        return ("cell", p["n_compartments"], p["aspect"], p["mesh_seed"])
-    return (scene.kind, scene.name)
-
-
-def scenes_cost(scenes_and_params) -> Cost:
-    """Cost of running several scenes in one process, one after the other (`rhjax reproduce`): the sum of
-    `scene_cost`, except that a scene of a `program_group` seen before compiles nothing (wall) or builds no
-    mesh (ROP)."""
-    total, seen = None, set()
-    for scene, p in scenes_and_params:
-        c = scene_cost(scene, p)
-        group = program_group(scene, p)
-        if group in seen and scene.kind == "shell":
-            c = dataclasses.replace(c, seconds=c.seconds - COMPILE_SECONDS)
-        elif group in seen and scene.kind == "rop":
-            c = dataclasses.replace(c, seconds=c.seconds - rop_mesh_seconds(int(p["n_compartments"])))
-        seen.add(group)
-        total = c if total is None else Cost(max(total.memory, c.memory), total.seconds + c.seconds, total.basis)
-    return total
+    graded = f", ~{steps} Newton steps (load continuation at grading {grading:g})" if continuation else ""
+    return Cost(memory, seconds,
+                f"{dofs:,} free wall dofs, {nnz:.3g} tangent entries, {solves} solve(s){at_once}{dense}{graded}")
 
 
 def usable_cores() -> list[int]:
@@ -252,6 +245,8 @@ def available_memory() -> float:
 def check_cost(what: str, cost: Cost, warn=None, hint: str = "use a coarser mesh or fewer compartments") -> Cost:
     """Refuse `cost` (`ResourceError`) when it needs more memory than is available; call `warn(message)` when it
     is estimated above `WARN_SECONDS` (default: `warnings.warn(message, CostWarning)`)."""
+    if not isinstance(cost, Cost):
+        check_call("check_cost", cost=(cost, Cost))
     avail = available_memory()
     if cost.memory > avail:
         raise ResourceError(f"{what} needs about {_gb(cost.memory)} of memory ({cost.basis}), more than the "
@@ -272,7 +267,11 @@ def check_cost(what: str, cost: Cost, warn=None, hint: str = "use a coarser mesh
 def progress(seconds: float, desc: str, enabled: bool = True, minimum: float = 10.0):
     """A tqdm bar on stderr over the estimated `seconds` of a run that reports no progress of its own (one
     compiled solve): elapsed time against the estimate, so a long run is told from a hang. Off when not
-    `enabled` (`--json`) or for runs estimated under `minimum` seconds."""
+    `enabled` (`--json`) or for runs estimated under `minimum` seconds. `seconds` must be a finite estimate (a
+    `Cost` is): NaN failed in `round` and inf overflowed it, after the run had been started."""
+    seconds = check_real("seconds", seconds, 0.0)
+    minimum = check_real("minimum", minimum, 0.0)
+    enabled = check_bool("enabled", enabled)
     if not enabled or seconds < minimum:
         yield
         return

@@ -22,12 +22,18 @@ import numpy as np
 
 from .errors import ParameterError, check_bool, check_choice, check_int, check_real
 
-__all__ = ["RATE_MAX", "ParamSpec", "check_params", "from_values", "param", "specs"]
+__all__ = ["GRADING_RANGE", "RATE_MAX", "ParamSpec", "check_params", "from_values", "param", "specs"]
 
 # Upper end of every rate of the molecular model (1/s, conc/s, length²/s, 1/(conc³ s)): eight orders above
 # Table 1's values. Beyond it a rate has no biological reading and only carries the state toward overflow
 # (found by probing: c = 1e300 "converged" to Ri ≈ 3.6e301).
 RATE_MAX = 1e6
+
+#: Allowed `grading` (far-field / near-feature edge length) of every wall mesh: the mesh factories'
+#: (`rhjax.mesh.wall`) and the scenes' range, here so that a ROP scene's registry does not import the wall meshes.
+#: At 50 the patch mesh's annulus R..1.5R alone, meshed at h/50 throughout, holds 2500× the triangles it has at h
+#: (408,585 free dofs at h = 1): such meshes are refused by their cost (`rhjax.mesh.wall._check_solvable`).
+GRADING_RANGE = (1.0, 50.0)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -385,3 +385,12 @@ def test_two_worker_scan_of_the_wall_equals_the_single_process_scan(client, tmp_
     dask = run_scan("wall", point, axes, tmp_path / "dask.h5", batch_size=4, progress=False, client=client)
     assert dask["done"].all() and dask["converged"].all()
     np.testing.assert_allclose(dask["alignment"], local["alignment"], rtol=0, atol=1e-10)
+
+
+def test_core_shares_of_no_workers_is_a_named_error():
+    from rhjax.distributed import core_shares
+    from rhjax.errors import ParameterError
+
+    with pytest.raises(ParameterError, match=r"parameter 'workers' = 0: must be an integer in \[1, inf\)"):
+        core_shares(0, [0, 1])  # a ZeroDivisionError before (found by probing)
+    assert core_shares(2, [0, 1]) == [[0], [1]]

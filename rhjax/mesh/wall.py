@@ -26,6 +26,7 @@ import math
 import numpy as np
 
 from ..errors import MeshError, ParameterError, cached, check_call, check_choice, check_int, check_real
+from ..spec import GRADING_RANGE
 
 __all__ = [
     "DEFAULT_ANNULUS_RATIO",
@@ -52,10 +53,15 @@ MIN_ANGLE_BOUND = 25.0
 #: Default `annulus_ratio` of `patch_mesh`: the outer edge 1.5 R of the alignment annulus (`rhjax.analysis.alignment`).
 DEFAULT_ANNULUS_RATIO = 1.5
 
-#: Allowed `grading` (far-field / near-feature edge length) of every factory here. At 50 the patch mesh's annulus
-#: R..1.5R alone, meshed at h/50 throughout, holds 2500× the triangles it has at h (408,585 free dofs at h = 1):
-#: such meshes are refused by their cost (`_check_solvable`), not by this range.
-GRADING_RANGE = (1.0, 50.0)
+
+#: Wall sizes (µm: a patch wall's side, a rectangle's sides, a disc's radius) the factories mesh: areas, squares of
+#: lengths, must stay normal doubles (a size of 1e-160 failed in a NaN, 1e160 overflowed); far from h = 1 µm Triangle
+#: meshes in units of h (`_triangulate`), which the cost check keeps within ~1e-4 of the size.
+SIZE_RANGE = (1e-100, 1e100)
+
+#: Smallest circle (the patch, a disc's inner circle) relative to the wall size: Triangle's arithmetic resolves
+#: about 1e-16 of the mesh's extent (a patch radius of 1e-20 in a 20 µm wall failed inside Triangle, 1e-15 meshed).
+MIN_RELATIVE_RADIUS = 1e-12
 
 #: Slope of the target edge length away from a feature (`_size_at`); the dof estimates integrate the same field.
 GRADING_SLOPE = 0.5
@@ -64,10 +70,11 @@ GRADING_SLOPE = 0.5
 MIN_CIRCLE_SEGMENTS = 16
 
 #: Free dofs per unit of the size integral ∫ dA / s(x)² of a mesh's target edge length s (the area of an
-#: equilateral triangle of edge s is √3 s²/4, so Triangle's node count follows the integral). Measured on 250
-#: patch, rectangle and disc meshes over size 1-100 µm, h 0.05-5, grading 1-50, radius 0.05-30, annulus_ratio
-#: None/1.1-2: free dofs / integral = 2.4-5.58 (4.4-5.58 above 10,000 dofs; Triangle's triangles are smaller than
-#: the bound it is given), so the estimate is an upper bound, within 1.3× of every mesh above 10,000 dofs.
+#: equilateral triangle of edge s is √3 s²/4, so Triangle's node count follows the integral; its triangles are
+#: smaller than the bound it is given: 2.4-5.58 free dofs per unit, 4.4-5.58 above 10,000 dofs). Measured on 338
+#: patch and rectangle meshes (size 1-100 µm, h 0.05-5, grading 1-50, radius 0.05-30, annulus_ratio None/1.1-2):
+#: estimate / real 1.00-1.27 above 10,000 dofs, up to 3.1 on coarse meshes (a few hundred dofs, whose circles are
+#: finer than h), never below; on 165 disc meshes 0.96-1.21 above 10,000 dofs.
 FREE_DOFS_PER_SIZE_INTEGRAL = 5.6
 
 
@@ -112,9 +119,7 @@ class TriMesh:
     @property
     def areas(self) -> np.ndarray:
         """Reference triangle areas `(T,)`, µm²."""
-        p = self.nodes[self.triangles]
-        e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-        return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        return _areas(self.nodes, self.triangles)
 
     @property
     def centroids(self) -> np.ndarray:
@@ -131,9 +136,19 @@ class TriMesh:
         }
 
 
+def _areas(nodes, triangles) -> np.ndarray:
+    p = nodes[triangles]
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    return 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
 def min_angle(mesh: TriMesh) -> float:
     """Smallest interior angle of the mesh, degrees."""
-    p = mesh.nodes[mesh.triangles]
+    return _min_angle(mesh.nodes, mesh.triangles)
+
+
+def _min_angle(nodes, triangles) -> float:
+    p = nodes[triangles]
     worst = 180.0
     for k in range(3):
         a = p[:, (k + 1) % 3] - p[:, k]
@@ -165,9 +180,24 @@ def _opposite(triangles: np.ndarray) -> np.ndarray:
     return opp
 
 
+#: The array fields of a `TriMesh`, in the order `check_mesh` reads them.
+_ARRAY_FIELDS = ("nodes", "triangles", "fixed", "opposite", "region")
+
+
 def check_mesh(mesh: TriMesh, *, min_angle_bound: float = MIN_ANGLE_BOUND) -> TriMesh:
-    """Validate shapes, orientation and quality; return the mesh or raise `MeshError`."""
+    """Validate types, shapes, orientation, quality and clamping; return the mesh or raise `MeshError`
+    (`ParameterError` when `mesh` is not a `TriMesh`)."""
+    if not isinstance(mesh, TriMesh):
+        # not on the way of a real mesh: check_call first checks x64, and the mesh builders work without it
+        check_call("check_mesh", mesh=(mesh, TriMesh))
+    # a hand-built TriMesh may hold lists: the checks below (and every solver) index the fields as arrays
+    for field in _ARRAY_FIELDS:
+        value = getattr(mesh, field)
+        if not (hasattr(value, "shape") and hasattr(value, "dtype")):
+            raise MeshError(f"mesh '{mesh.name}': field '{field}' must be a numpy array, got {type(value).__name__} "
+                            f"(build the TriMesh from np.asarray(...))")
     nodes, triangles = np.asarray(mesh.nodes), np.asarray(mesh.triangles)
+    fixed, opposite, region = np.asarray(mesh.fixed), np.asarray(mesh.opposite), np.asarray(mesh.region)
     if nodes.ndim != 2 or triangles.ndim != 2 or nodes.shape[1] != 2 or triangles.shape[1] != 3:
         raise MeshError(f"mesh '{mesh.name}': nodes must be (N, 2) and triangles (T, 3), "
                         f"got {nodes.shape} and {triangles.shape}")
@@ -183,10 +213,18 @@ def check_mesh(mesh: TriMesh, *, min_angle_bound: float = MIN_ANGLE_BOUND) -> Tr
     if triangles.min() < 0 or triangles.max() >= n:
         raise MeshError(f"mesh '{mesh.name}': triangle node indices must be in [0, {n - 1}], "
                         f"got [{int(triangles.min())}, {int(triangles.max())}]")
-    if mesh.fixed.shape != (n,) or mesh.region.shape != (t,) or mesh.opposite.shape != (t, 3):
+    if fixed.shape != (n,) or region.shape != (t,) or opposite.shape != (t, 3):
         raise MeshError(f"mesh '{mesh.name}': fixed must be ({n},), region ({t},), opposite ({t}, 3), got "
-                        f"{mesh.fixed.shape}, {mesh.region.shape}, {mesh.opposite.shape}")
-    area = mesh.areas
+                        f"{fixed.shape}, {region.shape}, {opposite.shape}")
+    # fixed is negated (`n_free_dofs`, the solvers): on integers ~1 is -2, and every node would count as free
+    if fixed.dtype != bool:
+        raise MeshError(f"mesh '{mesh.name}': fixed must be bool (True where clamped), got dtype {fixed.dtype}")
+    if not np.issubdtype(opposite.dtype, np.integer) or opposite.min() < -1 or opposite.max() >= n:
+        raise MeshError(f"mesh '{mesh.name}': opposite must be integer node indices in [-1, {n - 1}] (-1 on the "
+                        f"outline), got dtype {opposite.dtype}, range [{opposite.min()}, {opposite.max()}]")
+    if not np.issubdtype(region.dtype, np.integer):
+        raise MeshError(f"mesh '{mesh.name}': region must be integers (1 inside the patch), got dtype {region.dtype}")
+    area = _areas(nodes, triangles)
     # Degenerate: area ≤ 1e-12 × (longest edge)² (collinear corners, up to round-off); inverted: clockwise.
     p = nodes[triangles]
     edge2 = np.max([np.sum((p[:, (k + 1) % 3] - p[:, k]) ** 2, axis=1) for k in range(3)], axis=0)
@@ -201,16 +239,19 @@ def check_mesh(mesh: TriMesh, *, min_angle_bound: float = MIN_ANGLE_BOUND) -> Tr
             parts.append(f"{int(degenerate.sum())} degenerate (zero area; first: triangle {int(np.argmax(degenerate))})")
         raise MeshError(f"mesh '{mesh.name}': {' and '.join(parts)} triangles; every triangle must be "
                         "counter-clockwise with positive area")
-    ang = min_angle(mesh)
+    ang = _min_angle(nodes, triangles)
     if ang < min_angle_bound:
         raise MeshError(f"mesh '{mesh.name}' min angle {ang:.1f}° is below the bound {min_angle_bound}°")
     boundary_nodes = np.unique(
-        np.concatenate(
-            [mesh.triangles[mesh.opposite[:, k] < 0][:, [(k + 1) % 3, (k + 2) % 3]].ravel() for k in range(3)]
-        )
+        np.concatenate([triangles[opposite[:, k] < 0][:, [(k + 1) % 3, (k + 2) % 3]].ravel() for k in range(3)])
     )
-    if not np.all(mesh.fixed[boundary_nodes]):
-        raise MeshError("every outline node must be clamped (free edges are not supported: outline edges are clamped)")
+    if not np.all(fixed[boundary_nodes]):
+        raise MeshError(f"mesh '{mesh.name}': every outline node must be clamped (free edges are not supported: "
+                        f"outline edges are clamped); {int(np.count_nonzero(~fixed[boundary_nodes]))} of "
+                        f"{boundary_nodes.size} are not")
+    if np.all(fixed):
+        raise MeshError(f"mesh '{mesh.name}': every one of its {n} nodes is fixed, so there is nothing to solve (no "
+                        "free dofs): only the outline is clamped")
     return mesh
 
 
@@ -222,18 +263,23 @@ def _size_at(points: np.ndarray, h: float, h_min: float, features) -> np.ndarray
     return s
 
 
+#: Edge lengths h (µm) meshed in their own units by `_triangulate`; outside, in units of a power of two near h.
+_UNSCALED_H = (1e-3, 1e3)
+
+
 def _triangulate(vertices, segments, holes_regions, h, h_min, features, name, max_passes=12):
     try:
         import triangle as tr
     except ImportError as exc:  # pragma: no cover - dependency declared in pyproject
         raise ImportError("rhjax.mesh.wall needs the 'triangle' package (pip install triangle)") from exc
 
-    # Triangle meshes in units of `scale`, the power of two nearest h: its area switch is read in fixed-point
-    # decimals only (no exponent), so printed in µm the bound of an h below ~1e-6 rounded to 0 ("Maximum area
-    # must be greater than zero"), and Triangle's exact predicates multiply up to four coordinate differences,
-    # which must stay normal doubles. A power of two scales every floating-point operation exactly, so the mesh
-    # of a usual h is the one Triangle made unscaled (the switch's 12 decimals aside).
-    scale = 2.0 ** round(math.log2(h))
+    # Far from h ~ 1 µm Triangle meshes in units of `scale`, the power of two nearest h: its area switch is read
+    # in fixed-point decimals only (no exponent), so printed in µm the bound of an h below ~1e-6 rounded to 0
+    # ("Maximum area must be greater than zero"), and its exact predicates multiply up to four coordinate
+    # differences, which must stay normal doubles. A power of two scales every floating-point operation exactly;
+    # only the switch's 12 decimals round differently, which changes some meshes by a few nodes, hence no scaling
+    # where the unscaled switch keeps 6 significant digits (h >= 1e-3) and the meshes stay those tests pin.
+    scale = 1.0 if _UNSCALED_H[0] <= h <= _UNSCALED_H[1] else 2.0 ** round(math.log2(h))
     geom = {"vertices": np.asarray(vertices, float) / scale, "segments": np.asarray(segments, np.int32)}
     if holes_regions:
         regions = np.asarray(holes_regions, float)
@@ -320,14 +366,133 @@ def _finish(nodes, tris, region, on_outline, center, radius, name) -> TriMesh:
     return check_mesh(mesh)
 
 
-def _check_solvable(what: str, h: float, grading: float, **sides) -> None:
-    """`ResourceError` before meshing when a wall solve on this mesh could not fit in memory (`rhjax.resources`:
-    its estimated dofs): a tiny `h` would otherwise spend minutes meshing billions of triangles first."""
-    from ..resources import check_cost, shell_cost, wall_dofs  # noqa: PLC0415
+def _check_solvable(what: str, h: float, dofs: int, hint: str = "use a larger h or a smaller grading") -> None:
+    """`ResourceError` before meshing when a wall solve on this mesh (about `dofs` free dofs, estimated from its
+    arguments) could not fit in memory (`rhjax.resources`): a tiny `h` or a large `grading` would otherwise spend
+    minutes meshing millions of triangles first, and a solve on them would exhaust the machine."""
+    from ..resources import check_cost, shell_cost  # noqa: PLC0415
 
-    dofs = wall_dofs(sides.get("size"), h, grading, length=sides.get("length"), width=sides.get("width"))
     check_cost(f"{what}(h={h:g}): a wall solve on about {dofs:,} dofs", shell_cost(dofs), warn=lambda message: None,
-               hint="use a larger h")
+               hint=hint)
+
+
+# ------------------------------------------------------------------------------------- dofs before meshing
+# Triangle's node count follows ∫ dA / s(x)² of the target edge length s (`_size_at`: s0 on a feature, growing
+# with slope k = GRADING_SLOPE to h): across a layer on one side of a feature ∫ dd / (s0 + k d)² = (1/s0 - 1/h)/k
+# per unit length (`_layer`), outside a circle the growing perimeter adds ∫ 2π d dd / (s0 + k d)² (`_fan`), and
+# the far field counts at 1/h² over the whole area (the overlap makes it an upper bound). The annulus R..aR of
+# `patch_mesh` lies at distance 0 from its feature, so it is meshed at h/grading throughout: ~(grading/h)² per
+# µm², the term the old estimate (linear in grading) missed, 10× low at grading 50.
+
+
+def _layer(s0: float, h: float) -> float:
+    return max(1.0 / s0 - 1.0 / h, 0.0) / GRADING_SLOPE
+
+
+def _fan(s0: float, h: float) -> float:
+    return 2 * math.pi / GRADING_SLOPE**2 * max(math.log(h / s0) + s0 / h - 1.0, 0.0)
+
+
+def _free_dofs(size_integral: float) -> int:
+    return int(math.ceil(FREE_DOFS_PER_SIZE_INTEGRAL * size_integral))
+
+
+def _check_relative_radius(name: str, radius: float, size: float, r_max: float) -> None:
+    if radius < MIN_RELATIVE_RADIUS * size:
+        raise ParameterError(f"parameter '{name}' = {radius:g}: a circle below {MIN_RELATIVE_RADIUS:g} of the wall's size "
+                             f"{size:g} is finer than Triangle resolves, {name} in [{MIN_RELATIVE_RADIUS * size:g}, "
+                             f"{r_max:g})")
+
+
+def _patch_args(size, radius, h, grading, annulus_ratio):
+    """`patch_mesh`'s arguments checked (`ParameterError`); also the outer annulus radius."""
+    size = check_real("size", check_real("size", size, 0.0, lo_open=True), *SIZE_RANGE)
+    radius = check_real("radius", radius, 0.0, lo_open=True)
+    h = check_real("h", h, 0.0, size / 4, lo_open=True)
+    grading = check_real("grading", grading, *GRADING_RANGE)
+    half = size / 2
+    r_max = half - h / grading  # keep one near-feature edge between the patch circle and the clamp
+    if radius >= r_max:
+        raise ParameterError(f"parameter 'radius' = {radius:g}: the patch must lie inside the wall, "
+                             f"radius in (0, {r_max:g}) (half the size {half:g} minus one edge h/grading)")
+    _check_relative_radius("radius", radius, size, r_max)
+    r_out = radius
+    if annulus_ratio is not None:
+        annulus_ratio = check_real("annulus_ratio", annulus_ratio, 1.0, lo_open=True)
+        r_out = annulus_ratio * radius
+        if r_out >= r_max:
+            raise ParameterError(
+                f"parameter 'radius' = {radius:g}: the alignment annulus circle {annulus_ratio:g}·R = {r_out:g} "
+                f"must lie inside the wall (< {r_max:g}), so radius must be in (0, {r_max / annulus_ratio:g})")
+        # Triangle resolves a gap between the two circles by triangles as small as the gap all around them:
+        # annulus_ratio = 1.00001 (h = 5) meshed 8.2 M dofs in 88 s, 1.0000001 past 8 GB
+        edge = _circle_edge(radius, h / grading)
+        if r_out - radius < edge:
+            raise ParameterError(
+                f"parameter 'annulus_ratio' = {annulus_ratio:g}: the annulus circle must lie at least one edge of the "
+                f"patch circle ({edge:.3g} µm) outside it, so annulus_ratio must be in [{1 + edge / radius:.4g}, "
+                f"{r_max / radius:.4g}) for radius {radius:g}, h {h:g}, grading {grading:g}")
+    return size, radius, h, grading, annulus_ratio, r_out
+
+
+def patch_free_dofs(size: float, h: float, grading: float, *, radius: float = DEFAULT_PATCH_RADIUS,
+                    annulus_ratio: float | None = DEFAULT_ANNULUS_RATIO) -> int:
+    """Estimated free dofs of `patch_mesh(size, radius, h, grading, annulus_ratio)`, from its arguments (checked as
+    `patch_mesh` checks them) without meshing: an upper bound, within 1.3× above 10,000 dofs
+    (`FREE_DOFS_PER_SIZE_INTEGRAL`)."""
+    size, radius, h, grading, annulus_ratio, r_out = _patch_args(size, radius, h, grading, annulus_ratio)
+    h_min = h / grading
+    e_in = _circle_edge(radius, h_min)  # a small circle's 16 edges are finer than h_min
+    integral = size**2 / h**2 + 4 * size * _layer(h_min, h)
+    if annulus_ratio is None:
+        integral += 2 * (2 * math.pi * radius) * _layer(e_in, h) + _fan(e_in, h)
+    else:
+        e_out = min(h_min, _circle_edge(r_out, h_min * annulus_ratio**0.5))
+        integral += (2 * math.pi * radius * _layer(e_in, h) + 2 * math.pi * r_out * _layer(e_out, h) + _fan(e_out, h)
+                     + math.pi * (r_out**2 - radius**2) * (1 / e_in**2 - 1 / h**2))
+    return _free_dofs(integral)
+
+
+def _rect_args(length, width, h, grading):
+    length = check_real("length", check_real("length", length, 0.0, lo_open=True), *SIZE_RANGE)
+    width = check_real("width", check_real("width", width, 0.0, lo_open=True), *SIZE_RANGE)
+    h = check_real("h", h, 0.0, min(length, width) / 4, lo_open=True)
+    grading = check_real("grading", grading, *GRADING_RANGE)
+    return length, width, h, grading
+
+
+def rect_free_dofs(length: float, width: float, h: float, grading: float) -> int:
+    """Estimated free dofs of `rect_wall_mesh(length, width, h, grading)` without meshing (as `patch_free_dofs`)."""
+    length, width, h, grading = _rect_args(length, width, h, grading)
+    return _free_dofs(length * width / h**2 + 2 * (length + width) * _layer(h / grading, h))
+
+
+def _disc_args(radius, h, patch_radius, grading):
+    radius = check_real("radius", check_real("radius", radius, 0.0, lo_open=True), *SIZE_RANGE)
+    h = check_real("h", h, 0.0, radius / 2, lo_open=True)
+    grading = check_real("grading", grading, *GRADING_RANGE)
+    if patch_radius is not None:
+        patch_radius = check_real("patch_radius", patch_radius, 0.0, radius, lo_open=True, hi_open=True)
+        # as in patch_mesh: a circle almost on the rim is resolved by triangles as small as the gap (9.99999 of 10
+        # at h = 2 ran past 100 s)
+        r_max = radius - h / grading
+        if patch_radius >= r_max:
+            raise ParameterError(f"parameter 'patch_radius' = {patch_radius:g}: the patch circle must lie one edge "
+                                 f"h/grading inside the rim, patch_radius in (0, {r_max:g})")
+        _check_relative_radius("patch_radius", patch_radius, radius, r_max)
+    return radius, h, patch_radius, grading
+
+
+def disc_free_dofs(radius: float, h: float, patch_radius: float | None, grading: float) -> int:
+    """Estimated free dofs of `disc_mesh(radius, h, patch_radius=..., grading=...)` without meshing (as
+    `patch_free_dofs`)."""
+    radius, h, patch_radius, grading = _disc_args(radius, h, patch_radius, grading)
+    h_min = h / grading
+    integral = math.pi * radius**2 / h**2 + 2 * math.pi * radius * _layer(_circle_edge(radius, h_min), h)
+    if patch_radius is not None:
+        e = _circle_edge(patch_radius, h_min)
+        integral += 2 * (2 * math.pi * patch_radius) * _layer(e, h) + _fan(e, h)
+    return _free_dofs(integral)
 
 
 @cached(maxsize=32)
@@ -336,7 +501,7 @@ def patch_mesh(
     radius: float = DEFAULT_PATCH_RADIUS,
     h: float = 1.0,
     grading: float = 4.0,
-    annulus_ratio: float | None = 1.5,
+    annulus_ratio: float | None = DEFAULT_ANNULUS_RATIO,
 ) -> TriMesh:
     """Square wall `[-size/2, size/2]²` with a resolved patch circle of `radius` at the origin.
 
@@ -352,35 +517,24 @@ def patch_mesh(
 
     - `size`: side of the square (paper: 20 µm).
     - `radius`: patch radius R (µm); `DEFAULT_PATCH_RADIUS` = 2.5 µm.
-    - `grading`: ratio of far-field to near-feature edge length (≥ 1).
+    - `grading`: ratio of far-field to near-feature edge length, in `GRADING_RANGE` ([1, 50]); the annulus is meshed
+      at h / grading throughout, so its triangles grow as grading² (408,585 free dofs at h = 1, grading = 50).
     - `annulus_ratio`: also resolve the circle r = annulus_ratio·R by mesh edges (the outer edge of the
-      alignment annulus of `rhjax.analysis.alignment`, default 1.5), so the annulus is exact; `None` to omit.
+      alignment annulus of `rhjax.analysis.alignment`, default 1.5), so the annulus is exact; `None` to omit. The
+      gap (annulus_ratio - 1)·R must be at least one edge of the patch circle.
 
+    Refused (`ResourceError`) before meshing when a wall solve on it could not fit in memory (`patch_free_dofs`).
     Returns a `TriMesh` with `region == 1` inside the circle.
     """
-    size = check_real("size", size, 0.0, lo_open=True)
-    radius = check_real("radius", radius, 0.0, lo_open=True)
-    h = check_real("h", h, 0.0, size / 4, lo_open=True)
-    grading = check_real("grading", grading, 1.0, 50.0)
-    _check_solvable("patch_mesh", h, grading, size=size)
+    size, radius, h, grading, annulus_ratio, r_out = _patch_args(size, radius, h, grading, annulus_ratio)
+    _check_solvable("patch_mesh", h, patch_free_dofs(size, h, grading, radius=radius, annulus_ratio=annulus_ratio))
     half = size / 2
-    r_max = half - h / grading  # keep one near-feature edge between the patch circle and the clamp
-    if radius >= r_max:
-        raise ParameterError(f"parameter 'radius' = {radius:g}: the patch must lie inside the wall, "
-                             f"radius in (0, {r_max:g}) (half the size {half:g} minus one edge h/grading)")
     h_min = h / grading
     outline = _rect_outline(-half, half, -half, half, h_min)
     circ = _circle((0.0, 0.0), radius, h_min)
     verts = [outline, circ]
     segs = [_polyline_segments(0, len(outline)), _polyline_segments(len(outline), len(circ))]
-    r_out = radius
     if annulus_ratio is not None:
-        annulus_ratio = check_real("annulus_ratio", annulus_ratio, 1.0, lo_open=True)
-        r_out = annulus_ratio * radius
-        if r_out >= r_max:
-            raise ParameterError(
-                f"parameter 'radius' = {radius:g}: the alignment annulus circle {annulus_ratio:g}·R = {r_out:g} "
-                f"must lie inside the wall (< {r_max:g}), so radius must be in (0, {r_max / annulus_ratio:g})")
         # Same point count as the inner circle keeps the annulus triangles well shaped.
         circ2 = _circle((0.0, 0.0), r_out, h_min * annulus_ratio ** 0.5)
         segs.append(_polyline_segments(len(outline) + len(circ), len(circ2)))
@@ -410,11 +564,8 @@ def rect_wall_mesh(length: float = 80.0, width: float = 20.0, h: float = 1.0, gr
       cell's outer wall; the paper gives no dimensions).
     - `h`: far-field edge length; `h / grading` on the clamped outline. No patch (`patch_radius=None`).
     """
-    length = check_real("length", length, 0.0, lo_open=True)
-    width = check_real("width", width, 0.0, lo_open=True)
-    h = check_real("h", h, 0.0, min(length, width) / 4, lo_open=True)
-    grading = check_real("grading", grading, 1.0, 50.0)
-    _check_solvable("rect_wall_mesh", h, grading, length=length, width=width)
+    length, width, h, grading = _rect_args(length, width, h, grading)
+    _check_solvable("rect_wall_mesh", h, rect_free_dofs(length, width, h, grading))
     h_min = h / grading
     outline = _rect_outline(-length / 2, length / 2, -width / 2, width / 2, h_min)
     segs = _polyline_segments(0, len(outline))
@@ -438,11 +589,11 @@ def disc_mesh(radius: float = 10.0, h: float = 0.5, *, patch_radius: float | Non
     **Other arguments:**
 
     - `patch_radius`: optionally a resolved inner circle (region 1 inside), for axisymmetric inclusion
-      checks. `grading > 1` refines towards the rim (and the inner circle) as in `patch_mesh`.
+      checks, at least one edge h/grading inside the rim. `grading > 1` refines towards the rim (and the inner
+      circle) as in `patch_mesh`.
     """
-    radius = check_real("radius", radius, 0.0, lo_open=True)
-    h = check_real("h", h, 0.0, radius / 2, lo_open=True)
-    grading = check_real("grading", grading, 1.0, 50.0)
+    radius, h, patch_radius, grading = _disc_args(radius, h, patch_radius, grading)
+    _check_solvable("disc_mesh", h, disc_free_dofs(radius, h, patch_radius, grading))
     h_min = h / grading
     # The outline is an inscribed polygon; its vertices lie exactly on r = radius.
     outline = _circle((0.0, 0.0), radius, h_min)
@@ -450,7 +601,6 @@ def disc_mesh(radius: float = 10.0, h: float = 0.5, *, patch_radius: float | Non
     feats = [lambda q: radius - np.hypot(q[:, 0], q[:, 1])]
     regions = []
     if patch_radius is not None:
-        patch_radius = check_real("patch_radius", patch_radius, 0.0, radius, lo_open=True, hi_open=True)
         circ = _circle((0.0, 0.0), patch_radius, h_min)
         verts = np.concatenate([outline, circ])
         segs = np.concatenate([segs, _polyline_segments(len(outline), len(circ))])
@@ -475,12 +625,13 @@ def square_plate_mesh(n: int = 16, size: float = 10.0, pattern: str = "right") -
       a node at each square's centre), `"unionjack"` (diagonals alternating in a checkerboard), or
       `"unstructured"` (Triangle, uniform size h = size/n).
     """
-    n = int(n)
-    if n < 2:
-        raise ParameterError(f"parameter 'n' = {n}: need at least 2 divisions per side")
-    size = check_real("size", size, 0.0, lo_open=True)
-    if pattern not in _PLATE_PATTERNS:
-        raise ParameterError(f"parameter 'pattern' must be one of {_PLATE_PATTERNS}, got {pattern!r}")
+    n = check_int("n", n, 2)  # int(n) read 'x' and nan as a raw ValueError and cut 2.5 to 2 without a word
+    size = check_real("size", check_real("size", size, 0.0, lo_open=True), *SIZE_RANGE)
+    check_choice("pattern", pattern, _PLATE_PATTERNS)
+    # free nodes: the (n-1)² inner grid nodes, plus the n² square centres of "crisscross"; Triangle's at h = size/n
+    dofs = (_free_dofs(n**2) if pattern == "unstructured" else
+            3 * ((n - 1) ** 2 + (n * n if pattern == "crisscross" else 0)))
+    _check_solvable("square_plate_mesh", size / n, dofs, hint="use fewer divisions n")
     half = size / 2
     tol = 1e-9 * size
     on = lambda q: (np.abs(np.abs(q[:, 0]) - half) < tol) | (np.abs(np.abs(q[:, 1]) - half) < tol)

@@ -14,7 +14,7 @@ import dataclasses
 from collections.abc import Mapping
 
 from ..errors import ParameterError
-from ..spec import ParamSpec, specs
+from ..spec import GRADING_RANGE, ParamSpec, specs
 
 
 _POS = dict(lo=0.0, lo_open=True)
@@ -137,7 +137,8 @@ SHELL_SETTINGS: dict[str, ParamSpec] = {
     "radius": ParamSpec(2.5, "µm", "patch radius R (not given in the paper)", lo=0.05, hi=500.0),
     "h": ParamSpec(1.0, "µm", "far-field mesh edge length (edges near the patch and clamp are h/grading)",
                    lo=0.05, hi=10.0),
-    "grading": ParamSpec(4.0, "1", "far-field / near-feature edge length ratio", lo=1.0, hi=50.0),
+    "grading": ParamSpec(4.0, "1", "far-field / near-feature edge length ratio", lo=GRADING_RANGE[0],
+                         hi=GRADING_RANGE[1]),
     "ratio_of": ParamSpec("turgor", "", "P_ratio multiplies the turgor (paper) or the applied load",
                           choices=("turgor", "load")),
     "atm_offset": ParamSpec(True, "", "applied load = turgor - 1 atm (paper §2.3)"),
@@ -256,7 +257,7 @@ COUPLED_SETTINGS: dict[str, ParamSpec] = {
     "n_compartments": ParamSpec(286, "1", "compartments of the cell mesh (ROP model)", lo=20, hi=20000),
     "mesh_seed": ParamSpec(0, "1", "seed of the cell mesh", lo=0, hi=2**31 - 1),
     "h": ParamSpec(3.0, "µm", "far-field edge length of the 80 x 20 µm wall mesh", lo=0.2, hi=5.0),
-    "grading": ParamSpec(1.5, "1", "far-field / outline edge length ratio", lo=1.0, hi=50.0),
+    "grading": ParamSpec(1.5, "1", "far-field / outline edge length ratio", lo=GRADING_RANGE[0], hi=GRADING_RANGE[1]),
 }
 
 

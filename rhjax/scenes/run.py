@@ -52,7 +52,8 @@ def run_scene(name: str, overrides: Mapping[str, object] | None = None, *, quick
     """
     check_call("run_scene", name=(name, str), overrides=(overrides, (Mapping, NoneType)))
     quick = check_bool("quick", quick)  # "no" is truthy
-    from ..resources import check_cost, scene_cost
+    from ..resources import check_cost
+    from .cost import scene_cost
 
     scene = get_scene(name)
     params = scene.resolve(overrides, quick=quick)
