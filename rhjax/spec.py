@@ -138,10 +138,13 @@ def check_params(params):
         v = getattr(params, name)
         if isinstance(v, jax.core.Tracer):
             continue
-        if np.ndim(v) == 0:
-            spec.check(name, v)
+        try:
+            a = None if isinstance(v, (str, bytes)) else np.asarray(v, float)
+        except (TypeError, ValueError):  # a ragged list, an object: numpy's own error named nothing
+            a = None
+        if a is None or a.ndim == 0:
+            spec.check(name, v)  # a number, or refused naming the parameter and its range
         else:
-            a = np.asarray(v, float)
             bad = ~np.isfinite(a)
             if spec.lo is not None:
                 bad |= (a < spec.lo) | ((a == spec.lo) if spec.lo_open else False)

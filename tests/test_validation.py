@@ -651,3 +651,14 @@ def test_the_read_outs_name_a_field_they_cannot_read(cell, name, args, message):
 
     with pytest.raises(ParameterError, match=message):
         getattr(peaks, name)(cell, *args(cell))
+
+
+@pytest.mark.parametrize("value", [[[], [0.0]], [[1.0], [2.0, 3.0]], object()])
+def test_a_parameter_numpy_cannot_read_is_named(value):
+    """A ragged list for a rate (found by the property test) ended in numpy's 'inhomogeneous shape' ValueError."""
+    from rhjax import AuxinParams, RopParams
+    from rhjax.spec import check_params
+
+    for params in (AuxinParams(D_a=value), RopParams(k2=value)):
+        with pytest.raises(ParameterError, match=r"parameter '(D_a|k2)' = .*: must be a real number in \[0, 1e\+06\]"):
+            check_params(params)
