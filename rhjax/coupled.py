@@ -244,16 +244,19 @@ class CoupledModel(eqx.Module):
 
     def alignment_of(self, u, sp_: ShellParams, center, radius, *, smooth: bool = True):
         """Alignment about `(center, radius)`: smooth annulus (default) or the hard one."""
-        st = tangent_stress(self.system, self.positions(u), sp_.material)
-        window = Annulus(softness=self.delta) if smooth else Annulus()
+        st, window = self._annulus(u, sp_, smooth)
         return alignment(st, self.cent, center, radius, window, self.areas)
 
     def compression_of(self, u, sp_: ShellParams, center, radius, *, smooth: bool = True):
         """The share of the same annulus where σ_rr or σ_θθ is compressive (`compressed_fraction`): 0 where
         `alignment_of` measures direction."""
-        st = tangent_stress(self.system, self.positions(u), sp_.material)
-        window = Annulus(softness=self.delta) if smooth else Annulus()
+        st, window = self._annulus(u, sp_, smooth)
         return compressed_fraction(st, self.cent, center, radius, window, self.areas)
+
+    def _annulus(self, u, sp_: ShellParams, smooth: bool):
+        # (stress, window) of both read-outs; within one program XLA computes the stress once for both
+        return tangent_stress(self.system, self.positions(u), sp_.material), (
+            Annulus(softness=self.delta) if smooth else Annulus())
 
     def evaluate(self, theta: CoupledParams, *, uniform: bool = True) -> CoupledOutput:
         """The whole chain (pure, jittable, differentiable in `theta`); `uniform` also solves the wall with

@@ -109,8 +109,8 @@ def check_choice(name: str, value, choices) -> str:
 
 def _is_scalar_array(value) -> bool:
     # A 0-d numpy/jax number; numpy's bool_ is not one (it has a shape and a dtype, and True would read as 1).
-    shape = getattr(value, "shape", None)
-    return shape == () and getattr(getattr(value, "dtype", None), "kind", "") in "iuf" and hasattr(value, "dtype")
+    dtype = getattr(value, "dtype", None)
+    return getattr(value, "shape", None) == () and dtype is not None and dtype.kind in ("i", "u", "f")
 
 
 def check_array(

@@ -152,7 +152,7 @@ def rop_cost(n: int, dt: float = 0.0, t_max: float = 2e5, solver: str = "rk4", a
     solve, `"time"`: dense RK4 with a dense eigenvalue bound, `"constant"`: none); it counts only for Rodas4, whose
     own storage is sparse (module docstring). Bad arguments: `ParameterError`."""
     # n = -5 made complex seconds (a fractional power of a negative) and n = 0 a ZeroDivisionError; an unknown
-    # solver was costed as RK4 and an unknown auxin method was a KeyError
+    # auxin method was a KeyError
     n = check_int("n", n, 1)
     dt = check_real("dt", dt, 0.0)
     t_max = check_real("t_max", t_max, 0.0, lo_open=True)

@@ -151,3 +151,19 @@ def test_the_chain_s_host_helpers_check_their_arguments():
         model.value_and_grad(CoupledParams(E_ratio=np.array([0.7, 0.8])))
     with pytest.raises(ParameterError, match=r"sharp_alignment: parameter 'out' must be a CoupledOutput, got NoneType"):
         model.sharp_alignment(None, CoupledParams())
+
+
+def test_a_new_parameter_value_of_the_chain_compiles_nothing():
+    """The compressed-annulus output joined the one value-and-gradient program: new values of the chain's
+    parameters (and a compressed wall's warning) still run it without a compile."""
+    import warnings
+
+    from helpers import count_compiles
+
+    model = coupled_model(h=5.0)
+    model.value_and_grad(CoupledParams(E_ratio=0.7))
+    with count_compiles() as compiles, warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for theta in (CoupledParams(E_ratio=0.8, P_ratio=1.5), CoupledParams(k2=0.0151), CoupledParams(nu=-0.99)):
+            model.value_and_grad(theta)
+    assert compiles == [], compiles

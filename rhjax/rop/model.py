@@ -27,7 +27,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse.linalg
 
-from ..errors import ParameterError, StabilityError, check_choice
+from ..errors import ParameterError, StabilityError, check_array, check_choice
 from ..mesh.cell import CellMesh
 from ..spec import RATE_MAX, check_params, param
 from .transport import Laplacian, at_rows, laplacian, row_scaled
@@ -88,8 +88,6 @@ def rop_system(mesh: CellMesh, auxin, params: RopParams, boundary=None) -> RopSy
 def boundary_weights(mesh: CellMesh, boundary):
     """Host check of a boundary-loss weight `(N,)`: a bool mask (`rhjax.mesh.cell.outline_sides`) as 0/1, or real
     weights ≥ 0; `ParameterError` otherwise (a wrong length ended in jax's broadcast error). Traced values pass."""
-    from ..errors import check_array  # noqa: PLC0415
-
     if isinstance(boundary, jax.core.Tracer):
         return boundary
     if np.asarray(boundary).dtype == bool:  # the documented mask of a side of the outline
