@@ -38,16 +38,19 @@ from .cache import cache_root as _cache_root  # noqa: E402
 
 
 def _enable_compile_cache() -> None:
-    """Persistent compile cache on, unless turned off or already chosen (e.g. `JAX_COMPILATION_CACHE_DIR`).
+    """Persistent compile cache on, unless turned off (`RHJAX_NO_CACHE`), in rhjax's cache folder unless another
+    is chosen (`JAX_COMPILATION_CACHE_DIR`), keeping every program in either.
 
     Set through `jax.config` rather than the environment: JAX reads its environment when it is imported,
     which may have happened before `import rhjax`; the config holds until the first compile.
     """
     root = _cache_root()
-    if root is None or _jax.config.jax_compilation_cache_dir:
+    if root is None:
         return
-    _jax.config.update("jax_compilation_cache_dir", _os.path.join(root, "jax"))
-    # Every program, however quick to compile: a scene's host code compiles dozens of small programs
+    if not _jax.config.jax_compilation_cache_dir:
+        _jax.config.update("jax_compilation_cache_dir", _os.path.join(root, "jax"))
+    # In a folder of the user's choosing too (`JAX_COMPILATION_CACHE_DIR`: fig3c wrote 2 entries instead of 46
+    # there, found by probing). Every program, however quick to compile: a scene's host code compiles dozens of small programs
     # (50-300 ms each, ~5 s per wall scene), which a 0.5 s floor left out (`rhjax reproduce --quick` wrote 2
     # entries instead of 242, 1.4 MB; warm 72 s vs 55 s in back-to-back runs, benchmarks/README.md).
     if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in _os.environ:

@@ -58,7 +58,7 @@ def _cmd_scenes(args) -> int:
 
 
 def _cmd_run(args) -> int:
-    from .io import check_writable, exclusive
+    from .io import check_result_path, check_writable, exclusive
     from .scenes.registry import get_scene
     from .scenes.result import SceneResult
     from .scenes.run import run_scene
@@ -71,7 +71,7 @@ def _cmd_run(args) -> int:
     cost = check_cost(f"rhjax run {scene.name}", scene_cost(scene, scene.resolve(overrides, quick=args.quick)),
                       warn=_warn)
     # before the run, not after it; an empty --out is refused there, not taken for the default
-    out = check_writable(f"{scene.name}.h5" if args.out is None else args.out)
+    out = check_result_path(f"{scene.name}.h5" if args.out is None else args.out)
     if not args.no_figure:
         check_writable(SceneResult.figure_path(out))
     with exclusive(out):
@@ -370,9 +370,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "of 2 cores or more; 0: everything in this process)")
     p.set_defaults(func=_cmd_reproduce)
 
-    p = sub.add_parser("export", help="export a result file's meshes and fields for ParaView (.vtu/.xdmf)",
+    p = sub.add_parser("export", help="export a result file's meshes and fields for ParaView (.vtu/.vtk; "
+                                      ".xdmf for walls)",
                        description="Write the cell-membrane polygons (with ROP/auxin cell data) and/or the deformed "
-                                   "wall (with stresses) of an rhjax HDF5 result as VTU (or XDMF) via meshio.")
+                                   "wall (with stresses) of an rhjax HDF5 result as VTU or VTK (a wall also as "
+                                   "XDMF) via meshio.")
     p.add_argument("file", help="an rhjax result .h5")
     p.add_argument("--out", metavar="FILE.vtu", help="output file (default: next to the input, .vtu)")
     p.set_defaults(func=_cmd_export)

@@ -89,6 +89,13 @@ def _wall(path, f):
         point_data = {k: s[k][()] for k in s if isinstance(s[k], h5py.Dataset)
                       and s[k].shape[:1] == (len(pts),) and k not in ("nodes", "nodes_deformed")}
         cell_data = {k: [v[0]] for k, v in _cell_data(s, len(tri)).items() if k != "triangles"}
+    directions = cell_data.pop("sigma_directions", None)
+    if directions is not None and directions[0].shape[1:] == (6,):  # (T, 2, 3) flattened: two 3-vectors, not
+        # one 6-component array (which ParaView reads as a symmetric tensor)
+        cell_data["sigma_direction_1"] = [directions[0][:, :3]]
+        cell_data["sigma_direction_2"] = [directions[0][:, 3:]]
+    elif directions is not None:
+        cell_data["sigma_directions"] = directions
     tri = _indices(path, "shell/triangles", tri, len(pts), 2)
     if tri.shape[1] != 3 or len(tri) == 0:
         raise MeshError(f"{path}: 'shell/triangles' must have shape (T, 3) with T > 0, found {tri.shape}")
@@ -102,7 +109,8 @@ def export_paraview(h5_path: str | Path, out: str | Path | None = None) -> list[
 
     - `h5_path`: an rhjax result file (`rhjax run`, `SceneResult.save`).
     - `out`: output file; default next to the input, `.vtu`. With both a membrane and a wall in the file,
-      two files are written, `OUT_membrane.vtu` and `OUT_wall.vtu`.
+      two files are written, `OUT_membrane.vtu` and `OUT_wall.vtu`. XDMF holds walls only (meshio writes no
+      polygon cells to it); the input file is never overwritten.
 
     Returns the files written. Raises `FileError` (unreadable input, unwritable output), `MeshError`
     (inconsistent mesh), `ParameterError` (unknown output format, nothing to export).
@@ -130,7 +138,12 @@ def export_paraview(h5_path: str | Path, out: str | Path | None = None) -> list[
             meshes.append((path, meshio.Mesh(pts, [("triangle", tri)], point_data=point_data, cell_data=cell_data)))
     if not meshes:
         raise ParameterError(f"file {str(h5_path)!r} holds no mesh group rhjax can export")
+    if has_membrane and FORMATS[out.suffix.lower()] == "xdmf":  # meshio's XDMF writer has no polygon cells
+        raise ParameterError(f"--out {str(out)!r}: XDMF cannot hold the membrane's polygonal compartments; "
+                             "export this file as .vtu or .vtk")
     for path, _ in meshes:  # every output checked before the first is written
+        if path.exists() and path.resolve() == h5_path.resolve():
+            raise FileError(f"cannot write {path}: it is the input file; name the export another file")
         check_writable(path)
     for path, mesh in meshes:
         fmt = FORMATS[path.suffix.lower()]

@@ -141,6 +141,20 @@ def check_writable(path) -> Path:
     return path
 
 
+#: Suffixes of a result file (`write_result`): HDF5. Another suffix is refused, so that a result cannot be named
+#: like the figure beside it or the ParaView file `rhjax export` writes from it (`x.vtu` was overwritten by its
+#: own export).
+RESULT_SUFFIXES = (".h5", ".hdf5")
+
+
+def check_result_path(path) -> Path:
+    """`check_writable` for a result file, whose name must end in `.h5` or `.hdf5` (`FileError` otherwise)."""
+    path = check_writable(path)
+    if path.suffix.lower() not in RESULT_SUFFIXES:
+        raise FileError(f"cannot write {path}: a result is an HDF5 file, name it FILE.h5 (or .hdf5)")
+    return path
+
+
 def _temporary(path: Path) -> Path:
     return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp{path.suffix}")
 
@@ -390,7 +404,7 @@ def write_result(
 
     **Main arguments:**
 
-    - `path`: destination `.h5` file.
+    - `path`: destination `.h5` (or `.hdf5`) file; its folder is created if need be.
     - `scene`, `kind`: scene name and model kind (`rop`, `shell`, ...; not `scan`).
     - `params`: every parameter of the run, stored as attributes of group `params`: numbers, True/False,
       strings, arrays of numbers (a list or tuple of numbers is read back as an array).
@@ -405,9 +419,10 @@ def write_result(
 
     Every argument is checked before the file is opened: `ParameterError` naming the one that is wrong.
     """
-    _as_path(path, "write_result")  # `path` itself goes on: as a Path, '' would read as the current folder
+    _as_path(path, "write_result")  # a wrong type named as write_result's argument, before the file checks
     params, metrics, groups, units, descriptions = _checked(scene, kind, params, metrics, groups, units,
                                                             descriptions)
+    path = check_result_path(path)
     with atomic_h5(path) as f:
         f.attrs["scene"] = scene
         f.attrs["kind"] = kind

@@ -1,5 +1,5 @@
 """Test helpers written once: a finite-difference derivative check, a pytree comparison, a compile counter,
-the primitives a program holds.
+the primitives a program holds, and a check that a result file describes each of its datasets.
 
 `fd_check` compares a derivative (from `jax.grad`, `jax.jvp`, or one the caller already computed, e.g. by an
 implicit adjoint) with a central difference, component by component or along one direction, asserts the
@@ -137,3 +137,23 @@ def primitive_counts(fn, *args) -> dict[str, int]:
 
     walk(eqx.filter_make_jaxpr(fn)(*args)[0].jaxpr)
     return dict(counts)
+
+
+def assert_self_describing(path) -> None:
+    """Every dataset of an rhjax result file (its metrics and fields) has a non-empty `description`, and a
+    `units` attribute, where it has one, is not empty: the README's promise that the HDF5 describes itself."""
+    import h5py
+
+    missing, empty_units = [], []
+
+    def visit(name, obj):
+        if isinstance(obj, h5py.Dataset):
+            if not str(obj.attrs.get("description", "")).strip():
+                missing.append(name)
+            if "units" in obj.attrs and not str(obj.attrs["units"]).strip():
+                empty_units.append(name)
+
+    with h5py.File(path, "r") as f:
+        f.visititems(visit)
+    assert not missing, f"{path}: datasets without a description: {missing}"
+    assert not empty_units, f"{path}: datasets with an empty units attribute: {empty_units}"

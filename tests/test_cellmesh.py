@@ -100,7 +100,7 @@ def test_relaxation_is_kept_on_disk_and_gives_the_same_mesh(tmp_path, monkeypatc
     np.save(file, relaxed[::-1].copy())  # the same generators in another order: a plausible, different answer
     assert not np.array_equal(build(**kw).centroids, computed.centroids)
 
-    for bad in (b"not an npy file", None):
+    for bad in (b"not an npy file", b"", None):  # b"": an empty file ended every ROP run in np.load's EOFError
         if bad is None:
             np.save(file, relaxed[:10])  # wrong shape
         else:
@@ -109,8 +109,12 @@ def test_relaxation_is_kept_on_disk_and_gives_the_same_mesh(tmp_path, monkeypatc
         assert np.array_equal(again.centroids, computed.centroids)
         assert np.array_equal(np.load(file), relaxed)  # rewritten
 
-    other = tmp_path / "off"
-    monkeypatch.setenv("XDG_CACHE_HOME", str(other))
-    monkeypatch.setenv("RHJAX_NO_CACHE", "1")
-    assert np.array_equal(build(**kw).centroids, computed.centroids)
-    assert not other.exists()
+    for off in ("1", "true", "YES", "on"):  # only "1" turned it off; "true" kept the cache without a word
+        other = tmp_path / f"off-{off}"
+        monkeypatch.setenv("XDG_CACHE_HOME", str(other))
+        monkeypatch.setenv("RHJAX_NO_CACHE", off)
+        assert np.array_equal(build(**kw).centroids, computed.centroids)
+        assert not other.exists()
+    monkeypatch.setenv("RHJAX_NO_CACHE", "0")
+    build(**kw)
+    assert (tmp_path / "off-on" / "rhjax" / "cell_mesh").exists()

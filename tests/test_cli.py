@@ -122,6 +122,27 @@ def test_compile_cache_is_on_at_import_and_reused_by_a_second_process(tmp_path):
     assert int(first) == 0 and int(second) >= 1  # the second process loads what the first compiled
 
 
+def test_a_compile_cache_folder_of_the_users_choosing_keeps_every_program(tmp_path):
+    """Found by probing: with `JAX_COMPILATION_CACHE_DIR` set, rhjax left JAX's 1 s floor in place, so a scene
+    kept 2 of its 46 programs there. The floor is 0 in either folder unless the user sets it."""
+    import os
+
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "RHJAX_NO_CACHE")}
+    env.update(JAX_COMPILATION_CACHE_DIR=str(tmp_path / "mine"), XDG_CACHE_HOME=str(tmp_path / "xdg"))
+    script = ("import rhjax, jax, jax.numpy as jnp\n"
+              "jax.jit(lambda x: jnp.cos(x) + 2.0)(jnp.ones(5)).block_until_ready()\n"
+              "print(jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)")
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env)
+    assert run.returncode == 0, run.stderr[-2000:]
+    where, floor = run.stdout.split()
+    assert where == str(tmp_path / "mine") and float(floor) == 0.0
+    assert any((tmp_path / "mine").iterdir())  # a millisecond program is kept
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "2.5"  # the user's own floor is kept
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env)
+    assert run.stdout.split()[1] == "2.5"
+
+
 _CTRL_C_IN_A_CALLBACK = """
 import os, signal, sys, time
 import jax, jax.numpy as jnp
@@ -173,7 +194,8 @@ def test_ctrl_c_inside_a_jax_callback_exits_130_interrupted_without_traceback(sc
 
 
 @pytest.mark.parametrize("out, message", [
-    ("fig.png", r"cannot write .*fig.png: the result is HDF5 and its figure goes next to it as .png"),
+    ("fig.png", r"cannot write .*fig.png: a result is an HDF5 file, name it FILE.h5"),
+    ("r.vtu", r"cannot write .*r.vtu: a result is an HDF5 file"),  # `rhjax export r.vtu` overwrote it (probing)
     (".", r"cannot write .*: is a folder, not a file"),
     ("/proc/b.h5", r"cannot write /proc/b.h5: the folder does not accept new files"),
 ])

@@ -1,5 +1,6 @@
 """ParaView export reads back with meshio: polygons with ROP cell data, the wall with stresses."""
 
+import h5py
 import meshio
 import pytest
 import numpy as np
@@ -7,10 +8,15 @@ import numpy as np
 from rhjax.export import export_paraview
 from rhjax.scenes.run import run_scene
 
+from helpers import assert_self_describing
+
 
 def test_rop_result_exports_polygons_with_cell_data(tmp_path):
     res = run_scene("fig2b", {"t_max": 5.0})
     h5 = res.save(tmp_path / "b.h5", figure=False)
+    assert_self_describing(h5)
+    with h5py.File(h5) as f:  # relative, as steady_tol (it was labelled conc/s)
+        assert f["metrics/residual"].attrs["units"] == "1/s"
     (vtu,) = export_paraview(h5)
     m = meshio.read(vtu)
     n_cells = sum(len(block.data) for block in m.cells)
@@ -26,10 +32,9 @@ def test_rop_result_exports_polygons_with_cell_data(tmp_path):
 
 
 def test_wall_result_exports_the_deformed_wall_with_its_stresses(tmp_path):
-    import h5py
-
     res = run_scene("fig3b", {}, quick=True)
     h5 = res.save(tmp_path / "w.h5", figure=False)
+    assert_self_describing(h5)
     (vtu,) = export_paraview(h5)
     m = meshio.read(vtu)
     with h5py.File(h5) as f:
@@ -40,10 +45,33 @@ def test_wall_result_exports_the_deformed_wall_with_its_stresses(tmp_path):
         np.testing.assert_array_equal(block.data, tri)
         np.testing.assert_allclose(m.points, pts, rtol=0, atol=0)
         np.testing.assert_array_equal(m.point_data["displacement"], s["displacement"][()])
-        for name in ("sigma", "sigma_principal", "sigma_directions", "E", "p"):  # per triangle; tensors flattened
+        for name in ("sigma", "sigma_principal", "E", "p"):  # per triangle; tensors flattened
             (values,) = m.cell_data[name]
             np.testing.assert_array_equal(values, s[name][()].reshape(len(tri), -1).squeeze())
+        # the two principal directions as two 3-vectors (a 6-component array reads as a tensor in ParaView)
+        for k in (0, 1):
+            (values,) = m.cell_data[f"sigma_direction_{k + 1}"]
+            np.testing.assert_array_equal(values, s["sigma_directions"][()][:, k, :])
     assert m.points[:, 2].max() > 0.1  # the deformed wall (µm), not the flat reference
+    # a wall exports to XDMF too, and reads back the same (found by probing: the membrane's polygons cannot)
+    (xdmf,) = export_paraview(h5, tmp_path / "w.xdmf")
+    np.testing.assert_array_equal(meshio.read(xdmf).points, m.points)
+
+
+def test_export_never_overwrites_its_input_and_refuses_polygons_in_xdmf(tmp_path):
+    """Found by probing: `rhjax run ... --out r.vtu` then `rhjax export r.vtu` replaced the result with its own
+    export; a membrane to `.xdmf` ended in meshio's KeyError 'polygon' after the checks."""
+    from rhjax.errors import FileError, ParameterError
+
+    h5 = _membrane_file(tmp_path / "m.h5", [0, 3, 6], [0, 1, 2, 3, 4, 5])
+    disguised = tmp_path / "r.vtu"
+    disguised.write_bytes(h5.read_bytes())  # an HDF5 result named like its export (no longer writable by rhjax)
+    with pytest.raises(FileError, match="it is the input file"):
+        export_paraview(disguised)
+    assert disguised.read_bytes() == h5.read_bytes()
+    with pytest.raises(ParameterError, match=r"XDMF cannot hold the membrane's polygonal compartments"):
+        export_paraview(h5, tmp_path / "m.xdmf")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.h5", "r.vtu"]
 
 
 def _membrane_file(path, offsets, poly_vertices, n_vertices=6):
@@ -88,11 +116,13 @@ def test_wall_without_triangles_and_unknown_format_are_refused(tmp_path):
 
 
 def test_good_export_is_kept_when_a_later_one_fails(tmp_path):
+    from rhjax.errors import MeshError
+
     h5 = _membrane_file(tmp_path / "m.h5", [0, 3, 6], [0, 1, 2, 3, 4, 5])
     (vtu,) = export_paraview(h5)
     before = vtu.read_bytes()
     _membrane_file(h5, [0, 3, 6], [0, 1, 2, 3, 4, 99])
-    with pytest.raises(Exception, match="indexes points"):
+    with pytest.raises(MeshError, match="indexes points"):
         export_paraview(h5)
     assert vtu.read_bytes() == before
 

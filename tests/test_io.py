@@ -76,6 +76,47 @@ def test_scene_result_save_is_atomic(tmp_path):
     assert os.listdir(tmp_path) == ["run.h5"]
 
 
+def test_every_scene_kind_describes_every_dataset_and_names_its_units(tmp_path):
+    """Found by probing: the ROP `residual` was labelled conc/s (it is relative, 1/s) and ~20 datasets had no
+    description (`rop_balance_error`, `mesh/edges`, `shell/sigma`, the Fig 3D profiles, the Fig 4D sweep, the
+    coupled groups). One field table (`rhjax.scenes.result.FIELD_DOC`) serves every kind now. The ROP kind and
+    fig3b are checked in tests/test_export.py; here the other groups: Fig 3D profiles, the Fig 4D sweep, the
+    elongated wall and the coupled chain."""
+    from helpers import assert_self_describing
+    from rhjax.scenes.run import run_scene
+
+    for name, overrides in (("fig3d", {"h": 5.0}), ("fig4d", {"h": 5.0, "sweep_points": 2}), ("fig4a", {"h": 5.0}),
+                            ("coupled-soft", {})):
+        path = run_scene(name, overrides, quick=True).save(tmp_path / f"{name}.h5", figure=False)
+        assert_self_describing(path)
+        with h5py.File(path) as f:
+            if name == "coupled-soft":
+                assert f["metrics/rop_residual"].attrs["units"] == "1/s"
+                assert f["shell/p"].attrs["units"] == "MPa"
+            if name == "fig3d":
+                assert f["profiles/w_soft"].attrs["units"] == "µm"
+
+
+def test_result_path_is_checked_before_anything_is_written(tmp_path):
+    """Found by probing: `save('')` was a raw ValueError from pathlib; `save('x.vtu')` wrote an HDF5 file that
+    `rhjax export` then overwrote with its own output; an unwritable figure path was found only after the HDF5
+    file had been written."""
+    from rhjax.errors import FileError
+    from rhjax.scenes.result import SceneResult
+
+    res = SceneResult("demo", "rop", {}, {"rop_peaks": 1.0}, {}, {}, {"rop_peaks": "peaks"}, plot=lambda path: None)
+    with pytest.raises(FileError, match="the file name is empty"):
+        res.save("")
+    for name in ("r.vtu", "r.txt", "r"):
+        with pytest.raises(FileError, match="a result is an HDF5 file, name it FILE.h5"):
+            res.save(tmp_path / name, figure=False)
+    (tmp_path / "f.png").mkdir()  # the figure's path is a folder
+    with pytest.raises(FileError, match="f.png"):
+        res.save(tmp_path / "f.h5")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.png"]
+    assert res.save(tmp_path / "ok.hdf5", figure=False).exists()
+
+
 # ------------------------------------------------------------------ every file failure is a FileError naming it
 
 

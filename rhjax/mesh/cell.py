@@ -160,7 +160,7 @@ def _relaxed_generators(n, length, width, seed, iterations):
         if (points.shape == (n, 2) and np.all(np.isfinite(points)) and np.all(points >= 0)
                 and np.all(points <= np.array([length, width]))):
             return points
-    except (OSError, ValueError):
+    except (OSError, ValueError, EOFError):  # missing, unreadable, foreign or empty (np.load: EOFError)
         pass
     points = _lloyd(start, length, width, iterations)
     try:

@@ -29,6 +29,9 @@ COUPLED_METRIC_DOC = {
     "valid": "1 when the alignment annulus is in tension, else 0 (the run warns why)",
     "newton_iterations": "shell Newton steps (coupled wall)",
     "rop_residual": "relative ROP residual max|dy/dt| / max|y| after the Newton",
+    "residual": "final shell equilibrium residual norm",
+    "rop_peaks": "number of distinct local maxima of Ra above the prominence threshold (rhjax.analysis.peaks)",
+    "scale_um_per_length": "µm of wall per length unit of the ROP cell (the cell is mapped onto the wall)",
     "t_rop": "time of the ROP part: auxin + ROP Newton + interpolation + coupling law (compiled, s)",
     "t_wall": "time of the wall part: shell Newton + alignment given the fields (compiled, s)",
     "t_total": "time of the whole chain (compiled, s)",
@@ -84,21 +87,14 @@ def run_coupled_scene(scene, p) -> SceneResult:
     }
     metrics["wall_time"] = time.perf_counter() - tic
     metrics = {k: float(v) for k, v in metrics.items()}
-    units = {k: s.unit for k, s in scene.specs().items()} | {
-        "patch_radius": "µm", "t_rop": "s", "t_wall": "s", "t_total": "s", "wall_time": "s", "t_rop_reference": "s",
-        "residual": "µN", "rop/Ra": "conc", "rop/Ri": "conc", "rop/auxin": "conc", "mesh/centroids": "length",
-        "shell/nodes": "µm", "shell/nodes_deformed": "µm", "shell/sigma_principal": "MPa", "shell/E": "MPa",
-        "shell/p": "MPa", "coupling/Ra_tri": "conc", "coupling/center": "µm", "coupling/radius": "µm",
-        "coupling/kernel_length": "length", "scale_um_per_length": "µm/length"}
-    descriptions = {k: s.description for k, s in scene.specs().items()} | COUPLED_METRIC_DOC | {
-        "coupling/Ra_tri": "active ROP interpolated to wall triangle centroids (normalised Gaussian kernel)",
-        "coupling/s": "coupling switch sigmoid((Ra_tri - Ra_half)/Ra_width)",
-        "shell/p": "applied load per triangle (turgor field - 1 atm)"}
+    units = {"patch_radius": "µm", "t_rop": "s", "t_wall": "s", "t_total": "s", "t_rop_reference": "s",
+             "residual": "µN", "rop_residual": "1/s", "scale_um_per_length": "µm/length"}
+    descriptions = COUPLED_METRIC_DOC | {"shell/p": "applied load per triangle (turgor field - 1 atm)"}
 
     def plot(path):
         plot_coupled(model, groups, metrics, path, title=scene.title(p))
 
-    return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot, mesh)
+    return SceneResult.of_scene(scene, p, metrics, groups, units, descriptions, plot, mesh)
 
 
 def plot_coupled(model, groups, metrics, path, *, title=""):

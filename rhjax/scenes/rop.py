@@ -21,20 +21,20 @@ ROP_METRIC_DOC = {
     "rop_peak_axial": "position of the highest Ra peak along the cell, 0 = basal end, 1 = apical end",
     "rop_peak_lateral": "position of the highest Ra peak across the cell, 0..1, 0.5 = centre",
     "auxin_gradient": "(max A - min A) / max A",
-    "t_equilibrium": "simulated RK4 time reached: where the Newton polish took over (default), or where the "
+    "t_equilibrium": "simulated time reached: where the Newton polish took over (default), or where the "
                      "steady-state criterion was met without it",
     "residual": "max|dy/dt| / max|y| at the returned state (1/s)",
     "converged": "1 when the returned state meets the steady-state criterion (residual <= steady_tol), else 0: "
                  "the run stopped at t_max and its pattern is not an equilibrium",
+    "rop_balance_error": "relative error of the total-ROP balance: production sum (a + b) A against degradation "
+                         "sum (r + p on the outline) Ra A + e Ri A (0 at an exact equilibrium; "
+                         "rhjax.analysis.peaks.rop_balance_error)",
 }
 
-UNITS = {"mesh/centroids": "length", "mesh/area": "length^2", "mesh/vertices": "length", "rop/Ra": "conc",
-         "rop/Ri": "conc", "rop/auxin": "conc", "t_equilibrium": "s", "residual": "conc/s", "wall_time": "s"}
+# Metric units; the fields' units and descriptions are `rhjax.scenes.result.FIELD_DOC`.
+UNITS = {"t_equilibrium": "s", "residual": "1/s"}
 
-DESCRIPTIONS = {**ROP_METRIC_DOC,
-                "mesh/poly_vertices": "polygon i = vertices[poly_vertices[poly_offsets[i]:poly_offsets[i+1]]], CCW",
-                "mesh/boundary": "compartment has a wall on the cell outline (extra ROP loss p)",
-                "rop/Ra": "active ROP at equilibrium", "rop/Ri": "inactive ROP at equilibrium"}
+DESCRIPTIONS = ROP_METRIC_DOC
 
 
 def rop_fields(scene, p):

@@ -35,11 +35,22 @@ SHELL_METRIC_DOC = {
     "transverse_order": "area-weighted mean of cos 2(angle between first principal stress and the transverse axis)",
 }
 
-UNITS = {"w_max": "µm", "w_center": "µm", "residual": "µN", "energy": "µN·µm", "wall_time": "s",
-         "shell/nodes": "µm", "shell/nodes_deformed": "µm", "shell/displacement": "µm",
-         "shell/sigma_principal": "MPa", "shell/sigma": "MPa", "shell/S_principal": "MPa",
-         "shell/E": "MPa", "shell/p": "MPa", "profiles/x": "µm", "profiles/w_uniform": "µm",
-         "profiles/w_soft": "µm", "profiles/w_stiff": "µm"}
+# Metric units and descriptions beyond SHELL_METRIC_DOC; the fields' are `rhjax.scenes.result.FIELD_DOC`.
+UNITS = {"w_max": "µm", "w_center": "µm", "w_center_soft": "µm", "w_center_stiff": "µm", "w_center_uniform": "µm",
+         "residual": "µN", "energy": "µN·µm"}
+
+METRIC_DOC_EXTRA = {
+    "energy": "strain energy of the wall at equilibrium",
+    "w_center_soft": "out-of-plane displacement at the wall centre with the softened patch (E_ratio; Fig 3D)",
+    "w_center_stiff": "the same with the stiffened patch (2 - E_ratio)",
+    "w_center_uniform": "the same for the uniform wall",
+    "alignment_at_max_ratio_uniform": "radial_alignment at the sweep's largest P_ratio, uniform modulus",
+    "alignment_at_max_ratio_patch": "radial_alignment at the sweep's largest P_ratio, the scene's E_ratio patch",
+    "P_ratio_crossing_patch": "first P_ratio of the sweep where the patch-material alignment crosses 0 "
+                              "(circumferential to radial; linear between sweep points, NaN if none)",
+    "load_ratio": "patch load / background load (turgor minus the atmospheric offset)",
+    "turgor_ratio": "patch turgor / background turgor",
+}
 
 
 def wall_mesh(p):
@@ -263,12 +274,7 @@ def run_wall_scene(scene, p) -> SceneResult:
         metrics.update(sweep_metrics)
     metrics["wall_time"] = time.perf_counter() - tic
     metrics = {k: float(v) for k, v in metrics.items()}
-    units = {k: s.unit for k, s in scene.specs().items()} | UNITS
-    descriptions = {k: s.description for k, s in scene.specs().items()} | SHELL_METRIC_DOC | {
-        "shell/sigma_principal": "Cauchy membrane principal stresses (descending) per triangle",
-        "shell/sigma_directions": "unit principal directions (3D, deformed tangent plane) per triangle",
-        "shell/triangles": "node indices per triangle (CCW in the reference plane)",
-        "shell/region": "1 inside the patch, 0 outside",
+    descriptions = SHELL_METRIC_DOC | METRIC_DOC_EXTRA | {
         "load": load.describe(),
         "solver": f"sparse direct solver of the shell Newton: {sol.solver} (rhjax.linalg.sparse)"}
 
@@ -276,7 +282,7 @@ def run_wall_scene(scene, p) -> SceneResult:
 
     # a partial, not a closure: it pickles, so `rhjax reproduce` can draw it in a helper process
     plot = functools.partial(plot_wall, mesh, shell_group, scene=scene, params=p, metrics=metrics, groups=groups)
-    return SceneResult(scene.name, scene.kind, p, metrics, groups, units, descriptions, plot, mesh, warning)
+    return SceneResult.of_scene(scene, p, metrics, groups, UNITS, descriptions, plot, mesh, warning)
 
 
 def _pressure_sweep(mesh, p, effects):
