@@ -8,8 +8,16 @@ caller set it, and enables float64 (through `import rhjax`).
   environment variables, library versions, date.
 - `timeit(fn, repeats=, warmup=)`: first call timed separately as `first_s` (compile + one run for a
   jitted function), then `warmup` untimed calls, then `repeats` timed calls: `min_s`, `median_s`.
-- `Results(name, quick, out)`: a dict-like collector written atomically (`tmp` + `os.replace`) to
-  `OUT/NAME.json` (`OUT/NAME_quick.json` in quick mode) by `.write()`.
+- `Results(name, quick, out)`: a dict-like collector written atomically to `OUT/NAME.json`
+  (`OUT/NAME_quick.json` in quick mode) by `.write()`; `.savefig(fig)` writes its figure the same way.
+- `write_json(path, data)`, `write_text(path, text)`: every results file of the scripts, atomically
+  (`rhjax.io.atomic_path`: a temporary in the same folder, fsynced, moved over the file).
+- Options: `parse_args` (`--quick`, `--out`, a `check(parser, args)` hook), `checked` (an option's value(s)
+  read and range-checked by a `rhjax.spec.ParamSpec`: `COUNT` for counts, the scenes' specs for mesh sizes),
+  `checkout` (a `--previous`/`--baseline` folder must hold `rhjax/__init__.py`: PYTHONPATH silently skips a
+  folder that does not exist, and the worker would import this checkout instead), `rhjax_origin` (a worker's
+  report of the rhjax it imported; `exit_if_mixed` before its work) and `worker_result` (a worker process's
+  `RESULT {json}` line; with `root`, its rhjax, every module of it, must come from that checkout).
 """
 
 from __future__ import annotations
@@ -30,6 +38,10 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 import rhjax  # noqa: E402,F401  (enables float64)
+
+# Nothing else of rhjax is imported here at import time (the helpers below import what they use): the workers that
+# run another checkout import this module, and a module that checkout lacks would come from this one's editable
+# install (its finder serves what the checkout's folder does not hold), mixing the two (`rhjax_origin`).
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS", "XLA_FLAGS")
@@ -69,6 +81,7 @@ def machine() -> dict:
         "jax_x64": bool(jax.config.jax_enable_x64),
         "versions": {m: _version(m) for m in ("jax", "jaxlib", "numpy", "scipy", "diffrax", "equinox", "numba",
                                                "rhjax")},
+        "rhjax_file": rhjax.__file__,  # which checkout ran (a script run with PYTHONPATH=<checkout>)
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
 
@@ -203,21 +216,157 @@ class Results(dict):
     def write(self) -> Path:
         self["machine"]["loadavg_end"] = list(os.getloadavg())
         self["script_wall_s"] = time.perf_counter() - self.t0
-        path = self.path(".json")
-        tmp = path.with_suffix(".json.tmp")
-        tmp.write_text(json.dumps(_clean(dict(self)), indent=1, sort_keys=False))
-        os.replace(tmp, path)
+        return write_json(self.path(".json"), dict(self))
+
+    def savefig(self, fig, suffix: str = ".png", **kw) -> Path:
+        """`fig.savefig` to `OUT/STEM.png`, atomically."""
+        from rhjax.io import atomic_path  # noqa: PLC0415
+
+        path = self.path(suffix)
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, **kw)
         return path
 
 
-def parse_args(description: str, extra=None) -> argparse.Namespace:
-    """`--quick`, `--out`, and whatever `extra(parser)` adds."""
+def write_text(path, text: str) -> Path:
+    """`text` to `path` atomically (`rhjax.io.atomic_path`): a run that fails or is interrupted leaves the
+    previous file or none, never a truncated one."""
+    from rhjax.io import atomic_path  # noqa: PLC0415
+
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(text)
+    return path
+
+
+def write_json(path, data) -> Path:
+    """`data` as JSON (numpy to Python, non-finite floats to null, anything else unknown as its `str`) to `path`,
+    atomically (`write_text`)."""
+    return write_text(path, json.dumps(_clean(data), indent=1, sort_keys=False, default=str))
+
+
+def __getattr__(name):
+    # `COUNT`: the `rhjax.spec.ParamSpec` of a count option (`--batch`, `--repeats`, batch sizes), an integer ≥ 1;
+    # built on first use (see the imports above)
+    if name == "COUNT":
+        from rhjax.spec import ParamSpec  # noqa: PLC0415
+
+        return ParamSpec(1, "1", "a count", lo=1)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def checked(ap: argparse.ArgumentParser, option: str, text, spec, *, many: bool = False):
+    """The value of `option` as typed (`text`; comma-separated values if `many`: a list) read and range-checked by
+    `spec` (`ParamSpec.parse`); otherwise `ap.error` naming the option and the range (exit 2, before any work).
+    `None` (the option not given) stays `None`."""
+    from rhjax.errors import ParameterError  # noqa: PLC0415
+
+    if text is None:
+        return None
+    parts = str(text).split(",") if many else [str(text)]
+    try:
+        values = [spec.parse(option, part) for part in parts]
+    except ParameterError as exc:
+        ap.error(str(exc))
+    return values if many else values[0]
+
+
+def checkout(ap: argparse.ArgumentParser, option: str, folder) -> str:
+    """`folder`, a checkout of rhjax given as `option` (`--previous`, `--baseline`), as an absolute path once it
+    holds `rhjax/__init__.py`; otherwise `ap.error`. Python skips a PYTHONPATH entry that does not exist, so a
+    worker run with `PYTHONPATH=folder` would import this checkout's rhjax and compare it with itself. `""` (not
+    given) stays `""`."""
+    if not folder:
+        return ""
+    root = Path(folder).expanduser().resolve()
+    if not (root / "rhjax" / "__init__.py").is_file():
+        ap.error(f"{option} {folder}: not a checkout of rhjax (no rhjax/__init__.py there)")
+    return str(root)
+
+
+def check_out(ap: argparse.ArgumentParser, out, option: str = "--out") -> None:
+    """`ap.error` unless results can be written into the folder `out` (created if need be), before any work."""
+    from rhjax.errors import FileError  # noqa: PLC0415
+    from rhjax.io import check_writable  # noqa: PLC0415
+
+    if out is None:
+        return
+    try:
+        check_writable(Path(out) / "results.json")
+    except FileError as exc:
+        ap.error(f"{option} {out}: {exc}")
+
+
+def rhjax_origin() -> dict:
+    """Where this process's rhjax came from, for a worker to add to its `RESULT` (call it after the work, once
+    everything is imported): `rhjax_file` (`rhjax.__file__`) and `rhjax_outside`, the files of the rhjax modules
+    it loaded from outside that package's folder. With `PYTHONPATH=CHECKOUT`, a module the checkout lacks is
+    served by this checkout's editable install instead, silently mixing the two versions."""
+    home = Path(rhjax.__file__).resolve().parent
+    outside = []
+    for name, mod in list(sys.modules.items()):
+        f = getattr(mod, "__file__", None)
+        if (name == "rhjax" or name.startswith("rhjax.")) and f and not Path(f).resolve().is_relative_to(home):
+            outside.append(f"{name} ({f})")
+    return {"rhjax_file": rhjax.__file__, "rhjax_outside": sorted(outside)}
+
+
+def exit_if_mixed() -> None:
+    """A worker's first step once its imports are done: if its rhjax is mixed already (`rhjax_origin`), print the
+    `RESULT` line with only the origin (its parent's `worker_result` refuses it) and exit before any work."""
+    origin = rhjax_origin()
+    if origin["rhjax_outside"]:
+        print("RESULT " + json.dumps(origin), flush=True)
+        raise SystemExit(0)
+
+
+def worker_result(proc, what: str, root=None) -> dict:
+    """The JSON of the `RESULT {json}` line a worker process printed (`proc`: a finished
+    `subprocess.CompletedProcess`, or anything with `returncode`, `stdout`, `stderr`).
+
+    A worker that failed raises `SystemExit` with `what`, its exit status and its last line on stderr (the
+    error's message). With `root` (the checkout the worker was to import, `checkout`), the worker's
+    `rhjax_origin()` must show that its rhjax, every module of it, came from `root`: otherwise `SystemExit`
+    saying what it imported instead, so that no comparison is written for code that did not run.
+    """
+    lines = [ln for ln in (proc.stdout or "").splitlines() if ln.startswith("RESULT ")]
+    if proc.returncode or not lines:
+        errs = [ln.strip() for ln in (proc.stderr or "").splitlines() if ln.strip()]
+        status = (f"killed by signal {-proc.returncode}" if proc.returncode and proc.returncode < 0
+                  else f"exit status {proc.returncode}")
+        last = errs[-1] if errs else ("no RESULT line and nothing on stderr" if not proc.returncode else
+                                      "nothing on stderr")
+        raise SystemExit(f"{what} failed ({status}): {last}")
+    result = json.loads(lines[-1][len("RESULT "):])
+    if root is not None:
+        imported = result.get("rhjax_file") if isinstance(result, dict) else None
+        if imported is None or "rhjax_outside" not in result:
+            raise SystemExit(f"{what}: the worker did not report which rhjax it imported (rhjax_origin)")
+        if not Path(imported).resolve().is_relative_to(Path(root).resolve()):
+            raise SystemExit(f"{what} imported rhjax from {imported}, not from the checkout {root}: "
+                             "its numbers would not be that checkout's")
+        if result["rhjax_outside"]:
+            mods = result["rhjax_outside"]
+            raise SystemExit(f"{what} imported {len(mods)} rhjax module(s) from outside the checkout {root} (it does "
+                             f"not hold them): {', '.join(mods[:3])}{', ...' if len(mods) > 3 else ''}: its numbers "
+                             "would not be that checkout's")
+    return result
+
+
+def parse_args(description: str, extra=None, check=None) -> argparse.Namespace:
+    """`--quick`, `--out`, and whatever `extra(parser)` adds; then `check(parser, args)` (where a script reads
+    and range-checks its options, `checked`/`checkout`, and calls `parser.error` on bad ones) before anything
+    runs. `--out` must be a folder results can be written to."""
     ap = argparse.ArgumentParser(description=description)
     ap.add_argument("--quick", action="store_true", help="few points, short horizons (< 60 s)")
     ap.add_argument("--out", default=None, help=f"results folder (default {RESULTS_DIR})")
     if extra is not None:
         extra(ap)
-    return ap.parse_args()
+    args = ap.parse_args()
+    check_out(ap, args.out)
+    if check is not None:
+        check(ap, args)
+    return args
 
 
 def log(*a):

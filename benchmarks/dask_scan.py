@@ -17,7 +17,7 @@ Dask, each pinned to its share with a worker's environment (single-threaded XLA 
 scanning half of each grid at the same time (started together at a file barrier before each scan): what two
 processes reach on this machine without Dask (`plain_ceiling_ratio`; `dask_over_plain`, Dask's own cost).
 
-    python benchmarks/dask_scan.py [--quick] [--h H] [--more N] [--out DIR]
+    python benchmarks/dask_scan.py [--quick] [--h H] [--more N] [--batch B] [--out DIR]
 
 `--quick`: h = 4, 8 and 40 points; default h = 2.5 (the `rhjax scan` default mesh), 16 and 112 points; `--h`,
 `--more` (points beyond the small grid, a multiple of 4) override. Writes `results/dask_scan[_quick][_hH].json`
@@ -36,13 +36,14 @@ import time
 from pathlib import Path
 
 import _common  # noqa: F401  (x64, thread settings)
-from _common import Results, log, parse_args
+from _common import COUNT, Results, checked, log, parse_args, worker_result
 
 import numpy as np  # noqa: E402
 
 from rhjax.distributed import (LOCAL_CLUSTER_CONFIG, cluster_client, config_environment, core_shares,  # noqa: E402
                                worker_environment)
 from rhjax.scan import run_scan  # noqa: E402
+from rhjax.scenes.registry import kind_specs  # noqa: E402
 from rhjax.wall import shell_point_fn, wall_model  # noqa: E402
 
 
@@ -106,12 +107,10 @@ def plain_processes(size: int, h: float, batch: int, small: dict, large: dict) -
                    "--plain-worker", json.dumps(dict(rank=rank, size=size, h=h, batch=batch, grids=grids, folder=tmp))]
             procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
         results = []
-        for p in procs:
+        for rank, p in enumerate(procs):
             stdout, stderr = p.communicate()
-            line = [ln for ln in stdout.splitlines() if ln.startswith("RESULT ")]
-            if p.returncode or not line:
-                raise SystemExit(f"plain process failed:\n{stderr[-3000:]}")
-            results.append(json.loads(line[0][7:]))
+            results.append(worker_result(subprocess.CompletedProcess(p.args, p.returncode, stdout, stderr),
+                                         f"plain process {rank}"))
     row = {f"{ph}_s": max(r[f"{ph}_s"] for r in results) for ph in ("first", "small", "large")}
     n1, n2 = len(small["E_ratio"]) * len(small["P_ratio"]), len(large["E_ratio"]) * len(large["P_ratio"])
     row.update(first_scan_s=row.pop("first_s"), small_points=n1, large_points=n2,
@@ -130,16 +129,26 @@ def main():
         return
 
     def extra(ap):
-        ap.add_argument("--h", type=float, default=None, help="mesh size (default 2.5; --quick: 4)")
-        ap.add_argument("--more", type=int, default=None, help="points of the large grid beyond the small one")
-        ap.add_argument("--batch", type=int, default=None, help="points per batch (default 8; --quick: 4)")
+        ap.add_argument("--h", default=None, help="mesh size (default 2.5; --quick: 4)")
+        ap.add_argument("--more", default=None, help="points of the large grid beyond the small one, a positive "
+                        "multiple of 4 (default 96; --quick: 32)")
+        ap.add_argument("--batch", default=None, help="points per batch (default 8; --quick: 4)")
 
-    args = parse_args(__doc__.splitlines()[0], extra)
+    def check(ap, args):  # before anything is built: a bad value must not fall back to the default silently
+        args.h = checked(ap, "--h", args.h, kind_specs("shell")["h"])  # the wall scenes' range
+        args.more = checked(ap, "--more", args.more, COUNT)
+        args.batch = checked(ap, "--batch", args.batch, COUNT)
+        if args.more is not None and args.more % 4:
+            ap.error(f"parameter '--more' = {args.more}: must be a multiple of 4 (the large grid has 4 P ratios)")
+
+    args = parse_args(__doc__.splitlines()[0], extra, check)
     name = "dask_scan" if args.h is None else f"dask_scan_h{args.h:g}"
     name += "" if args.batch is None else f"_batch{args.batch}"
     R = Results(name, quick=args.quick, out=args.out)
     h, n_more, batch, workers = (4.0, 32, 4, 2) if args.quick else (2.5, 96, 8, 2)
-    h, n_more, batch = args.h or h, args.more or n_more, args.batch or batch
+    h = h if args.h is None else args.h
+    n_more = n_more if args.more is None else args.more
+    batch = batch if args.batch is None else args.batch
     model = wall_model(h=h)
     small = {"E_ratio": np.linspace(0.55, 0.95, workers * batch), "P_ratio": np.array([1.5])}
     large = {"E_ratio": np.linspace(0.5, 1.0, (workers * batch + n_more) // 4), "P_ratio": np.linspace(1.0, 2.5, 4)}

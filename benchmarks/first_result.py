@@ -19,14 +19,18 @@ same folder. `--previous DIR` adds the rows of a checkout of the previous main (
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
 import tempfile
+from pathlib import Path
 
 import _common  # noqa: F401  (x64, thread settings)
-from _common import Results, log, parse_args
+from _common import Results, checked, checkout, log, parse_args, worker_result
+
+from rhjax.scenes.registry import kind_specs  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
 
 _WORKER = r"""
 import json, sys, time
@@ -47,24 +51,23 @@ timed("warm_alignment_s", lambda: m.alignment_value(m.params(E_ratio=0.75, P_rat
 timed("warm_gradient_s", lambda: m.alignment_and_grad(m.params(E_ratio=0.75, P_ratio=1.8)))
 out.update(total_s=time.perf_counter() - t0, alignment=a, dE=float(g[1].E_ratio), n_free=int(m.system.n_free),
            solver_ran=g[3].solver)
-out["rhjax_from"] = rhjax.__file__
-print("RESULT " + json.dumps(out), flush=True)
+sys.path.insert(0, sys.argv[3])  # benchmarks/: which rhjax every module came from
+from _common import rhjax_origin
+print("RESULT " + json.dumps(out | rhjax_origin()), flush=True)
 """
 
 
-def run_worker(h, solver, cache, checkout=None):
-    env = dict(os.environ, XDG_CACHE_HOME=cache)
-    if checkout:
-        env["PYTHONPATH"] = checkout
+def run_worker(h, solver, cache, root=None):
+    """One row in a fresh process importing the rhjax of the checkout `root` (default: this one), which the
+    worker's `rhjax_origin()` must show it did (every module)."""
+    root = str(root or REPO)
+    env = dict(os.environ, XDG_CACHE_HOME=cache, PYTHONPATH=root)
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env.pop("RHJAX_NO_CACHE", None)
     # `-c` puts the working folder first on sys.path: run in the checkout whose code is measured
-    p = subprocess.run([sys.executable, "-c", _WORKER, str(h), solver], env=env, capture_output=True, text=True,
-                       cwd=checkout or None)
-    line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-    if not line:
-        raise SystemExit(f"worker h={h} solver={solver} failed:\n{p.stderr[-3000:]}")
-    return json.loads(line[0][7:])
+    p = subprocess.run([sys.executable, "-c", _WORKER, str(h), solver, str(Path(__file__).resolve().parent)], env=env,
+                       capture_output=True, text=True, cwd=root)
+    return worker_result(p, f"worker h={h} solver={solver} ({root})", root=root)
 
 
 def main():
@@ -72,18 +75,22 @@ def main():
         ap.add_argument("--h", default=None, help="comma-separated mesh sizes (default 4,2.5; --quick: 4)")
         ap.add_argument("--previous", default="", help="checkout of the previous main: its sparse path, same run")
 
-    args = parse_args(__doc__.splitlines()[0], extra)
+    def check(ap, args):  # mesh sizes in the wall scenes' range (`rhjax run --set h=`)
+        args.h = checked(ap, "--h", args.h or ("4" if args.quick else "4,2.5"), kind_specs("shell")["h"], many=True)
+        args.previous = checkout(ap, "--previous", args.previous)
+
+    args = parse_args(__doc__.splitlines()[0], extra, check)
     R = Results("first_result", quick=args.quick, out=args.out)
-    sizes = [float(v) for v in (args.h or ("4" if args.quick else "4,2.5")).split(",")]
+    sizes = args.h
     rows = []
     versions = [("this", "auto", None), ("this", "dense", None)]
     if args.previous:
         versions.insert(0, ("previous", "auto", args.previous))
     for h in sizes:
-        for code, solver, checkout in versions:
+        for code, solver, root in versions:
             with tempfile.TemporaryDirectory() as cache:
                 for state in ("cold", "warm"):
-                    r = dict(h=h, code=code, solver=solver, cache=state, **run_worker(h, solver, cache, checkout))
+                    r = dict(h=h, code=code, solver=solver, cache=state, **run_worker(h, solver, cache, root))
                     log({k: (round(v, 3) if isinstance(v, float) else v) for k, v in r.items()})
                     rows.append(r)
     R["rows"] = rows

@@ -7,7 +7,7 @@ and four warm calls at nearby points, each also (where the version has it) as an
 trial: `jacobian(..., at=(u*, tangent))` with the equilibrium that trial's `field` found. Each version runs in its own process (PYTHONPATH
 at its tree), `--repeats` times, alternating, so that the box's drift hits both alike.
 
-    python benchmarks/fit_jacobian.py --previous /tmp/prevmain [--h 2.5] [--repeats 2]
+    python benchmarks/fit_jacobian.py --previous /tmp/prevmain [--h 2.5] [--repeats 2] [--out DIR]
 
 Results: benchmarks/results/fit_jacobian.json (with the machine described).
 """
@@ -31,8 +31,10 @@ def worker(root: str, h: float) -> dict:
     import numpy as np  # noqa: PLC0415
 
     import orientation_fit as of  # noqa: PLC0415
+    from _common import exit_if_mixed, rhjax_origin  # noqa: PLC0415
     from rhjax.wall import wall_model  # noqa: PLC0415
 
+    exit_if_mixed()
     model = wall_model(h=h)
     pix = of.pixels(model)
     q = of.true_field(model, pix, of.TRUTH)
@@ -62,42 +64,43 @@ def worker(root: str, h: float) -> dict:
     return {"rows": int(J.shape[0]), "field_first_s": field_first, "first_s": first,
             "startup_s": field_first + first, "warm_s": warm, "warm_min_s": min(warm),
             "warm_at_s": warm_at, "warm_at_min_s": min(warm_at) if warm_at else None,
-            "dofs": model.system.n_free, "J_row0": J[0].tolist()}
+            "dofs": model.system.n_free, "J_row0": J[0].tolist(), **rhjax_origin()}
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--previous", default="", help="checkout of the previous main (required)")
-    ap.add_argument("--h", type=float, default=2.5, help="wall mesh size (default: the study mesh, 2.5)")
-    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--h", default="2.5", help="wall mesh size (default: the study mesh, 2.5)")
+    ap.add_argument("--repeats", default="2", help="interleaved pairs of processes (≥ 1, default 2)")
+    ap.add_argument("--out", default=None, help="results folder (default benchmarks/results)")
     ap.add_argument("--worker", default="", help=argparse.SUPPRESS)
     args = ap.parse_args()
-    if args.worker:
-        print("RESULT " + json.dumps(worker(args.worker, args.h)), flush=True)
+    if args.worker:  # the rhjax of the checkout on its PYTHONPATH (reported: rhjax_origin)
+        print("RESULT " + json.dumps(worker(args.worker, float(args.h))), flush=True)
         return
+    sys.path.insert(0, str(HERE))
+    from _common import COUNT, RESULTS_DIR, check_out, checked, checkout, machine, worker_result, write_json  # noqa: PLC0415
+    from rhjax.scenes.registry import kind_specs  # noqa: PLC0415
+
+    h = checked(ap, "--h", args.h, kind_specs("shell")["h"])  # the wall scenes' range (`rhjax run --set h=`)
+    repeats = checked(ap, "--repeats", args.repeats, COUNT)
     if not args.previous:
         ap.error("--previous DIR (a checkout of the previous main) is required")
-    sys.path.insert(0, str(HERE))
-    from _common import machine  # noqa: PLC0415
+    previous = checkout(ap, "--previous", args.previous)
+    check_out(ap, args.out)
 
-    out = {"machine": machine(), "h": args.h, "runs": []}
-    for _ in range(args.repeats):
-        for name, root in (("previous", args.previous), ("this", str(REPO))):
+    out = {"machine": machine(), "h": h, "runs": []}
+    for _ in range(repeats):
+        for name, root in (("previous", previous), ("this", str(REPO))):
             env = dict(os.environ, PYTHONPATH=root, RHJAX_NO_CACHE="1")
-            cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", root, "--h", str(args.h)]
+            cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", root, "--h", str(h)]
             p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd="/tmp")
-            line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-            if not line:
-                raise SystemExit(f"{name} worker failed:\n{p.stderr[-3000:]}")
-            rec = {"version": name, **json.loads(line[0][7:])}
+            rec = {"version": name, **worker_result(p, f"{name} worker", root=root)}
             out["runs"].append(rec)
             print(name, f"field first {rec['field_first_s']:.1f} s, Jacobian first {rec['first_s']:.1f} s, "
                   f"warm min {rec['warm_min_s']:.2f} s, after a trial (at=) {rec['warm_at_min_s']} s", flush=True)
     out["machine_after"] = machine()
-    path = HERE / "results" / "fit_jacobian.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(out, indent=1))
-    os.replace(tmp, path)
+    print("wrote", write_json((Path(args.out) if args.out else RESULTS_DIR) / "fit_jacobian.json", out))
 
 
 if __name__ == "__main__":

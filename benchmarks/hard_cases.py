@@ -1,6 +1,6 @@
 """Hard cases (issue 6): each must converge (residual reported) or raise a documented `RhjaxError`.
 
-    python benchmarks/hard_cases.py [--quick] [--out DIR]
+    python benchmarks/hard_cases.py [--quick] [--only PREFIX] [--out DIR]
 
 One table of cases, shared with `tests/test_hard_cases.py` (marked slow):
 
@@ -20,7 +20,9 @@ One table of cases, shared with `tests/test_hard_cases.py` (marked slow):
 Outcome per case: `converged`, `raised <ErrorType>: message` or `unsupported: reason`; iterations (Newton
 steps or time steps), residual (shell ‖r‖₂ in µN; ROP max|dy/dt|/max|y| in 1/s), wall time (includes
 JIT compilation the first time a mesh is used). Quick mode drops the fine mesh and uses a smaller
-many-peaks cell. Writes `results/hard_cases[_quick].json` and `.md`.
+many-peaks cell. Writes `results/hard_cases[_quick].json` and `.md` (`complete` once every case of the mode ran);
+`--only PREFIX` (the cases whose name starts with it) writes `results/hard_cases[_quick]_only.json` and `.md`
+instead, never `complete`.
 """
 
 from __future__ import annotations
@@ -289,37 +291,60 @@ def markdown(rows, quick, machine) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(argv=None):
-    import json
+def select_cases(only: str, quick: bool) -> list[Case]:
+    """The cases a run takes: those of the mode (`quick`: the `quick` ones) whose name starts with `only`.
 
+    A prefix that matches no case raises `ValueError` naming some valid ones (a fine-mesh case asked for in quick
+    mode is named as such)."""
+    mode = [c for c in CASES if c.quick or not quick]
+    picked = [c for c in mode if c.name.startswith(only)]
+    if not picked:
+        hidden = [c.name for c in CASES if c.name.startswith(only) and c not in mode]
+        if hidden:
+            raise ValueError(f"--only {only!r}: {', '.join(hidden)} only run without --quick")
+        names = [c.name for c in mode]
+        shown = ", ".join(names[:8]) + (f", ... ({len(names)} cases)" if len(names) > 8 else "")
+        raise ValueError(f"--only {only!r} matches no case; names start with shell/ or rop/, e.g. {shown}")
+    return picked
+
+
+def results_stem(quick: bool, only: str = "") -> str:
+    """File stem of a run's results: `hard_cases[_quick]`, and `hard_cases[_quick]_only` for an `--only` run (a
+    subset must not replace the full table's files)."""
+    return "hard_cases" + ("_quick" if quick else "") + ("_only" if only else "")
+
+
+def main(argv=None):
     import argparse
 
-    from _common import machine
+    from _common import check_out, machine, write_json, write_text
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="drop the fine mesh, smaller many-peaks cell")
     ap.add_argument("--out", default=None, help=f"results folder (default {_common.RESULTS_DIR})")
-    ap.add_argument("--only", default="", help="run only the cases whose name starts with this")
+    ap.add_argument("--only", default="", help="run only the cases whose name starts with this (results: "
+                    "hard_cases[_quick]_only.json and .md, never complete)")
     args = ap.parse_args(argv)
     quick = bool(args.quick)
+    check_out(ap, args.out)
+    try:
+        cases = select_cases(args.only, quick)
+    except ValueError as exc:
+        ap.error(str(exc))
+    total = len(select_cases("", quick))  # `complete` counts against the whole table: a subset never is
     out_dir = Path(args.out) if args.out else _common.RESULTS_DIR
-    cases = [c for c in CASES if (c.quick or not quick) and c.name.startswith(args.only)]
-    stem = "hard_cases_quick" if quick else "hard_cases"
-    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = results_stem(quick, args.only)
     rows = []
     for c in cases:
         row = run_case(c, quick)
         print(f"{row['case']:<28} {row['outcome'][:90]:<90} {row['time_s']:7.1f} s", flush=True)
         rows.append(row)
         mach = machine()  # written after every case: an interrupted run keeps its finished rows
-        for suffix, text in ((".json", json.dumps({"quick": quick, "complete": len(rows) == len(cases),
-                                                    "machine": mach, "cases": rows}, indent=1, default=str)),
-                             (".md", markdown(rows, quick, mach))):
-            tmp = out_dir / (stem + suffix + ".tmp")
-            tmp.write_text(text)
-            tmp.replace(out_dir / (stem + suffix))
+        write_json(out_dir / (stem + ".json"), {"quick": quick, "only": args.only or None,
+                                                 "complete": len(rows) == total, "cases_total": total,
+                                                 "machine": mach, "cases": rows})
+        write_text(out_dir / (stem + ".md"), markdown(rows, quick, mach))
     print(f"wrote {out_dir / (stem + '.json')} and .md")
-
 
 if __name__ == "__main__":
     main()

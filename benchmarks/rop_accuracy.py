@@ -659,7 +659,7 @@ def plot(R, runs):
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(R.path(".png"), dpi=120)
+    R.savefig(fig, dpi=120)
     plt.close(fig)
 
 

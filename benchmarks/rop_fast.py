@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 import _common  # noqa: F401  (x64, thread settings)
-from _common import Results, log, parse_args
+from _common import Results, checked, checkout, exit_if_mixed, log, parse_args, rhjax_origin, worker_result
 from rop_accuracy import banded_model, newton_finish, numba_model, numpy_model, run_scipy
 
 import equinox as eqx  # noqa: E402
@@ -154,10 +154,8 @@ def scaling(sizes, budget, previous=""):
         env = dict(os.environ, PYTHONPATH=previous)
         cmd = [sys.executable, str(Path(__file__).resolve()), "--scaling-worker", ",".join(map(str, sizes))]
         p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd="/tmp")
-        line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-        if not line:
-            raise SystemExit(f"previous-main worker failed:\n{p.stderr[-3000:]}")
-        return {r["n"]: r for r in json.loads(line[0][7:])}
+        # the worker must have imported the previous checkout's rhjax, not this one's
+        return {r["n"]: r for r in worker_result(p, "previous-main worker", root=previous)["rows"]}
 
     # the previous main runs before and after this checkout's rows and keeps its faster run of each size, so a
     # slow spell of the shared box during one of the two does not decide the ratio
@@ -241,18 +239,36 @@ def main():
         ap.add_argument("--rk4-batch", default="", help="comma-separated batch sizes: only the batched RK4 "
                         "throughput against numba (e.g. 16,64; writes results/rop_rk4_batch.json)")
 
-    args = parse_args(__doc__.splitlines()[0], options)
+    def check(ap, args):
+        if args.scaling_worker:  # a worker of another checkout: its sizes were checked by the parent
+            args.scaling_worker = [int(v) for v in args.scaling_worker.split(",")]
+            return
+        from _common import COUNT  # noqa: PLC0415
+        from rhjax.scenes.registry import ROP_SETTINGS  # noqa: PLC0415
+
+        # compartment counts in the scenes' range (`rhjax run --set n_compartments=`), batch sizes ≥ 1
+        args.scaling = checked(ap, "--scaling", args.scaling or None, ROP_SETTINGS["n_compartments"], many=True)
+        args.rk4_batch = checked(ap, "--rk4-batch", args.rk4_batch or None, COUNT, many=True)
+        if args.scaling and args.rk4_batch:
+            ap.error("--scaling and --rk4-batch are separate runs: give one of them")
+        if args.previous and not args.scaling:
+            ap.error("--previous is only used with --scaling N[,N...]")
+        args.previous = checkout(ap, "--previous", args.previous)
+
+    args = parse_args(__doc__.splitlines()[0], options, check)
     if args.scaling_worker:
-        print("RESULT " + json.dumps(_rodas4_rows([int(v) for v in args.scaling_worker.split(",")])), flush=True)
+        exit_if_mixed()
+        rows = _rodas4_rows(args.scaling_worker)
+        print("RESULT " + json.dumps(dict(rows=rows, **rhjax_origin())), flush=True)
         return
     if args.rk4_batch:
         R = Results("rop_rk4_batch", quick=args.quick, out=args.out)
-        R["runs"] = [rk4_batch(int(v), 200 if args.quick else 2000) for v in args.rk4_batch.split(",")]
+        R["runs"] = [rk4_batch(v, 200 if args.quick else 2000) for v in args.rk4_batch]
         R.write()
         return
     if args.scaling:
         R = Results("rop_scaling", quick=False, out=args.out)
-        R["scaling"] = scaling([int(v) for v in args.scaling.split(",")], 600.0, args.previous)
+        R["scaling"] = scaling(args.scaling, 600.0, args.previous)
         log(R["scaling"]["exponents"])
         R.write()
         return

@@ -1,22 +1,30 @@
 """Peak resident memory of a ROP scene against `rhjax.resources.rop_cost` (issue 13, the memory estimate).
 
 Each (scene, N) runs `rhjax.run_scene(scene, {"n_compartments": N})` in a fresh Python process and reports
-that process's peak resident set (`VmHWM` of /proc/self/status, `ru_maxrss` elsewhere: XLA's buffers included,
-which tracemalloc does not see), its resident set after importing rhjax and starting JAX's CPU runtime (the base),
-compiled cold (`RHJAX_NO_CACHE=1`), and the estimate `rhjax.scenes.cost.scene_cost` gives the same run.
+that process's peak resident set (`VmHWM` of /proc/self/status, `ru_maxrss` only where there is no /proc: XLA's
+buffers included, which tracemalloc does not see), its resident set after importing rhjax and starting JAX's CPU
+runtime (the base), compiled cold (`RHJAX_NO_CACHE=1`), and the estimate `rhjax.scenes.cost.scene_cost` gives the
+same run.
 
-    python benchmarks/rop_memory.py --sizes 286,1000,2000,4000 --scenes fig2a,fig2c
+    python benchmarks/rop_memory.py [--quick] [--sizes 286,1000,2000,4000] [--scenes fig2a,fig2c] [--out DIR]
 
-Prints one JSON line per run (MB = 1e6 bytes); nothing is written.
+`--sizes` are compartment counts in the scenes' range, `--scenes` ROP scenes, `--set KEY=JSON` further overrides,
+all checked before any run. `--quick`: fig2a at 286 compartments. Prints one JSON line per run (MB = 1e6 bytes) and
+writes `results/rop_memory[_quick].json` (the machine described) after each run.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
 import sys
+
+import _common  # noqa: F401  (thread settings)
+from _common import Results, checked, log, parse_args, worker_result
+
+from rhjax.errors import ParameterError  # noqa: E402
+from rhjax.scenes.registry import get_scene  # noqa: E402
 
 WORKER = r"""
 import json, resource, sys, time
@@ -51,21 +59,67 @@ print("RESULT " + json.dumps(dict(scene=scene, n=n, overrides=over, base_MB=base
 
 def measure(scene: str, n: int, overrides: dict | None = None) -> dict:
     """Peak RSS of one `run_scene(scene, n_compartments=n)` in a fresh process (module docstring), compiled
-    cold (`RHJAX_NO_CACHE=1`: the compiler's own memory is part of a first run's peak)."""
+    cold (`RHJAX_NO_CACHE=1`: the compiler's own memory is part of a first run's peak). A worker that fails
+    raises `SystemExit` with its last line on stderr (its error)."""
     env = {**os.environ, "RHJAX_NO_CACHE": "1"}
-    out = subprocess.run([sys.executable, "-c", WORKER, scene, str(n), json.dumps(overrides or {})],
-                         capture_output=True, text=True, check=True, env=env)
-    line = next(ln for ln in out.stdout.splitlines() if ln.startswith("RESULT "))
-    return json.loads(line[len("RESULT "):])
+    p = subprocess.run([sys.executable, "-c", WORKER, scene, str(n), json.dumps(overrides or {})],
+                       capture_output=True, text=True, env=env)
+    return worker_result(p, f"worker {scene} n_compartments={n}")
+
+
+def check(ap, args):
+    """Scenes, sizes and overrides read and range-checked as `run_scene` will (the scene's specs), before any run."""
+    names = (args.scenes or ("fig2a" if args.quick else "fig2a,fig2c")).split(",")
+    args.scenes = []
+    for name in names:
+        try:
+            scene = get_scene(name)
+        except ParameterError as exc:
+            ap.error(f"--scenes: {exc}")
+        if "n_compartments" not in scene.specs():
+            ap.error(f"--scenes: scene '{name}' ({scene.kind}) has no compartments: give ROP scenes (e.g. fig2a, fig2c)")
+        args.scenes.append(name)
+    spec = get_scene(args.scenes[0]).specs()["n_compartments"]
+    args.sizes = checked(ap, "--sizes", args.sizes or ("286" if args.quick else "286,1000,2000,4000"), spec, many=True)
+    extra = {}
+    for item in args.set:
+        key, eq, text = item.partition("=")
+        try:
+            if not eq:
+                raise ValueError("expected KEY=JSON")
+            extra[key.strip()] = json.loads(text)
+        except ValueError as exc:
+            ap.error(f"--set {item!r}: {exc}")
+    if "n_compartments" in extra:
+        ap.error("--set n_compartments: give the sizes with --sizes")
+    for name in args.scenes:
+        for n in args.sizes:
+            try:
+                get_scene(name).resolve({"n_compartments": n, **extra})
+            except ParameterError as exc:
+                ap.error(f"scene '{name}': {exc}")
+    args.set = extra
+
+
+def main():
+    def options(ap):
+        ap.add_argument("--sizes", default=None, help="comma-separated compartment counts (default "
+                        "286,1000,2000,4000; --quick: 286)")
+        ap.add_argument("--scenes", default=None, help="comma-separated ROP scenes (default fig2a,fig2c; --quick: fig2a)")
+        ap.add_argument("--set", action="append", default=[], help="KEY=JSON override, e.g. solver='\"rk4\"'")
+
+    args = parse_args(__doc__.splitlines()[0], options, check)
+    R = Results("rop_memory", quick=args.quick, out=args.out)
+    R.update(scenes=args.scenes, sizes=args.sizes, overrides=args.set, complete=False, runs=[])
+    for scene in args.scenes:
+        for n in args.sizes:
+            row = measure(scene, n, args.set)
+            log(json.dumps(row))
+            R["runs"].append(row)
+            R["complete"] = len(R["runs"]) == len(args.scenes) * len(args.sizes)
+            path = R.write()  # after every run: an interrupted sweep keeps its finished rows
+    log("wrote", path)
 
 
 if __name__ == "__main__":
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", default="286,1000,2000,4000")
-    ap.add_argument("--scenes", default="fig2a,fig2c")
-    ap.add_argument("--set", action="append", default=[], help="KEY=JSON override, e.g. solver='\"rk4\"'")
-    args = ap.parse_args()
-    extra = {k: json.loads(v) for k, v in (s.split("=", 1) for s in args.set)}
-    for scene in args.scenes.split(","):
-        for n in map(int, args.sizes.split(",")):
-            print(json.dumps(measure(scene, n, extra)), flush=True)
+    main()

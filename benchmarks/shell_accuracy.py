@@ -212,7 +212,7 @@ def plot(R):
     ax[1].legend(fontsize=7)
     fig.suptitle(f"shell soft patch (E_ratio {E_RATIO}), {'quick' if R['quick'] else 'full'}", fontsize=9)
     fig.tight_layout()
-    fig.savefig(R.path(".png"), dpi=120)
+    R.savefig(fig, dpi=120)
     plt.close(fig)
 
 

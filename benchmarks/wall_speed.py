@@ -17,9 +17,11 @@ E ratio 0.7, P ratio 1.2…2.4) against the same B points one at a time, both as
 device and in one with two (`--xla_force_host_platform_device_count=2`: one slice of the batch per device);
 results/wall_batch[_quick].json.
 
-    python benchmarks/wall_speed.py [--quick] [--baseline /tmp/before] [--previous /tmp/prev]
-    python benchmarks/wall_speed.py --batch 8 [--quick] [--previous /tmp/prev]
+    python benchmarks/wall_speed.py [--quick] [--baseline /tmp/before] [--previous /tmp/prev] [--out DIR]
+    python benchmarks/wall_speed.py --batch 8 [--quick] [--previous /tmp/prev] [--out DIR]
 
+`--baseline` and `--previous` must be checkouts (a folder holding `rhjax/__init__.py`; refused otherwise, before any
+run), and each worker reports the rhjax it imported, which must lie in its checkout.
 `--quick`: h = 4 (834 dofs); default h = 1 (the paper mesh, 7,281 dofs). Results: benchmarks/results/wall_speed[_quick].json.
 """
 
@@ -60,6 +62,9 @@ def worker(h: float, batch: int) -> dict:
         from rhjax.implicit import wall_model
         from rhjax.wallmesh import patch_mesh
     from rhjax.shell import ShellMaterial, pressure_load, solve_shell
+    from _common import exit_if_mixed, rhjax_origin  # noqa: PLC0415
+
+    exit_if_mixed()
 
     out = {"rhjax": str(Path(rhjax.__file__).parent)}
     mesh = patch_mesh(h=h)
@@ -104,7 +109,7 @@ def worker(h: float, batch: int) -> dict:
         out["newton_over_steps_x_factor"] = out["fig3b_warm_s"] / (out["fig3b_newton_steps"] * out["one_factor_s"])
         # chord steps factorise nothing: the cost per factorised tangent is the fairer ratio
         out["newton_over_tangents_x_factor"] = out["fig3b_warm_s"] / (out["fig3b_tangents"] * out["one_factor_s"])
-    return out
+    return out | rhjax_origin()  # last: which rhjax every module came from
 
 
 def batch_worker(h: float, b: int) -> dict:
@@ -115,7 +120,9 @@ def batch_worker(h: float, b: int) -> dict:
     from rhjax.linalg.sparse import POOL
     from rhjax.scan import batched
     from rhjax.wall import shell_point_fn, wall_model
+    from _common import exit_if_mixed, rhjax_origin  # noqa: PLC0415
 
+    exit_if_mixed()
     model = wall_model(h=h)
     pts = {"E_ratio": jnp.full(b, 0.7), "P_ratio": jnp.linspace(1.2, 2.4, b)}
     out = {"devices": jax.device_count(), "points": b}
@@ -149,12 +156,11 @@ def batch_worker(h: float, b: int) -> dict:
         out[f"{mode}_alignment"] = np.asarray(res["alignment"]).tolist()
     out["map_over_vmap_batch"] = out["vmap_batch_s"] / out["map_batch_s"]
     out["max_alignment_diff_map_vs_vmap"] = float(np.max(np.abs(np.array(out["map_alignment"]) - np.array(out["vmap_alignment"]))))
-    return out
+    return out | rhjax_origin()  # last: which rhjax every module came from
 
 
-def _batches(h: float, b: int, quick: bool, previous: str = "") -> None:
-    sys.path.insert(0, str(HERE))
-    from _common import machine  # noqa: PLC0415
+def _batches(h: float, b: int, quick: bool, previous: str, out_dir: Path) -> None:
+    from _common import machine, worker_result, write_json  # noqa: PLC0415
 
     out = {"machine": machine(), "h": h, "runs": []}
     trees = [("this", str(REPO))] + ([("previous", previous)] if previous else [])
@@ -163,14 +169,11 @@ def _batches(h: float, b: int, quick: bool, previous: str = "") -> None:
             env = dict(os.environ, PYTHONPATH=root, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
             cmd = [sys.executable, str(Path(__file__).resolve()), "--batch-worker", str(b)] + (["--quick"] if quick else [])
             p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd="/tmp")
-            line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-            if not line:
-                raise SystemExit(f"batch worker ({tree}, {devices} devices) failed:\n{p.stderr[-3000:]}")
-            out["runs"].append(dict(json.loads(line[0][7:]), tree=tree))
+            res = worker_result(p, f"batch worker ({tree}, {devices} devices)", root=root)
+            out["runs"].append(dict(res, tree=tree))
             print(json.dumps(out["runs"][-1]), flush=True)
     out["machine_after"] = machine()
-    path = HERE / "results" / f"wall_batch{'_quick' if quick else ''}.json"
-    path.write_text(json.dumps(out, indent=1, default=str))
+    print("wrote", write_json(out_dir / f"wall_batch{'_quick' if quick else ''}.json", out))
 
 
 def _linalg(mesh, sol, mat, ld, batch, model, theta):
@@ -221,36 +224,41 @@ def _linalg(mesh, sol, mat, ld, batch, model, theta):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--baseline", default="/tmp/before", help="checkout of the baseline commit (52b26ee)")
+    ap.add_argument("--baseline", default="/tmp/before", help="checkout of the baseline commit (52b26ee; "
+                    "default /tmp/before; not used with --batch)")
     ap.add_argument("--previous", default="", help="checkout of the previous main, measured in the same run")
+    ap.add_argument("--batch", default=None, help="only the batch benchmark, with this many points (≥ 1)")
+    ap.add_argument("--out", default=None, help="results folder (default benchmarks/results)")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--batch", type=int, default=0, help="only the batch benchmark, with this many points")
     ap.add_argument("--batch-worker", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     h = 4.0 if args.quick else 1.0
-    if args.worker:
+    if args.worker:  # the workers run the rhjax of the checkout on their PYTHONPATH (and report it: rhjax_origin)
         print("RESULT " + json.dumps(worker(h, 0)), flush=True)
         return
     if args.batch_worker:
         print("RESULT " + json.dumps(batch_worker(h, args.batch_worker)), flush=True)
         return
-    if args.batch:
-        _batches(h, args.batch, args.quick, args.previous)
-        return
     sys.path.insert(0, str(HERE))
-    from _common import machine  # noqa: PLC0415
+    from _common import COUNT, RESULTS_DIR, check_out, checked, checkout, machine, worker_result, write_json  # noqa: PLC0415
+
+    batch = checked(ap, "--batch", args.batch, COUNT)
+    previous = checkout(ap, "--previous", args.previous)
+    baseline = "" if batch else checkout(ap, "--baseline", args.baseline)
+    check_out(ap, args.out)
+    out_dir = Path(args.out) if args.out else RESULTS_DIR
+    if batch:
+        _batches(h, batch, args.quick, previous, out_dir)
+        return
 
     out = {"machine": machine(), "h": h, "versions": {}}
-    runs = [("baseline", args.baseline)] + ([("previous", args.previous)] if args.previous else []) + [("this", str(REPO))]
+    runs = [("baseline", baseline)] + ([("previous", previous)] if previous else []) + [("this", str(REPO))]
     for name, root in runs:
         env = dict(os.environ, PYTHONPATH=root, RHJAX_NO_CACHE="1")  # compile seconds are cold compiles
         cmd = [sys.executable, str(Path(__file__).resolve()), "--worker"] + (["--quick"] if args.quick else [])
         t = time.perf_counter()
         p = subprocess.run(cmd, env=env, capture_output=True, text=True, cwd="/tmp")
-        line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")]
-        if not line:
-            raise SystemExit(f"{name} worker failed:\n{p.stderr[-3000:]}")
-        out["versions"][name] = json.loads(line[0][7:]) | {"process_s": time.perf_counter() - t}
+        out["versions"][name] = worker_result(p, f"{name} worker", root=root) | {"process_s": time.perf_counter() - t}
         print(name, json.dumps(out["versions"][name], indent=1), flush=True)
     n = out["versions"]["this"]
     keys = ("forward_compile_s", "grad_compile_s", "fig3b_warm_s", "alignment_s", "alignment_and_grad_s", "process_s")
@@ -260,10 +268,9 @@ def main():
         if "assembly_s" in b:
             out[f"ratios_{name}_over_this"]["assembly_s"] = b["assembly_s"] / n["assembly_s"]
     out["machine_after"] = machine()
-    path = HERE / "results" / f"wall_speed{'_quick' if args.quick else ''}.json"
-    path.write_text(json.dumps(out, indent=1, default=str))
+    path = write_json(out_dir / f"wall_speed{'_quick' if args.quick else ''}.json", out)
     print(json.dumps({k: v for k, v in out.items() if k.startswith("ratios")}, indent=1))
-
+    print("wrote", path)
 
 if __name__ == "__main__":
     main()
