@@ -138,7 +138,7 @@ class CoupledModel(eqx.Module):
     options: NewtonOptions = eqx.field(static=True)
     base: CoupledParams
     y0: tuple
-    t_rop_reference: float = eqx.field(static=True)
+    t_rop_reference: jax.Array  # a measured time: an array leaf, so no two models' programs differ by it
     kernel_length: float = eqx.field(static=True)
     interp: jax.Array
     system: ShellSystem
@@ -175,7 +175,7 @@ class CoupledModel(eqx.Module):
                                    f"after {sol.n_steps} steps (t = {sol.t_equilibrium:g} s)", iterations=sol.n_steps,
                                    residual=float(sol.residual))
         self.y0 = (jnp.asarray(sol.Ra), jnp.asarray(sol.Ri))
-        self.t_rop_reference = time.perf_counter() - t0
+        self.t_rop_reference = jnp.asarray(time.perf_counter() - t0)
         # interpolation matrix compartments -> triangle centroids (wall coordinates mapped to the cell)
         xc = self.to_cell(self.wall.centroids)
         ell = kernel_width * float(np.sqrt(np.mean(self.cell.area)))
@@ -393,6 +393,24 @@ def _wall_part(model: CoupledModel, sp_, s):
 # scenes, fits and tests ask for the same model again (its compiled programs are keyed on it).
 @cached(maxsize=8)
 def coupled_model(h: float = 4.0, grading: float = 2.0, n_compartments: int = 286, mesh_seed: int = 0) -> CoupledModel:
-    """Cached `CoupledModel` with the default (Fig 2A) auxin and ROP parameters."""
+    """The auxin → ROP → wall → stress chain as a differentiable function of `CoupledParams`: a `CoupledModel`
+    with the default (Fig 2A) auxin and ROP parameters, one per argument set (cached, however the arguments are
+    spelled), so its compiled programs are shared by every caller.
+
+    **Main arguments:**
+
+    - `h`: mesh size of the 80 × 20 µm cell wall (µm; 4 is the scenes' default, smaller is finer and slower).
+
+    **Other arguments:**
+
+    - `grading`: how much finer the wall mesh is where it is graded.
+    - `n_compartments`, `mesh_seed`: the ROP cell's compartments and the seed of its Voronoi mesh
+      (`rhjax.mesh.cell.cell_mesh`).
+
+    Building it solves the reference ROP pattern once (its basin is followed by Newton afterwards).
+
+    **Returns:** a `CoupledModel`: `model.run(theta)` (the chain and its uniform-wall reference),
+    `model.value_and_grad(theta)` (the alignment and its gradient in every `CoupledParams` field).
+    """
     check_call("coupled_model")  # float64 on
     return CoupledModel(h=h, grading=grading, n_compartments=n_compartments, mesh_seed=mesh_seed)

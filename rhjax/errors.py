@@ -258,7 +258,12 @@ def cached(maxsize: int = 32):
                     kind = "True or False" if isinstance(default, bool) else (
                         "a number" if isinstance(default, (int, float)) else f"a {type(default).__name__}")
                     raise ParameterError(f"{fn.__name__}: parameter '{name}' = {value!r}: must be {kind}")
-            return inner(*args, **kwargs)
+            # one key per call, however it is spelled: `patch_mesh(20.0, 2.5, h=2)` and `patch_mesh(h=2)` are the same
+            # mesh object (two objects built the mesh and its shell system twice; a model holding a measured time
+            # compiled its programs again, found by probing)
+            bound = signature.bind(*args, **kwargs)
+            bound.apply_defaults()
+            return inner(*bound.args, **bound.kwargs)
 
         factory.cache_info, factory.cache_clear = inner.cache_info, inner.cache_clear
         return factory

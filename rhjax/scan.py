@@ -25,6 +25,7 @@ from collections.abc import Callable, Mapping
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import numpy as np
 
@@ -33,14 +34,17 @@ from .errors import FileError, ParameterError, check_call, check_int
 from .io import atomic_h5, check_name, exclusive, open_h5, reading
 
 
-@functools.partial(jax.jit, static_argnums=0)
+# `point_fn` goes through `eqx.filter_jit`: a plain function is a static argument (the compiled batch program is
+# keyed on it, so scanning the same function again compiles nothing), and a pytree point function
+# (`rhjax.wall.ShellPoint`) passes its arrays as arguments, so another one of the same structure — other base
+# values of the same model — runs the same program (found by probing: a closure over the base parameters
+# compiled the batch program again for every new fixed value of a scan).
+@eqx.filter_jit
 def _vmapped(point_fn: Callable, batch):
-    # `point_fn` is a static argument: JAX's own cache keys the compiled batch program on it (and on the
-    # batch's shapes and shardings), so scanning the same point function again compiles nothing.
     return jax.vmap(point_fn)(batch)
 
 
-@functools.partial(jax.jit, static_argnums=0)
+@eqx.filter_jit
 def _mapped(point_fn: Callable, batch):
     # One point after another in one compiled loop: the point's own control flow stays control flow (under
     # `vmap` a `cond` on a batched flag computes both branches), and a converged point stops paying.
@@ -226,7 +230,7 @@ def run_scan(
     # With a client the batches are split over the workers' devices, not this process's.
     n_dev = jax.device_count() if shard and client is None else 1
     if batch_size is None:
-        batch_size = getattr(point_fn, "batch_size", 16)
+        batch_size = getattr(point_fn, "batch_size", None) or 16
     # A batch is allocated (and computed) whole: never much larger than the grid. Capped at the power of two
     # above the grid size, so small grids of different sizes still share one compiled batch size.
     batch_size = max(1, min(int(batch_size), 1 << (n - 1).bit_length()))

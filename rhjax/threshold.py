@@ -282,9 +282,26 @@ def bisection(E_ratio, *, model, level=0.0, bracket=(1.0, 4.0), theta=None, xtol
 
 def threshold_curve(E_ratios, *, model, level=0.0, P0: float = 2.0, theta=None, xtol: float = 1e-9,
                     ftol: float = 1e-11, progress: bool = False, throw: bool = False):
-    """P*(E_ratio) over `E_ratios`, continued with the tangent predictor (module docstring).
+    """The trade-off curve: the threshold pressure ratio P*(E_ratio) over `E_ratios`, each search started from
+    the previous point's root by the tangent predictor (module docstring).
 
-    Returns a dict of arrays: `E_ratio`, `P_star`, `residual`, `slope` (∂a/∂P at P*), `dP_dE`,
+    **Main arguments:**
+
+    - `E_ratios`: a non-empty 1-D sequence of patch / background moduli, each in `E_ratio`'s range.
+    - `model`: a `rhjax.wall.WallModel` (`rhjax.wall_model(h=...)`).
+    - `level`: the alignment that defines the threshold: a number (default 0) or `"uniform"` (the uniform
+      wall's alignment, module docstring).
+
+    **Other arguments:**
+
+    - `P0`: the first point's starting pressure ratio (later points start from the predictor).
+    - `theta`: `WallParams` for the other parameters (default `model.params()`).
+    - `xtol`, `ftol`: each search stops on a step/bracket ≤ `xtol` or |a − level| ≤ `ftol` (as
+      `threshold_pressure`).
+    - `progress`: a progress bar on stderr; `throw`: raise `ConvergenceError` at the first point without a root
+      (default: that point stays NaN, `converged` False).
+
+    **Returns:** a dict of arrays `E_ratio`, `P_star`, `residual`, `slope` (∂a/∂P at P*), `dP_dE`,
     `forward_solves`, `converged`, and scalars `level`, `level_solves`, `wall_time`.
     """
     from .wall import WallModel, WallParams  # noqa: PLC0415

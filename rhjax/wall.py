@@ -61,7 +61,7 @@ from .shell.stress import tangent_stress
 from .spec import check_params, param, specs
 
 __all__ = ["PARAM_NAMES", "FieldGradients", "WallModel", "WallParams", "alignment_and_grad",
-           "alignment_field_gradients", "alignment_value", "shell_point_fn", "solve", "wall_model"]
+           "alignment_field_gradients", "alignment_value", "ShellPoint", "shell_point_fn", "solve", "wall_model"]
 
 
 # ----------------------------------------------------------------------------------------- parameters
@@ -312,8 +312,26 @@ class WallModel(eqx.Module):
 @cached(maxsize=8)
 def wall_model(size: float = 20.0, radius: float = 2.5, h: float = 1.0, grading: float = 4.0,
                ratio_of: str = "turgor", atmospheric_offset: bool = True, solver: str = "auto") -> WallModel:
-    """Cached `WallModel` on `patch_mesh(size, radius, h, grading)`; `solver`: the Newton's direct solver
-    (`NewtonOptions.solver`: `"dense"` for a small wall whose programs the persistent cache should keep)."""
+    """The patch wall as a differentiable function of `WallParams`: a `WallModel` on `patch_mesh(size, radius, h,
+    grading)`, one per argument set (cached, however the arguments are spelled), so its compiled programs are
+    shared by every caller.
+
+    **Main arguments:**
+
+    - `h`: mesh size (µm) away from the patch; 1 is the paper's mesh (7,281 free dofs), 2.5 a fast one (1,749).
+    - `radius`: the patch's radius R in the mesh (µm); a `WallParams.radius` morphs it without a new mesh.
+
+    **Other arguments:**
+
+    - `size`: side of the square wall (µm); `grading`: how much finer the mesh is at the patch edge.
+    - `ratio_of`: `"turgor"` (default) or `"load"`: what `P_ratio` scales (`rhjax.shell.pressure_load`).
+    - `atmospheric_offset`: subtract 1 atm from turgor values (default True, paper §2.3).
+    - `solver`: the Newton's direct solver (`NewtonOptions.solver`: `"auto"`, `"pardiso"`, `"superlu"`, or
+      `"dense"` for a small wall whose programs the persistent cache should keep).
+
+    **Returns:** a `WallModel`: `model.params(E_ratio=..., P_ratio=...)`, `model.alignment_value(theta)`,
+    `model.alignment_and_grad(theta)`, `alignment_field_gradients`, and `shell_point_fn(model)` for scans.
+    """
     from .mesh.wall import patch_mesh  # noqa: PLC0415
 
     check_call("wall_model")  # float64 on
@@ -479,7 +497,7 @@ def alignment_field_gradients(model: WallModel, theta: WallParams, u0=None, fiel
 SCAN_BATCH = 32
 
 
-def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectorize: bool = False):
+def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectorize: bool = False) -> "ShellPoint":
     """A `rhjax.scan.run_scan` point function: `{"E_ratio", "P_ratio"} -> alignment and solver status`.
 
     Pure (the Newton is a `while_loop`, the solves one host solve) and differentiable (the root's implicit
@@ -497,14 +515,41 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
     `vectorize=True` for a `vmap` over the points instead, each from the membrane guess, with plain Newton
     steps (`reuse_tangent=0`: under `vmap` a chord step would still assemble). Measured in benchmarks/README.md
     §3a′ and §3a‴.
+
+    Returns a `ShellPoint`: a pytree whose model and base parameters are arrays, so a scan with other base
+    values (`rhjax scan --turgor 0.3`) or another point function of the same model runs the compiled batch
+    program of the first (the scan's programs take it as an argument, `rhjax.scan.batched`).
     """
     theta = theta or model.params()
     options = model.options if not vectorize else dataclasses.replace(model.options, reuse_tangent=0.0)
-    n_free, nnz = model.system.n_free, model.system.pattern.nnz
+    return ShellPoint(model, theta, options, vectorize)
 
-    def continued(p, state):
+
+class ShellPoint(eqx.Module):
+    """The wall scan's point function (`shell_point_fn`): `point(p)`, and for a continuation (`vectorize=False`)
+    `point.continued(p, state)` and `point.initial_state()` (`rhjax.scan.batched`'s protocol). A pytree: the
+    model's and the base parameters' numbers are arrays (traced by the scan's programs), the options and the
+    mesh static."""
+
+    model: WallModel
+    theta: WallParams
+    options: NewtonOptions = eqx.field(static=True)
+    vectorize: bool = eqx.field(static=True)
+
+    @property
+    def batch_size(self) -> int | None:
+        """`run_scan`'s default batch for this point function: `SCAN_BATCH` for a continuation, else run_scan's own."""
+        return None if self.vectorize else SCAN_BATCH
+
+    @property
+    def continued(self):
+        """`(p, state) -> (outputs, state)` for a continuation; None for a vmapped point (each from the guess)."""
+        return None if self.vectorize else self._continued
+
+    def _continued(self, p, state):
+        model, options = self.model, self.options
         u_prev, tangent_prev, have = state  # the previous point's equilibrium and last tangent, if it converged
-        th = theta.replace(E_ratio=p["E_ratio"], P_ratio=p["P_ratio"])
+        th = self.theta.replace(E_ratio=p["E_ratio"], P_ratio=p["P_ratio"])
         system, params = model.system_and_params(th)
         # the root is differentiated (its implicit adjoint), not its search: the Newton sees no tracer
         found = jax.lax.stop_gradient((system, params, membrane_guess(model.system, params)))
@@ -518,17 +563,12 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
                "max_deflection": jnp.max(model.positions(u, th)[:, 2]), "tangents": info.tangents}
         return out, jax.lax.stop_gradient((u, tangent, info.converged))
 
-    def initial_state():
-        return jnp.zeros(n_free), jnp.zeros(nnz), jnp.asarray(False)
+    def initial_state(self):
+        """The state before a batch's first point: no equilibrium, no tangent (start from the membrane guess)."""
+        return jnp.zeros(self.model.system.n_free), jnp.zeros(self.model.system.pattern.nnz), jnp.asarray(False)
 
-    def point(p):
-        return continued(p, initial_state())[0]
-
-    point.vectorize = vectorize
-    if not vectorize:
-        point.continued, point.initial_state = continued, initial_state
-        point.batch_size = SCAN_BATCH  # `run_scan`'s default for this point function
-    return point
+    def __call__(self, p):
+        return self._continued(p, self.initial_state())[0]
 
 
 __all__ += ["EquilibriumInfo"]

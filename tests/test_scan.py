@@ -6,6 +6,7 @@ import subprocess
 import sys
 import textwrap
 
+import equinox as eqx
 import h5py
 
 import jax
@@ -319,7 +320,8 @@ def test_wall_scan_continues_from_the_previous_point_to_the_same_roots():
     point = shell_point_fn(wall_model(h=4))
     pts = {"E_ratio": jnp.full(5, 0.7), "P_ratio": jnp.linspace(1.2, 2.4, 5)}
     chain = jax.block_until_ready(batched(point, shard=False)(pts))
-    step = jax.jit(point.continued)  # one program for the points alone and for the failing start
+    # one program for the points alone and for the failing start (a pytree's method: filter_jit, not jax.jit)
+    step = eqx.filter_jit(point.continued)
     alone = [step({k: v[i] for k, v in pts.items()}, point.initial_state())[0] for i in range(5)]
     assert np.all(np.asarray(chain["converged"]) == 1)
     assert np.all(np.asarray(chain["annulus_compression"]) == 0)  # the paper's range: the annulus in tension
@@ -333,6 +335,26 @@ def test_wall_scan_continues_from_the_previous_point_to_the_same_roots():
     out, (u, _, ok) = step(p, bad)
     assert bool(ok) and float(out["converged"]) == 1 and np.all(np.isfinite(np.asarray(u)))
     assert float(out["alignment"]) == pytest.approx(float(alone[2]["alignment"]), abs=1e-10)
+
+
+def test_a_wall_scan_with_other_base_values_runs_the_same_batch_program():
+    """Found by probing: `shell_point_fn` was a closure over the model and the base parameters, which the batch
+    program took as a static argument, so a scan with another fixed value (`rhjax scan --turgor 0.3`), or a
+    new point function of the same model, compiled the batch program again. It is a pytree now (`ShellPoint`):
+    its numbers are arguments of the program. The outputs do change with the values."""
+    from rhjax.wall import shell_point_fn, wall_model
+
+    model = wall_model(h=4)
+    pts = {"E_ratio": jnp.full(2, 0.7), "P_ratio": jnp.array([1.5, 2.0])}
+    first = jax.block_until_ready(batched(shell_point_fn(model, model.params(turgor=0.2)), shard=False)(pts))
+    with count_compiles() as compiles:
+        other = jax.block_until_ready(batched(shell_point_fn(model, model.params(turgor=0.3, E=120.0)),
+                                              shard=False)(pts))
+        again = jax.block_until_ready(batched(shell_point_fn(model), shard=False)(pts))
+    assert compiles == [], compiles
+    assert np.all(np.asarray(other["converged"]) == 1)
+    assert np.max(np.abs(np.asarray(other["max_deflection"]) - np.asarray(first["max_deflection"]))) > 1e-3
+    np.testing.assert_allclose(np.asarray(again["alignment"]), np.asarray(first["alignment"]), rtol=0, atol=1e-12)
 
 
 def test_wall_scan_batch_is_differentiable_like_the_model():

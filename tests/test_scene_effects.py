@@ -37,6 +37,19 @@ def test_gradient_scene_does_solve_auxin(monkeypatch):
     assert res.metrics["auxin_gradient"] == pytest.approx(0.2, abs=0.05)
 
 
+def test_time_stepped_auxin_gives_the_direct_solves_field():
+    """`auxin_method=time` integrates Eq 1 to its steady state instead of one linear solve: the same field (its
+    steady tolerance). Found by probing: the scene took the solver's `(A, t, residual)` for the field and every
+    such run ended in "cannot read tuple"."""
+    small = {"n_compartments": 40, "t_max": 20.0}
+    direct = run_scene("fig2a", small)
+    stepped = run_scene("fig2a", {**small, "auxin_method": "time"})
+    A_direct, A_stepped = direct.groups["rop"]["auxin"], stepped.groups["rop"]["auxin"]
+    assert A_stepped.shape == (40,)
+    np.testing.assert_allclose(A_stepped, A_direct, rtol=1e-8)
+    assert stepped.metrics["auxin_gradient"] == pytest.approx(direct.metrics["auxin_gradient"], rel=1e-6)
+
+
 def test_rop_scene_imports_no_mechanics():
     # (`rhjax.linalg.sparse` is no longer on the list: it is the host linear algebra both models share, and
     # the ROP's Rosenbrock steps factorise through it — LAPACK's band LU — since 2026-12-21)

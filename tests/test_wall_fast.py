@@ -88,13 +88,19 @@ def test_value_gradient_and_scenes_share_one_newton_program():
 
     from rhjax.shell import ShellMaterial, pressure_load, solve_shell
     from rhjax.shell.assembly import residual_and_tangent
-    from rhjax.shell.newton import find_equilibrium
+    from rhjax.shell.newton import NewtonOptions, find_equilibrium
     from rhjax.wall import _gradient_program, _no_fields, _setup_program
 
     model = wall_model(h=4.5, grading=2.0)  # a mesh no other test builds: every program here is new
     theta = model.params(E_ratio=0.7, P_ratio=2.0)
     with count_compiles() as compiles:
         solve_shell(model.mesh, ShellMaterial.with_patch(model.mesh, 100.0, 70.0), pressure_load(model.mesh, 0.2))
+        # other tolerances and limits are arguments, not keys (found by probing: a scene's newton_rtol 1e-9
+        # against the model's 1e-11 compiled a second Newton, and every new newton_rtol a third)
+        solve_shell(model.mesh, ShellMaterial.with_patch(model.mesh, 100.0, 80.0), pressure_load(model.mesh, 0.2),
+                    options=NewtonOptions(rtol=1e-9, atol=1e-12, xtol=1e-10, max_iterations=30, min_step=1 / 32,
+                                          reuse_tangent=0.0))
+        run_scene("fig3c", {"h": 4.5, "grading": 2.0, "newton_rtol": 1e-8})
         model.solve(theta)
         a, _, _ = model.alignment_value(theta)
         a2, g, u, info = model.alignment_and_grad(theta)

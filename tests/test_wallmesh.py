@@ -172,3 +172,16 @@ def test_square_plate_too_fine_to_solve_is_refused_before_meshing(monkeypatch):
         square_plate_mesh(10**6)
     with pytest.raises(ParameterError, match=r"parameter 'pattern' = 'zz': must be one of \['crisscross', 'right', "):
         square_plate_mesh(4, pattern="zz")
+
+
+def test_a_factory_returns_one_object_however_its_arguments_are_spelled():
+    """Found by probing: `patch_mesh(20.0, 2.5, h=3)` and `patch_mesh(h=3)` built two mesh objects (the cache
+    key was the call's spelling), so the mesh and its shell system were built twice, and a model holding a
+    measured time compiled its programs again (`rhjax.errors.cached` binds the arguments first)."""
+    from rhjax import cell_mesh, patch_mesh
+
+    m = patch_mesh(h=3.0)
+    assert patch_mesh(20.0, 2.5, h=3.0) is m
+    assert patch_mesh(20, 2.5, 3.0, 4.0, 1.5) is m  # every default spelt out, ints for floats
+    assert patch_mesh(h=3.0, grading=2.0) is not m
+    assert cell_mesh(40) is cell_mesh(n_compartments=40, aspect=4.0)

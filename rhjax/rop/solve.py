@@ -214,7 +214,10 @@ def solve_rop(
       tests/test_rop_fast.py; looser steps sit at the reaction's stability edge and the residual stalls).
     - `steady_tol`: equilibrium when the relative residual (module docstring) is ≤ this.
     - `t_max`: give up at this time; `max_steps`: give up after this many steps (every solver, per integration:
-      RK4's steps are fixed, so it stops at `min(t_max, max_steps·dt)`), reported as not converged.
+      RK4's steps are fixed, so it stops at `min(t_max, max_steps·dt)`), reported as not converged. Every
+      argument here is traced (a new value compiles nothing) except `max_steps` for the diffrax solvers
+      (`rodas4`, `etdrk4`, ...): diffrax sizes its loop by it, so a new value compiles that integration again;
+      RK4's is traced.
     - `y0`: initial `(Ra, Ri)`; default `initial_state(mesh, auxin, params, seed=seed, noise=noise)`.
     - `throw`: raise `ConvergenceError` instead of returning `converged=False`.
     - `polish`, `polish_tol`, `polish_max_change`: the Newton polish of the module docstring (for

@@ -36,7 +36,8 @@ COUPLED_METRIC_DOC = {
     "t_wall": "time of the wall part: shell Newton + alignment given the fields (compiled, s)",
     "t_total": "time of the whole chain (compiled, s)",
     "cost_ratio": "t_total / (t_rop + t_wall)",
-    "t_rop_reference": "one-off RK4 (+ polish) ROP solve that seeds the Newton basin, with compile (s)",
+    "t_rop_reference": "one-off ROP solve (solve_rop's default: RK4 + polish) that seeds the Newton basin, "
+                       "with compile (s)",
 }
 
 
@@ -68,7 +69,7 @@ def run_coupled_scene(scene, p) -> SceneResult:
                "newton_iterations": float(out.info.iterations), "residual": float(out.info.residual_norm),
                "rop_residual": float(out.rop_residual), **timing,
                "cost_ratio": timing["t_total"] / (timing["t_rop"] + timing["t_wall"]),
-               "t_rop_reference": model.t_rop_reference, "scale_um_per_length": model.scale}
+               "t_rop_reference": float(model.t_rop_reference), "scale_um_per_length": model.scale}
     mesh = model.wall
     mat = ShellMaterial(np.asarray(out.E), float(theta.nu), float(theta.thickness))
     x = np.asarray(model.positions(out.u))

@@ -51,8 +51,11 @@ def rop_fields(scene, p):
     mesh = cell_mesh(n_compartments=p["n_compartments"], aspect=p["aspect"], seed=p["mesh_seed"])
     if "auxin_transport" in scene.effects:
         # looked up on the module at call time, so the tests can count calls (tests/test_scene_effects.py)
-        solve = auxin.auxin_equilibrium if p["auxin_method"] == "direct" else auxin.auxin_time_stepped
-        A = solve(mesh, from_values(auxin.AuxinParams, p))
+        params = from_values(auxin.AuxinParams, p)
+        if p["auxin_method"] == "direct":
+            A = auxin.auxin_equilibrium(mesh, params)
+        else:  # `(A, t, residual)`; it raises when Eq 1 is not steady by its t_max (found by probing: the tuple
+            A = auxin.auxin_time_stepped(mesh, params)[0]  # was taken for the field: "cannot read tuple")
     else:
         A = jnp.full((mesh.n,), p["t"] / p["q"])
     sol = solve_rop(mesh, A, from_values(RopParams, p), solver=p["solver"], dt=p["dt"] or None, rtol=p["rtol"] or None,

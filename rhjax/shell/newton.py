@@ -67,13 +67,14 @@ from .assembly import shell_params, shell_system
 from .energy import ShellMaterial, validate_material
 from .loads import PressureLoad
 
-__all__ = ["EquilibriumInfo", "NewtonOptions", "ShellSolution", "check_solver_size", "continuation", "equilibrium",
+__all__ = ["EquilibriumInfo", "NewtonOptions", "NewtonTolerances", "ShellSolution", "check_solver_size", "continuation", "equilibrium",
            "find_equilibrium", "implicit_equilibrium", "membrane_guess", "newton", "solve_shell"]
 
 
 @dataclasses.dataclass(frozen=True)
 class NewtonOptions:
-    """Options of the shell Newton (static: hashable, part of the compiled program's key).
+    """Options of the shell Newton (hashable). In a program of the caller's, all are static (part of its key);
+    `find_equilibrium`'s own program keys on `solver` only and takes the numbers as arrays (`NewtonTolerances`).
 
     - `rtol`, `atol`: converged when ‖r‖₂ ≤ rtol‖f_ext‖₂ + atol (µN). The default 1e-11 is near the
       round-off floor of the residual on the paper's meshes (≈ 1e-14 relative), so that the solution is exact
@@ -161,17 +162,39 @@ def membrane_guess(system: ShellSystem, params: ShellParams) -> jax.Array:
     return w0 * system.bump
 
 
-def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, tangent_at_root, tangent0=None):
+class NewtonTolerances(eqx.Module):
+    """The numbers of `NewtonOptions` that the Newton loop reads — `rtol`, `atol`, `xtol`, `min_step`,
+    `reuse_tangent`, `max_iterations` — as arrays: arguments of the compiled Newton, not part of its key, so a
+    scene's `newton_rtol` (1e-9) and the wall model's 1e-11 run one program (`find_equilibrium`)."""
+
+    rtol: jax.Array
+    atol: jax.Array
+    xtol: jax.Array
+    min_step: jax.Array
+    reuse_tangent: jax.Array
+    max_iterations: jax.Array
+
+    @staticmethod
+    def of(options: NewtonOptions) -> "NewtonTolerances":
+        f = lambda v: jnp.asarray(v, float)  # noqa: E731
+        return NewtonTolerances(f(options.rtol), f(options.atol), f(options.xtol), f(options.min_step),
+                                f(options.reuse_tangent), jnp.asarray(options.max_iterations, int))
+
+
+def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, tangent_at_root, tangent0=None,
+            tol: NewtonTolerances | None = None):
     """`(u, data of the last factorised tangent, data of K(u) if `tangent_at_root` else zeros, EquilibriumInfo)`
-    (module docstring); `tangent0` as in `newton`."""
+    (module docstring); `tangent0` as in `newton`. The loop reads its numbers from `tol` (default: `opts`'),
+    and only the solver from `opts`."""
+    tol = NewtonTolerances.of(opts) if tol is None else tol
     nrm = lambda v: jnp.sqrt(jnp.sum(v * v))  # noqa: E731
-    ftol = opts.rtol * external_force_norm(system, params) + opts.atol
+    ftol = tol.rtol * external_force_norm(system, params) + tol.atol
     # a few ulps of the positions X + u: no step below it can be resolved (the module docstring's floor)
     xfloor = 4.0 * jnp.finfo(u0.dtype).eps * jnp.max(jnp.abs(system.x_ref))
     symmetric = ~params.follower  # traced: both load paths are one program
     solver = resolve_solver(opts.solver)
 
-    theta = opts.reuse_tangent
+    theta = tol.reuse_tangent
 
     # state: u, r(u), ‖r‖ at the iterate the last step started from, last factorised tangent data, the
     # tangent assembled in the last iteration, steps taken, done, converged, last step negligible, last LS
@@ -181,7 +204,7 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, t
         rn = nrm(r)
         finite = jnp.isfinite(rn)
         converged = finite & ((rn <= ftol) | small)
-        stop = converged | ls_failed | ~finite | (it >= opts.max_iterations)
+        stop = converged | ls_failed | ~finite | (it >= tol.max_iterations)
         # A chord step (`reuse_tangent`) while the last step contracted the residual well; otherwise a new
         # tangent. The confirming iteration assembles only the residual (the tangent costs ~20 residuals);
         # under `vmap` the cond is a select, and a stopped member is at least not factorised (`where`).
@@ -198,7 +221,7 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, t
         def ls_cond(c):
             step, rt, _ = c
             ok = jnp.isfinite(rt) & (rt <= (1.0 - 1e-4 * step) * rn)
-            return (~ok) & (step >= opts.min_step) & ~stop
+            return (~ok) & (step >= tol.min_step) & ~stop
 
         def ls_body(c):
             step = 0.5 * c[0]
@@ -209,7 +232,7 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, t
         step, rt, r_trial = jax.lax.while_loop(ls_cond, ls_body, (jnp.asarray(2.0), jnp.asarray(jnp.inf), r))
         accepted = du_ok & jnp.isfinite(rt) & (rt <= (1.0 - 1e-4 * step) * rn) & ~stop
         umax = jnp.maximum(jnp.max(jnp.abs(u)), 1e-300)
-        negligible = du_ok & (jnp.max(jnp.abs(du)) <= opts.xtol * umax + xfloor)
+        negligible = du_ok & (jnp.max(jnp.abs(du)) <= tol.xtol * umax + xfloor)
         un = jnp.where(accepted, u + step * du, u)
         rnext = jnp.where(accepted, r_trial, r)
         # a rejected but negligible step of an exact tangent is the round-off floor: converged; a chord step
@@ -237,7 +260,7 @@ def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, t
 
 
 def newton(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions(), *,
-           tangent_at_root=False, tangent0=None, restart=None, retry=True):
+           tangent_at_root=False, tangent0=None, restart=None, retry=True, tolerances=None):
     """The shell Newton itself, not differentiable: `(u*, EquilibriumInfo, tangent, root_tangent)`.
 
     `tangent` holds the CSR values of the last factorised tangent (what `implicit_equilibrium` refines the
@@ -256,14 +279,17 @@ def newton(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions 
 
     `restart`: a second start (e.g. the membrane guess) for when the Newton from `u0` fails (and `retry`, a
     traced bool, holds): then it runs again from `restart`, without `tangent0`, in the same program (the Newton
-    traced once), and the result and `EquilibriumInfo` are that run's. Other arguments as `equilibrium`."""
+    traced once), and the result and `EquilibriumInfo` are that run's.
+
+    `tolerances`: a `NewtonTolerances` (arrays) used instead of `options`' numbers, whose `solver` alone then
+    counts. Other arguments as `equilibrium`."""
     u0 = jnp.asarray(u0, float)
     if tangent0 is not None and jnp.shape(tangent0) != (system.pattern.nnz,):
         raise ParameterError(f"parameter 'tangent0': CSR values of the tangent, shape ({system.pattern.nnz},), "
                              f"got {jnp.shape(tangent0)}")
     at_root = jnp.asarray(tangent_at_root, bool)
     if restart is None:
-        u, tangent, root_tangent, info = _newton(system, params, u0, options, at_root, tangent0)
+        u, tangent, root_tangent, info = _newton(system, params, u0, options, at_root, tangent0, tolerances)
         return u, info, tangent, root_tangent
     restart = jnp.asarray(restart, float)
     zeros = jnp.zeros(system.pattern.nnz, u0.dtype)
@@ -271,7 +297,8 @@ def newton(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions 
 
     def attempt(c):  # the first from u0 with tangent0, a second from `restart` with none
         first = c[0] == 0
-        out = _newton(system, params, jnp.where(first, u0, restart), options, at_root, jnp.where(first, kept, 0.0))
+        out = _newton(system, params, jnp.where(first, u0, restart), options, at_root, jnp.where(first, kept, 0.0),
+                      tolerances)
         return (c[0] + 1,) + out
 
     def again(c):
@@ -364,22 +391,26 @@ def equilibrium(system: ShellSystem, params: ShellParams, u0, options: NewtonOpt
 
 
 @eqx.filter_jit
-def _newton_program(system, params, u0, options, tangent_at_root, tangent0):
-    return newton(system, params, u0, options, tangent_at_root=tangent_at_root, tangent0=tangent0)
+def _newton_program(system, params, u0, solver_options, tolerances, tangent_at_root, tangent0):
+    return newton(system, params, u0, solver_options, tangent_at_root=tangent_at_root, tangent0=tangent0,
+                  tolerances=tolerances)
 
 
 def find_equilibrium(system: ShellSystem, params: ShellParams, u0, options: NewtonOptions = NewtonOptions(), *,
                      tangent_at_root=False, tangent0=None):
-    """`newton` compiled, for host callers: one program per mesh serves every caller and every value —
-    `solve_shell` and its load continuation, the wall's `solve`, `alignment_value` and the forward half of
-    `alignment_and_grad` (`tangent_at_root=True`: a traced flag, the same program; `tangent0` as in `newton`,
-    always an array in the program, zeros when None: the same program again). Returns as `newton`."""
+    """`newton` compiled, for host callers: one program per mesh (and direct solver) serves every caller and
+    every value — `solve_shell` and its load continuation, the wall's `solve`, `alignment_value` and the forward
+    half of `alignment_and_grad` (`tangent_at_root=True`: a traced flag, the same program; `tangent0` as in
+    `newton`, always an array in the program, zeros when None: the same program again), whatever their
+    tolerances and iteration limits (`NewtonTolerances`: arrays; a scene's `newton_rtol` is not another
+    program). Returns as `newton`."""
     tangent0 = jnp.zeros(system.pattern.nnz) if tangent0 is None else jnp.asarray(tangent0, float)
     if tangent0.shape != (system.pattern.nnz,):  # before tracing: a clear error, not a shape error inside it
         raise ParameterError(f"parameter 'tangent0': CSR values of the tangent, shape ({system.pattern.nnz},), "
                              f"got {tangent0.shape}")
-    return _newton_program(system, params, jnp.asarray(u0, float), options, jnp.asarray(tangent_at_root, bool),
-                           tangent0)
+    # the program's key holds the solver only; every number of `options` is an argument
+    return _newton_program(system, params, jnp.asarray(u0, float), NewtonOptions(solver=options.solver),
+                           NewtonTolerances.of(options), jnp.asarray(tangent_at_root, bool), tangent0)
 
 
 _energy_jit = eqx.filter_jit(energy)
