@@ -1,4 +1,5 @@
 """Builds the notebooks in this folder (edit here, then run: python notebooks/_build_notebooks.py)."""
+import hashlib
 from pathlib import Path
 
 import nbformat as nbf
@@ -9,6 +10,9 @@ def nb(cells):
     n = nbf.v4.new_notebook()
     n.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
     n.cells = [nbf.v4.new_markdown_cell(c[3:]) if c.startswith("md:") else nbf.v4.new_code_cell(c) for c in cells]
+    # cell ids from the cell's place and text, not nbformat's random ones: a rebuild changes only what was edited
+    for i, (cell, text) in enumerate(zip(n.cells, cells)):
+        cell["id"] = hashlib.sha1(f"{i}:{text}".encode()).hexdigest()[:8]
     return n
 
 SETUP = '''import os
@@ -16,7 +20,7 @@ import numpy as np
 import matplotlib.pyplot as plt
 import jax, jax.numpy as jnp
 import rhjax
-# The test suite sets RHJAX_QUICK=1 to run every notebook top to bottom in well under a minute.
+# The test suite sets RHJAX_QUICK=1 to run every notebook top to bottom cheaply (coarse meshes, short horizons).
 QUICK = os.environ.get("RHJAX_QUICK") == "1"
 def result(name, value):
     """Print a named number; the test suite reads these lines back and checks them."""
@@ -40,32 +44,43 @@ fig, ax = plt.subplots(figsize=(8, 2.4))
 field_on_cells(ax, mesh, A, cmap="Greens", label="auxin (conc)")
 ax.set_title(f"auxin, gradient {gradient:.1%}")
 result("auxin_gradient", gradient)''',
-"md:## Patch formation over time\n\nRK4 with a constant step (the paper's method) from the uniform state plus 1 % noise; snapshots every few thousand seconds.",
+"md:## Patch formation over time\n\nRK4 with a constant step (the paper's method; `solve_rop` takes 0.8× the stability limit at the start of each segment) from the uniform state plus 1 % noise, with snapshots at t = 500, 2000, 5000 and 20000 s (300 and 1500 s in quick mode). Each segment continues from the previous snapshot with `polish=False`: with the default `polish=True`, `solve_rop` hands over to a Newton polish once the residual falls below its handover tolerance and returns the equilibrium, so every later panel would show that same final state instead of the trajectory. A `steady_tol` far below round-off keeps a segment from stopping early as \"steady\"; the titles give the simulated time reached (RK4's fixed steps overshoot the requested time by less than one step).",
 '''from rhjax import RopParams, solve_rop
 from rhjax.rop import initial_state
 from rhjax.analysis.peaks import rop_metrics
 params = RopParams()
 y = initial_state(mesh, A, params)
-times = [300, 1000] if QUICK else [500, 2000, 5000, 20000]
+# quick mode's 1500 s lies past the time where the default polish would take over (the test checks the times)
+times = [300, 1500] if QUICK else [500, 2000, 5000, 20000]
 fig, axes = plt.subplots(len(times), 1, figsize=(8, 2.2 * len(times)), constrained_layout=True)
-t_prev = 0.0
+t_now, snaps, reached = 0.0, [], []
 for ax, t in zip(axes, times):
-    sol = solve_rop(mesh, A, params, y0=y, t_max=t - t_prev, steady_tol=1e-12)
-    y, t_prev = (sol.Ra, sol.Ri), t
+    # polish=False: RK4 all the way (no Newton jump to the equilibrium); steady_tol tiny: never "steady"
+    sol = solve_rop(mesh, A, params, y0=y, t_max=t - t_now, steady_tol=1e-30, polish=False)
+    y, t_now = (sol.Ra, sol.Ri), t_now + sol.t_equilibrium
+    snaps.append(np.asarray(sol.Ra)); reached.append(t_now)
     field_on_cells(ax, mesh, sol.Ra, cmap="inferno", label="active ROP")
-    ax.set_title(f"t = {t} s")
-m = rop_metrics(mesh, sol.Ra, sol.Ri, A, sol, params)
-print(m)
+    ax.set_title(f"t = {t_now:.1f} s: {sol.n_steps} RK4 steps, max active ROP {float(sol.Ra.max()):.3f}")
+    print(f"requested t = {t} s, reached t = {t_now:.4f} s, {sol.n_steps} steps, polished={sol.polished}, "
+          f"residual {sol.residual:.2e}")
+changes = [float(np.max(np.abs(b - a))) for a, b in zip(snaps, snaps[1:])]
+print("largest change of active ROP between consecutive snapshots:", np.round(changes, 4))
+m = rop_metrics(mesh, sol.Ra, sol.Ri, A, params=params)
+print(f"at t = {t_now:.1f} s:", m)
+result("snapshot_time_error", max(abs(r - t) for r, t in zip(reached, times)))
+result("snapshot_min_change", min(changes))
 result("rop_peak_axial_snapshot", m["rop_peak_axial"])''',
-"md:## Constant auxin: the basal bias is lost\n\nWith D_a = s_in = s_out = 0, A = t/q everywhere and nothing is solved for auxin.",
+"md:## Constant auxin: the basal bias is lost\n\nWith D_a = s_in = s_out = 0 the auxin equation gives A = t/q everywhere (Figs 2B–D: q = 0.1, t = 0.11, 0.12, 0.13), so the constant level goes to `solve_rop` directly and nothing is solved for auxin. Without the gradient nothing favours the basal end: each title gives the axial position x/length of the highest peak (0 basal, 1 apical), to compare with `rop_peak_axial` of the gradient case above.",
 '''levels = [1.3] if QUICK else [1.1, 1.2, 1.3]
 fig, axes = plt.subplots(len(levels), 1, figsize=(8, 2.2 * len(levels)), constrained_layout=True, squeeze=False)
 for ax, level in zip(axes[:, 0], levels):
     sol = solve_rop(mesh, level, params, t_max=1000.0 if QUICK else 2e5)
     m = rop_metrics(mesh, sol.Ra, sol.Ri, level, sol, params)
     field_on_cells(ax, mesh, sol.Ra, cmap="inferno", label="active ROP")
-    ax.set_title(f"A = {level}: {m['rop_peaks']} peak(s), converged={sol.converged}")
-    result(f"peaks_A{level}", m["rop_peaks"])''',
+    ax.set_title(f"A = {level}: {m['rop_peaks']} peak(s), highest at x/length {m['rop_peak_axial']:.2f}, "
+                 f"converged={sol.converged}")
+    result(f"peaks_A{level}", m["rop_peaks"])
+    result(f"peak_axial_A{level}", m["rop_peak_axial"])''',
 "md:## A vmapped parameter sweep: auxin diffusion vs auxin gradient\n\n`auxin_equilibrium` is a pure JAX function, so a sweep is one `jax.vmap`, and its derivative one `jax.grad`.",
 '''def gradient_of(D_a):
     A = auxin_equilibrium(mesh, AuxinParams(D_a=D_a))
@@ -79,7 +94,7 @@ result("dgradient_dD_a", dg)''',
 ])
 
 wall = nb([
-"md:# The cell-wall mechanics (paper §2.3, Figs 3–4)\n\nThe outer wall as a St Venant–Kirchhoff shell, 20 × 20 × 0.5 µm, clamped, under turgor (0.2 MPa minus 1 atm). A circular patch (R = 2.5 µm) can be softer, stiffer or carry extra pressure. The radial-alignment metric is +1 when the maximal principal stress around the patch is radial, −1 when circumferential.",
+"md:# The cell-wall mechanics (paper §2.3, Figs 3–4)\n\nThe outer wall as a St Venant–Kirchhoff shell, 20 × 20 × 0.5 µm, clamped, under turgor (0.2 MPa minus 1 atm). A circular patch (R = 2.5 µm) can be softer, stiffer or carry extra pressure. The radial-alignment metric, the area-weighted mean of (σ_rr − σ_θθ)/(σ_rr + σ_θθ) over the annulus R ≤ r ≤ 1.5R, is positive when the maximal principal stress around the patch is radial, negative when it is circumferential and 0 for isotropic stress (±1 only for uniaxial stress). A clamped square is slightly anisotropic around its centre even when uniform, so each scene is compared with the uniform wall's value.",
 SETUP,
 '''from rhjax import run_scene
 overrides = {"h": 2.0} if QUICK else {}
@@ -178,11 +193,17 @@ eps = 1e-5
 fd = (model.alignment_value(theta.replace(P_ratio=2.0 + eps))[0] - model.alignment_value(theta.replace(P_ratio=2.0 - eps))[0]) / (2 * eps)
 print(f"alignment {a:+.5f}; d/dP_ratio implicit {float(g.P_ratio):.6e}, finite difference {fd:.6e}; d/dE_ratio {float(g.E_ratio):.4e}")
 result("dalign_dP_rel_error", abs(float(g.P_ratio) - fd) / abs(fd))''',
-"md:## The threshold pressure for a softened patch: gradient search vs bisection",
-'''r = threshold_pressure(0.7, model=model)
+"md:## The threshold pressure for a softened patch: gradient search vs bisection\n\n`threshold_pressure` (safeguarded Newton on the implicit gradient) against `rhjax.threshold.bisection` (forward solves only) on the bracket 1 ≤ P ≤ 4, halved until it is at most `xtol` = 1e-9 wide: the two roots agree within that tolerance.",
+'''from rhjax.threshold import bisection
+r = threshold_pressure(0.7, model=model)
 print(r)
+b = bisection(0.7, model=model, bracket=(1.0, 4.0), xtol=1e-9)
+print(f"gradient search P* = {r.value:.10f} ({r.forward_solves} forward solves, each with an adjoint); "
+      f"bisection P* = {b.value:.10f} ({b.forward_solves} forward solves); difference {abs(r.value - b.value):.2e}")
 result("P_star_E0.7", r.value)
-result("newton_solves", r.forward_solves)''',
+result("newton_solves", r.forward_solves)
+result("bisection_solves", b.forward_solves)
+result("P_star_newton_minus_bisection", abs(r.value - b.value))''',
 "md:## The whole curve P*(E ratio), continued from point to point",
 '''E_ratios = np.array([0.7, 0.8]) if QUICK else np.linspace(0.5, 1.0, 6)[:-1]
 curve = threshold_curve(E_ratios, model=model)
@@ -193,7 +214,7 @@ plt.title("radial above the curve")
 print({k: (v if v.dtype == bool else np.round(v, 4)) for k, v in curve.items() if isinstance(v, np.ndarray)})
 result("threshold_points", int(np.sum(curve["converged"])))
 result("P_star_decreases_with_E", float(np.all(np.diff(curve["P_star"]) < 0)))''',
-"md:## A vmap scan heat map of the alignment",
+"md:## A scan heat map of the alignment\n\n`run_scan` evaluates `shell_point_fn(model)` on the grid, resumably (an HDF5 file written batch by batch). By default the point function runs a batch's points one after another in one compiled loop, each Newton started from a grid neighbour's equilibrium; `shell_point_fn(model, vectorize=True)` would `vmap` them instead.",
 '''from rhjax.wall import shell_point_fn
 from rhjax import run_scan
 import tempfile
@@ -211,7 +232,7 @@ coupled = nb([
 "md:# One differentiable chain: auxin → ROP patch → wall properties → stress\n\nThe paper's 'main challenge': the ROP equilibrium on the cell membrane sets, through a sigmoid of active ROP, the Young's modulus (or the pressure) of the wall of the same cell; the alignment is measured around the patch the ROP model found, and its gradient flows back to the auxin source and the ROP rates through both equilibria.",
 SETUP,
 '''from rhjax import CoupledParams, coupled_model
-model = coupled_model(h=4.0)   # coarse wall mesh (the scenes use the same)
+model = coupled_model(h=4.0)   # coarse wall mesh (the coupled scenes' quick mode; their default is h = 3)
 theta = CoupledParams(E_ratio=0.7)
 a, g, out = model.value_and_grad(theta)
 print(f"alignment around the found patch {a:+.4f}; d/ds_in {float(g.s_in):+.4f}, d/dk2 {float(g.k2):+.4f}, d/dE_ratio {float(g.E_ratio):+.4f}")
@@ -220,7 +241,15 @@ print("patch centre on the wall (µm):", c, "radius", float(out.radius))
 result("coupled_alignment_soft", a)
 result("coupled_patch_x_um", c[0])
 result("dalign_dE_ratio", float(g.E_ratio))''',
-"md:Softer where ROP is active gives circumferential stress (negative alignment), as for the hand-placed patch; a stiffening coupling (E_ratio > 1) gives the opposite sign of the gradient.",
+"md:Softer where ROP is active gives circumferential stress (negative alignment), as for the hand-placed patch. The same chain with a stiffening coupling (E_ratio = 1.3): the ROP patch is the same (the wall does not act back on the ROP model), the alignment changes sign and turns radial, while each gradient keeps its sign.",
+'''theta_stiff = CoupledParams(E_ratio=1.3)
+a_stiff, g_stiff, out_stiff = model.value_and_grad(theta_stiff)
+print(f"E_ratio 1.3: alignment {a_stiff:+.4f}; d/ds_in {float(g_stiff.s_in):+.4f}, d/dk2 {float(g_stiff.k2):+.4f}, "
+      f"d/dE_ratio {float(g_stiff.E_ratio):+.4f}")
+same_signs = all(np.sign(float(getattr(g, k))) == np.sign(float(getattr(g_stiff, k))) for k in ("s_in", "k2", "E_ratio"))
+print("patch centre moved by", float(np.max(np.abs(np.asarray(out_stiff.center) - c))), "µm; gradients keep their signs:", same_signs)
+result("coupled_alignment_stiff", a_stiff)
+result("coupled_gradient_signs_kept", float(same_signs))''',
 ])
 
 for name, n in [("01_rop_model", rop), ("02_wall_mechanics", wall), ("03_tradeoff", trade), ("04_accuracy_vs_cost", acc), ("05_coupled", coupled)]:

@@ -33,13 +33,50 @@ def rop_peak(model):
 
 
 def test_patch_is_where_rop_puts_it(model, rop_peak):
-    out, _ = _run(model, CoupledParams(E_ratio=0.7))
+    """The found patch against two independent references from the same active ROP `out.Ra`.
+
+    1. The formula (coupled.py docstring, steps 3, 4 and 6), recomputed on the host from the cell and wall
+       meshes: Nadaraya-Watson interpolation to the wall centroids with ℓ = sqrt(mean compartment area) and the
+       map x_cell = (x_wall + 40)/s, y_cell = (y_wall + 10)/s, s = 80/12.8 µm per unit; s_e = sigmoid((Ra_e −
+       Ra_half)/Ra_width); centre Σ A s x / Σ A s, radius sqrt(Σ A s / π). Same formula: to 1e-9 relative.
+    2. Physics, not the formula: the centre lies within 1 µm of the ROP peak (the centroid of the compartment
+       of highest Ra, known to ± half a compartment, 2.37/2 µm; measured 0.71 µm), and the radius is
+       1.0-1.2 × the equivalent-circle radius of the compartments with Ra > Ra_half (measured 5.636 vs
+       5.109 µm, +10.3 %: the kernel, one compartment wide, spreads a peak 5× above Ra_half outward, and the
+       sigmoid's tails add area).
+
+    Found by a mutation audit: the former bounds (centre within 0.05 × 80 µm = 4 µm, radius in (1, 6) µm, true
+    5.64) passed a centre moved by 2 µm and a radius × 0.8."""
+    theta = CoupledParams(E_ratio=0.7)
+    out, _ = _run(model, theta)
     ax, lat = model.axial_lateral(out.center)
     assert rop_peak["rop_peaks"] >= 1
-    assert abs(ax - rop_peak["rop_peak_axial"]) < 0.05, (ax, rop_peak["rop_peak_axial"])
     assert ax < 0.4  # basal
     assert abs(lat - 0.5) < 0.05  # central
     assert 1.0 < float(out.radius) < 6.0  # annulus R..1.5R stays inside the 20 µm wide wall
+
+    cell, wall = model.cell, model.wall
+    Ra = np.asarray(out.Ra)
+    np.testing.assert_array_equal(Ra, np.asarray(model.y0[0]))  # E_ratio moves no ROP: the fixture's pattern
+    scale = 80.0 / 12.8
+    assert cell.length == 12.8 and cell.width == 3.2
+    xc = np.column_stack([(wall.centroids[:, 0] + 40.0) / scale, (wall.centroids[:, 1] + 10.0) / scale])
+    ell = np.sqrt(np.mean(cell.area))
+    K = cell.area[None, :] * np.exp(-0.5 * np.sum((xc[:, None] - cell.centroids[None]) ** 2, axis=-1) / ell**2)
+    Ra_tri = (K / K.sum(axis=1, keepdims=True)) @ Ra
+    np.testing.assert_allclose(np.asarray(out.Ra_tri), Ra_tri, rtol=1e-9)
+    s = 1.0 / (1.0 + np.exp(-(Ra_tri - float(theta.Ra_half)) / float(theta.Ra_width)))
+    np.testing.assert_allclose(np.asarray(out.s), s, rtol=1e-9, atol=1e-12)
+    w = wall.areas * s
+    centre, radius = (w[:, None] * wall.centroids).sum(axis=0) / w.sum(), np.sqrt(w.sum() / np.pi)
+    np.testing.assert_allclose(np.asarray(out.center), centre, rtol=0, atol=1e-9 * 80.0)
+    assert float(out.radius) == pytest.approx(radius, rel=1e-9)
+
+    peak = cell.centroids[np.argmax(Ra)] * scale - np.array([40.0, 10.0])  # the peak on the wall (µm)
+    assert np.hypot(*(np.asarray(out.center) - peak)) < 1.0, (np.asarray(out.center), peak)
+    above = Ra > float(theta.Ra_half)
+    r_above = np.sqrt(cell.area[above].sum() * scale**2 / np.pi)
+    assert 1.0 < float(out.radius) / r_above < 1.2, (float(out.radius), r_above)
 
 
 @pytest.mark.parametrize("kw, sign", [(dict(E_ratio=0.7), -1), (dict(E_ratio=1.3), +1), (dict(P_ratio=2.0), +1)],
@@ -167,3 +204,28 @@ def test_a_new_parameter_value_of_the_chain_compiles_nothing():
         for theta in (CoupledParams(E_ratio=0.8, P_ratio=1.5), CoupledParams(k2=0.0151), CoupledParams(nu=-0.99)):
             model.value_and_grad(theta)
     assert compiles == [], compiles
+
+
+def test_another_model_on_the_same_meshes_runs_the_same_programs():
+    """Found by probing: the model held its reference solve's measured time as a static field, so every model
+    object keyed programs of its own: `coupled_model(5.0, 2.0, 286, 0)` after `coupled_model(h=5.0)` (two
+    cache entries, one per spelling, before `rhjax.errors.cached` bound the arguments) compiled the value-and-
+    gradient program again (~20 s), and `run_scene("coupled-soft", {"h": 5.0})` three more programs. Now the
+    spellings give one object, and even a model built anew on the same meshes compiles nothing."""
+    import warnings
+
+    from helpers import count_compiles
+
+    from rhjax.coupled import CoupledModel
+
+    model = coupled_model(h=5.0)
+    assert coupled_model(5.0, 2.0, 286, 0) is model
+    theta = CoupledParams(E_ratio=0.7)
+    a, _, _ = model.value_and_grad(theta)
+    other = CoupledModel(h=5.0, grading=2.0)  # not cached: a second object, its own measured reference time
+    assert other is not model
+    with count_compiles() as compiles, warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        b, _, _ = other.value_and_grad(theta)
+    assert compiles == [], compiles
+    assert b == pytest.approx(a, abs=1e-12)

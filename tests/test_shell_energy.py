@@ -179,3 +179,39 @@ def test_reference_geometry_is_build_geometry_and_differentiable_in_the_nodes(sm
         fd = (p - m) / (2 * eps)
         assert np.abs(fd).max() > 0
         np.testing.assert_allclose(t, fd, rtol=0, atol=1e-7 * np.abs(fd).max())
+
+
+def test_pressure_load_subtracts_one_standard_atmosphere():
+    """The load is turgor − 1 atm (paper §2.3; loads.py docstring), with 1 atm = 0.101325 MPa written here, not
+    read from `rhjax.shell.loads.ATM`. Found by a mutation audit: `ATM = 0.1` was caught only by a hard-coded
+    regression value. `atmospheric_offset=False` applies the turgor itself."""
+    mesh = disc_mesh(10.0, 2.5)
+    assert float(pressure_load(mesh, 0.2).p) == 0.2 - 0.101325
+    assert float(pressure_load(mesh, 0.35).p) == 0.35 - 0.101325
+    assert float(pressure_load(mesh, 0.2, atmospheric_offset=False).p) == 0.2
+    np.testing.assert_array_equal(np.asarray(pressure_load(mesh, 0.2, force_follower=True).p),
+                                  np.full(mesh.n_triangles, 0.2 - 0.101325))
+    info = dict(pressure_load(mesh, 0.2).info)
+    assert info["atmospheric_offset_MPa"] == 0.101325 and info["load_MPa"] == 0.2 - 0.101325
+
+
+@pytest.mark.parametrize("ratio", [2.0, 1.7])
+def test_patch_pressure_ratio_semantics(ratio):
+    """`ratio_of="turgor"` (default): patch turgor = r · turgor, both offset by 1 atm, so the load ratio is
+    (r·0.2 − 0.101325)/(0.2 − 0.101325) (≈ 3.0269 for the paper's r = 2, not 2); `ratio_of="load"`: patch load
+    = r · (0.2 − 0.101325); `patch_turgor` is the turgor itself. Numbers written here (loads.py docstring), on
+    the patch triangles (`region == 1`) and the background ones."""
+    mesh = disc_mesh(10.0, 2.5, patch_radius=3.0)
+    inside = mesh.region == 1
+    assert 0 < inside.sum() < mesh.n_triangles
+    bg = 0.2 - 0.101325
+    for load, patch in [(pressure_load(mesh, 0.2, patch_ratio=ratio), ratio * 0.2 - 0.101325),
+                        (pressure_load(mesh, 0.2, patch_ratio=ratio, ratio_of="load"), ratio * bg),
+                        (pressure_load(mesh, 0.2, patch_turgor=ratio * 0.2), ratio * 0.2 - 0.101325)]:
+        p = np.asarray(load.p)
+        assert load.follower and p.shape == (mesh.n_triangles,)
+        np.testing.assert_allclose(p[inside], patch, rtol=1e-15)
+        np.testing.assert_allclose(p[~inside], bg, rtol=1e-15)
+        assert dict(load.info)["load_ratio"] == pytest.approx(patch / bg, rel=1e-14)
+    if ratio == 2.0:
+        assert dict(pressure_load(mesh, 0.2, patch_ratio=2.0).info)["load_ratio"] == pytest.approx(3.02685584, rel=1e-8)

@@ -57,9 +57,16 @@ SQUARE = 0.00126532
 
 
 def test_clamped_circular_plate_small_deflection():
-    """Graded unstructured disc, h = 0.7 (1417 nodes): measured +1.53 % (h = 1: +2.98 %, h = 0.5: +0.80 %)."""
+    """Graded unstructured disc, h = 0.7 (1417 nodes): measured +1.53 % (h = 1: +2.98 %, h = 0.5: +0.80 %).
+
+    The bound is centred on the measured error, not on 0: found by a mutation audit, `|c/CIRCLE − 1| < 0.02`
+    accepted a bending modulus × 1.03 (a plate 3 % too stiff: −1.43 %). The error is positive (too soft) and
+    shrinks as h² under refinement (test_clamped_circular_plate_converges: +2.98/+1.53/+0.80 %, order ≈ 1.9), the
+    divergence-form element's leading term approaching from the soft side (as on the square plate, every mesh
+    pattern); a ±0.5 % change of D (or of the element) leaves the window."""
     c = _linear_plate(disc_mesh(10.0, 0.7, grading=2.0))
-    assert abs(c / CIRCLE - 1) < 0.02
+    err = c / CIRCLE - 1  # measured +0.0152882 (x64, CPU)
+    assert 0.010 < err < 0.020, err
 
 
 @pytest.mark.slow
