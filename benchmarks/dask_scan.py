@@ -48,7 +48,9 @@ from rhjax.wall import shell_point_fn, wall_model  # noqa: E402
 
 
 def scan(model, axes, path, client, batch):
-    point = shell_point_fn(model, model.params())  # a fresh function: this scan compiles, as a new CLI run does
+    # a fresh point function (a pytree since 2026-12-25: in a process or worker that ran one before it compiles
+    # nothing; each mode's first scan pays the compile, and the steady throughput subtracts the small scan)
+    point = shell_point_fn(model, model.params())
     tic = time.perf_counter()
     out = run_scan("shell_alignment", point, axes, path, batch_size=batch, progress=False, client=client)
     return time.perf_counter() - tic, out

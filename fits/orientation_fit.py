@@ -286,6 +286,22 @@ def take(pix: Pixels, idx) -> Pixels:
     return Pixels(pix.xy[idx], pix.ell[idx], pix.src, pix.phi[idx], pix.r[idx])
 
 
+#: The fits run on the present pixels padded with missing ones (zero rows) to a multiple of this many, so that
+#: masks of nearly the same count share the compiled programs: a new missing sector (123 or 125 of 177 pixels)
+#: compiled both again (25–30 s) when the present count itself was the shape; all pixels as zero rows instead
+#: made every fit 1.4–1.6× dearer (reverse mode: one adjoint row per pixel).
+PIXEL_BUCKET = 32
+
+
+def present_pixels(mask) -> np.ndarray:
+    """Indices of the present pixels (`mask` > 0), then of missing ones (zero rows in a fit) up to a multiple of
+    `PIXEL_BUCKET` (at most every pixel): the rows `fit_lm` and `fit_adam` run on."""
+    mask = np.asarray(mask)
+    keep, rest = np.flatnonzero(mask > 0), np.flatnonzero(~(mask > 0))
+    size = min(mask.size, -(-keep.size // PIXEL_BUCKET) * PIXEL_BUCKET)
+    return np.concatenate([keep, rest[: size - keep.size]])
+
+
 @eqx.filter_jit
 def _field_program(model, param, pix, z, tangent_at_root, u0):
     """`(q, u*, info, (tangent, root_tangent))` at z: the forward half (`newton`, not differentiated; the
@@ -416,7 +432,9 @@ def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: i
     leaving `param`'s valid range (the radius morph) is rejected. Converged when the Gauss–Newton step is
     below `se_tol` × its own standard errors (at the jitter `jitter_deg`): the re-weighting makes the
     iteration linear (rate ~0.45 measured), so the last digits cost many Jacobians and move the fit by a
-    negligible fraction of its error bar. Only present pixels (`mask` > 0) are used. `param`: what z is
+    negligible fraction of its error bar. Only present pixels (`mask` > 0) count: the fit runs on them padded
+    with a few missing ones as zero rows (`present_pixels`), so masks of nearly one count share its programs.
+    `param`: what z is
     (`PatchFit`, `ModulusMap`, `ModulusMapAndPressure`).
 
     Returns a dict with `z`, `misfit` (Σ w (1 − cos 2Δ), without the prior), `converged` (the step test
@@ -429,8 +447,8 @@ def fit_lm(model, pix, angle, mask, z0, *, jitter_deg: float = 10.0, max_iter: i
     max_iter = check_int("max_iter", max_iter, 1)
     se_tol = check_real("se_tol", se_tol, 0.0, lo_open=True)
     lam0 = check_real("lam0", lam0, 0.0, lo_open=True)
-    keep = np.flatnonzero(np.asarray(mask) > 0)
-    pk, ak, mk = take(pix, keep), np.asarray(angle)[keep], np.ones(keep.size)
+    keep = present_pixels(mask)
+    pk, ak, mk = take(pix, keep), np.asarray(angle)[keep], (np.asarray(mask)[keep] > 0).astype(float)
     z = np.asarray(z0, float)
     P = prior_precision(prior, z.size)
     r, J, w, u = jacobian(model, pk, z, ak, mk, _start(model, z, None, param), param)
@@ -480,8 +498,8 @@ def fit_adam(model, pix, angle, mask, z0, *, steps: int = 200, lr: float = 0.03,
     angle, mask, z0 = _check_fit("fit_adam", model, pix, angle, mask, z0, param)
     steps = check_int("steps", steps, 1)
     lr = check_real("lr", lr, 0.0, lo_open=True)
-    keep = np.flatnonzero(np.asarray(mask) > 0)
-    pk, ak, mk = take(pix, keep), np.asarray(angle)[keep], np.ones(keep.size)
+    keep = present_pixels(mask)
+    pk, ak, mk = take(pix, keep), np.asarray(angle)[keep], (np.asarray(mask)[keep] > 0).astype(float)
     z = jnp.asarray(z0, float)
     u = _start(model, z, None, param)
     opt = optax.adam(lr)

@@ -43,7 +43,8 @@ def main():
     A0 = auxin_equilibrium(mesh, AuxinParams())
     sol = solve_rop(mesh, A0)
     y = (sol.Ra, sol.Ri)
-    x_init, _ = position(mesh, jnp.log(0.25), y)
+    theta0 = jnp.asarray(np.log(0.25), dtype=float)  # strongly typed, as optax's updates are: no recompile at step 1
+    x_init, _ = position(mesh, theta0, y)
     target = float(x_init) + args.shift
     print(f"initial patch position {float(x_init):.4f} (s_in = 0.25), target {target:.4f}")
 
@@ -52,7 +53,7 @@ def main():
         return ((x - target) / mesh.width) ** 2, (x, yy)
 
     vg = jax.value_and_grad(loss, has_aux=True)  # eager: auxin_equilibrium's Laplacian is host-built
-    theta = jnp.log(0.25)
+    theta = theta0
     # small log-steps keep each warm start inside the Newton basin of the current pattern
     opt = optax.adam(0.02)
     state = opt.init(theta)

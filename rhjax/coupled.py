@@ -399,7 +399,8 @@ def coupled_model(h: float = 4.0, grading: float = 2.0, n_compartments: int = 28
 
     **Main arguments:**
 
-    - `h`: mesh size of the 80 × 20 µm cell wall (µm; 4 is the scenes' default, smaller is finer and slower).
+    - `h`: mesh size of the 80 × 20 µm cell wall (µm; the coupled scenes run h = 3 with grading 1.5, their quick
+      mode h = 4 with grading 2; smaller is finer and slower).
 
     **Other arguments:**
 

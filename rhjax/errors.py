@@ -234,6 +234,8 @@ def cached(maxsize: int = 32):
     import functools
     import inspect
 
+    import numpy as np
+
     def decorate(fn):
         inner = functools.lru_cache(maxsize=maxsize)(fn)
         signature = inspect.signature(fn)
@@ -263,6 +265,13 @@ def cached(maxsize: int = 32):
             # compiled its programs again, found by probing)
             bound = signature.bind(*args, **kwargs)
             bound.apply_defaults()
+            for name, value in bound.arguments.items():
+                default = signature.parameters[name].default
+                if (isinstance(default, int) and not isinstance(default, bool)
+                        and not isinstance(value, (int, np.integer))):
+                    # the cache takes 40.0 for 40 (equal and of one hash): a float where a count belongs would be
+                    # handed the mesh of 40 made earlier; the factory's own checks answer it instead, uncached
+                    return fn(*args, **kwargs)
             return inner(*bound.args, **bound.kwargs)
 
         factory.cache_info, factory.cache_clear = inner.cache_info, inner.cache_clear

@@ -2,7 +2,8 @@
 
 The batch function is `jax.vmap(point_fn)` (or the points one after another, for points whose cost is control
 flow, optionally carrying a state from each point to the next: `batched`)
-under one `jax.jit` with the point function static, optionally
+under one `eqx.filter_jit` (a plain point function is static; a pytree one, such as the wall's `ShellPoint`,
+passes its arrays as arguments, so other base values run the same program), optionally
 with its batch split over every local device (one slice per device, each run in its own thread), so the same
 code uses several CPU devices or GPUs. Batches are
 padded to one fixed size, so a point function compiles once whatever the grid, and a second scan of it

@@ -134,6 +134,30 @@ def test_a_fit_stopped_by_max_iter_says_so(setup):
     assert fit["converged"] is False
 
 
+def test_a_new_missing_sector_compiles_nothing(setup):
+    """Found by a compile audit: the fit ran on the present pixels alone, so a mask with another count (a
+    random sector: 125 pixels instead of 123) compiled both fit programs again (25–30 s). They run on the
+    present pixels padded with missing ones to `PIXEL_BUCKET` now: the same programs, and the same fit as on
+    the present pixels alone (zero rows add nothing)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from helpers import count_compiles
+
+    model, pix, q = setup
+    angle, mask = _data(q, pix, 1)
+    of.fit_lm(model, pix, angle, mask, Z0, max_iter=2)  # compiled here (or by the tests above)
+    other, other_mask = of.synthetic(q, pix, np.random.default_rng(5), sector_start=1.0)
+    assert int(other_mask.sum()) != int(mask.sum())  # another count of present pixels
+    with count_compiles() as compiles:
+        fit = of.fit_lm(model, pix, other, other_mask, Z0, max_iter=2)
+    assert compiles == [], compiles
+    keep = np.flatnonzero(other_mask > 0)  # the present pixels alone: the same residuals and Jacobian rows
+    r, J, _, _ = of.jacobian(model, of.take(pix, keep), fit["z"], other[keep], np.ones(keep.size))
+    np.testing.assert_allclose(fit["J"][keep], J, rtol=1e-9, atol=1e-12)
+    assert np.all(fit["J"][other_mask == 0] == 0) and np.all(fit["r"][other_mask == 0] == 0)
+    rows = of.present_pixels(other_mask)
+    assert rows.size % of.PIXEL_BUCKET == 0 and set(keep) <= set(rows)
+
+
 # ------------------------------------------------------------------ inputs checked before any solve (probing)
 
 

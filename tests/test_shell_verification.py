@@ -63,7 +63,7 @@ def test_clamped_circular_plate_small_deflection():
     accepted a bending modulus × 1.03 (a plate 3 % too stiff: −1.43 %). The error is positive (too soft) and
     shrinks as h² under refinement (test_clamped_circular_plate_converges: +2.98/+1.53/+0.80 %, order ≈ 1.9), the
     divergence-form element's leading term approaching from the soft side (as on the square plate, every mesh
-    pattern); a ±0.5 % change of D (or of the element) leaves the window."""
+    pattern); the window (+1.0 … +2.0 %) rejects a D 0.5 % softer (+2.04 %) or 0.6 % stiffer (+0.93 %)."""
     c = _linear_plate(disc_mesh(10.0, 0.7, grading=2.0))
     err = c / CIRCLE - 1  # measured +0.0152882 (x64, CPU)
     assert 0.010 < err < 0.020, err

@@ -108,6 +108,19 @@ def test_value_gradient_and_scenes_share_one_newton_program():
     assert [c for c in compiles if "gradient" in c] == ["jit(_gradient_program)"], compiles
     assert a2 == pytest.approx(a, rel=1e-12)
     system, params, guess = _setup_program(model, theta, _no_fields(model))
+    # the shared program honours each caller's numbers (a mutation reading the static defaults passed the counts)
+    with count_compiles() as again:
+        loose = find_equilibrium(system, params, guess, NewtonOptions(rtol=1e-6, atol=1e-9))[1]
+        capped = find_equilibrium(system, params, guess, NewtonOptions(max_iterations=1))[1]
+        auto = find_equilibrium(system, params, guess, NewtonOptions(solver=model.options.solver))[1]
+    assert again == [], again
+    from rhjax.shell.assembly import external_force_norm
+
+    f_ext = float(eqx.filter_jit(external_force_norm)(system, params))
+    assert float(loose.tolerance) == pytest.approx(1e-6 * f_ext + 1e-9, rel=1e-12)
+    assert float(auto.tolerance) == pytest.approx(1e-11 * f_ext + 1e-13, rel=1e-12)
+    assert int(loose.iterations) < int(auto.iterations) and bool(loose.converged) and bool(auto.converged)
+    assert int(capped.iterations) == 1 and not bool(capped.converged)
     u_star, info, tangent, root = find_equilibrium(system, params, guess, model.options, tangent_at_root=True)
     exact = eqx.filter_jit(residual_and_tangent)(system, u_star, params)[1]
     assert np.array_equal(np.asarray(root), np.asarray(exact))

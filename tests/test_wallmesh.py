@@ -185,3 +185,9 @@ def test_a_factory_returns_one_object_however_its_arguments_are_spelled():
     assert patch_mesh(20, 2.5, 3.0, 4.0, 1.5) is m  # every default spelt out, ints for floats
     assert patch_mesh(h=3.0, grading=2.0) is not m
     assert cell_mesh(40) is cell_mesh(n_compartments=40, aspect=4.0)
+    assert cell_mesh(np.int64(40)) is cell_mesh(40)
+    # a float where a count belongs is refused by the factory, however often the count was built before (the
+    # cache takes 40.0 for 40: with the arguments bound, every spelling would have reached the cached mesh)
+    for call in (lambda: cell_mesh(n_compartments=40.0), lambda: cell_mesh(40.0)):
+        with pytest.raises(ParameterError, match=r"parameter 'n_compartments' = 40.0: must be an integer"):
+            call()

@@ -408,8 +408,8 @@ def find_equilibrium(system: ShellSystem, params: ShellParams, u0, options: Newt
     if tangent0.shape != (system.pattern.nnz,):  # before tracing: a clear error, not a shape error inside it
         raise ParameterError(f"parameter 'tangent0': CSR values of the tangent, shape ({system.pattern.nnz},), "
                              f"got {tangent0.shape}")
-    # the program's key holds the solver only; every number of `options` is an argument
-    return _newton_program(system, params, jnp.asarray(u0, float), NewtonOptions(solver=options.solver),
+    # the program's key holds the solver that runs ("auto" resolved) only; every number of `options` is an argument
+    return _newton_program(system, params, jnp.asarray(u0, float), NewtonOptions(solver=resolve_solver(options.solver)),
                            NewtonTolerances.of(options), jnp.asarray(tangent_at_root, bool), tangent0)
 
 
