@@ -52,11 +52,12 @@ import numpy as np
 from .analysis.alignment import (DEFAULT_ANNULUS, Annulus, alignment, annulus_mask, compressed_fraction,
                                  warn_if_compressed)
 from .errors import ConvergenceError, ParameterError, cached, check_array, check_call, check_choice
+from .linalg.sparse import resolve_solver
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.energy import GeometryStencil, geometry_stencil, reference_geometry
 from .shell.loads import ATM, check_patch_loads, patch_fields, patch_loads
-from .shell.newton import (EquilibriumInfo, NewtonOptions, check_solver_size, continuation, equilibrium,
-                           find_equilibrium, implicit_equilibrium, membrane_guess, newton)
+from .shell.newton import (EquilibriumInfo, NewtonOptions, NewtonTolerances, check_solver_size, continuation,
+                           equilibrium, find_equilibrium, implicit_equilibrium, membrane_guess, newton)
 from .shell.stress import tangent_stress
 from .spec import check_params, param, specs
 
@@ -522,7 +523,9 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
     """
     theta = theta or model.params()
     options = model.options if not vectorize else dataclasses.replace(model.options, reuse_tangent=0.0)
-    return ShellPoint(model, theta, options, vectorize)
+    # the Newton's numbers as arrays (as `find_equilibrium` takes them), its solver alone static
+    return ShellPoint(model, theta, NewtonTolerances.of(options),
+                      NewtonOptions(solver=resolve_solver(options.solver)), vectorize)
 
 
 class ShellPoint(eqx.Module):
@@ -533,7 +536,8 @@ class ShellPoint(eqx.Module):
 
     model: WallModel
     theta: WallParams
-    options: NewtonOptions = eqx.field(static=True)
+    tolerances: NewtonTolerances
+    options: NewtonOptions = eqx.field(static=True)  # the solver only (`tolerances` holds the numbers)
     vectorize: bool = eqx.field(static=True)
 
     @property
@@ -554,7 +558,8 @@ class ShellPoint(eqx.Module):
         # the root is differentiated (its implicit adjoint), not its search: the Newton sees no tracer
         found = jax.lax.stop_gradient((system, params, membrane_guess(model.system, params)))
         u, info, tangent, _ = newton(found[0], found[1], jnp.where(have, u_prev, found[2]), options,
-                                     tangent0=jnp.where(have, tangent_prev, 0.0), restart=found[2], retry=have)
+                                     tangent0=jnp.where(have, tangent_prev, 0.0), restart=found[2], retry=have,
+                                     tolerances=self.tolerances)
         u = implicit_equilibrium(system, params, u, options, tangent)
         out = {"alignment": model.alignment_of(u, th, system, params),
                "annulus_compression": model.compression_of(u, th, system, params),
