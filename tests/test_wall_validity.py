@@ -42,6 +42,23 @@ def test_large_strain_and_balloon_are_flagged_with_the_reason():
     assert "larger than half the wall's width (10 µm)" in warning
 
 
+def test_a_wall_too_thick_for_a_thin_shell_is_flagged():
+    """Found rerunning the hard-case table: at t = 100 µm (the range's top) on a 20 µm wall the membrane stress
+    is at round-off and its alignment moved between runs of one code (0.84-0.87), yet the run said valid = 1. A
+    wall thicker than a tenth of its width is flagged now; the paper's 0.5 µm and the 2 µm plate limit are not."""
+    from rhjax.scenes.shell import MAX_THICKNESS_RATIO
+
+    mesh = patch_mesh(h=4.0)
+    flat = _solution(mesh, _lifted(mesh, 1.001))
+    for t in (0.5, 2.0):
+        metrics, warning = _validity(mesh, flat, ShellMaterial(100.0, 0.2, t))
+        assert metrics["valid"] == 1.0 and warning == ""
+    assert MAX_THICKNESS_RATIO * 20.0 == 2.0
+    metrics, warning = _validity(mesh, flat, ShellMaterial(100.0, 0.2, 2.5))
+    assert metrics["valid"] == 0.0
+    assert "thickness 2.5 µm is more than 0.1 of the wall's width (20 µm): a block, not a thin shell" in warning
+
+
 def test_an_annulus_in_compression_is_flagged():
     """(σ_rr − σ_θθ)/(σ_rr + σ_θθ) measures direction only in tension: a uniformly shrunk wall is compressed
     everywhere, and the result is marked invalid with the reason."""

@@ -28,8 +28,8 @@ SHELL_METRIC_DOC = {
     "max_strain": "largest principal Green-Lagrange membrane strain (the SVK law is credible below 0.1)",
     "annulus_compression": "area share of the alignment annulus where s_rr or s_tt is compressive (< 0; 0 for a "
                            "wall in tension; above 0 radial_alignment is no measure of direction)",
-    "valid": "1 when strain and deflection are in the range where the thin SVK wall model is credible and the "
-             "alignment annulus is in tension, else 0 (the reason is in the run's warning)",
+    "valid": "1 when thickness, strain and deflection are in the range where the thin SVK wall model is credible "
+             "and the alignment annulus is in tension, else 0 (the reason is in the run's warning)",
     "transverse_fraction": "area fraction of the wall whose first principal stress is closer to the short "
                            "(transverse) axis than to the long axis",
     "transverse_order": "area-weighted mean of cos 2(angle between first principal stress and the transverse axis)",
@@ -163,6 +163,12 @@ def _deflection(mesh, sol):
 #: compression and is linear in E where real walls stiffen), so a result there is flagged, not refused.
 MAX_VALID_STRAIN = 0.10
 
+#: A thin shell: the Kirchhoff kinematics (no transverse shear, no through-thickness stress) hold while the wall is
+#: thin against its span. Beyond a tenth of the wall's smallest extent (2 µm on the paper's 20 µm wall, the
+#: "plate limit" hard case) a result is flagged: at t = 100 µm (the range's top) the wall deflects 2.4e-6 µm,
+#: its membrane stress is at round-off and its alignment moved between runs of one code from 0.84 to 0.87.
+MAX_THICKNESS_RATIO = 0.1
+
 
 def _max_strain(mesh, sol) -> float:
     """Largest principal Green–Lagrange membrane strain over the triangles (host numpy; F from the edge vectors)."""
@@ -190,6 +196,11 @@ def _validity(mesh, sol, material) -> tuple[dict, str]:
     if strain > MAX_VALID_STRAIN:
         problems.append(f"largest membrane strain {strain:.3g} exceeds the small-strain range of the "
                         f"St Venant-Kirchhoff law ({MAX_VALID_STRAIN:g})")
+    thickness = float(np.max(np.asarray(material.thickness)))
+    if thickness > MAX_THICKNESS_RATIO * float(extent.min()):
+        problems.append(f"thickness {thickness:.3g} µm is more than {MAX_THICKNESS_RATIO:g} of the wall's width "
+                        f"({float(extent.min()):.3g} µm): a block, not a thin shell (its membrane stresses and their "
+                        f"direction are no measure)")
     if w_max > 0.5 * float(extent.min()):
         half = 0.5 * float(extent.min())
         problems.append(f"deflection {w_max:.3g} µm is larger than half the wall's width ({half:.3g} µm): "
