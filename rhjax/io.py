@@ -28,6 +28,7 @@ import errno
 import json
 import os
 import secrets
+import time
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -235,40 +236,74 @@ def atomic_h5(path, mode: str = "w"):
             f.flush()
 
 
+def _lock_pid(lock: Path) -> int | None:
+    """The pid a lock file names; None when it is gone, 0 when it cannot be read as one."""
+    try:
+        return int(lock.read_text().strip() or 0)
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError):
+        return 0
+
+
 @contextlib.contextmanager
 def exclusive(path):
     """Hold the lock `path.lock` (holding this pid) while the block writes `path`.
 
     A second process asking for the same file gets a `FileError` naming the holder's pid; a lock whose
     holder no longer runs (killed) is taken over.
+
+    The lock appears with its pid already in it (written to a temporary, then hard-linked to the lock's name:
+    atomic), so no process ever reads a half-made lock; one that cannot be read is held, not stale. Found by
+    probing: created empty and filled after, a lock read empty by a second process at that instant was taken
+    for a dead holder's and removed, and two processes held it at once (1 trial in 15 of 8 racing processes).
+    A dead holder's lock is moved aside before it is replaced, and put back if what was moved turns out to be
+    a live one; at the end only this process's own lock is removed.
     """
     path = check_writable(path)  # first: an empty name has no lock file name either
     lock = path.with_name(path.name + ".lock")
-    for _ in range(2):
-        try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, _mode())
-            break
-        except FileExistsError:
-            try:
-                pid = int(lock.read_text().strip() or 0)
-            except (OSError, ValueError):
-                pid = 0
-            if pid and _alive(pid) and pid != os.getpid():
-                raise FileError(f"{path} is being written by process {pid} (lock {lock}): wait for it to finish, "
-                                "or remove the lock if no such process runs") from None
-            with contextlib.suppress(FileNotFoundError):
-                lock.unlink()
-        except OSError as exc:
-            raise FileError(f"cannot write {path}: {_reason(exc, writing=True)}") from None
-    else:
-        raise FileError(f"cannot lock {path}: {lock} keeps reappearing")
+    me = os.getpid()
+    mine = _temporary(lock)
     try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(f"{os.getpid()}\n")
-        yield path
+        mine.write_text(f"{me}\n")
+        os.chmod(mine, _mode())
+        for _ in range(20):
+            try:
+                os.link(mine, lock)
+                break
+            except FileExistsError:
+                pid = _lock_pid(lock)
+                if pid is None:
+                    continue  # removed meanwhile: try again
+                if pid == 0:  # unreadable or empty (a lock of another program, or of an older rhjax being written)
+                    time.sleep(0.05)
+                    if _lock_pid(lock) == 0:
+                        raise FileError(f"cannot lock {path}: {lock} exists but names no process; remove it if no "
+                                        "other program writes the file") from None
+                    continue
+                if pid != me and _alive(pid):
+                    raise FileError(f"{path} is being written by process {pid} (lock {lock}): wait for it to "
+                                    "finish, or remove the lock if no such process runs") from None
+                grave = lock.with_name(f".{lock.name}.{me}.{secrets.token_hex(4)}.stale")
+                with contextlib.suppress(FileNotFoundError):
+                    os.rename(lock, grave)  # atomic: of processes replacing one dead lock, one moves it
+                    if _lock_pid(grave) != pid:  # a live lock made meanwhile was moved: put it back
+                        with contextlib.suppress(FileExistsError):
+                            os.link(grave, lock)
+                    grave.unlink()
+        else:
+            raise FileError(f"cannot lock {path}: {lock} keeps reappearing")
+    except OSError as exc:
+        raise FileError(f"cannot write {path}: {_reason(exc, writing=True)}") from None
     finally:
         with contextlib.suppress(FileNotFoundError):
-            lock.unlink()
+            mine.unlink()
+    try:
+        yield path
+    finally:
+        if _lock_pid(lock) == me:
+            with contextlib.suppress(FileNotFoundError):
+                lock.unlink()
 
 
 # ------------------------------------------------------------------------------------------------ reading

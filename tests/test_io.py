@@ -217,6 +217,48 @@ def test_one_writer_per_file_second_process_refused_with_the_holders_pid(tmp_pat
     assert not (tmp_path / "scan.h5.lock").exists()
 
 
+_RACE = """
+import os, sys, time
+from pathlib import Path
+from rhjax.errors import FileError
+from rhjax.io import exclusive
+start, path = float(sys.argv[1]), sys.argv[2]
+while time.time() < start:
+    pass
+try:
+    with exclusive(path):
+        a = time.time(); time.sleep(0.3); print("held", a, time.time())
+except FileError as exc:
+    print("refused", exc)
+"""
+
+
+@pytest.mark.parametrize("stale", [False, True], ids=["no lock", "a dead holder's lock"])
+def test_processes_racing_for_one_file_never_hold_it_together(tmp_path, stale):
+    """Found by probing: the lock was created empty and its pid written after, so a process reading it at that
+    instant took it for a dead holder's, removed it and took its own: two writers at once (1 trial in 15 of 8
+    racing processes). Now it appears with its pid in it, and a dead holder's lock is replaced by one process.
+    Three trials of 6 processes started at one instant: never two hold the file at once, the others are refused
+    (a race: the old code failed this now and then, the dead holder's case most often)."""
+    import time
+
+    path = tmp_path / "x.h5"
+    for trial in range(3):
+        if stale:
+            (tmp_path / "x.h5.lock").write_text("4000000\n")  # above any pid: no such process
+        start = time.time() + 1.5
+        procs = [subprocess.Popen([sys.executable, "-c", _RACE, str(start), str(path)], stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True) for _ in range(6)]
+        outs = [p.communicate(timeout=60) for p in procs]
+        lines = [o.strip() for o, _ in outs]
+        held = [ln for ln in lines if ln.startswith("held")]
+        assert all(ln.startswith(("held", "refused")) for ln in lines), outs
+        spans = sorted((float(a), float(b)) for _, a, b in (ln.split() for ln in held))
+        overlapping = any(b1 > a2 for (_, b1), (a2, _) in zip(spans, spans[1:]))
+        assert held and not overlapping, lines
+        assert not (tmp_path / "x.h5.lock").exists() and not list(tmp_path.glob(".x.h5.lock.*"))
+
+
 def test_sigkill_while_a_figure_is_written_keeps_the_old_figure(tmp_path):
     """Every output (PNG, VTU, report) goes through `atomic_path`: a kill mid-write keeps the earlier file, and
     the next write removes the killed writer's temporary."""
