@@ -45,3 +45,28 @@ def test_spectral_diffusion_is_the_exact_heat_flow():
     for t, D in ((0.7, 1.0), (5.0, 0.01)):
         exact = scipy.linalg.expm(t * D * lap.to_scipy().toarray()) @ u
         np.testing.assert_allclose(V @ (np.exp(-t * D * mu) * (W @ u)), exact, rtol=1e-11, atol=1e-12)
+
+
+def test_the_embedded_error_estimate_falls_as_a_third_order_methods_local_error():
+    """The estimate the adaptive controller reads (ETDRK4's fourth-order step minus its embedded one) must fall
+    as h³ in the non-stiff range. Found by a mutation audit: φ3 for φ2 in the embedded solution (an estimate of
+    O(h)) passed every test, since the order test runs fixed steps and the adaptive solve is compared only at
+    its polished equilibrium. Measured order 2.84 and e(0.05) = 2.2e-5 (mutated: 0.95 and 3.5e-3)."""
+    import diffrax
+
+    from rhjax.rop import RopParams, initial_state, rop_reaction, rop_system
+    from rhjax.rop.etdrk4 import ETDRK4
+
+    mesh = cell_mesh(n_compartments=40, aspect=2.0)
+    params = RopParams()
+    system = rop_system(mesh, 1.2, params)
+    y0 = initial_state(mesh, 1.2, params, noise=0.25)
+    solver = ETDRK4(spectral_diffusion(system.lap), (params.D1, params.D2))
+
+    def estimate(h):
+        _, err, *_ = solver.step(diffrax.ODETerm(rop_reaction), 0.0, h, y0, system, None, False)
+        return max(float(jnp.max(jnp.abs(e))) for e in err)
+
+    e1, e2 = estimate(0.05), estimate(0.025)
+    assert np.log2(e1 / e2) > 2.5, (e1, e2)
+    assert e1 < 1e-4, e1

@@ -39,6 +39,26 @@ def test_rodas4_is_fourth_order_and_l_stable():
     assert abs(float(a[0][0] - b[0][0])) < 1e-14
 
 
+def test_rodas4_error_estimate_is_the_embedded_solutions_error():
+    """The step's error estimate is what its adaptive controller reads: it must be the error of the embedded
+    third-order solution, O(h⁴) per step. Found by a mutation audit: the estimate taken from another stage (K5
+    for K6) passed every test (the order test runs fixed steps; the adaptive solves are compared only at their
+    polished equilibrium)."""
+    y0 = (jnp.array(1.0), jnp.array(0.0))
+
+    def one_step(h):
+        y1, err, *_ = Rodas4().step(diffrax.ODETerm(_vf), 0.0, h, y0, None, None, False)
+        ref = diffrax.diffeqsolve(diffrax.ODETerm(_vf), diffrax.Dopri8(), 0.0, h, h / 10, y0,
+                                  stepsize_controller=diffrax.PIDController(rtol=1e-15, atol=1e-15),
+                                  max_steps=10_000).ys[0][0]
+        return float(y1[0]), float(err[0]), float(ref)
+
+    (y_a, e_a, r_a), (_, e_b, _) = one_step(0.1), one_step(0.05)
+    assert np.log2(abs(e_a) / abs(e_b)) > 3.5, (e_a, e_b)  # local error of an order-3 solution: h⁴ (measured 3.88)
+    embedded = y_a - e_a  # the embedded solution: its own error is the estimate (measured 7.66e-7 against 7.50e-7)
+    assert abs(abs(e_a) - abs(embedded - r_a)) < 0.05 * abs(e_a), (e_a, embedded - r_a)
+
+
 def test_structured_jacobian_and_arnoldi_growth(small):
     mesh, ref = small
     system = rop_system(mesh, 1.2, RopParams())

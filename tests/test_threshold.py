@@ -117,3 +117,17 @@ def test_search_bounds_and_level_outside_their_ranges_are_refused_before_a_solve
         bisection(0.7, model=model, bracket=(1e-4, 4.0))
     with pytest.raises(ParameterError, match=r"parameter 'level' = 3: must be in \[-1, 1\]"):
         threshold_pressure(0.7, model=model, level=3.0)
+
+
+def test_the_uniform_level_is_the_uniform_walls_whatever_the_callers_ratios():
+    """`level="uniform"` is the alignment of the uniform wall (E_ratio = P_ratio = 1) under the caller's other
+    parameters. Found by a mutation audit: a level that reset E_ratio only (keeping the caller's P_ratio)
+    passed every test, since each passed `model.params()`, whose P_ratio is already 1."""
+    from rhjax.threshold import alignment_level
+    from rhjax.wall import wall_model
+
+    model = wall_model(h=4.0)
+    uniform = alignment_level(model, "uniform")[0]
+    for theta in (model.params(E_ratio=0.7, P_ratio=2.0), model.params(P_ratio=3.0)):
+        assert alignment_level(model, "uniform", theta)[0] == pytest.approx(uniform, abs=1e-10)
+    assert alignment_level(model, "uniform", model.params(turgor=0.3))[0] != pytest.approx(uniform, abs=1e-6)

@@ -187,6 +187,36 @@ def test_solvers_transpose_batch_and_refinement(solver):
     np.testing.assert_allclose(K.T @ np.asarray(xn), b[1], atol=1e-11 * np.abs(b).max())
 
 
+@pytest.mark.parametrize("solver", ["superlu", "banded", "pardiso"])
+def test_a_matrix_that_differs_only_inside_is_factorised_anew(solver):
+    """The factor pool finds a kept factorisation by comparing the values: two matrices with the same first and
+    last value but one entry changed inside must not share factors. Found by a mutation audit: a pool that
+    compared the ends only passed every test (each pair the tests built differed in the last diagonal, which
+    carries the Rosenbrock shift). Checked against scipy's sparse solve of each matrix."""
+    import jax
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from rhjax.linalg.sparse import POOL, build_pattern, pardiso_available, solve, to_scipy
+
+    if solver == "pardiso" and not pardiso_available():
+        pytest.skip("pypardiso not installed")
+    A = (sp.random(30, 30, density=0.15, random_state=1) + 10.0 * sp.eye(30)).tocsr()
+    rows, cols = A.nonzero()
+    pattern = build_pattern(rows, cols, 30)
+    d1 = np.zeros(pattern.nnz)
+    np.add.at(d1, pattern.entry_map, np.asarray(A[rows, cols]).ravel())
+    d2 = d1.copy()
+    d2[pattern.nnz // 2] += 3.0  # inside: the first and last values are the same
+    b = np.random.default_rng(2).standard_normal(30)
+    POOL.clear()
+    run = jax.jit(lambda d, b: solve(pattern, d, b, solver=solver))
+    for d in (d1, d2, d1):
+        x = np.asarray(jax.block_until_ready(run(jnp.asarray(d), jnp.asarray(b))))
+        want = spla.spsolve(to_scipy(d, pattern).tocsc(), b)
+        np.testing.assert_allclose(x, want, rtol=1e-12, atol=1e-12)
+
+
 def test_symmetric_pardiso_reads_the_upper_triangle_and_solves_like_the_unsymmetric_one():
     """`symmetric=True` (the conservative path's tangent) takes PARDISO's symmetric indefinite factorisation of
     the upper triangle: on an indefinite symmetric shell-tangent-like matrix it solves like the unsymmetric
