@@ -47,8 +47,18 @@ def _enable_compile_cache() -> None:
     root = _cache_root()
     if root is None:
         return
+    folder = _jax.config.jax_compilation_cache_dir or _os.path.join(root, "jax")
+    try:  # a folder that cannot be made (a file in its place, no permission) leaves the cache off, said once:
+        _os.makedirs(folder, exist_ok=True)  # JAX warned at every program instead (an error under -W error)
+    except OSError as exc:
+        import logging
+
+        logging.getLogger("rhjax").warning("rhjax: compile cache off: cannot use %s (%s)", folder, exc.strerror or exc)
+        if _jax.config.jax_compilation_cache_dir:
+            _jax.config.update("jax_compilation_cache_dir", None)
+        return
     if not _jax.config.jax_compilation_cache_dir:
-        _jax.config.update("jax_compilation_cache_dir", _os.path.join(root, "jax"))
+        _jax.config.update("jax_compilation_cache_dir", folder)
     # In a folder of the user's choosing too (`JAX_COMPILATION_CACHE_DIR`: fig3c wrote 2 entries instead of 46
     # there, found by probing). Every program, however quick to compile: a scene's host code compiles dozens of small programs
     # (50-300 ms each, ~5 s per wall scene), which a 0.5 s floor left out (`rhjax reproduce --quick` wrote 2

@@ -122,6 +122,22 @@ def test_compile_cache_is_on_at_import_and_reused_by_a_second_process(tmp_path):
     assert int(first) == 0 and int(second) >= 1  # the second process loads what the first compiled
 
 
+def test_a_cache_folder_that_cannot_be_made_turns_the_cache_off_once(tmp_path):
+    """Found by probing: with a file where the cache folder goes, JAX warned at every compiled program (an
+    error under `python -W error`). rhjax now says once that the cache is off, and runs."""
+    import os
+
+    (tmp_path / "rhjax").write_text("a file, not a folder")
+    env = {k: v for k, v in os.environ.items() if k not in ("JAX_COMPILATION_CACHE_DIR", "RHJAX_NO_CACHE")}
+    env["XDG_CACHE_HOME"] = str(tmp_path)
+    script = ("import rhjax, jax, jax.numpy as jnp\n"
+              "print(jax.config.jax_compilation_cache_dir, float(jax.jit(lambda x: 2.0 * x)(jnp.ones(2)).sum()))")
+    run = subprocess.run([sys.executable, "-W", "error", "-c", script], capture_output=True, text=True, env=env)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.split() == ["None", "4.0"]
+    assert run.stderr.count("compile cache off: cannot use") == 1, run.stderr
+
+
 def test_a_compile_cache_folder_of_the_users_choosing_keeps_every_program(tmp_path):
     """Found by probing: with `JAX_COMPILATION_CACHE_DIR` set, rhjax left JAX's 1 s floor in place, so a scene
     kept 2 of its 46 programs there. The floor is 0 in either folder unless the user sets it."""
