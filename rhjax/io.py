@@ -336,6 +336,7 @@ _RESULT_GROUPS = {"params": "the group of the parameters", "metrics": "the group
                   "attrs": "read_result's key for the root attributes",
                   "units": "read_result's key for the parameters' units"}
 _PARAM_ATTRS = {"_units": "the attribute holding the parameters' units"}
+_ROOT_ATTRS = {k: "an attribute write_result sets itself" for k in ("scene", "kind", "rhjax_version", "created")}
 
 
 def _short(value) -> str:
@@ -434,6 +435,7 @@ def write_result(
     groups: Mapping[str, Mapping[str, np.ndarray]],
     units: Mapping[str, str] | None = None,
     descriptions: Mapping[str, str] | None = None,
+    notes: Mapping[str, str] | None = None,
 ) -> Path:
     """Write one scene result as a self-describing HDF5 file (atomically).
 
@@ -451,18 +453,28 @@ def write_result(
 
     - `units`: units keyed by parameter name, metric name or `"group/dataset"`.
     - `descriptions`: same keys, free-text descriptions.
+    - `notes`: `{name: text}` about the run itself, stored as root attributes (e.g. `solver`: the direct solver
+      that ran, which may differ from the one asked for where PARDISO is missing); not `scene`, `kind`,
+      `rhjax_version` or `created`.
 
     Every argument is checked before the file is opened: `ParameterError` naming the one that is wrong.
     """
     _as_path(path, "write_result")  # a wrong type named as write_result's argument, before the file checks
     params, metrics, groups, units, descriptions = _checked(scene, kind, params, metrics, groups, units,
                                                             descriptions)
+    notes = dict(_mapping("notes", notes, optional=True))
+    for k, v in notes.items():
+        check_name("write_result: note", k, attribute=True, reserved=_ROOT_ATTRS)
+        if not isinstance(v, str) or "\0" in v:
+            raise ParameterError(f"write_result: note {k!r} = {_short(v)}: must be a string without NUL")
     path = check_result_path(path)
     with atomic_h5(path) as f:
         f.attrs["scene"] = scene
         f.attrs["kind"] = kind
         f.attrs["rhjax_version"] = __version__
         f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        for k, v in notes.items():
+            f.attrs[k] = v
         g = f.create_group("params")
         for k, v in params.items():
             g.attrs[k] = v

@@ -35,6 +35,9 @@ def test_wall_result_exports_the_deformed_wall_with_its_stresses(tmp_path):
     res = run_scene("fig3b", {}, quick=True)
     h5 = res.save(tmp_path / "w.h5", figure=False)
     assert_self_describing(h5)
+    with h5py.File(h5) as f:  # the solver that ran is in the file (it was dropped: found by probing)
+        assert f.attrs["solver"] == res.notes["solver"] in ("pardiso", "superlu", "dense")
+        assert f.attrs["load"].startswith("turgor_MPa=")
     (vtu,) = export_paraview(h5)
     m = meshio.read(vtu)
     with h5py.File(h5) as f:

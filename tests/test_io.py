@@ -117,6 +117,38 @@ def test_result_path_is_checked_before_anything_is_written(tmp_path):
     assert res.save(tmp_path / "ok.hdf5", figure=False).exists()
 
 
+def test_a_wall_result_records_the_solver_that_ran_where_pardiso_is_missing(tmp_path):
+    """"Say which one ran in every result file": the requested `wall_solver=auto` was all a file held, the
+    solver that ran was dropped on writing (found by probing). With PARDISO hidden the file says superlu."""
+    script = textwrap.dedent(f"""
+        import sys
+        sys.modules["pypardiso"] = None  # as on a machine without it
+        import h5py
+        from rhjax.scenes.run import run_scene
+        path = run_scene("fig3b", quick=True).save({str(tmp_path / "w.h5")!r}, figure=False)
+        with h5py.File(path) as f:
+            print(f.attrs["solver"], f["params"].attrs["wall_solver"])
+    """)
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert run.stdout.split() == ["superlu", "auto"]
+
+
+def test_notes_are_checked_and_read_back(tmp_path):
+    from rhjax.errors import ParameterError
+
+    path = write_result(tmp_path / "n.h5", scene="demo", kind="rop", params={}, metrics={}, groups={},
+                        notes={"solver": "superlu"})
+    assert read_result(path)["attrs"]["solver"] == "superlu"
+    with pytest.raises(ParameterError, match="note name 'scene' is reserved"):
+        write_result(tmp_path / "m.h5", scene="demo", kind="rop", params={}, metrics={}, groups={},
+                     notes={"scene": "other"})
+    with pytest.raises(ParameterError, match="note 'solver' = 3: must be a string"):
+        write_result(tmp_path / "m.h5", scene="demo", kind="rop", params={}, metrics={}, groups={},
+                     notes={"solver": 3})
+    assert not (tmp_path / "m.h5").exists()
+
+
 # ------------------------------------------------------------------ every file failure is a FileError naming it
 
 

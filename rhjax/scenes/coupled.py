@@ -95,7 +95,8 @@ def run_coupled_scene(scene, p) -> SceneResult:
     def plot(path):
         plot_coupled(model, groups, metrics, path, title=scene.title(p))
 
-    return SceneResult.of_scene(scene, p, metrics, groups, units, descriptions, plot, mesh)
+    return SceneResult.of_scene(scene, p, metrics, groups, units, descriptions, plot, mesh,
+                                notes={"solver": out.info.solver})
 
 
 def plot_coupled(model, groups, metrics, path, *, title=""):

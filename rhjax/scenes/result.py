@@ -71,9 +71,11 @@ class SceneResult:
     plot: Callable[[Path], None] | None = None  # draws the figure to a path; a partial, so that it pickles
     mesh: object = None
     warning: str = ""  # why the run is not to be trusted (e.g. no steady state by t_max); "" when it is
+    notes: dict[str, str] = dataclasses.field(default_factory=dict)  # about the run: root attributes of its file
 
     @classmethod
-    def of_scene(cls, scene, params: dict, metrics, groups, units, descriptions, plot=None, mesh=None, warning=""):
+    def of_scene(cls, scene, params: dict, metrics, groups, units, descriptions, plot=None, mesh=None, warning="",
+                 notes=None):
         """A result of `scene` run with `params`: the units and descriptions of its parameters (from their
         specs), of its fields (`FIELD_DOC`) and of `wall_time` come first, then the runner's
         `units`/`descriptions` of its metrics (and of a field it stores differently)."""
@@ -83,7 +85,7 @@ class SceneResult:
         return cls(scene.name, scene.kind, params, metrics, groups,
                    {k: s.unit for k, s in specs.items()} | {k: u for k, (u, _) in docs.items() if u} | dict(units),
                    {k: s.description for k, s in specs.items()} | {k: d for k, (_, d) in docs.items()}
-                   | dict(descriptions), plot, mesh, warning)
+                   | dict(descriptions), plot, mesh, warning, dict(notes or {}))
 
     @staticmethod
     def figure_path(path: str | Path) -> Path:
@@ -100,7 +102,7 @@ class SceneResult:
         path = check_result_path(path)  # both paths checked before either file is written
         png = check_writable(self.figure_path(path)) if figure and self.plot is not None else None
         write_result(path, scene=self.scene, kind=self.kind, params=self.params, metrics=self.metrics,
-                     groups=self.groups, units=self.units, descriptions=self.descriptions)
+                     groups=self.groups, units=self.units, descriptions=self.descriptions, notes=self.notes)
         if png is not None:
             from ..plot import draw_atomically
 

@@ -285,15 +285,15 @@ def run_wall_scene(scene, p) -> SceneResult:
         metrics.update(sweep_metrics)
     metrics["wall_time"] = time.perf_counter() - tic
     metrics = {k: float(v) for k, v in metrics.items()}
-    descriptions = SHELL_METRIC_DOC | METRIC_DOC_EXTRA | {
-        "load": load.describe(),
-        "solver": f"sparse direct solver of the shell Newton: {sol.solver} (rhjax.linalg.sparse)"}
+    descriptions = SHELL_METRIC_DOC | METRIC_DOC_EXTRA
+    # the solver that ran (SuperLU where PARDISO is missing), and the load: root attributes of the file
+    notes = {"solver": sol.solver, "load": load.describe()}
 
     from ..plot import plot_wall
 
     # a partial, not a closure: it pickles, so `rhjax reproduce` can draw it in a helper process
     plot = functools.partial(plot_wall, mesh, shell_group, scene=scene, params=p, metrics=metrics, groups=groups)
-    return SceneResult.of_scene(scene, p, metrics, groups, UNITS, descriptions, plot, mesh, warning)
+    return SceneResult.of_scene(scene, p, metrics, groups, UNITS, descriptions, plot, mesh, warning, notes)
 
 
 def _pressure_sweep(mesh, p, effects):
