@@ -242,37 +242,32 @@ def cached(maxsize: int = 32):
 
         @functools.wraps(fn)
         def factory(*args, **kwargs):
-            try:
-                hash((args, tuple(kwargs.items())))
-            except TypeError:
-                for name, value in signature.bind(*args, **kwargs).arguments.items():
-                    try:
-                        hash(value)
-                    except TypeError:
-                        raise ParameterError(f"{fn.__name__}: parameter '{name}' = {value!r}: must be a number or a "
-                                             f"string, not {type(value).__name__}") from None
-            # the cache takes True for 1 (equal and of one hash): a bool where the default is a number would be
-            # handed the model of 1 made earlier instead of being refused by the factory's own checks
-            for name, value in signature.bind(*args, **kwargs).arguments.items():
-                default = signature.parameters[name].default
-                if (isinstance(value, bool) != isinstance(default, bool) and default is not inspect.Parameter.empty
-                        and default is not None):
-                    kind = "True or False" if isinstance(default, bool) else (
-                        "a number" if isinstance(default, (int, float)) else f"a {type(default).__name__}")
-                    raise ParameterError(f"{fn.__name__}: parameter '{name}' = {value!r}: must be {kind}")
             # one key per call, however it is spelled: `patch_mesh(20.0, 2.5, h=2)` and `patch_mesh(h=2)` are the same
             # mesh object (two objects built the mesh and its shell system twice; a model holding a measured time
             # compiled its programs again, found by probing)
             bound = signature.bind(*args, **kwargs)
             bound.apply_defaults()
+            cacheable = True
             for name, value in bound.arguments.items():
+                try:
+                    hash(value)
+                except TypeError:
+                    raise ParameterError(f"{fn.__name__}: parameter '{name}' = {value!r}: must be a number or a "
+                                         f"string, not {type(value).__name__}") from None
                 default = signature.parameters[name].default
+                # the cache takes True for 1 (equal and of one hash): a bool where the default is a number would be
+                # handed the model of 1 made earlier instead of being refused by the factory's own checks
+                if (isinstance(value, bool) != isinstance(default, bool) and default is not inspect.Parameter.empty
+                        and default is not None):
+                    kind = "True or False" if isinstance(default, bool) else (
+                        "a number" if isinstance(default, (int, float)) else f"a {type(default).__name__}")
+                    raise ParameterError(f"{fn.__name__}: parameter '{name}' = {value!r}: must be {kind}")
+                # and 40.0 for 40: a float where a count belongs would be handed the mesh of 40 made earlier; the
+                # factory's own checks answer it instead, uncached
                 if (isinstance(default, int) and not isinstance(default, bool)
                         and not isinstance(value, (int, np.integer))):
-                    # the cache takes 40.0 for 40 (equal and of one hash): a float where a count belongs would be
-                    # handed the mesh of 40 made earlier; the factory's own checks answer it instead, uncached
-                    return fn(*args, **kwargs)
-            return inner(*bound.args, **bound.kwargs)
+                    cacheable = False
+            return inner(*bound.args, **bound.kwargs) if cacheable else fn(*args, **kwargs)
 
         factory.cache_info, factory.cache_clear = inner.cache_info, inner.cache_clear
         return factory

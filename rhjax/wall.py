@@ -52,12 +52,12 @@ import numpy as np
 from .analysis.alignment import (DEFAULT_ANNULUS, Annulus, alignment, annulus_mask, compressed_fraction,
                                  warn_if_compressed)
 from .errors import ConvergenceError, ParameterError, cached, check_array, check_call, check_choice
-from .linalg.sparse import resolve_solver
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.energy import GeometryStencil, geometry_stencil, reference_geometry
 from .shell.loads import ATM, check_patch_loads, patch_fields, patch_loads
 from .shell.newton import (EquilibriumInfo, NewtonOptions, NewtonTolerances, check_solver_size, continuation,
-                           equilibrium, find_equilibrium, implicit_equilibrium, membrane_guess, newton)
+                           equilibrium, find_equilibrium, implicit_equilibrium, membrane_guess, newton,
+                           split_options)
 from .shell.stress import tangent_stress
 from .spec import check_params, param, specs
 
@@ -523,9 +523,8 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
     """
     theta = theta or model.params()
     options = model.options if not vectorize else dataclasses.replace(model.options, reuse_tangent=0.0)
-    # the Newton's numbers as arrays (as `find_equilibrium` takes them), its solver alone static
-    return ShellPoint(model, theta, NewtonTolerances.of(options),
-                      NewtonOptions(solver=resolve_solver(options.solver)), vectorize)
+    static, tolerances = split_options(options)  # the numbers as arrays, as `find_equilibrium` takes them
+    return ShellPoint(model, theta, tolerances, static, vectorize)
 
 
 class ShellPoint(eqx.Module):

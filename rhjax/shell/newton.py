@@ -67,8 +67,9 @@ from .assembly import shell_params, shell_system
 from .energy import ShellMaterial, validate_material
 from .loads import PressureLoad
 
-__all__ = ["EquilibriumInfo", "NewtonOptions", "NewtonTolerances", "ShellSolution", "check_solver_size", "continuation", "equilibrium",
-           "find_equilibrium", "implicit_equilibrium", "membrane_guess", "newton", "solve_shell"]
+__all__ = ["EquilibriumInfo", "NewtonOptions", "NewtonTolerances", "ShellSolution", "check_solver_size", "continuation",
+           "equilibrium", "find_equilibrium", "implicit_equilibrium", "membrane_guess", "newton", "solve_shell",
+           "split_options"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,6 +180,13 @@ class NewtonTolerances(eqx.Module):
         f = lambda v: jnp.asarray(v, float)  # noqa: E731
         return NewtonTolerances(f(options.rtol), f(options.atol), f(options.xtol), f(options.min_step),
                                 f(options.reuse_tangent), jnp.asarray(options.max_iterations, int))
+
+
+def split_options(options: NewtonOptions) -> tuple[NewtonOptions, NewtonTolerances]:
+    """`(static, numbers)`: the options a compiled Newton keys on — the solver that runs, `"auto"` resolved — and
+    its numbers as arrays (`NewtonTolerances`), so that new tolerances or limits compile nothing
+    (`find_equilibrium`, the wall scan's `ShellPoint`)."""
+    return NewtonOptions(solver=resolve_solver(options.solver)), NewtonTolerances.of(options)
 
 
 def _newton(system: ShellSystem, params: ShellParams, u0, opts: NewtonOptions, tangent_at_root, tangent0=None,
@@ -408,9 +416,8 @@ def find_equilibrium(system: ShellSystem, params: ShellParams, u0, options: Newt
     if tangent0.shape != (system.pattern.nnz,):  # before tracing: a clear error, not a shape error inside it
         raise ParameterError(f"parameter 'tangent0': CSR values of the tangent, shape ({system.pattern.nnz},), "
                              f"got {tangent0.shape}")
-    # the program's key holds the solver that runs ("auto" resolved) only; every number of `options` is an argument
-    return _newton_program(system, params, jnp.asarray(u0, float), NewtonOptions(solver=resolve_solver(options.solver)),
-                           NewtonTolerances.of(options), jnp.asarray(tangent_at_root, bool), tangent0)
+    return _newton_program(system, params, jnp.asarray(u0, float), *split_options(options),
+                           jnp.asarray(tangent_at_root, bool), tangent0)
 
 
 _energy_jit = eqx.filter_jit(energy)
