@@ -267,3 +267,31 @@ def test_a_stability_check_that_cannot_run_is_a_named_error(monkeypatch):
     monkeypatch.setattr(scipy.sparse.linalg, "eigs", failing)
     with pytest.raises(StabilityError, match=r"the stability check could not run at this state .* span"):
         max_growth(system, initial_state(cell, 1.2, RopParams()), method="arnoldi")
+
+
+# ------------------------------------------------- which factorisation ran (it was in no result: found by probing)
+
+def test_the_solution_and_the_scene_file_say_which_factorisation_ran(tmp_path):
+    import h5py
+
+    from rhjax.linalg.band import native_available
+    from rhjax.linalg.sparse import resolve_solver
+    from rhjax.scenes.run import run_scene
+
+    cell = cell_mesh(60, aspect=2.0)
+    band = "lapack-band" if native_available() else "lapack-band-callback"
+    cases = {  # (solver, options) -> the factorisation that ran
+        ("rodas4", "auto"): band,  # a narrow band (60 compartments)
+        ("rodas4", "host-banded"): band,
+        ("rodas4", "banded"): "band-elimination",
+        ("rodas4", "sparse"): resolve_solver("auto"),  # PARDISO where installed, else SuperLU
+        ("rodas4", "dense"): "dense",
+        ("rk4", "auto"): "dense",  # the explicit steps factorise nothing, the polish is dense
+    }
+    for (solver, linear), name in cases.items():
+        sol = solve_rop(cell, 1.2, solver=solver, linear_solver=linear)
+        assert sol.polished and sol.linear_solver == name, (solver, linear, sol.linear_solver)
+    assert solve_rop(cell, 1.2, solver="rk4", polish=False, t_max=50.0).linear_solver == "none"
+    res = run_scene("fig2b", {"n_compartments": 60, "aspect": 2.0})
+    with h5py.File(res.save(tmp_path / "b.h5", figure=False)) as f:
+        assert f.attrs["linear_solver"] == band == res.notes["linear_solver"]

@@ -65,6 +65,9 @@ def test_batch_on_the_host_sparse_solver_equals_the_banded_one():
     banded = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), linear_solver="banded", **kw)
     before = POOL.counts["factorizations"]
     sparse = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), linear_solver="sparse", **kw)
+    from rhjax.linalg.sparse import resolve_solver
+
+    assert (banded.linear_solver, sparse.linear_solver) == ("band-elimination", resolve_solver("auto"))
     assert bool(jnp.all(sparse.converged)) and np.array_equal(np.asarray(sparse.n_steps), np.asarray(banded.n_steps))
     assert float(jnp.max(jnp.abs(sparse.Ra - banded.Ra))) <= 1e-10 * float(jnp.max(banded.Ra))
     # one factorisation per member step (accepted or rejected), not one per stage: no member evicts another's
@@ -86,7 +89,7 @@ def test_rk4_batch_last_equals_single_rk4_runs_and_compiles_once():
     apart = solve_rop_batch(mesh, 1.2, RopParams(k2=k2), seeds=[0, 1], solver="rk4", steady_tol=1e-8, threads=2)
     assert int(whole.n_steps[0]) == int(whole.n_steps[1]) > int(apart.n_steps[0])  # one chunk vs one per member
     for batch in (whole, apart):
-        assert bool(jnp.all(batch.converged)) and batch.Ra.shape == (2, mesh.n)
+        assert bool(jnp.all(batch.converged)) and batch.Ra.shape == (2, mesh.n) and batch.linear_solver == "none"
         dt = float(batch.t_equilibrium[0]) / int(batch.n_steps[0])
         for k in range(2):
             P = RopParams(k2=float(k2[k]))

@@ -54,6 +54,11 @@ class DenseLU(eqx.Module):
     def solve(self, factors, b):
         return lu_solve(factors, b)
 
+    @property
+    def name(self) -> str:
+        """What factorises, as result files record it (`RopSolution.linear_solver`)."""
+        return "dense"
+
 
 class BandedLU(eqx.Module):
     """LU of a sparse matrix with a fixed pattern as a block-tridiagonal matrix (no fill outside the band).
@@ -135,6 +140,11 @@ class BandedLU(eqx.Module):
         facs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]]), facs, last)
         return facs, X, L
 
+    @property
+    def name(self) -> str:
+        """What factorises, as result files record it (`RopSolution.linear_solver`)."""
+        return "band-elimination"
+
     def solve(self, factors, b):
         (lus, pivs), X, L = factors
         m, nb, n = self.block, self.blocks, b.shape[0]
@@ -201,6 +211,12 @@ class SparseLU(eqx.Module):
         data = jnp.zeros(self.pattern.nnz, dtype=J.dtype).at[self.slot].add(-J)
         return data.at[self.diag_slot].add(shift)
 
+    @property
+    def name(self) -> str:
+        """What factorises, as result files record it (`RopSolution.linear_solver`): the resolved host solver,
+        `"pardiso"`, `"superlu"` or `"lapack-band"`."""
+        return "lapack-band" if self.solver == "banded" else self.solver
+
     def solve(self, factors, b):
         from ..linalg import sparse as _sparse  # noqa: PLC0415
 
@@ -255,6 +271,14 @@ class HostBandLU(eqx.Module):
         else:
             ab = ab.at[self.place].add(-J)
         return band_factor(ab.at[self.diag_place].add(shift).reshape(lay.n, lay.ldab), lay)
+
+    @property
+    def name(self) -> str:
+        """What factorises, as result files record it (`RopSolution.linear_solver`): `"lapack-band"` called
+        natively, `"lapack-band-callback"` through `jax.pure_callback` (no numba, or not a CPU)."""
+        from ..linalg.band import native_available  # noqa: PLC0415
+
+        return "lapack-band" if native_available() and jax.default_backend() == "cpu" else "lapack-band-callback"
 
     def solve(self, factors, b):
         from ..linalg.band import band_solve  # noqa: PLC0415

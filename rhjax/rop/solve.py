@@ -60,7 +60,10 @@ class RopSolution(eqx.Module):
     `converged`: `residual ≤ steady_tol`; `wall_time`: seconds (with compile); `polished`: the
     returned state is the Newton-polished one; `max_growth`: largest real part of the Jacobian's
     eigenvalues at the returned state (1/s; < 0 = linearly stable), computed only when a polish
-    was attempted, else NaN.
+    was attempted, else NaN; `linear_solver`: what factorised the steps' and the polish's matrices, resolved
+    (`"lapack-band"`, `"lapack-band-callback"`, `"band-elimination"`, `"pardiso"`, `"superlu"`, `"dense"`), or
+    `"none"` where nothing was factorised (an explicit solver without a polish); ROP scene files keep it as the
+    root attribute `linear_solver`.
     """
 
     Ra: jax.Array
@@ -73,6 +76,7 @@ class RopSolution(eqx.Module):
     wall_time: float = 0.0
     polished: bool = False
     max_growth: float = float("nan")
+    linear_solver: str = eqx.field(static=True, default="none")
 
 
 SOLVERS = ("rk4", "etdrk4", "rodas4", "rk4-diffrax", "tsit5", "dopri5", "kvaerno5")
@@ -277,6 +281,7 @@ def solve_rop(
 
     tic = time.perf_counter()
     polished, growth = False, float("nan")
+    factorised = "dense" if solver == "kvaerno5" else "none"  # diffrax's implicit stages: lineax's dense LU
     if solver in ("rk4", "etdrk4", "rodas4"):
         # rodas4 factorises by `linear_solver` (its steps and its polish); rk4 and etdrk4 keep the dense polish
         linear = rop_linear_solver(system.lap, linear_solver) if solver == "rodas4" else None
@@ -305,7 +310,9 @@ def solve_rop(
         polish_max_change = check_real("polish_max_change", polish_max_change, 0.0, lo_open=True)
         first_tol = max(polish_tol, steady_tol) if polish else steady_tol
         y, t, res, n, stalled = advance(y0, first_tol, t_max)
+        factorised = linear.name if linear is not None else "none"
         if first_tol > steady_tol and float(res) <= first_tol:
+            factorised = (linear or DenseLU()).name
             y_new, res_new = newton_polish(system, y, steady_tol, linear)
             change = float(jnp.max(jnp.abs(y_new[0] - y[0])) / jnp.max(jnp.abs(y[0])))
             if float(res_new) <= steady_tol and change <= polish_max_change:
@@ -344,7 +351,8 @@ def solve_rop(
             f"ROP not at steady state by t={float(t):g} after {int(n)} steps (solver {solver}{capped}): residual "
             f"{res:.3g} > {steady_tol:g}", iterations=int(n), residual=res,
         )
-    return RopSolution(y[0], y[1], float(t), res, int(n), solver, bool(converged), wall, polished, growth)
+    return RopSolution(y[0], y[1], float(t), res, int(n), solver, bool(converged), wall, polished, growth,
+                       factorised)
 
 
 def newton_polish(system: RopSystem, y, steady_tol: float,
@@ -580,7 +588,8 @@ class RopBatch(eqx.Module):
 
     `Ra`, `Ri` `(B, N)`; `t_equilibrium`, `residual` `(B,)`; `n_steps` `(B,)` accepted Rodas4 steps (RK4: the
     steps of the member's chunk, which runs until its last member is steady);
-    `converged` `(B,)` bool (`residual ≤ steady_tol`); `max_growth` `(B,)` (NaN unless `stability=True`).
+    `converged` `(B,)` bool (`residual ≤ steady_tol`); `max_growth` `(B,)` (NaN unless `stability=True`);
+    `linear_solver`: what factorised Rodas4's steps, as `RopSolution.linear_solver` (`"none"` for RK4).
     """
 
     Ra: jax.Array
@@ -590,6 +599,7 @@ class RopBatch(eqx.Module):
     n_steps: jax.Array
     converged: jax.Array
     max_growth: jax.Array
+    linear_solver: str = eqx.field(static=True, default="none")
 
 
 def _batched(x, b, shape):
@@ -803,4 +813,4 @@ def solve_rop_batch(
                                                    jax.tree_util.tree_map(lambda v: v[k], P_host)),
                                          (y[0][k], y[1][k]), method="arnoldi", factor=_stability_factor(linear))
                               for k in range(b)])
-    return RopBatch(y[0], y[1], t, res, steps, res <= steady_tol, growth)
+    return RopBatch(y[0], y[1], t, res, steps, res <= steady_tol, growth, "none" if linear is None else linear.name)

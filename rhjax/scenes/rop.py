@@ -102,4 +102,6 @@ def run_rop_scene(scene, p) -> SceneResult:
     plot = functools.partial(plot_rop, mesh, np.asarray(auxin), np.asarray(sol.Ra),
                              title=scene.title(p), peaks_metric=metrics)
 
-    return SceneResult.of_scene(scene, p, metrics, groups, UNITS, DESCRIPTIONS, plot, mesh, warning)
+    # which factorisation ran ("auto" resolves by the band's cost and by what is installed), as the walls' `solver`
+    return SceneResult.of_scene(scene, p, metrics, groups, UNITS, DESCRIPTIONS, plot, mesh, warning,
+                                {"linear_solver": sol.linear_solver})
