@@ -197,6 +197,10 @@ def run_scan(
     - `retries`: with `client`, times a batch that raised is re-run (a batch whose worker died is re-run
       by Dask anyway).
 
+    A point function with a `solver` attribute (`rhjax.wall.ShellPoint`: the sparse direct solver its Newton runs,
+    resolved) has it written as the file's root attribute `solver`; a resume that runs another adds its name
+    (`"pardiso, superlu"`), so the file says every solver that computed its points.
+
     Returns `{output: array of shape [len(a) for a in axes.values()]}`, plus the `done` mask.
     """
     check_call("run_scan", name=(name, str), axes=(axes, Mapping), out=(out, (str, os.PathLike)),
@@ -253,7 +257,9 @@ def run_scan(
             from .distributed import dask_batches
             run = functools.partial(dask_batches, client, functools.partial(batched, point_fn, shard=shard),
                                     retries=retries)
-        return _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs)
+        solver = getattr(point_fn, "solver", None)
+        return _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs,
+                     None if solver is None else str(solver))
 
 
 #: A scan's file is written after every batch while one save takes less than this (s); beyond, once the time
@@ -264,7 +270,7 @@ SAVE_EVERY = 10.0
 
 #: Root attributes of a scan file that `run_scan` writes itself (an `attrs` entry of the same name would
 #: overwrite them and make the file unreadable as a scan).
-_RESERVED_ATTRS = frozenset({"rhjax_version", "scan", "signature", "kind"})
+_RESERVED_ATTRS = frozenset({"rhjax_version", "scan", "signature", "kind", "solver"})
 
 
 #: Outputs of `run_scan` it returns itself, beside the point function's (an output of that name would be
@@ -297,7 +303,7 @@ def _pending_batches(points, todo, batch_size):
         yield idx, {k: np.asarray(v[pad]) for k, v in points.items()}
 
 
-def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs):
+def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs, solver=None):
     # `run` maps the pending batches to their `(indices, outputs)`, in any order (a cluster returns them
     # as they finish). Each is written to the file before the next is taken while a save is cheap; once a save
     # costs more than `SAVE_ALWAYS_BELOW` (the file is rewritten whole: 441 MB per batch on a 3000 x 3000 grid),
@@ -305,8 +311,12 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
     # most ~1/SAVE_EVERY of the run; batches not yet written are written when the loop ends for any reason.
     done = np.zeros(n, bool)
     results: dict[str, np.ndarray] = {}
+    solvers = set() if solver is None else {solver}
     if out.exists():
-        done, results = _load_for_resume(out, signature)
+        done, results, stored_solver = _load_for_resume(out, signature)
+        solvers |= {s for s in stored_solver.split(", ") if s}  # every solver that computed points of this file
+    if solvers:
+        attrs = {**(attrs or {}), "solver": ", ".join(sorted(solvers))}
 
     order = grid_order(shape)  # neighbours follow each other (`batched`'s continuation)
     todo = order[~done[order]]
@@ -390,12 +400,14 @@ def _load_for_resume(path: Path, signature: dict):
                                      f"{new.get(k)}: {refuse}")
         done = f["done"][()].reshape(-1).astype(bool)
         results = {k: f["results"][k][()].reshape(-1) for k in f["results"]}
+        solver = f.attrs.get("solver", "")
+        solver = solver if isinstance(solver, str) else ""
     n = int(np.prod([len(v) for v in signature["axes"].values()]))
     for what, v in (("done", done), *((f"results/{k}", v) for k, v in results.items())):
         if v.shape != (n,):
             raise FileError(f"scan file {path}: '{what}' holds {v.size} values for a grid of {n} points (damaged): "
                             f"{refuse}")
-    return done, results
+    return done, results, solver
 
 
 def _save(path, signature, name, axes, points, done, results, attrs):

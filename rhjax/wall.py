@@ -540,6 +540,12 @@ class ShellPoint(eqx.Module):
     vectorize: bool = eqx.field(static=True)
 
     @property
+    def solver(self) -> str:
+        """The sparse direct solver every point's Newton runs (resolved: `"pardiso"`, `"superlu"`, `"dense"`);
+        `run_scan` writes it into the scan file."""
+        return self.options.solver
+
+    @property
     def batch_size(self) -> int | None:
         """`run_scan`'s default batch for this point function: `SCAN_BATCH` for a continuation, else run_scan's own."""
         return None if self.vectorize else SCAN_BATCH

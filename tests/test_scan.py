@@ -317,7 +317,10 @@ def test_wall_scan_continues_from_the_previous_point_to_the_same_roots():
     membrane guess."""
     from rhjax.wall import shell_point_fn, wall_model
 
+    from rhjax.linalg.sparse import resolve_solver
+
     point = shell_point_fn(wall_model(h=4))
+    assert point.solver == resolve_solver("auto")  # what `run_scan` writes into the file
     pts = {"E_ratio": jnp.full(5, 0.7), "P_ratio": jnp.linspace(1.2, 2.4, 5)}
     chain = jax.block_until_ready(batched(point, shard=False)(pts))
     # one program for the points alone and for the failing start (a pytree's method: filter_jit, not jax.jit)
@@ -538,3 +541,39 @@ def test_a_slow_save_is_made_less_often_and_nothing_computed_is_lost(tmp_path, m
                    batch_fn=lambda b: (calls.append(1), {"g": np.asarray(b["x"]) + np.asarray(b["y"])})[1])
     assert len(calls) == 11 and out["done"].all()  # only the 11 points not computed before
     np.testing.assert_array_equal(out["g"][:, 0], axes["x"] + 0.5)
+
+
+class _ToyOn(eqx.Module):
+    """A point function that says which solver it runs, as `rhjax.wall.ShellPoint` does."""
+
+    solver: str = eqx.field(static=True)
+
+    def __call__(self, p):
+        return _toy(p)
+
+
+def test_the_scan_file_says_every_solver_that_computed_its_points(tmp_path):
+    """Found by probing: a scan file did not say which direct solver ran (the walls' scene files do). A resume
+    by another solver (e.g. on a machine without PARDISO) adds its name; a point function without one writes none."""
+    axes, out = {"x": np.linspace(0, 1, 4), "y": [1.0, 2.0]}, tmp_path / "s.h5"
+    run_scan("toy", _toy, axes, tmp_path / "plain.h5", batch_size=4, progress=False)
+    with h5py.File(tmp_path / "plain.h5") as f:
+        assert "solver" not in f.attrs
+    inner, calls = batched(_ToyOn("superlu"), shard=False), []
+
+    def dies_after_one(batch):  # the first batch only, as a killed scan leaves it
+        calls.append(1)
+        if len(calls) > 1:
+            raise RuntimeError("killed")
+        return inner(batch)
+
+    with pytest.raises(RuntimeError, match="killed"):
+        run_scan("toy", _ToyOn("superlu"), axes, out, batch_size=4, progress=False, batch_fn=dies_after_one)
+    with h5py.File(out) as f:
+        assert f.attrs["solver"] == "superlu" and int(f["done"][()].sum()) == 4
+    grid = run_scan("toy", _ToyOn("pardiso"), axes, out, batch_size=4, progress=False)
+    assert grid["done"].all()
+    with h5py.File(out) as f:
+        assert f.attrs["solver"] == "pardiso, superlu"
+    with pytest.raises(ParameterError, match="may not set 'solver'"):
+        run_scan("toy", _toy, axes, tmp_path / "x.h5", attrs={"solver": "mine"}, progress=False)
