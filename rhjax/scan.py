@@ -28,6 +28,7 @@ from pathlib import Path
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ._version import __version__
@@ -258,8 +259,12 @@ def run_scan(
             run = functools.partial(dask_batches, client, functools.partial(batched, point_fn, shard=shard),
                                     retries=retries)
         solver = getattr(point_fn, "solver", None)
+
+        def outputs_of():  # the point function's output names, traced without computing (`jax.eval_shape`)
+            return set(jax.eval_shape(point_fn, {k: jax.ShapeDtypeStruct((), jnp.float64) for k in axes}))
+
         return _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs,
-                     None if solver is None else str(solver))
+                     None if solver is None else str(solver), outputs_of)
 
 
 #: A scan's file is written after every batch while one save takes less than this (s); beyond, once the time
@@ -303,7 +308,14 @@ def _pending_batches(points, todo, batch_size):
         yield idx, {k: np.asarray(v[pad]) for k, v in points.items()}
 
 
-def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs, solver=None):
+def _outputs_differ(name, out, outputs, results):
+    return ParameterError(f"scan {name!r}: the point function returns the outputs {sorted(outputs)}, but {out} "
+                          f"holds {sorted(results)}: a scan resumes with the point function that began it; write "
+                          f"another point function's scan to a new file")
+
+
+def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs, solver=None,
+          outputs_of=None):
     # `run` maps the pending batches to their `(indices, outputs)`, in any order (a cluster returns them
     # as they finish). Each is written to the file before the next is taken while a save is cheap; once a save
     # costs more than `SAVE_ALWAYS_BELOW` (the file is rewritten whole: 441 MB per batch on a 3000 x 3000 grid),
@@ -320,6 +332,12 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
 
     order = grid_order(shape)  # neighbours follow each other (`batched`'s continuation)
     todo = order[~done[order]]
+    if results and not len(todo) and outputs_of is not None:
+        # a finished file computes no batch, whose outputs would be checked below: another point function
+        # returned the old results as its own (found by probing); its outputs are traced instead (no compile)
+        outputs = outputs_of()
+        if outputs != set(results):
+            raise _outputs_differ(name, out, outputs, results)
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -337,9 +355,7 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
             if results and set(outputs) != set(results):
                 # another point function on a resumed file: its points done before would keep NaN in the new
                 # outputs and lose the old ones, all marked done (found by probing)
-                raise ParameterError(f"scan {name!r}: the point function returns the outputs {sorted(outputs)}, but "
-                                     f"{out} holds {sorted(results)}: a scan resumes with the point function that "
-                                     f"began it; write another point function's scan to a new file")
+                raise _outputs_differ(name, out, outputs, results)
             for k, v in outputs.items():
                 v = np.asarray(v)[: len(idx)]
                 if k not in results:

@@ -99,6 +99,12 @@ def test_resume_refuses_a_point_function_with_other_outputs(tmp_path):
         run_scan("toy", more, axes, path, batch_size=2, progress=False)
     out = run_scan("toy", _toy, axes, path, batch_size=2, progress=False)  # the same function still resumes
     assert out["done"].all() and np.isfinite(out["f"]).all()
+    # a finished file computes no batch: the other function's outputs are traced (it returned the old results)
+    with pytest.raises(ParameterError, match=r"returns the outputs \['f', 'g', 'h'\], but .* holds \['f', 'g'\]"):
+        run_scan("toy", more, axes, path, batch_size=2, progress=False)
+    with count_compiles() as compiles:
+        again = run_scan("toy", _toy, axes, path, batch_size=2, progress=False)
+    assert compiles == [] and np.array_equal(again["f"], out["f"])
 
 
 def test_resume_refuses_another_version(tmp_path):
