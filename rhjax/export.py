@@ -34,6 +34,21 @@ def _cell_data(group, n_cells):
     return data
 
 
+def _two_columns_for_paraview(cell_data: dict) -> dict:
+    """Arrays of two components as ParaView reads them: a position in the plane (`centroids`) as a 3-vector with
+    z = 0, a pair of values (principal stresses) as two scalars `NAME_1`, `NAME_2`, each colourable on its own.
+    A 2-component array reads as a vector, and VTK's legacy format takes none (meshio padded it with a warning)."""
+    out = {}
+    for k, blocks in cell_data.items():
+        if blocks[0].ndim != 2 or blocks[0].shape[1] != 2:
+            out[k] = blocks
+        elif k == "centroids":
+            out[k] = [np.column_stack([b, np.zeros(len(b))]) for b in blocks]
+        else:
+            out[f"{k}_1"], out[f"{k}_2"] = [b[:, 0] for b in blocks], [b[:, 1] for b in blocks]
+    return out
+
+
 def _indices(path, name, a, n_points, ndim):
     """`a` as an integer index array of `ndim` dims into `n_points` points, or a `MeshError` saying why not."""
     a = np.asarray(a)
@@ -73,7 +88,7 @@ def _membrane(path, f):
             with reading(path, f"group '{gname}'"):
                 for k, v in _cell_data(f[gname], len(polys)).items():
                     cell_data[k] = [v[0][ids] for ids in order]
-    return np.column_stack([verts, np.zeros(len(verts))]), blocks, cell_data
+    return np.column_stack([verts, np.zeros(len(verts))]), blocks, _two_columns_for_paraview(cell_data)
 
 
 def _wall(path, f):
@@ -99,7 +114,7 @@ def _wall(path, f):
     tri = _indices(path, "shell/triangles", tri, len(pts), 2)
     if tri.shape[1] != 3 or len(tri) == 0:
         raise MeshError(f"{path}: 'shell/triangles' must have shape (T, 3) with T > 0, found {tri.shape}")
-    return pts, tri, point_data, cell_data
+    return pts, tri, point_data, _two_columns_for_paraview(cell_data)
 
 
 def export_paraview(h5_path: str | Path, out: str | Path | None = None) -> list[Path]:

@@ -31,6 +31,21 @@ def test_rop_result_exports_polygons_with_cell_data(tmp_path):
         np.testing.assert_array_equal(values, Ra[ids])
 
 
+def test_legacy_vtk_takes_every_array_without_padding(tmp_path, capfd):
+    """meshio padded the 2-component arrays (centroids, principal stresses) for legacy VTK with a warning each:
+    the centroids are now 3-vectors (z = 0), a pair of values two scalars."""
+    with pytest.warns(UserWarning, match="no steady state"):  # a short run: a state is all the export needs
+        res = run_scene("fig2b", {"t_max": 5.0, "n_compartments": 60})
+    h5 = res.save(tmp_path / "b.h5", figure=False)
+    capfd.readouterr()
+    (vtk,) = export_paraview(h5, tmp_path / "b.vtk")
+    assert "Warning" not in "".join(capfd.readouterr())
+    m = meshio.read(vtk)
+    centroids = np.concatenate(m.cell_data["centroids"])
+    assert centroids.shape[1] == 3 and np.all(centroids[:, 2] == 0)
+    np.testing.assert_allclose(np.sort(centroids[:, 0]), np.sort(res.groups["mesh"]["centroids"][:, 0]), rtol=1e-6)
+
+
 def test_wall_result_exports_the_deformed_wall_with_its_stresses(tmp_path):
     res = run_scene("fig3b", {}, quick=True)
     h5 = res.save(tmp_path / "w.h5", figure=False)
@@ -48,9 +63,14 @@ def test_wall_result_exports_the_deformed_wall_with_its_stresses(tmp_path):
         np.testing.assert_array_equal(block.data, tri)
         np.testing.assert_allclose(m.points, pts, rtol=0, atol=0)
         np.testing.assert_array_equal(m.point_data["displacement"], s["displacement"][()])
-        for name in ("sigma", "sigma_principal", "E", "p"):  # per triangle; tensors flattened
+        for name in ("sigma", "E", "p"):  # per triangle; tensors flattened
             (values,) = m.cell_data[name]
             np.testing.assert_array_equal(values, s[name][()].reshape(len(tri), -1).squeeze())
+        for name in ("sigma_principal", "S_principal"):  # a pair of values: two scalars, not a 2-vector
+            for k in (0, 1):
+                (values,) = m.cell_data[f"{name}_{k + 1}"]
+                np.testing.assert_array_equal(values, s[name][()][:, k])
+            assert name not in m.cell_data
         # the two principal directions as two 3-vectors (a 6-component array reads as a tensor in ParaView)
         for k in (0, 1):
             (values,) = m.cell_data[f"sigma_direction_{k + 1}"]
