@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import ParameterError, check_bool, check_choice, check_int, check_real
+from .errors import ParameterError, _fmt_interval, check_bool, check_choice, check_int, check_real
 
-__all__ = ["GRADING_RANGE", "RATE_MAX", "ParamSpec", "check_params", "from_values", "param", "specs"]
+__all__ = ["GRADING_RANGE", "RATE_MAX", "ParamSpec", "check_params", "from_values", "guard_params", "param", "specs"]
 
 # Upper end of every rate of the molecular model (1/s, conc/s, length²/s, 1/(conc³ s)): eight orders above
 # Table 1's values. Beyond it a rate has no biological reading and only carries the state toward overflow
@@ -154,3 +154,26 @@ def check_params(params):
                 i = int(np.flatnonzero(bad)[0])
                 spec.check(f"{name}[{i}]", float(a.ravel()[i]))
     return params
+
+
+def guard_params(params):
+    """`check_params` for the concrete fields of `params`, and for the traced ones (a caller's `jax.jit`, `vmap`
+    or `grad`, where nothing can be refused before tracing) a check when the program runs: each traced field
+    passes through `equinox.error_if`, which stops the program with "parameter 'NAME' must be finite, in RANGE"
+    where any element is out of its range (found by probing: a jitted `auxin_equilibrium` with `D_a = -1`
+    returned negative auxin, a jitted wall alignment at `E_ratio = -1` a number). Values and gradients are
+    unchanged; `EQX_ON_ERROR=nan` turns the stop into NaN. Returns the guarded `params`."""
+    check_params(params)
+    guarded = {}
+    for name, spec in specs(type(params)).items():
+        v = getattr(params, name)
+        if not isinstance(v, jax.core.Tracer):
+            continue
+        bad = ~jnp.isfinite(v)
+        if spec.lo is not None:
+            bad |= (v <= spec.lo) if spec.lo_open else (v < spec.lo)
+        if spec.hi is not None:
+            bad |= (v >= spec.hi) if spec.hi_open else (v > spec.hi)
+        guarded[name] = eqx.error_if(v, bad, f"parameter '{name}' must be finite, in "
+                                             f"{_fmt_interval(spec.lo, spec.hi, spec.lo_open, spec.hi_open)}")
+    return dataclasses.replace(params, **guarded) if guarded else params
