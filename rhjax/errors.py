@@ -248,7 +248,21 @@ def cached(maxsize: int = 32):
             bound = signature.bind(*args, **kwargs)
             bound.apply_defaults()
             cacheable = True
-            for name, value in bound.arguments.items():
+            for name, value in list(bound.arguments.items()):
+                if isinstance(value, (np.generic, np.ndarray)) or type(value).__module__.startswith("jax"):
+                    # a 0-d real array or numpy scalar is its number (`h=jnp.float64(3.0)` was refused as
+                    # unhashable); a bool or complex one goes to the factory's checks, uncached (found by probing)
+                    kind = getattr(value, "dtype", None)
+                    if np.ndim(value) == 0 and kind is not None and (np.issubdtype(kind, np.integer)
+                                                                    or np.issubdtype(kind, np.floating)):
+                        value = bound.arguments[name] = np.asarray(value).item()
+                    elif np.ndim(value) == 0:
+                        cacheable = False
+                        continue
+                if not isinstance(value, (int, float, str, type(None))):
+                    # a complex 3+0j or a numpy bool equals 3.0 or 1 (same hash): the cache would hand back the mesh
+                    # of the number made earlier where the factory refuses the value itself (found by probing)
+                    cacheable = False
                 try:
                     hash(value)
                 except TypeError:
@@ -267,7 +281,7 @@ def cached(maxsize: int = 32):
                 if (isinstance(default, int) and not isinstance(default, bool)
                         and not isinstance(value, (int, np.integer))):
                     cacheable = False
-            return inner(*bound.args, **bound.kwargs) if cacheable else fn(*args, **kwargs)
+            return inner(*bound.args, **bound.kwargs) if cacheable else fn(*bound.args, **bound.kwargs)
 
         factory.cache_info, factory.cache_clear = inner.cache_info, inner.cache_clear
         return factory

@@ -191,3 +191,24 @@ def test_a_factory_returns_one_object_however_its_arguments_are_spelled():
     for call in (lambda: cell_mesh(n_compartments=40.0), lambda: cell_mesh(40.0)):
         with pytest.raises(ParameterError, match=r"parameter 'n_compartments' = 40.0: must be an integer"):
             call()
+
+
+def test_a_factory_takes_a_0d_array_for_its_number_and_refuses_what_only_equals_one():
+    """Found by probing: `patch_mesh(h=jnp.float64(3.0))` and `cell_mesh(np.array(40))` were refused as
+    unhashable, and after `patch_mesh(h=3.0)` a complex `h=3+0j` (or after `aspect=1.0` a numpy `True`) was handed
+    the cached mesh, which equals it, though the factory refuses it in a fresh process."""
+    import jax.numpy as jnp
+
+    from rhjax import cell_mesh, patch_mesh
+
+    m = patch_mesh(h=3.0)
+    assert patch_mesh(h=jnp.float64(3.0)) is m and patch_mesh(h=np.float32(3.0)) is m
+    assert cell_mesh(np.array(40)) is cell_mesh(40) is cell_mesh(jnp.int32(40))
+    with pytest.raises(ParameterError, match=r"parameter 'h' = \(3\+0j\): must be a real number"):
+        patch_mesh(h=3 + 0j)
+    cell_mesh(40, aspect=1.0)
+    for bad in (np.True_, jnp.asarray(True)):
+        with pytest.raises(ParameterError, match="parameter 'aspect'"):
+            cell_mesh(40, aspect=bad)
+    with pytest.raises(ParameterError, match="parameter 'n_compartments'"):
+        cell_mesh(jnp.float64(40.0))  # a float where a count belongs, as 40.0 is
