@@ -46,7 +46,9 @@ class ThresholdResult:
     - `residual`: alignment − level at `value`; `slope`: ∂alignment/∂variable there (NaN for bisection);
     - `dvalue_dfixed`: slope of the threshold curve (−∂a/∂fixed / ∂a/∂variable; NaN for bisection);
     - `forward_solves`: shell equilibria computed (the uniform-level solve not included: `level_solves`);
-    - `method`, `converged`, `history` (list of (x, a − level)), `wall_time` (s).
+    - `method`, `converged`, `history` (list of (x, a − level)), `wall_time` (s);
+    - `best`: the point of least |a − level| the search tried, where `residual` is taken; `value` is NaN when the
+      search did not converge (with `throw=False`), so that a bound it stopped at is not read as a root.
     """
 
     value: float
@@ -63,6 +65,7 @@ class ThresholdResult:
     converged: bool
     history: list
     wall_time: float
+    best: float = float("nan")
     u: object = dataclasses.field(default=None, repr=False)
     tangent: object = dataclasses.field(default=None, repr=False)  # its last solve's `info.tangent`
 
@@ -161,6 +164,8 @@ def threshold_pressure(E_ratio, *, model, level=0.0, P0: float = 2.0, theta=None
     check_call("threshold_pressure", model=(model, WallModel), theta=(theta, (WallParams, type(None))))
     theta = theta or model.params()
     E_ratio = float(_spec(theta, "E_ratio").check("E_ratio", E_ratio))
+    if tangent0 is not None and u0 is None:  # a tangent is the one at u0: alone it was dropped without a word
+        raise ParameterError("threshold_pressure: parameter 'tangent0' is the tangent at 'u0': give u0 too")
     return _threshold(model, theta, level, "P_ratio", "E_ratio", E_ratio, P0, bounds, (u0, tangent0), xtol, ftol,
                       max_solves, throw, lambda n, f: f"no threshold pressure ratio found for E_ratio={E_ratio:g} in {bounds} "
                                           f"after {n} solves (best |a − level| = {abs(f):.3g})")
@@ -230,11 +235,11 @@ def _threshold(model, theta, level, variable, fixed_name, fixed_value, start, bo
                                                      max_solves=max_solves)
     if throw and not ok:
         raise ConvergenceError(failure(n, f), iterations=n, residual=abs(f))
-    return ThresholdResult(value=x, variable=variable, fixed=fixed_value, level=lev,
+    return ThresholdResult(value=x if ok else float("nan"), variable=variable, fixed=fixed_value, level=lev,
                            level_kind="uniform" if isinstance(level, str) else "value", residual=f, slope=df,
                            dvalue_dfixed=-aux[0] / df if df else float("nan"), forward_solves=n, level_solves=nlev,
                            method="newton", converged=ok, history=hist, wall_time=time.perf_counter() - t0, u=aux[1],
-                           tangent=aux[2])
+                           tangent=aux[2], best=x)
 
 
 def bisection(E_ratio, *, model, level=0.0, bracket=(1.0, 4.0), theta=None, xtol: float = 1e-9,
@@ -277,7 +282,7 @@ def bisection(E_ratio, *, model, level=0.0, bracket=(1.0, 4.0), theta=None, xtol
                            residual=min(hist, key=lambda h: abs(h[1]))[1], slope=float("nan"),
                            dvalue_dfixed=float("nan"), forward_solves=len(hist), level_solves=nlev,
                            method="bisection", converged=hi - lo <= xtol, history=hist,
-                           wall_time=time.perf_counter() - t0)
+                           wall_time=time.perf_counter() - t0, best=min(hist, key=lambda h: abs(h[1]))[0])
 
 
 def threshold_curve(E_ratios, *, model, level=0.0, P0: float = 2.0, theta=None, xtol: float = 1e-9,
@@ -316,8 +321,8 @@ def threshold_curve(E_ratios, *, model, level=0.0, P0: float = 2.0, theta=None, 
     if E is None or E.ndim != 1 or E.size == 0:
         raise ParameterError(f"parameter 'E_ratios' = {E_ratios!r}: must be a non-empty 1-D sequence of reals")
     theta = theta or model.params()
-    for e in E:
-        _spec(theta, "E_ratio").check("E_ratio", float(e))
+    for i, e in enumerate(E):  # named by its place (it said 'E_ratio', found by probing)
+        _spec(theta, "E_ratio").check(f"E_ratios[{i}]", float(e))
     lev, nlev = alignment_level(model, level, theta)
     out = {k: np.full(E.size, np.nan) for k in ("P_star", "residual", "slope", "dP_dE")}
     solves = np.zeros(E.size, int)

@@ -131,3 +131,21 @@ def test_the_uniform_level_is_the_uniform_walls_whatever_the_callers_ratios():
     for theta in (model.params(E_ratio=0.7, P_ratio=2.0), model.params(P_ratio=3.0)):
         assert alignment_level(model, "uniform", theta)[0] == pytest.approx(uniform, abs=1e-10)
     assert alignment_level(model, "uniform", model.params(turgor=0.3))[0] != pytest.approx(uniform, abs=1e-6)
+
+
+def test_a_search_without_a_root_returns_nan_not_the_bound_it_stopped_at(model):
+    """Found by probing: `threshold_pressure(0.3, ..., throw=False)` returned `value = 20.0` (the search's upper
+    bound) with `converged = False`, which reads as a root; `threshold_curve` has NaN there. The point tried
+    closest to the level is `best`. Also: a `tangent0` without its `u0` was dropped silently, and a bad entry of
+    `threshold_curve`'s ratios was named 'E_ratio'."""
+    from rhjax.errors import ParameterError
+
+    r = threshold_pressure(0.3, model=model, level=0.9, max_solves=4, throw=False)
+    assert not r.converged and np.isnan(r.value)
+    assert r.best in [x for x, _ in r.history] and abs(r.residual) == min(abs(f) for _, f in r.history)
+    ok = threshold_pressure(0.7, model=model, P0=1.5)
+    assert ok.converged and ok.value == ok.best
+    with pytest.raises(ParameterError, match="'tangent0' is the tangent at 'u0'"):
+        threshold_pressure(0.7, model=model, tangent0=ok.tangent)
+    with pytest.raises(ParameterError, match=r"parameter 'E_ratios\[1\]' = nan"):
+        threshold_curve([0.7, float("nan")], model=model)
