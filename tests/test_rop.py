@@ -295,3 +295,50 @@ def test_the_solution_and_the_scene_file_say_which_factorisation_ran(tmp_path):
     res = run_scene("fig2b", {"n_compartments": 60, "aspect": 2.0})
     with h5py.File(res.save(tmp_path / "b.h5", figure=False)) as f:
         assert f.attrs["linear_solver"] == band == res.notes["linear_solver"]
+
+
+# --------------------------------------------------- inputs a user's own jit or an unused option (found by probing)
+
+def test_traced_parameters_are_checked_when_the_program_runs():
+    """Under a caller's `jax.jit` / `vmap` nothing can be refused before tracing: a jitted `auxin_equilibrium`
+    with `D_a = -1` returned negative auxin (min -1.45), `D_a = nan` all NaN. Each traced field now stops the
+    program naming the parameter and its range (`rhjax.spec.guard_params`); values and gradients unchanged."""
+    cell = cell_mesh(60, aspect=2.0)
+    jitted = jax.jit(lambda d: auxin_equilibrium(cell, AuxinParams(D_a=d)))
+    np.testing.assert_allclose(np.asarray(jitted(5.0)), np.asarray(auxin_equilibrium(cell, AuxinParams(D_a=5.0))),
+                               rtol=1e-14)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(Exception, match=r"parameter 'D_a' must be finite, in \[0, 1e\+06\]"):
+            jitted(bad)
+    with pytest.raises(Exception, match="parameter 'D_a'"):
+        jax.vmap(lambda d: auxin_equilibrium(cell, AuxinParams(D_a=d)))(jnp.array([5.0, -1.0]))
+    g = jax.grad(lambda d: auxin_equilibrium(cell, AuxinParams(D_a=d)).sum())(5.0)
+    h = 1e-5
+    fd = (auxin_equilibrium(cell, AuxinParams(D_a=5.0 + h)).sum() - auxin_equilibrium(cell, AuxinParams(D_a=5.0 - h)).sum()) / (2 * h)
+    assert float(g) == pytest.approx(float(fd), rel=1e-7)
+    y0 = solve_rop(cell, 1.2, solver="rodas4")
+    newton = jax.jit(lambda k2: rop_steady_state_newton(cell, 1.2, RopParams(k2=k2), (y0.Ra, y0.Ri))[0])
+    with pytest.raises(Exception, match=r"parameter 'k2' must be finite, in \[0, 1e\+06\]"):
+        newton(-0.01)
+
+
+def test_solve_rop_refuses_a_traced_argument_and_options_its_solver_does_not_use():
+    """A `solve_rop` inside the caller's `jax.jit` ended in a raw `TracerArrayConversionError` deep in the model;
+    `solver="rk4"` with `rtol=0.5` or `linear_solver="dense"` ran the default. `solve_rop_batch` takes an auxin
+    function as `solve_rop` does (it was refused as an "object dtype")."""
+    from rhjax.rop import solve_rop_batch
+
+    cell = cell_mesh(40, aspect=2.0)
+    with pytest.raises(ParameterError, match=r"solve_rop: parameter 'params' is traced .* rop_steady_state_newton"):
+        jax.jit(lambda k2: solve_rop(cell, 1.2, RopParams(k2=k2)).Ra)(0.015)
+    with pytest.raises(ParameterError, match=r"solve_rop: parameter 'auxin' is traced"):
+        jax.grad(lambda a: solve_rop(cell, a).Ra.sum())(1.2)
+    with pytest.raises(ParameterError, match=r"parameter 'rtol': solver 'rk4' takes fixed steps"):
+        solve_rop(cell, 1.2, solver="rk4", rtol=0.5)
+    with pytest.raises(ParameterError, match=r"parameter 'linear_solver' = 'dense': only solver 'rodas4'"):
+        solve_rop(cell, 1.2, solver="etdrk4", linear_solver="dense")
+    field = lambda x, y: 1.1 + 0.2 * np.exp(-x / cell.length)  # noqa: E731
+    batch = solve_rop_batch(cell, field, RopParams(k2=np.array([0.015, 0.0152])), seeds=[0, 1])
+    one = solve_rop_batch(cell, field(cell.centroids[:, 0], cell.centroids[:, 1]), RopParams(k2=np.array([0.015, 0.0152])),
+                          seeds=[0, 1])
+    np.testing.assert_array_equal(np.asarray(batch.Ra), np.asarray(one.Ra))

@@ -18,7 +18,7 @@ from ..linalg import dense
 from ..mesh.cell import CellMesh
 from ..errors import (ConvergenceError, ParameterError, check_bool, check_call, check_int, check_real,
                       check_solution)
-from ..spec import RATE_MAX, check_param_shapes, check_params, param
+from ..spec import RATE_MAX, check_param_shapes, guard_params, param
 from .rk4 import check_rk4_step, rk4_until_steady
 from .transport import laplacian, row_scaled
 
@@ -51,8 +51,9 @@ class AuxinParams(eqx.Module):
         return cls(D_a=0.0, t=level * q, s_in=0.0, s_out=0.0, q=q)
 
     def validate(self) -> "AuxinParams":
-        """Concrete values in their ranges (`rhjax.spec.check_params`) and some degradation (`q` or `s_out` > 0)."""
-        check_params(self)
+        """Concrete values in their ranges and some degradation (`q` or `s_out` > 0); returns the parameters with
+        each traced value checked when the program runs (`rhjax.spec.guard_params`: a caller's `jit` or `vmap`)."""
+        guarded = guard_params(self)
         # elementwise: a field may be per compartment (`float()` of one raised numpy's TypeError)
         zero = lambda v: _concrete(v) and bool(np.all(np.asarray(v) == 0))  # noqa: E731
         if zero(self.q) and zero(self.s_out):
@@ -60,7 +61,7 @@ class AuxinParams(eqx.Module):
         if zero(self.q) and zero(self.D_a) and not is_constant(self):
             raise ParameterError("auxin has no unique equilibrium: q = 0 and D_a = 0 leave the compartments outside "
                                  "the sink with neither degradation nor diffusion to it (give q > 0 or D_a > 0)")
-        return self
+        return guarded
 
 
 def _concrete(x) -> bool:
@@ -106,7 +107,7 @@ def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> ja
     """
     check_call("auxin_equilibrium", mesh=(mesh, CellMesh), params=(params, AuxinParams))
     check_param_shapes(params, mesh.n, "auxin_equilibrium", "for several parameter sets, jax.vmap over them")
-    params.validate()
+    params = params.validate()
     if is_constant(params):  # checked as the solve's result is (t = 1, q = 1e-310 returned inf, found by probing)
         return check_solution("auxin_equilibrium", "A", jnp.full((mesh.n,), params.t / params.q), nonnegative=True,
                               hint="the constant level t/q overflows")

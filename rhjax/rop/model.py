@@ -29,7 +29,7 @@ import scipy.sparse.linalg
 
 from ..errors import ParameterError, StabilityError, check_array, check_choice
 from ..mesh.cell import CellMesh
-from ..spec import RATE_MAX, check_params, param
+from ..spec import RATE_MAX, guard_params, param
 from .transport import Laplacian, at_rows, laplacian, row_scaled
 
 __all__ = ["RopJacobian", "RopParams", "RopSystem", "boundary_weights", "initial_state", "max_growth",
@@ -61,8 +61,9 @@ class RopParams(eqx.Module):
     e: jax.Array = param(0.0, "1/s", "inactive ROP degradation", lo=0.0, hi=RATE_MAX)
 
     def validate(self) -> "RopParams":
-        """`rhjax.spec.check_params(self)`: concrete values in their ranges (traced values pass through)."""
-        return check_params(self)
+        """`rhjax.spec.guard_params(self)`: concrete values in their ranges, and the parameters returned with each
+        traced value checked when the program runs (a caller's `jit`, `vmap` or `grad`)."""
+        return guard_params(self)
 
 
 class RopSystem(eqx.Module):

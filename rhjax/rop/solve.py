@@ -104,6 +104,18 @@ RODAS4_I_GAIN = 0.7
 RODAS4_FIRST_STEP = 0.25
 
 
+def _refuse_traced(where: str, **arguments):
+    """A `ParameterError` when an argument holds a tracer: `where` runs on the host (adaptive steps whose count it
+    reads, the handover to the polish, the stability check), so a caller's `jax.jit`, `grad` or `vmap` reached
+    numpy deep inside with a raw `TracerArrayConversionError` (found by probing)."""
+    for name, value in arguments.items():
+        if any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(value)):
+            raise ParameterError(
+                f"{where}: parameter '{name}' is traced (inside jax.jit, grad or vmap), but {where} runs on the host "
+                f"and cannot be traced: for gradients of an equilibrium use rop_steady_state_newton (implicit "
+                f"gradients, jittable), for many parameter sets solve_rop_batch")
+
+
 def _check_step_options(rtol, atol, dt, max_steps):
     """The adaptive-step options of `solve_rop` and `solve_rop_batch`, checked before anything is traced
     (`rtol=None`, `dt=None`: the solver's default)."""
@@ -239,8 +251,17 @@ def solve_rop(
     **Returns:** a `RopSolution`. A state that turned non-finite raises `StabilityError`.
     """
     check_call("solve_rop", mesh=(mesh, CellMesh), params=(params, RopParams))
+    _refuse_traced("solve_rop", auxin=auxin, params=params, y0=y0)
     check_choice("solver", solver, SOLVERS)
     check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
+    # options the chosen solver has no use for are refused, not dropped (found by probing: rk4 with rtol=0.5 or
+    # linear_solver="dense" gave the default's result)
+    if rtol is not None and solver in ("rk4", "rk4-diffrax"):
+        raise ParameterError(f"parameter 'rtol': solver {solver!r} takes fixed steps (dt) and has no tolerance; "
+                             f"rtol applies to the adaptive solvers")
+    if linear_solver != "auto" and solver != "rodas4":
+        raise ParameterError(f"parameter 'linear_solver' = {linear_solver!r}: only solver 'rodas4' factorises by it "
+                             f"(solver {solver!r} polishes with a dense LU)")
     params.validate()
     steady_tol = check_real("steady_tol", steady_tol, 0.0, lo_open=True)
     t_max = check_real("t_max", t_max, 0.0, lo_open=True)
@@ -534,7 +555,7 @@ def rop_steady_state_newton(mesh: CellMesh, auxin, params: RopParams, y0, *, tol
 
     **Returns:** `(Ra, Ri)`; raises `ConvergenceError` if `max_i |dy_i/dt| > tol·max_i |y_i|`.
     """
-    params.validate()
+    params = params.validate()  # traced values (the coupled chain's, a caller's jit) checked as the program runs
     system = rop_system(mesh, auxin, params)
     z0 = jnp.concatenate([jnp.asarray(y0[0], dtype=float), jnp.asarray(y0[1], dtype=float)])
     z, res = _newton(system, z0, jnp.asarray(tol, dtype=float), max_iter)
@@ -680,7 +701,8 @@ def solve_rop_batch(
     **Main arguments:**
 
     - `mesh`: the `CellMesh` (shared by the batch).
-    - `auxin`: `(N,)` or a scalar (shared) or `(B, N)` (one field per member).
+    - `auxin`: `(N,)` or a scalar (shared) or `(B, N)` (one field per member), or a function `auxin(x, y)` of
+      the compartment centroids (shared).
     - `params`: `RopParams` whose fields are scalars (shared) or `(B,)` arrays (e.g. `RopParams(k2=ks)`); `B`
       is the longest leading axis among `params`, `auxin`, `y0` and `seeds`.
 
@@ -707,6 +729,7 @@ def solve_rop_batch(
     **Returns:** a `RopBatch`.
     """
     check_call("solve_rop_batch", mesh=(mesh, CellMesh), params=(params, RopParams))
+    _refuse_traced("solve_rop_batch", auxin=auxin, params=params, y0=y0)
     params.validate()
     check_choice("solver", solver, ("rodas4", "rk4"))
     check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
@@ -717,6 +740,8 @@ def solve_rop_batch(
     rtol, atol, dt, max_steps = _check_step_options(rtol, atol, dt, max_steps)
     check_real("noise", noise, 0.0)
     n = mesh.n
+    if callable(auxin):  # as solve_rop takes it: a function of the compartment centroids (it was an "object dtype")
+        auxin = auxin(mesh.centroids[:, 0], mesh.centroids[:, 1])
     # the same checks as solve_rop's, with an optional leading batch axis
     auxin = check_array("auxin", auxin, (None, n) if np.ndim(auxin) == 2 else (n,), 0.0, allow_scalar=True)
     if y0 is not None:
