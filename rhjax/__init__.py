@@ -4,12 +4,14 @@ Two models after Krupinski et al. (2016, Front. Plant Sci. 7:1560):
 
 * the molecular model: auxin diffusing on the outer membrane of a root epidermal cell drives
   ROP activation with self-feedback, on a polygonal compartment mesh (`cell_mesh`, `AuxinParams`,
-  `auxin_equilibrium`, `RopParams`, `solve_rop`);
+  `auxin_equilibrium`, `RopParams`, `solve_rop`, `solve_rop_batch` for many parameter sets at once,
+  `rop_steady_state_newton` for implicit gradients of an equilibrium; read-outs `find_peaks`, `rop_metrics`);
 * the mechanical model: the outer cell wall as a thin St Venant-Kirchhoff shell under turgor
   (`patch_mesh`, `rect_wall_mesh`, `ShellMaterial`, `pressure_load`, `solve_shell`), and the patch wall
   as a differentiable function of its parameters (`WallParams`, `wall_model`, `threshold_pressure`,
   `threshold_curve`); the coupled auxin → ROP → wall chain (`CoupledParams`, `coupled_model`);
-* scenes (`run_scene`: one per paper panel) and resumable parameter scans (`run_scan`).
+* scenes (`run_scene`: one per paper panel) and resumable parameter scans (`run_scan`); self-describing
+  result files (`write_result`, `read_result`) and their ParaView export (`export_paraview`).
 
 Every name above is importable from `rhjax`; each is imported on first use, so `import rhjax` loads
 no model (and never matplotlib), and a ROP run never imports the shell.
@@ -81,6 +83,8 @@ from .errors import RhjaxError as RhjaxError  # noqa: E402
 from .errors import StabilityError as StabilityError  # noqa: E402
 
 if TYPE_CHECKING:  # the public entry points; at run time each is imported on first use (`__getattr__`)
+    from .analysis.peaks import find_peaks as find_peaks
+    from .analysis.peaks import rop_metrics as rop_metrics
     from .coupled import CoupledParams as CoupledParams
     from .coupled import coupled_model as coupled_model
     from .mesh.cell import cell_mesh as cell_mesh
@@ -89,7 +93,12 @@ if TYPE_CHECKING:  # the public entry points; at run time each is imported on fi
     from .rop.auxin import AuxinParams as AuxinParams
     from .rop.auxin import auxin_equilibrium as auxin_equilibrium
     from .rop.model import RopParams as RopParams
+    from .io import read_result as read_result
+    from .io import write_result as write_result
+    from .export import export_paraview as export_paraview
+    from .rop.solve import rop_steady_state_newton as rop_steady_state_newton
     from .rop.solve import solve_rop as solve_rop
+    from .rop.solve import solve_rop_batch as solve_rop_batch
     from .scan import run_scan as run_scan
     from .scenes.run import run_scene as run_scene
     from .shell import ShellMaterial as ShellMaterial
