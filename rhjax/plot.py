@@ -18,6 +18,15 @@ def _pyplot():
     return plt
 
 
+def save_figure(fig, path, dpi: int = 130) -> Path:
+    """Write `fig` to `path` and close it. The saved box is the drawn one (`bbox_inches="tight"`): constrained
+    layout keeps the panels apart but not inside the canvas, and the x-label of a wide wall (fig3a) or of a figure
+    under a title of several lines touched or left the bottom edge (found by probing)."""
+    fig.savefig(path, dpi=dpi, bbox_inches="tight", pad_inches=0.08)
+    _pyplot().close(fig)
+    return Path(path)
+
+
 def _polygons(mesh):
     return [mesh.vertices[mesh.poly_vertices[a:b]] for a, b in zip(mesh.poly_offsets[:-1], mesh.poly_offsets[1:])]
 
@@ -54,9 +63,7 @@ def plot_rop(mesh, auxin, Ra, path, *, title="", peaks_metric=None):
         ax.set_ylabel("across (length)")
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return Path(path)
+    return save_figure(fig, path)
 
 
 def stress_lines(ax, centers, directions, magnitude, *, length=None, cmap="plasma", label="", clim=None):
@@ -96,9 +103,10 @@ def resample_grid(centers, values, *, n=21, extent=None):
     return idx, pts
 
 
-def line_field_panel(ax, mesh, shell, extent, n, title):
+def line_field_panel(ax, mesh, shell, extent, n, title, clim=None):
     """First-principal-stress directions of a shell result (`shell`: its HDF5 group) on an `n`-across grid
-    over `extent = (x0, x1, y0, y1)`, with the patch outline."""
+    over `extent = (x0, x1, y0, y1)`, with the patch outline; `clim`: the colour range of σ1 (default: the
+    drawn lines' own)."""
     centers = mesh.centroids
     inside = ((centers[:, 0] >= extent[0]) & (centers[:, 0] <= extent[1])
               & (centers[:, 1] >= extent[2]) & (centers[:, 1] <= extent[3]))
@@ -111,7 +119,7 @@ def line_field_panel(ax, mesh, shell, extent, n, title):
     d = shell["sigma_directions"][ids, 0, :2]
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
     s1 = shell["sigma_principal"][ids, 0]
-    stress_lines(ax, pts, d, s1, length=0.8 * spacing, label="first principal stress σ1 (MPa)")
+    stress_lines(ax, pts, d, s1, length=0.8 * spacing, label="first principal stress σ1 (MPa)", clim=clim)
     if mesh.patch_radius is not None:
         t = np.linspace(0, 2 * np.pi, 200)
         c = np.asarray(mesh.patch_center)
@@ -153,14 +161,14 @@ def _sweep_panel(ax, sw, e_ratio):
     ax.set_title("alignment vs pressure ratio", fontsize=9)
 
 
-def close_up(ax, mesh, shell, metrics, n=19, title=None):
+def close_up(ax, mesh, shell, metrics, n=19, title=None, clim=None):
     """`line_field_panel` over 3 patch radii around the patch, titled with the radial alignment metrics."""
     R = mesh.patch_radius
     c = np.asarray(mesh.patch_center)
     zoom = (c[0] - 3 * R, c[0] + 3 * R, c[1] - 3 * R, c[1] + 3 * R)
     al, au = metrics.get("radial_alignment"), metrics.get("radial_alignment_uniform")
     line_field_panel(ax, mesh, shell, zoom, n,
-                     title or f"close-up; radial alignment {al:+.3f} (uniform wall {au:+.3f})")
+                     title or f"close-up; radial alignment {al:+.3f} (uniform wall {au:+.3f})", clim=clim)
 
 
 def plot_wall(mesh, shell, path, *, scene, params, metrics, groups):
@@ -176,17 +184,20 @@ def plot_wall(mesh, shell, path, *, scene, params, metrics, groups):
     fig, axes = plt.subplots(1, ncols, figsize=size, constrained_layout=True, squeeze=False)
     axes = axes[0]
     n_full = 25 if mesh.patch_radius is not None else 48
-    line_field_panel(axes[0], mesh, shell, (lo[0], hi[0], lo[1], hi[1]), n_full, "maximal principal stress directions")
+    # one colour range for the whole wall and its close-up: the same σ1 read alike on both (each scaled to its own
+    # lines, one colour stood for two stresses; found by probing)
+    s1 = np.asarray(shell["sigma_principal"])[:, 0]
+    clim = (float(s1.min()), float(s1.max()))
+    line_field_panel(axes[0], mesh, shell, (lo[0], hi[0], lo[1], hi[1]), n_full, "maximal principal stress directions",
+                     clim=clim)
     if mesh.patch_radius is not None:
-        close_up(axes[1], mesh, shell, metrics)
+        close_up(axes[1], mesh, shell, metrics, clim=clim)
     if "profiles" in groups:
         _profile_panel(axes[-1], mesh, groups["profiles"])
     if "sweep" in groups:
         _sweep_panel(axes[-1], groups["sweep"], params["E_ratio"])
-    fig.suptitle(scene.title(params), fontsize=10)
-    fig.savefig(path, dpi=130)
-    plt.close(fig)
-    return Path(path)
+    fig.suptitle(scene.title(params, metrics), fontsize=10)
+    return save_figure(fig, path)
 
 
 def paper_figure(fig: str, results, path):
@@ -230,9 +241,7 @@ def paper_figure(fig: str, results, path):
             title = ax.get_title()
             ax.set_title("")
             ax.set_title(f"{letter}  {res.scene}: {title}", loc="left", fontsize=9)
-    f.savefig(path, dpi=120)
-    plt.close(f)
-    return Path(path)
+    return save_figure(f, path, dpi=120)
 
 
 def draw_atomically(draw, path) -> Path:

@@ -93,7 +93,7 @@ def run_coupled_scene(scene, p) -> SceneResult:
     descriptions = COUPLED_METRIC_DOC | {"shell/p": "applied load per triangle (turgor field - 1 atm)"}
 
     def plot(path):
-        plot_coupled(model, groups, metrics, path, title=scene.title(p))
+        plot_coupled(model, groups, metrics, path, title=scene.title(p, metrics))
 
     return SceneResult.of_scene(scene, p, metrics, groups, units, descriptions, plot, mesh,
                                 notes={"solver": out.info.solver})
@@ -106,7 +106,7 @@ def plot_coupled(model, groups, metrics, path, *, title=""):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..plot import field_on_cells, line_field_panel
+    from ..plot import field_on_cells, line_field_panel, save_figure
 
     cpl, sh = groups["coupling"], groups["shell"]
     c, R = np.asarray(cpl["center"]), float(cpl["radius"])
@@ -133,5 +133,4 @@ def plot_coupled(model, groups, metrics, path, *, title=""):
                       f"(uniform {metrics['radial_alignment_uniform']:+.3f})")
     if title:
         fig.suptitle(title, fontsize=10)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)

@@ -83,31 +83,65 @@ class Scene:
     def resolve(self, overrides: Mapping[str, object] | None = None, *, quick: bool = False) -> dict:
         """All parameters of this scene: defaults, then scene values, quick values, overrides.
 
-        Unknown names raise `ParameterError` listing the valid ones; values are range-checked.
+        Unknown names raise `ParameterError` listing the valid ones; values are range-checked; an override of a
+        parameter that only an effect this scene lacks would read (`effect_params`) is refused.
         """
         specs = self.specs()
         params = {k: s.default for k, s in specs.items()}
-        layers = [self.values] + ([self.quick] if quick else []) + [overrides or {}]
-        for layer in layers:
+        for layer in [self.values] + ([self.quick] if quick else []) + [overrides or {}]:
+            own = dict(params)  # after the last layer: the scene's values, what an unused parameter must keep
             for k, v in layer.items():
                 if k not in specs:
                     raise ParameterError(
                         f"unknown parameter '{k}' for scene '{self.name}'; valid names: {', '.join(sorted(specs))}"
                     )
                 params[k] = v
-        return {k: specs[k].check(k, v) for k, v in params.items()}
+        params = {k: specs[k].check(k, v) for k, v in params.items()}
+        self._check_unused(params, own)
+        return params
 
-    def title(self, params: Mapping[str, object] | None = None) -> str:
-        """`"NAME: summary"` for a figure; with `params` (a run's resolved parameters) a second line names the values
-        the run set otherwise than the scene (its own and its quick ones), since the summary carries the scene's
-        numbers ("softened patch (70 MPa)") and a figure of another run must not show them alone."""
-        head = f"{self.name}: {self.summary}"
+    def _check_unused(self, params: Mapping[str, object], own: Mapping[str, object]) -> None:
+        """A parameter that only an effect this scene lacks reads (`effect_params`) must keep the scene's value:
+        another value would not be run, yet the result file would record it as run."""
+        specs = self.specs()
+        for effect, names in effect_params(self.kind).items():
+            if effect in self.effects:
+                continue
+            for k in names:
+                own[k] = specs[k].check(k, own[k])  # as the run's value is: 0 and 0.0 are one value
+                if params[k] != own[k]:
+                    with_effect = [n for n, s in SCENES.items() if s.kind == self.kind and effect in s.effects]
+                    raise ParameterError(
+                        f"parameter '{k}' = {_show(params[k])}: scene '{self.name}' has no {effect} effect "
+                        f"({EFFECT_MEANING[effect]}), so it must be {_show(own[k])}; scenes with it: "
+                        f"{', '.join(with_effect)}")
+
+    @property
+    def panel(self) -> str:
+        """The paper's panel this scene reproduces ("Fig 3C"), read from `paper`; "" for a scene beyond the paper."""
+        head = self.paper.split(":", 1)[0]
+        return head if head.startswith("Fig ") and ":" in self.paper else ""
+
+    def title(self, params: Mapping[str, object] | None = None, metrics: Mapping[str, float] | None = None) -> str:
+        """A figure's title. Without `params`: `"NAME: summary"`, the paper's expectation at the scene's values.
+        With `params` (a run's resolved parameters) it says what ran ("Fig 3C (fig3c): softened patch (50 MPa)"),
+        with `metrics` also what it measured ("-> circumferential stress around it (alignment -0.150, ...)"), both
+        from the run (`rhjax.scenes.titles`), never from the paper's expectation; a last line names the values
+        the run set otherwise than the scene (its own and its quick ones)."""
         if not params:
-            return head
+            return f"{self.name}: {self.summary}"
+        from .titles import describe
+
+        what, outcome = describe(self, params, metrics)
+        lines = [f"{self.panel} ({self.name}): {what}" if self.panel else f"{self.name}: {what}"]
+        if outcome:
+            lines.append(f"-> {outcome}")
         plain, quick = self.resolve(), self.resolve(quick=True)
         changed = [f"{k} = {v:g}" if isinstance(v, float) else f"{k} = {v}"
                    for k, v in params.items() if k in plain and v != plain[k] and v != quick[k]]
-        return head + ("\nrun with " + ", ".join(changed) if changed else "")
+        if changed:
+            lines.append("run with " + ", ".join(changed))
+        return "\n".join(lines)
 
     def parse_overrides(self, assignments: list[str]) -> dict:
         """Parse `NAME=VALUE` strings (from `--set`) into typed, range-checked overrides."""
@@ -286,6 +320,36 @@ def kind_specs(kind: str) -> dict[str, ParamSpec]:
     if kind not in settings:
         raise ParameterError(f"unknown scene kind '{kind}'; known kinds: {', '.join(settings)}")
     return {**_model_specs(kind), **settings[kind]}
+
+
+#: What a scene lacking each effect does instead (for the messages of `effect_params`).
+EFFECT_MEANING = {
+    "auxin_transport": "auxin is the constant t/q",
+    "patch_material": "the wall has one modulus",
+    "patch_pressure": "the wall has one pressure",
+}
+
+#: The parameters of a constant-auxin ROP scene's auxin: `A = t/q` (rhjax.scenes.rop.rop_fields).
+CONSTANT_AUXIN = ("t", "q")
+
+
+def effect_params(kind: str) -> dict[str, tuple[str, ...]]:
+    """`{effect: parameters}` of a scene of `kind`: the parameters only that effect reads, which a scene without it
+    refuses at another value than its own (`Scene.resolve`). For the ROP, every field of Eq 1 (`AuxinParams`)
+    but `CONSTANT_AUXIN`, and the auxin solve's method; for the wall, the patch's two ratios. The chain
+    (`coupled`) has every effect."""
+    if kind == "rop":
+        from ..rop.auxin import AuxinParams
+
+        return {"auxin_transport": tuple(k for k in specs(AuxinParams) if k not in CONSTANT_AUXIN)
+                + ("auxin_method",)}
+    if kind == "shell":
+        return {"patch_material": ("E_ratio",), "patch_pressure": ("P_ratio",)}
+    return {}
+
+
+def _show(value) -> str:
+    return f"{value:g}" if isinstance(value, float) else repr(value)
 
 
 _COUPLED = frozenset({"auxin_transport", "rop", "shell", "coupling"})

@@ -100,7 +100,7 @@ def run_rop_scene(scene, p) -> SceneResult:
 
     # a partial, not a closure: it pickles, so `rhjax reproduce` can draw it in a helper process
     plot = functools.partial(plot_rop, mesh, np.asarray(auxin), np.asarray(sol.Ra),
-                             title=scene.title(p), peaks_metric=metrics)
+                             title=scene.title(p, metrics), peaks_metric=metrics)
 
     # which factorisation ran ("auto" resolves by the band's cost and by what is installed), as the walls' `solver`
     return SceneResult.of_scene(scene, p, metrics, groups, UNITS, DESCRIPTIONS, plot, mesh, warning,

@@ -89,12 +89,7 @@ def wall_load(mesh, p, effects, P_ratio=None):
 
 
 def _check_effects(scene, p):
-    for name, effect in (("E_ratio", "patch_material"), ("P_ratio", "patch_pressure")):
-        if p[name] != 1.0 and effect not in scene.effects:
-            with_effect = [n for n, s in _scenes().items() if s.kind == "shell" and effect in s.effects]
-            raise ParameterError(
-                f"parameter '{name}' = {p[name]:g}: scene '{scene.name}' has no {effect} effect, so it must be 1; "
-                f"scenes with it: {', '.join(with_effect)}")
+    # E_ratio and P_ratio without their effect are refused by `Scene.resolve` (`registry.effect_params`)
     if p["geometry"] == "rect" and scene.effects & {"patch_material", "patch_pressure"}:
         raise ParameterError("parameter 'geometry' = 'rect': patch effects need geometry 'patch'")
     if "deflection_profiles" in scene.effects:  # its stiff profile has the mirrored ratio 2 - E_ratio (E = -50 at 2.5)
@@ -109,12 +104,6 @@ def _check_effects(scene, p):
         from ..shell.loads import ATM, check_patch_loads
 
         check_patch_loads(p["turgor"], p["P_ratio"], ratio_of=p["ratio_of"], offset=ATM if p["atm_offset"] else 0.0)
-
-
-def _scenes():
-    from .registry import SCENES
-
-    return SCENES
 
 
 def _options(p):
