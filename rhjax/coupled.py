@@ -11,7 +11,7 @@
 1. auxin: `A = solve(D_a Δ − diag(s_out·sink + q), −(t + s_in·source))`, the equation of
    `rhjax.rop.auxin.auxin_equilibrium` with the Laplacian densified once on the host (jit-safe path).
 2. ROP: `rhjax.rop.rop_steady_state_newton(cell, A, RopParams(k2=…), y0)` (`lax.custom_root`: implicit
-   gradients), started from the reference pattern `y0` that `solve_rop` (RK4 + polish) reached once at the
+   gradients), started from the reference pattern `y0` that `solve_rop` (Rodas4 + polish) reached once at the
    base parameters, so the same patch is followed.
 3. Interpolation compartments → triangle centroids: a normalised Gaussian kernel (Nadaraya–Watson) on the
    compartment centroids, `Ra_e = Σ_j w_ej Ra_j / Σ_j w_ej`, `w_ej = a_j exp(−|x_e − c_j|² / 2ℓ²)`
@@ -169,11 +169,15 @@ class CoupledModel(eqx.Module):
         self.base = base
         t0 = time.perf_counter()
         A0 = self.auxin_of(base)
-        sol = solve_rop(self.cell, A0, RopParams(k2=float(base.k2), **self.rop_fixed), seed=init_seed)
+        # Rodas4 + polish: the fig2a equilibrium of RK4 + polish (to 3e-14, tests/test_rop_fast.py) in ~1/30 of the
+        # time, and no step limit: on 60 compartments RK4's step from y0 was unstable at the pattern (found by
+        # probing: coupled_model(n_compartments=60) ran 862,000 steps and failed)
+        sol = solve_rop(self.cell, A0, RopParams(k2=float(base.k2), **self.rop_fixed), seed=init_seed,
+                        solver="rodas4")
         if not bool(sol.converged):
             raise ConvergenceError(f"reference ROP pattern did not reach a steady state: residual {sol.residual:.3g} "
-                                   f"after {sol.n_steps} steps (t = {sol.t_equilibrium:g} s)", iterations=sol.n_steps,
-                                   residual=float(sol.residual))
+                                   f"after {sol.n_steps} steps (t = {sol.t_equilibrium:g} s, n_compartments = "
+                                   f"{self.cell.n})", iterations=sol.n_steps, residual=float(sol.residual))
         self.y0 = (jnp.asarray(sol.Ra), jnp.asarray(sol.Ri))
         self.t_rop_reference = jnp.asarray(time.perf_counter() - t0)
         # interpolation matrix compartments -> triangle centroids (wall coordinates mapped to the cell)
@@ -414,4 +418,5 @@ def coupled_model(h: float = 4.0, grading: float = 2.0, n_compartments: int = 28
     `model.value_and_grad(theta)` (the alignment and its gradient in every `CoupledParams` field).
     """
     check_call("coupled_model")  # float64 on
+    check_int("mesh_seed", mesh_seed, 0)  # named as the caller wrote it (cell_mesh calls it 'seed')
     return CoupledModel(h=h, grading=grading, n_compartments=n_compartments, mesh_seed=mesh_seed)

@@ -342,3 +342,34 @@ def test_solve_rop_refuses_a_traced_argument_and_options_its_solver_does_not_use
     one = solve_rop_batch(cell, field(cell.centroids[:, 0], cell.centroids[:, 1]), RopParams(k2=np.array([0.015, 0.0152])),
                           seeds=[0, 1])
     np.testing.assert_array_equal(np.asarray(batch.Ra), np.asarray(one.Ra))
+
+
+def test_rk4_unstable_at_the_pattern_says_so_and_the_coupled_reference_does_not_need_rk4():
+    """Found by probing: `coupled_model(n_compartments=60)` failed after 862,000 RK4 steps ("did not reach a steady
+    state", residual 0.95). RK4's default step is 0.8x the stability limit at y0 (9.6/s there), but the bound
+    grows to 24/s as the pattern sharpens, twice the step's limit: bounded unstable steps to t_max. An unconverged
+    RK4 run now says so (a warning; in the error with throw=True); a smaller dt converges to the Rodas4 equilibrium;
+    the coupled model's reference solve runs Rodas4 (no step limit)."""
+    import warnings
+
+    import rhjax
+    from rhjax.coupled import CoupledParams
+
+    cell = cell_mesh(60)
+    A = auxin_equilibrium(cell, AuxinParams(s_in=CoupledParams().s_in))
+    P = RopParams(k2=float(CoupledParams().k2))
+    with pytest.warns(RuntimeWarning, match=r"RK4's step dt = 0.232 is beyond the stability limit at the state reached"):
+        assert not solve_rop(cell, A, P, solver="rk4", t_max=2000.0).converged
+    with pytest.raises(ConvergenceError, match=r"beyond the stability limit .* use solver='rodas4'"):
+        solve_rop(cell, A, P, solver="rk4", t_max=2000.0, throw=True)
+    ref = solve_rop(cell, A, P, solver="rodas4")
+    small = solve_rop(cell, A, P, solver="rk4", dt=0.3 * RK4_STABILITY / rop_lambda_max(rop_system(cell, A, P),
+                                                                                         initial_state(cell, A, P)))
+    assert ref.converged and small.converged and ref.max_growth < 0
+    assert float(jnp.max(jnp.abs(small.Ra - ref.Ra))) <= 1e-10 * float(jnp.max(ref.Ra))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)  # no unstable RK4 inside
+        model = rhjax.coupled_model(h=4.0, n_compartments=60)
+    np.testing.assert_allclose(np.asarray(model.y0[0]), np.asarray(ref.Ra), rtol=0, atol=1e-10 * float(jnp.max(ref.Ra)))
+    with pytest.raises(ParameterError, match=r"parameter 'mesh_seed' = -1"):
+        rhjax.coupled_model(mesh_seed=-1)

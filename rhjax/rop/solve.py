@@ -22,6 +22,7 @@ relative, see tests/test_rop.py).
 from __future__ import annotations
 
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import diffrax
@@ -365,12 +366,25 @@ def solve_rop(
             f"pattern sharpens: use a smaller dt (Rodas4: a smaller rtol)"
         )
     converged = res <= steady_tol
+    why = ""
+    if not converged and solver == "rk4":
+        # RK4's step is fixed from the stability bound at y0, but the bound grows as the pattern sharpens (on 60
+        # compartments from 9.6 to 24/s: the default step was twice the limit at the equilibrium, and RK4 ran
+        # 862,000 bounded unstable steps to t_max at residual 0.95; found by probing). Said, not guessed at.
+        lam_end = rop_lambda_max(system, y)
+        if float(dt) * lam_end > RK4_STABILITY:
+            why = (f"; RK4's step dt = {float(dt):.4g} is beyond the stability limit at the state reached "
+                   f"(λ = {lam_end:.4g}: dt ≤ {RK4_STABILITY / lam_end:.4g}): the pattern sharpened after the step was "
+                   f"chosen at y0, so RK4 is unstable there; pass a smaller dt, or use solver='rodas4' (no step limit)")
+            if not throw:
+                warnings.warn(f"solve_rop: not at steady state by t = {float(t):g} s (residual {res:.3g}){why}",
+                              RuntimeWarning, stacklevel=2)
     if throw and not converged:
         # out of steps (diffrax counts rejected attempts too, `n` only the accepted ones): stopped short of t_max
         capped = "; max_steps reached" if float(t) < t_max * (1 - 1e-12) else ""
         raise ConvergenceError(
             f"ROP not at steady state by t={float(t):g} after {int(n)} steps (solver {solver}{capped}): residual "
-            f"{res:.3g} > {steady_tol:g}", iterations=int(n), residual=res,
+            f"{res:.3g} > {steady_tol:g}{why}", iterations=int(n), residual=res,
         )
     return RopSolution(y[0], y[1], float(t), res, int(n), solver, bool(converged), wall, polished, growth,
                        factorised)
