@@ -4,7 +4,8 @@ Result files are self-describing HDF5. Layout (the contract later tools rely on)
 
 * root attributes: `scene`, `rhjax_version`, `created` (ISO 8601, UTC), `kind`;
 * group `params`: every scene parameter as an attribute (a number, bool, string or array of numbers); the
-  attribute `_units` is a JSON object mapping parameter names to units;
+  attributes `_units` and `_descriptions` are JSON objects mapping parameter names to units and to what each
+  parameter means;
 * group `metrics`: one scalar dataset per metric, with a `description` attribute where known;
 * one group per model (`mesh`, `rop`, `shell`, ...): arrays, each with `units`/`description` attributes
   where known.
@@ -334,8 +335,10 @@ def open_h5(path, *, kind: str | None = None):
 #: names would be read back in their place or not at all.
 _RESULT_GROUPS = {"params": "the group of the parameters", "metrics": "the group of the metrics",
                   "attrs": "read_result's key for the root attributes",
-                  "units": "read_result's key for the parameters' units"}
-_PARAM_ATTRS = {"_units": "the attribute holding the parameters' units"}
+                  "units": "read_result's key for the parameters' units",
+                  "descriptions": "read_result's key for the parameters' descriptions"}
+_PARAM_ATTRS = {"_units": "the attribute holding the parameters' units",
+                "_descriptions": "the attribute holding the parameters' descriptions"}
 _ROOT_ATTRS = {k: "an attribute write_result sets itself" for k in ("scene", "kind", "rhjax_version", "created")}
 
 
@@ -479,6 +482,8 @@ def write_result(
         for k, v in params.items():
             g.attrs[k] = v
         g.attrs["_units"] = json.dumps({k: units[k] for k in params if k in units})
+        # what each parameter means, as the metrics and fields have theirs (every ParamSpec has a description)
+        g.attrs["_descriptions"] = json.dumps({k: descriptions[k] for k in params if k in descriptions})
         g = f.create_group("metrics")
         for k, v in metrics.items():
             d = g.create_dataset(k, data=v)
@@ -499,7 +504,8 @@ def write_result(
 
 
 def read_result(path: str | os.PathLike) -> dict:
-    """Read a result file back into plain Python: `{attrs, params, metrics, <group>: {...}}`; a scan file
+    """Read a result file back into plain Python: `{attrs, params, units, descriptions, metrics, <group>: {...}}`
+    (`units` and `descriptions` those of the parameters, `{}` where the file has none); a scan file
     (`rhjax scan`, `run_scan`) as `{attrs, axes: {...}, results: {...}, done}` (its flat arrays as stored).
 
     A parameter given as an array or a list is read back as an array; in a file written before rhjax checked
@@ -514,8 +520,10 @@ def read_result(path: str | os.PathLike) -> dict:
                 if isinstance(g, h5py.Dataset):  # a scan's `done` mask lies at the root
                     out[gname] = g[()]
                 elif gname == "params":
-                    out["params"] = {k: _decode(v) for k, v in g.attrs.items() if k != "_units"}
+                    out["params"] = {k: _decode(v) for k, v in g.attrs.items() if k not in _PARAM_ATTRS}
                     out["units"] = json.loads(g.attrs.get("_units", "{}"))
+                    # a file of an earlier rhjax has no descriptions: {}
+                    out["descriptions"] = json.loads(g.attrs.get("_descriptions", "{}"))
                 elif gname == "metrics":
                     out["metrics"] = {k: g[k][()].item() for k in g}
                 else:

@@ -17,7 +17,7 @@ def _write(path, value):
     return write_result(
         path, scene="demo", kind="rop", params={"k2": 0.015, "solver": "rk4", "n": 3},
         metrics={"rop_peaks": value}, groups={"rop": {"Ra": np.arange(3.0)}},
-        units={"k2": "1/(conc^3 s)", "rop/Ra": "conc"}, descriptions={"rop_peaks": "peak count"},
+        units={"k2": "1/(conc^3 s)", "rop/Ra": "conc"}, descriptions={"rop_peaks": "peak count", "k2": "feedback"},
     )
 
 
@@ -26,7 +26,7 @@ def test_round_trip_keeps_units_and_params(tmp_path):
     back = read_result(path)
     assert back["attrs"]["scene"] == "demo" and back["attrs"]["rhjax_version"]
     assert back["params"] == {"k2": 0.015, "solver": "rk4", "n": 3}
-    assert back["units"]["k2"] == "1/(conc^3 s)"
+    assert back["units"]["k2"] == "1/(conc^3 s)" and back["descriptions"] == {"k2": "feedback"}
     assert back["metrics"]["rop_peaks"] == 1.0
     np.testing.assert_array_equal(back["rop"]["Ra"], np.arange(3.0))
     with h5py.File(path) as f:
@@ -95,6 +95,50 @@ def test_every_scene_kind_describes_every_dataset_and_names_its_units(tmp_path):
                 assert f["shell/p"].attrs["units"] == "MPa"
             if name == "fig3d":
                 assert f["profiles/w_soft"].attrs["units"] == "µm"
+
+
+def test_a_scene_file_describes_its_parameters_and_stores_counts_and_flags_as_integers(tmp_path):
+    """Found by probing: a scene's file held every parameter's unit but none of their descriptions (every ParamSpec
+    has one), and the ROP count `rop_peaks` and flag `converged` (and the wall's `valid`, `newton_iterations`,
+    `load_steps`) as floats. `read_result` gives the same `params` as before, and the descriptions beside them."""
+    import json
+    import warnings
+
+    from rhjax.scenes.registry import get_scene
+    from rhjax.scenes.result import INTEGER_METRICS
+    from rhjax.scenes.run import run_scene
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # t_max = 5 s: no steady state, said by a warning (converged = 0)
+        rop = run_scene("fig2b", {"n_compartments": 40, "aspect": 2.0, "t_max": 5.0})
+    wall = run_scene("fig4a", {"h": 5.0}, quick=True)
+    for res, counts in ((rop, {"rop_peaks", "converged"}), (wall, {"valid", "newton_iterations", "load_steps"})):
+        path = res.save(tmp_path / f"{res.scene}.h5", figure=False)
+        specs = get_scene(res.scene).specs()
+        back = read_result(path)
+        assert set(back["params"]) == set(specs) and back["params"] == res.params
+        assert back["descriptions"] == {k: s.description for k, s in specs.items()}
+        assert back["units"] == {k: s.unit for k, s in specs.items()}
+        with h5py.File(path) as f:
+            assert json.loads(f["params"].attrs["_descriptions"])["turgor" if res.kind == "shell" else "k2"]
+            for k in f["metrics"]:
+                kind = f[f"metrics/{k}"].dtype.kind
+                assert (kind in "iu") == (k in INTEGER_METRICS), (k, kind)
+        assert counts <= set(back["metrics"]) and counts <= INTEGER_METRICS
+        for k in counts:
+            assert type(back["metrics"][k]) is int and type(res.metrics[k]) is int, k
+        assert rop.metrics["converged"] == 0
+        for k in set(back["metrics"]) - INTEGER_METRICS:
+            assert type(back["metrics"][k]) is float, k
+
+
+def test_a_file_without_parameter_descriptions_reads_as_before(tmp_path):
+    """A file of an earlier rhjax (no `_descriptions`) reads with empty descriptions and the same params."""
+    path = _write(tmp_path / "r.h5", 1.0)
+    with h5py.File(path, "a") as f:
+        del f["params"].attrs["_descriptions"]
+    back = read_result(path)
+    assert back["params"] == {"k2": 0.015, "solver": "rk4", "n": 3} and back["descriptions"] == {}
 
 
 def test_result_path_is_checked_before_anything_is_written(tmp_path):
@@ -362,6 +406,9 @@ _GOOD = dict(scene="demo", kind="rop", params={"k2": 0.015}, metrics={"m": 1.0},
     (dict(groups={"units": {"x": np.arange(3)}}), r"group name 'units' is reserved"),
     (dict(params={"": 1.0}), r"parameter name '': must be a non-empty string"),
     (dict(params={"_units": 1.0}), r"parameter name '_units' is reserved"),
+    (dict(params={"_descriptions": 1.0}), r"parameter name '_descriptions' is reserved: it is the attribute holding "
+                                          r"the parameters' descriptions"),
+    (dict(groups={"descriptions": {"x": np.arange(3)}}), r"group name 'descriptions' is reserved"),
     (dict(params={"a": None}), r"parameter 'a' = None: must be a number, True/False, a string without NUL or an array "
                                r"of numbers, got NoneType"),
     (dict(params={"a": {"x": 1}}), r"parameter 'a' = \{'x': 1\}: must be a number, .* got dict"),

@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from .result import SceneResult
+from .result import SceneResult, metric_values
 
 COUPLED_METRIC_DOC = {
     "patch_axial": "centre of the patch the mechanics sees (s-weighted centroid of the wall), 0 = basal, 1 = apical",
@@ -87,7 +87,7 @@ def run_coupled_scene(scene, p) -> SceneResult:
                      "radius": np.asarray(out.radius), "kernel_length": np.asarray(model.kernel_length)},
     }
     metrics["wall_time"] = time.perf_counter() - tic
-    metrics = {k: float(v) for k, v in metrics.items()}
+    metrics = metric_values(metrics)
     units = {"patch_radius": "µm", "t_rop": "s", "t_wall": "s", "t_total": "s", "t_rop_reference": "s",
              "residual": "µN", "rop_residual": "1/s", "scale_um_per_length": "µm/length"}
     descriptions = COUPLED_METRIC_DOC | {"shell/p": "applied load per triangle (turgor field - 1 atm)"}

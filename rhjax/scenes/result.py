@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 from pathlib import Path
 
@@ -55,6 +56,16 @@ FIELD_DOC = {
 
 #: Metrics every scene kind writes.
 COMMON_METRIC_DOC = {"wall_time": ("s", "wall-clock time of the run in this process, compile included")}
+
+#: Metrics that are counts or flags (1/0): stored and returned as integers, the others as floats. A count stored
+#: as 1.0 read back as a float, one more cast for every reader (and `rhjax run --json` printed "rop_peaks": 1.0).
+INTEGER_METRICS = frozenset({"rop_peaks", "converged", "valid", "newton_iterations", "load_steps"})
+
+
+def metric_values(metrics) -> dict:
+    """A runner's metrics as stored: `int` for `INTEGER_METRICS` (a non-finite one, which no count is, stays a
+    float so that it is seen), `float` for the others."""
+    return {k: int(v) if k in INTEGER_METRICS and math.isfinite(float(v)) else float(v) for k, v in metrics.items()}
 
 
 @dataclasses.dataclass

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import ParameterError
 from ..spec import from_values
-from .result import SceneResult
+from .result import SceneResult, metric_values
 
 ROP_METRIC_DOC = {
     "rop_peaks": "number of distinct local maxima of Ra above the prominence threshold (see rhjax.analysis.peaks)",
@@ -83,9 +83,10 @@ def run_rop_scene(scene, p) -> SceneResult:
 
     t0 = time.perf_counter()
     mesh, auxin, sol = rop_fields(scene, p)
-    metrics = {k: float(v) for k, v in rop_metrics(mesh, sol.Ra, sol.Ri, auxin, sol, from_values(RopParams, p)).items()}
-    metrics["converged"] = float(sol.converged)
+    metrics = dict(rop_metrics(mesh, sol.Ra, sol.Ri, auxin, sol, from_values(RopParams, p)))
+    metrics["converged"] = sol.converged
     metrics["wall_time"] = time.perf_counter() - t0
+    metrics = metric_values(metrics)
     warning = "" if sol.converged else _not_converged(sol, p)
     if warning:
         warnings.warn(f"scene {scene.name}: {warning}", stacklevel=3)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import ParameterError
-from .result import SceneResult
+from .result import SceneResult, metric_values
 
 SHELL_METRIC_DOC = {
     "radial_alignment": "area-weighted mean of (s_rr - s_tt)/(s_rr + s_tt) of the Cauchy membrane stress over the "
@@ -273,7 +273,7 @@ def run_wall_scene(scene, p) -> SceneResult:
         groups["sweep"], sweep_metrics = _pressure_sweep(mesh, p, effects)
         metrics.update(sweep_metrics)
     metrics["wall_time"] = time.perf_counter() - tic
-    metrics = {k: float(v) for k, v in metrics.items()}
+    metrics = metric_values(metrics)
     descriptions = SHELL_METRIC_DOC | METRIC_DOC_EXTRA
     # the solver that ran (SuperLU where PARDISO is missing), and the load: root attributes of the file
     notes = {"solver": sol.solver, "load": load.describe()}
