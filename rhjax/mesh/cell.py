@@ -12,6 +12,15 @@ source row): the default size is what gives the paper's ~20 % gradient with a on
 a one-row sink (measured: see `tests/test_auxin.py`). It is also about one Turing wavelength
 (~12 length units at A ≈ 1.1–1.3), which is what lets constant auxin A = 1.2 settle into one
 central peak.
+
+**The compartment count is part of the model, not only its resolution.** The source and the sink are rows of
+compartments (`source_rows`, `sink_rows`) and the rates `s_in`, `s_out` act on each compartment of them, so a
+finer mesh makes the source and sink rows thinner and the auxin input and the gradient smaller at the same
+Table 1 rates (Fig 2A's auxin gradient `(max A − min A)/max A`: 0.300 / 0.206 / 0.173 / 0.129 at 120 / 286 / 500 /
+1,000 compartments, and the ROP peak moves with it). The paper's results are for its 286 compartments; comparing
+meshes at fixed rates compares different cells. To refine at a fixed source, multiply `s_in` and `s_out` by
+`h₂₈₆ / h_N`, the ratio of the compartments' sizes `h = sqrt(width·length/N)` (the row's depth): the gradient
+is then 0.217 / 0.206 / 0.216 / 0.217 at the same counts (measured on the default cell).
 """
 
 from __future__ import annotations
@@ -204,7 +213,8 @@ def cell_mesh(
 
     **Main arguments:**
 
-    - `n_compartments`: number of polygons (paper: 286). At least 16.
+    - `n_compartments`: number of polygons (paper: 286). At least 16. It sets the depth of the one-row source
+      and sink too, so results at fixed rates change with it (module docstring).
     - `aspect`: `length / width`, > 0 (default 4: an elongated trichoblast).
     - `width`: cell width in the paper's "length" units (default 3.2; see the module docstring).
 
