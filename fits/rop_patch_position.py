@@ -4,7 +4,10 @@ Position: the smooth Ra⁴-weighted axial centroid `x_c = Σ a_i Ra_i⁴ x_i / �
 concentrates the weight on the patch; no argmax, so it is differentiable). The chain is
 `auxin_equilibrium` (linear solve) → `rop_steady_state_newton` (Newton, `lax.custom_root`: implicit gradient)
 → x_c; each optimiser step warm-starts Newton from the previous equilibrium (same pattern branch).
-Loss `((x_c − target)/width)²`, optax Adam on log s_in. Writes rop_patch_position.h5 / .png.
+Loss `((x_c − target)/width)²`, optax Adam on log s_in (momentum 0.5 and a cosine-decayed rate 0.05: with
+optax's defaults, rate 0.02, the patch overshot the target and was 0.063 from it after the quick run's 30 steps;
+now 3e-4). The result is the iterate of least loss, `converged` when it is within `TOL` of the target. Writes
+rop_patch_position.h5 / .png.
 
     python fits/rop_patch_position.py [--quick] [--shift -0.2]
 """
@@ -22,6 +25,9 @@ from rhjax.mesh.cell import cell_mesh
 from rhjax.errors import ConvergenceError, check_real
 from rhjax.io import atomic_h5
 from rhjax.rop import RopParams, rop_steady_state_newton, solve_rop
+
+
+TOL = 1e-3  # of the cell's width: how close to the target the patch must come to count as fitted
 
 
 def position(mesh, log_s_in, y0):
@@ -55,7 +61,7 @@ def main():
     vg = jax.value_and_grad(loss, has_aux=True)  # eager: auxin_equilibrium's Laplacian is host-built
     theta = theta0
     # small log-steps keep each warm start inside the Newton basin of the current pattern
-    opt = optax.adam(0.02)
+    opt = optax.adam(optax.cosine_decay_schedule(0.05, steps), b1=0.5)
     state = opt.init(theta)
     hist = []
     for k in range(steps):
@@ -73,16 +79,23 @@ def main():
         upd, state = opt.update(g, state)
         theta = optax.apply_updates(theta, upd)
     wall = time.perf_counter() - t0
-    s_fit, x_fit = hist[-1][1], hist[-1][2]
-    print(f"fitted s_in = {s_fit:.6f}: patch at {x_fit:.5f} (target {target:.5f}, error {x_fit - target:+.2e}); {wall:.1f} s")
+    best = min(range(len(hist)), key=lambda i: hist[i][3])  # the iterate of least loss, not the last one
+    _, s_fit, x_fit, _ = hist[best]
+    converged = abs(x_fit - target) <= TOL * mesh.width
+    print(f"{'fitted' if converged else 'NOT converged (best iterate)'}: s_in = {s_fit:.6f}, patch at {x_fit:.5f} "
+          f"(target {target:.5f}, error {x_fit - target:+.2e}, step {best} of {steps}); {wall:.1f} s")
     H = np.array(hist)
     with atomic_h5(out / "rop_patch_position.h5") as f:
         f.attrs["kind"] = "fit_rop_patch_position"
         f.attrs["target"] = target
         f.attrs["s_in_fit"] = s_fit
+        f.attrs["converged"] = converged
+        f.attrs["best_step"] = best
         f["history"] = H
         f["history"].attrs["columns"] = "step, s_in, x_c, loss"
+        f["history"].attrs["units"] = "1, 1/s, length, 1"
         f["Ra"] = np.asarray(y[0])
+        f["Ra"].attrs["description"] = "active ROP at the last step's equilibrium (per compartment)"
     import matplotlib
 
     matplotlib.use("Agg")
@@ -92,15 +105,19 @@ def main():
     ax[0].plot(H[:, 0], H[:, 2], "o-", ms=3)
     ax[0].axhline(target, color="r", ls=":")
     ax[0].set_xlabel("optax step")
-    ax[0].set_ylabel("patch position x_c")
+    ax[0].set_ylabel("patch position x_c (length)")
+    ax[0].set_title("patch position toward the target (dotted)")
     sc = ax[1].scatter(mesh.centroids[:, 0], mesh.centroids[:, 1], c=np.asarray(y[0]), s=12)
     ax[1].axvline(target, color="r", ls=":")
     ax[1].set_aspect("equal")
-    fig.colorbar(sc, ax=ax[1], label="Ra")
+    ax[1].set_xlabel("x (length; 0 = basal end)")
+    ax[1].set_ylabel("y (length)")
+    ax[1].set_title(f"active ROP at s_in = {hist[-1][1]:.4f} (last step)")
+    fig.colorbar(sc, ax=ax[1], label="Ra (conc)")
     fig.tight_layout()
     fig.savefig(out / "rop_patch_position.png", dpi=110)
     _common.report({"s_in": s_fit, "x_c": x_fit, "target": target, "error": x_fit - target, "steps": steps,
-                    "wall_time": wall})
+                    "best_step": best, "converged": bool(converged), "wall_time": wall})
 
 
 if __name__ == "__main__":

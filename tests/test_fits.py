@@ -35,7 +35,8 @@ def test_threshold_curve_quick(tmp_path):
 @pytest.mark.slow
 def test_rop_patch_position_quick(tmp_path):
     r = _run("rop_patch_position", tmp_path)
-    assert abs(r["error"]) < 0.1 and r["s_in"] < 0.25
+    # within 1e-3 of the width in the quick run's 30 steps (it stopped 0.063 short with optax's default Adam)
+    assert r["converged"] and abs(r["error"]) <= 1e-3 * 3.2 and r["s_in"] < 0.25
 
 
 @pytest.mark.slow
