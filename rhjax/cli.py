@@ -123,6 +123,30 @@ def _spec(name: str):
     return kind_specs("shell")[name]
 
 
+def _wall() -> dict:
+    """The wall `threshold` and `scan` build: the shell scenes' default square wall (side and grading)."""
+    return {"size": _spec("size").default, "grading": _spec("grading").default}
+
+
+def _option_spec(name: str, dest: str | None = None):
+    """The one spec that checks an option: the wall parameter's `name`, narrowed where the command allows less, so
+    that an option has one range in every message (found by probing: `--p0 0` was refused with [0.001, 1000] and
+    `--p0 100` with [0.6, 20], `--h 0` with [0.05, 10] and `--h 7` with the mesh's (0, 5]). `--h`: the edges of
+    this wall's mesh (`wall_h_spec`); `--p0`: inside the threshold search's bounds (`rhjax.threshold.P_BOUNDS`)."""
+    import dataclasses
+
+    from .scenes.registry import wall_h_spec
+
+    if name == "h":
+        return wall_h_spec(_wall()["size"])
+    spec = _spec(name)
+    if dest == "p0":
+        from .threshold import P_BOUNDS
+
+        return dataclasses.replace(spec, lo=max(spec.lo, P_BOUNDS[0]), hi=min(spec.hi, P_BOUNDS[1]))
+    return spec
+
+
 class _SpecDefault:
     """An option's default read from its spec only when shown by `--help`, so building the parser imports
     no model."""
@@ -150,10 +174,10 @@ def _print_json(obj) -> None:
 
 
 def _value(args, name: str, dest: str | None = None) -> float:
-    """The option `dest` (default `name`) parsed and range-checked by the spec of `name`."""
-    v = getattr(args, dest or name)
+    """The option `dest` (default `name`) parsed and range-checked by its spec (`_option_spec`)."""
+    v, spec = getattr(args, dest or name), _option_spec(name, dest)
     # the message names what the user typed: the option (`--p0`) where it differs from the spec's name
-    return _spec(name).default if isinstance(v, _SpecDefault) else _spec(name).parse(
+    return spec.default if isinstance(v, _SpecDefault) else spec.parse(
         name if dest is None else "--" + dest.replace("_", "-"), v)
 
 
@@ -204,17 +228,17 @@ def _model_and_base(args):
 
     h, radius = _value(args, "h"), _value(args, "radius")
     E, turgor = _value(args, "E"), _value(args, "turgor")
-    model = wall_model(h=h, radius=radius)
+    model = wall_model(h=h, radius=radius, **_wall())
     return model, model.params(E=E, turgor=turgor), dict(h=h, radius=radius, E=E, turgor=turgor)
 
 
 def _cmd_threshold(args) -> int:
-    from .threshold import P_BOUNDS, threshold_pressure
+    from .threshold import threshold_pressure
 
     e_ratios = _ratios(args, "E_ratio", "e_ratio")
     level = _level(args.level)
     # inside the search's bounds, named as typed (the search itself names its argument 'P0'), before the mesh
-    p0 = check_real("--p0", _value(args, "P_ratio", "p0"), *P_BOUNDS)
+    p0 = _value(args, "P_ratio", "p0")
     model, base, fixed = _model_and_base(args)
     rows = []
     for e in e_ratios:
@@ -260,7 +284,9 @@ def _cmd_scan(args) -> int:
     # The scan's points run one after another inside a batch (`shell_point_fn`: a continuation, not a vmap), so one
     # point's solve is in memory at a time whatever the batch size (peak RSS at h = 1: 1.33 GB for batches of 8
     # and of 32 alike; benchmarks/README.md §3b)
-    check_cost(f"rhjax scan of {n_points} points", shell_cost(wall_dofs(20.0, _value(args, "h"), 4.0), n_points),
+    wall = _wall()
+    check_cost(f"rhjax scan of {n_points} points", shell_cost(wall_dofs(wall["size"], _value(args, "h"),
+                                                                        wall["grading"]), n_points),
                warn=_warn, hint="use a coarser --h")
     with contextlib.ExitStack() as stack:
         client = None

@@ -245,6 +245,32 @@ def test_threshold_and_scan_options_use_the_parameter_specs(tmp_path, args, mess
     assert re.search("rhjax: error: " + message, proc.stderr), proc.stderr
 
 
+@pytest.mark.parametrize("args, message", [
+    (("threshold", "--e-ratio", "0.7", "--p0", "0"), r"parameter '--p0' = 0: must be in \[0.6, 20\]$"),
+    (("threshold", "--e-ratio", "0.7", "--p0", "100"), r"parameter '--p0' = 100: must be in \[0.6, 20\]$"),
+    (("threshold", "--e-ratio", "0.7", "--h", "0"), r"parameter 'h' = 0: must be in \[0.05, 5\]$"),
+    (("threshold", "--e-ratio", "0.7", "--h", "7"), r"parameter 'h' = 7: must be in \[0.05, 5\]$"),
+    (("scan", "--e-ratio", "1", "--p-ratio", "1", "--out", "s.h5", "--h", "0.01"),
+     r"parameter 'h' = 0.01: must be in \[0.05, 5\]$"),
+    (("scan", "--e-ratio", "1", "--p-ratio", "1", "--out", "s.h5", "--h", "5.5"),
+     r"parameter 'h' = 5.5: must be in \[0.05, 5\]$"),
+    (("run", "fig3c", "--set", "h=0"), r"parameter 'h' = 0: must be in \[0.05, 5\]$"),
+    (("run", "fig3c", "--set", "h=7"), r"parameter 'h' = 7: must be in \[0.05, 5\]$"),
+    (("run", "fig3c", "--set", "h=4", "--set", "size=10"), r"parameter 'h' = 4: must be in \[0.05, 2.5\]$"),
+])
+def test_an_option_has_one_range_in_every_message(tmp_path, args, message):
+    """Found by probing: `--p0 0` was refused with [0.001, 1000] (the pressure ratio's spec) and `--p0 100` with
+    [0.6, 20] (the search's bounds); `--h 0` with [0.05, 10] (the spec) and `--h 7` with (0, 5] (the mesh: at most
+    a quarter of the 20 µm wall). Each option is checked once now, by the range it has, below and above it."""
+    import re
+
+    proc = _run(*args, cwd=tmp_path)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and re.search("^rhjax: error: " + message, lines[0]), proc.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_threshold_over_a_range_reports_a_point_without_a_root_and_goes_on(capsys):
     """E ratio 1 has no root at level 0 (the uniform wall is already above it): reported as not converged with
     the other points, exit status 1 (it ended the command with exit 2 and lost the rest; found by probing)."""

@@ -70,3 +70,30 @@ def test_the_command_line_refuses_an_ignored_auxin_parameter_in_one_line(tmp_pat
         "rhjax: error: parameter 'D_a' = 5: scene 'fig2c' has no auxin_transport effect (auxin is the constant "
         "t/q), so it must be 0; scenes with it: fig2a"]
     assert list(tmp_path.iterdir()) == []  # refused before any work
+
+
+def test_the_scenes_edge_limit_is_the_wall_meshes():
+    """`MAX_EDGE_SHARE` spells out the wall meshes' rule (h at most a quarter of the smallest side), so that the
+    scenes and the command line check `h` by one range before any mesh: the two must agree."""
+    from rhjax.mesh.wall import patch_mesh, rect_wall_mesh
+    from rhjax.scenes.registry import MAX_EDGE_SHARE, wall_h_spec
+
+    assert wall_h_spec(20.0).hi == MAX_EDGE_SHARE * 20.0 == 5.0 and wall_h_spec(1000.0).hi == 10.0
+    assert patch_mesh(20.0, 2.5, h=5.0).n_triangles > 0 and rect_wall_mesh(80.0, 20.0, h=5.0).n_triangles > 0
+    for make in (lambda: patch_mesh(20.0, 2.5, h=5.0001), lambda: rect_wall_mesh(80.0, 20.0, h=5.0001)):
+        with pytest.raises(ParameterError, match=r"parameter 'h' = 5.0001: must be in \(0, 5\]"):
+            make()
+
+
+@pytest.mark.parametrize("overrides, quick, message", [
+    ({"h": 0.0}, False, r"parameter 'h' = 0: must be in \[0.05, 5\]"),
+    ({"h": 7.0}, True, r"parameter 'h' = 7: must be in \[0.05, 5\]"),
+    ({"h": 7.0, "size": 10.0}, False, r"parameter 'h' = 7: must be in \[0.05, 2.5\]"),
+    ({"h": 12.0, "size": 100.0}, False, r"parameter 'h' = 12: must be in \[0.05, 10\]"),
+])
+def test_a_wall_scene_checks_its_mesh_edge_by_one_range(overrides, quick, message):
+    with pytest.raises(ParameterError, match="^" + message + "$"):
+        get_scene("fig3c").resolve(overrides, quick=quick)
+    assert get_scene("fig3a").resolve({"h": 5.0})["h"] == 5.0  # the rectangle's smallest side, 20 µm
+    with pytest.raises(ParameterError, match=r"parameter 'h' = 5.5: must be in \[0.05, 5\]"):
+        get_scene("fig3a").resolve({"h": 5.5})

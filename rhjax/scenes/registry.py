@@ -96,7 +96,11 @@ class Scene:
                         f"unknown parameter '{k}' for scene '{self.name}'; valid names: {', '.join(sorted(specs))}"
                     )
                 params[k] = v
-        params = {k: specs[k].check(k, v) for k, v in params.items()}
+        dependent = DEPENDENT_SPECS.get(self.kind, {})
+        checked = {k: specs[k].check(k, v) for k, v in params.items() if k not in dependent}
+        for k, spec_of in dependent.items():  # by the one spec their range has, given the others' values
+            checked[k] = spec_of(checked).check(k, params[k])
+        params = {k: checked[k] for k in params}  # in the specs' order
         self._check_unused(params, own)
         return params
 
@@ -144,9 +148,10 @@ class Scene:
         return "\n".join(lines)
 
     def parse_overrides(self, assignments: list[str]) -> dict:
-        """Parse `NAME=VALUE` strings (from `--set`) into typed, range-checked overrides."""
-        specs = self.specs()
-        out = {}
+        """Parse `NAME=VALUE` strings (from `--set`) into typed, range-checked overrides; a parameter whose range
+        depends on others (`DEPENDENT_SPECS`) is read after them, with the one spec their values give it."""
+        specs, dependent = self.specs(), DEPENDENT_SPECS.get(self.kind, {})
+        out, later = {}, {}
         for item in assignments:
             if "=" not in item:
                 raise ParameterError(f"--set expects NAME=VALUE, got {item!r}")
@@ -156,7 +161,13 @@ class Scene:
                 raise ParameterError(
                     f"unknown parameter '{name}' for scene '{self.name}'; valid names: {', '.join(sorted(specs))}"
                 )
-            out[name] = specs[name].parse(name, text)
+            if name in dependent:
+                later[name] = text
+            else:
+                out[name] = specs[name].parse(name, text)
+        if later:
+            others = {**self.resolve(), **out}
+            out.update({name: dependent[name](others).parse(name, text) for name, text in later.items()})
         return out
 
 
@@ -187,6 +198,27 @@ SHELL_SETTINGS: dict[str, ParamSpec] = {
     "sweep_max": ParamSpec(2.5, "1", "largest pressure ratio of the fig4d sweep (past the paper's 2, to show "
                                      "where a softened patch turns radial)", lo=1.0, hi=20.0),
 }
+
+#: A wall mesh's far-field edge `h` is at most this share of the wall's smallest side: `rhjax.mesh.wall`'s
+#: `patch_mesh` and `rect_wall_mesh` refuse more (tests/test_scene_inputs.py holds the two equal).
+MAX_EDGE_SHARE = 0.25
+
+
+def wall_h_spec(side: float) -> ParamSpec:
+    """The spec of a wall's mesh edge `h` on a wall whose smallest side is `side` (µm): `SHELL_SETTINGS["h"]`
+    capped at `MAX_EDGE_SHARE * side`, so that `h` has one range in every message (found by probing: `h = 0` was
+    refused with [0.05, 10], `h = 7` on the 20 µm wall by the mesh with (0, 5])."""
+    spec = SHELL_SETTINGS["h"]
+    return dataclasses.replace(spec, hi=min(spec.hi, MAX_EDGE_SHARE * side))
+
+
+def _wall_side(p) -> float:
+    return p["size"] if p["geometry"] == "patch" else min(p["length"], p["width"])
+
+
+#: Parameters whose range depends on other parameters' values: `{kind: {name: spec of it given the others'
+#: checked values}}`, used by `Scene.resolve` instead of the name's plain spec (before the cost estimate).
+DEPENDENT_SPECS = {"shell": {"h": lambda p: wall_h_spec(_wall_side(p))}}
 
 _CONSTANT_AUXIN = dict(D_a=0.0, s_in=0.0, s_out=0.0, q=0.1)
 
