@@ -181,8 +181,10 @@ def _value(args, name: str, dest: str | None = None) -> float:
         name if dest is None else "--" + dest.replace("_", "-"), v)
 
 
-def parse_range(text: str, name: str) -> np.ndarray:
-    """`a:b:n` → `np.linspace(a, b, n)`; a single number → one value. Raises `ParameterError` otherwise."""
+def parse_range(text: str, name: str, spec=None, param: str = "") -> np.ndarray:
+    """`a:b:n` → `np.linspace(a, b, n)`; a single number → one value. Raises `ParameterError` otherwise, and when a
+    value is not finite and > 0 or, given the `ParamSpec` `spec` of the parameter `param`, outside its range (the
+    message then names the parameter and the spec's range: the option's one range)."""
     parts = str(text).split(":")
     try:
         if "_" in text:  # float("1_0") is 10: not what anyone typing a ratio means
@@ -199,17 +201,18 @@ def parse_range(text: str, name: str) -> np.ndarray:
     except ValueError:
         raise ParameterError(f"--{name} {text!r}: expected a:b:n (start, stop, 1 ≤ n ≤ {MAX_RANGE_POINTS} points) "
                              "or a number") from None
-    if not np.all(np.isfinite(vals)) or np.any(vals <= 0):
+    if spec is not None:
+        for v in (vals[0], vals[-1]):  # linspace: the ends decide (a NaN end is refused as not finite)
+            spec.check(param, float(v))
+    elif not np.all(np.isfinite(vals)) or np.any(vals <= 0):
         raise ParameterError(f"--{name} {text!r}: ratios must be finite and > 0")
     return vals
 
 
 def _ratios(args, name: str, dest: str) -> np.ndarray:
-    """A range option whose every value is checked by the spec of `name`."""
-    vals = parse_range(getattr(args, dest), dest.replace("_", "-"))
-    for v in (vals.min(), vals.max()):  # a range check: the extremes decide
-        _spec(name).check(name, float(v))
-    return vals
+    """A range option whose every value is checked by the spec of `name` only: an E or P ratio of 0 or -1 was
+    refused as "ratios must be > 0", one of 1e-4 with the spec's [0.001, 1000] (two ranges for one option)."""
+    return parse_range(getattr(args, dest), dest.replace("_", "-"), _option_spec(name), name)
 
 
 def _level(text: str):
@@ -356,12 +359,26 @@ def _wall_options(p) -> None:
     p.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
 
 
+class _Parser(argparse.ArgumentParser):
+    """An `ArgumentParser` that takes a value starting with '-' and a digit (or '.' and a digit) for a value, not an
+    option: argparse (before Python 3.13) knew only `-1` and `-1.5` as negative numbers, so `--level -1e-3` and
+    `--p-ratio -1:3:2` ended in "expected one argument" (found by probing) though `-1e-3` is a valid level and
+    `-1:3:2` deserves its own message. No rhjax option is named like a number. The pattern is Python 3.13's own;
+    its subparsers are of this class too (`add_subparsers` makes them of the parser's type)."""
+
+    def __init__(self, *args, **kwargs):
+        import re
+
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = re.compile(r"-\.?\d")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The `rhjax` parser with every subcommand (`func` holds each one's handler)."""
     from ._version import __version__
 
     raw = argparse.RawDescriptionHelpFormatter
-    parser = argparse.ArgumentParser(prog="rhjax", description=DESCRIPTION, formatter_class=raw)
+    parser = _Parser(prog="rhjax", description=DESCRIPTION, formatter_class=raw)
     parser.add_argument("--version", action="version", version=f"rhjax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 

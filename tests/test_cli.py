@@ -271,6 +271,35 @@ def test_an_option_has_one_range_in_every_message(tmp_path, args, message):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_an_option_value_may_start_with_a_minus(capsys, tmp_path):
+    """Found by probing: argparse takes only `-1` and `-1.5` for negative numbers, so `--level -1e-3` (a valid
+    level; `--level=-1e-3` worked) and `--p-ratio -1:3:2` ended in "expected one argument"; each value now reaches
+    its option, and -1:3:2 is refused by the pressure ratio's one range (not "ratios must be > 0" below 0 and the
+    spec's [0.001, 1000] above it). An option name after an option still is one."""
+    import json
+
+    from rhjax.cli import build_parser, main
+
+    args = build_parser().parse_args(["threshold", "--e-ratio", "-.5", "--level", "-1e-3", "--p0", "-2"])
+    assert (args.e_ratio, args.level, args.p0) == ("-.5", "-1e-3", "-2")
+    assert main(["threshold", "--e-ratio", "0.75", "--level", "-1e-3", "--h", "5", "--json"]) == 0
+    row = json.loads(capsys.readouterr().out)
+    assert row["level"] == -1e-3 and row["converged"] and 1.0 < row["P_star"] < 3.0
+    for argv, message in (
+            (["scan", "--e-ratio", "1", "--p-ratio", "-1:3:2", "--out", str(tmp_path / "s.h5")],
+             "rhjax: error: parameter 'P_ratio' = -1: must be in [0.001, 1000]"),
+            (["scan", "--e-ratio", "0:1:3", "--p-ratio", "1", "--out", str(tmp_path / "s.h5")],
+             "rhjax: error: parameter 'E_ratio' = 0: must be in [0.001, 1000]"),
+            (["threshold", "--e-ratio", "0.7", "--level", "-2"], "parameter 'level' = -2: must be in [-1, 1]"),
+            (["threshold", "--e-ratio", "-1e-3"], "parameter 'E_ratio' = -0.001: must be in [0.001, 1000]")):
+        assert main(argv) == 2
+        assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["threshold", "--e-ratio", "0.7", "--level", "--json"])
+    assert "argument --level: expected one argument" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_threshold_over_a_range_reports_a_point_without_a_root_and_goes_on(capsys):
     """E ratio 1 has no root at level 0 (the uniform wall is already above it): reported as not converged with
     the other points, exit status 1 (it ended the command with exit 2 and lost the rest; found by probing)."""
