@@ -281,6 +281,10 @@ def _cmd_scan(args) -> int:
     from .scenes.cost import wall_dofs
     from .scan import check_grid
 
+    from .io import check_result_path
+
+    # the check `rhjax run --out` has (found by probing: --out x.txt wrote an HDF5 file named x.txt), before any work
+    args.out = str(check_result_path(args.out))
     axes = {"E_ratio": _ratios(args, "E_ratio", "e_ratio"), "P_ratio": _ratios(args, "P_ratio", "p_ratio")}
     _, n_points = check_grid(axes)  # before the wall model is built
     batch_size = None if args.batch_size is None else check_int("batch-size", args.batch_size, 1, 4096)
@@ -462,6 +466,52 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _outputs(args) -> list[Path]:
+    """The files a command writes (every one atomically: whole or not at all), for what an interruption left."""
+    command = getattr(args, "command", None)
+    if command == "scan":
+        return [Path(args.out)]
+    if command == "run":
+        out = Path(f"{args.scene}.h5" if args.out is None else args.out)
+        return [out, out.with_suffix(".png")]
+    if command == "reproduce":
+        folder = Path(args.out)
+        return sorted(folder.glob("*.png")) + sorted((folder / "scenes").glob("*.h5")) + sorted(
+            (folder / "scenes").glob("*.png")) + [folder / "report.md"]
+    if command == "export":
+        from .export import output_paths
+
+        return list(output_paths(args.file, args.out))
+    return []
+
+
+def _stamps(args) -> dict[str, int | None]:
+    """`{file: modification time (ns), None where there is none}` of a command's outputs (`_outputs`)."""
+    out = {}
+    for path in _outputs(args):
+        try:
+            out[str(path)] = path.stat().st_mtime_ns if path.is_file() else None
+        except OSError:
+            out[str(path)] = None
+    return out
+
+
+def _what_is_left(args, before: dict) -> str:
+    """What an interrupted command leaves, as it is: the files it wrote (each whole: every write is atomic) or that it
+    wrote none, told from the outputs' `_stamps` `before` it ran; for a scan whether its file holds points to resume
+    from. Found by probing: a scan interrupted in its first compile said "files written so far are complete" where
+    no file existed."""
+    mine = [p for p, t in _stamps(args).items() if t is not None and before.get(p) != t]
+    if getattr(args, "command", None) == "scan":
+        out = Path(args.out)
+        if mine:
+            return f"{out} holds every batch finished, each whole; rerun the same command to resume"
+        if out.exists():
+            return f"no batch finished in this run; {out} holds the earlier runs' points: rerun the same command to resume"
+        return f"before the first batch finished: no file was written, {out} does not exist"
+    return f"written whole: {', '.join(mine)}" if mine else "no file was written"
+
+
 #: Seconds a SIGTERM waits for the run to end on its own (a scan writes what it computed, at its next batch)
 #: before the process exits anyway: Python runs a signal handler only between bytecodes, and a compiled program
 #: can hold the main thread for minutes (a solve without a steady state ignored `timeout`'s SIGTERM).
@@ -473,10 +523,12 @@ class _TermWatchdog:
     C-level handler from whatever thread the signal lands on), and ends the process `TERM_GRACE` seconds later if
     the handler in the main thread has not ended the run by then. Files stay whole: every write is atomic."""
 
-    def __init__(self):
+    def __init__(self, left=lambda: "every file is written whole or not at all"):
         import os
         import signal
         import threading
+
+        self._left = left  # what the run leaves, said when the grace is over
 
         self._read, self._write = os.pipe()
         os.set_blocking(self._write, False)
@@ -504,7 +556,7 @@ class _TermWatchdog:
                 return
             if signal.SIGTERM in data:
                 time.sleep(TERM_GRACE)
-                print("rhjax: terminated (SIGTERM; files written so far are complete)", file=sys.stderr, flush=True)
+                print(f"rhjax: terminated (SIGTERM; {self._left()})", file=sys.stderr, flush=True)
                 os._exit(128 + signal.SIGTERM)
 
     def close(self):
@@ -531,6 +583,7 @@ def main(argv: list[str] | None = None) -> int:
     import logging
     import signal
 
+    before = _stamps(args)  # what the outputs were before the command: what it wrote is what changed
     interrupted = []
 
     def on_sigint(signum, frame):
@@ -553,7 +606,7 @@ def main(argv: list[str] | None = None) -> int:
     # temporaries and the lock are removed
     previous = signal.signal(signal.SIGINT, on_sigint)
     previous_term = signal.signal(signal.SIGTERM, on_sigint)
-    watchdog = _TermWatchdog()
+    watchdog = _TermWatchdog(lambda: _what_is_left(args, before))
     previous_show, warnings.showwarning = warnings.showwarning, show_warning
     try:
         return args.func(args)
@@ -572,7 +625,7 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, previous_term)
         warnings.showwarning = previous_show
         callback_log.removeFilter(not_after_ctrl_c)
-    print("rhjax: interrupted (files written so far are complete; rerun a scan to resume it)", file=sys.stderr)
+    print(f"rhjax: interrupted ({_what_is_left(args, before)})", file=sys.stderr)
     return 128 + (interrupted[0] if interrupted else signal.SIGINT)  # 130 for Ctrl-C, 143 for SIGTERM
 
 

@@ -117,6 +117,14 @@ def _wall(path, f):
     return pts, tri, point_data, _two_columns_for_paraview(cell_data)
 
 
+def output_paths(h5_path: str | Path, out: str | Path | None = None) -> tuple[Path, Path, Path]:
+    """`(single, membrane, wall)`: the file `export_paraview(h5_path, out)` writes for a result with one mesh (`out`,
+    default next to the input as `.vtu`), and the two it writes for one with both a membrane and a wall
+    (`OUT_membrane`, `OUT_wall`, same suffix)."""
+    out = Path(out) if out is not None else Path(h5_path).with_suffix(".vtu")
+    return out, out.with_name(out.stem + "_membrane" + out.suffix), out.with_name(out.stem + "_wall" + out.suffix)
+
+
 def export_paraview(h5_path: str | Path, out: str | Path | None = None) -> list[Path]:
     """Write the meshes and fields of `h5_path` as `.vtu` (or `.xdmf`, `.vtk`, by `out`'s suffix).
 
@@ -135,7 +143,7 @@ def export_paraview(h5_path: str | Path, out: str | Path | None = None) -> list[
     h5_path = Path(h5_path)
     if out is not None and str(out) == "":  # an empty --out is a mistake, not a request for the default
         raise FileError("cannot write '': the file name is empty")
-    out = Path(out) if out is not None else h5_path.with_suffix(".vtu")
+    out, membrane_path, wall_path = output_paths(h5_path, out)
     if out.suffix.lower() not in FORMATS:
         raise ParameterError(f"--out {str(out)!r}: unknown format '{out.suffix}'; use one of {', '.join(FORMATS)}")
     meshes = []
@@ -145,14 +153,15 @@ def export_paraview(h5_path: str | Path, out: str | Path | None = None) -> list[
             has_wall = "shell" in f
         if has_membrane:
             verts, blocks, cell_data = _membrane(h5_path, f)
-            path = out if not has_wall else out.with_name(out.stem + "_membrane" + out.suffix)
+            path = out if not has_wall else membrane_path
             meshes.append((path, meshio.Mesh(verts, blocks, cell_data=cell_data)))
         if has_wall:
             pts, tri, point_data, cell_data = _wall(h5_path, f)
-            path = out if not has_membrane else out.with_name(out.stem + "_wall" + out.suffix)
+            path = out if not has_membrane else wall_path
             meshes.append((path, meshio.Mesh(pts, [("triangle", tri)], point_data=point_data, cell_data=cell_data)))
-    if not meshes:
-        raise ParameterError(f"file {str(h5_path)!r} holds no mesh group rhjax can export")
+    if not meshes:  # found by probing: the message named no group, so nobody could tell what the file lacked
+        raise ParameterError(f"file {str(h5_path)!r} holds no mesh rhjax can export: it needs a group 'mesh' with "
+                             f"'poly_offsets' (a cell membrane, of a ROP or coupled result) or a group 'shell' (a wall)")
     if has_membrane and FORMATS[out.suffix.lower()] == "xdmf":  # meshio's XDMF writer has no polygon cells
         raise ParameterError(f"--out {str(out)!r}: XDMF cannot hold the membrane's polygonal compartments; "
                              "export this file as .vtu or .vtk")

@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import h5py
 import pytest
@@ -300,6 +301,70 @@ def test_an_option_value_may_start_with_a_minus(capsys, tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_scan_checks_its_result_name_as_run_does(tmp_path):
+    """Found by probing: `rhjax scan --out x.txt` wrote an HDF5 file named x.txt (`rhjax run` refuses it)."""
+    proc = _run("scan", "--e-ratio", "1", "--p-ratio", "1", "--out", "x.txt", cwd=tmp_path)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert proc.stderr.strip() == ("rhjax: error: cannot write x.txt: a result is an HDF5 file, name it FILE.h5 "
+                                   "(or .hdf5)")
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("earlier, writes, message", [
+    # found by probing: interrupted in its first compile, it said "files written so far are complete"
+    (False, False, "rhjax: interrupted (before the first batch finished: no file was written, {out} does not exist)"),
+    (True, False, "rhjax: interrupted (no batch finished in this run; {out} holds the earlier runs' points: rerun "
+                  "the same command to resume)"),
+    (False, True, "rhjax: interrupted ({out} holds every batch finished, each whole; rerun the same command to "
+                  "resume)"),
+])
+def test_an_interrupted_scan_says_what_it_left(monkeypatch, capsys, tmp_path, earlier, writes, message):
+    """A Ctrl-C during the scan (here raised by the scan itself, where a compile or a batch would be) says what is
+    true of its file: none yet, one from earlier runs, or one holding this run's batches."""
+    import rhjax.scan
+    from rhjax.cli import main
+
+    out = tmp_path / "s.h5"
+    if earlier:
+        out.write_bytes(b"an earlier scan")
+
+    def interrupted(*args, **kwargs):
+        if writes:
+            out.write_bytes(b"a batch")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rhjax.scan, "run_scan", interrupted)
+    assert main(["scan", "--e-ratio", "0.7", "--p-ratio", "2", "--h", "5", "--out", str(out), "--no-progress"]) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == message.format(out=out)
+
+
+def test_an_interrupted_run_names_what_it_wrote(monkeypatch, capsys, tmp_path):
+    """A run writes its result at the end: interrupted before, it wrote nothing (an earlier file of the same name is
+    not its own); interrupted between the HDF5 file and the figure, it names the one file it wrote."""
+    import rhjax.scenes.run
+    from rhjax.cli import main
+    from rhjax.scenes.result import SceneResult
+
+    out = tmp_path / "r.h5"
+    out.write_bytes(b"an earlier result")
+
+    def stop(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rhjax.scenes.run, "run_scene", stop)
+    assert main(["run", "fig2b", "--out", str(out)]) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == "rhjax: interrupted (no file was written)"
+
+    def saved_then_stopped(self, path, figure=True):
+        Path(path).write_bytes(b"a result")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rhjax.scenes.run, "run_scene", lambda *a, **k: SceneResult("fig2b", "rop", {}, {}, {}, {}, {}))
+    monkeypatch.setattr(SceneResult, "save", saved_then_stopped)
+    assert main(["run", "fig2b", "--out", str(out)]) == 130
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"rhjax: interrupted (written whole: {out})"
+
+
 def test_threshold_over_a_range_reports_a_point_without_a_root_and_goes_on(capsys):
     """E ratio 1 has no root at level 0 (the uniform wall is already above it): reported as not converged with
     the other points, exit status 1 (it ended the command with exit 2 and lost the rest; found by probing)."""
@@ -372,6 +437,6 @@ def test_sigterm_ends_a_run_held_in_a_compiled_program():
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=60) == 143
         assert time.perf_counter() - tic < 30
-        assert "rhjax: terminated (SIGTERM; files written so far are complete)" in proc.stderr.read()
+        assert "rhjax: terminated (SIGTERM; no file was written)" in proc.stderr.read()
     finally:
         proc.kill()

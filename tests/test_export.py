@@ -138,6 +138,21 @@ def test_wall_without_triangles_and_unknown_format_are_refused(tmp_path):
         export_paraview(h5, tmp_path / "w.png")
 
 
+def test_a_file_without_a_mesh_is_refused_naming_the_groups_an_export_needs(tmp_path):
+    """Found by probing: the message said "holds no mesh group" and nothing of what one is. A 'mesh' group without
+    polygons is none either."""
+    from rhjax.errors import ParameterError
+    from rhjax.io import write_result
+
+    for name, groups in (("none.h5", {"rop": {"Ra": np.arange(3.0)}}),
+                         ("centroids.h5", {"mesh": {"centroids": np.zeros((3, 2))}})):
+        h5 = write_result(tmp_path / name, scene="demo", kind="rop", params={}, metrics={}, groups=groups)
+        with pytest.raises(ParameterError, match=r"holds no mesh rhjax can export: it needs a group 'mesh' with "
+                                                 r"'poly_offsets' \(a cell membrane, .*\) or a group 'shell' \(a wall\)"):
+            export_paraview(h5)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["centroids.h5", "none.h5"]
+
+
 def test_good_export_is_kept_when_a_later_one_fails(tmp_path):
     from rhjax.errors import MeshError
 
