@@ -487,8 +487,12 @@ def _outputs(args) -> list[Path]:
 
 def _stamps(args) -> dict[str, int | None]:
     """`{file: modification time (ns), None where there is none}` of a command's outputs (`_outputs`)."""
+    try:
+        paths = _outputs(args)
+    except (ValueError, OSError):  # a name the command itself refuses ('.', '') has no output to look at
+        paths = []
     out = {}
-    for path in _outputs(args):
+    for path in paths:
         try:
             out[str(path)] = path.stat().st_mtime_ns if path.is_file() else None
         except OSError:
