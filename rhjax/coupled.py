@@ -53,7 +53,7 @@ from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.loads import ATM, check_patch_loads, patch_fields, patch_loads
 from .shell.newton import EquilibriumInfo, NewtonOptions, equilibrium, membrane_guess
 from .shell.stress import tangent_stress
-from .spec import ParamSpec, check_params, param, specs
+from .spec import ParamSpec, check_params, guard_params, param, specs
 from .wall import WallParams
 
 __all__ = ["CoupledParams", "CoupledModel", "CoupledOutput", "coupled_model", "PARAM_NAMES"]
@@ -264,7 +264,10 @@ class CoupledModel(eqx.Module):
 
     def evaluate(self, theta: CoupledParams, *, uniform: bool = True) -> CoupledOutput:
         """The whole chain (pure, jittable, differentiable in `theta`); `uniform` also solves the wall with
-        the background fields (s = 0) and measures the same annulus (the reference `radial_alignment_uniform`)."""
+        the background fields (s = 0) and measures the same annulus (the reference `radial_alignment_uniform`).
+        Traced values out of their ranges (a caller's `jit` or `vmap` of it) stop the program naming the parameter
+        (`rhjax.spec.guard_params`)."""
+        theta = guard_params(theta)
         A = self.auxin_of(theta)
         Ra, Ri, res = self.rop_of(theta, A)
         Ra_t, s, sp_ = self.coupling(theta, Ra)
