@@ -43,7 +43,7 @@ class FileError(RhjaxError, OSError):
     writable, not an rhjax file, truncated or corrupt, being written by another process)."""
 
 
-def _fmt_interval(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
+def format_interval(lo: float | None, hi: float | None, lo_open: bool, hi_open: bool) -> str:
     left = "(" if lo_open or lo is None else "["
     right = ")" if hi_open or hi is None else "]"
     lo_s = "-inf" if lo is None else f"{lo:g}"
@@ -64,7 +64,7 @@ def check_real(
 
     Raises `ParameterError` naming the parameter and the allowed range.
     """
-    interval = _fmt_interval(lo, hi, lo_open, hi_open)
+    interval = format_interval(lo, hi, lo_open, hi_open)
     if isinstance(value, bool) or not isinstance(value, (Real,)) and not _is_scalar_array(value):
         raise ParameterError(f"parameter '{name}' = {value!r}: must be a real number in {interval}")
     v = float(value)
@@ -79,7 +79,7 @@ def check_real(
 
 def check_int(name: str, value, lo: int | None = None, hi: int | None = None) -> int:
     """Return `value` as an int after checking it is an integer in [lo, hi]."""
-    interval = _fmt_interval(lo, hi, False, False)
+    interval = format_interval(lo, hi, False, False)
     if isinstance(value, bool) or not isinstance(value, int) and not (
         _is_scalar_array(value) and math.isfinite(float(value)) and float(value) == int(value)
     ):
@@ -132,7 +132,7 @@ def check_array(
     """
     import numpy as np
 
-    interval = _fmt_interval(lo, hi, lo_open, hi_open)
+    interval = format_interval(lo, hi, lo_open, hi_open)
     want = "" if shape is None else "(" + ", ".join("N" if s is None else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
     try:
         arr = np.asarray(value)

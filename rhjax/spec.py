@@ -20,9 +20,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import ParameterError, _fmt_interval, check_bool, check_choice, check_int, check_real
+from .errors import ParameterError, check_bool, check_choice, check_int, check_real, format_interval
 
-__all__ = ["GRADING_RANGE", "RATE_MAX", "ParamSpec", "check_params", "from_values", "guard_params", "param", "specs"]
+__all__ = ["GRADING_RANGE", "MAX_EDGE_SHARE", "RATE_MAX", "ParamSpec", "check_params", "from_values", "guard_params", "param", "specs"]
 
 # Upper end of every rate of the molecular model (1/s, conc/s, length²/s, 1/(conc³ s)): eight orders above
 # Table 1's values. Beyond it a rate has no biological reading and only carries the state toward overflow
@@ -34,6 +34,11 @@ RATE_MAX = 1e6
 #: At 50 the patch mesh's annulus R..1.5R alone, meshed at h/50 throughout, holds 2500× the triangles it has at h
 #: (408,585 free dofs at h = 1): such meshes are refused by their cost (`rhjax.mesh.wall._check_solvable`).
 GRADING_RANGE = (1.0, 50.0)
+
+#: A wall mesh's far-field edge `h` is at most this share of the wall's smallest side (`rhjax.mesh.wall`'s
+#: `patch_mesh` and `rect_wall_mesh` refuse more); here for the same reason as `GRADING_RANGE`: the scenes and the
+#: command line check `h` by one range before any mesh (`rhjax.scenes.registry.wall_h_spec`).
+MAX_EDGE_SHARE = 0.25
 
 
 @dataclasses.dataclass(frozen=True)
@@ -175,5 +180,5 @@ def guard_params(params):
         if spec.hi is not None:
             bad |= (v >= spec.hi) if spec.hi_open else (v > spec.hi)
         guarded[name] = eqx.error_if(v, bad, f"parameter '{name}' must be finite, in "
-                                             f"{_fmt_interval(spec.lo, spec.hi, spec.lo_open, spec.hi_open)}")
+                                             f"{format_interval(spec.lo, spec.hi, spec.lo_open, spec.hi_open)}")
     return dataclasses.replace(params, **guarded) if guarded else params

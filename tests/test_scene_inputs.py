@@ -73,10 +73,11 @@ def test_the_command_line_refuses_an_ignored_auxin_parameter_in_one_line(tmp_pat
 
 
 def test_the_scenes_edge_limit_is_the_wall_meshes():
-    """`MAX_EDGE_SHARE` spells out the wall meshes' rule (h at most a quarter of the smallest side), so that the
-    scenes and the command line check `h` by one range before any mesh: the two must agree."""
+    """`rhjax.spec.MAX_EDGE_SHARE` is the wall meshes' rule (h at most a quarter of the smallest side), read by the
+    meshes and by the scenes and the command line, which check `h` by one range before any mesh."""
     from rhjax.mesh.wall import patch_mesh, rect_wall_mesh
-    from rhjax.scenes.registry import MAX_EDGE_SHARE, wall_h_spec
+    from rhjax.scenes.registry import wall_h_spec
+    from rhjax.spec import MAX_EDGE_SHARE
 
     assert wall_h_spec(20.0).hi == MAX_EDGE_SHARE * 20.0 == 5.0 and wall_h_spec(1000.0).hi == 10.0
     assert patch_mesh(20.0, 2.5, h=5.0).n_triangles > 0 and rect_wall_mesh(80.0, 20.0, h=5.0).n_triangles > 0

@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from ..errors import MeshError, ParameterError, cached, check_call, check_choice, check_int, check_real
-from ..spec import GRADING_RANGE
+from ..spec import GRADING_RANGE, MAX_EDGE_SHARE
 
 __all__ = [
     "DEFAULT_ANNULUS_RATIO",
@@ -408,7 +408,7 @@ def _patch_args(size, radius, h, grading, annulus_ratio):
     """`patch_mesh`'s arguments checked (`ParameterError`); also the outer annulus radius."""
     size = check_real("size", check_real("size", size, 0.0, lo_open=True), *SIZE_RANGE)
     radius = check_real("radius", radius, 0.0, lo_open=True)
-    h = check_real("h", h, 0.0, size / 4, lo_open=True)
+    h = check_real("h", h, 0.0, MAX_EDGE_SHARE * size, lo_open=True)
     grading = check_real("grading", grading, *GRADING_RANGE)
     half = size / 2
     r_max = half - h / grading  # keep one near-feature edge between the patch circle and the clamp
@@ -456,7 +456,7 @@ def patch_free_dofs(size: float, h: float, grading: float, *, radius: float = DE
 def _rect_args(length, width, h, grading):
     length = check_real("length", check_real("length", length, 0.0, lo_open=True), *SIZE_RANGE)
     width = check_real("width", check_real("width", width, 0.0, lo_open=True), *SIZE_RANGE)
-    h = check_real("h", h, 0.0, min(length, width) / 4, lo_open=True)
+    h = check_real("h", h, 0.0, MAX_EDGE_SHARE * min(length, width), lo_open=True)
     grading = check_real("grading", grading, *GRADING_RANGE)
     return length, width, h, grading
 

@@ -14,7 +14,7 @@ import dataclasses
 from collections.abc import Mapping
 
 from ..errors import ParameterError
-from ..spec import GRADING_RANGE, ParamSpec, specs
+from ..spec import GRADING_RANGE, MAX_EDGE_SHARE, ParamSpec, specs
 
 
 _POS = dict(lo=0.0, lo_open=True)
@@ -198,11 +198,6 @@ SHELL_SETTINGS: dict[str, ParamSpec] = {
     "sweep_max": ParamSpec(2.5, "1", "largest pressure ratio of the fig4d sweep (past the paper's 2, to show "
                                      "where a softened patch turns radial)", lo=1.0, hi=20.0),
 }
-
-#: A wall mesh's far-field edge `h` is at most this share of the wall's smallest side: `rhjax.mesh.wall`'s
-#: `patch_mesh` and `rect_wall_mesh` refuse more (tests/test_scene_inputs.py holds the two equal).
-MAX_EDGE_SHARE = 0.25
-
 
 def wall_h_spec(side: float) -> ParamSpec:
     """The spec of a wall's mesh edge `h` on a wall whose smallest side is `side` (µm): `SHELL_SETTINGS["h"]`
