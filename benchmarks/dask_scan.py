@@ -43,7 +43,7 @@ import numpy as np  # noqa: E402
 from rhjax.distributed import (LOCAL_CLUSTER_CONFIG, cluster_client, config_environment, core_shares,  # noqa: E402
                                worker_environment)
 from rhjax.scan import run_scan  # noqa: E402
-from rhjax.scenes.registry import kind_specs  # noqa: E402
+from rhjax.scenes.registry import wall_h_spec  # noqa: E402
 from rhjax.wall import shell_point_fn, wall_model  # noqa: E402
 
 
@@ -137,7 +137,7 @@ def main():
         ap.add_argument("--batch", default=None, help="points per batch (default 8; --quick: 4)")
 
     def check(ap, args):  # before anything is built: a bad value must not fall back to the default silently
-        args.h = checked(ap, "--h", args.h, kind_specs("shell")["h"])  # the wall scenes' range
+        args.h = checked(ap, "--h", args.h, wall_h_spec(20.0))  # the 20 µm wall's range, as the scenes'
         args.more = checked(ap, "--more", args.more, COUNT)
         args.batch = checked(ap, "--batch", args.batch, COUNT)
         if args.more is not None and args.more % 4:

@@ -28,7 +28,7 @@ from pathlib import Path
 import _common  # noqa: F401  (x64, thread settings)
 from _common import Results, checked, checkout, log, parse_args, worker_result
 
-from rhjax.scenes.registry import kind_specs  # noqa: E402
+from rhjax.scenes.registry import wall_h_spec  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -76,7 +76,7 @@ def main():
         ap.add_argument("--previous", default="", help="checkout of the previous main: its sparse path, same run")
 
     def check(ap, args):  # mesh sizes in the wall scenes' range (`rhjax run --set h=`)
-        args.h = checked(ap, "--h", args.h or ("4" if args.quick else "4,2.5"), kind_specs("shell")["h"], many=True)
+        args.h = checked(ap, "--h", args.h or ("4" if args.quick else "4,2.5"), wall_h_spec(20.0), many=True)
         args.previous = checkout(ap, "--previous", args.previous)
 
     args = parse_args(__doc__.splitlines()[0], extra, check)

@@ -80,9 +80,9 @@ def main():
         return
     sys.path.insert(0, str(HERE))
     from _common import COUNT, RESULTS_DIR, check_out, checked, checkout, machine, worker_result, write_json  # noqa: PLC0415
-    from rhjax.scenes.registry import kind_specs  # noqa: PLC0415
+    from rhjax.scenes.registry import wall_h_spec  # noqa: PLC0415
 
-    h = checked(ap, "--h", args.h, kind_specs("shell")["h"])  # the wall scenes' range (`rhjax run --set h=`)
+    h = checked(ap, "--h", args.h, wall_h_spec(20.0))  # the wall scenes' range (`rhjax run --set h=`)
     repeats = checked(ap, "--repeats", args.repeats, COUNT)
     if not args.previous:
         ap.error("--previous DIR (a checkout of the previous main) is required")

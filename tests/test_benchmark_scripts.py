@@ -38,7 +38,7 @@ def _fake_checkout(folder: Path) -> Path:
 
 NOT_A_CHECKOUT = "not a checkout of rhjax (no rhjax/__init__.py there)"
 COUNT = "must be an integer in [1, inf)"
-H_RANGE = "must be in [0.05, 10]"  # the wall scenes' mesh size (`rhjax run --set h=`)
+H_RANGE = "must be in [0.05, 5]"  # the 20 µm wall's mesh size, as `rhjax run --set h=` (`wall_h_spec(20)`)
 
 BAD = [  # (script, arguments; {missing} is a folder that does not exist, {empty} one without rhjax), message
     ("rop_fast.py", ["--scaling", "286", "--previous", "{missing}"], "--previous {missing}: " + NOT_A_CHECKOUT),

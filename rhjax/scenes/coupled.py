@@ -36,7 +36,7 @@ COUPLED_METRIC_DOC = {
     "t_wall": "time of the wall part: shell Newton + alignment given the fields (compiled, s)",
     "t_total": "time of the whole chain (compiled, s)",
     "cost_ratio": "t_total / (t_rop + t_wall)",
-    "t_rop_reference": "one-off ROP solve (solve_rop's default: RK4 + polish) that seeds the Newton basin, "
+    "t_rop_reference": "one-off ROP solve (Rodas4 + polish) that seeds the Newton basin, "
                        "with compile (s)",
 }
 
