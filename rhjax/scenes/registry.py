@@ -27,7 +27,9 @@ ROP_SOLVERS = ("rk4", "etdrk4", "rodas4", "rk4-diffrax", "tsit5", "dopri5", "kva
 #: Settings of a ROP scene that are not model parameters: mesh, auxin solve, integrator, tolerances. The model
 #: parameters (paper Table 1) are the fields of `AuxinParams` and `RopParams` (`kind_specs`).
 ROP_SETTINGS: dict[str, ParamSpec] = {
-    "n_compartments": ParamSpec(286, "1", "number of polygonal compartments on the outer membrane", lo=20, hi=20000),
+    "n_compartments": ParamSpec(286, "1", "number of polygonal compartments on the outer membrane; it sets the "
+                                "depth of the one-row auxin source and sink too, so results at fixed rates change with "
+                                "it (rhjax.mesh.cell)", lo=20, hi=20000),
     "aspect": ParamSpec(4.0, "1", "cell length / width", lo=1.0, hi=20.0),
     "mesh_seed": ParamSpec(0, "1", "seed of the centroidal Voronoi mesh", lo=0, hi=2**31 - 1),
     "auxin_method": ParamSpec("direct", "", "auxin equilibrium by one linear solve or by time stepping",
