@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._version import __version__
-from .errors import FileError, ParameterError, check_call, check_int
+from .errors import FileError, ParameterError, check_bool, check_call, check_int
 from .io import atomic_h5, check_name, exclusive, open_h5, reading
 
 
@@ -202,10 +202,14 @@ def run_scan(
     resolved) has it written as the file's root attribute `solver`; a resume that runs another adds its name
     (`"pardiso, superlu"`), so the file says every solver that computed its points.
 
+    A point function with `check_axes(axes)` has it run before anything is computed or written
+    (`rhjax.wall.ShellPoint`: every axis a wall parameter, every value in its range).
+
     Returns `{output: array of shape [len(a) for a in axes.values()]}`, plus the `done` mask.
     """
     check_call("run_scan", name=(name, str), axes=(axes, Mapping), out=(out, (str, os.PathLike)),
                attrs=(attrs, (Mapping, type(None))))
+    shard, progress = check_bool("shard", shard), check_bool("progress", progress)  # the word "no" is truthy
     if not callable(point_fn):
         raise ParameterError(f"run_scan: parameter 'point_fn' must be a function of a dict of scalars, got "
                              f"{type(point_fn).__name__}")
@@ -226,6 +230,9 @@ def run_scan(
             raise ParameterError(f"scan axis '{k}' = {v!r}: must be a non-empty 1-D array of finite reals") from None
         if v.ndim != 1 or v.size == 0 or not np.all(np.isfinite(v)):
             raise ParameterError(f"scan axis '{k}': must be a non-empty 1-D array of finite values")
+    check_axes = getattr(point_fn, "check_axes", None)
+    if check_axes is not None:  # before any batch: a point that ignored an axis returned one value along it
+        check_axes({k: np.asarray(v, float) for k, v in axes.items()})
     if batch_size is not None:
         batch_size = check_int("batch_size", batch_size, 1)
     retries = check_int("retries", retries, 0)

@@ -22,7 +22,7 @@ recomputed from the moved nodes inside the program (`rhjax.shell.energy.referenc
 function of the nodes on the mesh's fixed `GeometryStencil`), so `∂/∂R` is the exact derivative of the discrete
 model with the sharp jump, by autodiff (in forward mode, `_forward_mode`: one scalar in, data on every element
 out). Valid while the map stays monotone, about `0.5 R₀ ≤ R ≤ 1.35 R₀` (checked for concrete values, and that
-no triangle inverts: `ParameterError` otherwise).
+no triangle inverts: `ParameterError` otherwise; the range of a traced radius as the program runs, `checked`).
 
 **The model is a map θ → (system, params).** `WallModel` (an `eqx.Module`) holds the mesh's `ShellSystem`
 and maps `WallParams` to the morphed system (`system_for`) and the per-element `ShellParams`
@@ -51,15 +51,15 @@ import numpy as np
 
 from .analysis.alignment import (DEFAULT_ANNULUS, Annulus, alignment, annulus_mask, compressed_fraction,
                                  warn_if_compressed)
-from .errors import ConvergenceError, ParameterError, cached, check_array, check_call, check_choice
+from .errors import ConvergenceError, ParameterError, cached, check_array, check_bool, check_call, check_choice
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
 from .shell.energy import GeometryStencil, geometry_stencil, reference_geometry
-from .shell.loads import ATM, check_patch_loads, patch_fields, patch_loads
+from .shell.loads import ATM, TURGOR_RANGE, guard_patch_loads, patch_fields, patch_loads
 from .shell.newton import (EquilibriumInfo, NewtonOptions, NewtonTolerances, check_solver_size, continuation,
                            equilibrium, find_equilibrium, implicit_equilibrium, membrane_guess, newton,
                            split_options)
 from .shell.stress import tangent_stress
-from .spec import check_params, param, specs
+from .spec import check_params, guard_params, param, specs
 
 __all__ = ["PARAM_NAMES", "FieldGradients", "WallModel", "WallParams", "alignment_and_grad",
            "alignment_field_gradients", "alignment_value", "ShellPoint", "shell_point_fn", "solve", "wall_model"]
@@ -76,10 +76,10 @@ class WallParams(eqx.Module):
                                lo=1e-3, hi=1e3)
     P_ratio: jax.Array = param(1.0, "1", "patch / wall pressure ratio (2 = the paper's 0.4 vs 0.2 MPa)",
                                lo=1e-3, hi=1e3)
-    # upper bounds far beyond any wall (cellulose ~1e5 MPa; turgor < 10 MPa) but finite: 1e300 reached the
+    # upper bounds far beyond any wall (cellulose ~1e5 MPa; turgor: `TURGOR_RANGE`) but finite: 1e300 reached the
     # Newton as |r| = inf (found by probing the API); the solves converge up to them (the round-off floor test)
     E: jax.Array = param(100.0, "MPa", "Young's modulus of the wall", lo=0.0, hi=1e7, lo_open=True)
-    turgor: jax.Array = param(0.2, "MPa", "turgor pressure", lo=0.0, hi=1e3, lo_open=True)
+    turgor: jax.Array = param(0.2, "MPa", "turgor pressure", lo=TURGOR_RANGE[0], hi=TURGOR_RANGE[1], lo_open=True)
     nu: jax.Array = param(0.2, "1", "Poisson ratio", lo=-1.0, hi=0.5, lo_open=True, hi_open=True)
     thickness: jax.Array = param(0.5, "µm", "wall thickness", lo=1e-3, hi=100.0)
     radius: jax.Array = param(2.5, "µm", "patch radius R (not given in the paper)", lo=0.05, hi=500.0)
@@ -89,6 +89,9 @@ class WallParams(eqx.Module):
 
 
 PARAM_NAMES = tuple(specs(WallParams))
+
+#: Radii `R / R₀` the node morph is valid for (module docstring: the map stays monotone).
+_MORPH_RANGE = (0.5, 1.35)
 
 
 # ------------------------------------------------------------------------------------- mesh morphing
@@ -138,7 +141,8 @@ class WallModel(eqx.Module):
     - `options`: `NewtonOptions`.
 
     Pure methods (jittable, differentiable in `theta`): `shell_params`, `system_for`, `system_and_params`,
-    `initial_guess`, `equilibrium`, `alignment_of`, `alignment`, `positions`. Host helpers (checked, raising):
+    `initial_guess`, `equilibrium`, `alignment_of`, `alignment`, `positions` (each checks `theta` at its entry,
+    `checked`: concrete values on the host, traced ones as the program runs). Host helpers (checked, raising):
     `solve`, `alignment_value`, `alignment_and_grad`, `alignment_field_gradients` (the module functions of
     the same names).
     """
@@ -194,21 +198,46 @@ class WallModel(eqx.Module):
 
     def validate(self, theta: WallParams) -> WallParams:
         """Host checks of concrete values: the spec ranges, positive loads, the morph's radius range
-        (traced values pass through)."""
-        check_call("WallModel.validate", theta=(theta, WallParams))
+        (traced values pass through; `checked` guards them too)."""
+        return self._check("WallModel.validate", theta, guard=False)
+
+    def checked(self, theta: WallParams) -> WallParams:
+        """`validate` for the concrete fields of `theta`, and the same rules for the traced ones (a caller's
+        `jax.jit`, `vmap` or `grad`, where nothing can be refused before the program runs) checked as the program
+        runs: `rhjax.spec.guard_params`, `rhjax.shell.loads.guard_patch_loads` and the morph's radius range
+        through `equinox.error_if`, which stops the program naming the parameter (found by probing: a jitted
+        alignment at E_ratio = -1 returned a number). Values and derivatives are unchanged. The entry of every
+        pure method; the host helpers and the scan points, whose values are checked on the host first, build
+        their programs without it (`_system_and_params`): a program holding `error_if`'s host callback is never
+        written to JAX's persistent cache."""
+        return self._check("WallModel", theta, guard=True)
+
+    def _check(self, where, theta, guard):
+        check_call(where, theta=(theta, WallParams))
         for name in PARAM_NAMES:  # one wall per call: several values are a scan (`shell_point_fn`, `run_scan`)
             v = getattr(theta, name)
             if not isinstance(v, jax.core.Tracer) and np.ndim(v) != 0:
                 raise ParameterError(f"parameter '{name}' has shape {np.shape(v)}: a WallParams holds one value of "
                                      f"each; for several walls use rhjax.wall.shell_point_fn with rhjax.scan.run_scan")
-        check_params(theta)
-        if any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(theta)):
+        theta = guard_params(theta) if guard else check_params(theta)
+
+        def traced(*names):
+            return any(isinstance(getattr(theta, k), jax.core.Tracer) for k in names)
+
+        if guard or not traced("turgor", "P_ratio"):
+            turgor, ratio = guard_patch_loads(theta.turgor, theta.P_ratio, ratio_of=self.ratio_of, offset=self.offset)
+            theta = theta.replace(turgor=turgor, P_ratio=ratio)
+        lo, hi = (f * self.R0 for f in _MORPH_RANGE)
+        valid = (f"the node morph is valid for {lo:g} ≤ R ≤ {hi:g} on this mesh (R₀ = {self.R0:g}); "
+                 f"build another mesh")
+        if traced("radius"):
+            if guard:  # (the triangle inversion below is checked for concrete radii only)
+                theta = theta.replace(radius=eqx.error_if(theta.radius, (theta.radius < lo) | (theta.radius > hi),
+                                                          f"parameter 'radius': {valid}"))
             return theta
-        check_patch_loads(theta.turgor, theta.P_ratio, ratio_of=self.ratio_of, offset=self.offset)
+        if not (lo <= float(theta.radius) <= hi):
+            raise ParameterError(f"parameter 'radius' = {float(theta.radius):g}: {valid}")
         s = float(theta.radius) / self.R0
-        if not (0.5 <= s <= 1.35):
-            raise ParameterError(f"parameter 'radius' = {float(theta.radius):g}: the node morph is valid for "
-                                 f"{0.5 * self.R0:g} ≤ R ≤ {1.35 * self.R0:g} on this mesh (R₀ = {self.R0:g}); build another mesh")
         X = _morph_nodes(np, self.mesh.nodes, np.asarray(self.center), np.asarray(self.rnode), self.r_a, self.r_b, s)
         e1, e2 = (X[self.mesh.triangles[:, i]] - X[self.mesh.triangles[:, 0]] for i in (1, 2))
         if np.any(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] <= 0):
@@ -216,75 +245,96 @@ class WallModel(eqx.Module):
                                  f"of this mesh (R₀ = {self.R0:g}); build a mesh with this radius")
         return theta
 
+    # The pure methods check `theta` once at their entry (`checked`) and build from the checked values with the
+    # unchecked `_...` forms below, so that one call guards each parameter once.
+
     def loads(self, theta: WallParams):
         """`(p_bg, p_patch)` applied loads (MPa), `rhjax.shell.loads.patch_loads`."""
+        return self._loads(self.checked(theta))
+
+    def _loads(self, theta):
         return patch_loads(theta.turgor, theta.P_ratio, ratio_of=self.ratio_of, offset=self.offset)
 
     # -- θ → (system, params)
     def shell_params(self, theta: WallParams) -> ShellParams:
         """Per-element `ShellParams` (E and p fields, scalar ν and t) of `theta`, follower path."""
-        E, p = patch_fields(theta.E, theta.E_ratio, *self.loads(theta), self.chi)
+        return self._shell_params(self.checked(theta))
+
+    def _shell_params(self, theta):
+        E, p = patch_fields(theta.E, theta.E_ratio, *self._loads(theta), self.chi)
         return ShellParams(E, theta.nu, theta.thickness, p, follower=True)
 
     def nodes(self, theta: WallParams):
         """Reference nodes `(N, 2)` after the radius morph (module docstring)."""
-        return self._nodes(theta.radius)
+        return self._nodes(self.checked(theta).radius)
 
     def _nodes(self, radius):
         return _morph_nodes(jnp, self.system.x_ref[:, :2], self.center, self.rnode, self.r_a, self.r_b,
                             radius / self.R0)
 
-    def _x_ref(self, theta):
-        X = self.nodes(theta)
+    def _x_ref(self, radius):
+        X = self._nodes(radius)
         return jnp.concatenate([X, jnp.zeros((X.shape[0], 1))], axis=1)
 
     def system_for(self, theta: WallParams) -> ShellSystem:
         """The `ShellSystem` with the morphed reference geometry (traced leaves; topology unchanged)."""
+        return self._system_for(self.checked(theta))
+
+    def _system_for(self, theta):
         geom = _forward_mode(lambda r: reference_geometry(self.stencil, self._nodes(r)), theta.radius)
-        return eqx.tree_at(lambda s: (s.geom, s.x_ref), self.system, (geom, self._x_ref(theta)))
+        return eqx.tree_at(lambda s: (s.geom, s.x_ref), self.system, (geom, self._x_ref(theta.radius)))
 
     def positions(self, u, theta: WallParams):
         """Deformed positions `(N, 3)` (morphed reference + u)."""
-        return positions(eqx.tree_at(lambda s: s.x_ref, self.system, self._x_ref(theta)), u)
+        x_ref = self._x_ref(self.checked(theta).radius)
+        return positions(eqx.tree_at(lambda s: s.x_ref, self.system, x_ref), u)
 
     def initial_guess(self, theta: WallParams):
         """Membrane guess (`rhjax.shell.newton.membrane_guess`) from the traced E, p, t."""
         return membrane_guess(self.system, self.shell_params(theta))
+
+    def system_and_params(self, theta: WallParams, fields=None):
+        """`(system_for(theta), shell_params(theta))`, the latter with `fields = (dE (T,), dp (T,))` added to
+        E and p (per-element increments, default none)."""
+        return self._system_and_params(self.checked(theta), fields)
+
+    def _system_and_params(self, theta, fields=None):
+        system = self._system_for(theta)  # one geometry evaluation for the solve and the metric
+        params = self._shell_params(theta)
+        if fields is not None:
+            params = eqx.tree_at(lambda q: (q.E, q.p), params, (params.E + fields[0], params.p + fields[1]))
+        return system, params
+
+    def _given(self, theta, system, params):
+        """`(system, params)` as given, those not given built from `theta` (then checked)."""
+        if system is None or params is None:
+            theta = self.checked(theta)
+            system = self._system_for(theta) if system is None else system
+            params = self._shell_params(theta) if params is None else params
+        return system, params
 
     # -- differentiable quantities
     def equilibrium(self, theta: WallParams, u0=None, system=None, params=None, options=None):
         """`(u*, EquilibriumInfo)`; differentiable in `theta` (implicit adjoint of the shell Newton).
         `system`/`params`: the morphed system and the `ShellParams` if already built (e.g. perturbed fields);
         `options`: `NewtonOptions` instead of the model's (static)."""
-        system = self.system_for(theta) if system is None else system
-        params = self.shell_params(theta) if params is None else params
+        system, params = self._given(theta, system, params)
         u0 = membrane_guess(self.system, params) if u0 is None else u0
         return equilibrium(system, params, u0, self.options if options is None else options)
 
     def alignment_of(self, u, theta: WallParams, system=None, params=None):
         """Radial alignment (`rhjax.analysis.alignment`, hard annulus) at displacement `u` on the morphed mesh."""
-        system = self.system_for(theta) if system is None else system
-        params = self.shell_params(theta) if params is None else params
+        system, params = self._given(theta, system, params)
         st = tangent_stress(system, positions(system, u), params.material)
         return alignment(st, system.centroids(), self.center, theta.radius, Annulus(*self.annulus), system.geom.area)
 
     def compression_of(self, u, theta: WallParams, system=None, params=None):
         """The share of the alignment annulus where σ_rr or σ_θθ is compressive
         (`rhjax.analysis.alignment.compressed_fraction`): 0 where `alignment_of` measures direction."""
-        system = self.system_for(theta) if system is None else system
-        params = self.shell_params(theta) if params is None else params
+        system, params = self._given(theta, system, params)
         st = tangent_stress(system, positions(system, u), params.material)
         return compressed_fraction(st, system.centroids(), self.center, theta.radius, Annulus(*self.annulus),
                                    system.geom.area)
-
-    def system_and_params(self, theta: WallParams, fields=None):
-        """`(system_for(theta), shell_params(theta))`, the latter with `fields = (dE (T,), dp (T,))` added to
-        E and p (per-element increments, default none)."""
-        system = self.system_for(theta)  # one geometry evaluation for the solve and the metric
-        params = self.shell_params(theta)
-        if fields is not None:
-            params = eqx.tree_at(lambda q: (q.E, q.p), params, (params.E + fields[0], params.p + fields[1]))
-        return system, params
 
     def alignment(self, theta: WallParams, u0=None, fields=None, options=None):
         """`(alignment, (u*, info))`: radial alignment of the equilibrium, differentiable in `theta` and in
@@ -352,9 +402,13 @@ def wall_model(size: float = 20.0, radius: float = 2.5, h: float = 1.0, grading:
 # value and a gradient cost one Newton program and one small adjoint program to compile, not two Newtons.
 
 
+# Their `theta` is checked on the host first (`_forward`: `WallModel.validate`), so they build it unguarded
+# (`_system_and_params`): a guard's host callback would keep JAX's persistent cache from writing them.
+
+
 @eqx.filter_jit
 def _setup_program(model: WallModel, theta, fields):
-    system, params = model.system_and_params(theta, fields)
+    system, params = model._system_and_params(theta, fields)
     return system, params, membrane_guess(model.system, params)
 
 
@@ -369,7 +423,7 @@ def _gradient_program(model: WallModel, theta, fields, u, tangent, root_tangent)
     `tangent_at_root`): one implicit adjoint. The fields enter as increments (zero unless asked), so
     `alignment_and_grad` and `alignment_field_gradients` share this one program."""
     def f(th, d):
-        system, params = model.system_and_params(th, d)
+        system, params = model._system_and_params(th, d)
         u_star = implicit_equilibrium(system, params, u, model.options, tangent, root_tangent)
         return model.alignment_of(u_star, th, system, params), model.compression_of(u_star, th, system, params)
 
@@ -499,7 +553,12 @@ SCAN_BATCH = 32
 
 
 def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectorize: bool = False) -> "ShellPoint":
-    """A `rhjax.scan.run_scan` point function: `{"E_ratio", "P_ratio"} -> alignment and solver status`.
+    """A `rhjax.scan.run_scan` point function: `{WallParams field: value} -> alignment and solver status`.
+
+    A point's values replace those of the base parameters `theta` (default `model.params()`) of the same names;
+    the others keep the base's (a scan of `E_ratio` and `P_ratio`, of `nu`, of the patch `radius` on the fixed
+    mesh by its node morph, ...). `point.check_axes(axes)` (run by `run_scan` before any batch) refuses another
+    name or a value `WallModel.validate` refuses.
 
     Pure (the Newton is a `while_loop`, the solves one host solve) and differentiable (the root's implicit
     adjoint). Outputs: `alignment`, `annulus_compression` (`WallModel.compression_of`: 0 where the alignment
@@ -521,17 +580,29 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
     values (`rhjax scan --turgor 0.3`) or another point function of the same model runs the compiled batch
     program of the first (the scan's programs take it as an argument, `rhjax.scan.batched`).
     """
-    theta = theta or model.params()
+    check_call("shell_point_fn", model=(model, WallModel), theta=(theta, (WallParams, type(None))))
+    check_bool("vectorize", vectorize)
+    theta = model.params() if theta is None else model.validate(theta)
     options = model.options if not vectorize else dataclasses.replace(model.options, reuse_tangent=0.0)
     static, tolerances = split_options(options)  # the numbers as arrays, as `find_equilibrium` takes them
     return ShellPoint(model, theta, tolerances, static, vectorize)
 
 
+def _check_axis_names(names):
+    """Every scanned name a `WallParams` field (a point's dict or a scan's axes; found by probing: the point read
+    E_ratio and P_ratio only, so a scan of nu returned one value along nu, and one of radius a KeyError)."""
+    unknown = sorted(set(names) - set(PARAM_NAMES))
+    if unknown:
+        raise ParameterError(f"scan axis {', '.join(map(repr, unknown))}: not a wall parameter; a wall scan's axes are "
+                             f"fields of WallParams: {', '.join(PARAM_NAMES)}")
+
+
 class ShellPoint(eqx.Module):
     """The wall scan's point function (`shell_point_fn`): `point(p)`, and for a continuation (`vectorize=False`)
-    `point.continued(p, state)` and `point.initial_state()` (`rhjax.scan.batched`'s protocol). A pytree: the
-    model's and the base parameters' numbers are arrays (traced by the scan's programs), the options and the
-    mesh static."""
+    `point.continued(p, state)` and `point.initial_state()` (`rhjax.scan.batched`'s protocol); for `run_scan`
+    also `check_axes` (run before any batch), `param_class` (the axes' units and meaning) and `output_docs`. A
+    pytree: the model's and the base parameters' numbers are arrays (traced by the scan's programs), the options
+    and the mesh static."""
 
     model: WallModel
     theta: WallParams
@@ -550,6 +621,36 @@ class ShellPoint(eqx.Module):
         """`run_scan`'s default batch for this point function: `SCAN_BATCH` for a continuation, else run_scan's own."""
         return None if self.vectorize else SCAN_BATCH
 
+    #: What `run_scan` writes beside each output's dataset: `{output: (units, description)}`.
+    output_docs = {
+        "alignment": ("1", "radial alignment of the membrane stress in the annulus R ≤ r ≤ 1.5 R around the patch "
+                           "(σ_rr − σ_θθ)/(σ_rr + σ_θθ), area-weighted: > 0 radial, < 0 circumferential"),
+        "annulus_compression": ("1", "share of the alignment annulus (by area) where σ_rr or σ_θθ is compressive: "
+                                     "the alignment measures direction only where it is 0"),
+        "converged": ("1", "1 where the point's shell Newton converged, else 0"),
+        "iterations": ("1", "Newton steps of the point's solve, chord steps included (depends on the scan's path)"),
+        "residual_norm": ("µN", "‖r‖₂ of the equilibrium residual at the point's solution"),
+        "max_deflection": ("µm", "largest out-of-plane displacement z of the wall at equilibrium"),
+        "tangents": ("1", "tangents assembled and factorised by the point's solve (depends on the scan's path)"),
+    }
+
+    @property
+    def param_class(self):
+        """The parameter class whose fields the scan's axes are (`rhjax.spec.specs`: their units and meaning)."""
+        return WallParams
+
+    def check_axes(self, axes):
+        """Host, before a scan computes anything (`run_scan` runs it): every axis names a `WallParams` field, and
+        its values, with the base's for the others, make walls `WallModel.validate` accepts (the lowest value of
+        every axis together: the loads rise with turgor and P_ratio; and each radius, the morph's range and
+        triangles). `ParameterError` naming the axis otherwise."""
+        _check_axis_names(axes)
+        values = {k: np.asarray(v, float) for k, v in axes.items()}
+        check_params(self.theta.replace(**values))  # each value in its range, naming the axis and its index
+        lowest = self.theta.replace(**{k: float(v.min()) for k, v in values.items()})
+        for radius in np.unique(values.get("radius", [lowest.radius])):
+            self.model.validate(lowest.replace(radius=float(radius)))
+
     @property
     def continued(self):
         """`(p, state) -> (outputs, state)` for a continuation; None for a vmapped point (each from the guess)."""
@@ -558,8 +659,10 @@ class ShellPoint(eqx.Module):
     def _continued(self, p, state):
         model, options = self.model, self.options
         u_prev, tangent_prev, have = state  # the previous point's equilibrium and last tangent, if it converged
-        th = self.theta.replace(E_ratio=p["E_ratio"], P_ratio=p["P_ratio"])
-        system, params = model.system_and_params(th)
+        _check_axis_names(p)
+        th = self.theta.replace(**p)
+        # checked on the host by `check_axes` (run_scan) and `shell_point_fn`: built unguarded (`WallModel.checked`)
+        system, params = model._system_and_params(th)
         # the root is differentiated (its implicit adjoint), not its search: the Newton sees no tracer
         found = jax.lax.stop_gradient((system, params, membrane_guess(model.system, params)))
         u, info, tangent, _ = newton(found[0], found[1], jnp.where(have, u_prev, found[2]), options,
@@ -570,7 +673,7 @@ class ShellPoint(eqx.Module):
                "annulus_compression": model.compression_of(u, th, system, params),
                "converged": info.converged.astype(float),
                "iterations": info.iterations, "residual_norm": info.residual_norm,
-               "max_deflection": jnp.max(model.positions(u, th)[:, 2]), "tangents": info.tangents}
+               "max_deflection": jnp.max(positions(system, u)[:, 2]), "tangents": info.tangents}
         return out, jax.lax.stop_gradient((u, tangent, info.converged))
 
     def initial_state(self):

@@ -154,7 +154,7 @@ def test_cli_poisson_ratio_exits_2_without_traceback():
     [
         (lambda m: validate_material(NAN, 0.2, 0.5), r"parameter 'E' = nan: must be finite, in \(0, inf\)"),
         (lambda m: validate_material(100.0, 0.2, INF), r"parameter 'thickness' = inf: must be finite, in \(0, inf\)"),
-        (lambda m: pressure_load(m, INF), r"parameter 'turgor' = inf: must be finite, in \(0.101325, inf\)"),
+        (lambda m: pressure_load(m, INF), r"parameter 'turgor' = inf: must be finite, in \(0.101325, 1000\]"),
         (lambda m: pressure_load(m, 0.2, patch_ratio=NAN), r"parameter 'patch_ratio' = nan: must be finite"),
         (lambda m: patch_mesh(20.0, NAN, h=4.0), r"parameter 'radius' = nan: must be finite, in \(0, inf\)"),
         (lambda m: patch_mesh(20.0, 2.5, h=INF), r"parameter 'h' = inf: must be finite, in \(0, 5\]"),
@@ -339,7 +339,7 @@ def test_string_where_float_expected(wall, cell):
 
     with pytest.raises(ParameterError, match=r"parameter 'E' has dtype <U3: must be real numbers in \(0, inf\)"):
         validate_material("abc", 0.2, 0.5)
-    with pytest.raises(ParameterError, match=r"parameter 'turgor' = 'x': must be a real number in \(0.101325, inf\)"):
+    with pytest.raises(ParameterError, match=r"parameter 'turgor' = 'x': must be a real number in \(0.101325, 1000\]"):
         pressure_load(wall, "x")
     with pytest.raises(ParameterError, match=r"parameter 'k2' = 'a': must be a real number in \[0, 1e\+06\]"):
         solve_rop(cell, 1.2, RopParams(k2="a"), t_max=1.0)

@@ -63,8 +63,11 @@ __all__ = [
 
 
 def _real_array(name: str, value):
-    """`value` as a float array (traced values pass through); a string or other non-number is refused by name."""
+    """`value` as a float array (traced values pass through); a string, a bool or other non-number is refused by
+    name (found by probing: ShellMaterial(E=True) solved a wall of 1 MPa)."""
     try:
+        if not isinstance(value, jax.core.Tracer) and np.asarray(value).dtype == bool:
+            raise TypeError("a bool")  # jnp.asarray reads True as 1
         return jnp.asarray(value, dtype=float)
     except (TypeError, ValueError):
         raise ParameterError(f"parameter '{name}' = {value!r}: must be a real number or an array of them (MPa for "

@@ -23,17 +23,23 @@ The choice and the resulting loads are recorded in `PressureLoad.info` and can b
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import ParameterError, check_call, check_choice, check_real
+from ..errors import ParameterError, check_bool, check_call, check_choice, check_real
 from .energy import vec_cross, vec_dot
 
-__all__ = ["ATM", "PressureLoad", "follower_forces", "patch_fields", "patch_loads", "pressure_forces", "pressure_load",
-           "volume_energy"]
+__all__ = ["ATM", "TURGOR_RANGE", "PressureLoad", "check_patch_loads", "follower_forces", "guard_patch_loads",
+           "patch_fields", "patch_loads", "pressure_forces", "pressure_load", "volume_energy"]
 
 #: One standard atmosphere, MPa.
 ATM = 0.101325
+
+#: Allowed turgor (MPa): `WallParams.turgor`'s range (`rhjax.spec.specs(WallParams)["turgor"]`) and
+#: `pressure_load`'s, here so that the shell below the wall model reads it too. Far beyond any wall (turgor < 10
+#: MPa) but finite: 1e300 reached the Newton as |r| = inf (found by probing the API).
+TURGOR_RANGE = (0.0, 1e3)
 
 
 class PressureLoad(eqx.Module):
@@ -81,18 +87,23 @@ def pressure_load(
 
     check_call("pressure_load", mesh=(mesh, TriMesh))
     check_choice("ratio_of", ratio_of, {"turgor", "load"})
+    # flags as bools: the word "no" is truthy (verbose="no" printed), 1 read as True
+    atmospheric_offset, force_follower, verbose = (check_bool(k, v) for k, v in (
+        ("atmospheric_offset", atmospheric_offset), ("force_follower", force_follower), ("verbose", verbose)))
     off = ATM if atmospheric_offset else 0.0
-    turgor = check_real("turgor", turgor, off, lo_open=True)
+    hi = TURGOR_RANGE[1]
+    turgor = check_real("turgor", turgor, off, hi, lo_open=True)
     if patch_ratio is not None and patch_turgor is not None:
         raise ParameterError("give at most one of 'patch_ratio' and 'patch_turgor'")
     p0 = turgor - off
     p1 = None
     if patch_turgor is not None:
-        p1 = check_real("patch_turgor", patch_turgor, off, lo_open=True) - off
+        p1 = check_real("patch_turgor", patch_turgor, off, hi, lo_open=True) - off
     elif patch_ratio is not None:
-        # The patch load must be > 0: ratio·turgor > offset ("turgor") or ratio > 0 ("load").
-        r_min = off / turgor if ratio_of == "turgor" else 0.0
-        r = check_real("patch_ratio", patch_ratio, r_min, lo_open=True)
+        # The patch load must be > 0: ratio·turgor > offset ("turgor") or ratio > 0 ("load"); the patch turgor
+        # at most the turgor's bound, as patch_turgor's
+        r_min, r_max = (off / turgor, hi / turgor) if ratio_of == "turgor" else (0.0, (hi - off) / p0)
+        r = check_real("patch_ratio", patch_ratio, r_min, r_max, lo_open=True)
         p1 = float(patch_loads(turgor, r, ratio_of=ratio_of, offset=off)[1])
     if p1 is not None and mesh.patch_radius is None:
         raise ParameterError("a patch pressure needs a mesh with a patch (mesh.patch_radius is None)")
@@ -130,15 +141,33 @@ def patch_loads(turgor, ratio, *, ratio_of: str = "turgor", offset: float = ATM)
 def check_patch_loads(turgor, ratio, *, ratio_of: str = "turgor", offset: float = ATM):
     """Host: `patch_loads` of concrete values, or `ParameterError` when either load is ≤ 0 (a suction, which
     neither the wall nor the alignment are made for). Returns `(p_bg, p_patch)` as floats."""
-    p_bg, p_patch = (float(v) for v in patch_loads(turgor, ratio, ratio_of=ratio_of, offset=offset))
-    if p_bg <= 0:
-        raise ParameterError(f"parameter 'turgor' = {float(turgor):g}: the load (turgor less {offset:g} MPa) must be "
-                             f"> 0 MPa, found {p_bg:g}: raise turgor")
-    if p_patch <= 0:
-        least = f"; P_ratio must be > {offset / float(turgor):g} at this turgor" if ratio_of == "turgor" else ""
-        raise ParameterError(f"parameter 'P_ratio' = {float(ratio):g}: the patch load must be > 0 MPa, found "
-                             f"{p_patch:g} (the patch turgor less {offset:g} MPa){least}")
-    return p_bg, p_patch
+    guard_patch_loads(turgor, ratio, ratio_of=ratio_of, offset=offset)
+    return tuple(float(v) for v in patch_loads(turgor, ratio, ratio_of=ratio_of, offset=offset))
+
+
+def guard_patch_loads(turgor, ratio, *, ratio_of: str = "turgor", offset: float = ATM):
+    """`(turgor, ratio)` under the rule of `check_patch_loads` (both loads > 0): a concrete load is checked on the
+    host (`ParameterError`), a traced one (a caller's `jit`, `vmap` or `grad`, where nothing can be refused
+    before the program runs) by `equinox.error_if`, which stops the program naming the parameter. Values and
+    derivatives are unchanged."""
+    p_bg, p_patch = patch_loads(turgor, ratio, ratio_of=ratio_of, offset=offset)
+    # (a turgor ≤ 0 fails the first rule: no bound on the ratio to name)
+    least = (f"; P_ratio must be > {offset / float(turgor):g} at this turgor"
+             if ratio_of == "turgor" and not isinstance(turgor, jax.core.Tracer) and float(turgor) > 0 else "")
+    return (_positive_load("turgor", turgor, p_bg, f"the load (turgor less {offset:g} MPa) must be > 0 MPa", "",
+                           ": raise turgor"),
+            _positive_load("P_ratio", ratio, p_patch, "the patch load must be > 0 MPa",
+                           f" (the patch turgor less {offset:g} MPa)", least))
+
+
+def _positive_load(name, value, load, rule, what, hint):
+    """`value` (the parameter `name`) once its `load` is > 0: refused on the host naming the value and the load
+    found, or, traced, guarded by `eqx.error_if` with the same rule."""
+    if isinstance(load, jax.core.Tracer):
+        return eqx.error_if(value, load <= 0, f"parameter '{name}': {rule}{what}{hint}")
+    if float(load) <= 0:
+        raise ParameterError(f"parameter '{name}' = {float(value):g}: {rule}, found {float(load):g}{what}{hint}")
+    return value
 
 
 def patch_fields(E, E_ratio, p_bg, p_patch, s):

@@ -60,7 +60,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import ConvergenceError, ParameterError, check_call, check_int, check_real
+from ..errors import ConvergenceError, ParameterError, check_bool, check_call, check_int, check_real
 from ..linalg.sparse import check_dense_size, resolve_solver, solve
 from .assembly import ShellParams, ShellSystem, energy, external_force_norm, positions, residual, residual_and_tangent
 from .assembly import shell_params, shell_system
@@ -122,6 +122,7 @@ class NewtonOptions:
         check_real("continuation_start", self.continuation_start, 0.0, 1.0, lo_open=True)
         check_int("max_levels", self.max_levels, 1)
         check_real("reuse_tangent", self.reuse_tangent, 0.0, 1.0, hi_open=True)
+        check_bool("verbose", self.verbose)  # the word "no" is truthy: it printed
         if self.initial_guess not in ("membrane", "flat"):
             raise ParameterError("parameter 'initial_guess' must be 'membrane' or 'flat'")
         try:
