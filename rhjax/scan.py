@@ -16,6 +16,7 @@ recomputed. A file written by another rhjax version, another scan name or anothe
 
 from __future__ import annotations
 
+import datetime
 import functools
 import itertools
 import json
@@ -34,6 +35,7 @@ import numpy as np
 from ._version import __version__
 from .errors import FileError, ParameterError, check_bool, check_call, check_int
 from .io import atomic_h5, check_name, exclusive, open_h5, reading
+from .spec import specs
 
 
 # `point_fn` goes through `eqx.filter_jit`: a plain function is a static argument (the compiled batch program is
@@ -172,6 +174,8 @@ def run_scan(
     attrs: Mapping[str, object] | None = None,
     client=None,
     retries: int = 3,
+    units: Mapping[str, str] | None = None,
+    descriptions: Mapping[str, str] | None = None,
 ) -> dict[str, np.ndarray]:
     """Evaluate `point_fn` on the grid `axes`, resumably, and return every output on the grid.
 
@@ -197,19 +201,32 @@ def run_scan(
       picklable: a module-level function or a `functools.partial` of one. `shard` applies on each worker.
     - `retries`: with `client`, times a batch that raised is re-run (a batch whose worker died is re-run
       by Dask anyway).
+    - `units`, `descriptions`: `{name: text}` of axes, outputs and `attrs` entries, beside what the point
+      function says itself (below); written with the datasets (`units`, `description`) and, for `attrs`, in the
+      root attribute `_units` (JSON), as a scene file's parameters.
+
+    The file describes itself: every dataset has a `description` (and `units` where known), the root the
+    attributes `created` (UTC, ISO 8601: when the file was first written; a resume keeps it) and `_units`. A point
+    function may say what its names mean: `param_class`, the parameter class its axes are fields of
+    (`rhjax.spec.specs`: their unit and meaning, also for `attrs` of the same names), and `output_docs`,
+    `{output: (units, description)}` (`rhjax.wall.ShellPoint` has both); a plain function needs neither.
+    A point function with `check_axes(axes)` has it run before anything is computed or written
+    (`rhjax.wall.ShellPoint`: every axis a wall parameter, every value in its range).
 
     A point function with a `solver` attribute (`rhjax.wall.ShellPoint`: the sparse direct solver its Newton runs,
     resolved) has it written as the file's root attribute `solver`; a resume that runs another adds its name
     (`"pardiso, superlu"`), so the file says every solver that computed its points.
 
-    A point function with `check_axes(axes)` has it run before anything is computed or written
-    (`rhjax.wall.ShellPoint`: every axis a wall parameter, every value in its range).
-
     Returns `{output: array of shape [len(a) for a in axes.values()]}`, plus the `done` mask.
     """
     check_call("run_scan", name=(name, str), axes=(axes, Mapping), out=(out, (str, os.PathLike)),
-               attrs=(attrs, (Mapping, type(None))))
+               attrs=(attrs, (Mapping, type(None))), units=(units, (Mapping, type(None))),
+               descriptions=(descriptions, (Mapping, type(None))))
     shard, progress = check_bool("shard", shard), check_bool("progress", progress)  # the word "no" is truthy
+    for what, texts in (("units", units), ("descriptions", descriptions)):
+        for k, v in (texts or {}).items():
+            if not isinstance(k, str) or not isinstance(v, str):
+                raise ParameterError(f"run_scan: parameter '{what}' maps names to text, got {k!r}: {v!r}")
     if not callable(point_fn):
         raise ParameterError(f"run_scan: parameter 'point_fn' must be a function of a dict of scalars, got "
                              f"{type(point_fn).__name__}")
@@ -268,10 +285,56 @@ def run_scan(
         solver = getattr(point_fn, "solver", None)
 
         def outputs_of():  # the point function's output names, traced without computing (`jax.eval_shape`)
-            return set(jax.eval_shape(point_fn, {k: jax.ShapeDtypeStruct((), jnp.float64) for k in axes}))
+            return _traced_outputs(point_fn, axes)
 
         return _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs,
-                     None if solver is None else str(solver), outputs_of)
+                     None if solver is None else str(solver), outputs_of, _docs(point_fn, units, descriptions))
+
+
+def _docs(point_fn, units, descriptions) -> tuple[dict, dict]:
+    """`(units, descriptions)` of a scan's names: from the specs of the point function's `param_class`, then its
+    `output_docs`, then the caller's (`run_scan`'s `units`, `descriptions`); empty units are none."""
+    cls = getattr(point_fn, "param_class", None)
+    spec = specs(cls) if cls is not None else {}
+    docs = dict(getattr(point_fn, "output_docs", None) or {})
+    u = {k: s.unit for k, s in spec.items()} | {k: d[0] for k, d in docs.items()} | dict(units or {})
+    d = {k: s.description for k, s in spec.items()} | {k: d[1] for k, d in docs.items()} | dict(descriptions or {})
+    return {k: v for k, v in u.items() if v}, d
+
+
+def _is_number(v) -> bool:
+    """A number or a numeric array, traced or not (what a scan stores per point): no string, None or object."""
+    dtype = getattr(v, "dtype", None)
+    if dtype is None:
+        try:
+            dtype = np.asarray(v).dtype
+        except (TypeError, ValueError):  # a ragged list
+            return False
+    return np.dtype(dtype).kind in "biuf"
+
+
+def _not_a_number(name, value) -> ParameterError:
+    return ParameterError(f"run_scan: output {name!r} of 'point_fn' is {value!r} ({type(value).__name__}): a scan "
+                          f"stores one number per point and output")
+
+
+def _traced_outputs(point_fn, axes) -> set:
+    """The names of `point_fn`'s outputs at one point, traced without computing (`jax.eval_shape`); an output that
+    is no number is refused naming it (found by probing: a string gave JAX's own TypeError)."""
+    not_numbers = {}
+
+    def numbers_only(p):
+        outputs = point_fn(p)
+        if not isinstance(outputs, Mapping):
+            raise ParameterError(f"run_scan: 'point_fn' must return a dict of scalars (one number per output), got "
+                                 f"{type(outputs).__name__}")
+        not_numbers.update({k: v for k, v in outputs.items() if not _is_number(v)})
+        return {k: v for k, v in outputs.items() if k not in not_numbers}
+
+    names = set(jax.eval_shape(numbers_only, {k: jax.ShapeDtypeStruct((), jnp.float64) for k in axes}))
+    if not_numbers:
+        raise _not_a_number(*next(iter(not_numbers.items())))
+    return names | set(not_numbers)
 
 
 #: A scan's file is written after every batch while one save takes less than this (s); beyond, once the time
@@ -282,7 +345,7 @@ SAVE_EVERY = 10.0
 
 #: Root attributes of a scan file that `run_scan` writes itself (an `attrs` entry of the same name would
 #: overwrite them and make the file unreadable as a scan).
-_RESERVED_ATTRS = frozenset({"rhjax_version", "scan", "signature", "kind", "solver"})
+_RESERVED_ATTRS = frozenset({"rhjax_version", "scan", "signature", "kind", "solver", "created", "_units"})
 
 
 #: Outputs of `run_scan` it returns itself, beside the point function's (an output of that name would be
@@ -302,6 +365,8 @@ def _check_outputs(outputs, n_points: int):
                              f"{type(outputs).__name__}")
     for k, v in outputs.items():
         _check_name("output", k)
+        if not _is_number(v):  # None (a pytree without leaves) passed vmap
+            raise _not_a_number(k, v)
         if np.ndim(v) != 1 or np.shape(v)[0] < n_points:
             raise ParameterError(f"run_scan: output {k!r} has shape {np.shape(v)[1:]} per point: a scan stores one "
                                  f"number per point and output (return each component as its own output)")
@@ -322,7 +387,7 @@ def _outputs_differ(name, out, outputs, results):
 
 
 def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progress, attrs, solver=None,
-          outputs_of=None):
+          outputs_of=None, docs=({}, {})):
     # `run` maps the pending batches to their `(indices, outputs)`, in any order (a cluster returns them
     # as they finish). Each is written to the file before the next is taken while a save is cheap; once a save
     # costs more than `SAVE_ALWAYS_BELOW` (the file is rewritten whole: 441 MB per batch on a 3000 x 3000 grid),
@@ -331,8 +396,9 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
     done = np.zeros(n, bool)
     results: dict[str, np.ndarray] = {}
     solvers = set() if solver is None else {solver}
+    created = _utc_now()
     if out.exists():
-        done, results, stored_solver = _load_for_resume(out, signature)
+        done, results, stored_solver, created = _load_for_resume(out, signature, created)
         solvers |= {s for s in stored_solver.split(", ") if s}  # every solver that computed points of this file
     if solvers:
         attrs = {**(attrs or {}), "solver": ", ".join(sorted(solvers))}
@@ -353,7 +419,7 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
 
     def save():
         tic = time.perf_counter()
-        _save(out, signature, name, axes, points, done, results, attrs)
+        _save(out, signature, name, axes, points, done, results, attrs, docs, created)
         saved.update(at=time.perf_counter(), took=time.perf_counter() - tic, pending=False)
 
     try:
@@ -374,13 +440,23 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
                 save()
             if bar is not None:
                 bar.update(len(idx))
+    except TypeError as err:
+        # JAX's own error for an output that is no number (a string) names no output: traced again to name it
+        if outputs_of is not None:
+            try:
+                outputs_of()
+            except ParameterError as named:
+                raise named from err
+            except Exception:  # noqa: BLE001 - not that: the batch's own error stands
+                pass
+        raise
     finally:  # an exception, Ctrl-C or the end: what was computed is kept
         if saved["pending"]:
             save()
         if bar is not None:
             bar.close()
     if not out.exists():  # an already complete grid of zero pending points still gets its file
-        _save(out, signature, name, axes, points, done, results, attrs)
+        _save(out, signature, name, axes, points, done, results, attrs, docs, created)
     # a point whose solve failed is finished (a resume would compute the same) but must not pass unnoticed
     bad = np.zeros(n, bool)
     for v in results.values():
@@ -395,7 +471,12 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
     return grid
 
 
-def _load_for_resume(path: Path, signature: dict):
+def _utc_now() -> str:
+    """Now, UTC, ISO 8601 to the second: a scan file's `created`, as a scene file's (`rhjax.io.write_result`)."""
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+
+def _load_for_resume(path: Path, signature: dict, created: str):
     refuse = "refusing to resume (use another --out or delete the file)"
     with open_h5(path, kind="scan") as f, reading(path, "the scan"):
         version = f.attrs.get("rhjax_version")
@@ -425,29 +506,45 @@ def _load_for_resume(path: Path, signature: dict):
         results = {k: f["results"][k][()].reshape(-1) for k in f["results"]}
         solver = f.attrs.get("solver", "")
         solver = solver if isinstance(solver, str) else ""
+        created = f.attrs.get("created", created)  # when the file was first written (a file without: now)
+        created = created if isinstance(created, str) else str(created)
     n = int(np.prod([len(v) for v in signature["axes"].values()]))
     for what, v in (("done", done), *((f"results/{k}", v) for k, v in results.items())):
         if v.shape != (n,):
             raise FileError(f"scan file {path}: '{what}' holds {v.size} values for a grid of {n} points (damaged): "
                             f"{refuse}")
-    return done, results, solver
+    return done, results, solver, created
 
 
-def _save(path, signature, name, axes, points, done, results, attrs):
+def _save(path, signature, name, axes, points, done, results, attrs, docs=({}, {}), created=None):
+    # `docs`: `(units, descriptions)` by name (`_docs`); a name without a description gets its place in the scan
+    units, descriptions = docs
+    order = ", ".join(axes)
     with atomic_h5(path) as f:
         f.attrs["rhjax_version"] = __version__
         f.attrs["scan"] = name
         f.attrs["signature"] = json.dumps(signature)
         f.attrs["kind"] = "scan"
+        f.attrs["created"] = created or _utc_now()
         for k, v in (attrs or {}).items():
             f.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v, default=str)
+        f.attrs["_units"] = json.dumps({k: units[k] for k in attrs or {} if k in units})
         shape = tuple(len(v) for v in axes.values())
         g = f.create_group("axes")
         for k, v in axes.items():
             g[k] = np.asarray(v, float)
+            _describe(g[k], k, units, descriptions, f"the values of the scan axis {k!r}", "")
         g.attrs["order"] = json.dumps(list(axes))
         f["done"] = done.reshape(shape)
-        f["done"].attrs["description"] = "True where the point has been computed"
+        f["done"].attrs["description"] = f"True where the point has been computed (axes: {order})"
         g = f.create_group("results")
         for k, v in results.items():
             g[k] = v.reshape(shape)
+            _describe(g[k], k, units, descriptions, f"the point function's output {k!r}",
+                      f", on the grid (axes: {order}); NaN where not computed")
+
+
+def _describe(dataset, key, units, descriptions, otherwise, where):
+    if key in units:
+        dataset.attrs["units"] = units[key]
+    dataset.attrs["description"] = (descriptions.get(key) or otherwise) + where

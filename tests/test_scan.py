@@ -481,6 +481,14 @@ def test_the_batch_size_defaults_to_the_point_functions_own(tmp_path, capsys):
     (dict(attrs={"a\0b": 1}), r"run_scan: parameter 'attrs' name 'a\\x00b': must be a non-empty string"),
     (dict(attrs=[("h", 2.5)]), r"run_scan: parameter 'attrs' must be a Mapping or None, got list"),
     (dict(axes={".": [1.0, 2.0]}), r"scan axis name '.': must be a non-empty string without '/' or NUL, other than"),
+    # found by probing (2026-12-25): an output that is no number was JAX's own TypeError, naming no output
+    (dict(point_fn=lambda p: {"f": "x"}), r"run_scan: output 'f' of 'point_fn' is 'x' \(str\): a scan stores one "
+                                          r"number per point and output"),
+    (dict(point_fn=lambda p: {"f": p["x"], "g": None}), r"output 'g' of 'point_fn' is None \(NoneType\)"),
+    (dict(attrs={"created": "today"}), r"'attrs' may not set 'created'"),
+    (dict(attrs={"_units": "{}"}), r"'attrs' may not set '_units'"),
+    (dict(units={"x": 1}), r"run_scan: parameter 'units' maps names to text, got 'x': 1"),
+    (dict(descriptions=["x"]), r"run_scan: parameter 'descriptions' must be a Mapping or None, got list"),
 ])
 def test_scan_names_and_outputs_that_would_spoil_its_file_are_refused(tmp_path, kwargs, message):
     kwargs = {"point_fn": _toy, "axes": {"x": [1.0, 2.0], "y": [1.0]}, **kwargs}
@@ -583,3 +591,60 @@ def test_the_scan_file_says_every_solver_that_computed_its_points(tmp_path):
         assert f.attrs["solver"] == "pardiso, superlu"
     with pytest.raises(ParameterError, match="may not set 'solver'"):
         run_scan("toy", _toy, axes, tmp_path / "x.h5", attrs={"solver": "mine"}, progress=False)
+
+
+def test_a_scan_file_describes_itself(tmp_path, monkeypatch):
+    """Found by probing: a scan file's `axes/*` and `results/*` had no units or description, its root attributes
+    (`E`, `turgor`, ...) no units and the file no `created`, where a scene file has all of them. The wall's point
+    function says what its outputs are (`ShellPoint.output_docs`) and whose fields its axes are (`param_class`:
+    `rhjax.spec.specs(WallParams)`); the caller's `units`/`descriptions` add to them; the root's units are the JSON
+    `_units`; `created` is UTC, kept by a resume. A plain function's scan is described by the places of its names."""
+    import datetime
+
+    import rhjax.scan as scan
+    from helpers import assert_self_describing
+    from rhjax.spec import specs
+    from rhjax.wall import WallParams, shell_point_fn, wall_model
+
+    point = shell_point_fn(wall_model(h=4))
+    spec = specs(WallParams)
+    path = tmp_path / "wall.h5"
+    start = datetime.datetime.now(datetime.timezone.utc).replace(microsecond=0)
+    run_scan("wall", point, {"P_ratio": [1.5, 2.0], "nu": [0.2]}, path, progress=False,
+             attrs={"E": 100.0, "h": 4.0, "ratio_of": "turgor"}, units={"h": "µm"}, descriptions={"P_ratio": "mine"})
+    assert_self_describing(path)
+    with h5py.File(path) as f:
+        assert dict(f["axes/nu"].attrs) == {"units": spec["nu"].unit, "description": spec["nu"].description}
+        assert dict(f["axes/P_ratio"].attrs) == {"units": "1", "description": "mine"}
+        assert set(f["results"]) == set(point.output_docs)  # every output of the wall's point is described
+        for name, (unit, text) in point.output_docs.items():
+            attrs = f["results"][name].attrs
+            assert attrs["units"] == unit and attrs["description"].startswith(text), name
+        assert f["results/max_deflection"].attrs["units"] == "µm"
+        assert json.loads(f.attrs["_units"]) == {"E": "MPa", "h": "µm"}  # ratio_of has none
+        created = datetime.datetime.fromisoformat(f.attrs["created"])
+    assert created.utcoffset() == datetime.timedelta(0)
+    assert start <= created <= datetime.datetime.now(datetime.timezone.utc)
+
+    # a plain function: no units, each dataset described by its place; a resume keeps `created`
+    axes, plain = {"x": np.linspace(0, 1, 4), "y": [1.0, 2.0]}, tmp_path / "plain.h5"
+    inner, calls = batched(_toy, shard=False), []
+
+    def dies_after_one(batch):
+        calls.append(1)
+        if len(calls) > 1:
+            raise RuntimeError("killed")
+        return inner(batch)
+
+    with pytest.raises(RuntimeError, match="killed"):
+        run_scan("toy", _toy, axes, plain, batch_size=4, progress=False, batch_fn=dies_after_one)
+    with h5py.File(plain) as f:
+        first = f.attrs["created"]
+    monkeypatch.setattr(scan, "_utc_now", lambda: "2999-01-01T00:00:00+00:00")
+    assert run_scan("toy", _toy, axes, plain, batch_size=4, progress=False)["done"].all()
+    assert_self_describing(plain)
+    with h5py.File(plain) as f:
+        assert f.attrs["created"] == first and f.attrs["_units"] == "{}"
+        assert dict(f["axes/x"].attrs) == {"description": "the values of the scan axis 'x'"}  # no units
+        assert f["results/f"].attrs["description"] == ("the point function's output 'f', on the grid (axes: x, y); "
+                                                       "NaN where not computed")
