@@ -208,16 +208,16 @@ class CoupledModel(eqx.Module):
         return float((c[0] + self.L / 2) / self.L), float((c[1] + self.W / 2) / self.W)
 
     # -- pieces of the chain (pure)
-    def auxin_of(self, theta: CoupledParams):
+    def auxin_of(self, theta: CoupledParams, *, check_traced: bool = True):
         from .rop.auxin import AuxinParams, auxin_equilibrium  # noqa: PLC0415
 
-        return auxin_equilibrium(self.cell, AuxinParams(s_in=theta.s_in, **self.aux))
+        return auxin_equilibrium(self.cell, AuxinParams(s_in=theta.s_in, **self.aux), check_traced=check_traced)
 
-    def rop_of(self, theta: CoupledParams, auxin):
+    def rop_of(self, theta: CoupledParams, auxin, *, check_traced: bool = True):
         from .rop import RopParams, rop_steady_state_newton  # noqa: PLC0415
 
         params = RopParams(k2=theta.k2, **self.rop_fixed)
-        Ra, Ri = rop_steady_state_newton(self.cell, auxin, params, self.y0)
+        Ra, Ri = rop_steady_state_newton(self.cell, auxin, params, self.y0, check_traced=check_traced)
         from .rop import rop_system, rop_vector_field  # noqa: PLC0415
 
         F = rop_vector_field(0.0, (Ra, Ri), rop_system(self.cell, auxin, params))
@@ -262,14 +262,15 @@ class CoupledModel(eqx.Module):
         return tangent_stress(self.system, self.positions(u), sp_.material), (
             Annulus(softness=self.delta) if smooth else Annulus())
 
-    def evaluate(self, theta: CoupledParams, *, uniform: bool = True) -> CoupledOutput:
+    def evaluate(self, theta: CoupledParams, *, uniform: bool = True, check_traced: bool = True) -> CoupledOutput:
         """The whole chain (pure, jittable, differentiable in `theta`); `uniform` also solves the wall with
         the background fields (s = 0) and measures the same annulus (the reference `radial_alignment_uniform`).
         Traced values out of their ranges (a caller's `jit` or `vmap` of it) stop the program naming the parameter
-        (`rhjax.spec.guard_params`)."""
-        theta = guard_params(theta)
-        A = self.auxin_of(theta)
-        Ra, Ri, res = self.rop_of(theta, A)
+        (`rhjax.spec.guard_params`); `check_traced=False` for a program whose inputs were checked on the host (the
+        host helpers' own): the check is a host callback, which keeps a program out of JAX's persistent cache."""
+        theta = guard_params(theta) if check_traced else theta
+        A = self.auxin_of(theta, check_traced=check_traced)
+        Ra, Ri, res = self.rop_of(theta, A, check_traced=check_traced)
         Ra_t, s, sp_ = self.coupling(theta, Ra)
         c, R = self.found_patch(s)
         u, info = self.equilibrium(sp_)
@@ -372,13 +373,13 @@ class CoupledModel(eqx.Module):
 
 @eqx.filter_jit
 def _evaluate_program(model: CoupledModel, theta):
-    return model.evaluate(theta, uniform=False)
+    return model.evaluate(theta, uniform=False, check_traced=False)  # checked on the host: cacheable on disk
 
 
 @eqx.filter_jit
 def _value_and_grad_program(model: CoupledModel, theta):
     def f(th):
-        out = model.evaluate(th, uniform=False)
+        out = model.evaluate(th, uniform=False, check_traced=False)  # checked on the host: cacheable on disk
         return out.alignment, out
 
     return jax.value_and_grad(f, has_aux=True)(theta)
@@ -386,7 +387,7 @@ def _value_and_grad_program(model: CoupledModel, theta):
 
 @eqx.filter_jit
 def _rop_part(model: CoupledModel, theta):
-    return model.coupling(theta, model.rop_of(theta, model.auxin_of(theta))[0])
+    return model.coupling(theta, model.rop_of(theta, model.auxin_of(theta, check_traced=False), check_traced=False)[0])  # host-checked
 
 
 @eqx.filter_jit

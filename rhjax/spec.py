@@ -167,7 +167,9 @@ def guard_params(params):
     passes through `equinox.error_if`, which stops the program with "parameter 'NAME' must be finite, in RANGE"
     where any element is out of its range (found by probing: a jitted `auxin_equilibrium` with `D_a = -1`
     returned negative auxin, a jitted wall alignment at `E_ratio = -1` a number). Values and gradients are
-    unchanged; `EQX_ON_ERROR=nan` turns the stop into NaN. Returns the guarded `params`."""
+    unchanged; `EQX_ON_ERROR=nan` turns the stop into NaN. The check is a host callback, so a program holding it
+    is not written to JAX's persistent compile cache: rhjax's own programs, whose values are checked on the host
+    first, are built without it (the entry points' `check_traced=False`). Returns the guarded `params`."""
     check_params(params)
     guarded = {}
     for name, spec in specs(type(params)).items():

@@ -229,3 +229,23 @@ def test_another_model_on_the_same_meshes_runs_the_same_programs():
         b, _, _ = other.value_and_grad(theta)
     assert compiles == [], compiles
     assert b == pytest.approx(a, abs=1e-12)
+
+
+def test_the_chain_checks_traced_parameters_but_its_own_programs_hold_no_callback(model):
+    """`evaluate` under a caller's `jit` stops at a parameter out of its range (it returned a number at
+    E_ratio = -1, found by probing); the host helpers' programs, whose values were checked on the host, hold no
+    such check: its host callback (`equinox.error_if`) would keep JAX's persistent cache from writing them."""
+    import equinox as eqx
+    import jax
+
+    from rhjax.coupled import _evaluate_program, _rop_part, _value_and_grad_program
+
+    def holds_callback(fn, *args):  # in the CPU program (the sparse solve's callback is only the other platforms')
+        return "callback" in eqx.filter_jit(fn).lower(*args).as_text()
+
+    theta = CoupledParams(E_ratio=0.7)
+    for program in (_evaluate_program, _value_and_grad_program, _rop_part):
+        assert not holds_callback(program, model, theta), program.__name__
+    assert holds_callback(lambda th: model.evaluate(th, uniform=False).alignment, theta)
+    with pytest.raises(Exception, match=r"parameter 'E_ratio' must be finite, in"):
+        jax.jit(lambda e: model.evaluate(CoupledParams(E_ratio=e), uniform=False).alignment)(-1.0)

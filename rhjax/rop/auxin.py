@@ -87,7 +87,7 @@ def auxin_operator(mesh: CellMesh, params: AuxinParams):
     return J, f
 
 
-def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> jax.Array:
+def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams(), *, check_traced: bool = True) -> jax.Array:
     """Equilibrium auxin `A (N,)` of Eq 1 by one direct linear solve.
 
     Constant-auxin parameters (`is_constant`) return `t/q` without building or solving anything.
@@ -103,11 +103,19 @@ def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams()) -> ja
     - `mesh`: the `CellMesh`.
     - `params`: `AuxinParams` (may be traced under `jit`/`grad`/`vmap`).
 
+    **Other arguments:**
+
+    - `check_traced`: traced parameters are checked against their ranges when the program runs
+      (`rhjax.spec.guard_params`: a negative `D_a` under a caller's `jit` gave negative auxin); `False` for a
+      program whose inputs were checked on the host: the check is a host callback, which keeps the program out
+      of JAX's persistent compile cache.
+
     **Returns:** `A`, shape `(N,)`.
     """
     check_call("auxin_equilibrium", mesh=(mesh, CellMesh), params=(params, AuxinParams))
     check_param_shapes(params, mesh.n, "auxin_equilibrium", "for several parameter sets, jax.vmap over them")
-    params = params.validate()
+    guarded = params.validate()
+    params = guarded if check_bool("check_traced", check_traced) else params
     if is_constant(params):  # checked as the solve's result is (t = 1, q = 1e-310 returned inf, found by probing)
         return check_solution("auxin_equilibrium", "A", jnp.full((mesh.n,), params.t / params.q), nonnegative=True,
                               hint="the constant level t/q overflows")

@@ -36,7 +36,7 @@ from ..errors import (ConvergenceError, ParameterError, StabilityError, check_ar
 from ..linalg import dense
 from ..mesh.cell import CellMesh
 from ..resources import usable_cores
-from ..spec import check_param_shapes
+from ..spec import check_param_shapes, check_params
 from .etdrk4 import ETDRK4, spectral_diffusion
 from .model import (RopJacobian, RopJacobianValues, RopParams, RopSystem, boundary_weights, initial_state, max_growth,
                     rop_lambda_max, rop_reaction, reaction_jacobian_blocks, rop_jacobian_pattern, rop_system,
@@ -560,7 +560,7 @@ def _flat_field(system: RopSystem):
 
 
 def rop_steady_state_newton(mesh: CellMesh, auxin, params: RopParams, y0, *, tol: float = 1e-13,
-                            max_iter: int = 50):
+                            max_iter: int = 50, check_traced: bool = True):
     """Polish an approximate equilibrium `y0 = (Ra, Ri)` by Newton's method on Eqs 2–3.
 
     Dense Jacobian (`jax.jacfwd`, 2N × 2N) and LU solve, with step halving while `‖F‖∞` does not
@@ -568,9 +568,14 @@ def rop_steady_state_newton(mesh: CellMesh, auxin, params: RopParams, y0, *, tol
     stepper reached. Implemented with `jax.lax.custom_root`, so gradients w.r.t. `auxin` and
     `params` come from the implicit function theorem (one adjoint solve), not by unrolling.
 
+    `check_traced`: traced parameters (a caller's `jit`, `vmap`, `grad`) are checked against their ranges when
+    the program runs (`rhjax.spec.guard_params`); `False` for a program whose inputs were checked on the host
+    (the coupled chain's): the check is a host callback, which keeps the program out of JAX's persistent
+    compile cache.
+
     **Returns:** `(Ra, Ri)`; raises `ConvergenceError` if `max_i |dy_i/dt| > tol·max_i |y_i|`.
     """
-    params = params.validate()  # traced values (the coupled chain's, a caller's jit) checked as the program runs
+    params = params.validate() if check_bool("check_traced", check_traced) else check_params(params)
     system = rop_system(mesh, auxin, params)
     z0 = jnp.concatenate([jnp.asarray(y0[0], dtype=float), jnp.asarray(y0[1], dtype=float)])
     z, res = _newton(system, z0, jnp.asarray(tol, dtype=float), max_iter)
