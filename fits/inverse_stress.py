@@ -50,9 +50,10 @@ def main():
     idx = np.flatnonzero(r <= 3 * model.R0)
 
     def field(theta, u0=None):
-        system = model.system_for(theta)
-        u, info = model.equilibrium(theta, u0, system)
-        st = tangent_stress(system, positions(system, u), model.shell_params(theta).material)
+        system = model.system_for(theta, check_traced=False)  # positive by the log parametrisation
+        params = model.shell_params(theta, check_traced=False)
+        u, info = model.equilibrium(theta, u0, system, params)
+        st = tangent_stress(system, positions(system, u), params.material)
         c11, c12, c22 = (c[idx] for c in st.sigma)
         tr = c11 + c22
         return jnp.stack([(c11 - c22) / tr, 2 * c12 / tr]), (u, info)

@@ -214,14 +214,16 @@ def orientation(model: WallModel, pix: Pixels, theta, u0=None, log_modulus=None)
 
 
 def _system_and_params(model, theta, log_modulus):
-    system, params = model.system_and_params(theta)
+    # the fit's programs are checked on the host (`_start`, the parametrisation's ranges): without the runtime
+    # guard, whose host callback would keep these 25-30 s compiles out of JAX's persistent cache
+    system, params = model.system_and_params(theta, check_traced=False)
     if log_modulus is not None:
         params = eqx.tree_at(lambda q: q.E, params, params.E * jnp.exp(log_modulus))
     return system, params
 
 
 def _blurred_stress(model, pix, theta, system, params, u):
-    st = tangent_stress(system, model.positions(u, theta), params.material)
+    st = tangent_stress(system, model.positions(u, theta, check_traced=False), params.material)
     c11, c12, c22 = (c[pix.src] for c in st.sigma)
     comps = jnp.stack([c11 - c22, 2 * c12, c11 + c22], axis=1)  # (m, 3)
     cen = system.centroids()[pix.src]

@@ -212,6 +212,12 @@ class WallModel(eqx.Module):
         written to JAX's persistent cache."""
         return self._check("WallModel", theta, guard=True)
 
+    def _entry(self, theta, check_traced):
+        """`checked(theta)`, or with `check_traced=False` (a program whose values were checked on the host: the
+        orientation fits', `fits/`) `validate(theta)`, whose traced values pass unguarded: the guard's host
+        callback would keep the program out of JAX's persistent compile cache."""
+        return self.checked(theta) if check_bool("check_traced", check_traced) else self.validate(theta)
+
     def _check(self, where, theta, guard):
         check_call(where, theta=(theta, WallParams))
         for name in PARAM_NAMES:  # one wall per call: several values are a scan (`shell_point_fn`, `run_scan`)
@@ -248,25 +254,25 @@ class WallModel(eqx.Module):
     # The pure methods check `theta` once at their entry (`checked`) and build from the checked values with the
     # unchecked `_...` forms below, so that one call guards each parameter once.
 
-    def loads(self, theta: WallParams):
+    def loads(self, theta: WallParams, *, check_traced: bool = True):
         """`(p_bg, p_patch)` applied loads (MPa), `rhjax.shell.loads.patch_loads`."""
-        return self._loads(self.checked(theta))
+        return self._loads(self._entry(theta, check_traced))
 
     def _loads(self, theta):
         return patch_loads(theta.turgor, theta.P_ratio, ratio_of=self.ratio_of, offset=self.offset)
 
     # -- θ → (system, params)
-    def shell_params(self, theta: WallParams) -> ShellParams:
+    def shell_params(self, theta: WallParams, *, check_traced: bool = True) -> ShellParams:
         """Per-element `ShellParams` (E and p fields, scalar ν and t) of `theta`, follower path."""
-        return self._shell_params(self.checked(theta))
+        return self._shell_params(self._entry(theta, check_traced))
 
     def _shell_params(self, theta):
         E, p = patch_fields(theta.E, theta.E_ratio, *self._loads(theta), self.chi)
         return ShellParams(E, theta.nu, theta.thickness, p, follower=True)
 
-    def nodes(self, theta: WallParams):
+    def nodes(self, theta: WallParams, *, check_traced: bool = True):
         """Reference nodes `(N, 2)` after the radius morph (module docstring)."""
-        return self._nodes(self.checked(theta).radius)
+        return self._nodes(self._entry(theta, check_traced).radius)
 
     def _nodes(self, radius):
         return _morph_nodes(jnp, self.system.x_ref[:, :2], self.center, self.rnode, self.r_a, self.r_b,
@@ -276,27 +282,28 @@ class WallModel(eqx.Module):
         X = self._nodes(radius)
         return jnp.concatenate([X, jnp.zeros((X.shape[0], 1))], axis=1)
 
-    def system_for(self, theta: WallParams) -> ShellSystem:
+    def system_for(self, theta: WallParams, *, check_traced: bool = True) -> ShellSystem:
         """The `ShellSystem` with the morphed reference geometry (traced leaves; topology unchanged)."""
-        return self._system_for(self.checked(theta))
+        return self._system_for(self._entry(theta, check_traced))
 
     def _system_for(self, theta):
         geom = _forward_mode(lambda r: reference_geometry(self.stencil, self._nodes(r)), theta.radius)
         return eqx.tree_at(lambda s: (s.geom, s.x_ref), self.system, (geom, self._x_ref(theta.radius)))
 
-    def positions(self, u, theta: WallParams):
+    def positions(self, u, theta: WallParams, *, check_traced: bool = True):
         """Deformed positions `(N, 3)` (morphed reference + u)."""
-        x_ref = self._x_ref(self.checked(theta).radius)
+        x_ref = self._x_ref(self._entry(theta, check_traced).radius)
         return positions(eqx.tree_at(lambda s: s.x_ref, self.system, x_ref), u)
 
-    def initial_guess(self, theta: WallParams):
+    def initial_guess(self, theta: WallParams, *, check_traced: bool = True):
         """Membrane guess (`rhjax.shell.newton.membrane_guess`) from the traced E, p, t."""
-        return membrane_guess(self.system, self.shell_params(theta))
+        return membrane_guess(self.system, self.shell_params(theta, check_traced=check_traced))
 
-    def system_and_params(self, theta: WallParams, fields=None):
+    def system_and_params(self, theta: WallParams, fields=None, *, check_traced: bool = True):
         """`(system_for(theta), shell_params(theta))`, the latter with `fields = (dE (T,), dp (T,))` added to
-        E and p (per-element increments, default none)."""
-        return self._system_and_params(self.checked(theta), fields)
+        E and p (per-element increments, default none). Every pure method takes `check_traced` (default True: a
+        traced value out of its range stops the program, `checked`; False for a program checked on the host)."""
+        return self._system_and_params(self._entry(theta, check_traced), fields)
 
     def _system_and_params(self, theta, fields=None):
         system = self._system_for(theta)  # one geometry evaluation for the solve and the metric
