@@ -369,3 +369,30 @@ def test_linear_solvers_backward_stable_at_unstable_and_stable_states(small):
                 A = shift * np.eye(n) - J
                 backward = np.linalg.norm(A @ x - b) / (np.linalg.norm(A, 2) * np.linalg.norm(x))
                 assert backward < 1e-14, (kind, shift, backward)
+
+
+def test_the_rodas4_program_holds_no_host_callback_and_is_written_to_the_persistent_cache():
+    """Found by probing the compile cache's log: with its first step and t_max traced, `diffeqsolve` checked
+    `(t1 - t0)·dt0 ≥ 0` by `equinox.error_if`, a host callback, and JAX never wrote the Rodas4 program to its
+    persistent cache (each new process compiled it again: its first solve 5.1-5.4 s against 2.7-3.8 s with the
+    cache, this box). The first step now travels in the controller (`FirstStepPID`), with the same steps."""
+    import diffrax
+    import equinox as eqx
+
+    from rhjax.rop import initial_state
+    from rhjax.rop import solve as S
+    from rhjax.rop.model import rop_system
+
+    mesh = cell_mesh(40, aspect=2.0)
+    system = rop_system(mesh, jnp.full(mesh.n, 1.2), RopParams())
+    y0 = initial_state(mesh, system.auxin, RopParams())
+    term, slv = S._stiff_solver(system, "rodas4", S.rop_linear_solver(system.lap, "auto"))
+    event = diffrax.Event(S.SteadyState(jnp.asarray(1e-6)))
+    for dt in (None, jnp.asarray(0.5)):  # the reaction's first step, or the caller's
+        lowered = eqx.filter_jit(S._diffeqsolve).lower(term, slv, S.rodas4_controller(1e-3, 1e-9), event, tuple(y0),
+                                                     system, dt, jnp.asarray(1e5), 1000)
+        assert "callback" not in lowered.as_text()
+    a = solve_rop(mesh, 1.2, solver="rodas4", dt=0.01)  # the caller's first step is the one taken
+    b = solve_rop(mesh, 1.2, solver="rodas4", dt=50.0)
+    assert a.n_steps != b.n_steps and a.converged and b.converged
+    assert float(jnp.max(jnp.abs(a.Ra - b.Ra))) <= 1e-10 * float(jnp.max(a.Ra))
