@@ -185,8 +185,8 @@ def test_nonfinite_floats_in_rop_api(cell):
         cell_mesh(40, np.bool_(True))
     with pytest.raises(ParameterError, match=r"parameter 'n_compartments' = np.True_: must be an integer"):
         cell_mesh(np.bool_(True), 2.0)
-    with pytest.raises(ParameterError, match=r"parameter 'n_compartments' = np.float64\(nan\): must be an integer"):
-        cell_mesh(np.float64("nan"), 2.0)  # int(nan) raised a raw ValueError
+    with pytest.raises(ParameterError, match=r"parameter 'n_compartments' = nan: must be an integer"):
+        cell_mesh(np.float64("nan"), 2.0)  # int(nan) raised a raw ValueError (a 0-d number is read as its value)
 
 
 @pytest.mark.parametrize("item, name", [("k2=nan", "k2"), ("D2=inf", "D2"), ("t_max=-inf", "t_max"), ("k1=1e999", "k1")])
