@@ -313,19 +313,15 @@ def _scan_on(args, axes, batch_size, client) -> int:
     from .wall import shell_point_fn
 
     model, base, fixed = _model_and_base(args)
-    # The ratios act independently (E_ratio on the material, P_ratio on the load): checking each axis
-    # value once covers the grid, in len(a) + len(b) checks instead of len(a) * len(b).
-    for e in axes["E_ratio"]:
-        model.validate(base.replace(E_ratio=float(e)))
-    for p in axes["P_ratio"]:
-        model.validate(base.replace(P_ratio=float(p)))
+    # (the axes' values are checked by the point function before any batch: `ShellPoint.check_axes`)
     # Every fixed value that changes a result, so that a resume with another one is refused by name:
     # the mesh (h, radius), the load convention and every WallParams field that is not an axis.
     attrs = {"h": fixed["h"], "mesh_radius": fixed["radius"], "ratio_of": model.ratio_of, "atm_offset": model.offset,
              "n_free_dofs": int(model.system.n_free),
              **{k: float(getattr(base, k)) for k in specs(type(base)) if k not in axes}}
     out = run_scan("shell_alignment", shell_point_fn(model, base), axes, args.out, batch_size=batch_size,
-                   progress=not args.no_progress, attrs=attrs, client=client)
+                   progress=not args.no_progress, attrs=attrs, client=client,
+                   units={"h": "µm", "mesh_radius": "µm", "atm_offset": "MPa", "n_free_dofs": "1"})
     bad = int(np.sum(out["converged"] < 1))
     finite = out["alignment"][np.isfinite(out["alignment"])]  # JSON has no NaN: a grid of failures reports null
     compressed = int(np.sum(out["annulus_compression"] > 0))

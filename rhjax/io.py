@@ -39,7 +39,7 @@ import numpy as np
 from ._version import __version__
 from .errors import FileError, ParameterError, RhjaxError
 
-__all__ = ["atomic_h5", "atomic_path", "check_name", "check_writable", "exclusive", "open_h5", "read_result",
+__all__ = ["atomic_h5", "atomic_path", "check_name", "check_writable", "exclusive", "open_h5", "read_result", "utc_now",
            "reading", "write_result"]
 
 
@@ -147,6 +147,11 @@ def check_writable(path) -> Path:
 #: like the figure beside it or the ParaView file `rhjax export` writes from it (`x.vtu` was overwritten by its
 #: own export).
 RESULT_SUFFIXES = (".h5", ".hdf5")
+
+
+def utc_now() -> str:
+    """The `created` attribute of every rhjax file: the time now, UTC, ISO 8601 to the second."""
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
 
 
 def check_result_path(path) -> Path:
@@ -475,7 +480,7 @@ def write_result(
         f.attrs["scene"] = scene
         f.attrs["kind"] = kind
         f.attrs["rhjax_version"] = __version__
-        f.attrs["created"] = _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
+        f.attrs["created"] = utc_now()
         for k, v in notes.items():
             f.attrs[k] = v
         g = f.create_group("params")
@@ -506,14 +511,17 @@ def write_result(
 def read_result(path: str | os.PathLike) -> dict:
     """Read a result file back into plain Python: `{attrs, params, units, descriptions, metrics, <group>: {...}}`
     (`units` and `descriptions` those of the parameters, `{}` where the file has none); a scan file
-    (`rhjax scan`, `run_scan`) as `{attrs, axes: {...}, results: {...}, done}` (its flat arrays as stored).
+    (`rhjax scan`, `run_scan`) as `{attrs, units, axes: {...}, results: {...}, done}` (its flat arrays as stored;
+    `units` those of its root attributes, the fixed parameters).
 
     A parameter given as an array or a list is read back as an array; in a file written before rhjax checked
     its parameters, it (or a None) is the text it was stored as."""
     path = _as_path(path, "read_result")
     out: dict = {}
     with open_h5(path) as f:
-        out["attrs"] = {k: _decode(v) for k, v in f.attrs.items()}
+        out["attrs"] = {k: _decode(v) for k, v in f.attrs.items() if k != "_units"}
+        if "_units" in f.attrs:  # a scan's units of its root attributes (JSON, as a scene's parameters')
+            out["units"] = json.loads(_decode(f.attrs["_units"]))
         for gname in f:
             with reading(path, f"group '{gname}'"):
                 g = f[gname]

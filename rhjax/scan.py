@@ -16,7 +16,6 @@ recomputed. A file written by another rhjax version, another scan name or anothe
 
 from __future__ import annotations
 
-import datetime
 import functools
 import itertools
 import json
@@ -34,7 +33,7 @@ import numpy as np
 
 from ._version import __version__
 from .errors import FileError, ParameterError, check_bool, check_call, check_int
-from .io import atomic_h5, check_name, exclusive, open_h5, reading
+from .io import atomic_h5, check_name, check_result_path, exclusive, open_h5, reading, utc_now
 from .spec import specs
 
 
@@ -222,6 +221,7 @@ def run_scan(
     check_call("run_scan", name=(name, str), axes=(axes, Mapping), out=(out, (str, os.PathLike)),
                attrs=(attrs, (Mapping, type(None))), units=(units, (Mapping, type(None))),
                descriptions=(descriptions, (Mapping, type(None))))
+    check_result_path(out)  # a result is an HDF5 file named .h5 or .hdf5, as `rhjax run`'s (it wrote x.txt)
     shard, progress = check_bool("shard", shard), check_bool("progress", progress)  # the word "no" is truthy
     for what, texts in (("units", units), ("descriptions", descriptions)):
         for k, v in (texts or {}).items():
@@ -396,7 +396,7 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
     done = np.zeros(n, bool)
     results: dict[str, np.ndarray] = {}
     solvers = set() if solver is None else {solver}
-    created = _utc_now()
+    created = utc_now()
     if out.exists():
         done, results, stored_solver, created = _load_for_resume(out, signature, created)
         solvers |= {s for s in stored_solver.split(", ") if s}  # every solver that computed points of this file
@@ -471,11 +471,6 @@ def _scan(name, run, axes, out, points, shape, n, signature, batch_size, progres
     return grid
 
 
-def _utc_now() -> str:
-    """Now, UTC, ISO 8601 to the second: a scan file's `created`, as a scene file's (`rhjax.io.write_result`)."""
-    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
-
-
 def _load_for_resume(path: Path, signature: dict, created: str):
     refuse = "refusing to resume (use another --out or delete the file)"
     with open_h5(path, kind="scan") as f, reading(path, "the scan"):
@@ -525,7 +520,7 @@ def _save(path, signature, name, axes, points, done, results, attrs, docs=({}, {
         f.attrs["scan"] = name
         f.attrs["signature"] = json.dumps(signature)
         f.attrs["kind"] = "scan"
-        f.attrs["created"] = created or _utc_now()
+        f.attrs["created"] = created or utc_now()
         for k, v in (attrs or {}).items():
             f.attrs[k] = v if isinstance(v, (int, float, str)) else json.dumps(v, default=str)
         f.attrs["_units"] = json.dumps({k: units[k] for k in attrs or {} if k in units})

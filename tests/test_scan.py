@@ -640,7 +640,7 @@ def test_a_scan_file_describes_itself(tmp_path, monkeypatch):
         run_scan("toy", _toy, axes, plain, batch_size=4, progress=False, batch_fn=dies_after_one)
     with h5py.File(plain) as f:
         first = f.attrs["created"]
-    monkeypatch.setattr(scan, "_utc_now", lambda: "2999-01-01T00:00:00+00:00")
+    monkeypatch.setattr(scan, "utc_now", lambda: "2999-01-01T00:00:00+00:00")
     assert run_scan("toy", _toy, axes, plain, batch_size=4, progress=False)["done"].all()
     assert_self_describing(plain)
     with h5py.File(plain) as f:
@@ -648,3 +648,18 @@ def test_a_scan_file_describes_itself(tmp_path, monkeypatch):
         assert dict(f["axes/x"].attrs) == {"description": "the values of the scan axis 'x'"}  # no units
         assert f["results/f"].attrs["description"] == ("the point function's output 'f', on the grid (axes: x, y); "
                                                        "NaN where not computed")
+
+
+def test_run_scan_names_its_file_as_a_result_and_read_result_gives_its_units(tmp_path):
+    """Found by probing: `run_scan` wrote an HDF5 file named x.txt where `rhjax run` refuses the name; a scan's
+    root units came back from `read_result` as raw JSON among its attributes."""
+    from rhjax.errors import FileError
+    from rhjax.io import read_result
+
+    axes = {"x": np.linspace(0, 1, 3), "y": [1.0]}
+    with pytest.raises(FileError, match=r"a result is an HDF5 file, name it FILE.h5"):
+        run_scan("toy", _toy, axes, tmp_path / "x.txt", progress=False)
+    assert not (tmp_path / "x.txt").exists()
+    run_scan("toy", _toy, axes, tmp_path / "s.h5", progress=False, attrs={"L": 2.0}, units={"L": "µm"})
+    back = read_result(tmp_path / "s.h5")
+    assert back["units"]["L"] == "µm" and "_units" not in back["attrs"] and back["attrs"]["L"] == 2.0
