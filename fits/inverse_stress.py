@@ -50,7 +50,9 @@ def main():
     idx = np.flatnonzero(r <= 3 * model.R0)
 
     def field(theta, u0=None):
-        system = model.system_for(theta, check_traced=False)  # positive by the log parametrisation
+        # no runtime guard (its host callback would keep the jitted loss out of JAX's persistent cache): the
+        # ratios are exp(z), positive; the truth and the start are checked on the host (model.params)
+        system = model.system_for(theta, check_traced=False)
         params = model.shell_params(theta, check_traced=False)
         u, info = model.equilibrium(theta, u0, system, params)
         st = tangent_stress(system, positions(system, u), params.material)

@@ -50,7 +50,7 @@ from .errors import ConvergenceError, ParameterError, cached, check_call, check_
 from .rop.auxin import AuxinParams
 from .rop.model import RopParams
 from .shell.assembly import ShellParams, ShellSystem, positions, shell_system
-from .shell.loads import ATM, check_patch_loads, patch_fields, patch_loads
+from .shell.loads import ATM, check_patch_loads, guard_patch_loads, patch_fields, patch_loads
 from .shell.newton import EquilibriumInfo, NewtonOptions, equilibrium, membrane_guess
 from .shell.stress import tangent_stress
 from .spec import ParamSpec, check_params, guard_params, param, specs
@@ -268,9 +268,13 @@ class CoupledModel(eqx.Module):
         Traced values out of their ranges (a caller's `jit` or `vmap` of it) stop the program naming the parameter
         (`rhjax.spec.guard_params`); `check_traced=False` for a program whose inputs were checked on the host (the
         host helpers' own): the check is a host callback, which keeps a program out of JAX's persistent cache."""
-        theta = guard_params(theta) if check_traced else theta
-        A = self.auxin_of(theta, check_traced=check_traced)
-        Ra, Ri, res = self.rop_of(theta, A, check_traced=check_traced)
+        if check_traced:  # the ranges, and the loads > 0 (as the host's `_validate` and the wall's guard ask)
+            theta = guard_params(theta)
+            turgor, ratio = guard_patch_loads(theta.turgor, theta.P_ratio, offset=ATM)
+            theta = theta.replace(turgor=turgor, P_ratio=ratio)
+        # s_in and k2 have the ranges of AuxinParams and RopParams (`_same`): guarded once, above
+        A = self.auxin_of(theta, check_traced=False)
+        Ra, Ri, res = self.rop_of(theta, A, check_traced=False)
         Ra_t, s, sp_ = self.coupling(theta, Ra)
         c, R = self.found_patch(s)
         u, info = self.equilibrium(sp_)

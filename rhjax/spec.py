@@ -133,6 +133,17 @@ def check_param_shapes(params, n: int, where: str, hint: str, prefix: str = ""):
     return params
 
 
+def _outside(spec: ParamSpec, a, xp):
+    """Where the elements of `a` are not finite or outside `spec`'s range (`xp`: numpy on the host, jax.numpy in a
+    program): the one test of `check_params` and `guard_params`."""
+    bad = ~xp.isfinite(a)
+    if spec.lo is not None:
+        bad |= (a <= spec.lo) if spec.lo_open else (a < spec.lo)
+    if spec.hi is not None:
+        bad |= (a >= spec.hi) if spec.hi_open else (a > spec.hi)
+    return bad
+
+
 def check_params(params):
     """Check every concrete field of `params` against its spec; traced fields pass through.
 
@@ -150,11 +161,7 @@ def check_params(params):
         if a is None or a.ndim == 0:
             spec.check(name, v)  # a number, or refused naming the parameter and its range
         else:
-            bad = ~np.isfinite(a)
-            if spec.lo is not None:
-                bad |= (a < spec.lo) | ((a == spec.lo) if spec.lo_open else False)
-            if spec.hi is not None:
-                bad |= (a > spec.hi) | ((a == spec.hi) if spec.hi_open else False)
+            bad = _outside(spec, a, np)
             if bad.any():
                 i = int(np.flatnonzero(bad)[0])
                 spec.check(f"{name}[{i}]", float(a.ravel()[i]))
@@ -176,11 +183,6 @@ def guard_params(params):
         v = getattr(params, name)
         if not isinstance(v, jax.core.Tracer):
             continue
-        bad = ~jnp.isfinite(v)
-        if spec.lo is not None:
-            bad |= (v <= spec.lo) if spec.lo_open else (v < spec.lo)
-        if spec.hi is not None:
-            bad |= (v >= spec.hi) if spec.hi_open else (v > spec.hi)
-        guarded[name] = eqx.error_if(v, bad, f"parameter '{name}' must be finite, in "
+        guarded[name] = eqx.error_if(v, _outside(spec, v, jnp), f"parameter '{name}' must be finite, in "
                                              f"{format_interval(spec.lo, spec.hi, spec.lo_open, spec.hi_open)}")
     return dataclasses.replace(params, **guarded) if guarded else params

@@ -47,8 +47,9 @@ class ThresholdResult:
     - `dvalue_dfixed`: slope of the threshold curve (−∂a/∂fixed / ∂a/∂variable; NaN for bisection);
     - `forward_solves`: shell equilibria computed (the uniform-level solve not included: `level_solves`);
     - `method`, `converged`, `history` (list of (x, a − level)), `wall_time` (s);
-    - `best`: the point of least |a − level| the search tried, where `residual` is taken; `value` is NaN when the
-      search did not converge (with `throw=False`), so that a bound it stopped at is not read as a root.
+    - `best`: the point of least |a − level| the search tried, where `residual` is taken; the Newton searches'
+      `value` is NaN when they did not converge (with `throw=False`), so that a bound a search stopped at is not
+      read as a root; `bisection`'s is the midpoint of its last bracket, which holds a root.
     """
 
     value: float

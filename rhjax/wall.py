@@ -141,8 +141,10 @@ class WallModel(eqx.Module):
     - `options`: `NewtonOptions`.
 
     Pure methods (jittable, differentiable in `theta`): `shell_params`, `system_for`, `system_and_params`,
-    `initial_guess`, `equilibrium`, `alignment_of`, `alignment`, `positions` (each checks `theta` at its entry,
-    `checked`: concrete values on the host, traced ones as the program runs). Host helpers (checked, raising):
+    `initial_guess`, `equilibrium`, `alignment_of`, `compression_of`, `alignment`, `positions`, `loads`, `nodes`
+    (each checks `theta` at its entry, `checked`: concrete values on the host, traced ones as the program runs;
+    `check_traced=False`: only the concrete ones, for a program checked on the host, which then has no host
+    callback and goes to JAX's persistent cache). Host helpers (checked, raising):
     `solve`, `alignment_value`, `alignment_and_grad`, `alignment_field_gradients` (the module functions of
     the same names).
     """
@@ -189,10 +191,7 @@ class WallModel(eqx.Module):
     # -- parameters
     def params(self, **kw) -> WallParams:
         """`WallParams` with this mesh's radius as default; validates concrete values (`ParameterError`)."""
-        unknown = sorted(set(kw) - set(PARAM_NAMES))
-        if unknown:
-            raise ParameterError(f"unknown wall parameter{'s' * (len(unknown) > 1)} {', '.join(map(repr, unknown))}: "
-                                 f"the parameters are {', '.join(PARAM_NAMES)}")
+        _check_names(kw, ("unknown wall parameter", "unknown wall parameters"), "the parameters are")
         kw.setdefault("radius", self.R0)
         return self.validate(WallParams(**kw))
 
@@ -312,41 +311,42 @@ class WallModel(eqx.Module):
             params = eqx.tree_at(lambda q: (q.E, q.p), params, (params.E + fields[0], params.p + fields[1]))
         return system, params
 
-    def _given(self, theta, system, params):
-        """`(system, params)` as given, those not given built from `theta` (then checked)."""
+    def _given(self, theta, system, params, check_traced=True):
+        """`(system, params)` as given, those not given built from `theta` (then checked, `_entry`)."""
         if system is None or params is None:
-            theta = self.checked(theta)
+            theta = self._entry(theta, check_traced)
             system = self._system_for(theta) if system is None else system
             params = self._shell_params(theta) if params is None else params
         return system, params
 
     # -- differentiable quantities
-    def equilibrium(self, theta: WallParams, u0=None, system=None, params=None, options=None):
+    def equilibrium(self, theta: WallParams, u0=None, system=None, params=None, options=None, *,
+                    check_traced: bool = True):
         """`(u*, EquilibriumInfo)`; differentiable in `theta` (implicit adjoint of the shell Newton).
         `system`/`params`: the morphed system and the `ShellParams` if already built (e.g. perturbed fields);
         `options`: `NewtonOptions` instead of the model's (static)."""
-        system, params = self._given(theta, system, params)
+        system, params = self._given(theta, system, params, check_traced)
         u0 = membrane_guess(self.system, params) if u0 is None else u0
         return equilibrium(system, params, u0, self.options if options is None else options)
 
-    def alignment_of(self, u, theta: WallParams, system=None, params=None):
+    def alignment_of(self, u, theta: WallParams, system=None, params=None, *, check_traced: bool = True):
         """Radial alignment (`rhjax.analysis.alignment`, hard annulus) at displacement `u` on the morphed mesh."""
-        system, params = self._given(theta, system, params)
+        system, params = self._given(theta, system, params, check_traced)
         st = tangent_stress(system, positions(system, u), params.material)
         return alignment(st, system.centroids(), self.center, theta.radius, Annulus(*self.annulus), system.geom.area)
 
-    def compression_of(self, u, theta: WallParams, system=None, params=None):
+    def compression_of(self, u, theta: WallParams, system=None, params=None, *, check_traced: bool = True):
         """The share of the alignment annulus where σ_rr or σ_θθ is compressive
         (`rhjax.analysis.alignment.compressed_fraction`): 0 where `alignment_of` measures direction."""
-        system, params = self._given(theta, system, params)
+        system, params = self._given(theta, system, params, check_traced)
         st = tangent_stress(system, positions(system, u), params.material)
         return compressed_fraction(st, system.centroids(), self.center, theta.radius, Annulus(*self.annulus),
                                    system.geom.area)
 
-    def alignment(self, theta: WallParams, u0=None, fields=None, options=None):
+    def alignment(self, theta: WallParams, u0=None, fields=None, options=None, *, check_traced: bool = True):
         """`(alignment, (u*, info))`: radial alignment of the equilibrium, differentiable in `theta` and in
         `fields` (as in `system_and_params`); `options` as in `equilibrium`."""
-        system, params = self.system_and_params(theta, fields)
+        system, params = self.system_and_params(theta, fields, check_traced=check_traced)
         u, info = self.equilibrium(theta, u0, system, params, options)
         return self.alignment_of(u, theta, system, params), (u, info)
 
@@ -595,13 +595,19 @@ def shell_point_fn(model: WallModel, theta: WallParams | None = None, *, vectori
     return ShellPoint(model, theta, tolerances, static, vectorize)
 
 
+def _check_names(names, what: tuple[str, str], valid: str):
+    """Every name a `WallParams` field, else `ParameterError` "`what` 'x', 'y': `valid` <the fields>" (`what`: the
+    singular and the plural)."""
+    unknown = sorted(set(names) - set(PARAM_NAMES))
+    if unknown:
+        raise ParameterError(f"{what[len(unknown) > 1]} {', '.join(map(repr, unknown))}: {valid} "
+                             f"{', '.join(PARAM_NAMES)}")
+
+
 def _check_axis_names(names):
     """Every scanned name a `WallParams` field (a point's dict or a scan's axes; found by probing: the point read
     E_ratio and P_ratio only, so a scan of nu returned one value along nu, and one of radius a KeyError)."""
-    unknown = sorted(set(names) - set(PARAM_NAMES))
-    if unknown:
-        raise ParameterError(f"scan axis {', '.join(map(repr, unknown))}: not a wall parameter; a wall scan's axes are "
-                             f"fields of WallParams: {', '.join(PARAM_NAMES)}")
+    _check_names(names, ("scan axis", "scan axes"), "not a wall parameter; a wall scan's axes are fields of WallParams:")
 
 
 class ShellPoint(eqx.Module):

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["count_compiles", "fd_check", "primitive_counts", "tree_allclose"]
+__all__ = ["count_compiles", "fd_check", "holds_host_callback", "primitive_counts", "tree_allclose"]
 
 # Central-difference stencils: offsets (in units of the step) and weights; order 2 and order 4.
 _STENCILS = {2: ((1.0, -1.0), (0.5, -0.5)), 4: ((1.0, -1.0, 2.0, -2.0), (8 / 12, -8 / 12, -1 / 12, 1 / 12))}
@@ -157,3 +157,10 @@ def assert_self_describing(path) -> None:
         f.visititems(visit)
     assert not missing, f"{path}: datasets without a description: {missing}"
     assert not empty_units, f"{path}: datasets with an empty units attribute: {empty_units}"
+
+
+def holds_host_callback(fn, *args) -> bool:
+    """`fn(*args)`'s CPU program holds a host callback (`equinox.error_if`, `jax.pure_callback`): JAX then never
+    writes it to its persistent compile cache. (The host sparse and band solves are custom calls on a CPU; their
+    callbacks are the other platforms' branches, not in this program.)"""
+    return "callback" in eqx.filter_jit(fn).lower(*args).as_text()

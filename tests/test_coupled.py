@@ -235,13 +235,10 @@ def test_the_chain_checks_traced_parameters_but_its_own_programs_hold_no_callbac
     """`evaluate` under a caller's `jit` stops at a parameter out of its range (it returned a number at
     E_ratio = -1, found by probing); the host helpers' programs, whose values were checked on the host, hold no
     such check: its host callback (`equinox.error_if`) would keep JAX's persistent cache from writing them."""
-    import equinox as eqx
     import jax
 
+    from helpers import holds_host_callback as holds_callback
     from rhjax.coupled import _evaluate_program, _rop_part, _value_and_grad_program
-
-    def holds_callback(fn, *args):  # in the CPU program (the sparse solve's callback is only the other platforms')
-        return "callback" in eqx.filter_jit(fn).lower(*args).as_text()
 
     theta = CoupledParams(E_ratio=0.7)
     for program in (_evaluate_program, _value_and_grad_program, _rop_part):
@@ -249,3 +246,8 @@ def test_the_chain_checks_traced_parameters_but_its_own_programs_hold_no_callbac
     assert holds_callback(lambda th: model.evaluate(th, uniform=False).alignment, theta)
     with pytest.raises(Exception, match=r"parameter 'E_ratio' must be finite, in"):
         jax.jit(lambda e: model.evaluate(CoupledParams(E_ratio=e), uniform=False).alignment)(-1.0)
+    # in its range but below 1 atm: a negative load (the host's check and the wall's guard refuse it)
+    with pytest.raises(Exception, match=r"turgor"):
+        jax.jit(lambda t: model.evaluate(CoupledParams(turgor=t), uniform=False).alignment)(0.08)
+    with pytest.raises(Exception, match=r"s_in"):  # guarded once, by the chain's own parameters
+        jax.jit(lambda v: model.evaluate(CoupledParams(s_in=v), uniform=False).alignment)(-0.1)

@@ -287,13 +287,17 @@ def test_the_fit_programs_hold_no_runtime_guard(setup):
     """The wall's pure methods guard traced parameters with a host callback (`equinox.error_if`), which keeps a
     program out of JAX's persistent cache; the fit's programs are checked on the host and ask for none
     (`check_traced=False`), so their 25-30 s compiles are cached on disk."""
-    import equinox as eqx
     import jax.numpy as jnp
+
+    from helpers import holds_host_callback as holds_callback
 
     model, pix, q = setup
     angle, mask = _data(q, pix, 1)
     z, u0 = jnp.asarray(Z0), model.initial_guess(model.params())
-    lowered = eqx.filter_jit(of._field_program).lower(model, of.PatchFit(), pix, z, False, u0)
-    assert "callback" not in lowered.as_text()
-    guarded = eqx.filter_jit(lambda z: model.system_and_params(of.PatchFit()(model, z)[0])[1].E).lower(z)
-    assert "callback" in guarded.as_text()  # the pure method's default, for a caller's own jit
+    assert not holds_callback(of._field_program, model, of.PatchFit(), pix, z, True, u0)
+    _, u, _, tangents = of._field_program(model, of.PatchFit(), pix, z, True, u0)
+    angle, mask = jnp.asarray(angle), jnp.asarray(mask)
+    assert not holds_callback(of._jacobian_program, model, of.PatchFit(), pix, z, angle, mask, u, tangents)
+    assert not holds_callback(of._misfit_program, model, of.PatchFit(), pix, z, angle, mask, u0)
+    # the pure method's default, for a caller's own jit
+    assert holds_callback(lambda z: model.system_and_params(of.PatchFit()(model, z)[0])[1].E, z)

@@ -371,7 +371,7 @@ def test_linear_solvers_backward_stable_at_unstable_and_stable_states(small):
                 assert backward < 1e-14, (kind, shift, backward)
 
 
-def test_the_rodas4_program_holds_no_host_callback_and_is_written_to_the_persistent_cache():
+def test_the_adaptive_rop_programs_hold_no_host_callback():
     """Found by probing the compile cache's log: with its first step and t_max traced, `diffeqsolve` checked
     `(t1 - t0)·dt0 ≥ 0` by `equinox.error_if`, a host callback, and JAX never wrote the Rodas4 program to its
     persistent cache (each new process compiled it again: its first solve 5.1-5.4 s against 2.7-3.8 s with the
@@ -388,10 +388,20 @@ def test_the_rodas4_program_holds_no_host_callback_and_is_written_to_the_persist
     y0 = initial_state(mesh, system.auxin, RopParams())
     term, slv = S._stiff_solver(system, "rodas4", S.rop_linear_solver(system.lap, "auto"))
     event = diffrax.Event(S.SteadyState(jnp.asarray(1e-6)))
+    from helpers import holds_host_callback
+
     for dt in (None, jnp.asarray(0.5)):  # the reaction's first step, or the caller's
-        lowered = eqx.filter_jit(S._diffeqsolve).lower(term, slv, S.rodas4_controller(1e-3, 1e-9), event, tuple(y0),
-                                                     system, dt, jnp.asarray(1e5), 1000)
-        assert "callback" not in lowered.as_text()
+        assert not holds_host_callback(S._diffeqsolve, term, slv, S.rodas4_controller(1e-3, 1e-9), event, tuple(y0),
+                                       system, dt, jnp.asarray(1e5), 1000)
+    # the other adaptive solvers' controller too (ETDRK4, and the diffrax ones of `_solve_diffrax`)
+    pid = S.FirstStepPID(rtol=jnp.asarray(1e-6), atol=jnp.asarray(1e-9), pcoeff=0.3, icoeff=0.4, dtmin=S.DT_MIN,
+                         force_dtmin=False)
+    for term_, slv_ in (S._stiff_solver(system, "etdrk4"), (diffrax.ODETerm(S.rop_vector_field), diffrax.Tsit5())):
+        assert not holds_host_callback(S._diffeqsolve, term_, slv_, pid, event, tuple(y0), system, jnp.asarray(0.05),
+                                       jnp.asarray(1e5), 1000)
+    plain = diffrax.PIDController(rtol=1e-6, atol=1e-9)  # what the check catches: diffrax's own dt0 check
+    assert holds_host_callback(S._diffeqsolve, term, slv, plain, event, tuple(y0), system, jnp.asarray(0.5),
+                               jnp.asarray(1e5), 1000)
     a = solve_rop(mesh, 1.2, solver="rodas4", dt=0.01)  # the caller's first step is the one taken
     b = solve_rop(mesh, 1.2, solver="rodas4", dt=50.0)
     assert a.n_steps != b.n_steps and a.converged and b.converged

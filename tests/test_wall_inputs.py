@@ -126,15 +126,26 @@ def test_traced_parameters_are_checked_as_the_program_runs_and_derivatives_are_u
 def test_the_host_helpers_and_scan_programs_hold_no_guard_callback(model):
     """The host helpers and the scan points check their values on the host first and build their programs without
     the guard: its host callback (`error_if`) would keep JAX's persistent cache from writing them."""
-    from rhjax.wall import _no_fields, _setup_program
-
-    def holds_callback(fn, *args):  # in the CPU program (the sparse solve's callback is only the other platforms')
-        return "callback" in eqx.filter_jit(fn).lower(*args).as_text()
+    from helpers import holds_host_callback as holds_callback
+    from rhjax.wall import _alignment_program, _forward, _gradient_program, _no_fields, _setup_program
 
     theta = model.params(E_ratio=0.7, P_ratio=2.0)
-    assert not holds_callback(_setup_program, model, theta, _no_fields(model))
+    fields = _no_fields(model)
+    system, params = model._system_and_params(theta)
+    _, _, (u, _, tangent, root_tangent) = _forward(model, theta, None, fields, tangent_at_root=True)
+    assert not holds_callback(_setup_program, model, theta, fields)
+    assert not holds_callback(_alignment_program, model, theta, system, params, u)
+    assert not holds_callback(_gradient_program, model, theta, fields, u, tangent, root_tangent)
     assert not holds_callback(shell_point_fn(model), {"E_ratio": jnp.asarray(0.7), "P_ratio": jnp.asarray(2.0)})
     assert holds_callback(model.shell_params, theta)  # a pure method does: the guard of a caller's trace
+    for method in (lambda th: model.alignment(th)[0], lambda th: model.equilibrium(th)[0],
+                   lambda th: model.alignment_of(u, th)):
+        assert holds_callback(method, theta)
+    for method in (lambda th: model.alignment(th, check_traced=False)[0],  # the host-checked program's choice
+                   lambda th: model.equilibrium(th, check_traced=False)[0],
+                   lambda th: model.alignment_of(u, th, check_traced=False),
+                   lambda th: model.compression_of(u, th, check_traced=False)):
+        assert not holds_callback(method, theta)
 
 
 # ------------------------------------------------------ finding 4: flags are bools, numbers are numbers, in range

@@ -270,9 +270,9 @@ def solve_rop(
     check_choice("solver", solver, SOLVERS)
     check_choice("linear_solver", linear_solver, LINEAR_SOLVERS)
     # options the chosen solver has no use for are refused, not dropped (found by probing: rk4 with rtol=0.5 or
-    # linear_solver="dense" gave the default's result); a bad value is named as such first
+    # linear_solver="dense" gave the default's result); a bad value is named as such first (`_check_step_options`)
     if rtol is not None and solver in ("rk4", "rk4-diffrax"):
-        check_real("rtol", rtol, 0.0, 1.0, lo_open=True, hi_open=True)
+        _check_step_options(rtol, atol, dt, max_steps)
         raise ParameterError(f"parameter 'rtol': solver {solver!r} takes fixed steps (dt) and has no tolerance; "
                              f"rtol applies to the adaptive solvers")
     if linear_solver != "auto" and solver != "rodas4":
