@@ -21,7 +21,6 @@ relative, see tests/test_rop.py).
 
 from __future__ import annotations
 
-import dataclasses
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -141,24 +140,11 @@ MAX_STEPS_BATCH = 100_000
 DT_MIN = 1e-9
 
 
-class FirstStepPID(diffrax.PIDController):
-    """diffrax's `PIDController` that takes the first step as a field (`first_step`, an array) instead of
-    `diffeqsolve`'s `dt0`. With a traced `dt0` (every number of a solve is a program argument, so a new value
-    compiles nothing) `diffeqsolve` checks `(t1 − t0)·dt0 ≥ 0` with `equinox.error_if`, a host callback, and JAX
-    then never writes the program to its persistent compile cache: each new process compiled the Rodas4 solve
-    again (found by probing the cache's log). `_diffeqsolve` moves `dt0` here; the steps are the same."""
-
-    first_step: jax.Array | None = None
-
-    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
-        return super().init(terms, t0, t1, y0, self.first_step if dt0 is None else dt0, args, func, error_order)
-
-
-def rodas4_controller(rtol, atol) -> FirstStepPID:
+def rodas4_controller(rtol, atol) -> diffrax.PIDController:
     """Rodas4's step-size controller (`RODAS4_I_GAIN`), RMS norm; `rtol`, `atol` go in as arrays; stops below
     `DT_MIN`."""
-    return FirstStepPID(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
-                        pcoeff=0.0, icoeff=RODAS4_I_GAIN, dtmin=DT_MIN, force_dtmin=False)
+    return diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
+                                 pcoeff=0.0, icoeff=RODAS4_I_GAIN, dtmin=DT_MIN, force_dtmin=False)
 
 
 def reaction_time_step(system: RopSystem, y) -> jax.Array:
@@ -338,7 +324,7 @@ def solve_rop(
             # compartment. Rodas4: an I controller (`rodas4_controller`; with diffrax's first step it took 20 % fewer
             # steps than the PID on fig2a)
             ctrl = (rodas4_controller(rtol, atol) if solver == "rodas4" else
-                    FirstStepPID(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
+                    diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
                                           pcoeff=0.3, icoeff=0.4, dtmin=DT_MIN, force_dtmin=False))
             advance = lambda y, tol, t_left: _integrate(term, slv, ctrl, system, y, dt, tol, t_left,  # noqa: E731
                                                         max_steps)
@@ -465,7 +451,7 @@ def _solve_diffrax(system, y0, solver, dt, lam, rtol, atol, steady_tol, t_max, m
         slv, ctrl = RK4(), diffrax.ConstantStepSize()
     else:
         slv = {"tsit5": diffrax.Tsit5, "dopri5": diffrax.Dopri5, "kvaerno5": diffrax.Kvaerno5}[solver]()
-        ctrl = FirstStepPID(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
+        ctrl = diffrax.PIDController(rtol=jnp.asarray(rtol, dtype=float), atol=jnp.asarray(atol, dtype=float),
                                      pcoeff=0.3, icoeff=0.4, norm=max_abs, dtmin=DT_MIN, force_dtmin=False)
         dt = RK4_STABILITY / lam if dt is None else dt
     return _integrate(term, slv, ctrl, system, y0, dt, steady_tol, t_max, max_steps)
@@ -486,8 +472,6 @@ def _diffeqsolve(term, slv, ctrl, event, y0, system, dt, t_max, max_steps):
     an eighth of a 286-compartment Rodas4 solve). Rodas4 without `dt` starts at `reaction_time_step`."""
     if dt is None and isinstance(slv, Rodas4):  # not differentiated (its square roots have no derivative at 0)
         dt = jax.lax.stop_gradient(jnp.minimum(reaction_time_step(system, y0), t_max))
-    if isinstance(ctrl, FirstStepPID) and dt is not None:  # no host callback in the program (`FirstStepPID`)
-        ctrl, dt = dataclasses.replace(ctrl, first_step=dt), None
     sol = diffrax.diffeqsolve(
         term, slv, t0=0.0, t1=t_max, dt0=dt, y0=y0, args=system, saveat=diffrax.SaveAt(t1=True),
         stepsize_controller=ctrl, event=event, max_steps=max_steps, throw=False,
