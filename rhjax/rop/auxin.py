@@ -18,7 +18,7 @@ from ..linalg import dense
 from ..mesh.cell import CellMesh
 from ..errors import (ConvergenceError, ParameterError, check_bool, check_call, check_int, check_real,
                       check_solution)
-from ..spec import RATE_MAX, check_param_shapes, guard_params, param
+from ..spec import RATE_MAX, check_param_shapes, check_params, guard_params, param
 from .rk4 import check_rk4_step, rk4_until_steady
 from .transport import laplacian, row_scaled
 
@@ -50,10 +50,11 @@ class AuxinParams(eqx.Module):
         q = check_real("q", q, 0.0, lo_open=True)
         return cls(D_a=0.0, t=level * q, s_in=0.0, s_out=0.0, q=q)
 
-    def validate(self) -> "AuxinParams":
+    def validate(self, check_traced: bool = True) -> "AuxinParams":
         """Concrete values in their ranges and some degradation (`q` or `s_out` > 0); returns the parameters with
-        each traced value checked when the program runs (`rhjax.spec.guard_params`: a caller's `jit` or `vmap`)."""
-        guarded = guard_params(self)
+        each traced value checked when the program runs (`rhjax.spec.guard_params`: a caller's `jit` or `vmap`),
+        or as they are with `check_traced=False` (`auxin_equilibrium`'s)."""
+        guarded = guard_params(self) if check_traced else check_params(self)
         # elementwise: a field may be per compartment (`float()` of one raised numpy's TypeError)
         zero = lambda v: _concrete(v) and bool(np.all(np.asarray(v) == 0))  # noqa: E731
         if zero(self.q) and zero(self.s_out):
@@ -114,8 +115,7 @@ def auxin_equilibrium(mesh: CellMesh, params: AuxinParams = AuxinParams(), *, ch
     """
     check_call("auxin_equilibrium", mesh=(mesh, CellMesh), params=(params, AuxinParams))
     check_param_shapes(params, mesh.n, "auxin_equilibrium", "for several parameter sets, jax.vmap over them")
-    guarded = params.validate()
-    params = guarded if check_bool("check_traced", check_traced) else params
+    params = params.validate(check_bool("check_traced", check_traced))
     if is_constant(params):  # checked as the solve's result is (t = 1, q = 1e-310 returned inf, found by probing)
         return check_solution("auxin_equilibrium", "A", jnp.full((mesh.n,), params.t / params.q), nonnegative=True,
                               hint="the constant level t/q overflows")
